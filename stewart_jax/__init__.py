@@ -1,0 +1,82 @@
+"""stewart_jax: differentiable kinematic calibration of Stewart platforms in JAX.
+
+Implements Zhuang & Roth (1993), "Method for Kinematic Calibration of Stewart Platforms",
+J. Robotic Systems 10(3). Float64 throughout: importing the package enables `jax_enable_x64`.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+__version__ = "0.1.0"
+
+from .geometry import Geometry, perturb_geometry, table1_leg1, zhuang_roth_1993  # noqa: E402
+from .identification import (  # noqa: E402
+    Calibration,
+    LegDiagnostics,
+    calibrate,
+    identification_jacobian,
+    identify_legs,
+    leg_cost,
+    leg_residuals,
+    pairwise_residuals,
+)
+from .io import (  # noqa: E402
+    InputError,
+    load_geometry,
+    load_measurements,
+    save_geometry,
+    save_measurements,
+)
+from .kinematics import (  # noqa: E402
+    ForwardKinematics,
+    WorkingMode,
+    compensate,
+    forward_kinematics,
+    inverse_kinematics,
+)
+from .lm import LMResult, levenberg_marquardt  # noqa: E402
+from .measurement import (  # noqa: E402
+    NOISE_TYPES,
+    Measurements,
+    SimulatedCampaign,
+    add_pose_noise,
+    sample_commands,
+    simulate_measurements,
+)
+from .verification import PoseErrors, pose_errors  # noqa: E402
+
+__all__ = [
+    "NOISE_TYPES",
+    "Calibration",
+    "ForwardKinematics",
+    "Geometry",
+    "InputError",
+    "LMResult",
+    "LegDiagnostics",
+    "Measurements",
+    "PoseErrors",
+    "SimulatedCampaign",
+    "WorkingMode",
+    "add_pose_noise",
+    "calibrate",
+    "compensate",
+    "forward_kinematics",
+    "identification_jacobian",
+    "identify_legs",
+    "inverse_kinematics",
+    "leg_cost",
+    "leg_residuals",
+    "levenberg_marquardt",
+    "load_geometry",
+    "load_measurements",
+    "pairwise_residuals",
+    "perturb_geometry",
+    "pose_errors",
+    "sample_commands",
+    "save_geometry",
+    "save_measurements",
+    "simulate_measurements",
+    "table1_leg1",
+    "zhuang_roth_1993",
+]

@@ -1,0 +1,213 @@
+"""`stewart-jax` command line: simulate, calibrate, reproduce. It only wires.
+
+Bad input exits with status 2 and one line on stderr naming the file and the row, column or
+leg; nothing is written then, and no input is ever overwritten.
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from . import __version__
+from .geometry import perturb_geometry, zhuang_roth_1993
+from .identification import Calibration, calibrate
+from .io import (
+    InputError,
+    atomic_write_text,
+    geometry_to_dict,
+    load_geometry,
+    load_measurements,
+    save_geometry,
+    save_measurements,
+)
+from .measurement import NOISE_TYPES, PAPER_FIXED_LENGTH_M, PAPER_SPAN_M, simulate_measurements
+from .studies import paper_demo, report_markdown, table1_markdown
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse prints usage as well)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _output_file(path: str, inputs: list[str]) -> Path:
+    out = Path(path)
+    if not out.parent.is_dir():
+        raise InputError(f"{out}: output directory {out.parent} does not exist")
+    if out.is_dir():
+        raise InputError(f"{out}: is a directory, expected a file path")
+    for src in inputs:
+        if Path(src).resolve() == out.resolve():
+            raise InputError(f"{out}: output path is the same as the input {src}")
+    return out
+
+
+def _output_dir(path: str, files: list[str], inputs: list[str]) -> Path:
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a directory")
+    if not out.exists() and not out.parent.is_dir():
+        raise InputError(f"{out}: parent directory {out.parent} does not exist")
+    for name in files:
+        for src in inputs:
+            if Path(src).resolve() == (out / name).resolve():
+                raise InputError(f"{out / name}: output would overwrite the input {src}")
+    return out
+
+
+def _diagnostics_dict(cal: Calibration) -> dict:
+    d = jax.tree.map(np.asarray, cal.diagnostics)
+    return {
+        "method": cal.method,
+        "units": "m",
+        "stewart_jax_version": __version__,
+        "legs": [
+            {
+                "leg": i + 1,
+                "configurations": int(d.configurations[i]),
+                "iterations": int(d.iterations[i]),
+                "converged": bool(d.converged[i]),
+                "cost_m4": float(d.cost[i]),
+                "rms_residual_m2": float(d.rms_residual[i]),
+                "rank": int(d.rank[i]),
+                "condition_number": float(d.condition_number[i]),
+                "singular_values": d.singular_values[i].tolist(),
+            }
+            for i in range(6)
+        ],
+    }
+
+
+def _summary(cal: Calibration) -> str:
+    d = jax.tree.map(np.asarray, cal.diagnostics)
+    off = np.asarray(cal.geometry.offsets)
+    lines = [
+        f"method {cal.method}",
+        "leg  configs  iters  converged  rank  condition  rms(f-f_mean) m^2  offset m",
+    ]
+    for i in range(6):
+        lines.append(
+            f"{i + 1:>3}  {d.configurations[i]:>7}  {d.iterations[i]:>5}  "
+            f"{'yes' if d.converged[i] else 'NO':>9}  {d.rank[i]:>4}  "
+            f"{d.condition_number[i]:>9.3g}  {d.rms_residual[i]:>17.3e}  {off[i]:>+9.6f}"
+        )
+    return "\n".join(lines)
+
+
+def cmd_calibrate(args) -> int:
+    out = _output_file(args.output, [args.nominal, args.measurements])
+    nominal = load_geometry(args.nominal)
+    measurements = load_measurements(args.measurements)
+    cal = calibrate(nominal, measurements, method=args.method, max_iterations=args.max_iterations)
+    problems = cal.problems()
+    if problems:
+        raise InputError(f"{args.measurements}: " + "; ".join(problems))
+    if not all(np.isfinite(v).all() for v in geometry_to_dict(cal.geometry).values()):
+        raise InputError(f"{args.measurements}: identification produced non-finite values")
+    save_geometry(cal.geometry, out, diagnostics=_diagnostics_dict(cal))
+    print(_summary(cal))
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    files = ["nominal.json", "truth.json", "measurements.csv"]
+    inputs = [args.nominal] if args.nominal else []
+    out = _output_dir(args.output_dir, files, inputs)
+    nominal = load_geometry(args.nominal) if args.nominal else zhuang_roth_1993()
+    if args.configurations < 1:
+        raise InputError(f"--configurations: must be at least 1, got {args.configurations}")
+    if not args.span[0] < args.span[1]:
+        raise InputError(f"--span: low {args.span[0]} must be below high {args.span[1]}")
+    key_truth, key_meas = jax.random.split(jax.random.PRNGKey(args.seed))
+    truth = perturb_geometry(key_truth, nominal, args.perturbation, args.offset_perturbation)
+    campaign = simulate_measurements(
+        key_meas,
+        truth,
+        configurations=args.configurations,
+        noise=args.noise,
+        fixed_lengths=args.fixed_length,
+        span=tuple(args.span),
+    )
+    reach = np.asarray(campaign.reachable)
+    for i in range(6):
+        if reach[i] < args.configurations:
+            raise InputError(
+                f"leg {i + 1}: only {reach[i]} of the random command sets are reachable with "
+                f"leg {i + 1} fixed at {args.fixed_length} m, {args.configurations} needed; "
+                "change --fixed-length or --span"
+            )
+    out.mkdir(exist_ok=True)
+    save_geometry(nominal, out / "nominal.json")
+    save_geometry(truth, out / "truth.json")
+    save_measurements(campaign.measurements, out / "measurements.csv")
+    print(
+        f"simulated {6 * args.configurations} configurations ({args.configurations} a leg, "
+        f"noise {args.noise}) in {out}/: {', '.join(files)}"
+    )
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    files = ["table1.md", "report.json", "report.md"]
+    out = _output_dir(args.output_dir, files, [])
+    report = paper_demo(jax.random.PRNGKey(args.seed))
+    out.mkdir(exist_ok=True)
+    atomic_write_text(out / "table1.md", table1_markdown(report))
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
+    text = report_markdown(report)
+    atomic_write_text(out / "report.md", text)
+    print(text)
+    print(f"wrote {', '.join(files)} in {out}/")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="stewart-jax",
+        description="Kinematic calibration of Stewart platforms (Zhuang & Roth 1993) in JAX.",
+    )
+    parser.add_argument("--version", action="version", version=f"stewart-jax {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("calibrate", help="identify the geometry from measured configurations")
+    p.add_argument("--nominal", required=True, help="nominal geometry JSON (start of the LM)")
+    p.add_argument("--measurements", required=True, help="measurements CSV")
+    p.add_argument("--output", required=True, help="identified geometry JSON to write")
+    p.add_argument("--method", default="per-leg", choices=["per-leg"])
+    p.add_argument("--max-iterations", type=int, default=100)
+    p.set_defaults(run=cmd_calibrate)
+
+    p = sub.add_parser("simulate", help="simulate a fixed-leg measurement campaign")
+    p.add_argument("--output-dir", required=True, help="directory for the three files")
+    p.add_argument("--nominal", help="nominal geometry JSON (default: the paper's)")
+    p.add_argument("--noise", default="none", choices=list(NOISE_TYPES), help="Table II type")
+    p.add_argument("--configurations", type=int, default=18, help="configurations per leg")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--perturbation", type=float, default=0.03, help="joint error half-width, m")
+    p.add_argument("--offset-perturbation", type=float, default=0.01, help="offset half-width, m")
+    p.add_argument("--fixed-length", type=float, default=PAPER_FIXED_LENGTH_M, help="m")
+    p.add_argument("--span", type=float, nargs=2, default=PAPER_SPAN_M, metavar=("LOW", "HIGH"))
+    p.set_defaults(run=cmd_simulate)
+
+    p = sub.add_parser("reproduce", help="the paper's simulation study on its geometry")
+    p.add_argument("--output-dir", default="reproduce_output")
+    p.add_argument("--seed", type=int, default=1993)
+    p.set_defaults(run=cmd_reproduce)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except InputError as e:
+        print(f"stewart-jax: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,101 @@
+"""Platform geometry: joint centres and leg-length offsets (the kinematic parameters).
+
+A Stewart platform has, for each leg i = 1..6, a base joint centre `b_i` in the base frame
+{B}, a plate joint centre `p_i` in the plate frame {P}, and a transducer offset `Δl_i` such
+that the actual leg length is `l_i0 + Δl_i` (Zhuang & Roth 1993, eq. 2). All lengths in metres.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Geometry:
+    """Kinematic parameters of a Stewart platform (a frozen pytree).
+
+    Attributes:
+        base: `(6, 3)` base joint centres `b_i` in {B}, metres.
+        plate: `(6, 3)` plate joint centres `p_i` in {P}, metres.
+        offsets: `(6,)` leg-length offsets `Δl_i` (eq. 2), metres; actual length is
+            `l_i0 + Δl_i` for transducer reading `l_i0`. Defaults to zeros.
+    """
+
+    base: Array
+    plate: Array
+    offsets: Array = dataclasses.field(default_factory=lambda: np.zeros(6))
+
+
+# Semiregular base hexagon: pairs of joints 40 degrees apart, centred on 90, 210 and 330 deg.
+BASE_ANGLES_DEG = (70.0, 110.0, 190.0, 230.0, 310.0, 350.0)
+# Plate hexagon: joints 60 degrees apart (the regular case of a semiregular hexagon); each
+# plate joint is the one nearest in angle to its leg's base joint.
+PLATE_ANGLES_DEG = (60.0, 120.0, 180.0, 240.0, 300.0, 0.0)
+BASE_RADIUS_M = 1.0
+PLATE_RADIUS_M = 0.6
+
+
+def _ring(radius: float, angles_deg) -> np.ndarray:
+    a = np.radians(np.asarray(angles_deg, dtype=np.float64))
+    return np.stack([radius * np.cos(a), radius * np.sin(a), np.zeros_like(a)], axis=-1)
+
+
+def zhuang_roth_1993() -> Geometry:
+    """Nominal geometry of the paper's simulation study (section 4.2, Fig. 3, Table I).
+
+    Base: radius 1.0 m, joints at 70, 110, 190, 230, 310, 350 degrees. Plate: radius 0.6 m,
+    joints at 60, 120, 180, 240, 300, 0 degrees. Both planar (z = 0), offsets zero. Leg 1 is
+    Table I's nominal leg: b1 = (0.3420, 0.9397, 0), p1 = (0.3000, 0.5196, 0) to 4 decimals.
+    """
+    return Geometry(
+        base=jnp.asarray(_ring(BASE_RADIUS_M, BASE_ANGLES_DEG)),
+        plate=jnp.asarray(_ring(PLATE_RADIUS_M, PLATE_ANGLES_DEG)),
+        offsets=jnp.zeros(6),
+    )
+
+
+def table1_leg1() -> dict[str, np.ndarray]:
+    """Table I of the paper: leg 1's nominal and "actual" parameters, metres.
+
+    Returns `{"nominal": (6,), "actual": (6,)}` ordered `(b_x, b_y, b_z, p_x, p_y, p_z)`.
+    """
+    return {
+        "nominal": np.array([0.3420, 0.9397, 0.0000, 0.3000, 0.5196, 0.0000]),
+        "actual": np.array([0.3171, 0.9451, -0.0154, 0.2925, 0.5392, 0.0163]),
+    }
+
+
+def perturb_geometry(
+    key: Array,
+    geometry: Geometry,
+    half_width_m: float = 0.03,
+    offset_half_width_m: float = 0.0,
+) -> Geometry:
+    """A "true" geometry: `geometry` plus uniform errors (section 4.2's simulated platform).
+
+    Every coordinate of `base` and `plate` moves by U[-half_width_m, half_width_m]; every
+    offset by U[-offset_half_width_m, offset_half_width_m]. Metres. The paper's "5%" errors
+    are read as 5% of the plate radius 0.6 m, i.e. the default 0.03 m, which covers Table I.
+    """
+    kb, kp, ko = jax.random.split(key, 3)
+    base = jnp.asarray(geometry.base)
+    plate = jnp.asarray(geometry.plate)
+    offsets = jnp.asarray(geometry.offsets)
+    return Geometry(
+        base=base + jax.random.uniform(kb, base.shape, minval=-half_width_m, maxval=half_width_m),
+        plate=plate
+        + jax.random.uniform(kp, plate.shape, minval=-half_width_m, maxval=half_width_m),
+        offsets=offsets
+        + jax.random.uniform(
+            ko, offsets.shape, minval=-offset_half_width_m, maxval=offset_half_width_m
+        ),
+    )
+
+
+def leg_parameters(geometry: Geometry) -> Array:
+    """`(6, 6)` per-leg parameter vectors `x_i = [b_i, p_i]` (section 3.2), metres."""
+    return jnp.concatenate([jnp.asarray(geometry.base), jnp.asarray(geometry.plate)], axis=-1)

@@ -1,0 +1,229 @@
+"""Kinematic identification (problem 3): the per-leg method of Zhuang & Roth (1993).
+
+With leg i held at one length over m configurations, `f_j = ||b_i - R_j p_i - t_j||^2` is
+the same for every j (eq. 3-4); the leg's parameters `x_i = [b_i, p_i]` minimise
+`J_i = sum_{j<k} (f_j - f_k)^2` (eq. 7, 10), and then `Δl_i` follows by eq. (9).
+
+Since `sum_{j<k} (f_j - f_k)^2 = m sum_j (f_j - f̄)^2`, the solver works on the centred
+residual `f_j - f̄` (m rows instead of m(m-1)/2, same minimiser); eq. (10) is kept as
+`pairwise_residuals` for reference and tests. All six legs are one vmapped LM solve.
+"""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from .geometry import Geometry, leg_parameters
+from .lm import levenberg_marquardt
+from .measurement import Measurements
+
+MIN_CONFIGURATIONS = 7  # Lemma 1, corollary
+RANK_RTOL = 1e-10  # singular values below this fraction of the largest count as zero
+
+
+def squared_leg_lengths(x: Array, rotation: Array, translation: Array) -> Array:
+    """`f_j = ||b - R_j p - t_j||^2` (eq. 4), `(m,)` in m^2, for one leg's `x = [b, p]` (6,)
+    and poses `rotation (m, 3, 3)`, `translation (m, 3)` in {B}."""
+    b, p = x[:3], x[3:]
+    v = b - jnp.einsum("mij,j->mi", rotation, p) - translation
+    return jnp.sum(v * v, axis=-1)
+
+
+def pairwise_residuals(x: Array, rotation: Array, translation: Array) -> Array:
+    """Eq. (10): `h_a = f_j - f_k` for all pairs j < k, `(m (m - 1) / 2,)` in m^2."""
+    f = squared_leg_lengths(x, rotation, translation)
+    j, k = np.triu_indices(f.shape[0], 1)
+    return f[j] - f[k]
+
+
+def leg_residuals(x: Array, data: tuple[Array, Array, Array]) -> Array:
+    """Centred residual `f_j - f̄` (m,), m^2, of one leg; `data = (rotation, translation,
+    mask)` with `mask (m,)` 1 for a measured row and 0 for padding.
+
+    `m * sum(leg_residuals**2)` equals eq. (7)'s `J_i` over the masked rows.
+    """
+    rotation, translation, mask = data
+    f = squared_leg_lengths(x, rotation, translation)
+    mean = jnp.sum(mask * f) / jnp.sum(mask)
+    return mask * (f - mean)
+
+
+def leg_cost(x: Array, rotation: Array, translation: Array) -> Array:
+    """Eq. (7): `J_i = sum_{j<k} (f_j - f_k)^2`, m^4, computed in the centred form."""
+    r = leg_residuals(x, (rotation, translation, jnp.ones(rotation.shape[0])))
+    return rotation.shape[0] * jnp.sum(r * r)
+
+
+def identification_jacobian(x: Array, rotation: Array, translation: Array) -> Array:
+    """Eq. (13): the `(m (m - 1) / 2, 6)` identification Jacobian of `pairwise_residuals`,
+    by automatic differentiation."""
+    return jax.jacfwd(pairwise_residuals)(x, rotation, translation)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class LegDiagnostics:
+    """Per-leg diagnostics of an identification, each field `(6,)` (or `(6, 6)`).
+
+    Attributes:
+        configurations: measured configurations used for the leg.
+        iterations: LM iterations.
+        converged: LM convergence flag.
+        cost: eq. (7) `J_i` at the solution, m^4.
+        rms_residual: RMS of `f_j - f̄` at the solution, m^2.
+        singular_values: `(6, 6)` of the centred identification Jacobian, descending.
+        rank: numerical rank (singular values above `RANK_RTOL` times the largest).
+        condition_number: largest over smallest singular value.
+    """
+
+    configurations: Array
+    iterations: Array
+    converged: Array
+    cost: Array
+    rms_residual: Array
+    singular_values: Array
+    rank: Array
+    condition_number: Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+    """Result of `calibrate`: the identified geometry and per-leg diagnostics."""
+
+    geometry: Geometry
+    diagnostics: LegDiagnostics
+    method: str = dataclasses.field(default="per-leg", metadata=dict(static=True))
+
+    def problems(self) -> list[str]:
+        """One line per leg whose identification is not trustworthy (empty when all good)."""
+        d = jax.tree.map(np.asarray, self.diagnostics)
+        lines = []
+        for i in range(6):
+            if d.rank[i] < 6:
+                lines.append(
+                    f"leg {i + 1}: identification Jacobian is rank-deficient (rank "
+                    f"{d.rank[i]} of 6, condition number {d.condition_number[i]:.3g}); the "
+                    "configurations must change the plate orientation, not only its position "
+                    "(eq. 13)"
+                )
+            elif not d.converged[i]:
+                lines.append(
+                    f"leg {i + 1}: identification did not converge in {d.iterations[i]} "
+                    f"iterations (cost {d.cost[i]:.3g} m^4)"
+                )
+        return lines
+
+
+def _identify_leg(x0, rotation, translation, mask, fixed_commands, max_iterations):
+    """One leg: LM on the centred residual, then eq. (9) offset and diagnostics."""
+    data = (rotation, translation, mask)
+    sol = levenberg_marquardt(leg_residuals, x0, data, max_iterations=max_iterations)
+    x = sol.value
+    count = jnp.sum(mask)
+    r = leg_residuals(x, data)
+    jac = jax.jacfwd(leg_residuals)(x, data)
+    s = jnp.linalg.svd(jac, compute_uv=False)
+    actual = jnp.sqrt(squared_leg_lengths(x, rotation, translation))
+    offset = jnp.sum(mask * (actual - fixed_commands)) / count  # eq. (9)
+    diag = LegDiagnostics(
+        configurations=count.astype(jnp.int32),
+        iterations=sol.iterations,
+        converged=sol.converged,
+        cost=count * jnp.sum(r * r),
+        rms_residual=jnp.sqrt(jnp.sum(r * r) / count),
+        singular_values=s,
+        rank=jnp.sum(s > RANK_RTOL * s[0]),
+        condition_number=s[0] / s[-1],
+    )
+    return x, offset, diag
+
+
+@functools.partial(jax.jit, static_argnames=("max_iterations",))
+def identify_legs(
+    x0: Array,
+    rotation: Array,
+    translation: Array,
+    mask: Array,
+    fixed_commands: Array,
+    max_iterations: int = 50,
+) -> tuple[Array, Array, LegDiagnostics]:
+    """All six per-leg problems as one vmapped LM solve (array level, jit-compiled).
+
+    Args:
+        x0: `(6, 6)` starting `[b_i, p_i]` per leg, metres.
+        rotation: `(6, M, 3, 3)` poses of each leg's group, padded to M rows.
+        translation: `(6, M, 3)` metres.
+        mask: `(6, M)` 1 for a measured row, 0 for padding.
+        fixed_commands: `(6, M)` the fixed leg's transducer reading in each row, metres.
+    Returns:
+        `(x (6, 6), offsets (6,), LegDiagnostics)`.
+    """
+    solve = functools.partial(_identify_leg, max_iterations=max_iterations)
+    return jax.vmap(solve)(x0, rotation, translation, mask, fixed_commands)
+
+
+def group_by_leg(measurements: Measurements):
+    """Pad each fixed-leg group to a common length: `(rotation (6, M, 3, 3), translation
+    (6, M, 3), mask (6, M), fixed_commands (6, M))` as numpy arrays. Padding repeats the
+    group's first row (or identity poses for an empty group) with mask 0."""
+    fixed = np.asarray(measurements.fixed_leg)
+    rot = np.asarray(measurements.rotation, np.float64)
+    trans = np.asarray(measurements.translation, np.float64)
+    cmds = np.asarray(measurements.commands, np.float64)
+    groups = [np.flatnonzero(fixed == i + 1) for i in range(6)]
+    size = max(1, max(len(g) for g in groups))
+    out_r = np.broadcast_to(np.eye(3), (6, size, 3, 3)).copy()
+    out_t = np.zeros((6, size, 3))
+    out_m = np.zeros((6, size))
+    out_c = np.zeros((6, size))
+    for i, rows in enumerate(groups):
+        if len(rows) == 0:
+            continue
+        idx = np.concatenate([rows, np.full(size - len(rows), rows[0])])
+        out_r[i], out_t[i], out_c[i] = rot[idx], trans[idx], cmds[idx, i]
+        out_m[i, : len(rows)] = 1.0
+    return out_r, out_t, out_m, out_c
+
+
+def calibrate(
+    nominal: Geometry,
+    measurements: Measurements,
+    *,
+    method: str = "per-leg",
+    max_iterations: int = 50,
+) -> Calibration:
+    """Identify the platform's parameters from fixed-leg measurements (problem 3).
+
+    `method="per-leg"`: the paper's method. For each leg i, the rows whose `fixed_leg` is i
+    give `b_i`, `p_i` by LM on eq. (7) started from the nominal, then `Δl_i` by eq. (9). Each
+    leg needs at least 7 configurations (Lemma 1) with orientation changes (eq. 13).
+
+    Args:
+        nominal: starting geometry (offsets unused: they are eliminated by the procedure).
+        measurements: measured configurations, every leg 1..6 present.
+        method: identification method; "per-leg" (the paper's).
+        max_iterations: LM iteration limit per leg.
+    Returns:
+        `Calibration` with the identified geometry and `LegDiagnostics`; see
+        `Calibration.problems()` for rank-deficient or non-converged legs.
+    """
+    if method != "per-leg":
+        raise ValueError(f"unknown method {method!r}; expected 'per-leg'")
+    rot, trans, mask, fixed_cmds = group_by_leg(measurements)
+    counts = mask.sum(axis=1)
+    for i, c in enumerate(counts):
+        if c < MIN_CONFIGURATIONS:
+            raise ValueError(
+                f"leg {i + 1}: {int(c)} configurations with this leg fixed; at least "
+                f"{MIN_CONFIGURATIONS} are needed (Lemma 1)"
+            )
+    x, offsets, diag = identify_legs(
+        leg_parameters(nominal), rot, trans, mask, fixed_cmds, max_iterations=max_iterations
+    )
+    geometry = Geometry(base=x[:, :3], plate=x[:, 3:], offsets=offsets)
+    return Calibration(geometry=geometry, diagnostics=diag, method=method)

@@ -1,0 +1,253 @@
+"""Inverse and forward kinematics (problems 1, 2 and 4 of Zhuang & Roth 1993).
+
+Conventions: `R` maps plate-frame vectors into the base frame, so a plate joint is at
+`R p_i + t` in {B}; the leg vector is `v_i = b_i - R p_i - t` and the actual leg length is
+`||v_i|| = l_i0 + Δl_i` (eqs. 1-2), where `l_i0` is the transducer reading ("length" or
+"command" below). Metres and radians throughout.
+
+Every public function is a single-instance function batched over leading dimensions with
+`jax.vmap`, and jit-compiled.
+"""
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from .geometry import Geometry
+from .rotations import so3_exp
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class WorkingMode:
+    """The assembly mode a forward-kinematics solution must be in to count as valid.
+
+    A Stewart platform has up to 40 assembly modes for one set of leg lengths; only the one
+    the machine works in is physical. A pose is in the working mode when the plate origin is
+    at least `min_height_m` above the base plane, the plate normal is tilted at most
+    `max_tilt_rad` from the base normal, and every leg makes at most `max_joint_angle_rad`
+    with the base normal at its base joint and with the plate normal at its plate joint.
+
+    The defaults describe the mode itself, not a particular machine's hardware: plate above
+    the base, tilt at most 45 degrees, and every leg on the inner side of both the base and
+    the plate plane (joint angle below 90 degrees). They reject the mirrored and flipped
+    modes and accept the paper's whole campaign (whose plate joints reach 80 degrees). Set
+    the ball joints' real cone limits and the machine's tilt limit here.
+    """
+
+    min_height_m: float = dataclasses.field(default=0.0, metadata=dict(static=True))
+    max_tilt_rad: float = dataclasses.field(
+        default=math.radians(45.0), metadata=dict(static=True)
+    )
+    max_joint_angle_rad: float = dataclasses.field(
+        default=math.radians(90.0), metadata=dict(static=True)
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ForwardKinematics:
+    """Result of `forward_kinematics`, each field with the leg sets' batch shape `...`.
+
+    Attributes:
+        rotation: `(..., 3, 3)` plate orientation R ({P} -> {B}); NaN where not `valid`.
+        translation: `(..., 3)` plate origin t in {B}, metres; NaN where not `valid`.
+        converged: `(...,)` the Newton solve met the tolerance.
+        valid: `(...,)` converged and in the working mode (see `WorkingMode`).
+        residual: `(...,)` max over legs of | ||v_i|| - (l_i0 + Δl_i) |, metres.
+        iterations: `(...,)` Newton iterations used.
+    """
+
+    rotation: Array
+    translation: Array
+    converged: Array
+    valid: Array
+    residual: Array
+    iterations: Array
+
+
+def _leg_vectors(geometry: Geometry, rotation: Array, translation: Array) -> Array:
+    """`(6, 3)` leg vectors `v_i = b_i - R p_i - t` in {B} (eq. 1)."""
+    return geometry.base - geometry.plate @ rotation.T - translation
+
+
+def _inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) -> Array:
+    lengths = jnp.linalg.norm(_leg_vectors(geometry, rotation, translation), axis=-1)
+    return lengths - geometry.offsets
+
+
+def _broadcast_vmap(fn, core_dims):
+    """Batch single-instance `fn(geometry, *arrays)` over the arrays' leading dimensions."""
+
+    def batched(geometry, *arrays):
+        arrays = [jnp.asarray(a, dtype=jnp.float64) for a in arrays]
+        batch = jnp.broadcast_shapes(*(a.shape[: a.ndim - c] for a, c in zip(arrays, core_dims)))
+        arrays = [
+            jnp.broadcast_to(a, batch + a.shape[a.ndim - c :]) for a, c in zip(arrays, core_dims)
+        ]
+        f = fn
+        for _ in batch:
+            f = jax.vmap(f, in_axes=(None,) + (0,) * len(arrays))
+        return f(geometry, *arrays)
+
+    return batched
+
+
+def _as_geometry(geometry: Geometry) -> Geometry:
+    return Geometry(
+        base=jnp.asarray(geometry.base, jnp.float64),
+        plate=jnp.asarray(geometry.plate, jnp.float64),
+        offsets=jnp.asarray(geometry.offsets, jnp.float64),
+    )
+
+
+@jax.jit
+def inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) -> Array:
+    """Transducer readings `l_i0` that put the plate at pose (R, t) (problems 2 and 4).
+
+    Closed form from eq. (2): `l_i0 = ||b_i - R p_i - t|| - Δl_i`. With an identified
+    geometry this is the accuracy compensation of problem 4.
+
+    Args:
+        geometry: platform parameters.
+        rotation: `(..., 3, 3)` R, {P} -> {B}.
+        translation: `(..., 3)` t in {B}, metres.
+    Returns:
+        `(..., 6)` leg commands, metres.
+    """
+    geometry = _as_geometry(geometry)
+    return _broadcast_vmap(_inverse_kinematics, (2, 1))(geometry, rotation, translation)
+
+
+def compensate(geometry: Geometry, rotation: Array, translation: Array) -> Array:
+    """Accuracy compensation (problem 4): leg commands that reach the desired pose (R, t)
+    under the identified `geometry`. Identical to `inverse_kinematics` (as the paper notes)."""
+    return inverse_kinematics(geometry, rotation, translation)
+
+
+def home_pose(geometry: Geometry, lengths: Array) -> tuple[Array, Array]:
+    """A starting pose for FK: R = I, plate origin on the base z-axis, at the height whose
+    mean squared leg length matches the actual lengths `lengths + offsets` (6,)."""
+    actual = lengths + geometry.offsets
+    d = geometry.base - geometry.plate
+    horizontal = jnp.mean(jnp.sum(d[:, :2] ** 2, axis=-1))
+    height = jnp.mean(d[:, 2]) + jnp.sqrt(jnp.maximum(jnp.mean(actual**2) - horizontal, 1e-6))
+    return jnp.eye(3), jnp.array([0.0, 0.0, 1.0]) * height
+
+
+def _fk_residual_and_jacobian(geometry, rotation, translation, actual):
+    """Residual `||v_i|| - L_i` (6,) and its Jacobian (6, 6) with respect to a local
+    rotation-vector increment δ (R <- exp(δ) R) and a translation increment."""
+    a = geometry.plate @ rotation.T  # R p_i in {B}
+    v = geometry.base - a - translation
+    norm = jnp.linalg.norm(v, axis=-1)
+    u = v / norm[:, None]
+    jac = -jnp.concatenate([jnp.cross(a, u), u], axis=-1)
+    return norm - actual, jac
+
+
+def in_working_mode(geometry: Geometry, rotation: Array, translation: Array, mode: WorkingMode):
+    """Whether pose (R, t) is in the working mode `mode` (single instance)."""
+    z_plate = rotation[:, 2]
+    tilt_ok = z_plate[2] >= math.cos(mode.max_tilt_rad)
+    v = _leg_vectors(geometry, rotation, translation)
+    leg_dir = -v / jnp.linalg.norm(v, axis=-1, keepdims=True)  # base joint -> plate joint
+    cos_limit = math.cos(mode.max_joint_angle_rad)
+    base_ok = jnp.all(leg_dir[:, 2] >= cos_limit)
+    plate_ok = jnp.all(leg_dir @ z_plate >= cos_limit)
+    height_ok = translation[2] >= mode.min_height_m
+    return tilt_ok & base_ok & plate_ok & height_ok
+
+
+def _forward_kinematics(
+    geometry, lengths, rotation0, translation0, mode, max_iterations, tolerance_m
+):
+    actual = lengths + geometry.offsets
+    max_rot_step, max_pos_step = 0.3, 0.3  # rad, m: damping far from the solution
+
+    def cond(state):
+        _, _, it, res, bad = state
+        return (it < max_iterations) & (res > tolerance_m) & ~bad
+
+    def body(state):
+        rotation, translation, it, _, _ = state
+        r, jac = _fk_residual_and_jacobian(geometry, rotation, translation, actual)
+        step = -jnp.linalg.solve(jac, r)
+        scale = jnp.minimum(
+            1.0,
+            jnp.minimum(
+                max_rot_step / (jnp.linalg.norm(step[:3]) + 1e-300),
+                max_pos_step / (jnp.linalg.norm(step[3:]) + 1e-300),
+            ),
+        )
+        step = step * scale
+        bad = ~jnp.all(jnp.isfinite(step))
+        step = jnp.where(bad, 0.0, step)
+        rotation = so3_exp(step[:3]) @ rotation
+        translation = translation + step[3:]
+        r, _ = _fk_residual_and_jacobian(geometry, rotation, translation, actual)
+        return rotation, translation, it + 1, jnp.max(jnp.abs(r)), bad
+
+    r0, _ = _fk_residual_and_jacobian(geometry, rotation0, translation0, actual)
+    init = (rotation0, translation0, jnp.asarray(0), jnp.max(jnp.abs(r0)), jnp.asarray(False))
+    rotation, translation, it, res, bad = jax.lax.while_loop(cond, body, init)
+    converged = (res <= tolerance_m) & ~bad & jnp.all(jnp.isfinite(rotation))
+    valid = converged & in_working_mode(geometry, rotation, translation, mode)
+    nan = jnp.nan
+    return ForwardKinematics(
+        rotation=jnp.where(valid, rotation, nan),
+        translation=jnp.where(valid, translation, nan),
+        converged=converged,
+        valid=valid,
+        residual=res,
+        iterations=it,
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("mode", "max_iterations", "tolerance_m"))
+def forward_kinematics(
+    geometry: Geometry,
+    lengths: Array,
+    initial: tuple[Array, Array] | None = None,
+    *,
+    mode: WorkingMode = WorkingMode(),
+    max_iterations: int = 30,
+    tolerance_m: float = 1e-13,
+) -> ForwardKinematics:
+    """Plate pose from transducer readings (problem 1), by damped Newton iteration.
+
+    Solves the six equations `||b_i - R p_i - t|| = l_i0 + Δl_i` (eq. 2) for (R, t). The
+    rotation is updated multiplicatively, `R <- exp(δ) R` with a rotation vector δ: the
+    unknown is minimal (6 equations, 6 unknowns, a square Newton system), has no gimbal-lock
+    singularity, and R stays exactly orthogonal. Steps are capped at 0.3 rad / 0.3 m.
+
+    Args:
+        geometry: platform parameters.
+        lengths: `(..., 6)` transducer readings `l_i0`, metres.
+        initial: optional `(rotation (..., 3, 3), translation (..., 3))` start; continuation
+            from a nearby known pose keeps the solve on its assembly branch. Default: the
+            home pose of `home_pose` (R = I, plate above the base).
+        mode: the working mode a solution must be in to be `valid`.
+        max_iterations: Newton iteration limit.
+        tolerance_m: convergence when every leg-length residual is at most this.
+    Returns:
+        `ForwardKinematics`; poses are NaN where a leg set has no valid solution.
+    """
+    geometry = _as_geometry(geometry)
+    lengths = jnp.asarray(lengths, jnp.float64)
+    if lengths.shape[-1:] != (6,):
+        raise ValueError(f"lengths must have shape (..., 6), got {lengths.shape}")
+    if initial is None:
+        rotation0, translation0 = _broadcast_vmap(home_pose, (1,))(geometry, lengths)
+    else:
+        rotation0, translation0 = initial
+    solve = functools.partial(
+        _forward_kinematics, mode=mode, max_iterations=max_iterations, tolerance_m=tolerance_m
+    )
+    return _broadcast_vmap(
+        lambda g, l, r, t: solve(g, l, r, t), (1, 2, 1)
+    )(geometry, lengths, rotation0, translation0)

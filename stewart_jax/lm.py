@@ -1,0 +1,140 @@
+"""A small Levenberg-Marquardt core with fixed shapes: the one solver every identification
+in the package uses. Single instance; batch it with `jax.vmap` (over legs, over trials).
+
+Why our own: the problems are tiny (6-7 unknowns, tens of residuals) and come in batches
+of six legs times thousands of trials; a fixed-shape loop with a small dense solve vmaps
+cleanly and, measured, beats the general libraries. jaxopt is unmaintained and optimistix is kept as a benchmark baseline.
+"""
+
+import dataclasses
+import functools
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class LMResult:
+    """Outcome of `levenberg_marquardt` (a pytree; batched fields gain leading dims).
+
+    Attributes:
+        value: `(n,)` the final parameters.
+        iterations: number of LM iterations taken (accepted and rejected steps).
+        converged: the step-size or gradient test was met before `max_iterations`.
+        cost: `0.5 * ||r(value)||^2`.
+        history: `(max_iterations + 1, n)` parameters after each iteration (row 0 is `x0`;
+            rows past `iterations` repeat the final value), or `None` unless requested.
+    """
+
+    value: Array
+    iterations: Array
+    converged: Array
+    cost: Array
+    history: Array | None = None
+
+
+@functools.partial(
+    jax.jit, static_argnames=("fn", "max_iterations", "xtol", "ftol", "gtol", "record_history")
+)
+def levenberg_marquardt(
+    fn: Callable[[Array, object], Array],
+    x0: Array,
+    args: object = None,
+    *,
+    max_iterations: int = 50,
+    xtol: float = 1e-12,
+    ftol: float = 1e-15,
+    gtol: float = 0.0,
+    initial_damping: float = 1e-6,
+    record_history: bool = False,
+) -> LMResult:
+    """Minimise `0.5 * ||fn(x, args)||^2` by Levenberg-Marquardt.
+
+    The Jacobian is `jax.jacfwd(fn)`. Each step solves `(JᵀJ + λ D) δ = -Jᵀr` with
+    Marquardt's scaling `D = diag(JᵀJ)` (plus a tiny floor so rank-deficient problems stay
+    solvable); λ follows Nielsen's update (shrink on good steps, double-and-grow on bad).
+
+    Convergence (`converged`), tested on each proposed step while the damping is moderate
+    (λ <= 1, so the step is close to Gauss-Newton and not just damped small): the step is
+    small, `||δ|| <= xtol (||x|| + xtol)`, or the model's predicted cost reduction is at
+    most `ftol * cost`; or else `||Jᵀr||_inf <= gtol`. A step is accepted when the cost does
+    not increase.
+
+    Args:
+        fn: residual function `fn(x, args) -> (m,)`; must be hashable (a module-level
+            function) since it is a static argument.
+        x0: `(n,)` start.
+        args: pytree of data passed to `fn`.
+        max_iterations: iteration limit; fixed shapes make the loop vmap-friendly.
+        xtol, ftol, gtol: tolerances as above.
+        initial_damping: λ at the start, relative to `diag(JᵀJ)`.
+        record_history: store the iterate after every iteration (for convergence plots).
+    """
+    jac_fn = jax.jacfwd(fn)
+    n = x0.shape[0]
+
+    def linearise(x):
+        r = fn(x, args)
+        jac = jac_fn(x, args)
+        return r, jac, 0.5 * jnp.dot(r, r)
+
+    r0, j0, c0 = linearise(x0)
+    history0 = (
+        jnp.broadcast_to(x0, (max_iterations + 1, n)) if record_history else jnp.zeros((0, n))
+    )
+    state0 = dict(
+        x=x0, r=r0, jac=j0, cost=c0, lam=jnp.asarray(initial_damping, x0.dtype),
+        nu=jnp.asarray(2.0, x0.dtype), it=jnp.asarray(0), done=jnp.asarray(False),
+        converged=jnp.asarray(False), history=history0,
+    )
+
+    def cond(s):
+        return (s["it"] < max_iterations) & ~s["done"]
+
+    def body(s):
+        x, r, jac, cost, lam, nu = s["x"], s["r"], s["jac"], s["cost"], s["lam"], s["nu"]
+        a = jac.T @ jac
+        g = jac.T @ r
+        d = jnp.diag(a)
+        d = d + 1e-12 * jnp.max(d) + jnp.finfo(x.dtype).tiny
+        step = -jnp.linalg.solve(a + lam * jnp.diag(d), g)
+        x_new = x + step
+        r_new, jac_new, cost_new = linearise(x_new)
+        predicted = -(jnp.dot(step, g) + 0.5 * jnp.dot(step, a @ step))
+        rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
+        accept = jnp.isfinite(cost_new) & (cost_new <= cost)
+        small_step = jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(x) + xtol)
+        # Near a non-zero-residual optimum the cost change of a step drops below the
+        # rounding of the cost itself; the model's predicted reduction does not.
+        small_gain = predicted <= ftol * cost
+        grad_small = jnp.max(jnp.abs(g)) <= gtol
+        conv = ((small_step | small_gain) & (lam <= 1.0)) | grad_small
+        lam_new = jnp.where(
+            accept, lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), lam * nu
+        )
+        nu_new = jnp.where(accept, 2.0, 2.0 * nu)
+        pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+        x_out = pick(x_new, x)
+        it = s["it"] + 1
+        stalled = ~jnp.isfinite(lam_new) | (lam_new > 1e30)
+        history = s["history"]
+        if record_history:
+            rows = jnp.arange(max_iterations + 1)[:, None]
+            history = jnp.where(rows >= it, x_out, history)
+        return dict(
+            x=x_out, r=pick(r_new, r), jac=pick(jac_new, jac), cost=pick(cost_new, cost),
+            lam=lam_new, nu=nu_new, it=it, done=conv | stalled, converged=conv,
+            history=history,
+        )
+
+    s = jax.lax.while_loop(cond, body, state0)
+    return LMResult(
+        value=s["x"],
+        iterations=s["it"],
+        converged=s["converged"],
+        cost=s["cost"],
+        history=s["history"] if record_history else None,
+    )

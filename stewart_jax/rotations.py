@@ -1,0 +1,99 @@
+"""Rotations: unit quaternions, the SO(3) exponential map and rotation angles.
+
+Single-instance functions; callers batch with `jax.vmap`. Quaternions are scalar first,
+`(qw, qx, qy, qz)`, and the rotation matrix `R` maps plate-frame vectors into the base frame.
+"""
+
+import jax.numpy as jnp
+from jax import Array
+
+
+def skew(w: Array) -> Array:
+    """Cross-product matrix `[w]x` of a 3-vector: `skew(w) @ a == cross(w, a)`."""
+    x, y, z = w[0], w[1], w[2]
+    zero = jnp.zeros_like(x)
+    return jnp.stack(
+        [jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])]
+    )
+
+
+def so3_exp(w: Array) -> Array:
+    """Rotation matrix of the rotation vector `w` (3,) in radians (Rodrigues' formula).
+
+    Exact for every angle; a Taylor series near zero keeps it smooth and differentiable.
+    """
+    theta2 = jnp.dot(w, w)
+    small = theta2 < 1e-12
+    safe2 = jnp.where(small, 1.0, theta2)
+    theta = jnp.sqrt(safe2)
+    a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
+    b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / safe2)
+    k = skew(w)
+    return jnp.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
+
+
+def rotation_angle(rotation: Array) -> Array:
+    """Angle in radians, in [0, pi], of the rotation matrix `rotation` (3, 3).
+
+    Uses atan2(|sin|, cos), accurate at small angles where arccos((tr R - 1)/2) loses half
+    the digits (1e-8 rad instead of 1e-16).
+    """
+    axis_sin = 0.5 * jnp.stack(
+        [
+            rotation[2, 1] - rotation[1, 2],
+            rotation[0, 2] - rotation[2, 0],
+            rotation[1, 0] - rotation[0, 1],
+        ]
+    )
+    cos = 0.5 * (jnp.trace(rotation) - 1.0)
+    return jnp.arctan2(jnp.linalg.norm(axis_sin), cos)
+
+
+def quaternion_to_matrix(q: Array) -> Array:
+    """Rotation matrix (3, 3) of a quaternion `(qw, qx, qy, qz)`; `q` is normalised first."""
+    q = q / jnp.linalg.norm(q)
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.stack(
+        [
+            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
+        ]
+    )
+
+
+def matrix_to_quaternion(rotation: Array) -> Array:
+    """Unit quaternion `(qw, qx, qy, qz)` with `qw >= 0` of a rotation matrix (3, 3).
+
+    Shepperd's method: of the four algebraically equal formulas, the one with the largest
+    pivot is used, so no branch divides by a small number.
+    """
+    r = rotation
+    tr = jnp.trace(r)
+    pivots = jnp.stack([tr, r[0, 0], r[1, 1], r[2, 2]])
+    candidates = jnp.stack(
+        [
+            jnp.stack([1 + tr, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]),
+            jnp.stack(
+                [r[2, 1] - r[1, 2], 1 + 2 * r[0, 0] - tr, r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]]
+            ),
+            jnp.stack(
+                [r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1 + 2 * r[1, 1] - tr, r[1, 2] + r[2, 1]]
+            ),
+            jnp.stack(
+                [r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1 + 2 * r[2, 2] - tr]
+            ),
+        ]
+    )
+    q = candidates[jnp.argmax(pivots)]
+    q = q / jnp.linalg.norm(q)
+    return jnp.where(q[0] < 0, -q, q)
+
+
+__all__ = [
+    "matrix_to_quaternion",
+    "quaternion_to_matrix",
+    "rotation_angle",
+    "skew",
+    "so3_exp",
+]

@@ -1,0 +1,58 @@
+"""Verification of a calibration (section 4.2): pose errors between two geometries.
+
+For each set of leg commands, FK under a reference geometry (the truth, in simulation) and
+under the geometry being checked; the position error is the distance between the two plate
+origins (metres), the orientation error the angle of the relative rotation (radians).
+"""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from .geometry import Geometry
+from .kinematics import WorkingMode, forward_kinematics
+from .rotations import rotation_angle
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PoseErrors:
+    """Per-command pose errors, each `(n,)`.
+
+    Attributes:
+        position_m: `||t_ref - t||`, metres; NaN where not `valid`.
+        rotation_rad: angle of `R_refᵀ R`, radians; NaN where not `valid`.
+        valid: FK had a valid solution under both geometries.
+    """
+
+    position_m: Array
+    rotation_rad: Array
+    valid: Array
+
+
+@functools.partial(jax.jit, static_argnames=("mode",))
+def pose_errors(
+    reference: Geometry,
+    geometry: Geometry,
+    commands: Array,
+    *,
+    mode: WorkingMode = WorkingMode(),
+) -> PoseErrors:
+    """Pose errors of `geometry` against `reference` over leg commands `(n, 6)` (metres).
+
+    Both FK solves start from the same home pose, so they stay on the same branch.
+    """
+    a = forward_kinematics(reference, commands, mode=mode)
+    b = forward_kinematics(geometry, commands, mode=mode)
+    valid = a.valid & b.valid
+    pos = jnp.linalg.norm(a.translation - b.translation, axis=-1)
+    rel = jnp.einsum("nji,njk->nik", a.rotation, b.rotation)
+    rot = jax.vmap(rotation_angle)(rel)
+    return PoseErrors(
+        position_m=jnp.where(valid, pos, jnp.nan),
+        rotation_rad=jnp.where(valid, rot, jnp.nan),
+        valid=valid,
+    )
