@@ -46,7 +46,7 @@ def levenberg_marquardt(
     *,
     max_iterations: int = 50,
     xtol: float = 1e-12,
-    ftol: float = 1e-15,
+    ftol: float = 1e-18,
     gtol: float = 0.0,
     initial_damping: float = 1e-6,
     record_history: bool = False,
@@ -105,15 +105,25 @@ def levenberg_marquardt(
         r_new, jac_new, cost_new = linearise(x_new)
         predicted = -(jnp.dot(step, g) + 0.5 * jnp.dot(step, a @ step))
         rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
-        accept = jnp.isfinite(cost_new) & (cost_new <= cost)
         small_step = jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(x) + xtol)
         # Near a non-zero-residual optimum the cost change of a step drops below the
         # rounding of the cost itself; the model's predicted reduction does not.
         small_gain = predicted <= ftol * cost
         grad_small = jnp.max(jnp.abs(g)) <= gtol
         conv = ((small_step | small_gain) & (lam <= 1.0)) | grad_small
+        # In the terminal regime (predicted gain below 1e-8 of the cost, near-Gauss-Newton
+        # step) the quadratic model is exact to far below the rounding of the cost itself
+        # (about 1e-12 relative for the centred residuals): a step whose cost looks higher
+        # by rounding alone is still accepted, so the solve goes on to the minimiser
+        # instead of stalling 1e-9 m short of it.
+        terminal = (predicted <= 1e-8 * cost) & (lam <= 1.0)
+        accept = jnp.isfinite(cost_new) & (
+            (cost_new <= cost) | (terminal & (cost_new <= cost * (1.0 + 1e-10)))
+        )
         lam_new = jnp.where(
-            accept, lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), lam * nu
+            accept,
+            lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3),
+            lam * nu,
         )
         nu_new = jnp.where(accept, 2.0, 2.0 * nu)
         pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731

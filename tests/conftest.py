@@ -1,0 +1,51 @@
+import jax
+import numpy as np
+import pytest
+
+import stewart_jax as sj
+
+
+def ring(radius, degrees, z=0.0):
+    a = np.radians(np.asarray(degrees, float))
+    return np.stack([radius * np.cos(a), radius * np.sin(a), np.full(a.shape, z)], -1)
+
+
+def unseen_geometry(seed=11):
+    """A platform unlike the paper's: other radii and joint angles, non-planar joints,
+    non-zero offsets. Returns (nominal, truth, span, fixed_length)."""
+    rng = np.random.default_rng(seed)
+    base = ring(0.85, [-20, 20, 100, 140, 220, 260]) + rng.uniform(-0.004, 0.004, (6, 3))
+    plate = ring(0.45, [-40, 40, 80, 160, 200, 280]) + rng.uniform(-0.004, 0.004, (6, 3))
+    nominal = sj.Geometry(base=base, plate=plate, offsets=np.zeros(6))
+    truth = sj.Geometry(
+        base=base + rng.uniform(-0.01, 0.01, (6, 3)),
+        plate=plate + rng.uniform(-0.01, 0.01, (6, 3)),
+        offsets=rng.uniform(-0.02, 0.02, 6),
+    )
+    home = np.linalg.norm(base - plate - np.array([0, 0, 0.9]), axis=1).mean()
+    return nominal, truth, (home - 0.08, home + 0.08), home - 0.04
+
+
+@pytest.fixture(scope="session")
+def paper():
+    return sj.zhuang_roth_1993()
+
+
+@pytest.fixture(scope="session")
+def unseen():
+    return unseen_geometry()
+
+
+@pytest.fixture(scope="session")
+def unseen_campaigns(unseen):
+    """Noise-free and noise-V campaigns (18 configurations a leg) on the unseen platform."""
+    nominal, truth, span, fixed = unseen
+    out = {}
+    for noise in ("none", "V"):
+        c = sj.simulate_measurements(
+            jax.random.PRNGKey(42), truth, configurations=18, noise=noise,
+            span=span, fixed_lengths=fixed,
+        )
+        assert np.all(c.complete)
+        out[noise] = c
+    return out

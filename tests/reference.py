@@ -1,0 +1,77 @@
+"""Independent numpy/scipy references for the tests (no stewart_jax code used here)."""
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+
+def ik(base, plate, offsets, R, t):
+    """Eq. (2): l_i0 = ||b_i - R p_i - t|| - Δl_i, for one pose."""
+    v = base - (R @ plate.T).T - t
+    return np.sqrt(np.sum(v**2, axis=1)) - offsets
+
+
+def f_values(x, Rs, ts):
+    """f_j = ||b - R_j p - t_j||^2 for one leg, by an explicit loop."""
+    b, p = x[:3], x[3:]
+    return np.array([np.sum((b - R @ p - t) ** 2) for R, t in zip(Rs, ts)])
+
+
+def eq10(x, Rs, ts):
+    """h_a = f_j - f_k, j < k, in the order (0,1), (0,2), ..., (1,2), ..."""
+    f = f_values(x, Rs, ts)
+    m = len(f)
+    return np.array([f[j] - f[k] for j in range(m) for k in range(j + 1, m)])
+
+
+def eq7(x, Rs, ts):
+    return float(np.sum(eq10(x, Rs, ts) ** 2))
+
+
+def eq13(x, Rs, ts):
+    """The paper's analytic identification Jacobian, rows as in `eq10`."""
+    b, p = x[:3], x[3:]
+    rows = []
+    m = len(Rs)
+    for j in range(m):
+        for k in range(j + 1, m):
+            db = -2 * (Rs[j] - Rs[k]) @ p - 2 * (ts[j] - ts[k])
+            dp = -2 * Rs[j].T @ (b - ts[j]) + 2 * Rs[k].T @ (b - ts[k])
+            rows.append(np.concatenate([db, dp]))
+    return np.array(rows)
+
+
+def quat_to_matrix(q):
+    return Rotation.from_quat(q, scalar_first=True).as_matrix()
+
+
+def random_rotations(rng, n, max_angle):
+    w = rng.normal(size=(n, 3))
+    w *= (rng.uniform(0, max_angle, n) / np.linalg.norm(w, axis=1))[:, None]
+    return Rotation.from_rotvec(w).as_matrix()
+
+
+def per_leg_scipy(base0, plate0, fixed_leg, commands, Rs, ts):
+    """The paper's per-leg method by scipy least_squares on the full eq. (10) residual."""
+    base, plate, offsets = base0.copy(), plate0.copy(), np.zeros(6)
+    for i in range(6):
+        sel = fixed_leg == i + 1
+        R, t = Rs[sel], ts[sel]
+        sol = least_squares(
+            lambda x: eq10(x, R, t), np.r_[base0[i], plate0[i]], method="lm",
+            xtol=1e-15, ftol=1e-15, gtol=1e-15,
+        )
+        base[i], plate[i] = sol.x[:3], sol.x[3:]
+        lengths = np.sqrt(f_values(sol.x, R, t))
+        offsets[i] = np.mean(lengths - commands[sel, i])
+    return base, plate, offsets
+
+
+def fk_scipy(base, plate, offsets, lengths, x0):
+    """FK by scipy least squares from x0 = (rotvec, t); returns (R, t, max residual)."""
+    def res(x):
+        R = Rotation.from_rotvec(x[:3]).as_matrix()
+        return ik(base, plate, offsets, R, x[3:]) - lengths
+
+    sol = least_squares(res, x0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    return Rotation.from_rotvec(sol.x[:3]).as_matrix(), sol.x[3:], np.max(np.abs(sol.fun))

@@ -1,0 +1,140 @@
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+import stewart_jax as sj
+from tests import reference as ref
+
+pose_strategy = st.tuples(
+    st.lists(st.floats(-0.25, 0.25), min_size=3, max_size=3),  # rotation vector, rad
+    st.lists(st.floats(-0.12, 0.12), min_size=2, max_size=2),  # x, y, m
+    st.floats(0.95, 1.25),  # z, m
+)
+
+
+def _pose(p):
+    w, xy, z = p
+    return Rotation.from_rotvec(w).as_matrix(), np.array([*xy, z])
+
+
+def _arrays(g):
+    return np.asarray(g.base), np.asarray(g.plate), np.asarray(g.offsets)
+
+
+def test_ik_matches_numpy_reference(unseen):
+    _, truth, _, _ = unseen
+    rng = np.random.default_rng(0)
+    Rs = ref.random_rotations(rng, 20, 0.4)
+    ts = rng.uniform(-0.1, 0.1, (20, 3)) + [0, 0, 1.0]
+    got = sj.inverse_kinematics(truth, Rs, ts)
+    want = np.array([ref.ik(*_arrays(truth), R, t) for R, t in zip(Rs, ts)])
+    np.testing.assert_allclose(got, want, atol=1e-15)
+
+
+@pytest.mark.parametrize("batch", [(), (4,), (2, 3)])
+def test_ik_accepts_leading_batch_dims(paper, batch):
+    R = np.broadcast_to(np.eye(3), batch + (3, 3))
+    t = np.broadcast_to([0.0, 0.0, 1.1], batch + (3,))
+    assert sj.inverse_kinematics(paper, R, t).shape == batch + (6,)
+    fk = sj.forward_kinematics(paper, np.full(batch + (6,), 1.2))
+    assert fk.rotation.shape == batch + (3, 3) and fk.valid.shape == batch
+
+
+@settings(max_examples=60, deadline=None)
+@given(pose_strategy)
+def test_fk_of_ik_is_the_pose(pose):
+    g = sj.zhuang_roth_1993()
+    R, t = _pose(pose)
+    fk = sj.forward_kinematics(g, sj.inverse_kinematics(g, R, t))
+    assert bool(fk.valid)
+    np.testing.assert_allclose(fk.rotation, R, atol=1e-12)
+    np.testing.assert_allclose(fk.translation, t, atol=1e-12)
+    assert float(fk.residual) <= 1e-13
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(1.075, 1.325), min_size=6, max_size=6))
+def test_ik_of_fk_is_the_lengths(lengths):
+    g = sj.zhuang_roth_1993()
+    fk = sj.forward_kinematics(g, np.array(lengths))
+    if bool(fk.valid):
+        np.testing.assert_allclose(
+            sj.inverse_kinematics(g, fk.rotation, fk.translation), lengths, atol=1e-13
+        )
+    else:  # never a pose without a solution
+        assert np.all(np.isnan(fk.translation))
+
+
+def test_fk_with_offsets_matches_scipy(unseen):
+    _, truth, span, _ = unseen
+    rng = np.random.default_rng(5)
+    lengths = rng.uniform(*span, (30, 6))
+    fk = sj.forward_kinematics(truth, lengths)
+    assert np.mean(fk.valid) > 0.5
+    for i in np.flatnonzero(fk.valid)[:10]:
+        R, t, res = ref.fk_scipy(*_arrays(truth), lengths[i], np.r_[0, 0, 0, 0, 0, 0.9])
+        assert res < 1e-12
+        np.testing.assert_allclose(fk.translation[i], t, atol=1e-11)
+        np.testing.assert_allclose(fk.rotation[i], R, atol=1e-11)
+
+
+def test_fk_vmap_equals_python_loop(paper):
+    rng = np.random.default_rng(2)
+    lengths = rng.uniform(1.1, 1.3, (8, 6))
+    batched = sj.forward_kinematics(paper, lengths)
+    for i in range(8):
+        one = sj.forward_kinematics(paper, lengths[i])
+        np.testing.assert_array_equal(one.valid, batched.valid[i])
+        np.testing.assert_allclose(one.translation, batched.translation[i], rtol=0, atol=1e-15)
+
+
+def test_unreachable_lengths_are_flagged(paper):
+    fk = sj.forward_kinematics(paper, np.array([[0.5, 2.0, 0.5, 2.0, 0.5, 2.0], [0.1] * 6]))
+    assert not np.any(fk.converged) and not np.any(fk.valid)
+    assert np.all(np.isnan(fk.rotation)) and np.all(np.isnan(fk.translation))
+    assert np.all(fk.residual > 1e-3)
+
+
+def test_mirrored_assembly_mode_is_not_valid(paper):
+    lengths = np.full(6, 1.2)
+    below = sj.forward_kinematics(paper, lengths, initial=(jnp.eye(3), jnp.array([0, 0, -1.1])))
+    assert bool(below.converged) and not bool(below.valid)
+    assert np.all(np.isnan(below.translation))
+    flipped = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
+    upside = sj.forward_kinematics(paper, lengths, initial=(flipped, jnp.array([0, 0, 1.1])))
+    assert not bool(upside.valid)
+    # the same leg lengths from home give the working-mode pose
+    home = sj.forward_kinematics(paper, lengths)
+    assert bool(home.valid) and float(home.translation[2]) > 0
+
+
+def test_working_mode_limits_are_applied(paper):
+    R = Rotation.from_rotvec([0.35, 0, 0]).as_matrix()  # 20 degrees of tilt
+    lengths = sj.inverse_kinematics(paper, R, np.array([0, 0, 1.1]))
+    assert bool(sj.forward_kinematics(paper, lengths).valid)
+    strict = sj.WorkingMode(max_tilt_rad=np.radians(15))
+    assert not bool(sj.forward_kinematics(paper, lengths, mode=strict).valid)
+
+
+def test_compensation_reaches_the_desired_pose(unseen):
+    _, truth, _, _ = unseen
+    R = Rotation.from_rotvec([0.05, -0.1, 0.02]).as_matrix()
+    t = np.array([0.02, -0.03, 0.92])
+    commands = sj.compensate(truth, R, t)
+    fk = sj.forward_kinematics(truth, commands)
+    np.testing.assert_allclose(fk.translation, t, atol=1e-12)
+    np.testing.assert_allclose(fk.rotation, R, atol=1e-12)
+
+
+def test_second_call_does_not_recompile(paper):
+    rng = np.random.default_rng(3)
+    sj.forward_kinematics(paper, rng.uniform(1.1, 1.3, (5, 6)))
+    sj.inverse_kinematics(paper, np.eye(3), np.array([0, 0, 1.0]))
+    before = (sj.forward_kinematics._cache_size(), sj.inverse_kinematics._cache_size())
+    sj.forward_kinematics(paper, rng.uniform(1.1, 1.3, (5, 6)))
+    sj.inverse_kinematics(paper, np.eye(3), np.array([0.1, 0, 1.0]))
+    after = (sj.forward_kinematics._cache_size(), sj.inverse_kinematics._cache_size())
+    assert before == after
