@@ -23,7 +23,20 @@ from .measurement import Measurements
 from .rotations import matrix_to_quaternion, quaternion_to_matrix
 
 MEASUREMENT_COLUMNS = (
-    "fixed_leg", "l1", "l2", "l3", "l4", "l5", "l6", "x", "y", "z", "qw", "qx", "qy", "qz",
+    "fixed_leg",
+    "l1",
+    "l2",
+    "l3",
+    "l4",
+    "l5",
+    "l6",
+    "x",
+    "y",
+    "z",
+    "qw",
+    "qx",
+    "qy",
+    "qz",
 )
 QUATERNION_NORM_TOLERANCE = 1e-6
 FIXED_READING_TOLERANCE_M = 1e-9
@@ -59,7 +72,7 @@ def _read_text(path: Path) -> str:
 
 
 def _float_array(path, key, value, shape):
-    name = f"{path}: \"{key}\""
+    name = f'{path}: "{key}"'
     if not isinstance(value, list):
         raise InputError(f"{name}: expected a list of shape {shape}, got {type(value).__name__}")
     if len(shape) == 2:
@@ -96,21 +109,23 @@ def load_geometry(path: str | os.PathLike) -> Geometry:
     try:
         doc = json.loads(text, parse_constant=_finite_constant)
     except json.JSONDecodeError as e:
-        raise InputError(f"{path}: invalid JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
+        raise InputError(
+            f"{path}: invalid JSON at line {e.lineno}, column {e.colno}: {e.msg}"
+        ) from None
     except ValueError as e:
         raise InputError(f"{path}: invalid JSON: {e} is not a finite number") from None
     except RecursionError:
         raise InputError(f"{path}: invalid JSON: nested too deeply") from None
     if not isinstance(doc, dict):
-        raise InputError(f"{path}: expected a JSON object with \"base\" and \"plate\"")
+        raise InputError(f'{path}: expected a JSON object with "base" and "plate"')
     unknown = sorted(set(doc) - set(GEOMETRY_KEYS))
     if unknown:
         raise InputError(
-            f"{path}: unknown key \"{unknown[0]}\" (expected {', '.join(GEOMETRY_KEYS)})"
+            f'{path}: unknown key "{unknown[0]}" (expected {", ".join(GEOMETRY_KEYS)})'
         )
     for key in ("base", "plate"):
         if key not in doc:
-            raise InputError(f"{path}: missing key \"{key}\"")
+            raise InputError(f'{path}: missing key "{key}"')
     base = _float_array(path, "base", doc["base"], (6, 3))
     plate = _float_array(path, "plate", doc["plate"], (6, 3))
     offsets = (
@@ -179,7 +194,8 @@ def load_measurements(path: str | os.PathLike) -> Measurements:
         if name not in MEASUREMENT_COLUMNS:
             raise InputError(
                 f"{path}: row {header_row}: unexpected column {name[:40]!r} (expected "
-                + ",".join(MEASUREMENT_COLUMNS) + ")"
+                + ",".join(MEASUREMENT_COLUMNS)
+                + ")"
             )
     for name in MEASUREMENT_COLUMNS:
         if name not in seen:
@@ -191,9 +207,7 @@ def load_measurements(path: str | os.PathLike) -> Measurements:
     values = np.empty((len(data), len(MEASUREMENT_COLUMNS)))
     for r, (row, fields) in enumerate(data):
         if len(fields) != len(header):
-            raise InputError(
-                f"{path}: row {row}: {len(fields)} fields, expected {len(header)}"
-            )
+            raise InputError(f"{path}: row {row}: {len(fields)} fields, expected {len(header)}")
         for c, name in enumerate(MEASUREMENT_COLUMNS):
             values[r, c] = _parse_number(path, row, name, fields[col[name]])
         leg = values[r, 0]

@@ -40,9 +40,7 @@ class WorkingMode:
     """
 
     min_height_m: float = dataclasses.field(default=0.0, metadata=dict(static=True))
-    max_tilt_rad: float = dataclasses.field(
-        default=math.radians(45.0), metadata=dict(static=True)
-    )
+    max_tilt_rad: float = dataclasses.field(default=math.radians(45.0), metadata=dict(static=True))
     max_joint_angle_rad: float = dataclasses.field(
         default=math.radians(90.0), metadata=dict(static=True)
     )
@@ -248,6 +246,4 @@ def forward_kinematics(
     solve = functools.partial(
         _forward_kinematics, mode=mode, max_iterations=max_iterations, tolerance_m=tolerance_m
     )
-    return _broadcast_vmap(
-        lambda g, l, r, t: solve(g, l, r, t), (1, 2, 1)
-    )(geometry, lengths, rotation0, translation0)
+    return _broadcast_vmap(solve, (1, 2, 1))(geometry, lengths, rotation0, translation0)

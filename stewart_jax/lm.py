@@ -3,7 +3,8 @@ in the package uses. Single instance; batch it with `jax.vmap` (over legs, over 
 
 Why our own: the problems are tiny (6-7 unknowns, tens of residuals) and come in batches
 of six legs times thousands of trials; a fixed-shape loop with a small dense solve vmaps
-cleanly and, measured, beats the general libraries. jaxopt is unmaintained and optimistix is kept as a benchmark baseline.
+cleanly. jaxopt is unmaintained (and was measured 8-50x slower under vmap); optimistix
+and scipy are benchmark baselines, not dependencies.
 """
 
 import dataclasses
@@ -86,9 +87,16 @@ def levenberg_marquardt(
         jnp.broadcast_to(x0, (max_iterations + 1, n)) if record_history else jnp.zeros((0, n))
     )
     state0 = dict(
-        x=x0, r=r0, jac=j0, cost=c0, lam=jnp.asarray(initial_damping, x0.dtype),
-        nu=jnp.asarray(2.0, x0.dtype), it=jnp.asarray(0), done=jnp.asarray(False),
-        converged=jnp.asarray(False), history=history0,
+        x=x0,
+        r=r0,
+        jac=j0,
+        cost=c0,
+        lam=jnp.asarray(initial_damping, x0.dtype),
+        nu=jnp.asarray(2.0, x0.dtype),
+        it=jnp.asarray(0),
+        done=jnp.asarray(False),
+        converged=jnp.asarray(False),
+        history=history0,
     )
 
     def cond(s):
@@ -135,8 +143,15 @@ def levenberg_marquardt(
             rows = jnp.arange(max_iterations + 1)[:, None]
             history = jnp.where(rows >= it, x_out, history)
         return dict(
-            x=x_out, r=pick(r_new, r), jac=pick(jac_new, jac), cost=pick(cost_new, cost),
-            lam=lam_new, nu=nu_new, it=it, done=conv | stalled, converged=conv,
+            x=x_out,
+            r=pick(r_new, r),
+            jac=pick(jac_new, jac),
+            cost=pick(cost_new, cost),
+            lam=lam_new,
+            nu=nu_new,
+            it=it,
+            done=conv | stalled,
+            converged=conv,
             history=history,
         )
 

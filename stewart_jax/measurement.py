@@ -108,9 +108,7 @@ def _draw_reachable(key, geometry, fixed_leg, fixed_length, span, n, candidates,
     return cmds[order], fk.rotation[order], fk.translation[order], jnp.sum(fk.valid)
 
 
-@functools.partial(
-    jax.jit, static_argnames=("n", "span", "candidates", "mode")
-)
+@functools.partial(jax.jit, static_argnames=("n", "span", "candidates", "mode"))
 def sample_commands(
     key: Array,
     geometry: Geometry,
@@ -130,9 +128,7 @@ def sample_commands(
     return _draw_reachable(key, geometry, -1, 0.0, span, n, candidates, mode)
 
 
-@functools.partial(
-    jax.jit, static_argnames=("configurations", "span", "candidates", "mode")
-)
+@functools.partial(jax.jit, static_argnames=("configurations", "span", "candidates", "mode"))
 def _simulate(key, geometry, noise, fixed_lengths, configurations, span, candidates, mode):
     k_draw, k_noise = jax.random.split(key)
     legs = jnp.arange(6)

@@ -12,9 +12,7 @@ def skew(w: Array) -> Array:
     """Cross-product matrix `[w]x` of a 3-vector: `skew(w) @ a == cross(w, a)`."""
     x, y, z = w[0], w[1], w[2]
     zero = jnp.zeros_like(x)
-    return jnp.stack(
-        [jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])]
-    )
+    return jnp.stack([jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])])
 
 
 def so3_exp(w: Array) -> Array:

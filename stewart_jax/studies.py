@@ -15,6 +15,7 @@ from .measurement import sample_commands, simulate_measurements
 from .verification import pose_errors
 
 VERIFICATION_POSES = 30
+TABLE1_DRAWS = 50
 
 
 def paper_truth(key: jax.Array) -> Geometry:
@@ -50,9 +51,26 @@ def paper_demo(key: jax.Array, configurations: int = 18, noise: str = "V") -> di
     truth = paper_truth(k_truth)
     t1 = table1_leg1()
 
-    table = simulate_measurements(k_t1, truth, configurations=7, noise="none")
-    cal_t1 = calibrate(nominal, table.measurements)
-    leg1 = np.concatenate([np.asarray(cal_t1.geometry.base[0]), np.asarray(cal_t1.geometry.plate[0])])
+    # Table I: m = 7 gives six equations in six unknowns (Lemma 1), a square system that can
+    # have several exact roots; count how often LM from the nominal finds the actual one.
+    complete = True
+
+    def leg1_draws(m):
+        nonlocal complete
+        runs, iterations, costs = [], [], []
+        for k in jax.random.split(k_t1, TABLE1_DRAWS):
+            table = simulate_measurements(k, truth, configurations=m, noise="none")
+            complete &= bool(np.all(table.complete))
+            d = calibrate(nominal, table.measurements)
+            runs.append(np.r_[d.geometry.base[0], d.geometry.plate[0]])
+            iterations.append(int(d.diagnostics.iterations[0]))
+            costs.append(float(d.diagnostics.cost[0]))
+        errors = np.max(np.abs(np.array(runs) - t1["actual"]), axis=1)
+        return runs, iterations, errors, np.array(costs)
+
+    leg1_runs, iterations, errors, costs = leg1_draws(7)
+    _, _, errors8, _ = leg1_draws(8)
+    leg1 = leg1_runs[0]
 
     campaign = simulate_measurements(k_noisy, truth, configurations=configurations, noise=noise)
     cal = calibrate(nominal, campaign.measurements)
@@ -67,9 +85,14 @@ def paper_demo(key: jax.Array, configurations: int = 18, noise: str = "V") -> di
             "nominal": t1["nominal"].tolist(),
             "actual": t1["actual"].tolist(),
             "identified": leg1.tolist(),
-            "max_abs_error_m": float(np.max(np.abs(leg1 - t1["actual"]))),
-            "iterations": int(cal_t1.diagnostics.iterations[0]),
+            "max_abs_error_m": float(errors[0]),
+            "iterations": iterations[0],
             "configurations": 7,
+            "draws": TABLE1_DRAWS,
+            "draws_recovered": int(np.sum(errors <= 1e-9)),
+            "draws_other_exact_root": int(np.sum((errors > 1e-9) & (costs < 1e-20))),
+            "draws_recovered_with_8_configurations": int(np.sum(errors8 <= 1e-9)),
+            "iterations_median": float(np.median(iterations)),
         },
         "noisy_calibration": {
             "noise_type": noise,
@@ -84,7 +107,7 @@ def paper_demo(key: jax.Array, configurations: int = 18, noise: str = "V") -> di
             "verification_calibrated": _error_summary(after),
             "verification_reachable_draws": int(reachable),
         },
-        "complete": bool(np.all(table.complete) and np.all(campaign.complete)),
+        "complete": complete and bool(np.all(campaign.complete)),
     }
 
 
@@ -100,6 +123,11 @@ def table1_markdown(report: dict) -> str:
     note = (
         f"\nLeg 1, noise-free, {t['configurations']} configurations, {t['iterations']} LM "
         f"iterations; max |identified - actual| = {t['max_abs_error_m']:.2e} m.\n"
+        f"Over {t['draws']} random 7-configuration campaigns, {t['draws_recovered']} recovered "
+        f"the actual leg to 1e-9 m (median {t['iterations_median']:g} iterations) and "
+        f"{t['draws_other_exact_root']} reached another exact root (zero cost): with m = 7 the "
+        "six equations are square and Lemma 1 gives local identifiability only. With m = 8, "
+        f"{t['draws_recovered_with_8_configurations']} of {t['draws']} recovered it.\n"
     )
     return "\n".join(["# Table I: first leg's parameters (m)", "", head, rule, *rows]) + "\n" + note
 

@@ -43,8 +43,12 @@ def unseen_campaigns(unseen):
     out = {}
     for noise in ("none", "V"):
         c = sj.simulate_measurements(
-            jax.random.PRNGKey(42), truth, configurations=18, noise=noise,
-            span=span, fixed_lengths=fixed,
+            jax.random.PRNGKey(42),
+            truth,
+            configurations=18,
+            noise=noise,
+            span=span,
+            fixed_lengths=fixed,
         )
         assert np.all(c.complete)
         out[noise] = c

@@ -58,8 +58,13 @@ def per_leg_scipy(base0, plate0, fixed_leg, commands, Rs, ts):
         sel = fixed_leg == i + 1
         R, t = Rs[sel], ts[sel]
         sol = least_squares(
-            lambda x: eq10(x, R, t), np.r_[base0[i], plate0[i]], method="lm",
-            xtol=1e-15, ftol=1e-15, gtol=1e-15,
+            eq10,
+            np.r_[base0[i], plate0[i]],
+            args=(R, t),
+            method="lm",
+            xtol=1e-15,
+            ftol=1e-15,
+            gtol=1e-15,
         )
         base[i], plate[i] = sol.x[:3], sol.x[3:]
         lengths = np.sqrt(f_values(sol.x, R, t))
@@ -69,6 +74,7 @@ def per_leg_scipy(base0, plate0, fixed_leg, commands, Rs, ts):
 
 def fk_scipy(base, plate, offsets, lengths, x0):
     """FK by scipy least squares from x0 = (rotvec, t); returns (R, t, max residual)."""
+
     def res(x):
         R = Rotation.from_rotvec(x[:3]).as_matrix()
         return ik(base, plate, offsets, R, x[3:]) - lengths

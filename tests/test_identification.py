@@ -40,27 +40,29 @@ def test_lemma1_rank_is_min_m_minus_1_and_6(m):
     assert np.linalg.matrix_rank(jac, tol=1e-9 * np.linalg.norm(jac, 2)) == min(m - 1, 6)
     # the centred Jacobian the solver uses has the same rank
     cj = jax.jacfwd(sj.leg_residuals)(jnp.asarray(x), (Rs, ts, jnp.ones(m)))
-    assert np.linalg.matrix_rank(np.asarray(cj), tol=1e-9 * np.linalg.norm(cj, 2)) == min(
-        m - 1, 6
-    )
+    assert np.linalg.matrix_rank(np.asarray(cj), tol=1e-9 * np.linalg.norm(cj, 2)) == min(m - 1, 6)
 
 
 def _campaign(truth, m, noise="none", seed=0, **kw):
-    c = sj.simulate_measurements(jax.random.PRNGKey(seed), truth, configurations=m,
-                                 noise=noise, **kw)
+    c = sj.simulate_measurements(
+        jax.random.PRNGKey(seed), truth, configurations=m, noise=noise, **kw
+    )
     assert np.all(c.complete)
     return c
 
 
 def _param_error(a, b):
-    return max(np.abs(np.asarray(a.base) - np.asarray(b.base)).max(),
-               np.abs(np.asarray(a.plate) - np.asarray(b.plate)).max())
+    return max(
+        np.abs(np.asarray(a.base) - np.asarray(b.base)).max(),
+        np.abs(np.asarray(a.plate) - np.asarray(b.plate)).max(),
+    )
 
 
 def test_table1_leg1_noise_free_converges_fast(paper):
     t1 = sj.table1_leg1()["actual"]
     truth = sj.Geometry(
-        base=paper.base.at[0].set(t1[:3]), plate=paper.plate.at[0].set(t1[3:]),
+        base=paper.base.at[0].set(t1[:3]),
+        plate=paper.plate.at[0].set(t1[3:]),
         offsets=jnp.zeros(6),
     )
     cal = sj.calibrate(paper, _campaign(truth, 7).measurements)
@@ -86,8 +88,12 @@ def test_noisy_matches_independent_scipy_per_leg(unseen, unseen_campaigns):
     m = unseen_campaigns["V"].measurements
     cal = sj.calibrate(nominal, m)
     base, plate, offsets = ref.per_leg_scipy(
-        np.asarray(nominal.base), np.asarray(nominal.plate), np.asarray(m.fixed_leg),
-        np.asarray(m.commands), np.asarray(m.rotation), np.asarray(m.translation),
+        np.asarray(nominal.base),
+        np.asarray(nominal.plate),
+        np.asarray(m.fixed_leg),
+        np.asarray(m.commands),
+        np.asarray(m.rotation),
+        np.asarray(m.translation),
     )
     # both minimise the same cost; the minimiser is well-conditioned (cond ~ 50), so the
     # two agree far below the noise-induced error (~1e-3 m)
@@ -120,8 +126,9 @@ def test_vmapped_six_legs_equal_loop_of_single_legs(unseen, unseen_campaigns):
     x0 = jnp.concatenate([nominal.base, nominal.plate], axis=1)
     x, offsets, _ = sj.identify_legs(x0, rot, trans, mask, fixed)
     for i in range(6):
-        xi, oi, _ = sj.identify_legs(x0[i:i + 1], rot[i:i + 1], trans[i:i + 1],
-                                     mask[i:i + 1], fixed[i:i + 1])
+        xi, oi, _ = sj.identify_legs(
+            x0[i : i + 1], rot[i : i + 1], trans[i : i + 1], mask[i : i + 1], fixed[i : i + 1]
+        )
         np.testing.assert_allclose(x[i], xi[0], atol=1e-13)
         np.testing.assert_allclose(offsets[i], oi[0], atol=1e-13)
 
@@ -131,11 +138,14 @@ def test_pure_translations_are_rank_deficient(paper):
     m = 12
     ts = rng.uniform(-0.05, 0.05, (6 * m, 3)) + [0, 0, 1.1]
     meas = sj.Measurements(
-        fixed_leg=np.repeat(np.arange(1, 7), m), commands=np.full((6 * m, 6), 1.2),
-        rotation=np.broadcast_to(np.eye(3), (6 * m, 3, 3)), translation=ts,
+        fixed_leg=np.repeat(np.arange(1, 7), m),
+        commands=np.full((6 * m, 6), 1.2),
+        rotation=np.broadcast_to(np.eye(3), (6 * m, 3, 3)),
+        translation=ts,
     )
-    jac = sj.identification_jacobian(np.r_[paper.base[0], paper.plate[0]],
-                                     meas.rotation[:m], ts[:m])
+    jac = sj.identification_jacobian(
+        np.r_[paper.base[0], paper.plate[0]], meas.rotation[:m], ts[:m]
+    )
     assert np.linalg.matrix_rank(np.asarray(jac)) == 3  # the b and p columns cancel (eq. 13)
     cal = sj.calibrate(paper, meas)
     assert np.all(np.asarray(cal.diagnostics.rank) < 6)

@@ -39,4 +39,6 @@ def test_history_records_every_iterate():
     h = np.asarray(sol.history)
     assert h.shape == (61, 2)
     np.testing.assert_array_equal(h[0], [-1.2, 1.0])
-    np.testing.assert_array_equal(h[int(sol.iterations):], np.broadcast_to(sol.value, h[int(sol.iterations):].shape))
+    np.testing.assert_array_equal(
+        h[int(sol.iterations) :], np.broadcast_to(sol.value, h[int(sol.iterations) :].shape)
+    )

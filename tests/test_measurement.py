@@ -18,7 +18,7 @@ def test_campaign_follows_the_fixed_leg_procedure(truth):
     np.testing.assert_array_equal(m.fixed_leg, np.repeat(np.arange(1, 7), 9))
     cmds = np.asarray(m.commands)
     for leg in range(6):
-        rows = cmds[leg * 9:(leg + 1) * 9]
+        rows = cmds[leg * 9 : (leg + 1) * 9]
         np.testing.assert_array_equal(rows[:, leg], 1.0)
         others = np.delete(rows, leg, axis=1)
         assert others.min() >= 1.075 and others.max() <= 1.325

@@ -22,9 +22,11 @@ def test_quaternion_to_matrix_matches_scipy():
 
 def test_matrix_to_quaternion_round_trip_including_half_turns():
     r = _rotations()
-    half = Rotation.from_rotvec(np.pi * np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]])
-                                / np.linalg.norm([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]],
-                                                 axis=1)[:, None])
+    half = Rotation.from_rotvec(
+        np.pi
+        * np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]])
+        / np.linalg.norm([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]], axis=1)[:, None]
+    )
     mats = np.concatenate([r.as_matrix(), half.as_matrix(), np.eye(3)[None]])
     q = np.asarray(jax.vmap(matrix_to_quaternion)(mats))
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-15)

@@ -1,0 +1,304 @@
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import stewart_jax as sj
+from stewart_jax.cli import main
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sim")
+    assert (
+        main(
+            [
+                "simulate",
+                "--output-dir",
+                str(d),
+                "--noise",
+                "V",
+                "--configurations",
+                "9",
+                "--seed",
+                "5",
+            ]
+        )
+        == 0
+    )
+    return d
+
+
+def _lines(path):
+    return Path(path).read_text().splitlines()
+
+
+def _write(path, lines):
+    Path(path).write_text("\n".join(lines) + "\n")
+    return str(path)
+
+
+def _digest(paths):
+    return {p: hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in paths if Path(p).exists()}
+
+
+def _run_bad(capsys, tmp_path, nominal, measurements, *needles, output=None):
+    out = output or str(tmp_path / "out.json")
+    before = _digest([nominal, measurements])
+    rc = main(["calibrate", "--nominal", nominal, "--measurements", measurements, "--output", out])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    if out not in (nominal, measurements):
+        assert not Path(out).exists()
+    assert _digest([nominal, measurements]) == before
+    return lines[0]
+
+
+def test_simulate_then_calibrate(data, tmp_path, capsys):
+    out = tmp_path / "cal.json"
+    rc = main(
+        [
+            "calibrate",
+            "--nominal",
+            str(data / "nominal.json"),
+            "--measurements",
+            str(data / "measurements.csv"),
+            "--output",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "leg" in text and "converged" in text
+    doc = json.loads(out.read_text())
+    assert len(doc["diagnostics"]["legs"]) == 6
+    assert all(leg["converged"] and leg["rank"] == 6 for leg in doc["diagnostics"]["legs"])
+    cal = sj.load_geometry(out)  # an output is a valid geometry input
+    truth = sj.load_geometry(data / "truth.json")
+    assert np.abs(np.asarray(cal.base) - np.asarray(truth.base)).max() < 0.02
+
+
+def test_noise_free_cli_recovers_truth(tmp_path, capsys):
+    assert main(["simulate", "--output-dir", str(tmp_path), "--seed", "9"]) == 0
+    out = tmp_path / "cal.json"
+    assert (
+        main(
+            [
+                "calibrate",
+                "--nominal",
+                str(tmp_path / "nominal.json"),
+                "--measurements",
+                str(tmp_path / "measurements.csv"),
+                "--output",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    cal, truth = sj.load_geometry(out), sj.load_geometry(tmp_path / "truth.json")
+    for a, b in ((cal.base, truth.base), (cal.plate, truth.plate), (cal.offsets, truth.offsets)):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_missing_and_empty_files(data, tmp_path, capsys):
+    nominal = str(data / "nominal.json")
+    _run_bad(capsys, tmp_path, nominal, str(tmp_path / "nope.csv"), "nope.csv", "not found")
+    empty = _write(tmp_path / "empty.csv", [])
+    _run_bad(capsys, tmp_path, nominal, empty, "empty.csv", "empty")
+    _run_bad(
+        capsys,
+        tmp_path,
+        str(tmp_path / "nope.json"),
+        str(data / "measurements.csv"),
+        "nope.json",
+        "not found",
+    )
+
+
+def _edit(data, tmp_path, fn, name="bad.csv"):
+    lines = _lines(data / "measurements.csv")
+    rows = [line.split(",") for line in lines]
+    fn(rows)
+    return _write(tmp_path / name, [",".join(r) for r in rows])
+
+
+@pytest.mark.parametrize(
+    "edit, needles",
+    [
+        (lambda r: [row.pop() for row in r], ["missing column 'qz'"]),
+        (lambda r: r[0].__setitem__(13, "qw"), ["duplicate column 'qw'"]),
+        (lambda r: r[3].__setitem__(7, "abc"), ["row 4", "column x", "not a number"]),
+        (lambda r: r[5].__setitem__(2, "nan"), ["row 6", "column l2", "finite"]),
+        (lambda r: r[5].__setitem__(9, "-inf"), ["row 6", "column z", "finite"]),
+        (lambda r: r[5].__setitem__(9, "1e400"), ["row 6", "column z", "finite"]),
+        (lambda r: r[7].__setitem__(3, ""), ["row 8", "column l3", "empty"]),
+        (lambda r: r[4].append("1.0"), ["row 5", "15 fields, expected 14"]),
+        (lambda r: r[4].pop(), ["row 5", "13 fields, expected 14"]),
+        (lambda r: r[2].__setitem__(0, "7"), ["row 3", "fixed_leg", "1-6"]),
+        (lambda r: r[2].__setitem__(0, "0"), ["row 3", "fixed_leg", "1-6"]),
+        (lambda r: r[2].__setitem__(0, "1.5"), ["row 3", "fixed_leg", "1-6"]),
+        (
+            lambda r: r[3].__setitem__(1, repr(float(r[3][1]) + 1e-3)),
+            ["leg 1", "varies within its group", "row 4"],
+        ),
+        (
+            lambda r: r[6].__setitem__(10, repr(float(r[6][10]) * 1.001)),
+            ["row 7", "qw,qx,qy,qz", "norm"],
+        ),
+        (lambda r: [r.pop(i) for i in (30, 29, 28)], ["leg 4", "6 configurations", "Lemma 1"]),
+    ],
+)
+def test_bad_measurements(data, tmp_path, capsys, edit, needles):
+    bad = _edit(data, tmp_path, edit)
+    _run_bad(capsys, tmp_path, str(data / "nominal.json"), bad, "bad.csv", *needles)
+
+
+def test_rank_deficient_leg(data, tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    lines = ["fixed_leg,l1,l2,l3,l4,l5,l6,x,y,z,qw,qx,qy,qz"]
+    for leg in range(1, 7):
+        for _ in range(9):
+            t = rng.uniform(-0.05, 0.05, 3) + [0, 0, 1.1]
+            lines.append(
+                f"{leg},"
+                + ",".join(["1.2"] * 6)
+                + ","
+                + ",".join(f"{v:.17g}" for v in t)
+                + ",1,0,0,0"
+            )
+    bad = _write(tmp_path / "translations.csv", lines)
+    _run_bad(
+        capsys,
+        tmp_path,
+        str(data / "nominal.json"),
+        bad,
+        "translations.csv",
+        "leg 1",
+        "rank-deficient",
+    )
+
+
+@pytest.mark.parametrize(
+    "text, needles",
+    [
+        ("{not json", ["invalid JSON", "line 1"]),
+        ("[1, 2]", ["JSON object"]),
+        ('{"base": [[0, 0, 0]], "plate": []}', ['"base"', "expected 6 points, got 1"]),
+        ('{"plate": []}', ['missing key "base"']),
+        ("BASE", ["expected 6 points"]),
+        ("PLATE_NAN", ["invalid JSON", "NaN"]),
+        ("PLATE_STR", ['"plate"[2][1]', "not a number"]),
+        ("OFFSETS5", ['"offsets"', "expected 6 numbers, got 5"]),
+        ("TYPO", ['unknown key "ofsets"']),
+    ],
+)
+def test_bad_geometry(data, tmp_path, capsys, text, needles):
+    good = json.loads((data / "nominal.json").read_text())
+    if text == "BASE":
+        good["base"] = good["base"][:5]
+        text = json.dumps(good)
+    elif text == "PLATE_NAN":
+        text = json.dumps(good).replace(str(good["plate"][0][0]), "NaN", 1)
+    elif text == "PLATE_STR":
+        good["plate"][2][1] = "0.5"
+        text = json.dumps(good)
+    elif text == "OFFSETS5":
+        good["offsets"] = [0.0] * 5
+        text = json.dumps(good)
+    elif text == "TYPO":
+        good["ofsets"] = good.pop("offsets")
+        text = json.dumps(good)
+    bad = tmp_path / "geom.json"
+    bad.write_text(text)
+    _run_bad(capsys, tmp_path, str(bad), str(data / "measurements.csv"), "geom.json", *needles)
+
+
+def test_output_directory_missing(data, tmp_path, capsys):
+    _run_bad(
+        capsys,
+        tmp_path,
+        str(data / "nominal.json"),
+        str(data / "measurements.csv"),
+        "does not exist",
+        output=str(tmp_path / "no" / "such" / "out.json"),
+    )
+
+
+def test_output_equal_to_input(data, tmp_path, capsys):
+    for target in ("measurements.csv", "nominal.json"):
+        _run_bad(
+            capsys,
+            tmp_path,
+            str(data / "nominal.json"),
+            str(data / "measurements.csv"),
+            "same as the input",
+            output=str(data / target),
+        )
+
+
+def test_simulate_unreachable_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "campaign"
+    rc = main(["simulate", "--output-dir", str(out), "--fixed-length", "0.2"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "leg 1" in err[0] and "reachable" in err[0]
+    assert not out.exists()
+
+
+def test_simulate_parent_missing(tmp_path, capsys):
+    rc = main(["simulate", "--output-dir", str(tmp_path / "a" / "b")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "does not exist" in err[0]
+
+
+def test_argument_errors_are_one_line(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["calibrate", "--nominal", "x.json"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "required" in err[0]
+
+
+def test_console_script_in_a_fresh_process(data, tmp_path):
+    """The installed entry point: success, and a bad input with no traceback."""
+    exe = Path(sys.executable).with_name("stewart-jax")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "stewart_jax.cli"]
+    ok = subprocess.run(
+        cmd
+        + [
+            "calibrate",
+            "--nominal",
+            str(data / "nominal.json"),
+            "--measurements",
+            str(data / "measurements.csv"),
+            "--output",
+            str(tmp_path / "c.json"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert ok.returncode == 0, ok.stderr
+    bad = subprocess.run(
+        cmd
+        + [
+            "calibrate",
+            "--nominal",
+            str(data / "nominal.json"),
+            "--measurements",
+            str(tmp_path / "missing.csv"),
+            "--output",
+            str(tmp_path / "d.json"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2
+    assert bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+    assert not (tmp_path / "d.json").exists()
