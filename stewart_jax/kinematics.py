@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from .batching import vmap_leading
 from .geometry import Geometry
 from .rotations import so3_exp
 
@@ -78,23 +79,6 @@ def _inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array)
     return lengths - geometry.offsets
 
 
-def _broadcast_vmap(fn, core_dims):
-    """Batch single-instance `fn(geometry, *arrays)` over the arrays' leading dimensions."""
-
-    def batched(geometry, *arrays):
-        arrays = [jnp.asarray(a, dtype=jnp.float64) for a in arrays]
-        batch = jnp.broadcast_shapes(*(a.shape[: a.ndim - c] for a, c in zip(arrays, core_dims)))
-        arrays = [
-            jnp.broadcast_to(a, batch + a.shape[a.ndim - c :]) for a, c in zip(arrays, core_dims)
-        ]
-        f = fn
-        for _ in batch:
-            f = jax.vmap(f, in_axes=(None,) + (0,) * len(arrays))
-        return f(geometry, *arrays)
-
-    return batched
-
-
 def _as_geometry(geometry: Geometry) -> Geometry:
     return Geometry(
         base=jnp.asarray(geometry.base, jnp.float64),
@@ -118,7 +102,7 @@ def inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) 
         `(..., 6)` leg commands, metres.
     """
     geometry = _as_geometry(geometry)
-    return _broadcast_vmap(_inverse_kinematics, (2, 1))(geometry, rotation, translation)
+    return vmap_leading(_inverse_kinematics, (2, 1))(geometry, rotation, translation)
 
 
 def compensate(geometry: Geometry, rotation: Array, translation: Array) -> Array:
@@ -240,10 +224,10 @@ def forward_kinematics(
     if lengths.shape[-1:] != (6,):
         raise ValueError(f"lengths must have shape (..., 6), got {lengths.shape}")
     if initial is None:
-        rotation0, translation0 = _broadcast_vmap(home_pose, (1,))(geometry, lengths)
+        rotation0, translation0 = vmap_leading(home_pose, (1,))(geometry, lengths)
     else:
         rotation0, translation0 = initial
     solve = functools.partial(
         _forward_kinematics, mode=mode, max_iterations=max_iterations, tolerance_m=tolerance_m
     )
-    return _broadcast_vmap(solve, (1, 2, 1))(geometry, lengths, rotation0, translation0)
+    return vmap_leading(solve, (1, 2, 1))(geometry, lengths, rotation0, translation0)

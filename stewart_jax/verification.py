@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from .batching import vmap_leading
 from .geometry import Geometry
 from .kinematics import WorkingMode, forward_kinematics
 from .rotations import rotation_angle
@@ -20,7 +21,7 @@ from .rotations import rotation_angle
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class PoseErrors:
-    """Per-command pose errors, each `(n,)`.
+    """Per-command pose errors, each with the commands' batch shape `(...,)`.
 
     Attributes:
         position_m: `||t_ref - t||`, metres; NaN where not `valid`.
@@ -33,6 +34,15 @@ class PoseErrors:
     valid: Array
 
 
+def _pose_error(reference, geometry, commands, mode):
+    a = forward_kinematics(reference, commands, mode=mode)
+    b = forward_kinematics(geometry, commands, mode=mode)
+    valid = a.valid & b.valid
+    position = jnp.linalg.norm(a.translation - b.translation)
+    rotation = rotation_angle(a.rotation.T @ b.rotation)
+    return jnp.where(valid, position, jnp.nan), jnp.where(valid, rotation, jnp.nan), valid
+
+
 @functools.partial(jax.jit, static_argnames=("mode",))
 def pose_errors(
     reference: Geometry,
@@ -41,18 +51,11 @@ def pose_errors(
     *,
     mode: WorkingMode = WorkingMode(),
 ) -> PoseErrors:
-    """Pose errors of `geometry` against `reference` over leg commands `(n, 6)` (metres).
+    """Pose errors of `geometry` against `reference` over leg commands `(..., 6)` (metres).
 
     Both FK solves start from the same home pose, so they stay on the same branch.
     """
-    a = forward_kinematics(reference, commands, mode=mode)
-    b = forward_kinematics(geometry, commands, mode=mode)
-    valid = a.valid & b.valid
-    pos = jnp.linalg.norm(a.translation - b.translation, axis=-1)
-    rel = jnp.einsum("nji,njk->nik", a.rotation, b.rotation)
-    rot = jax.vmap(rotation_angle)(rel)
-    return PoseErrors(
-        position_m=jnp.where(valid, pos, jnp.nan),
-        rotation_rad=jnp.where(valid, rot, jnp.nan),
-        valid=valid,
+    position, rotation, valid = vmap_leading(lambda g, c: _pose_error(reference, g, c, mode), (1,))(
+        geometry, commands
     )
+    return PoseErrors(position_m=position, rotation_rad=rotation, valid=valid)

@@ -270,35 +270,15 @@ def test_console_script_in_a_fresh_process(data, tmp_path):
     """The installed entry point: success, and a bad input with no traceback."""
     exe = Path(sys.executable).with_name("stewart-jax")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "stewart_jax.cli"]
-    ok = subprocess.run(
-        cmd
-        + [
-            "calibrate",
-            "--nominal",
-            str(data / "nominal.json"),
-            "--measurements",
-            str(data / "measurements.csv"),
-            "--output",
-            str(tmp_path / "c.json"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+
+    def calibrate(measurements, output):
+        args = ["calibrate", "--nominal", str(data / "nominal.json"),
+                "--measurements", str(measurements), "--output", str(output)]  # fmt: skip
+        return subprocess.run(cmd + args, capture_output=True, text=True)
+
+    ok = calibrate(data / "measurements.csv", tmp_path / "c.json")
     assert ok.returncode == 0, ok.stderr
-    bad = subprocess.run(
-        cmd
-        + [
-            "calibrate",
-            "--nominal",
-            str(data / "nominal.json"),
-            "--measurements",
-            str(tmp_path / "missing.csv"),
-            "--output",
-            str(tmp_path / "d.json"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    bad = calibrate(tmp_path / "missing.csv", tmp_path / "d.json")
     assert bad.returncode == 2
     assert bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
     assert not (tmp_path / "d.json").exists()
