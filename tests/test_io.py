@@ -71,3 +71,16 @@ def test_nan_measurements_are_never_written(tmp_path, campaign):
     with pytest.raises(ValueError, match="NaN"):
         sj.save_measurements(bad, tmp_path / "m.csv")
     assert not (tmp_path / "m.csv").exists()
+
+
+def test_atomic_write_gives_a_normal_file_mode(tmp_path):
+    umask = os.umask(0o022)
+    try:
+        atomic_write_text(tmp_path / "a.txt", "x")
+        assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+        (tmp_path / "b.txt").write_text("old")
+        os.chmod(tmp_path / "b.txt", 0o640)
+        atomic_write_text(tmp_path / "b.txt", "new")
+        assert (tmp_path / "b.txt").stat().st_mode & 0o777 == 0o640
+    finally:
+        os.umask(umask)
