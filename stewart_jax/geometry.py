@@ -96,6 +96,23 @@ def perturb_geometry(
     )
 
 
+def as_float64(geometry: Geometry) -> Geometry:
+    """`geometry` with float64 arrays, after checking the shapes: base and plate `(6, 3)`,
+    offsets `(6,)`. Raises `ValueError` (at trace time under jit) on a wrong shape."""
+    base = jnp.asarray(geometry.base, jnp.float64)
+    plate = jnp.asarray(geometry.plate, jnp.float64)
+    offsets = jnp.asarray(geometry.offsets, jnp.float64)
+    for name, arr, shape in (
+        ("base", base, (6, 3)),
+        ("plate", plate, (6, 3)),
+        ("offsets", offsets, (6,)),
+    ):
+        if arr.shape != shape:
+            raise ValueError(f"Geometry.{name} must have shape {shape}, got {arr.shape}")
+    return Geometry(base=base, plate=plate, offsets=offsets)
+
+
 def leg_parameters(geometry: Geometry) -> Array:
     """`(6, 6)` per-leg parameter vectors `x_i = [b_i, p_i]` (section 3.2), metres."""
-    return jnp.concatenate([jnp.asarray(geometry.base), jnp.asarray(geometry.plate)], axis=-1)
+    geometry = as_float64(geometry)
+    return jnp.concatenate([geometry.base, geometry.plate], axis=-1)

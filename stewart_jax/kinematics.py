@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from .batching import vmap_leading
-from .geometry import Geometry
+from .geometry import Geometry, as_float64
 from .rotations import so3_exp
 
 
@@ -79,14 +79,6 @@ def _inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array)
     return lengths - geometry.offsets
 
 
-def _as_geometry(geometry: Geometry) -> Geometry:
-    return Geometry(
-        base=jnp.asarray(geometry.base, jnp.float64),
-        plate=jnp.asarray(geometry.plate, jnp.float64),
-        offsets=jnp.asarray(geometry.offsets, jnp.float64),
-    )
-
-
 @jax.jit
 def inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) -> Array:
     """Transducer readings `l_i0` that put the plate at pose (R, t) (problems 2 and 4).
@@ -101,7 +93,7 @@ def inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) 
     Returns:
         `(..., 6)` leg commands, metres.
     """
-    geometry = _as_geometry(geometry)
+    geometry = as_float64(geometry)
     return vmap_leading(_inverse_kinematics, (2, 1))(geometry, rotation, translation)
 
 
@@ -219,7 +211,7 @@ def forward_kinematics(
     Returns:
         `ForwardKinematics`; poses are NaN where a leg set has no valid solution.
     """
-    geometry = _as_geometry(geometry)
+    geometry = as_float64(geometry)
     lengths = jnp.asarray(lengths, jnp.float64)
     if lengths.shape[-1:] != (6,):
         raise ValueError(f"lengths must have shape (..., 6), got {lengths.shape}")

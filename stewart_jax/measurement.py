@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .geometry import Geometry
+from .geometry import Geometry, as_float64
 from .kinematics import WorkingMode, forward_kinematics
 from .rotations import so3_exp
 
@@ -189,5 +189,12 @@ def simulate_measurements(
     span = (float(span[0]), float(span[1]))
     candidates = candidates or 64 * configurations
     return _simulate(
-        key, geometry, jnp.array([rot_w, pos_w]), fixed, configurations, span, candidates, mode
+        key,
+        as_float64(geometry),
+        jnp.array([rot_w, pos_w]),
+        fixed,
+        configurations,
+        span,
+        candidates,
+        mode,
     )

@@ -49,3 +49,11 @@ def test_perturb_is_deterministic_and_bounded(paper):
 
 def test_float64_is_enabled():
     assert jax.numpy.zeros(1).dtype == np.float64
+
+
+def test_wrong_shapes_are_a_clear_error(paper):
+    bad = sj.Geometry(base=np.zeros((5, 3)), plate=paper.plate, offsets=paper.offsets)
+    with pytest.raises(ValueError, match=r"Geometry.base must have shape \(6, 3\)"):
+        sj.inverse_kinematics(bad, np.eye(3), np.zeros(3))
+    with pytest.raises(ValueError, match="Geometry.offsets"):
+        sj.forward_kinematics(sj.Geometry(paper.base, paper.plate, np.zeros(5)), np.ones(6))
