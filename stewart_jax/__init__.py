@@ -39,9 +39,11 @@ from .lm import LMResult, levenberg_marquardt  # noqa: E402
 from .measurement import (  # noqa: E402
     NOISE_TYPES,
     Measurements,
+    ReachableDraws,
     SimulatedCampaign,
     add_pose_noise,
     sample_commands,
+    sample_reachable,
     simulate_measurements,
 )
 from .verification import PoseErrors, pose_errors  # noqa: E402
@@ -56,6 +58,7 @@ __all__ = [
     "LegDiagnostics",
     "Measurements",
     "PoseErrors",
+    "ReachableDraws",
     "SimulatedCampaign",
     "WorkingMode",
     "add_pose_noise",
@@ -74,6 +77,7 @@ __all__ = [
     "perturb_geometry",
     "pose_errors",
     "sample_commands",
+    "sample_reachable",
     "save_geometry",
     "save_measurements",
     "simulate_measurements",

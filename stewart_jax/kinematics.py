@@ -19,7 +19,7 @@ from jax import Array
 
 from .batching import vmap_leading
 from .geometry import Geometry, as_float64
-from .rotations import so3_exp
+from .rotations import matrix_to_quaternion, so3_exp
 
 
 @jax.tree_util.register_dataclass
@@ -137,11 +137,27 @@ def in_working_mode(geometry: Geometry, rotation: Array, translation: Array, mod
     return tilt_ok & base_ok & plate_ok & height_ok
 
 
-def _forward_kinematics(
-    geometry, lengths, rotation0, translation0, mode, max_iterations, tolerance_m
-):
-    actual = lengths + geometry.offsets
-    max_rot_step, max_pos_step = 0.3, 0.3  # rad, m: damping far from the solution
+MAX_ROTATION_STEP_RAD = 0.3  # Newton step caps: damping far from the solution
+MAX_TRANSLATION_STEP_M = 0.3
+
+
+def _capped(step):
+    """Scale a (δ_rotation, δ_translation) step so neither part exceeds its cap."""
+    return jnp.minimum(
+        1.0,
+        jnp.minimum(
+            MAX_ROTATION_STEP_RAD / (jnp.linalg.norm(step[:3]) + 1e-300),
+            MAX_TRANSLATION_STEP_M / (jnp.linalg.norm(step[3:]) + 1e-300),
+        ),
+    )
+
+
+def _newton_matrix_form(geometry, actual, rotation0, translation0, max_iterations, tolerance_m):
+    """The readable Newton solver: `δ = -J⁻¹ r`, `R <- exp(δ_rot) R`, `t <- t + δ_t`.
+
+    The reference for `_newton_scalar_form`, which computes the same iterates (tested equal).
+    Returns `(rotation, translation, iterations, residual, finite)`.
+    """
 
     def cond(state):
         _, _, it, res, bad = state
@@ -151,14 +167,7 @@ def _forward_kinematics(
         rotation, translation, it, _, _ = state
         r, jac = _fk_residual_and_jacobian(geometry, rotation, translation, actual)
         step = -jnp.linalg.solve(jac, r)
-        scale = jnp.minimum(
-            1.0,
-            jnp.minimum(
-                max_rot_step / (jnp.linalg.norm(step[:3]) + 1e-300),
-                max_pos_step / (jnp.linalg.norm(step[3:]) + 1e-300),
-            ),
-        )
-        step = step * scale
+        step = step * _capped(step)
         bad = ~jnp.all(jnp.isfinite(step))
         step = jnp.where(bad, 0.0, step)
         rotation = so3_exp(step[:3]) @ rotation
@@ -169,7 +178,120 @@ def _forward_kinematics(
     r0, _ = _fk_residual_and_jacobian(geometry, rotation0, translation0, actual)
     init = (rotation0, translation0, jnp.asarray(0), jnp.max(jnp.abs(r0)), jnp.asarray(False))
     rotation, translation, it, res, bad = jax.lax.while_loop(cond, body, init)
-    converged = (res <= tolerance_m) & ~bad & jnp.all(jnp.isfinite(rotation))
+    return rotation, translation, it, res, ~bad
+
+
+def _cholesky_solve6(a, g):
+    """Solve `A x = g` for symmetric positive definite 6x6 `A` given as `a[(i, j)]`, i >= j,
+    by an unrolled Cholesky factorisation: scalar operations only, so that under `vmap`
+    every operation is elementwise over the batch (no per-instance LAPACK call)."""
+    n = 6
+    low = {}
+    for j in range(n):
+        d = a[(j, j)] - sum(low[(j, k)] ** 2 for k in range(j))
+        low[(j, j)] = jnp.sqrt(d)
+        inv = 1.0 / low[(j, j)]
+        for i in range(j + 1, n):
+            low[(i, j)] = (a[(i, j)] - sum(low[(i, k)] * low[(j, k)] for k in range(j))) * inv
+    y = []
+    for i in range(n):
+        y.append((g[i] - sum(low[(i, k)] * y[k] for k in range(i))) / low[(i, i)])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(low[(k, i)] * x[k] for k in range(i + 1, n))) / low[(i, i)]
+    return x
+
+
+def _quaternion_matrix(q):
+    w, x, y, z = q
+    return (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+
+
+def _scalar_residual_jacobian(base, plate, actual, q, t):
+    """`_fk_residual_and_jacobian` in scalar form: lists of 6 residuals and 6 rows."""
+    rot = _quaternion_matrix(q)
+    residual, rows = [], []
+    for i in range(6):
+        a = [sum(rot[k][c] * plate[i][c] for c in range(3)) for k in range(3)]
+        v = [base[i][k] - a[k] - t[k] for k in range(3)]
+        norm = jnp.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        u = [vk / norm for vk in v]
+        cross = [a[1] * u[2] - a[2] * u[1], a[2] * u[0] - a[0] * u[2], a[0] * u[1] - a[1] * u[0]]
+        rows.append([-c for c in cross] + [-uk for uk in u])
+        residual.append(norm - actual[i])
+    return residual, rows
+
+
+def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iterations, tolerance_m):
+    """The fast Newton solver: the same iterates as `_newton_matrix_form`, written on scalars.
+
+    The square Newton step `J⁻¹ r` is computed as `(JᵀJ)⁻¹ Jᵀ r` by an unrolled Cholesky
+    (equal for a non-singular J; the FK Jacobian's condition number is about 10 in the working
+    mode, so squaring it costs nothing in float64), and the rotation is carried as a unit
+    quaternion updated by the exact exponential of the step. Every operation is scalar, so
+    `vmap` turns the solve into long elementwise loops that XLA vectorises (about 10x the
+    matrix form on a CPU).
+    """
+    base = [[geometry.base[i, k] for k in range(3)] for i in range(6)]
+    plate = [[geometry.plate[i, k] for k in range(3)] for i in range(6)]
+    actual = [actual[i] for i in range(6)]
+    q0 = matrix_to_quaternion(rotation0)
+
+    def body(_, state):
+        q, t, it, bad = state
+        r, jac = _scalar_residual_jacobian(base, plate, actual, q, t)
+        res = jnp.max(jnp.abs(jnp.stack(r)))
+        a = {(i, j): sum(row[i] * row[j] for row in jac) for i in range(6) for j in range(i + 1)}
+        g = [-sum(row[i] * ri for row, ri in zip(jac, r)) for i in range(6)]
+        step = jnp.stack(_cholesky_solve6(a, g))
+        step = step * _capped(step)
+        bad = bad | ~jnp.all(jnp.isfinite(step))
+        step = jnp.where(bad, 0.0, step)
+        theta2 = step[0] ** 2 + step[1] ** 2 + step[2] ** 2
+        small = theta2 < 1e-12
+        theta = jnp.sqrt(jnp.where(small, 1.0, theta2))
+        c = jnp.where(small, 1.0 - theta2 / 8.0, jnp.cos(0.5 * theta))
+        sn = jnp.where(small, 0.5 - theta2 / 48.0, jnp.sin(0.5 * theta) / theta)
+        hx, hy, hz = sn * step[0], sn * step[1], sn * step[2]
+        w, x, y, z = q
+        q = (  # exp(step) on the left: (c, h) ⊗ q
+            c * w - hx * x - hy * y - hz * z,
+            c * x + hx * w + hy * z - hz * y,
+            c * y - hx * z + hy * w + hz * x,
+            c * z + hx * y - hy * x + hz * w,
+        )
+        inv = 1.0 / jnp.sqrt(sum(qk * qk for qk in q))
+        q = tuple(qk * inv for qk in q)
+        t = tuple(t[k] + step[3 + k] for k in range(3))
+        # iterations: the steps taken before the residual first met the tolerance
+        return q, t, it + jnp.where(res > tolerance_m, 1, 0), bad
+
+    # A fixed number of steps (no per-iteration convergence test, which under vmap costs a
+    # select per state variable): a converged solve's further Newton steps are ~1e-16.
+    init = (
+        tuple(q0[k] for k in range(4)),
+        tuple(translation0[k] for k in range(3)),
+        jnp.asarray(0),
+        jnp.asarray(False),
+    )
+    q, t, it, bad = jax.lax.fori_loop(0, max_iterations, body, init)
+    r, _ = _scalar_residual_jacobian(base, plate, actual, q, t)
+    rotation = jnp.stack([jnp.stack(row) for row in _quaternion_matrix(q)])
+    return rotation, jnp.stack(t), it, jnp.max(jnp.abs(jnp.stack(r))), ~bad
+
+
+def _forward_kinematics(
+    geometry, lengths, rotation0, translation0, mode, max_iterations, tolerance_m
+):
+    actual = lengths + geometry.offsets
+    rotation, translation, it, res, finite = _newton_scalar_form(
+        geometry, actual, rotation0, translation0, max_iterations, tolerance_m
+    )
+    converged = (res <= tolerance_m) & finite & jnp.all(jnp.isfinite(rotation))
     valid = converged & in_working_mode(geometry, rotation, translation, mode)
     nan = jnp.nan
     return ForwardKinematics(
@@ -189,7 +311,7 @@ def forward_kinematics(
     initial: tuple[Array, Array] | None = None,
     *,
     mode: WorkingMode = WorkingMode(),
-    max_iterations: int = 30,
+    max_iterations: int = 20,
     tolerance_m: float = 1e-13,
 ) -> ForwardKinematics:
     """Plate pose from transducer readings (problem 1), by damped Newton iteration.

@@ -61,8 +61,8 @@ class SimulatedCampaign:
         measurements: the noisy measured configurations, `6 * configurations` rows grouped
             by fixed leg 1..6.
         true_rotation, true_translation: `(m, 3, 3)`, `(m, 3)` the noise-free poses.
-        reachable: `(6,)` how many of each leg's candidate command sets had a valid FK
-            solution.
+        reachable: `(6,)` reachable command sets kept per leg (at most `configurations`).
+        drawn: `(6,)` random command sets tried per leg.
         complete: `(6,)` bool, whether each leg got all its configurations; where False,
             that leg's missing rows have NaN poses.
     """
@@ -71,6 +71,7 @@ class SimulatedCampaign:
     true_rotation: Array
     true_translation: Array
     reachable: Array
+    drawn: Array
     complete: Array
 
 
@@ -98,58 +99,183 @@ def add_pose_noise(
     return so3_exp(w) @ rotation, translation + e
 
 
-def _draw_reachable(key, geometry, fixed_leg, fixed_length, span, n, candidates, mode):
-    """`n` command sets with valid FK, drawn uniformly in `span` with leg `fixed_leg`
-    (0-based; -1 for none) held at `fixed_length`; first `n` valid of `candidates` draws."""
-    cmds = jax.random.uniform(key, (candidates, 6), minval=span[0], maxval=span[1])
-    cmds = jnp.where(jnp.arange(6) == fixed_leg, fixed_length, cmds)
-    fk = forward_kinematics(geometry, cmds, mode=mode)
-    order = jnp.argsort(~fk.valid, stable=True)[:n]
-    return cmds[order], fk.rotation[order], fk.translation[order], jnp.sum(fk.valid)
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ReachableDraws:
+    """Output of `sample_reachable`: per item, the first `need` reachable command sets of its
+    own random stream, in draw order.
+
+    Attributes:
+        commands: `(G, capacity, 6)` leg commands, metres (rows past `found` are NaN).
+        rotation: `(G, capacity, 3, 3)` FK poses under the item's geometry (NaN past `found`).
+        translation: `(G, capacity, 3)` metres (NaN past `found`).
+        found: `(G,)` reachable command sets kept (at most the item's `need`).
+        drawn: `(G,)` random command sets tried.
+    """
+
+    commands: Array
+    rotation: Array
+    translation: Array
+    found: Array
+    drawn: Array
 
 
-@functools.partial(jax.jit, static_argnames=("n", "span", "candidates", "mode"))
+@functools.partial(jax.jit, static_argnames=("capacity", "span", "max_draws", "slots", "mode"))
+def sample_reachable(
+    keys: Array,
+    geometries: Geometry,
+    geometry_index: Array,
+    fixed_leg: Array,
+    fixed_length: Array,
+    need: Array,
+    *,
+    capacity: int,
+    span: tuple[float, float],
+    max_draws: int,
+    slots: int,
+    mode: WorkingMode,
+) -> ReachableDraws:
+    """Rejection sampling of reachable leg commands for many items at once.
+
+    Item g draws command sets `c_gj = U(span)^6` from its own stream `fold_in(keys[g], j)`,
+    j = 0, 1, ..., with leg `fixed_leg[g]` (0-based, -1 for none) held at `fixed_length[g]`,
+    and keeps the first `need[g]` whose FK under `geometries[geometry_index[g]]` is valid,
+    giving up after `max_draws`. The result for an item depends only on its key, its geometry
+    and its settings, never on the other items: batching changes nothing.
+
+    Why not `vmap` of a per-item loop: acceptance rates differ by 20x between legs and
+    platforms (2-40 % in the paper's setup), and a vmapped loop runs every item as long as
+    the slowest. Here each round hands out `slots` candidate draws only to unfinished items,
+    in proportion to what each still needs, and solves them as one batch.
+    """
+    fixed_leg = jnp.asarray(fixed_leg)
+    fixed_length = jnp.asarray(fixed_length, jnp.float64)
+    geometry_index = jnp.asarray(geometry_index)
+    n_items = fixed_leg.shape[0]
+    need = jnp.minimum(jnp.asarray(need), capacity)
+    legs = jnp.arange(6)
+
+    def draw(key, j):
+        return jax.random.uniform(jax.random.fold_in(key, j), (6,), minval=span[0], maxval=span[1])
+
+    def body(state):
+        found, drawn, cmds, rot, trans, rounds = state
+        missing = need - found
+        active = (missing > 0) & (drawn < max_draws)
+        rate = (found + 1.0) / (drawn + 8.0)  # acceptance estimate, prior 1 in 8
+        want = jnp.ceil(1.5 * missing / rate).astype(drawn.dtype)
+        alloc = jnp.where(active, jnp.clip(want, 1, max_draws - drawn), 0)
+        end = jnp.cumsum(alloc)
+        start = end - alloc
+        slot = jnp.arange(slots)
+        item = jnp.minimum(jnp.searchsorted(end, slot, side="right"), n_items - 1)
+        used = slot < end[-1]
+        j = drawn[item] + slot - start[item]
+        c = jax.vmap(draw)(keys[item], j)
+        c = jnp.where(legs == fixed_leg[item][:, None], fixed_length[item][:, None], c)
+        geo = jax.tree.map(lambda a: a[geometry_index[item]], geometries)
+        fk = jax.vmap(lambda g, x: forward_kinematics(g, x, mode=mode))(geo, c)
+        ok = fk.valid & used
+        # rank of each valid draw within its item, in draw order (an item's slots are
+        # contiguous and ordered), then its row in the item's buffer
+        inclusive = jnp.cumsum(ok)
+        first = jnp.minimum(start[item], slots - 1)
+        rank = inclusive - (inclusive[first] - ok[first])
+        row = found[item] + rank - 1
+        keep = ok & (row < need[item])
+        flat = jnp.where(keep, item * capacity + row, n_items * capacity)  # OOB: dropped
+        cmds = cmds.at[flat].set(c, mode="drop")
+        rot = rot.at[flat].set(fk.rotation, mode="drop")
+        trans = trans.at[flat].set(fk.translation, mode="drop")
+        found = found + jax.ops.segment_sum(keep.astype(found.dtype), item, n_items)
+        drawn = drawn + jnp.clip(slots - start, 0, alloc)
+        return found, drawn, cmds, rot, trans, rounds + 1
+
+    def cond(state):
+        found, drawn = state[0], state[1]
+        return jnp.any((found < need) & (drawn < max_draws))
+
+    nan = jnp.nan
+    init = (
+        jnp.zeros(n_items, jnp.int32),
+        jnp.zeros(n_items, jnp.int32),
+        jnp.full((n_items * capacity, 6), nan),
+        jnp.full((n_items * capacity, 3, 3), nan),
+        jnp.full((n_items * capacity, 3), nan),
+        jnp.asarray(0),
+    )
+    found, drawn, cmds, rot, trans, _ = jax.lax.while_loop(cond, body, init)
+    return ReachableDraws(
+        commands=cmds.reshape(n_items, capacity, 6),
+        rotation=rot.reshape(n_items, capacity, 3, 3),
+        translation=trans.reshape(n_items, capacity, 3),
+        found=found,
+        drawn=drawn,
+    )
+
+
+SLOTS = 4096  # candidate draws solved per sampling round
+
+
+@functools.partial(jax.jit, static_argnames=("n", "span", "max_draws", "mode"))
 def sample_commands(
     key: Array,
     geometry: Geometry,
     n: int,
     *,
     span: tuple[float, float] = PAPER_SPAN_M,
-    candidates: int | None = None,
+    max_draws: int | None = None,
     mode: WorkingMode = WorkingMode(),
 ) -> tuple[Array, Array, Array, Array]:
     """`n` leg-command sets, uniform in `span` (metres), that `geometry` can reach.
 
-    Returns `(commands (n, 6), rotation (n, 3, 3), translation (n, 3), reachable)`:
-    the poses are FK under `geometry`; `reachable` counts valid draws among `candidates`
-    (default `16 n`); if it is below `n` the missing rows are NaN poses.
+    Returns `(commands (n, 6), rotation (n, 3, 3), translation (n, 3), found)`: the poses are
+    FK under `geometry`; if `found < n` (after `max_draws`, default `64 n`, draws) the
+    missing rows are NaN.
     """
-    candidates = candidates or 16 * n
-    return _draw_reachable(key, geometry, -1, 0.0, span, n, candidates, mode)
+    geometry = as_float64(geometry)
+    batch = jax.tree.map(lambda a: a[None], geometry)
+    d = sample_reachable(
+        key[None], batch, jnp.zeros(1, jnp.int32), jnp.full(1, -1), jnp.zeros(1),
+        jnp.full(1, n), capacity=n, span=span, max_draws=max_draws or 64 * n,
+        slots=min(SLOTS, 64 * n), mode=mode,
+    )  # fmt: skip
+    return d.commands[0], d.rotation[0], d.translation[0], d.found[0]
 
 
-@functools.partial(jax.jit, static_argnames=("configurations", "span", "candidates", "mode"))
-def _simulate(key, geometry, noise, fixed_lengths, configurations, span, candidates, mode):
-    k_draw, k_noise = jax.random.split(key)
+def campaign_items(key: Array, fixed_lengths: Array):
+    """Per-leg sampling settings of one fixed-leg campaign: `(keys (6,), fixed_leg (6,),
+    fixed_length (6,))`, leg i's group drawn from `fold_in(key, i)`."""
     legs = jnp.arange(6)
-    draw = jax.vmap(
-        lambda k, leg, length: _draw_reachable(
-            k, geometry, leg, length, span, configurations, candidates, mode
-        )
-    )
-    cmds, rot, trans, reachable = draw(jax.random.split(k_draw, 6), legs, fixed_lengths)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(legs)
+    return keys, legs, jnp.broadcast_to(fixed_lengths, (6,))
+
+
+@functools.partial(jax.jit, static_argnames=("configurations", "span", "max_draws", "mode"))
+def _simulate(key, geometry, noise, fixed_lengths, configurations, span, max_draws, mode):
+    k_draw, k_noise = jax.random.split(key)
+    keys, legs, lengths = campaign_items(k_draw, fixed_lengths)
+    d = sample_reachable(
+        keys, jax.tree.map(lambda a: a[None], geometry), jnp.zeros(6, jnp.int32), legs,
+        lengths, jnp.full(6, configurations), capacity=configurations, span=span,
+        max_draws=max_draws, slots=SLOTS, mode=mode,
+    )  # fmt: skip
     m = 6 * configurations
-    cmds, rot, trans = cmds.reshape(m, 6), rot.reshape(m, 3, 3), trans.reshape(m, 3)
+    cmds, rot, trans = (
+        d.commands.reshape(m, 6),
+        d.rotation.reshape(m, 3, 3),
+        d.translation.reshape(m, 3),
+    )
     noisy_r, noisy_t = jax.vmap(lambda k, r, t: add_pose_noise(k, r, t, noise[0], noise[1]))(
         jax.random.split(k_noise, m), rot, trans
     )
-    fixed_leg = jnp.repeat(legs + 1, configurations)
     return SimulatedCampaign(
-        measurements=Measurements(fixed_leg, cmds, noisy_r, noisy_t),
+        measurements=Measurements(jnp.repeat(legs + 1, configurations), cmds, noisy_r, noisy_t),
         true_rotation=rot,
         true_translation=trans,
-        reachable=reachable,
-        complete=reachable >= configurations,
+        reachable=d.found,
+        drawn=d.drawn,
+        complete=d.found >= configurations,
     )
 
 
@@ -161,16 +287,16 @@ def simulate_measurements(
     noise: str | tuple[float, float] = "none",
     fixed_lengths: float | Array = PAPER_FIXED_LENGTH_M,
     span: tuple[float, float] = PAPER_SPAN_M,
-    candidates: int | None = None,
+    max_draws: int | None = None,
     mode: WorkingMode = WorkingMode(),
 ) -> SimulatedCampaign:
     """Simulate the fixed-leg measurement campaign of Fig. 2 on the platform `geometry`.
 
     For each leg i: hold its command at `fixed_lengths[i]` (paper: leg 1 at 1 m), draw the
     other five uniformly in `span` (paper: 1.2 +- 0.125 m), solve FK under `geometry` and
-    keep the first `configurations` draws with a valid solution (out of `candidates`,
-    default 64 per configuration: only about one draw in seven is reachable in the paper's
-    setup), then add Table II noise `noise` to the poses.
+    keep the first `configurations` draws with a valid solution (giving up after
+    `max_draws`, default 256 per configuration: in the paper's setup 2-40 % of draws are
+    reachable, depending on the leg and the platform), then add Table II noise `noise`.
 
     Args:
         key: PRNG key.
@@ -179,7 +305,7 @@ def simulate_measurements(
         noise: a Table II type ("none", "I".."V") or `(rotation_rad, position_m)`.
         fixed_lengths: scalar or `(6,)` fixed commands, metres.
         span: `(low, high)` for the moving legs, metres.
-        candidates: random draws per leg.
+        max_draws: random draws per leg before giving up.
         mode: the working mode a pose must be in.
     Returns:
         `SimulatedCampaign`; check `complete` before using the data.
@@ -187,7 +313,6 @@ def simulate_measurements(
     rot_w, pos_w = noise_half_widths(noise)
     fixed = jnp.broadcast_to(jnp.asarray(fixed_lengths, jnp.float64), (6,))
     span = (float(span[0]), float(span[1]))
-    candidates = candidates or 64 * configurations
     return _simulate(
         key,
         as_float64(geometry),
@@ -195,6 +320,6 @@ def simulate_measurements(
         fixed,
         configurations,
         span,
-        candidates,
+        max_draws or 256 * configurations,
         mode,
     )

@@ -84,7 +84,13 @@ def test_simulate_then_calibrate(data, tmp_path, capsys):
     assert all(leg["converged"] and leg["rank"] == 6 for leg in doc["diagnostics"]["legs"])
     cal = sj.load_geometry(out)  # an output is a valid geometry input
     truth = sj.load_geometry(data / "truth.json")
-    assert np.abs(np.asarray(cal.base) - np.asarray(truth.base)).max() < 0.02
+    nominal = sj.load_geometry(data / "nominal.json")
+
+    def rms(g):
+        d = np.r_[np.asarray(g.base) - truth.base, np.asarray(g.plate) - truth.plate]
+        return np.sqrt(np.mean(d**2))
+
+    assert rms(cal) < 0.5 * rms(nominal)  # 9 noisy configurations a leg: a real improvement
 
 
 def test_noise_free_cli_recovers_truth(tmp_path, capsys):

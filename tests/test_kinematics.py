@@ -138,3 +138,30 @@ def test_second_call_does_not_recompile(paper):
     sj.inverse_kinematics(paper, np.eye(3), np.array([0.1, 0, 1.0]))
     after = (sj.forward_kinematics._cache_size(), sj.inverse_kinematics._cache_size())
     assert before == after
+
+
+def test_fast_newton_equals_the_readable_matrix_form(paper):
+    """The scalar-form solver behind forward_kinematics computes the same solutions as the
+    readable matrix-form Newton iteration."""
+    import jax
+
+    from stewart_jax.kinematics import _newton_matrix_form, _newton_scalar_form, home_pose
+
+    rng = np.random.default_rng(7)
+    lengths = rng.uniform(1.075, 1.325, (400, 6))
+    lengths[:, 0] = 1.0
+
+    def solve(fn):
+        def one(lg):
+            r0, t0 = home_pose(paper, lg)
+            return fn(paper, lg, r0, t0, 20, 1e-13)
+
+        return jax.vmap(one)(lengths)
+
+    rm, tm, _, resm, _ = solve(_newton_matrix_form)
+    rs, ts, _, ress, _ = solve(_newton_scalar_form)
+    both = (np.asarray(resm) <= 1e-13) & (np.asarray(ress) <= 1e-13)
+    assert both.sum() > 50
+    np.testing.assert_array_equal(np.asarray(resm) <= 1e-13, np.asarray(ress) <= 1e-13)
+    np.testing.assert_allclose(np.asarray(ts)[both], np.asarray(tm)[both], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(rs)[both], np.asarray(rm)[both], atol=1e-12)

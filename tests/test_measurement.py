@@ -57,7 +57,7 @@ def test_unknown_noise_type_is_an_error(truth):
 
 def test_unreachable_campaign_is_flagged(truth):
     c = sj.simulate_measurements(
-        jax.random.PRNGKey(0), truth, configurations=7, fixed_lengths=0.2, candidates=64
+        jax.random.PRNGKey(0), truth, configurations=7, fixed_lengths=0.2, max_draws=64
     )
     assert not np.any(c.complete) and np.all(np.asarray(c.reachable) == 0)
 
@@ -66,3 +66,43 @@ def test_sample_commands_are_reachable(truth):
     cmds, R, t, reachable = sj.sample_commands(jax.random.PRNGKey(3), truth, 30)
     assert int(reachable) >= 30 and np.isfinite(t).all()
     np.testing.assert_allclose(sj.inverse_kinematics(truth, R, t), cmds, atol=1e-12)
+
+
+def _items(truth, n_items, need):
+    geos = jax.tree.map(lambda a: np.stack([np.asarray(a)] * 2), truth)
+    keys = jax.random.split(jax.random.PRNGKey(11), n_items)
+    index = np.arange(n_items) % 2
+    fixed_leg = np.arange(n_items) % 7 - 1  # -1 (none) and legs 0..5
+    return keys, geos, index, fixed_leg, np.full(n_items, 1.0), np.full(n_items, need)
+
+
+def test_sampler_keeps_the_first_valid_draws_of_each_stream(truth):
+    keys, geos, index, fixed_leg, fixed_length, need = _items(truth, 3, 4)
+    d = sj.sample_reachable(keys, geos, index, fixed_leg, fixed_length, need, capacity=4,
+                            span=(1.075, 1.325), max_draws=400, slots=64,
+                            mode=sj.WorkingMode())  # fmt: skip
+    for g in range(3):  # brute force: walk the item's stream one draw at a time
+        kept, j = [], 0
+        while len(kept) < 4:
+            c = np.array(jax.random.uniform(jax.random.fold_in(keys[g], j), (6,),
+                                            minval=1.075, maxval=1.325))  # fmt: skip
+            if fixed_leg[g] >= 0:
+                c[fixed_leg[g]] = 1.0
+            if bool(sj.forward_kinematics(truth, c).valid):
+                kept.append(c)
+            j += 1
+        np.testing.assert_array_equal(d.commands[g], np.array(kept))
+        assert int(d.found[g]) == 4 and int(d.drawn[g]) >= j
+
+
+def test_sampler_result_does_not_depend_on_batching(truth):
+    keys, geos, index, fixed_leg, fixed_length, need = _items(truth, 8, 5)
+    kw = dict(capacity=5, span=(1.075, 1.325), max_draws=500, mode=sj.WorkingMode())
+    together = sj.sample_reachable(keys, geos, index, fixed_leg, fixed_length, need,
+                                   slots=256, **kw)  # fmt: skip
+    for g in range(8):
+        one = slice(g, g + 1)
+        alone = sj.sample_reachable(keys[one], geos, index[one], fixed_leg[one],
+                                    fixed_length[one], need[one], slots=32, **kw)  # fmt: skip
+        np.testing.assert_array_equal(alone.commands[0], together.commands[g])
+        np.testing.assert_array_equal(alone.translation[0], together.translation[g])
