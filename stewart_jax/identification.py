@@ -78,6 +78,8 @@ class LegDiagnostics:
         singular_values: `(6, 6)` of the centred identification Jacobian, descending.
         rank: numerical rank (singular values above `RANK_RTOL` times the largest).
         condition_number: largest over smallest singular value.
+        history: `(6, max_iterations + 1, 6)` LM iterates `[b_i, p_i]` (row 0 the start), or
+            `None` unless requested (for convergence plots, Fig. 4).
     """
 
     configurations: Array
@@ -88,6 +90,7 @@ class LegDiagnostics:
     singular_values: Array
     rank: Array
     condition_number: Array
+    history: Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -119,10 +122,12 @@ class Calibration:
         return lines
 
 
-def _identify_leg(x0, rotation, translation, mask, fixed_commands, max_iterations):
+def _identify_leg(x0, rotation, translation, mask, fixed_commands, max_iterations, record_history):
     """One leg: LM on the centred residual, then eq. (9) offset and diagnostics."""
     data = (rotation, translation, mask)
-    sol = levenberg_marquardt(leg_residuals, x0, data, max_iterations=max_iterations)
+    sol = levenberg_marquardt(
+        leg_residuals, x0, data, max_iterations=max_iterations, record_history=record_history
+    )
     x = sol.value
     count = jnp.sum(mask)
     r = leg_residuals(x, data)
@@ -139,11 +144,12 @@ def _identify_leg(x0, rotation, translation, mask, fixed_commands, max_iteration
         singular_values=s,
         rank=jnp.sum(s > RANK_RTOL * s[0]),
         condition_number=s[0] / s[-1],
+        history=sol.history,
     )
     return x, offset, diag
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations",))
+@functools.partial(jax.jit, static_argnames=("max_iterations", "record_history"))
 def identify_legs(
     x0: Array,
     rotation: Array,
@@ -151,6 +157,7 @@ def identify_legs(
     mask: Array,
     fixed_commands: Array,
     max_iterations: int = 50,
+    record_history: bool = False,
 ) -> tuple[Array, Array, LegDiagnostics]:
     """All six per-leg problems as one vmapped LM solve (array level, jit-compiled).
 
@@ -163,7 +170,9 @@ def identify_legs(
     Returns:
         `(x (6, 6), offsets (6,), LegDiagnostics)`.
     """
-    solve = functools.partial(_identify_leg, max_iterations=max_iterations)
+    solve = functools.partial(
+        _identify_leg, max_iterations=max_iterations, record_history=record_history
+    )
     return jax.vmap(solve)(x0, rotation, translation, mask, fixed_commands)
 
 

@@ -1,26 +1,405 @@
-"""The paper's simulation study (section 4.2), as a short demonstration run.
+"""Monte Carlo studies of the calibration, and the paper's simulation study (section 4.2).
 
-`paper_demo` is what `stewart-jax reproduce` runs: the embedded paper geometry, a true
-platform whose leg 1 is Table I's "actual" leg, the noise-free Table I identification with
-m = 7, and a Table II noise V campaign with m = 18 verified on 30 fresh poses.
+One trial is a pure function of a PRNG key: perturb the nominal into a true platform,
+simulate the fixed-leg campaign (m configurations a leg, Table II noise), identify the six
+legs, and verify on fresh leg commands (FK under the truth vs the identified geometry, and vs
+the uncalibrated nominal). `run_trials` computes a batch of trials; because the campaign
+sampler gives every (trial, leg) its own random stream, a trial's result does not depend on
+the batch it is computed in (tested: batch == loop of single trials). A study is chunks of
+such batches over a sweep of points, optionally sharded over all local devices.
+
+Why not literally `vmap(trial)`: the rejection sampling inside a trial takes 2-40 % of its
+draws depending on the leg and the platform, and a vmapped loop runs every trial as long as
+the slowest. `run_trials` shares one work queue of candidate draws between the trials
+instead (see `measurement.sample_reachable`), with the same per-trial results.
 """
+
+import dataclasses
+import functools
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import Array
+from jax.sharding import Mesh, PartitionSpec
 
-from .geometry import Geometry, perturb_geometry, table1_leg1, zhuang_roth_1993
-from .identification import calibrate
-from .measurement import sample_commands, simulate_measurements
-from .verification import pose_errors
+from .geometry import (
+    Geometry,
+    as_float64,
+    leg_parameters,
+    perturb_geometry,
+    table1_leg1,
+    zhuang_roth_1993,
+)
+from .identification import identify_legs
+from .kinematics import WorkingMode
+from .measurement import (
+    NOISE_TYPES,
+    PAPER_FIXED_LENGTH_M,
+    PAPER_SPAN_M,
+    SLOTS,
+    campaign_items,
+    noise_half_widths,
+    sample_reachable,
+)
+from .rotations import so3_exp
+from .verification import pose_errors_from
 
-VERIFICATION_POSES = 30
-TABLE1_DRAWS = 50
+
+@dataclasses.dataclass(frozen=True)
+class StudySettings:
+    """Settings shared by every trial of a study (static: hashable, not traced).
+
+    Attributes:
+        perturbation_m: half-width of the uniform joint-centre errors of the true platform.
+        offset_perturbation_m: half-width of its uniform leg-length offsets.
+        fixed_length_m: command of the fixed leg in every group (paper: 1 m).
+        span_m: range of the moving legs' commands (paper: 1.2 +- 0.125 m).
+        verification_poses: fresh leg-command sets per trial (paper: 30).
+        capacity: largest m the compiled trial accepts (m itself is traced: one compile
+            serves a whole sweep over m).
+        draws_per_configuration: random draws per configuration before a campaign is given
+            up (the trial is then invalid, and counted).
+        max_iterations: LM iteration limit per leg.
+        mode: the working mode a pose must be in.
+    """
+
+    perturbation_m: float = 0.03
+    offset_perturbation_m: float = 0.01
+    fixed_length_m: float = PAPER_FIXED_LENGTH_M
+    span_m: tuple[float, float] = PAPER_SPAN_M
+    verification_poses: int = 30
+    capacity: int = 36
+    draws_per_configuration: int = 256
+    max_iterations: int = 30
+    mode: WorkingMode = WorkingMode()
 
 
-def paper_truth(key: jax.Array) -> Geometry:
-    """The simulated "actual" platform: the paper geometry with uniform +-0.03 m joint
-    errors and +-0.01 m offsets, and leg 1 set to Table I's actual values."""
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TrialResults:
+    """Results of a batch of trials over a list of study points: fields are `(T, P, ...)`
+    for T trials and P points, except the nominal's errors, `(T,)`.
+
+    Errors are against the true platform: parameters in metres, verification position in
+    metres and orientation in radians, mean and max over the verification poses that have a
+    valid FK solution under both geometries (`verification_scored` of them).
+    """
+
+    param_err_rms_m: Array
+    param_err_max_m: Array
+    offset_err_max_m: Array
+    pos_err_mean_m: Array
+    pos_err_max_m: Array
+    rot_err_mean_rad: Array
+    rot_err_max_rad: Array
+    verification_scored: Array
+    nominal_pos_err_mean_m: Array
+    nominal_rot_err_mean_rad: Array
+    iterations: Array  # (T, 6)
+    condition_number: Array  # (T, 6)
+    converged: Array  # (T, 6)
+    rank: Array  # (T, 6)
+    campaign_complete: Array
+    verification_complete: Array
+    valid: Array
+    leg1_history_rms_m: Array | None = None  # (T, P, max_iterations + 1) when recorded
+
+
+def _sample(k_campaign, k_verify, truths, settings):
+    """One sampler call for all of a batch's draws: (trial, leg) campaign items, each
+    `capacity` configurations, then one verification item per trial (free legs)."""
+    n = k_campaign.shape[0]
+    cap, v = settings.capacity, settings.verification_poses
+    item_keys, legs, lengths = jax.vmap(
+        lambda k: campaign_items(k, jnp.full(6, settings.fixed_length_m))
+    )(k_campaign)
+    d = sample_reachable(
+        jnp.concatenate([item_keys.reshape(6 * n, -1), k_verify]),
+        truths,
+        jnp.concatenate([jnp.repeat(jnp.arange(n), 6), jnp.arange(n)]),
+        jnp.concatenate([legs.reshape(-1), jnp.full(n, -1)]),
+        jnp.concatenate([lengths.reshape(-1), jnp.zeros(n)]),
+        jnp.concatenate([jnp.full(6 * n, cap), jnp.full(n, v)]),
+        capacity=max(cap, v),
+        span=settings.span_m,
+        max_draws=settings.draws_per_configuration * max(cap, v),
+        slots=SLOTS,
+        mode=settings.mode,
+    )
+    campaign = jax.tree.map(lambda a: a[: 6 * n] if a.ndim == 1 else a[: 6 * n, :cap], d)
+    verify = jax.tree.map(lambda a: a[6 * n :] if a.ndim == 1 else a[6 * n :, :v], d)
+    return campaign, verify
+
+
+def _noisy(unit_w, unit_e, rot, trans, noise):
+    """Table II noise with common random numbers: the trial's unit draws `unit_w`, `unit_e`
+    in [-1, 1]^3, scaled by the point's half-widths `noise = (rotation_rad, position_m)`."""
+    r = jax.vmap(lambda w, R: so3_exp(noise[0] * w) @ R)(unit_w, rot)
+    return r, trans + noise[1] * unit_e
+
+
+def _identify_point(x0, rot, trans, found, unit_w, unit_e, m, noise, settings, record_history):
+    """Identify one trial's six legs for one point: the first m rows of each leg's campaign,
+    with the point's noise."""
+    cap = settings.capacity
+    mask = (jnp.arange(cap) < jnp.minimum(found, m)[:, None]).astype(jnp.float64)  # (6, cap)
+    r, t = jax.vmap(lambda w, e, R, T: _noisy(w, e, R, T, noise))(unit_w, unit_e, rot, trans)
+    fixed = jnp.full((6, cap), settings.fixed_length_m)
+    return identify_legs(x0, r, t, mask, fixed, settings.max_iterations, record_history)
+
+
+@functools.partial(jax.jit, static_argnames=("settings", "record_history"))
+def _run_trials(keys, nominal, truths, ms, noises, settings, record_history):
+    n, cap = keys.shape[0], settings.capacity
+    split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
+    k_campaign, k_noise, k_verify = split[:, 0], split[:, 1], split[:, 2]
+
+    # one campaign of `capacity` configurations a leg per trial: its first m rows are the
+    # trial's m-configuration campaign (the sampler keeps the first valid draws in order)
+    draws, ver = _sample(k_campaign, k_verify, truths, settings)
+    found = draws.found.reshape(n, 6)
+    have = (jnp.arange(cap) < found[..., None])[..., None]
+    rot = jnp.where(have[..., None], draws.rotation.reshape(n, 6, cap, 3, 3), jnp.eye(3))
+    trans = jnp.where(have, draws.translation.reshape(n, 6, cap, 3), 0.0)
+    unit = jax.vmap(lambda k: jax.random.uniform(k, (2, 6, cap, 3), minval=-1.0, maxval=1.0))(
+        k_noise
+    )
+    x0 = leg_parameters(nominal)
+
+    def per_trial(rot, trans, found, unit):
+        per_point = functools.partial(
+            _identify_point, x0, rot, trans, found, unit[0], unit[1],
+            settings=settings, record_history=record_history,
+        )  # fmt: skip
+        return jax.vmap(per_point)(ms, noises)
+
+    x, offsets, diag = jax.vmap(per_trial)(rot, trans, found, unit)  # (n, P, 6, ...)
+    identified = Geometry(base=x[..., :3], plate=x[..., 3:], offsets=offsets)
+
+    # verification: FK under each point's identified geometry and under the nominal,
+    # against the true poses the sampler solved (one FK call site for all of them)
+    stacked = jax.tree.map(
+        lambda a, b: jnp.concatenate([a, jnp.broadcast_to(b, (n, 1) + b.shape)], axis=1),
+        identified,
+        nominal,
+    )
+    err = jax.vmap(
+        lambda r, t, c, g: jax.vmap(lambda gp: pose_errors_from(r, t, gp, c, mode=settings.mode))(g)
+    )(ver.rotation, ver.translation, ver.commands, stacked)  # (n, P + 1, V)
+    nominal_err = jax.tree.map(lambda a: a[:, -1], err)
+    err = jax.tree.map(lambda a: a[:, :-1], err)
+    true_x = jnp.concatenate([truths.base, truths.plate], axis=-1)[:, None]  # (n, 1, 6, 6)
+    dx = x - true_x
+    campaign_complete = jnp.all(found[:, None, :] >= ms[None, :, None], axis=-1)  # (n, P)
+    verification_complete = (ver.found >= settings.verification_poses)[:, None]
+    scored = jnp.sum(err.valid, axis=-1)
+    valid = (
+        campaign_complete
+        & verification_complete
+        & (scored > 0)
+        & jnp.all(diag.converged, axis=-1)
+        & jnp.all(diag.rank == 6, axis=-1)
+    )
+    history = None
+    if record_history:  # leg 1's RMS parameter error after each iteration
+        h = diag.history[:, :, 0] - true_x[:, :, 0, None]
+        history = jnp.sqrt(jnp.mean(h**2, axis=-1))
+    return TrialResults(
+        param_err_rms_m=jnp.sqrt(jnp.mean(dx**2, axis=(-2, -1))),
+        param_err_max_m=jnp.max(jnp.abs(dx), axis=(-2, -1)),
+        offset_err_max_m=jnp.max(jnp.abs(offsets - truths.offsets[:, None]), axis=-1),
+        pos_err_mean_m=jnp.nanmean(err.position_m, axis=-1),
+        pos_err_max_m=jnp.nanmax(err.position_m, axis=-1),
+        rot_err_mean_rad=jnp.nanmean(err.rotation_rad, axis=-1),
+        rot_err_max_rad=jnp.nanmax(err.rotation_rad, axis=-1),
+        verification_scored=scored,
+        nominal_pos_err_mean_m=jnp.nanmean(nominal_err.position_m, axis=-1),
+        nominal_rot_err_mean_rad=jnp.nanmean(nominal_err.rotation_rad, axis=-1),
+        iterations=diag.iterations,
+        condition_number=diag.condition_number,
+        converged=diag.converged,
+        rank=diag.rank,
+        campaign_complete=campaign_complete,
+        verification_complete=jnp.broadcast_to(verification_complete, valid.shape),
+        valid=valid,
+        leg1_history_rms_m=history,
+    )
+
+
+def _truths(keys, nominal, settings):
+    return jax.vmap(
+        lambda k: perturb_geometry(
+            jax.random.fold_in(k, 0x7275), nominal, settings.perturbation_m,
+            settings.offset_perturbation_m,
+        )
+    )(keys)  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyPoint:
+    """One point of a sweep: `configurations` per leg and noise half-widths
+    `(rotation_rad, position_m)` (Table II); `name` labels it in reports."""
+
+    name: str
+    configurations: int
+    noise: tuple[float, float]
+
+    @classmethod
+    def of(cls, configurations: int, noise: str | tuple[float, float], name: str | None = None):
+        """A point from a Table II type name or a `(rotation_rad, position_m)` pair."""
+        pair = noise_half_widths(noise)
+        return cls(name or f"m={configurations} noise={noise}", int(configurations), pair)
+
+
+def run_trials(
+    keys: Array,
+    nominal: Geometry,
+    points: Sequence[StudyPoint],
+    *,
+    settings: StudySettings = StudySettings(),
+    truths: Geometry | None = None,
+    record_history: bool = False,
+) -> TrialResults:
+    """A batch of Monte Carlo trials, one per key `(T, 2)`, each evaluated at every point.
+
+    Trial t: the true platform is `perturb_geometry` of `nominal` (or `truths[t]` when
+    given); its campaign of `settings.capacity` configurations a leg, its unit noise draws and
+    its verification commands are drawn once, and point p uses the first m_p configurations
+    of each leg with the noise scaled to the point's half-widths (common random numbers: the
+    points differ only by what they vary). With `record_history`, `leg1_history_rms_m` holds
+    leg 1's RMS parameter error after each LM iteration (Fig. 4).
+    """
+    points = tuple(points)
+    for pt in points:
+        if not 1 <= pt.configurations <= settings.capacity:
+            raise ValueError(
+                f"{pt.name}: configurations must be in 1..{settings.capacity}, "
+                f"got {pt.configurations}"
+            )
+    nominal = as_float64(nominal)
+    keys = jnp.asarray(keys)
+    if truths is None:
+        truths = _truths(keys, nominal, settings)
+    ms = jnp.array([pt.configurations for pt in points])
+    noises = jnp.array([pt.noise for pt in points], jnp.float64)
+    return _run_trials(keys, nominal, truths, ms, noises, settings, record_history)
+
+
+def trial(key: Array, nominal: Geometry, points: Sequence[StudyPoint], **kw) -> TrialResults:
+    """One trial as a pure function of `key`: `run_trials` on a batch of one, unbatched."""
+    return jax.tree.map(lambda a: a[0], run_trials(key[None], nominal, points, **kw))
+
+
+# --- studies ----------------------------------------------------------------------------
+
+
+def local_mesh() -> Mesh:
+    """A 1-D mesh `("trials",)` over all local devices."""
+    return Mesh(np.array(jax.local_devices()), ("trials",))
+
+
+def run_study(
+    key: Array,
+    nominal: Geometry,
+    points: Sequence[StudyPoint],
+    trials: int,
+    *,
+    chunk: int = 250,
+    settings: StudySettings = StudySettings(),
+    mesh: Mesh | None = None,
+    progress=None,
+    record_history: bool = False,
+) -> TrialResults:
+    """`trials` trials at every point, computed in chunks of `chunk` trials (bounded
+    memory). Trial i uses `split(key, trials)[i]`, so the results depend neither on `chunk`
+    nor on the mesh.
+
+    With `mesh` (e.g. `local_mesh()`), each chunk's trials are sharded over the mesh's
+    "trials" axis by `jax.shard_map`: every device runs its share with no communication.
+    On several hosts, call `jax.distributed.initialize()` first on each, build the mesh over
+    `jax.devices()` and pass it here: the same code shards over every host's devices.
+    `progress` (e.g. a tqdm bar) advances by the trials done.
+    """
+    keys = jax.random.split(key, trials)
+    devices = 1 if mesh is None else mesh.devices.size
+    chunk = -(-min(chunk, trials) // devices) * devices
+
+    def fn(k):
+        return run_trials(k, nominal, points, settings=settings, record_history=record_history)
+
+    if devices > 1:
+        spec = PartitionSpec("trials")
+        fn = jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec))
+    outs = []
+    for start in range(0, trials, chunk):
+        part = keys[start : start + chunk]
+        size = part.shape[0]
+        if size < chunk:  # pad the last chunk to the compiled shape
+            part = jnp.concatenate([part, jnp.repeat(part[-1:], chunk - size, axis=0)])
+        outs.append(jax.tree.map(lambda a, n=size: np.asarray(a)[:n], fn(part)))
+        if progress is not None:
+            progress.update(size)
+    return jax.tree.map(lambda *a: np.concatenate(a), *outs)
+
+
+_SUMMARY_FIELDS = (
+    "pos_err_mean_m",
+    "rot_err_mean_rad",
+    "param_err_rms_m",
+    "pos_err_max_m",
+    "rot_err_max_rad",
+)
+
+
+def _stats(values) -> dict:
+    v = np.asarray(values)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"mean": None, "median": None, "p5": None, "p95": None}
+    lo, hi = np.percentile(v, [5, 95])
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "p5": float(lo),
+            "p95": float(hi)}  # fmt: skip
+
+
+def summarize(results: TrialResults, point: int = 0) -> dict:
+    """Statistics of one point over its valid trials: for each error, `<name>` (the mean)
+    and `<name>_median`, `<name>_p5`, `<name>_p95`; the trial count and the invalid trials,
+    by cause (a trial may have several). Metres and radians."""
+    r = jax.tree.map(lambda a: np.asarray(a), results)
+    ok = r.valid[:, point]
+    campaign = r.campaign_complete[:, point]
+    out = {
+        "trials": int(ok.size),
+        "invalid": int((~ok).sum()),
+        "invalid_causes": {
+            "campaign_unreachable": int((~campaign).sum()),
+            "verification_unreachable": int((~r.verification_complete[:, point]).sum()),
+            "not_converged": int((campaign & ~r.converged[:, point].all(-1)).sum()),
+            "rank_deficient": int((campaign & (r.rank[:, point] < 6).any(-1)).sum()),
+        },
+        "verification_poses_scored_mean": (
+            float(np.mean(r.verification_scored[:, point][ok])) if ok.any() else None
+        ),
+    }
+    for name in _SUMMARY_FIELDS:
+        st = _stats(getattr(r, name)[:, point][ok])
+        out[name] = st["mean"]
+        for k in ("median", "p5", "p95"):
+            out[f"{name}_{k}"] = st[k]
+    for name in ("nominal_pos_err_mean_m", "nominal_rot_err_mean_rad"):
+        out[name] = _stats(getattr(r, name)[ok])["mean"]
+    out["iterations_median"] = float(np.median(r.iterations[:, point][ok])) if ok.any() else None
+    out["condition_number_median"] = (
+        float(np.median(r.condition_number[:, point][ok])) if ok.any() else None
+    )
+    return out
+
+
+def paper_truth(key: Array) -> Geometry:
+    """A simulated "actual" platform whose leg 1 is Table I's: the paper geometry with
+    uniform +-0.03 m joint errors and +-0.01 m offsets, then leg 1 set to Table I."""
     nominal = zhuang_roth_1993()
     truth = perturb_geometry(key, nominal, 0.03, 0.01)
     actual = jnp.asarray(table1_leg1()["actual"])
@@ -31,128 +410,7 @@ def paper_truth(key: jax.Array) -> Geometry:
     )
 
 
-def _error_summary(errors) -> dict:
-    pos = np.asarray(errors.position_m)
-    rot = np.asarray(errors.rotation_rad)
-    ok = np.asarray(errors.valid)
-    return {
-        "pos_err_mean_m": float(np.mean(pos[ok])),
-        "pos_err_max_m": float(np.max(pos[ok])),
-        "rot_err_mean_rad": float(np.mean(rot[ok])),
-        "rot_err_max_rad": float(np.max(rot[ok])),
-        "valid_poses": int(ok.sum()),
-    }
-
-
-def paper_demo(key: jax.Array, configurations: int = 18, noise: str = "V") -> dict:
-    """Run the demonstration; returns a JSON-ready report (metres, radians)."""
-    k_truth, k_t1, k_noisy, k_verify = jax.random.split(key, 4)
-    nominal = zhuang_roth_1993()
-    truth = paper_truth(k_truth)
-    t1 = table1_leg1()
-
-    # Table I: m = 7 gives six equations in six unknowns (Lemma 1), a square system that can
-    # have several exact roots; count how often LM from the nominal finds the actual one.
-    complete = True
-
-    def leg1_draws(m):
-        nonlocal complete
-        runs, iterations, costs = [], [], []
-        for k in jax.random.split(k_t1, TABLE1_DRAWS):
-            table = simulate_measurements(k, truth, configurations=m, noise="none")
-            complete &= bool(np.all(table.complete))
-            d = calibrate(nominal, table.measurements)
-            runs.append(np.r_[d.geometry.base[0], d.geometry.plate[0]])
-            iterations.append(int(d.diagnostics.iterations[0]))
-            costs.append(float(d.diagnostics.cost[0]))
-        errors = np.max(np.abs(np.array(runs) - t1["actual"]), axis=1)
-        return runs, iterations, errors, np.array(costs)
-
-    leg1_runs, iterations, errors, costs = leg1_draws(7)
-    _, _, errors8, _ = leg1_draws(8)
-    leg1 = leg1_runs[0]
-
-    campaign = simulate_measurements(k_noisy, truth, configurations=configurations, noise=noise)
-    cal = calibrate(nominal, campaign.measurements)
-    commands, _, _, reachable = sample_commands(k_verify, truth, VERIFICATION_POSES)
-    before = pose_errors(truth, nominal, commands)
-    after = pose_errors(truth, cal.geometry, commands)
-    params = np.concatenate([np.asarray(cal.geometry.base), np.asarray(cal.geometry.plate)])
-    true_params = np.concatenate([np.asarray(truth.base), np.asarray(truth.plate)])
-    return {
-        "table1": {
-            "columns": ["b1x", "b1y", "b1z", "p1x", "p1y", "p1z"],
-            "nominal": t1["nominal"].tolist(),
-            "actual": t1["actual"].tolist(),
-            "identified": leg1.tolist(),
-            "max_abs_error_m": float(errors[0]),
-            "iterations": iterations[0],
-            "configurations": 7,
-            "draws": TABLE1_DRAWS,
-            "draws_recovered": int(np.sum(errors <= 1e-9)),
-            "draws_other_exact_root": int(np.sum((errors > 1e-9) & (costs < 1e-20))),
-            "draws_recovered_with_8_configurations": int(np.sum(errors8 <= 1e-9)),
-            "iterations_median": float(np.median(iterations)),
-        },
-        "noisy_calibration": {
-            "noise_type": noise,
-            "configurations_per_leg": configurations,
-            "iterations": np.asarray(cal.diagnostics.iterations).tolist(),
-            "condition_numbers": np.asarray(cal.diagnostics.condition_number).tolist(),
-            "param_err_rms_m": float(np.sqrt(np.mean((params - true_params) ** 2))),
-            "offset_err_max_m": float(
-                np.max(np.abs(np.asarray(cal.geometry.offsets) - np.asarray(truth.offsets)))
-            ),
-            "verification_uncalibrated": _error_summary(before),
-            "verification_calibrated": _error_summary(after),
-            "verification_reachable_draws": int(reachable),
-        },
-        "complete": complete and bool(np.all(campaign.complete)),
-    }
-
-
-def table1_markdown(report: dict) -> str:
-    """Table I (leg 1 nominal / actual / identified, metres) as a markdown table."""
-    t = report["table1"]
-    head = "| parameter | " + " | ".join(t["columns"]) + " |"
-    rule = "|---" * (len(t["columns"]) + 1) + "|"
-    rows = [
-        f"| {name} | " + " | ".join(f"{v:.6f}" for v in t[name]) + " |"
-        for name in ("nominal", "actual", "identified")
-    ]
-    note = (
-        f"\nLeg 1, noise-free, {t['configurations']} configurations, {t['iterations']} LM "
-        f"iterations; max |identified - actual| = {t['max_abs_error_m']:.2e} m.\n"
-        f"Over {t['draws']} random 7-configuration campaigns, {t['draws_recovered']} recovered "
-        f"the actual leg to 1e-9 m (median {t['iterations_median']:g} iterations) and "
-        f"{t['draws_other_exact_root']} reached another exact root (zero cost): with m = 7 the "
-        "six equations are square and Lemma 1 gives local identifiability only. With m = 8, "
-        f"{t['draws_recovered_with_8_configurations']} of {t['draws']} recovered it.\n"
-    )
-    return "\n".join(["# Table I: first leg's parameters (m)", "", head, rule, *rows]) + "\n" + note
-
-
-def report_markdown(report: dict) -> str:
-    """A human-readable summary of `paper_demo`'s report."""
-    n = report["noisy_calibration"]
-    b, a = n["verification_uncalibrated"], n["verification_calibrated"]
-    return "\n".join(
-        [
-            "# Zhuang & Roth (1993) demonstration",
-            "",
-            table1_markdown(report),
-            f"## Noise type {n['noise_type']}, {n['configurations_per_leg']} configurations a leg",
-            "",
-            f"RMS parameter error {n['param_err_rms_m']:.3e} m; LM iterations per leg "
-            f"{n['iterations']}.",
-            "",
-            "| verification (30 poses) | mean position (m) | max position (m) "
-            "| mean orientation (rad) | max orientation (rad) |",
-            "|---|---|---|---|---|",
-            f"| nominal geometry | {b['pos_err_mean_m']:.3e} | {b['pos_err_max_m']:.3e} "
-            f"| {b['rot_err_mean_rad']:.3e} | {b['rot_err_max_rad']:.3e} |",
-            f"| calibrated | {a['pos_err_mean_m']:.3e} | {a['pos_err_max_m']:.3e} "
-            f"| {a['rot_err_mean_rad']:.3e} | {a['rot_err_max_rad']:.3e} |",
-            "",
-        ]
-    )
+def noise_ladder(base: str = "V", factors: Sequence[float] = (0.1, 1.0, 10.0)):
+    """Noise pairs `factor * NOISE_TYPES[base]` (a factor-of-10 amplitude ladder)."""
+    rot, pos = NOISE_TYPES[base]
+    return [(f * rot, f * pos) for f in factors]

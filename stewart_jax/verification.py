@@ -34,13 +34,30 @@ class PoseErrors:
     valid: Array
 
 
-def _pose_error(reference, geometry, commands, mode):
-    a = forward_kinematics(reference, commands, mode=mode)
+def _pose_error(rotation, translation, valid, geometry, commands, mode):
     b = forward_kinematics(geometry, commands, mode=mode)
-    valid = a.valid & b.valid
-    position = jnp.linalg.norm(a.translation - b.translation)
-    rotation = rotation_angle(a.rotation.T @ b.rotation)
-    return jnp.where(valid, position, jnp.nan), jnp.where(valid, rotation, jnp.nan), valid
+    ok = valid & b.valid
+    position = jnp.linalg.norm(translation - b.translation)
+    angle = rotation_angle(rotation.T @ b.rotation)
+    return jnp.where(ok, position, jnp.nan), jnp.where(ok, angle, jnp.nan), ok
+
+
+@functools.partial(jax.jit, static_argnames=("mode",))
+def pose_errors_from(
+    rotation: Array,
+    translation: Array,
+    geometry: Geometry,
+    commands: Array,
+    *,
+    mode: WorkingMode = WorkingMode(),
+) -> PoseErrors:
+    """Pose errors of `geometry` against known reference poses `(rotation (..., 3, 3),
+    translation (..., 3))` reached by `commands (..., 6)`; a NaN reference pose is invalid.
+    FK under `geometry` starts from the home pose."""
+    valid = jnp.all(jnp.isfinite(translation), axis=-1)
+    fn = vmap_leading(lambda g, r, t, v, c: _pose_error(r, t, v > 0, g, c, mode), (2, 1, 0, 1))
+    position, angle, ok = fn(geometry, rotation, translation, valid.astype(jnp.float64), commands)
+    return PoseErrors(position_m=position, rotation_rad=angle, valid=ok)
 
 
 @functools.partial(jax.jit, static_argnames=("mode",))
@@ -55,7 +72,5 @@ def pose_errors(
 
     Both FK solves start from the same home pose, so they stay on the same branch.
     """
-    position, rotation, valid = vmap_leading(lambda g, c: _pose_error(reference, g, c, mode), (1,))(
-        geometry, commands
-    )
-    return PoseErrors(position_m=position, rotation_rad=rotation, valid=valid)
+    a = forward_kinematics(reference, commands, mode=mode)
+    return pose_errors_from(a.rotation, a.translation, geometry, commands, mode=mode)
