@@ -6,7 +6,9 @@ leg; nothing is written then, and no input is ever overwritten.
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 import jax
@@ -25,7 +27,6 @@ from .io import (
     save_measurements,
 )
 from .measurement import NOISE_TYPES, PAPER_FIXED_LENGTH_M, PAPER_SPAN_M, simulate_measurements
-from .studies import paper_demo, report_markdown, table1_markdown
 
 
 class _Parser(argparse.ArgumentParser):
@@ -151,17 +152,40 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+REPRODUCE_FILES = [
+    "table1.md",
+    "fig4_convergence.png",
+    "fig5_noise.png",
+    "fig6_configurations.png",
+    "report.json",
+    "report.md",
+]
+
+
 def cmd_reproduce(args) -> int:
-    files = ["table1.md", "report.json", "report.md"]
-    out = _output_dir(args.output_dir, files, [])
-    report = paper_demo(jax.random.PRNGKey(args.seed))
+    from . import plots
+    from .paper import report_markdown, reproduce, table1_markdown
+
+    out = _output_dir(args.output_dir, REPRODUCE_FILES, [])
+    if args.trials is not None and args.trials < 1:
+        raise InputError(f"--trials: must be at least 1, got {args.trials}")
+    trials = args.trials or (32 if args.quick else 1000)
+    report = reproduce(trials, seed=args.seed, chunk=min(trials, 250))
     out.mkdir(exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out) as tmp:  # figures: written, then renamed
+        tmp = Path(tmp)
+        plots.fig4_convergence(report, tmp / "fig4_convergence.png")
+        plots.fig5_noise(report, tmp / "fig5_noise.png")
+        plots.fig6_configurations(report, tmp / "fig6_configurations.png")
+        for name in ("fig4_convergence.png", "fig5_noise.png", "fig6_configurations.png"):
+            os.replace(tmp / name, out / name)
     atomic_write_text(out / "table1.md", table1_markdown(report))
     atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
     text = report_markdown(report)
     atomic_write_text(out / "report.md", text)
-    print(text)
-    print(f"wrote {', '.join(files)} in {out}/")
+    for c in report["claims"]:
+        print(f"[{'holds' if c['holds'] else 'DOES NOT HOLD'}] {c['claim']}: {c['measured']}")
+    print(f"wrote {', '.join(REPRODUCE_FILES)} in {out}/ ({report['settings']['elapsed_s']:.0f} s)")
     return 0
 
 
@@ -195,6 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce", help="the paper's simulation study on its geometry")
     p.add_argument("--output-dir", default="reproduce_output")
+    p.add_argument("--trials", type=int, help="trials per point (default 1000; --quick 32)")
+    p.add_argument("--quick", action="store_true", help="a small, fast run (for tests)")
     p.add_argument("--seed", type=int, default=1993)
     p.set_defaults(run=cmd_reproduce)
     return parser

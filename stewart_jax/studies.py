@@ -87,6 +87,8 @@ class TrialResults:
     valid FK solution under both geometries (`verification_scored` of them).
     """
 
+    parameters_m: Array  # (T, P, 6, 6) identified [b_i, p_i]
+    offsets_m: Array  # (T, P, 6) identified offsets
     param_err_rms_m: Array
     param_err_max_m: Array
     offset_err_max_m: Array
@@ -207,6 +209,8 @@ def _run_trials(keys, nominal, truths, ms, noises, settings, record_history):
         h = diag.history[:, :, 0] - true_x[:, :, 0, None]
         history = jnp.sqrt(jnp.mean(h**2, axis=-1))
     return TrialResults(
+        parameters_m=x,
+        offsets_m=offsets,
         param_err_rms_m=jnp.sqrt(jnp.mean(dx**2, axis=(-2, -1))),
         param_err_max_m=jnp.max(jnp.abs(dx), axis=(-2, -1)),
         offset_err_max_m=jnp.max(jnp.abs(offsets - truths.offsets[:, None]), axis=-1),
