@@ -335,7 +335,8 @@ def run_study(
 
     if devices > 1:
         spec = PartitionSpec("trials")
-        fn = jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec))
+        # check_vma=False: the solvers start loops from constants (not device-varying)
+        fn = jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
     outs = []
     for start in range(0, trials, chunk):
         part = keys[start : start + chunk]
