@@ -12,13 +12,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import table1_leg1, zhuang_roth_1993
+from .geometry import Geometry, perturb_geometry, table1_leg1, zhuang_roth_1993
 from .measurement import NOISE_TYPES
 from .studies import (
     StudyPoint,
     StudySettings,
     local_mesh,
-    paper_truth,
     run_study,
     run_trials,
     summarize,
@@ -27,8 +26,21 @@ from .studies import (
 CONFIGURATIONS = (7, 8, 10, 12, 14, 18, 24, 36)  # Fig. 6 sweep, configurations per leg
 NOISE_STUDY_CONFIGURATIONS = 18  # the paper's Fig. 5 setting
 CONFIGURATION_STUDY_NOISE = "V"
-LADDER = (0.1, 1.0, 10.0)  # noise amplitude factors applied to type V
+LADDER = (0.1, 1.0, 10.0)  # noise amplitude factors applied to CONFIGURATION_STUDY_NOISE
 CONVERGED_M = 1e-9  # leg 1 counts as converged (Fig. 4) below this RMS error
+
+
+def paper_truth(key: jax.Array) -> Geometry:
+    """A simulated "actual" platform whose leg 1 is Table I's: the paper geometry with
+    uniform +-0.03 m joint errors and +-0.01 m offsets, then leg 1 set to Table I."""
+    nominal = zhuang_roth_1993()
+    truth = perturb_geometry(key, nominal, 0.03, 0.01)
+    actual = jnp.asarray(table1_leg1()["actual"])
+    return Geometry(
+        base=truth.base.at[0].set(actual[:3]),
+        plate=truth.plate.at[0].set(actual[3:]),
+        offsets=truth.offsets,
+    )
 
 
 def study_points() -> list[StudyPoint]:
@@ -40,7 +52,7 @@ def study_points() -> list[StudyPoint]:
         for t in NOISE_TYPES
         if t != "none"
     ]
-    rot, pos = NOISE_TYPES["V"]
+    rot, pos = NOISE_TYPES[CONFIGURATION_STUDY_NOISE]
     pts += [
         StudyPoint.of(NOISE_STUDY_CONFIGURATIONS, (f * rot, f * pos), f"ladder:{f:g}")
         for f in LADDER
@@ -69,7 +81,7 @@ def reproduce(
     settings: StudySettings = StudySettings(),
 ) -> dict:
     """Run the reproduction; returns the report (JSON-ready, metres and radians)."""
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     start = time.perf_counter()
     nominal = zhuang_roth_1993()

@@ -35,7 +35,7 @@ def fig4_convergence(report: dict, path) -> None:
     ax.set_xlim(0, min(len(it) - 1, 10))
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    ax.set_title("Fig. 4: convergence of leg 1, noise-free, 7 configurations")
+    ax.set_title(f"Fig. 4: leg 1 convergence, noise-free, m = 7 ({f['trials']} trials)")
     _save(fig, path)
 
 

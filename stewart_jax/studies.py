@@ -29,13 +29,10 @@ from .geometry import (
     as_float64,
     leg_parameters,
     perturb_geometry,
-    table1_leg1,
-    zhuang_roth_1993,
 )
 from .identification import identify_legs
 from .kinematics import WorkingMode
 from .measurement import (
-    NOISE_TYPES,
     PAPER_FIXED_LENGTH_M,
     PAPER_SPAN_M,
     SLOTS,
@@ -400,22 +397,3 @@ def summarize(results: TrialResults, point: int = 0) -> dict:
         float(np.median(r.condition_number[:, point][ok])) if ok.any() else None
     )
     return out
-
-
-def paper_truth(key: Array) -> Geometry:
-    """A simulated "actual" platform whose leg 1 is Table I's: the paper geometry with
-    uniform +-0.03 m joint errors and +-0.01 m offsets, then leg 1 set to Table I."""
-    nominal = zhuang_roth_1993()
-    truth = perturb_geometry(key, nominal, 0.03, 0.01)
-    actual = jnp.asarray(table1_leg1()["actual"])
-    return Geometry(
-        base=truth.base.at[0].set(actual[:3]),
-        plate=truth.plate.at[0].set(actual[3:]),
-        offsets=truth.offsets,
-    )
-
-
-def noise_ladder(base: str = "V", factors: Sequence[float] = (0.1, 1.0, 10.0)):
-    """Noise pairs `factor * NOISE_TYPES[base]` (a factor-of-10 amplitude ladder)."""
-    rot, pos = NOISE_TYPES[base]
-    return [(f * rot, f * pos) for f in factors]
