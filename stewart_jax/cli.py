@@ -133,13 +133,13 @@ def cmd_simulate(args) -> int:
         fixed_lengths=args.fixed_length,
         span=tuple(args.span),
     )
-    reach = np.asarray(campaign.reachable)
+    reach, drawn = np.asarray(campaign.reachable), np.asarray(campaign.drawn)
     for i in range(6):
         if reach[i] < args.configurations:
             raise InputError(
-                f"leg {i + 1}: only {reach[i]} of the random command sets are reachable with "
-                f"leg {i + 1} fixed at {args.fixed_length} m, {args.configurations} needed; "
-                "change --fixed-length or --span"
+                f"leg {i + 1}: only {reach[i]} reachable command sets in {drawn[i]} random "
+                f"draws with leg {i + 1} fixed at {args.fixed_length} m, "
+                f"{args.configurations} needed; change --fixed-length or --span"
             )
     out.mkdir(exist_ok=True)
     save_geometry(nominal, out / "nominal.json")
