@@ -10,11 +10,10 @@ jax.config.update("jax_enable_x64", True)
 
 __version__ = "0.1.0"
 
+from .calibration import Calibration, calibrate  # noqa: E402
 from .geometry import Geometry, perturb_geometry, table1_leg1, zhuang_roth_1993  # noqa: E402
 from .identification import (  # noqa: E402
-    Calibration,
     LegDiagnostics,
-    calibrate,
     identification_jacobian,
     identify_legs,
     leg_cost,
@@ -28,6 +27,7 @@ from .io import (  # noqa: E402
     save_geometry,
     save_measurements,
 )
+from .joint import identify_joint, joint_residuals  # noqa: E402
 from .kinematics import (  # noqa: E402
     ForwardKinematics,
     WorkingMode,
@@ -46,7 +46,8 @@ from .measurement import (  # noqa: E402
     sample_reachable,
     simulate_measurements,
 )
-from .verification import PoseErrors, pose_errors  # noqa: E402
+from .uncertainty import observability, predicted_pose_error  # noqa: E402
+from .verification import PoseErrors, pose_errors, pose_errors_from  # noqa: E402
 
 __all__ = [
     "NOISE_TYPES",
@@ -66,16 +67,21 @@ __all__ = [
     "compensate",
     "forward_kinematics",
     "identification_jacobian",
+    "identify_joint",
     "identify_legs",
     "inverse_kinematics",
+    "joint_residuals",
     "leg_cost",
     "leg_residuals",
     "levenberg_marquardt",
     "load_geometry",
     "load_measurements",
+    "observability",
     "pairwise_residuals",
     "perturb_geometry",
     "pose_errors",
+    "pose_errors_from",
+    "predicted_pose_error",
     "sample_commands",
     "sample_reachable",
     "save_geometry",

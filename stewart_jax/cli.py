@@ -15,8 +15,8 @@ import jax
 import numpy as np
 
 from . import __version__
+from .calibration import METHODS, Calibration, calibrate
 from .geometry import perturb_geometry, zhuang_roth_1993
-from .identification import Calibration, calibrate
 from .io import (
     InputError,
     atomic_write_text,
@@ -59,9 +59,20 @@ def _output_dir(path: str, files: list[str], inputs: list[str]) -> Path:
     return out
 
 
+def _finite(x):
+    """A float for JSON, or None for NaN / infinity (never written as NaN)."""
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
 def _diagnostics_dict(cal: Calibration) -> dict:
     d = jax.tree.map(np.asarray, cal.diagnostics)
-    return {
+    obs = cal.observability()
+    std = cal.std
+    cost_unit = (
+        "m4" if cal.method == "per-leg" else ("chi2" if cal.chi_square is not None else "m2")
+    )
+    out = {
         "method": cal.method,
         "units": "m",
         "stewart_jax_version": __version__,
@@ -71,38 +82,81 @@ def _diagnostics_dict(cal: Calibration) -> dict:
                 "configurations": int(d.configurations[i]),
                 "iterations": int(d.iterations[i]),
                 "converged": bool(d.converged[i]),
-                "cost_m4": float(d.cost[i]),
-                "rms_residual_m2": float(d.rms_residual[i]),
+                f"cost_{cost_unit}": float(d.cost[i]),
                 "rank": int(d.rank[i]),
                 "condition_number": float(d.condition_number[i]),
                 "singular_values": d.singular_values[i].tolist(),
+                "observability": {k: float(v[i]) for k, v in obs.items()},
+                "start": cal.start[i],
+                "lift_condition_number": _finite(cal.lift_condition[i]),
+                "std_base_m": std[i, :3].tolist(),
+                "std_plate_m": std[i, 3:6].tolist(),
+                "std_offset_m": float(std[i, 6]),
+                "covariance_m2": cal.covariance[i].tolist(),
+                "normalised_chi_square": (
+                    None if cal.chi_square is None else float(cal.chi_square[i])
+                ),
             }
             for i in range(6)
         ],
     }
+    if cal.chi_square is not None:
+        lo, hi = cal.chi_square_bounds
+        out["chi_square_consistent_range"] = [lo, hi]
+        out["noise_consistent"] = bool(np.all((cal.chi_square >= lo) & (cal.chi_square <= hi)))
+    if cal.predicted is not None:
+        out["predicted_pose_error_at_measured_commands"] = cal.predicted
+    return out
 
 
 def _summary(cal: Calibration) -> str:
     d = jax.tree.map(np.asarray, cal.diagnostics)
     off = np.asarray(cal.geometry.offsets)
+    std = cal.std
     lines = [
         f"method {cal.method}",
-        "leg  configs  iters  converged  rank  condition  rms(f-f_mean) m^2  offset m",
+        "leg  configs  iters  converged  rank  condition  start    max std b,p m  "
+        "offset m (std)" + ("  chi2/dof" if cal.chi_square is not None else ""),
     ]
     for i in range(6):
         lines.append(
             f"{i + 1:>3}  {d.configurations[i]:>7}  {d.iterations[i]:>5}  "
             f"{'yes' if d.converged[i] else 'NO':>9}  {d.rank[i]:>4}  "
-            f"{d.condition_number[i]:>9.3g}  {d.rms_residual[i]:>17.3e}  {off[i]:>+9.6f}"
+            f"{d.condition_number[i]:>9.3g}  {cal.start[i]:<7}  {std[i, :6].max():>13.2e}  "
+            f"{off[i]:>+9.6f} ({std[i, 6]:.1e})"
+            + (f"  {cal.chi_square[i]:>8.3f}" if cal.chi_square is not None else "")
+        )
+    if cal.chi_square is not None:
+        lo, hi = cal.chi_square_bounds
+        ok = np.all((cal.chi_square >= lo) & (cal.chi_square <= hi))
+        lines.append(
+            f"residuals {'are' if ok else 'are NOT'} consistent with the given pose noise "
+            f"(99 % range of chi2/dof: {lo:.3f}-{hi:.3f})"
+        )
+    p = cal.predicted
+    if p and p.get("poses"):
+        lines.append(
+            f"predicted pose error at the {p['poses']} measured commands: position mean "
+            f"{p['pos_err_mean_m']:.2e} m (95 %: {p['pos_err_p95_m']:.2e} m), orientation mean "
+            f"{p['rot_err_mean_rad']:.2e} rad (95 %: {p['rot_err_p95_rad']:.2e} rad)"
         )
     return "\n".join(lines)
 
 
 def cmd_calibrate(args) -> int:
-    out = _output_file(args.output, [args.nominal, args.measurements])
-    nominal = load_geometry(args.nominal)
-    measurements = load_measurements(args.measurements)
-    cal = calibrate(nominal, measurements, method=args.method, max_iterations=args.max_iterations)
+    inputs = [args.measurements] + ([args.nominal] if args.nominal else [])
+    out = _output_file(args.output, inputs)
+    nominal = load_geometry(args.nominal) if args.nominal else None
+    measurements = load_measurements(args.measurements, require_groups=args.method == "per-leg")
+    if args.pose_noise is not None and not all(np.isfinite(v) and v >= 0 for v in args.pose_noise):
+        raise InputError(f"--pose-noise: expected two numbers >= 0, got {args.pose_noise}")
+    try:
+        cal = calibrate(
+            nominal, measurements, method=args.method, max_iterations=args.max_iterations,
+            pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
+        )  # fmt: skip
+    except ValueError as e:  # e.g. no nominal and too few configurations for the lift
+        raise InputError(f"{args.measurements}: {e}") from None
     problems = cal.problems()
     if problems:
         raise InputError(f"{args.measurements}: " + "; ".join(problems))
@@ -198,10 +252,21 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("calibrate", help="identify the geometry from measured configurations")
-    p.add_argument("--nominal", required=True, help="nominal geometry JSON (start of the LM)")
+    p.add_argument(
+        "--nominal",
+        help="nominal geometry JSON (a start of the LM; optional when the data allow a "
+        "closed-form start)",
+    )
     p.add_argument("--measurements", required=True, help="measurements CSV")
     p.add_argument("--output", required=True, help="identified geometry JSON to write")
-    p.add_argument("--method", default="per-leg", choices=["per-leg"])
+    p.add_argument("--method", default="joint", choices=list(METHODS))
+    p.add_argument(
+        "--pose-noise",
+        type=float,
+        nargs=2,
+        metavar=("ROT_RAD", "POS_M"),
+        help="device pose noise, standard deviations per axis: weight the joint residuals",
+    )
     p.add_argument("--max-iterations", type=int, default=100)
     p.set_defaults(run=cmd_calibrate)
 

@@ -17,11 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from .geometry import Geometry, leg_parameters
 from .lm import levenberg_marquardt
 from .measurement import Measurements
 
 MIN_CONFIGURATIONS = 7  # Lemma 1, corollary
+MIN_JOINT_CONFIGURATIONS = 8  # joint method: 7 parameters a leg, one more row
 RANK_RTOL = 1e-10  # singular values below this fraction of the largest count as zero
 
 
@@ -91,35 +91,6 @@ class LegDiagnostics:
     rank: Array
     condition_number: Array
     history: Array | None = None
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class Calibration:
-    """Result of `calibrate`: the identified geometry and per-leg diagnostics."""
-
-    geometry: Geometry
-    diagnostics: LegDiagnostics
-    method: str = dataclasses.field(default="per-leg", metadata=dict(static=True))
-
-    def problems(self) -> list[str]:
-        """One line per leg whose identification is not trustworthy (empty when all good)."""
-        d = jax.tree.map(np.asarray, self.diagnostics)
-        lines = []
-        for i in range(6):
-            if d.rank[i] < 6:
-                lines.append(
-                    f"leg {i + 1}: identification Jacobian is rank-deficient (rank "
-                    f"{d.rank[i]} of 6, condition number {d.condition_number[i]:.3g}); the "
-                    "configurations must change the plate orientation, not only its position "
-                    "(eq. 13)"
-                )
-            elif not d.converged[i]:
-                lines.append(
-                    f"leg {i + 1}: identification did not converge in {d.iterations[i]} "
-                    f"iterations (cost {d.cost[i]:.3g} m^4)"
-                )
-        return lines
 
 
 def _identify_leg(x0, rotation, translation, mask, fixed_commands, max_iterations, record_history):
@@ -197,42 +168,3 @@ def group_by_leg(measurements: Measurements):
         out_r[i], out_t[i], out_c[i] = rot[idx], trans[idx], cmds[idx, i]
         out_m[i, : len(rows)] = 1.0
     return out_r, out_t, out_m, out_c
-
-
-def calibrate(
-    nominal: Geometry,
-    measurements: Measurements,
-    *,
-    method: str = "per-leg",
-    max_iterations: int = 50,
-) -> Calibration:
-    """Identify the platform's parameters from fixed-leg measurements (problem 3).
-
-    `method="per-leg"`: the paper's method. For each leg i, the rows whose `fixed_leg` is i
-    give `b_i`, `p_i` by LM on eq. (7) started from the nominal, then `Δl_i` by eq. (9). Each
-    leg needs at least 7 configurations (Lemma 1) with orientation changes (eq. 13).
-
-    Args:
-        nominal: starting geometry (offsets unused: they are eliminated by the procedure).
-        measurements: measured configurations, every leg 1..6 present.
-        method: identification method; "per-leg" (the paper's).
-        max_iterations: LM iteration limit per leg.
-    Returns:
-        `Calibration` with the identified geometry and `LegDiagnostics`; see
-        `Calibration.problems()` for rank-deficient or non-converged legs.
-    """
-    if method != "per-leg":
-        raise ValueError(f"unknown method {method!r}; expected 'per-leg'")
-    rot, trans, mask, fixed_cmds = group_by_leg(measurements)
-    counts = mask.sum(axis=1)
-    for i, c in enumerate(counts):
-        if c < MIN_CONFIGURATIONS:
-            raise ValueError(
-                f"leg {i + 1}: {int(c)} configurations with this leg fixed; at least "
-                f"{MIN_CONFIGURATIONS} are needed (Lemma 1)"
-            )
-    x, offsets, diag = identify_legs(
-        leg_parameters(nominal), rot, trans, mask, fixed_cmds, max_iterations=max_iterations
-    )
-    geometry = Geometry(base=x[:, :3], plate=x[:, 3:], offsets=offsets)
-    return Calibration(geometry=geometry, diagnostics=diag, method=method)

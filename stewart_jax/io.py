@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from .geometry import Geometry
-from .identification import MIN_CONFIGURATIONS
+from .identification import MIN_CONFIGURATIONS, MIN_JOINT_CONFIGURATIONS
 from .measurement import Measurements
 from .rotations import matrix_to_quaternion, quaternion_to_matrix
 
@@ -169,11 +169,14 @@ def _parse_number(path, row, column, token):
     return value
 
 
-def load_measurements(path: str | os.PathLike) -> Measurements:
+def load_measurements(path: str | os.PathLike, *, require_groups: bool = True) -> Measurements:
     """Read a measurements CSV with header `fixed_leg,l1..l6,x,y,z,qw,qx,qy,qz` (any column
     order): one configuration a row, readings and position in metres, unit quaternion scalar
-    first. Checks every value, every leg group (>= 7 rows, Lemma 1; fixed reading constant)
-    and every quaternion's norm (within 1e-6 of 1; then normalised)."""
+    first; `fixed_leg` 1-6 for a fixed-leg group, 0 for a free configuration. Checks every
+    value, every quaternion's norm (within 1e-6 of 1; then normalised) and every leg group
+    (the fixed reading constant). With `require_groups` (the per-leg method), every leg needs
+    a group of at least 7 rows (Lemma 1); otherwise (the joint method) the file needs at least
+    8 rows in all."""
     path = Path(path)
     text = _read_text(path)
     try:
@@ -211,10 +214,10 @@ def load_measurements(path: str | os.PathLike) -> Measurements:
         for c, name in enumerate(MEASUREMENT_COLUMNS):
             values[r, c] = _parse_number(path, row, name, fields[col[name]])
         leg = values[r, 0]
-        if leg != int(leg) or not 1 <= leg <= 6:
+        if leg != int(leg) or not 0 <= leg <= 6:
             raise InputError(
                 f"{path}: row {row}, column fixed_leg: {fields[col['fixed_leg']][:40]!r} is "
-                "not a leg number 1-6"
+                "not a leg number 1-6 (or 0 for a free configuration)"
             )
         q = values[r, 10:14]
         norm = float(np.linalg.norm(q))
@@ -226,13 +229,20 @@ def load_measurements(path: str | os.PathLike) -> Measurements:
     row_numbers = np.array([n for n, _ in data])
     fixed = values[:, 0].astype(np.int64)
     commands = values[:, 1:7]
+    if not require_groups and len(data) < MIN_JOINT_CONFIGURATIONS:
+        raise InputError(
+            f"{path}: {len(data)} configurations; the joint method needs at least "
+            f"{MIN_JOINT_CONFIGURATIONS} (7 parameters a leg)"
+        )
     for leg in range(1, 7):
         rows_of_leg = np.flatnonzero(fixed == leg)
-        if len(rows_of_leg) < MIN_CONFIGURATIONS:
+        if require_groups and len(rows_of_leg) < MIN_CONFIGURATIONS:
             raise InputError(
                 f"{path}: leg {leg}: {len(rows_of_leg)} configurations with fixed_leg={leg}; "
                 f"at least {MIN_CONFIGURATIONS} are needed (Lemma 1)"
             )
+        if len(rows_of_leg) == 0:
+            continue
         reading = commands[rows_of_leg, leg - 1]
         bad = np.flatnonzero(np.abs(reading - reading[0]) > FIXED_READING_TOLERANCE_M)
         if len(bad):

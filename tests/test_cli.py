@@ -46,10 +46,11 @@ def _digest(paths):
     return {p: hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in paths if Path(p).exists()}
 
 
-def _run_bad(capsys, tmp_path, nominal, measurements, *needles, output=None):
+def _run_bad(capsys, tmp_path, nominal, measurements, *needles, output=None, extra=()):
     out = output or str(tmp_path / "out.json")
     before = _digest([nominal, measurements])
-    rc = main(["calibrate", "--nominal", nominal, "--measurements", measurements, "--output", out])
+    args = ["calibrate", "--nominal", nominal, "--measurements", measurements, "--output", out]
+    rc = main(args + list(extra))
     err = capsys.readouterr().err
     assert rc == 2, err
     lines = err.strip().splitlines()
@@ -81,7 +82,8 @@ def test_simulate_then_calibrate(data, tmp_path, capsys):
     assert "leg" in text and "converged" in text
     doc = json.loads(out.read_text())
     assert len(doc["diagnostics"]["legs"]) == 6
-    assert all(leg["converged"] and leg["rank"] == 6 for leg in doc["diagnostics"]["legs"])
+    assert doc["diagnostics"]["method"] == "joint"  # the default
+    assert all(leg["converged"] and leg["rank"] == 7 for leg in doc["diagnostics"]["legs"])
     cal = sj.load_geometry(out)  # an output is a valid geometry input
     truth = sj.load_geometry(data / "truth.json")
     nominal = sj.load_geometry(data / "nominal.json")
@@ -150,7 +152,7 @@ def _edit(data, tmp_path, fn, name="bad.csv"):
         (lambda r: r[4].append("1.0"), ["row 5", "15 fields, expected 14"]),
         (lambda r: r[4].pop(), ["row 5", "13 fields, expected 14"]),
         (lambda r: r[2].__setitem__(0, "7"), ["row 3", "fixed_leg", "1-6"]),
-        (lambda r: r[2].__setitem__(0, "0"), ["row 3", "fixed_leg", "1-6"]),
+        (lambda r: r[2].__setitem__(0, "-1"), ["row 3", "fixed_leg", "1-6"]),
         (lambda r: r[2].__setitem__(0, "1.5"), ["row 3", "fixed_leg", "1-6"]),
         (
             lambda r: r[3].__setitem__(1, repr(float(r[3][1]) + 1e-3)),
@@ -160,12 +162,23 @@ def _edit(data, tmp_path, fn, name="bad.csv"):
             lambda r: r[6].__setitem__(10, repr(float(r[6][10]) * 1.001)),
             ["row 7", "qw,qx,qy,qz", "norm"],
         ),
-        (lambda r: [r.pop(i) for i in (30, 29, 28)], ["leg 4", "6 configurations", "Lemma 1"]),
     ],
 )
 def test_bad_measurements(data, tmp_path, capsys, edit, needles):
     bad = _edit(data, tmp_path, edit)
     _run_bad(capsys, tmp_path, str(data / "nominal.json"), bad, "bad.csv", *needles)
+
+
+def test_per_leg_group_below_lemma1(data, tmp_path, capsys):
+    bad = _edit(data, tmp_path, lambda r: [r.pop(i) for i in (30, 29, 28)])
+    _run_bad(capsys, tmp_path, str(data / "nominal.json"), bad, "bad.csv", "leg 4",
+             "6 configurations", "Lemma 1", extra=("--method", "per-leg"))  # fmt: skip
+
+
+def test_joint_needs_eight_rows(data, tmp_path, capsys):
+    bad = _edit(data, tmp_path, lambda r: r.__delitem__(slice(8, None)))
+    _run_bad(capsys, tmp_path, str(data / "nominal.json"), bad, "bad.csv",
+             "7 configurations", "at least 8")  # fmt: skip
 
 
 def test_rank_deficient_leg(data, tmp_path, capsys):

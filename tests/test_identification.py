@@ -65,7 +65,7 @@ def test_table1_leg1_noise_free_converges_fast(paper):
         plate=paper.plate.at[0].set(t1[3:]),
         offsets=jnp.zeros(6),
     )
-    cal = sj.calibrate(paper, _campaign(truth, 7).measurements)
+    cal = sj.calibrate(paper, _campaign(truth, 7).measurements, method="per-leg")
     leg1 = np.r_[cal.geometry.base[0], cal.geometry.plate[0]]
     assert np.max(np.abs(leg1 - t1)) <= 1e-10
     assert int(cal.diagnostics.iterations[0]) <= 5
@@ -74,7 +74,7 @@ def test_table1_leg1_noise_free_converges_fast(paper):
 
 def test_noise_free_recovery_on_unseen_geometry(unseen, unseen_campaigns):
     nominal, truth, _, _ = unseen
-    cal = sj.calibrate(nominal, unseen_campaigns["none"].measurements)
+    cal = sj.calibrate(nominal, unseen_campaigns["none"].measurements, method="per-leg")
     assert _param_error(cal.geometry, truth) <= 1e-9
     np.testing.assert_allclose(cal.geometry.offsets, truth.offsets, atol=1e-9)  # eq. (9)
     assert cal.problems() == []
@@ -86,7 +86,7 @@ def test_noise_free_recovery_on_unseen_geometry(unseen, unseen_campaigns):
 def test_noisy_matches_independent_scipy_per_leg(unseen, unseen_campaigns):
     nominal, truth, span, _ = unseen
     m = unseen_campaigns["V"].measurements
-    cal = sj.calibrate(nominal, m)
+    cal = sj.calibrate(nominal, m, method="per-leg")
     base, plate, offsets = ref.per_leg_scipy(
         np.asarray(nominal.base),
         np.asarray(nominal.plate),
@@ -109,7 +109,7 @@ def test_unequal_group_sizes_equal_separate_solves(unseen, unseen_campaigns):
     keep = np.ones(len(m.fixed_leg), bool)
     keep[np.flatnonzero(np.asarray(m.fixed_leg) == 3)[:8]] = False  # leg 3 gets 10 rows
     sub = jax.tree.map(lambda a: np.asarray(a)[keep], m)
-    cal = sj.calibrate(nominal, sub)
+    cal = sj.calibrate(nominal, sub, method="per-leg")
     assert int(cal.diagnostics.configurations[2]) == 10
     sel = np.asarray(sub.fixed_leg) == 3
     x0 = jnp.r_[nominal.base[2], nominal.plate[2]]
@@ -147,7 +147,7 @@ def test_pure_translations_are_rank_deficient(paper):
         np.r_[paper.base[0], paper.plate[0]], meas.rotation[:m], ts[:m]
     )
     assert np.linalg.matrix_rank(np.asarray(jac)) == 3  # the b and p columns cancel (eq. 13)
-    cal = sj.calibrate(paper, meas)
+    cal = sj.calibrate(paper, meas, method="per-leg")
     assert np.all(np.asarray(cal.diagnostics.rank) < 6)
     problems = cal.problems()
     assert len(problems) == 6 and "leg 1" in problems[0] and "rank-deficient" in problems[0]
@@ -156,12 +156,12 @@ def test_pure_translations_are_rank_deficient(paper):
 def test_fewer_than_seven_configurations_is_an_error(paper):
     c = _campaign(paper, 6)
     with pytest.raises(ValueError, match="leg 1: 6 configurations.*Lemma 1"):
-        sj.calibrate(paper, c.measurements)
+        sj.calibrate(paper, c.measurements, method="per-leg")
 
 
 def test_calibrate_does_not_recompile(unseen, unseen_campaigns):
     nominal, _, _, _ = unseen
-    sj.calibrate(nominal, unseen_campaigns["none"].measurements)
+    sj.calibrate(nominal, unseen_campaigns["none"].measurements, method="per-leg")
     before = sj.identify_legs._cache_size()
-    sj.calibrate(nominal, unseen_campaigns["V"].measurements)
+    sj.calibrate(nominal, unseen_campaigns["V"].measurements, method="per-leg")
     assert sj.identify_legs._cache_size() == before

@@ -1,0 +1,267 @@
+"""`calibrate`: the identification methods, their starting points and their uncertainty.
+
+- `method="per-leg"`: the paper's method (eqs. 7-10): each leg's fixed-leg group gives
+  `b_i, p_i`, then `Δl_i` by eq. (9).
+- `method="joint"` (default): every configuration constrains every leg (`joint.py`),
+  7 parameters a leg, started from the per-leg estimates.
+
+Starts: the nominal (when given) and, where the data allow, the closed-form lift (`lift.py`,
+no nominal needed). LM runs from every available start at once and keeps, per leg, the
+converged solution of least cost, so a far-off or missing nominal does no harm.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .geometry import Geometry, as_float64, leg_parameters
+from .identification import (
+    MIN_CONFIGURATIONS,
+    MIN_JOINT_CONFIGURATIONS,
+    LegDiagnostics,
+    group_by_leg,
+    identify_legs,
+    leg_residuals,
+    squared_leg_lengths,
+)
+from .joint import identify_joint
+from .lift import MIN_JOINT_LIFT, MIN_PER_LEG_LIFT, joint_lift, per_leg_lift
+from .measurement import Measurements
+from .uncertainty import chi_square_bounds, covariance, observability, predicted_pose_error
+
+METHODS = ("joint", "per-leg")
+LIFT_CONDITION_LIMIT = 1e8  # a lift worse conditioned than this is not used as a start
+
+
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+    """Result of `calibrate`.
+
+    Attributes:
+        geometry: the identified geometry.
+        diagnostics: per-leg `LegDiagnostics` of the final solve (cost: eq. (7) for
+            per-leg, sum of squared (weighted) length residuals for joint).
+        method: "per-leg" or "joint".
+        covariance: `(6, 7, 7)` covariance of each leg's `[b, p, Δl]` (m^2).
+        start: per leg, the start the kept solution came from ("nominal", "lift",
+            "per-leg").
+        lift_condition: `(6,)` condition number of the closed-form lift (NaN if not used).
+        chi_square: `(6,)` normalised chi-square of the weighted residuals when a device
+            noise was given, else None; `chi_square_bounds` its 99 % consistent range.
+        predicted: predicted verification error at the measured leg commands (mean and
+            95 % bound, position m, orientation rad).
+    """
+
+    geometry: Geometry
+    diagnostics: LegDiagnostics
+    method: str
+    covariance: np.ndarray
+    start: tuple[str, ...]
+    lift_condition: np.ndarray
+    chi_square: np.ndarray | None = None
+    chi_square_bounds: tuple[float, float] | None = None
+    predicted: dict | None = None
+
+    @property
+    def std(self) -> np.ndarray:
+        """`(6, 7)` standard deviations of each leg's `[b, p, Δl]`, metres."""
+        return np.sqrt(np.diagonal(self.covariance, axis1=-2, axis2=-1))
+
+    def observability(self) -> dict[str, np.ndarray]:
+        """O1-O4 per leg (see `uncertainty.observability`)."""
+        return {
+            k: np.asarray(v) for k, v in observability(self.diagnostics.singular_values).items()
+        }
+
+    def problems(self) -> list[str]:
+        """One line per leg whose identification is not trustworthy (empty when all good)."""
+        d = jax.tree.map(np.asarray, self.diagnostics)
+        n = d.singular_values.shape[-1]
+        lines = []
+        for i in range(6):
+            if d.rank[i] < n:
+                lines.append(
+                    f"leg {i + 1}: identification Jacobian is rank-deficient (rank "
+                    f"{d.rank[i]} of {n}, condition number {d.condition_number[i]:.3g}); the "
+                    "configurations must change the plate orientation, not only its position "
+                    "(eq. 13)"
+                )
+            elif not d.converged[i]:
+                lines.append(
+                    f"leg {i + 1}: identification did not converge in {d.iterations[i]} "
+                    f"iterations (cost {d.cost[i]:.3g})"
+                )
+        return lines
+
+
+def _best(costs, converged):
+    """Index (per leg) of the start to keep: among converged starts (all, if none
+    converged), the first whose cost is within 1e-9 (relative) of the least, so that starts
+    reaching the same minimum are ranked by their order, not by rounding."""
+    costs = np.where(np.isfinite(costs), costs, np.inf)
+    eligible = np.where(converged.any(axis=0), converged, True)
+    c = np.where(eligible, costs, np.inf)
+    least = c.min(axis=0)
+    near = c <= least * (1 + 1e-9) + 1e-300
+    return np.argmax(near, axis=0)
+
+
+def _take(tree, index):
+    return jax.tree.map(lambda a: np.asarray(a)[index, np.arange(6)], tree)
+
+
+def _per_leg(nominal, measurements, max_iterations):
+    rot, trans, mask, fixed = group_by_leg(measurements)
+    counts = mask.sum(axis=1)
+    starts, names = [], []
+    if nominal is not None:
+        starts.append(np.asarray(leg_parameters(nominal)))
+        names.append("nominal")
+    lift_cond = np.full(6, np.nan)
+    if counts.min() >= MIN_PER_LEG_LIFT:
+        x, cond = jax.vmap(per_leg_lift)(rot, trans, mask)
+        lift_cond = np.asarray(cond)
+        if np.all(np.isfinite(x)) and lift_cond.max() < LIFT_CONDITION_LIMIT:
+            starts.append(np.asarray(x))
+            names.append("lift")
+    if not starts:
+        raise ValueError(
+            "no nominal geometry and too few configurations for a closed-form start: the "
+            f"per-leg method needs {MIN_PER_LEG_LIFT} configurations in every leg group "
+            "without a nominal"
+        )
+    solve = jax.vmap(lambda x0: identify_legs(x0, rot, trans, mask, fixed, max_iterations))
+    x, offsets, diag = solve(jnp.asarray(np.stack(starts)))
+    pick = _best(np.asarray(diag.cost), np.asarray(diag.converged))
+    x, offsets, diag = _take((x, offsets, diag), pick)
+    # covariance of [b, p] from the centred residual (m - 1 independent rows); Δl = mean of
+    # the leg lengths minus the reading: its variance from the spread of those lengths
+    cov = np.zeros((6, 7, 7))
+    for i in range(6):
+        data = (rot[i], trans[i], mask[i])
+        jac = jax.jacfwd(leg_residuals)(jnp.asarray(x[i]), data)
+        r = leg_residuals(jnp.asarray(x[i]), data)
+        c6 = np.asarray(covariance(jac, r, counts[i] - 1, False))
+        w = mask[i] / counts[i]
+
+        def mean_length(xx, i=i, w=w):
+            return w @ jnp.sqrt(squared_leg_lengths(xx, rot[i], trans[i]))
+
+        g = np.asarray(jax.grad(mean_length)(jnp.asarray(x[i])))
+        spread = np.sqrt(np.asarray(squared_leg_lengths(jnp.asarray(x[i]), rot[i], trans[i])))
+        var_l = np.sum(w * (spread - w @ spread) ** 2) * counts[i] / max(counts[i] - 1, 1)
+        cov[i, :6, :6] = c6
+        cov[i, :6, 6] = cov[i, 6, :6] = c6 @ g
+        cov[i, 6, 6] = g @ c6 @ g + var_l / counts[i]
+    geometry = Geometry(base=x[:, :3], plate=x[:, 3:], offsets=offsets)
+    return geometry, diag, cov, tuple(names[k] for k in pick), lift_cond
+
+
+def _joint(nominal, measurements, per_leg, pose_noise, max_iterations):
+    rot = jnp.asarray(measurements.rotation)
+    trans = jnp.asarray(measurements.translation)
+    cmds = jnp.asarray(measurements.commands)
+    n = rot.shape[0]
+    mask = jnp.ones(n)
+    starts, names = [], []
+    if per_leg is not None:
+        g = per_leg
+        starts.append(np.concatenate([g.base, g.plate, np.asarray(g.offsets)[:, None]], 1))
+        names.append("per-leg")
+    elif nominal is not None:
+        starts.append(np.concatenate([leg_parameters(nominal), np.zeros((6, 1))], 1))
+        names.append("nominal")
+    lift_cond = np.full(6, np.nan)
+    if n >= MIN_JOINT_LIFT:
+        x, cond = jax.vmap(lambda c: joint_lift(rot, trans, c, mask), in_axes=1)(cmds)
+        lift_cond = np.asarray(cond)
+        if np.all(np.isfinite(x)) and lift_cond.max() < LIFT_CONDITION_LIMIT:
+            starts.append(np.asarray(x))
+            names.append("lift")
+    if not starts:
+        raise ValueError(
+            "no nominal geometry and too few configurations for a closed-form start: the "
+            f"joint method needs {MIN_JOINT_LIFT} configurations without a nominal"
+        )
+    noise = None if pose_noise is None else jnp.asarray(pose_noise, jnp.float64)
+    solve = jax.vmap(lambda x0: identify_joint(x0, rot, trans, cmds, mask, noise, max_iterations))
+    x, diag, jac, res = solve(jnp.asarray(np.stack(starts)))
+    pick = _best(np.asarray(diag.cost), np.asarray(diag.converged))
+    x, diag, jac, res = _take((x, diag, jac, res), pick)
+    cov = np.asarray(jax.vmap(lambda j, r: covariance(j, r, n, noise is not None))(jac, res))
+    geometry = Geometry(base=x[:, :3], plate=x[:, 3:6], offsets=x[:, 6])
+    chi2 = None if noise is None else np.asarray(diag.cost) / (n - 7)
+    return geometry, diag, cov, tuple(names[k] for k in pick), lift_cond, chi2
+
+
+def calibrate(
+    nominal: Geometry | None,
+    measurements: Measurements,
+    *,
+    method: str = "joint",
+    pose_noise: tuple[float, float] | None = None,
+    max_iterations: int = 100,
+    predict: bool = True,
+) -> Calibration:
+    """Identify the platform's parameters from measured configurations (problem 3).
+
+    Args:
+        nominal: starting geometry, or None to start from the closed-form lift only (needs
+            16 configurations in every leg group for per-leg, 17 rows for joint).
+        measurements: the measured configurations; `fixed_leg` 0 rows (free configurations)
+            are used by the joint method only.
+        method: "joint" (default) or "per-leg" (the paper's).
+        pose_noise: the device's pose noise `(σ_rot rad, σ_pos m)`, standard deviations per
+            axis (a uniform U[-a, a] has σ = a / sqrt(3)); the joint method then weights each
+            residual by its propagated variance and reports a normalised chi-square.
+        max_iterations: LM iteration limit per leg.
+        predict: compute the predicted verification error at the measured commands.
+    Returns:
+        `Calibration`; see `Calibration.problems()` for rank-deficient or non-converged legs.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    nominal = None if nominal is None else as_float64(nominal)
+    fixed = np.asarray(measurements.fixed_leg)
+    counts = np.array([np.sum(fixed == i + 1) for i in range(6)])
+    groups_ok = counts.min() >= MIN_CONFIGURATIONS
+    if method == "per-leg" and not groups_ok:
+        leg = int(np.argmin(counts))
+        raise ValueError(
+            f"leg {leg + 1}: {counts[leg]} configurations with this leg fixed; at least "
+            f"{MIN_CONFIGURATIONS} are needed (Lemma 1)"
+        )
+    if method == "joint" and fixed.shape[0] < MIN_JOINT_CONFIGURATIONS:
+        raise ValueError(
+            f"{fixed.shape[0]} configurations; the joint method needs at least "
+            f"{MIN_JOINT_CONFIGURATIONS}"
+        )
+    chi2 = bounds = None
+    per_leg = None
+    if groups_ok and (nominal is not None or counts.min() >= MIN_PER_LEG_LIFT):
+        per_leg = _per_leg(nominal, measurements, max_iterations)
+    if method == "per-leg":
+        geometry, diag, cov, start, lift_cond = per_leg
+    else:
+        geometry, diag, cov, start, lift_cond, chi2 = _joint(
+            nominal, measurements, None if per_leg is None else per_leg[0], pose_noise,
+            max_iterations,
+        )  # fmt: skip
+        if chi2 is not None:
+            bounds = chi_square_bounds(fixed.shape[0] - 7)
+    predicted = None
+    if predict:
+        predicted = predicted_pose_error(geometry, jnp.asarray(cov), measurements.commands)
+    return Calibration(
+        geometry=geometry,
+        diagnostics=diag,
+        method=method,
+        covariance=cov,
+        start=start,
+        lift_condition=lift_cond,
+        chi_square=chi2,
+        chi_square_bounds=bounds,
+        predicted=predicted,
+    )

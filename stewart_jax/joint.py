@@ -1,0 +1,108 @@
+"""Joint all-pose identification: every configuration constrains every leg.
+
+Beyond the paper (its section 5 suggests it): leg i's actual length in configuration j is
+`l_ij0 + Δl_i = ||b_i - R_j p_i - t_j||`, for every row j, fixed-leg or free. The residual
+`r_ij = ||b_i - R_j p_i - t_j|| - l_ij0 - Δl_i` (metres) has 7 unknowns per leg and the
+problem separates by leg: one vmapped LM over six legs, started from the per-leg or
+closed-form estimates.
+
+Weighted (maximum-likelihood) form: with device pose noise of standard deviation
+`σ_rot` (rad, per axis, applied in {B}) and `σ_pos` (m, per axis), the residual's
+variance is, to first order, `σ_pos^2 + σ_rot^2 |R_j p_i × u_ij|^2` (u the unit leg vector),
+and each residual is divided by its standard deviation.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from .identification import LegDiagnostics
+from .lm import levenberg_marquardt
+
+
+def joint_residuals(x: Array, data: tuple[Array, Array, Array, Array]) -> Array:
+    """Weighted residuals `w_j (||b - R_j p - t_j|| - l_j - Δl)` (N,) of one leg;
+    `x = [b, p, Δl]` (7,), `data = (rotation (N, 3, 3), translation (N, 3), commands (N,),
+    weights (N,))` (weight 0 for padding)."""
+    rotation, translation, commands, weights = data
+    v = x[:3] - jnp.einsum("nij,j->ni", rotation, x[3:6]) - translation
+    return weights * (jnp.linalg.norm(v, axis=-1) - commands - x[6])
+
+
+def residual_std(x: Array, rotation: Array, translation: Array, pose_noise: Array) -> Array:
+    """First-order standard deviation (N,) of one leg's residual under pose noise
+    `(σ_rot rad, σ_pos m)` per axis."""
+    a = jnp.einsum("nij,j->ni", rotation, x[3:6])
+    v = x[:3] - a - translation
+    u = v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+    lever = jnp.sum(jnp.cross(a, u) ** 2, axis=-1)
+    return jnp.sqrt(pose_noise[1] ** 2 + pose_noise[0] ** 2 * lever)
+
+
+def _identify_joint_leg(x0, rotation, translation, commands, mask, pose_noise, max_iterations):
+    weighted = pose_noise is not None
+
+    def weights_at(x):
+        if not weighted:
+            return mask
+        return mask / residual_std(x, rotation, translation, pose_noise)
+
+    def solve(x, w):
+        return levenberg_marquardt(
+            joint_residuals, x, (rotation, translation, commands, w), max_iterations=max_iterations
+        )
+
+    w = weights_at(x0)
+    sol = solve(x0, w)
+    if weighted:  # the weights depend on x: re-solve once with them at the estimate
+        w = weights_at(sol.value)
+        sol = solve(sol.value, w)
+    data = (rotation, translation, commands, w)
+    r = joint_residuals(sol.value, data)
+    jac = jax.jacfwd(joint_residuals)(sol.value, data)
+    s = jnp.linalg.svd(jac, compute_uv=False)
+    count = jnp.sum(mask)
+    diag = LegDiagnostics(
+        configurations=count.astype(jnp.int32),
+        iterations=sol.iterations,
+        converged=sol.converged,
+        cost=jnp.sum(r * r),
+        rms_residual=jnp.sqrt(jnp.sum(r * r) / count),
+        singular_values=s,
+        rank=jnp.sum(s > 1e-10 * s[0]),
+        condition_number=s[0] / s[-1],
+    )
+    return sol.value, diag, jac, r
+
+
+@functools.partial(jax.jit, static_argnames=("max_iterations",))
+def identify_joint(
+    x0: Array,
+    rotation: Array,
+    translation: Array,
+    commands: Array,
+    mask: Array,
+    pose_noise: Array | None = None,
+    max_iterations: int = 100,
+):
+    """All six joint problems as one vmapped LM solve.
+
+    Args:
+        x0: `(6, 7)` starting `[b_i, p_i, Δl_i]`, metres.
+        rotation, translation: `(N, 3, 3)`, `(N, 3)` every measured pose.
+        commands: `(N, 6)` transducer readings.
+        mask: `(N,)` 1 for a row to use.
+        pose_noise: optional `(σ_rot rad, σ_pos m)`: weight residuals by their propagated
+            standard deviation (then the cost is a chi-square).
+    Returns:
+        `(x (6, 7), LegDiagnostics, jacobian (6, N, 7), residuals (6, N))`; `cost` is the sum
+        of squared (weighted) residuals.
+    """
+    solve = functools.partial(
+        _identify_joint_leg, pose_noise=pose_noise, max_iterations=max_iterations
+    )
+    return jax.vmap(solve, in_axes=(0, None, None, 1, None))(
+        x0, rotation, translation, commands, mask
+    )

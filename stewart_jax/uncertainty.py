@@ -1,0 +1,104 @@
+"""Uncertainty of an identification: covariance, predicted pose error, observability.
+
+- Covariance of each leg's parameters from the final Jacobian `J` of its residuals:
+  `s^2 (JᵀJ)⁻¹`, with `s^2` the residual variance `cost / (N - n)` (or 1 when the residuals
+  are weighted by a known device noise). Legs are independent.
+- Predicted pose error: the pose error that this covariance causes, propagated through FK by
+  the implicit function theorem with autodiff Jacobians (`dpose/dx = -(∂F/∂pose)⁻¹ ∂F/∂x`).
+- Observability indices of an identification Jacobian with singular values s_1 >= ... >= s_n:
+  O1 = s_1 s_2 ... s_n (product), O2 = s_1 / s_n (condition number), O3 = s_n (minimum
+  singular value), O4 = s_n^2 / s_1 (noise amplification index, Nahvi & Hollerbach 1996).
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from .geometry import Geometry
+from .kinematics import WorkingMode, forward_kinematics
+from .rotations import so3_exp
+
+
+def observability(singular_values: Array) -> dict[str, Array]:
+    """O1-O4 of singular values `(..., n)` sorted descending."""
+    s = singular_values
+    return {
+        "O1": jnp.prod(s, axis=-1),
+        "O2": s[..., 0] / s[..., -1],
+        "O3": s[..., -1],
+        "O4": s[..., -1] ** 2 / s[..., 0],
+    }
+
+
+def covariance(jacobian: Array, residuals: Array, dof_rows: Array, known_noise: bool) -> Array:
+    """`(n, n)` parameter covariance `s^2 (JᵀJ)⁻¹` from one leg's Jacobian `(N, n)` and
+    residuals `(N,)`; `dof_rows` is the number of independent rows (N, or m - 1 for the
+    centred per-leg residual)."""
+    n = jacobian.shape[-1]
+    s2 = 1.0 if known_noise else jnp.sum(residuals**2) / jnp.maximum(dof_rows - n, 1)
+    return s2 * jnp.linalg.pinv(jacobian.T @ jacobian)
+
+
+def chi_square_bounds(dof: float, level: float = 0.99) -> tuple[float, float]:
+    """Two-sided `level` interval of a chi-square with `dof` degrees of freedom
+    (Wilson-Hilferty approximation), divided by dof: the range of a consistent normalised
+    chi-square."""
+    z = {0.95: 1.959964, 0.99: 2.575829}[level]
+    k = 2.0 / (9.0 * dof)
+    return tuple(max(0.0, (1 - k + sign * z * math.sqrt(k)) ** 3) for sign in (-1.0, 1.0))
+
+
+def _pose_sensitivity(geometry, lengths, rotation, translation):
+    """`(6, 42)` d(pose)/d(x) at one FK solution: pose as (δrotation, δt) in {B}, x the
+    legs' `[b_i, p_i, Δl_i]` stacked (6 x 7)."""
+    x = jnp.concatenate([geometry.base, geometry.plate, geometry.offsets[:, None]], axis=1)
+
+    def residual(dpose, x):
+        r = so3_exp(dpose[:3]) @ rotation
+        v = x[:, :3] - x[:, 3:6] @ r.T - (translation + dpose[3:])
+        return jnp.linalg.norm(v, axis=-1) - lengths - x[:, 6]
+
+    zero = jnp.zeros(6)
+    f_pose = jax.jacfwd(residual, argnums=0)(zero, x)  # (6, 6)
+    f_x = jax.jacfwd(residual, argnums=1)(zero, x).reshape(6, 42)
+    return -jnp.linalg.solve(f_pose, f_x)
+
+
+def predicted_pose_error(
+    geometry: Geometry,
+    covariances: Array,
+    commands: Array,
+    *,
+    key: Array | None = None,
+    samples: int = 2000,
+    mode: WorkingMode = WorkingMode(),
+) -> dict:
+    """Predicted verification error of `geometry` at leg commands `(n, 6)` given per-leg
+    parameter covariances `(6, 7, 7)` (`[b, p, Δl]`): mean and 95 % bound of the position
+    error (m) and of the orientation error (rad), by sampling the propagated pose covariance
+    (`samples` Gaussian draws per command set, a fixed key by default)."""
+    fk = forward_kinematics(geometry, commands, mode=mode)
+    ok = np.asarray(fk.valid)
+    if not ok.any():
+        return {"poses": 0}
+    sens = jax.vmap(lambda c, r, t: _pose_sensitivity(geometry, c, r, t))(
+        jnp.asarray(commands)[ok], fk.rotation[ok], fk.translation[ok]
+    )  # (k, 6, 42)
+    big = jax.scipy.linalg.block_diag(*covariances)  # (42, 42)
+    pose_cov = sens @ big @ jnp.swapaxes(sens, -1, -2)  # (k, 6, 6)
+    key = jax.random.PRNGKey(0) if key is None else key
+    z = jax.random.normal(key, (samples, 6))
+    chol = jnp.linalg.cholesky(pose_cov + 1e-30 * jnp.eye(6))
+    draws = jnp.einsum("kij,sj->ksi", chol, z)  # (k, samples, 6)
+    rot = np.asarray(jnp.linalg.norm(draws[..., :3], axis=-1))
+    pos = np.asarray(jnp.linalg.norm(draws[..., 3:], axis=-1))
+    return {
+        "poses": int(ok.sum()),
+        "pos_err_mean_m": float(pos.mean()),
+        "pos_err_p95_m": float(np.percentile(pos, 95)),
+        "rot_err_mean_rad": float(rot.mean()),
+        "rot_err_p95_rad": float(np.percentile(rot, 95)),
+    }
