@@ -1,0 +1,172 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+import stewart_jax as sj
+from stewart_jax.identification import group_by_leg
+from stewart_jax.lift import joint_lift, per_leg_lift
+from stewart_jax.uncertainty import covariance
+
+
+def _x(g):
+    return np.concatenate(
+        [np.asarray(g.base), np.asarray(g.plate), np.asarray(g.offsets)[:, None]], 1
+    )
+
+
+def _joint_scipy(x0, m):
+    """Independent joint method: scipy least_squares on ||b - R p - t|| - l - Δl per leg."""
+    R, t, cmds = np.asarray(m.rotation), np.asarray(m.translation), np.asarray(m.commands)
+    out = []
+    for i in range(6):
+
+        def r(x, i=i):
+            v = x[:3] - np.einsum("nij,j->ni", R, x[3:6]) - t
+            return np.linalg.norm(v, axis=1) - cmds[:, i] - x[6]
+
+        out.append(least_squares(r, x0[i], method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15).x)
+    return np.array(out)
+
+
+def test_joint_matches_independent_scipy_on_noisy_data(unseen, unseen_campaigns):
+    nominal, truth, _, _ = unseen
+    m = unseen_campaigns["V"].measurements
+    cal = sj.calibrate(nominal, m, method="joint")
+    ref = _joint_scipy(np.concatenate([nominal.base, nominal.plate, np.zeros((6, 1))], 1), m)
+    np.testing.assert_allclose(_x(cal.geometry), ref, atol=1e-8)
+    per_leg = sj.calibrate(nominal, m, method="per-leg")
+    assert (
+        np.abs(_x(cal.geometry) - _x(truth)).max() < np.abs(_x(per_leg.geometry) - _x(truth)).max()
+    )
+
+
+def test_closed_form_starts_alone_recover_noise_free_truth(unseen, unseen_campaigns):
+    _, truth, _, _ = unseen
+    m = unseen_campaigns["none"].measurements
+    n = len(m.fixed_leg)
+    for i in range(6):
+        x, cond = joint_lift(m.rotation, m.translation, m.commands[:, i], jnp.ones(n))
+        np.testing.assert_allclose(x, _x(truth)[i], atol=1e-9)
+        assert 1 < float(cond) < 1e8
+    rot, trans, mask, _ = group_by_leg(m)
+    x, cond = jax.vmap(per_leg_lift)(rot, trans, mask)
+    np.testing.assert_allclose(x, _x(truth)[:, :6], atol=1e-9)
+
+
+@pytest.mark.parametrize("method", ["joint", "per-leg"])
+def test_noise_free_with_no_nominal_and_one_metre_off(unseen, unseen_campaigns, method):
+    nominal, truth, _, _ = unseen
+    m = unseen_campaigns["none"].measurements
+    rng = np.random.default_rng(0)
+    far = sj.Geometry(base=np.asarray(nominal.base) + rng.choice([-1.0, 1.0], (6, 3)),
+                      plate=-np.asarray(nominal.plate), offsets=np.zeros(6))  # fmt: skip
+    for start in (None, far, sj.Geometry(np.zeros((6, 3)), np.zeros((6, 3)))):
+        cal = sj.calibrate(start, m, method=method, predict=False)
+        assert np.abs(_x(cal.geometry) - _x(truth)).max() <= 1e-9, (method, cal.start)
+        assert cal.problems() == []
+
+
+def test_plain_lm_from_a_far_nominal_fails_without_the_lift(unseen, unseen_campaigns):
+    """Why the closed-form start matters: LM from a mirrored nominal alone ends elsewhere."""
+    nominal, truth, _, _ = unseen
+    m = unseen_campaigns["none"].measurements
+    rot, trans, mask, fixed = group_by_leg(m)
+    mirrored = np.concatenate([-np.asarray(nominal.base), -np.asarray(nominal.plate)], 1)
+    x, _, _ = sj.identify_legs(mirrored, rot, trans, mask, fixed, 100)
+    assert np.abs(np.asarray(x) - _x(truth)[:, :6]).max() > 0.1
+
+
+@pytest.fixture(scope="module")
+def monte_carlo(unseen, unseen_campaigns):
+    """600 noisy copies of one campaign (Table II V-like uniform noise), joint fits."""
+    _, truth, _, _ = unseen
+    c = unseen_campaigns["none"]
+    m = c.measurements
+    a_rot, a_pos = 2e-4, 2e-5
+    sigma = jnp.array([a_rot, a_pos]) / np.sqrt(3.0)
+    n = len(m.fixed_leg)
+    keys = jax.random.split(jax.random.PRNGKey(7), 600 * n).reshape(600, n, -1)
+    noisy = jax.vmap(jax.vmap(lambda k, r, t: sj.add_pose_noise(k, r, t, a_rot, a_pos)))(
+        keys, jnp.broadcast_to(c.true_rotation, (600, n, 3, 3)),
+        jnp.broadcast_to(c.true_translation, (600, n, 3)),
+    )  # fmt: skip
+    x0 = jnp.asarray(_x(truth))
+    fit = jax.jit(
+        jax.vmap(lambda r, t: sj.identify_joint(x0, r, t, m.commands, jnp.ones(n), sigma))
+    )
+    x, diag, jac, res = fit(*noisy)
+    known = jax.vmap(jax.vmap(lambda j, r: covariance(j, r, n, True)))(jac, res)
+    estimated = jax.vmap(jax.vmap(lambda j, r: covariance(j, r, n, False)))(jac, res)
+    return (
+        np.asarray(x),
+        _x(truth),
+        np.asarray(known),
+        np.asarray(estimated),
+        np.asarray(diag.cost),
+        n,
+    )
+
+
+def test_covariance_matches_monte_carlo_spread(monte_carlo):
+    x, truth, known, _, _, _ = monte_carlo
+    empirical = x.std(axis=0)  # (6, 7)
+    predicted = np.sqrt(np.diagonal(known.mean(axis=0), axis1=-2, axis2=-1))
+    ratio = empirical / predicted
+    assert np.all(np.abs(ratio - 1) <= 0.15), ratio
+
+
+def test_confidence_intervals_cover_the_truth(monte_carlo):
+    x, truth, _, estimated, _, _ = monte_carlo
+    sd = np.sqrt(np.diagonal(estimated, axis1=-2, axis2=-1))  # each trial's own estimate
+    inside = np.abs(x - truth) <= 1.96 * sd
+    for name, cols in (("base", slice(0, 3)), ("plate", slice(3, 6)), ("offset", slice(6, 7))):
+        coverage = inside[..., cols].mean()
+        assert 0.90 <= coverage <= 0.99, (name, coverage)
+
+
+def test_chi_square_tells_whether_the_noise_is_right(monte_carlo, unseen, unseen_campaigns):
+    _, _, _, _, cost, n = monte_carlo
+    assert 0.95 < np.mean(cost) / (n - 7) < 1.05  # right noise: chi2 / dof ~ 1 (per leg)
+    nominal, _, _, _ = unseen
+    m = unseen_campaigns["V"].measurements
+    right = sj.calibrate(nominal, m, pose_noise=(2e-4 / np.sqrt(3), 2e-5 / np.sqrt(3)))
+    lo, hi = right.chi_square_bounds
+    assert np.all((right.chi_square >= lo) & (right.chi_square <= hi))
+    wrong = sj.calibrate(nominal, m, pose_noise=(2e-5, 2e-6), predict=False)  # 6x too small
+    assert np.all(wrong.chi_square > hi)
+
+
+def test_observability_indices_match_numpy(unseen, unseen_campaigns):
+    nominal, _, _, _ = unseen
+    cal = sj.calibrate(nominal, unseen_campaigns["V"].measurements, predict=False)
+    m = unseen_campaigns["V"].measurements
+    obs = cal.observability()
+    for i in range(6):
+
+        def r(x, i=i):
+            v = x[:3] - np.einsum("nij,j->ni", np.asarray(m.rotation), x[3:6]) - m.translation
+            return np.linalg.norm(v, axis=1) - np.asarray(m.commands)[:, i] - x[6]
+
+        x = _x(cal.geometry)[i]
+        eps = 1e-7
+        jac = np.stack([(r(x + eps * e) - r(x - eps * e)) / (2 * eps) for e in np.eye(7)], 1)
+        s = np.linalg.svd(jac, compute_uv=False)
+        np.testing.assert_allclose(obs["O1"][i], np.prod(s), rtol=1e-5)
+        np.testing.assert_allclose(obs["O2"][i], s[0] / s[-1], rtol=1e-5)
+        np.testing.assert_allclose(obs["O3"][i], s[-1], rtol=1e-5)
+        np.testing.assert_allclose(obs["O4"][i], s[-1] ** 2 / s[0], rtol=1e-5)
+
+
+def test_predicted_pose_error_is_the_right_size(unseen, unseen_campaigns):
+    """The covariance-predicted verification error agrees with the actual error of the
+    calibration within a factor of three (one data set: a sanity check, not a coverage)."""
+    nominal, truth, span, _ = unseen
+    cal = sj.calibrate(nominal, unseen_campaigns["V"].measurements)
+    cmds, *_ = sj.sample_commands(jax.random.PRNGKey(9), truth, 30, span=span)
+    actual = sj.pose_errors(truth, cal.geometry, cmds)
+    p = sj.predicted_pose_error(cal.geometry, jnp.asarray(cal.covariance), cmds)
+    ratio = np.nanmean(actual.position_m) / p["pos_err_mean_m"]
+    assert 1 / 3 < ratio < 3, ratio
+    assert p["pos_err_p95_m"] > p["pos_err_mean_m"]
