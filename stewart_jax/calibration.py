@@ -112,6 +112,33 @@ def _take(tree, index):
     return jax.tree.map(lambda a: np.asarray(a)[index, np.arange(6)], tree)
 
 
+@jax.jit
+def _per_leg_covariance(x, rot, trans, mask):
+    """`(6, 7, 7)` covariance of each leg's `[b, p, Δl]` for the per-leg method: `[b, p]` from
+    the centred residual (m - 1 independent rows); `Δl` (eq. 9: mean leg length minus the
+    reading) by linear propagation plus the spread of the leg lengths over the group."""
+
+    def one(x, rot, trans, mask):
+        count = jnp.sum(mask)
+        data = (rot, trans, mask)
+        c6 = covariance(
+            jax.jacfwd(leg_residuals)(x, data), leg_residuals(x, data), count - 1, False
+        )
+        w = mask / count
+
+        def mean_length(xx):
+            return w @ jnp.sqrt(squared_leg_lengths(xx, rot, trans))
+
+        g = jax.grad(mean_length)(x)
+        lengths = jnp.sqrt(squared_leg_lengths(x, rot, trans))
+        var_l = jnp.sum(w * (lengths - w @ lengths) ** 2) * count / jnp.maximum(count - 1, 1)
+        cov = jnp.zeros((7, 7)).at[:6, :6].set(c6)
+        cov = cov.at[:6, 6].set(c6 @ g).at[6, :6].set(c6 @ g)
+        return cov.at[6, 6].set(g @ c6 @ g + var_l / count)
+
+    return jax.vmap(one)(x, rot, trans, mask)
+
+
 def _per_leg(nominal, measurements, max_iterations):
     rot, trans, mask, fixed = group_by_leg(measurements)
     counts = mask.sum(axis=1)
@@ -136,25 +163,7 @@ def _per_leg(nominal, measurements, max_iterations):
     x, offsets, diag = solve(jnp.asarray(np.stack(starts)))
     pick = _best(np.asarray(diag.cost), np.asarray(diag.converged))
     x, offsets, diag = _take((x, offsets, diag), pick)
-    # covariance of [b, p] from the centred residual (m - 1 independent rows); Δl = mean of
-    # the leg lengths minus the reading: its variance from the spread of those lengths
-    cov = np.zeros((6, 7, 7))
-    for i in range(6):
-        data = (rot[i], trans[i], mask[i])
-        jac = jax.jacfwd(leg_residuals)(jnp.asarray(x[i]), data)
-        r = leg_residuals(jnp.asarray(x[i]), data)
-        c6 = np.asarray(covariance(jac, r, counts[i] - 1, False))
-        w = mask[i] / counts[i]
-
-        def mean_length(xx, i=i, w=w):
-            return w @ jnp.sqrt(squared_leg_lengths(xx, rot[i], trans[i]))
-
-        g = np.asarray(jax.grad(mean_length)(jnp.asarray(x[i])))
-        spread = np.sqrt(np.asarray(squared_leg_lengths(jnp.asarray(x[i]), rot[i], trans[i])))
-        var_l = np.sum(w * (spread - w @ spread) ** 2) * counts[i] / max(counts[i] - 1, 1)
-        cov[i, :6, :6] = c6
-        cov[i, :6, 6] = cov[i, 6, :6] = c6 @ g
-        cov[i, 6, 6] = g @ c6 @ g + var_l / counts[i]
+    cov = np.asarray(_per_leg_covariance(jnp.asarray(x), rot, trans, mask))
     geometry = Geometry(base=x[:, :3], plate=x[:, 3:], offsets=offsets)
     return geometry, diag, cov, tuple(names[k] for k in pick), lift_cond
 

@@ -10,6 +10,7 @@
   singular value), O4 = s_n^2 / s_1 (noise amplification index, Nahvi & Hollerbach 1996).
 """
 
+import functools
 import math
 
 import jax
@@ -67,6 +68,22 @@ def _pose_sensitivity(geometry, lengths, rotation, translation):
     return -jnp.linalg.solve(f_pose, f_x)
 
 
+@functools.partial(jax.jit, static_argnames=("samples", "mode"))
+def _pose_error_draws(geometry, covariances, commands, key, samples, mode):
+    fk = forward_kinematics(geometry, commands, mode=mode)
+    safe_r = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
+    safe_t = jnp.where(fk.valid[:, None], fk.translation, 0.0)
+    sens = jax.vmap(lambda c, r, t: _pose_sensitivity(geometry, c, r, t))(commands, safe_r, safe_t)
+    big = jax.scipy.linalg.block_diag(*covariances)  # (42, 42), legs independent
+    pose_cov = sens @ big @ jnp.swapaxes(sens, -1, -2)  # (k, 6, 6)
+    z = jax.random.normal(key, (samples, 6))
+    chol = jnp.linalg.cholesky(pose_cov + 1e-30 * jnp.eye(6))
+    draws = jnp.einsum("kij,sj->ksi", chol, z)  # (k, samples, 6)
+    rot = jnp.linalg.norm(draws[..., :3], axis=-1)
+    pos = jnp.linalg.norm(draws[..., 3:], axis=-1)
+    return fk.valid, pos, rot
+
+
 def predicted_pose_error(
     geometry: Geometry,
     covariances: Array,
@@ -80,21 +97,14 @@ def predicted_pose_error(
     parameter covariances `(6, 7, 7)` (`[b, p, Δl]`): mean and 95 % bound of the position
     error (m) and of the orientation error (rad), by sampling the propagated pose covariance
     (`samples` Gaussian draws per command set, a fixed key by default)."""
-    fk = forward_kinematics(geometry, commands, mode=mode)
-    ok = np.asarray(fk.valid)
+    key = jax.random.PRNGKey(0) if key is None else key
+    valid, pos, rot = _pose_error_draws(
+        geometry, jnp.asarray(covariances), jnp.asarray(commands, jnp.float64), key, samples, mode
+    )
+    ok = np.asarray(valid)
     if not ok.any():
         return {"poses": 0}
-    sens = jax.vmap(lambda c, r, t: _pose_sensitivity(geometry, c, r, t))(
-        jnp.asarray(commands)[ok], fk.rotation[ok], fk.translation[ok]
-    )  # (k, 6, 42)
-    big = jax.scipy.linalg.block_diag(*covariances)  # (42, 42)
-    pose_cov = sens @ big @ jnp.swapaxes(sens, -1, -2)  # (k, 6, 6)
-    key = jax.random.PRNGKey(0) if key is None else key
-    z = jax.random.normal(key, (samples, 6))
-    chol = jnp.linalg.cholesky(pose_cov + 1e-30 * jnp.eye(6))
-    draws = jnp.einsum("kij,sj->ksi", chol, z)  # (k, samples, 6)
-    rot = np.asarray(jnp.linalg.norm(draws[..., :3], axis=-1))
-    pos = np.asarray(jnp.linalg.norm(draws[..., 3:], axis=-1))
+    pos, rot = np.asarray(pos)[ok], np.asarray(rot)[ok]
     return {
         "poses": int(ok.sum()),
         "pos_err_mean_m": float(pos.mean()),
