@@ -52,6 +52,8 @@ class Calibration:
             noise was given, else None; `chi_square_bounds` its 99 % consistent range.
         predicted: predicted verification error at the measured leg commands (mean and
             95 % bound, position m, orientation rad).
+        per_leg_diagnostics: the per-leg problem's diagnostics when it was solved (also as
+            the joint method's start), for its observability.
     """
 
     geometry: Geometry
@@ -63,17 +65,24 @@ class Calibration:
     chi_square: np.ndarray | None = None
     chi_square_bounds: tuple[float, float] | None = None
     predicted: dict | None = None
+    per_leg_diagnostics: LegDiagnostics | None = None
 
     @property
     def std(self) -> np.ndarray:
         """`(6, 7)` standard deviations of each leg's `[b, p, Δl]`, metres."""
         return np.sqrt(np.diagonal(self.covariance, axis1=-2, axis2=-1))
 
-    def observability(self) -> dict[str, np.ndarray]:
-        """O1-O4 per leg (see `uncertainty.observability`)."""
-        return {
-            k: np.asarray(v) for k, v in observability(self.diagnostics.singular_values).items()
-        }
+    def observability(self, problem: str | None = None) -> dict[str, np.ndarray]:
+        """O1-O4 per leg (see `uncertainty.observability`) of the identification Jacobian
+        of `problem` ("joint" or "per-leg"; default: this calibration's method)."""
+        d = self.diagnostics
+        if problem == "per-leg" and self.method != "per-leg":
+            if self.per_leg_diagnostics is None:
+                raise ValueError("the per-leg problem was not solved for this calibration")
+            d = self.per_leg_diagnostics
+        elif problem not in (None, self.method):
+            raise ValueError(f"no {problem!r} problem in a {self.method} calibration")
+        return {k: np.asarray(v) for k, v in observability(d.singular_values).items()}
 
     def problems(self) -> list[str]:
         """One line per leg whose identification is not trustworthy (empty when all good)."""
@@ -273,4 +282,5 @@ def calibrate(
         chi_square=chi2,
         chi_square_bounds=bounds,
         predicted=predicted,
+        per_leg_diagnostics=None if per_leg is None else per_leg[1],
     )

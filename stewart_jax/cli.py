@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from . import __version__
-from .calibration import METHODS, Calibration, calibrate
+from .calibration import LIFT_CONDITION_LIMIT, METHODS, Calibration, calibrate
 from .geometry import perturb_geometry, zhuang_roth_1993
 from .io import (
     InputError,
@@ -106,6 +106,11 @@ def _diagnostics_dict(cal: Calibration) -> dict:
         out["noise_consistent"] = bool(np.all((cal.chi_square >= lo) & (cal.chi_square <= hi)))
     if cal.predicted is not None:
         out["predicted_pose_error_at_measured_commands"] = cal.predicted
+    if cal.method == "joint" and cal.per_leg_diagnostics is not None:
+        per_leg = cal.observability("per-leg")
+        out["per_leg_problem_observability"] = [
+            {k: float(v[i]) for k, v in per_leg.items()} for i in range(6)
+        ]
     return out
 
 
@@ -132,6 +137,12 @@ def _summary(cal: Calibration) -> str:
         lines.append(
             f"residuals {'are' if ok else 'are NOT'} consistent with the given pose noise "
             f"(99 % range of chi2/dof: {lo:.3f}-{hi:.3f})"
+        )
+    ill = np.flatnonzero(cal.lift_condition >= LIFT_CONDITION_LIMIT)
+    if ill.size:
+        lines.append(
+            f"closed-form start ill-conditioned for legs {', '.join(str(i + 1) for i in ill)} "
+            f"(condition number up to {np.nanmax(cal.lift_condition):.2g}): not used"
         )
     p = cal.predicted
     if p and p.get("poses"):

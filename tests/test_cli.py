@@ -301,3 +301,34 @@ def test_console_script_in_a_fresh_process(data, tmp_path):
     assert bad.returncode == 2
     assert bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
     assert not (tmp_path / "d.json").exists()
+
+
+def test_joint_without_nominal_with_pose_noise(data, tmp_path, capsys):
+    out = tmp_path / "cal.json"
+    rc = main(["calibrate", "--measurements", str(data / "measurements.csv"), "--output",
+               str(out), "--pose-noise", "1.15e-4", "1.15e-5"])  # fmt: skip
+    text = capsys.readouterr().out
+    assert rc == 0 and "consistent with the given pose noise" in text
+    assert "predicted pose error" in text
+    d = json.loads(out.read_text())["diagnostics"]
+    assert d["method"] == "joint" and d["noise_consistent"] in (True, False)
+    leg = d["legs"][0]
+    assert len(leg["std_base_m"]) == 3 and leg["std_offset_m"] > 0
+    assert set(leg["observability"]) == {"O1", "O2", "O3", "O4"}
+    assert d["predicted_pose_error_at_measured_commands"]["pos_err_mean_m"] > 0
+
+
+def test_no_nominal_and_too_few_rows_for_the_lift(data, tmp_path, capsys):
+    bad = _edit(data, tmp_path, lambda r: r.__delitem__(slice(13, None)))  # 12 rows
+    out = tmp_path / "o.json"
+    rc = main(["calibrate", "--measurements", bad, "--output", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "needs 17 configurations without a nominal" in err[0]
+    assert not out.exists()
+
+
+def test_bad_pose_noise(data, tmp_path, capsys):
+    rc = main(["calibrate", "--measurements", str(data / "measurements.csv"), "--output",
+               str(tmp_path / "o.json"), "--pose-noise", "-1", "nan"])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--pose-noise" in err[0]

@@ -170,3 +170,13 @@ def test_predicted_pose_error_is_the_right_size(unseen, unseen_campaigns):
     ratio = np.nanmean(actual.position_m) / p["pos_err_mean_m"]
     assert 1 / 3 < ratio < 3, ratio
     assert p["pos_err_p95_m"] > p["pos_err_mean_m"]
+
+
+def test_observability_of_both_problems_in_a_joint_calibration(unseen, unseen_campaigns):
+    nominal, _, _, _ = unseen
+    cal = sj.calibrate(nominal, unseen_campaigns["V"].measurements, predict=False)
+    joint, per_leg = cal.observability(), cal.observability("per-leg")
+    assert joint["O2"].shape == per_leg["O2"].shape == (6,)
+    np.testing.assert_allclose(per_leg["O2"], cal.per_leg_diagnostics.condition_number)
+    with pytest.raises(ValueError):
+        cal.observability("design")
