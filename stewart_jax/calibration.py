@@ -148,6 +148,24 @@ def _per_leg_covariance(x, rot, trans, mask):
     return jax.vmap(one)(x, rot, trans, mask)
 
 
+def _add_lift(starts, names, lift, needed):
+    """Append the closed-form start `lift = (x, condition)` to `starts` when it exists and
+    is well-posed; returns its condition numbers (NaN when not computed). Raises when no
+    start is left: no nominal and too few configurations (`needed`) for the lift."""
+    cond = np.full(6, np.nan)
+    if lift is not None:
+        x, cond = np.asarray(lift[0]), np.asarray(lift[1])
+        if np.all(np.isfinite(x)) and cond.max() < LIFT_CONDITION_LIMIT:
+            starts.append(x)
+            names.append("lift")
+    if not starts:
+        raise ValueError(
+            "no nominal geometry and too few configurations for a closed-form start: it "
+            f"needs {needed} without a nominal"
+        )
+    return cond
+
+
 def _per_leg(nominal, measurements, max_iterations):
     rot, trans, mask, fixed = group_by_leg(measurements)
     counts = mask.sum(axis=1)
@@ -155,19 +173,10 @@ def _per_leg(nominal, measurements, max_iterations):
     if nominal is not None:
         starts.append(np.asarray(leg_parameters(nominal)))
         names.append("nominal")
-    lift_cond = np.full(6, np.nan)
-    if counts.min() >= MIN_PER_LEG_LIFT:
-        x, cond = jax.vmap(per_leg_lift)(rot, trans, mask)
-        lift_cond = np.asarray(cond)
-        if np.all(np.isfinite(x)) and lift_cond.max() < LIFT_CONDITION_LIMIT:
-            starts.append(np.asarray(x))
-            names.append("lift")
-    if not starts:
-        raise ValueError(
-            "no nominal geometry and too few configurations for a closed-form start: the "
-            f"per-leg method needs {MIN_PER_LEG_LIFT} configurations in every leg group "
-            "without a nominal"
-        )
+    lift = jax.vmap(per_leg_lift)(rot, trans, mask) if counts.min() >= MIN_PER_LEG_LIFT else None
+    lift_cond = _add_lift(
+        starts, names, lift, f"{MIN_PER_LEG_LIFT} configurations in every leg group"
+    )
     solve = jax.vmap(lambda x0: identify_legs(x0, rot, trans, mask, fixed, max_iterations))
     x, offsets, diag = solve(jnp.asarray(np.stack(starts)))
     pick = _best(np.asarray(diag.cost), np.asarray(diag.converged))
@@ -191,18 +200,10 @@ def _joint(nominal, measurements, per_leg, pose_noise, max_iterations):
     elif nominal is not None:
         starts.append(np.concatenate([leg_parameters(nominal), np.zeros((6, 1))], 1))
         names.append("nominal")
-    lift_cond = np.full(6, np.nan)
+    lift = None
     if n >= MIN_JOINT_LIFT:
-        x, cond = jax.vmap(lambda c: joint_lift(rot, trans, c, mask), in_axes=1)(cmds)
-        lift_cond = np.asarray(cond)
-        if np.all(np.isfinite(x)) and lift_cond.max() < LIFT_CONDITION_LIMIT:
-            starts.append(np.asarray(x))
-            names.append("lift")
-    if not starts:
-        raise ValueError(
-            "no nominal geometry and too few configurations for a closed-form start: the "
-            f"joint method needs {MIN_JOINT_LIFT} configurations without a nominal"
-        )
+        lift = jax.vmap(lambda c: joint_lift(rot, trans, c, mask), in_axes=1)(cmds)
+    lift_cond = _add_lift(starts, names, lift, f"{MIN_JOINT_LIFT} configurations")
     noise = None if pose_noise is None else jnp.asarray(pose_noise, jnp.float64)
     solve = jax.vmap(lambda x0: identify_joint(x0, rot, trans, cmds, mask, noise, max_iterations))
     x, diag, jac, res = solve(jnp.asarray(np.stack(starts)))
