@@ -180,3 +180,29 @@ def test_observability_of_both_problems_in_a_joint_calibration(unseen, unseen_ca
     np.testing.assert_allclose(per_leg["O2"], cal.per_leg_diagnostics.condition_number)
     with pytest.raises(ValueError):
         cal.observability("design")
+
+
+def test_free_configurations_count_in_the_joint_method(unseen, unseen_campaigns, tmp_path):
+    """Rows with fixed_leg 0 (no leg held) constrain every leg in the joint method; the CSV
+    round trip keeps them; the per-leg method ignores them."""
+    nominal, truth, span, _ = unseen
+    m = unseen_campaigns["none"].measurements
+    cmds, rot, trans, found = sj.sample_commands(jax.random.PRNGKey(4), truth, 20, span=span)
+    assert int(found) == 20
+    both = sj.Measurements(
+        fixed_leg=np.r_[np.asarray(m.fixed_leg), np.zeros(20, int)],
+        commands=np.r_[np.asarray(m.commands), np.asarray(cmds)],
+        rotation=np.r_[np.asarray(m.rotation), np.asarray(rot)],
+        translation=np.r_[np.asarray(m.translation), np.asarray(trans)],
+    )
+    sj.save_measurements(both, tmp_path / "m.csv")
+    loaded = sj.load_measurements(tmp_path / "m.csv", require_groups=False)
+    assert int((np.asarray(loaded.fixed_leg) == 0).sum()) == 20
+    joint = sj.calibrate(None, loaded, predict=False)
+    assert np.all(np.asarray(joint.diagnostics.configurations) == len(both.fixed_leg))
+    assert np.abs(_x(joint.geometry) - _x(truth)).max() <= 1e-9
+    free_only = jax.tree.map(lambda a: np.asarray(a)[-20:], both)  # no groups at all
+    cal = sj.calibrate(None, free_only, predict=False)
+    assert np.abs(_x(cal.geometry) - _x(truth)).max() <= 1e-9
+    per_leg = sj.calibrate(nominal, loaded, method="per-leg", predict=False)
+    np.testing.assert_array_equal(per_leg.diagnostics.configurations, 18)
