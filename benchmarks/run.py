@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 
 import stewart_jax as sj
 from stewart_jax.identification import group_by_leg, leg_residuals
-from stewart_jax.studies import StudyPoint, run_trials
+from stewart_jax.studies import StudyPoint, StudySettings, run_trials
 
 HERE = Path(__file__).parent
 
@@ -78,7 +78,9 @@ def fk_rows(geometry, sizes, subset):
     rows = []
     for n in sizes:
         data = jnp.asarray(lengths[:n])
-        compile_s, steady = _time(lambda d=data: sj.forward_kinematics(geometry, d))
+        compile_s, steady = _time(
+            lambda d=data: sj.forward_kinematics(geometry, d), repeats=3 if n <= 10**4 else 1
+        )
         fk = sj.forward_kinematics(geometry, data)
         valid = np.asarray(fk.valid)
         rows.append({
@@ -182,7 +184,10 @@ def identification_rows(geometry, batches, scipy_sets):
             f = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, 0, 0)), in_axes=(None, 0, 0, None)))
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                _, t_lib = _time(lambda f=f, r=Rb, t=Tb: f(x0, r, t, jnp.asarray(mask)))
+                _, t_lib = _time(
+                    lambda f=f, r=Rb, t=Tb: f(x0, r, t, jnp.asarray(mask)),
+                    repeats=3 if batch <= 1000 else 1,
+                )
                 agreement[name] = float(
                     np.abs(np.asarray(f(x0, Rb, Tb, jnp.asarray(mask))) - ours).max()
                 )
@@ -250,7 +255,8 @@ def monte_carlo_row(geometry, trials, baseline_trials):
     base_s = _loop_time(lambda _: _numpy_trial(rng, geometry), range(baseline_trials))
     point = [StudyPoint.of(18, "V")]
     keys = jax.random.split(jax.random.PRNGKey(5), trials)
-    compile_s, steady = _time(lambda: run_trials(keys, geometry, point), repeats=2)
+    settings = StudySettings(capacity=18)  # sample exactly the 18 configurations a leg
+    compile_s, steady = _time(lambda: run_trials(keys, geometry, point, settings=settings), 2)
     return {
         "row": f"Monte Carlo trial end to end (m = 18, noise V; batch of {trials})",
         "project_s": steady / trials,
