@@ -166,7 +166,7 @@ def _add_lift(starts, names, lift, needed):
     return cond
 
 
-def _per_leg(nominal, measurements, max_iterations):
+def _per_leg(nominal, measurements, max_iterations, with_covariance=True):
     rot, trans, mask, fixed = group_by_leg(measurements)
     counts = mask.sum(axis=1)
     starts, names = [], []
@@ -181,7 +181,9 @@ def _per_leg(nominal, measurements, max_iterations):
     x, offsets, diag = solve(jnp.asarray(np.stack(starts)))
     pick = _best(np.asarray(diag.cost), np.asarray(diag.converged))
     x, offsets, diag = _take((x, offsets, diag), pick)
-    cov = np.asarray(_per_leg_covariance(jnp.asarray(x), rot, trans, mask))
+    cov = None  # not needed when the estimate only starts the joint method
+    if with_covariance:
+        cov = np.asarray(_per_leg_covariance(jnp.asarray(x), rot, trans, mask))
     geometry = Geometry(base=x[:, :3], plate=x[:, 3:], offsets=offsets)
     return geometry, diag, cov, tuple(names[k] for k in pick), lift_cond
 
@@ -260,7 +262,7 @@ def calibrate(
     chi2 = bounds = None
     per_leg = None
     if groups_ok and (nominal is not None or counts.min() >= MIN_PER_LEG_LIFT):
-        per_leg = _per_leg(nominal, measurements, max_iterations)
+        per_leg = _per_leg(nominal, measurements, max_iterations, method == "per-leg")
     if method == "per-leg":
         geometry, diag, cov, start, lift_cond = per_leg
     else:
