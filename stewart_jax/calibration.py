@@ -16,7 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import Geometry, as_float64, leg_parameters
+from .geometry import (
+    Geometry,
+    as_float64,
+    from_joint_parameters,
+    joint_parameters,
+    leg_parameters,
+)
 from .identification import (
     MIN_CONFIGURATIONS,
     MIN_JOINT_CONFIGURATIONS,
@@ -196,8 +202,7 @@ def _joint(nominal, measurements, per_leg, pose_noise, max_iterations):
     mask = jnp.ones(n)
     starts, names = [], []
     if per_leg is not None:
-        g = per_leg
-        starts.append(np.concatenate([g.base, g.plate, np.asarray(g.offsets)[:, None]], 1))
+        starts.append(np.asarray(joint_parameters(per_leg)))
         names.append("per-leg")
     elif nominal is not None:
         starts.append(np.concatenate([leg_parameters(nominal), np.zeros((6, 1))], 1))
@@ -212,7 +217,7 @@ def _joint(nominal, measurements, per_leg, pose_noise, max_iterations):
     pick = _best(np.asarray(diag.cost), np.asarray(diag.converged))
     x, diag, jac, res = _take((x, diag, jac, res), pick)
     cov = np.asarray(jax.vmap(lambda j, r: covariance(j, r, n, noise is not None))(jac, res))
-    geometry = Geometry(base=x[:, :3], plate=x[:, 3:6], offsets=x[:, 6])
+    geometry = from_joint_parameters(x)
     chi2 = None if noise is None else np.asarray(diag.cost) / (n - 7)
     return geometry, diag, cov, tuple(names[k] for k in pick), lift_cond, chi2
 

@@ -112,6 +112,17 @@ def as_float64(geometry: Geometry) -> Geometry:
     return Geometry(base=base, plate=plate, offsets=offsets)
 
 
+def joint_parameters(geometry: Geometry) -> Array:
+    """`(6, 7)` per-leg vectors `[b_i, p_i, Δl_i]` of the joint problem, metres."""
+    geometry = as_float64(geometry)
+    return jnp.concatenate([geometry.base, geometry.plate, geometry.offsets[:, None]], axis=-1)
+
+
+def from_joint_parameters(x: Array) -> Geometry:
+    """The geometry of per-leg vectors `x (6, 7) = [b_i, p_i, Δl_i]` (`joint_parameters`)."""
+    return Geometry(base=x[:, :3], plate=x[:, 3:6], offsets=x[:, 6])
+
+
 def leg_parameters(geometry: Geometry) -> Array:
     """`(6, 6)` per-leg parameter vectors `x_i = [b_i, p_i]` (section 3.2), metres."""
     geometry = as_float64(geometry)

@@ -94,9 +94,23 @@ def add_pose_noise(
     """Table II measurement noise on one pose: `exp(w) R`, `t + e` with `w`, `e` uniform
     in `[-rotation_rad, rotation_rad]^3`, `[-position_m, position_m]^3`."""
     kw, ke = jax.random.split(key)
-    w = jax.random.uniform(kw, (3,), minval=-1.0, maxval=1.0) * rotation_rad
-    e = jax.random.uniform(ke, (3,), minval=-1.0, maxval=1.0) * position_m
-    return so3_exp(w) @ rotation, translation + e
+    w = jax.random.uniform(kw, (3,), minval=-1.0, maxval=1.0)
+    e = jax.random.uniform(ke, (3,), minval=-1.0, maxval=1.0)
+    return scaled_pose_noise(w, e, rotation, translation, rotation_rad, position_m)
+
+
+def scaled_pose_noise(
+    unit_w: Array,
+    unit_e: Array,
+    rotation: Array,
+    translation: Array,
+    rotation_rad: float,
+    position_m: float,
+) -> tuple[Array, Array]:
+    """Table II noise from unit draws `unit_w`, `unit_e` in [-1, 1]^3 (one pose):
+    `exp(rotation_rad w) R`, `t + position_m e`. Studies reuse one set of unit draws at
+    several noise levels (common random numbers)."""
+    return so3_exp(unit_w * rotation_rad) @ rotation, translation + unit_e * position_m
 
 
 @jax.tree_util.register_dataclass

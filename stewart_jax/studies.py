@@ -39,8 +39,8 @@ from .measurement import (
     campaign_items,
     noise_half_widths,
     sample_reachable,
+    scaled_pose_noise,
 )
-from .rotations import so3_exp
 from .verification import pose_errors_from
 
 
@@ -132,19 +132,13 @@ def _sample(k_campaign, k_verify, truths, settings):
     return campaign, verify
 
 
-def _noisy(unit_w, unit_e, rot, trans, noise):
-    """Table II noise with common random numbers: the trial's unit draws `unit_w`, `unit_e`
-    in [-1, 1]^3, scaled by the point's half-widths `noise = (rotation_rad, position_m)`."""
-    r = jax.vmap(lambda w, R: so3_exp(noise[0] * w) @ R)(unit_w, rot)
-    return r, trans + noise[1] * unit_e
-
-
 def _identify_point(x0, rot, trans, found, unit_w, unit_e, m, noise, settings, record_history):
     """Identify one trial's six legs for one point: the first m rows of each leg's campaign,
     with the point's noise."""
     cap = settings.capacity
     mask = (jnp.arange(cap) < jnp.minimum(found, m)[:, None]).astype(jnp.float64)  # (6, cap)
-    r, t = jax.vmap(lambda w, e, R, T: _noisy(w, e, R, T, noise))(unit_w, unit_e, rot, trans)
+    noisy = jax.vmap(jax.vmap(lambda w, e, R, T: scaled_pose_noise(w, e, R, T, *noise)))
+    r, t = noisy(unit_w, unit_e, rot, trans)
     fixed = jnp.full((6, cap), settings.fixed_length_m)
     return identify_legs(x0, r, t, mask, fixed, settings.max_iterations, record_history)
 

@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from .geometry import Geometry
-from .kinematics import WorkingMode, forward_kinematics
+from .geometry import Geometry, from_joint_parameters, joint_parameters
+from .kinematics import WorkingMode, forward_kinematics, inverse_kinematics
 from .rotations import so3_exp
 
 
@@ -55,12 +55,11 @@ def chi_square_bounds(dof: float, level: float = 0.99) -> tuple[float, float]:
 def _pose_sensitivity(geometry, lengths, rotation, translation):
     """`(6, 42)` d(pose)/d(x) at one FK solution: pose as (δrotation, δt) in {B}, x the
     legs' `[b_i, p_i, Δl_i]` stacked (6 x 7)."""
-    x = jnp.concatenate([geometry.base, geometry.plate, geometry.offsets[:, None]], axis=1)
+    x = joint_parameters(geometry)
 
-    def residual(dpose, x):
+    def residual(dpose, x):  # eq. (2) at the perturbed pose, zero at the solution
         r = so3_exp(dpose[:3]) @ rotation
-        v = x[:, :3] - x[:, 3:6] @ r.T - (translation + dpose[3:])
-        return jnp.linalg.norm(v, axis=-1) - lengths - x[:, 6]
+        return inverse_kinematics(from_joint_parameters(x), r, translation + dpose[3:]) - lengths
 
     zero = jnp.zeros(6)
     f_pose = jax.jacfwd(residual, argnums=0)(zero, x)  # (6, 6)
