@@ -29,7 +29,7 @@ def squared_leg_lengths(x: Array, rotation: Array, translation: Array) -> Array:
     """`f_j = ||b - R_j p - t_j||^2` (eq. 4), `(m,)` in m^2, for one leg's `x = [b, p]` (6,)
     and poses `rotation (m, 3, 3)`, `translation (m, 3)` in {B}."""
     b, p = x[:3], x[3:]
-    v = b - jnp.einsum("mij,j->mi", rotation, p) - translation
+    v = b - jnp.sum(rotation * p, axis=-1) - translation  # R_j p as a broadcast sum
     return jnp.sum(v * v, axis=-1)
 
 
@@ -50,6 +50,21 @@ def leg_residuals(x: Array, data: tuple[Array, Array, Array]) -> Array:
     f = squared_leg_lengths(x, rotation, translation)
     mean = jnp.sum(mask * f) / jnp.sum(mask)
     return mask * (f - mean)
+
+
+def leg_jacobian(x: Array, data: tuple[Array, Array, Array]) -> Array:
+    """Jacobian `(m, 6)` of `leg_residuals` in closed form (eq. 13 for the centred residual):
+    `∂f_j/∂b = 2 v_j`, `∂f_j/∂p = -2 R_jᵀ v_j`, each row minus the masked mean row.
+
+    The fast path of the identification (written as broadcast sums, which stay elementwise
+    under `vmap`); tested equal to `jax.jacfwd(leg_residuals)`.
+    """
+    rotation, translation, mask = data
+    b, p = x[:3], x[3:]
+    v = b - jnp.sum(rotation * p, axis=-1) - translation
+    rows = jnp.concatenate([2.0 * v, -2.0 * jnp.sum(rotation * v[:, :, None], axis=-2)], -1)
+    mean = jnp.sum(mask[:, None] * rows, axis=0) / jnp.sum(mask)
+    return mask[:, None] * (rows - mean)
 
 
 def leg_cost(x: Array, rotation: Array, translation: Array) -> Array:
@@ -97,12 +112,17 @@ def _identify_leg(x0, rotation, translation, mask, fixed_commands, max_iteration
     """One leg: LM on the centred residual, then eq. (9) offset and diagnostics."""
     data = (rotation, translation, mask)
     sol = levenberg_marquardt(
-        leg_residuals, x0, data, max_iterations=max_iterations, record_history=record_history
+        leg_residuals,
+        x0,
+        data,
+        jacobian=leg_jacobian,
+        max_iterations=max_iterations,
+        record_history=record_history,
     )
     x = sol.value
     count = jnp.sum(mask)
     r = leg_residuals(x, data)
-    jac = jax.jacfwd(leg_residuals)(x, data)
+    jac = leg_jacobian(x, data)
     s = jnp.linalg.svd(jac, compute_uv=False)
     actual = jnp.sqrt(squared_leg_lengths(x, rotation, translation))
     offset = jnp.sum(mask * (actual - fixed_commands)) / count  # eq. (9)

@@ -19,6 +19,7 @@ from jax import Array
 
 from .batching import vmap_leading
 from .geometry import Geometry, as_float64
+from .linalg import cholesky_solve_unrolled
 from .rotations import matrix_to_quaternion, so3_exp
 
 
@@ -181,27 +182,6 @@ def _newton_matrix_form(geometry, actual, rotation0, translation0, max_iteration
     return rotation, translation, it, res, ~bad
 
 
-def _cholesky_solve6(a, g):
-    """Solve `A x = g` for symmetric positive definite 6x6 `A` given as `a[(i, j)]`, i >= j,
-    by an unrolled Cholesky factorisation: scalar operations only, so that under `vmap`
-    every operation is elementwise over the batch (no per-instance LAPACK call)."""
-    n = 6
-    low = {}
-    for j in range(n):
-        d = a[(j, j)] - sum(low[(j, k)] ** 2 for k in range(j))
-        low[(j, j)] = jnp.sqrt(d)
-        inv = 1.0 / low[(j, j)]
-        for i in range(j + 1, n):
-            low[(i, j)] = (a[(i, j)] - sum(low[(i, k)] * low[(j, k)] for k in range(j))) * inv
-    y = []
-    for i in range(n):
-        y.append((g[i] - sum(low[(i, k)] * y[k] for k in range(i))) / low[(i, i)])
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum(low[(k, i)] * x[k] for k in range(i + 1, n))) / low[(i, i)]
-    return x
-
-
 def _quaternion_matrix(q):
     w, x, y, z = q
     return (
@@ -247,7 +227,7 @@ def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iteration
         res = jnp.max(jnp.abs(jnp.stack(r)))
         a = {(i, j): sum(row[i] * row[j] for row in jac) for i in range(6) for j in range(i + 1)}
         g = [-sum(row[i] * ri for row, ri in zip(jac, r)) for i in range(6)]
-        step = jnp.stack(_cholesky_solve6(a, g))
+        step = jnp.stack(cholesky_solve_unrolled(a, g))
         step = step * _capped(step)
         bad = bad | ~jnp.all(jnp.isfinite(step))
         step = jnp.where(bad, 0.0, step)

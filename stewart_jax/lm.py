@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from .linalg import spd_solve
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -38,13 +40,15 @@ class LMResult:
 
 
 @functools.partial(
-    jax.jit, static_argnames=("fn", "max_iterations", "xtol", "ftol", "gtol", "record_history")
+    jax.jit,
+    static_argnames=("fn", "jacobian", "max_iterations", "xtol", "ftol", "gtol", "record_history"),
 )
 def levenberg_marquardt(
     fn: Callable[[Array, object], Array],
     x0: Array,
     args: object = None,
     *,
+    jacobian: Callable[[Array, object], Array] | None = None,
     max_iterations: int = 50,
     xtol: float = 1e-12,
     ftol: float = 1e-18,
@@ -54,19 +58,27 @@ def levenberg_marquardt(
 ) -> LMResult:
     """Minimise `0.5 * ||fn(x, args)||^2` by Levenberg-Marquardt.
 
-    The Jacobian is `jax.jacfwd(fn)`. Each step solves `(JᵀJ + λ D) δ = -Jᵀr` with
-    Marquardt's scaling `D = diag(JᵀJ)` (plus a tiny floor so rank-deficient problems stay
-    solvable); λ follows Nielsen's update (shrink on good steps, double-and-grow on bad).
+    The Jacobian is `jax.jacfwd(fn)` unless `jacobian` is given. Each step solves
+    `(JᵀJ + λ D) δ = -Jᵀr` with Marquardt's scaling `D = diag(JᵀJ)` (plus a tiny floor so
+    rank-deficient problems stay solvable); λ follows Nielsen's update (shrink on good steps,
+    double-and-grow on bad). The normal equations are formed and solved (unrolled Cholesky)
+    elementwise, so a vmapped batch of small problems runs as vectorised loops; a damped
+    matrix that is not numerically positive definite gives a non-finite step, which is
+    rejected like any bad step (λ grows).
 
     Convergence (`converged`), tested on each proposed step while the damping is moderate
     (λ <= 1, so the step is close to Gauss-Newton and not just damped small): the step is
     small, `||δ|| <= xtol (||x|| + xtol)`, or the model's predicted cost reduction is at
-    most `ftol * cost`; or else `||Jᵀr||_inf <= gtol`. A step is accepted when the cost does
-    not increase.
+    most `ftol * cost`; or the step is terminal (predicted reduction at most 1e-8 of the
+    cost) yet rejected, i.e. the cost can no longer resolve it; or else `||Jᵀr||_inf <= gtol`.
+    A step is accepted when the cost does not increase (up to 1e-10 relative rounding for
+    a terminal step).
 
     Args:
         fn: residual function `fn(x, args) -> (m,)`; must be hashable (a module-level
             function) since it is a static argument.
+        jacobian: optional `jacobian(x, args) -> (m, n)`, the Jacobian of `fn` (hashable, as
+            `fn`); a fast path for when an analytic form beats `jax.jacfwd(fn)`.
         x0: `(n,)` start.
         args: pytree of data passed to `fn`.
         max_iterations: iteration limit; fixed shapes make the loop vmap-friendly.
@@ -74,7 +86,7 @@ def levenberg_marquardt(
         initial_damping: λ at the start, relative to `diag(JᵀJ)`.
         record_history: store the iterate after every iteration (for convergence plots).
     """
-    jac_fn = jax.jacfwd(fn)
+    jac_fn = jax.jacfwd(fn) if jacobian is None else jacobian
     n = x0.shape[0]
 
     def linearise(x):
@@ -104,14 +116,15 @@ def levenberg_marquardt(
 
     def body(s):
         x, r, jac, cost, lam, nu = s["x"], s["r"], s["jac"], s["cost"], s["lam"], s["nu"]
-        a = jac.T @ jac
-        g = jac.T @ r
+        # JᵀJ and Jᵀr as broadcast sums (not matmuls): elementwise under vmap.
+        a = jnp.sum(jac[:, :, None] * jac[:, None, :], axis=0)
+        g = jnp.sum(jac * r[:, None], axis=0)
         d = jnp.diag(a)
         d = d + 1e-12 * jnp.max(d) + jnp.finfo(x.dtype).tiny
-        step = -jnp.linalg.solve(a + lam * jnp.diag(d), g)
+        step = -spd_solve(a + lam * jnp.diag(d), g)
         x_new = x + step
         r_new, jac_new, cost_new = linearise(x_new)
-        predicted = -(jnp.dot(step, g) + 0.5 * jnp.dot(step, a @ step))
+        predicted = -(jnp.sum(step * g) + 0.5 * jnp.sum(step * jnp.sum(a * step, axis=1)))
         rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
         small_step = jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(x) + xtol)
         # Near a non-zero-residual optimum the cost change of a step drops below the
@@ -128,6 +141,9 @@ def levenberg_marquardt(
         accept = jnp.isfinite(cost_new) & (
             (cost_new <= cost) | (terminal & (cost_new <= cost * (1.0 + 1e-10)))
         )
+        # A terminal step that the cost cannot resolve (rejected by rounding alone) means
+        # the iterate is at the rounding floor of the cost: converged, not stalled.
+        conv = conv | (terminal & ~accept & jnp.isfinite(cost_new))
         lam_new = jnp.where(
             accept,
             lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3),

@@ -33,6 +33,33 @@ def test_autodiff_jacobian_is_eq13():
     )
 
 
+def test_closed_form_centred_jacobian_equals_autodiff_with_padding():
+    x, Rs, ts = _leg_data(3, m=11)
+    mask = jnp.asarray([1.0] * 9 + [0.0] * 2)  # two padded rows
+    data = (jnp.asarray(Rs), jnp.asarray(ts), mask)
+    np.testing.assert_allclose(
+        sj.identification.leg_jacobian(jnp.asarray(x), data),
+        jax.jacfwd(sj.leg_residuals)(jnp.asarray(x), data),
+        rtol=1e-12,
+        atol=1e-13,
+    )
+
+
+def test_lm_with_closed_form_jacobian_matches_autodiff_lm():
+    truth = sj.perturb_geometry(jax.random.PRNGKey(4), sj.zhuang_roth_1993(), 0.03, 0.01)
+    m = _campaign(truth, 14, noise="V", seed=4).measurements
+    rot, trans, mask, _ = group_by_leg(m)
+    x0 = sj.geometry.leg_parameters(sj.zhuang_roth_1993())
+    for leg in range(6):
+        data = (rot[leg], trans[leg], mask[leg])
+        fast = sj.levenberg_marquardt(
+            sj.leg_residuals, x0[leg], data, jacobian=sj.identification.leg_jacobian
+        )
+        plain = sj.levenberg_marquardt(sj.leg_residuals, x0[leg], data)
+        assert bool(fast.converged) and bool(plain.converged)
+        np.testing.assert_allclose(fast.value, plain.value, atol=1e-10)
+
+
 @pytest.mark.parametrize("m", range(2, 10))
 def test_lemma1_rank_is_min_m_minus_1_and_6(m):
     x, Rs, ts = _leg_data(m, m=m, max_angle=0.5)
