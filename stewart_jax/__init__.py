@@ -46,18 +46,29 @@ from .measurement import (  # noqa: E402
     sample_reachable,
     simulate_measurements,
 )
+from .planning import (  # noqa: E402
+    DesignConstraints,
+    DesignResult,
+    Plan,
+    design,
+    implicit_forward_kinematics,
+    random_plans,
+)
 from .uncertainty import observability, predicted_pose_error  # noqa: E402
 from .verification import PoseErrors, pose_errors, pose_errors_from  # noqa: E402
 
 __all__ = [
     "NOISE_TYPES",
     "Calibration",
+    "DesignConstraints",
+    "DesignResult",
     "ForwardKinematics",
     "Geometry",
     "InputError",
     "LMResult",
     "LegDiagnostics",
     "Measurements",
+    "Plan",
     "PoseErrors",
     "ReachableDraws",
     "SimulatedCampaign",
@@ -65,10 +76,12 @@ __all__ = [
     "add_pose_noise",
     "calibrate",
     "compensate",
+    "design",
     "forward_kinematics",
     "identification_jacobian",
     "identify_joint",
     "identify_legs",
+    "implicit_forward_kinematics",
     "inverse_kinematics",
     "joint_residuals",
     "leg_cost",
@@ -82,6 +95,7 @@ __all__ = [
     "pose_errors",
     "pose_errors_from",
     "predicted_pose_error",
+    "random_plans",
     "sample_commands",
     "sample_reachable",
     "save_geometry",

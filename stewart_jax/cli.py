@@ -1,4 +1,4 @@
-"""`stewart-jax` command line: simulate, calibrate, reproduce. It only wires.
+"""`stewart-jax` command line: simulate, calibrate, design, reproduce. It only wires.
 
 Bad input exits with status 2 and one line on stderr naming the file and the row, column or
 leg; nothing is written then, and no input is ever overwritten.
@@ -6,12 +6,14 @@ leg; nothing is written then, and no input is ever overwritten.
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import __version__
@@ -23,10 +25,21 @@ from .io import (
     geometry_to_dict,
     load_geometry,
     load_measurements,
+    load_plan,
     save_geometry,
     save_measurements,
+    save_plan,
 )
-from .measurement import NOISE_TYPES, PAPER_FIXED_LENGTH_M, PAPER_SPAN_M, simulate_measurements
+from .measurement import (
+    NOISE_TYPES,
+    PAPER_FIXED_LENGTH_M,
+    PAPER_SPAN_M,
+    Measurements,
+    measure_commands,
+    noise_half_widths,
+    simulate_measurements,
+)
+from .planning import DESIGN_METHODS, OBJECTIVES, DesignConstraints, design
 
 
 class _Parser(argparse.ArgumentParser):
@@ -181,7 +194,7 @@ def cmd_calibrate(args) -> int:
 
 def cmd_simulate(args) -> int:
     files = ["nominal.json", "truth.json", "measurements.csv"]
-    inputs = [args.nominal] if args.nominal else []
+    inputs = [p for p in (args.nominal, args.plan) if p]
     out = _output_dir(args.output_dir, files, inputs)
     nominal = load_geometry(args.nominal) if args.nominal else zhuang_roth_1993()
     if args.configurations < 1:
@@ -190,8 +203,21 @@ def cmd_simulate(args) -> int:
         raise InputError(f"--span: low {args.span[0]} must be below high {args.span[1]}")
     key_truth, key_meas = jax.random.split(jax.random.PRNGKey(args.seed))
     truth = perturb_geometry(key_truth, nominal, args.perturbation, args.offset_perturbation)
+    if args.plan:
+        measurements, note = _measure_plan(args, key_meas, truth)
+    else:
+        measurements, note = _random_campaign(args, key_meas, truth)
+    out.mkdir(exist_ok=True)
+    save_geometry(nominal, out / "nominal.json")
+    save_geometry(truth, out / "truth.json")
+    save_measurements(measurements, out / "measurements.csv")
+    print(f"simulated {note} in {out}/: {', '.join(files)}")
+    return 0
+
+
+def _random_campaign(args, key, truth):
     campaign = simulate_measurements(
-        key_meas,
+        key,
         truth,
         configurations=args.configurations,
         noise=args.noise,
@@ -206,14 +232,66 @@ def cmd_simulate(args) -> int:
                 f"draws with leg {i + 1} fixed at {args.fixed_length} m, "
                 f"{args.configurations} needed; change --fixed-length or --span"
             )
-    out.mkdir(exist_ok=True)
-    save_geometry(nominal, out / "nominal.json")
-    save_geometry(truth, out / "truth.json")
-    save_measurements(campaign.measurements, out / "measurements.csv")
-    print(
-        f"simulated {6 * args.configurations} configurations ({args.configurations} a leg, "
-        f"noise {args.noise}) in {out}/: {', '.join(files)}"
+    note = (
+        f"{6 * args.configurations} configurations ({args.configurations} a leg, "
+        f"noise {args.noise})"
     )
+    return campaign.measurements, note
+
+
+def _measure_plan(args, key, truth):
+    """Measure a plan's rows on the simulated platform; rows it cannot reach are left out
+    (as on a real campaign) and reported."""
+    fixed, commands = load_plan(args.plan)
+    rot, trans, reached = measure_commands(
+        key, truth, jnp.asarray(commands), noise_half_widths(args.noise)
+    )
+    reached = np.asarray(reached)
+    if not reached.any():
+        raise InputError(f"{args.plan}: the simulated platform reaches none of the planned rows")
+    keep = np.flatnonzero(reached)
+    m = Measurements(fixed[keep], commands[keep], np.asarray(rot)[keep], np.asarray(trans)[keep])
+    note = f"{len(keep)} planned configurations (noise {args.noise})"
+    if len(keep) < len(fixed):
+        missed = ", ".join(str(r + 2) for r in np.flatnonzero(~reached)[:10])
+        note += (
+            f"; {len(fixed) - len(keep)} rows the platform cannot reach left out (rows {missed})"
+        )
+    return m, note
+
+
+def cmd_design(args) -> int:
+    inputs = [args.nominal] if args.nominal else []
+    out = _output_file(args.output, inputs)
+    nominal = load_geometry(args.nominal) if args.nominal else zhuang_roth_1993()
+    for name in ("restarts", "steps"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name}: must be at least 1, got {getattr(args, name)}")
+    try:
+        constraints = DesignConstraints(
+            stroke=tuple(args.stroke),
+            joint_angle_rad=math.radians(args.joint_angle),
+            max_tilt_rad=math.radians(args.max_tilt),
+            max_fk_condition=args.max_condition,
+            robust_m=args.margin,
+        )
+        result = design(
+            jax.random.PRNGKey(args.seed), nominal, args.configurations, method=args.method,
+            objective=args.objective, constraints=constraints, restarts=args.restarts,
+            steps=args.steps, progress=True,
+        )  # fmt: skip
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    save_plan(result.plan.fixed_leg, result.plan.commands, out)
+    v, v0 = result.values, result.start_values
+    print(
+        f"designed {len(result.plan.fixed_leg)} configurations ({args.method}, objective "
+        f"{args.objective}): {v0[args.objective]:.4g} at the random start -> "
+        f"{v[args.objective]:.4g}; predicted RMS parameter error {v0['a-opt']:.3g} -> "
+        f"{v['a-opt']:.3g} m, RMS position error {v0['pose']:.3g} -> {v['pose']:.3g} m "
+        "(Table II noise V)"
+    )
+    print(f"wrote {out}")
     return 0
 
 
@@ -291,7 +369,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--offset-perturbation", type=float, default=0.01, help="offset half-width, m")
     p.add_argument("--fixed-length", type=float, default=PAPER_FIXED_LENGTH_M, help="m")
     p.add_argument("--span", type=float, nargs=2, default=PAPER_SPAN_M, metavar=("LOW", "HIGH"))
+    p.add_argument(
+        "--plan", help="plan CSV (stewart-jax design): measure these configurations instead"
+    )
     p.set_defaults(run=cmd_simulate)
+
+    p = sub.add_parser("design", help="design the calibration configurations (a plan CSV)")
+    p.add_argument("--nominal", help="nominal geometry JSON (default: the paper's)")
+    p.add_argument(
+        "--configurations", type=int, required=True,
+        help="configurations per leg group (per-leg), or 6 M free ones (joint)",
+    )  # fmt: skip
+    p.add_argument("--method", default="per-leg", choices=list(DESIGN_METHODS))
+    p.add_argument("--objective", default="a-opt", choices=list(OBJECTIVES))
+    p.add_argument("--stroke", type=float, nargs=2, metavar=("MIN", "MAX"),
+                   default=DesignConstraints().stroke, help="leg stroke, m")  # fmt: skip
+    p.add_argument("--joint-angle", type=float, default=80.0, help="ball-joint cone limit, deg")
+    p.add_argument("--max-tilt", type=float, default=45.0, help="plate tilt limit, deg")
+    p.add_argument("--max-condition", type=float, default=DesignConstraints().max_fk_condition,
+                   help="FK Jacobian condition number limit")  # fmt: skip
+    p.add_argument("--margin", type=float, default=DesignConstraints().robust_m,
+                   help="reachability margin: platforms this far off reach it, m")  # fmt: skip
+    p.add_argument("--restarts", type=int, default=8)
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--output", required=True, help="plan CSV to write")
+    p.set_defaults(run=cmd_design)
 
     p = sub.add_parser("reproduce", help="the paper's simulation study on its geometry")
     p.add_argument("--output-dir", default="reproduce_output")

@@ -169,15 +169,10 @@ def _parse_number(path, row, column, token):
     return value
 
 
-def load_measurements(path: str | os.PathLike, *, require_groups: bool = True) -> Measurements:
-    """Read a measurements CSV with header `fixed_leg,l1..l6,x,y,z,qw,qx,qy,qz` (any column
-    order): one configuration a row, readings and position in metres, unit quaternion scalar
-    first; `fixed_leg` 1-6 for a fixed-leg group, 0 for a free configuration. Checks every
-    value, every quaternion's norm (within 1e-6 of 1; then normalised) and every leg group
-    (the fixed reading constant). With `require_groups` (the per-leg method), every leg needs
-    a group of at least 7 rows (Lemma 1); otherwise (the joint method) the file needs at least
-    8 rows in all."""
-    path = Path(path)
+def _read_table(path: Path, columns: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Parse a CSV whose header names exactly `columns` (any order; the first is
+    `fixed_leg`): `(row numbers (n,), values (n, len(columns)))` in `columns` order, every
+    value a finite number and every `fixed_leg` a leg number 0-6."""
     text = _read_text(path)
     try:
         rows = list(csv.reader(_io.StringIO(text, newline="")))
@@ -191,27 +186,27 @@ def load_measurements(path: str | os.PathLike, *, require_groups: bool = True) -
     seen = set()
     for name in header:
         if name in seen:
-            raise InputError(f"{path}: row {header_row}: duplicate column {name!r}")
+            raise InputError(f"{path}: row {header_row}: duplicate column {name[:40]!r}")
         seen.add(name)
     for name in header:
-        if name not in MEASUREMENT_COLUMNS:
+        if name not in columns:
             raise InputError(
                 f"{path}: row {header_row}: unexpected column {name[:40]!r} (expected "
-                + ",".join(MEASUREMENT_COLUMNS)
+                + ",".join(columns)
                 + ")"
             )
-    for name in MEASUREMENT_COLUMNS:
+    for name in columns:
         if name not in seen:
             raise InputError(f"{path}: row {header_row}: missing column {name!r}")
     data = numbered[1:]
     if not data:
         raise InputError(f"{path}: no configuration rows after the header")
-    col = {name: header.index(name) for name in MEASUREMENT_COLUMNS}
-    values = np.empty((len(data), len(MEASUREMENT_COLUMNS)))
+    col = {name: header.index(name) for name in columns}
+    values = np.empty((len(data), len(columns)))
     for r, (row, fields) in enumerate(data):
         if len(fields) != len(header):
             raise InputError(f"{path}: row {row}: {len(fields)} fields, expected {len(header)}")
-        for c, name in enumerate(MEASUREMENT_COLUMNS):
+        for c, name in enumerate(columns):
             values[r, c] = _parse_number(path, row, name, fields[col[name]])
         leg = values[r, 0]
         if leg != int(leg) or not 0 <= leg <= 6:
@@ -219,28 +214,13 @@ def load_measurements(path: str | os.PathLike, *, require_groups: bool = True) -
                 f"{path}: row {row}, column fixed_leg: {fields[col['fixed_leg']][:40]!r} is "
                 "not a leg number 1-6 (or 0 for a free configuration)"
             )
-        q = values[r, 10:14]
-        norm = float(np.linalg.norm(q))
-        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-            raise InputError(
-                f"{path}: row {row}, columns qw,qx,qy,qz: quaternion norm {norm:.9g} is not 1 "
-                f"(tolerance {QUATERNION_NORM_TOLERANCE:g})"
-            )
-    row_numbers = np.array([n for n, _ in data])
-    fixed = values[:, 0].astype(np.int64)
-    commands = values[:, 1:7]
-    if not require_groups and len(data) < MIN_JOINT_CONFIGURATIONS:
-        raise InputError(
-            f"{path}: {len(data)} configurations; the joint method needs at least "
-            f"{MIN_JOINT_CONFIGURATIONS} (7 parameters a leg)"
-        )
+    return np.array([n for n, _ in data]), values
+
+
+def _check_groups(path, row_numbers, fixed, commands):
+    """Within each fixed-leg group the fixed leg's reading must be one value."""
     for leg in range(1, 7):
         rows_of_leg = np.flatnonzero(fixed == leg)
-        if require_groups and len(rows_of_leg) < MIN_CONFIGURATIONS:
-            raise InputError(
-                f"{path}: leg {leg}: {len(rows_of_leg)} configurations with fixed_leg={leg}; "
-                f"at least {MIN_CONFIGURATIONS} are needed (Lemma 1)"
-            )
         if len(rows_of_leg) == 0:
             continue
         reading = commands[rows_of_leg, leg - 1]
@@ -251,6 +231,42 @@ def load_measurements(path: str | os.PathLike, *, require_groups: bool = True) -
                 f"{path}: leg {leg}: the fixed leg's reading l{leg} varies within its group "
                 f"(row {first}: {reading[0]:.12g} m, row {other}: {reading[bad[0]]:.12g} m)"
             )
+
+
+def load_measurements(path: str | os.PathLike, *, require_groups: bool = True) -> Measurements:
+    """Read a measurements CSV with header `fixed_leg,l1..l6,x,y,z,qw,qx,qy,qz` (any column
+    order): one configuration a row, readings and position in metres, unit quaternion scalar
+    first; `fixed_leg` 1-6 for a fixed-leg group, 0 for a free configuration. Checks every
+    value, every quaternion's norm (within 1e-6 of 1; then normalised) and every leg group
+    (the fixed reading constant). With `require_groups` (the per-leg method), every leg needs
+    a group of at least 7 rows (Lemma 1); otherwise (the joint method) the file needs at least
+    8 rows in all."""
+    path = Path(path)
+    row_numbers, values = _read_table(path, MEASUREMENT_COLUMNS)
+    for r, row in enumerate(row_numbers):
+        q = values[r, 10:14]
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise InputError(
+                f"{path}: row {row}, columns qw,qx,qy,qz: quaternion norm {norm:.9g} is not 1 "
+                f"(tolerance {QUATERNION_NORM_TOLERANCE:g})"
+            )
+    fixed = values[:, 0].astype(np.int64)
+    commands = values[:, 1:7]
+    if not require_groups and len(row_numbers) < MIN_JOINT_CONFIGURATIONS:
+        raise InputError(
+            f"{path}: {len(row_numbers)} configurations; the joint method needs at least "
+            f"{MIN_JOINT_CONFIGURATIONS} (7 parameters a leg)"
+        )
+    if require_groups:
+        for leg in range(1, 7):
+            count = int(np.sum(fixed == leg))
+            if count < MIN_CONFIGURATIONS:
+                raise InputError(
+                    f"{path}: leg {leg}: {count} configurations with fixed_leg={leg}; "
+                    f"at least {MIN_CONFIGURATIONS} are needed (Lemma 1)"
+                )
+    _check_groups(path, row_numbers, fixed, commands)
     quats = values[:, 10:14] / np.linalg.norm(values[:, 10:14], axis=1, keepdims=True)
     rotation = np.asarray(jax.vmap(quaternion_to_matrix)(quats))
     return Measurements(
@@ -271,6 +287,40 @@ def save_measurements(measurements: Measurements, path: str | os.PathLike) -> No
     for i in range(fixed.shape[0]):
         nums = np.concatenate([cmds[i], trans[i], quats[i]])
         lines.append(f"{int(fixed[i])}," + ",".join(f"{v:.17g}" for v in nums))
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+# --- plans -------------------------------------------------------------------------------
+
+PLAN_COLUMNS = MEASUREMENT_COLUMNS[:7]
+
+
+def load_plan(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read a plan CSV, header `fixed_leg,l1..l6` (the measurements CSV's first columns):
+    `(fixed_leg (n,), commands (n, 6))`, readings in metres, every one positive, the fixed
+    reading constant within each group."""
+    path = Path(path)
+    row_numbers, values = _read_table(path, PLAN_COLUMNS)
+    fixed, commands = values[:, 0].astype(np.int64), values[:, 1:]
+    bad = np.argwhere(commands <= 0)
+    if len(bad):
+        r, c = bad[0]
+        raise InputError(
+            f"{path}: row {row_numbers[r]}, column l{c + 1}: leg reading {commands[r, c]:g} m "
+            "is not positive"
+        )
+    _check_groups(path, row_numbers, fixed, commands)
+    return fixed, commands
+
+
+def save_plan(fixed_leg: np.ndarray, commands: np.ndarray, path: str | os.PathLike) -> None:
+    """Write a plan CSV (the `load_plan` format), atomically, 17 significant digits."""
+    commands = np.asarray(commands, np.float64)
+    if not np.isfinite(commands).all():
+        raise ValueError("plan contains NaN or infinite values; nothing written")
+    lines = [",".join(PLAN_COLUMNS)]
+    for leg, row in zip(np.asarray(fixed_leg), commands):
+        lines.append(f"{int(leg)}," + ",".join(f"{v:.17g}" for v in row))
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 

@@ -113,6 +113,26 @@ def scaled_pose_noise(
     return so3_exp(unit_w * rotation_rad) @ rotation, translation + unit_e * position_m
 
 
+def measure_commands(
+    key: Array, geometry: Geometry, commands: Array, noise_half_widths: tuple[float, float]
+) -> tuple[Array, Array, Array]:
+    """Measure planned leg commands `(n, 6)` on the platform `geometry`: FK poses with
+    Table II-style uniform noise of half-widths `(rotation rad, position m)`. Returns
+    `(rotation (n, 3, 3), translation (n, 3), reached (n,))`; rows the platform cannot reach
+    have identity / zero poses and `reached` False. Pure and jit-friendly."""
+    fk = forward_kinematics(geometry, commands)
+    n = commands.shape[0]
+    kw, ke = jax.random.split(key)
+    w = jax.random.uniform(kw, (n, 3), minval=-1.0, maxval=1.0)
+    e = jax.random.uniform(ke, (n, 3), minval=-1.0, maxval=1.0)
+    rot = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
+    trans = jnp.where(fk.valid[:, None], fk.translation, 0.0)
+    rot, trans = jax.vmap(lambda w, e, r, t: scaled_pose_noise(w, e, r, t, *noise_half_widths))(
+        w, e, rot, trans
+    )
+    return rot, trans, fk.valid
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class ReachableDraws:

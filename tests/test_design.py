@@ -1,0 +1,269 @@
+"""Configuration design: implicit FK derivative, objectives, feasibility, the optimiser."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import stewart_jax as sj
+from stewart_jax import planning as D
+from stewart_jax.cli import main
+from stewart_jax.io import load_plan, save_plan
+from tests import reference as ref
+
+CONSTRAINTS = D.DesignConstraints()
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return sj.zhuang_roth_1993()
+
+
+@pytest.fixture(scope="module")
+def small_design(nominal):
+    kw = dict(objective="a-opt", restarts=2, steps=30)
+    return D.design(jax.random.PRNGKey(3), nominal, 7, **kw), kw
+
+
+def _central_difference(f, x, eps=1e-6):
+    x = np.asarray(x, np.float64)
+    cols = []
+    for i in range(x.size):
+        d = np.zeros_like(x)
+        d.flat[i] = eps
+        cols.append((np.asarray(f(x + d)) - np.asarray(f(x - d))) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+def test_implicit_fk_derivative_equals_finite_differences(nominal):
+    lengths = jnp.asarray(D.random_plan(jax.random.PRNGKey(0), nominal, 7).commands[10])
+
+    def pose(c):  # (12,): rotation's first two columns and translation
+        r, t = D.implicit_forward_kinematics(nominal, c)
+        return jnp.concatenate([r[:, 0], r[:, 1], t])
+
+    fwd = jax.jacfwd(pose)(lengths)
+    rev = jax.jacrev(pose)(lengths)
+    fd = _central_difference(pose, lengths)
+    np.testing.assert_allclose(fwd, fd, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(rev, fwd, rtol=1e-12, atol=1e-13)
+
+    def position_of_base(b):  # derivative with respect to the geometry too
+        g = sj.Geometry(b.reshape(6, 3), nominal.plate, nominal.offsets)
+        return D.implicit_forward_kinematics(g, lengths)[1]
+
+    b0 = np.asarray(nominal.base).ravel()
+    np.testing.assert_allclose(
+        jax.jacfwd(position_of_base)(jnp.asarray(b0)),
+        _central_difference(position_of_base, b0),
+        rtol=1e-6,
+        atol=1e-8,
+    )
+
+
+def test_implicit_fk_primal_is_the_fk_solution(nominal):
+    lengths = jnp.asarray(D.random_plan(jax.random.PRNGKey(1), nominal, 7).commands[:5])
+    r, t = jax.vmap(lambda c: D.implicit_forward_kinematics(nominal, c))(lengths)
+    np.testing.assert_allclose(sj.inverse_kinematics(nominal, r, t), lengths, atol=1e-12)
+
+
+@pytest.mark.parametrize("method", D.DESIGN_METHODS)
+def test_every_objective_has_a_finite_gradient(nominal, method):
+    plan = D.random_plan(jax.random.PRNGKey(2), nominal, 7, method)
+    poses = D.verification_poses(jax.random.PRNGKey(0), nominal, CONSTRAINTS, count=8)
+    sens = D.verification_sensitivity(nominal, poses)
+    for name in D.OBJECTIVES:
+
+        def f(c, name=name):
+            v = D.objective_values(nominal, c, plan.fixed_leg, method, D.noise_v(), sens)
+            return v[name]
+
+        value, grad = jax.value_and_grad(f)(jnp.asarray(plan.commands))
+        assert np.isfinite(float(value)), name
+        assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0), name
+
+
+def test_d_optimality_is_log_det_of_the_paper_jacobian(nominal):
+    """The objective against an independent numpy computation from eq. (13)."""
+    plan = D.random_plan(jax.random.PRNGKey(4), nominal, 8)
+    fk = sj.forward_kinematics(nominal, plan.commands)
+    sens = jnp.zeros((1, 3, 6, 7))
+    v = D.objective_values(nominal, plan.commands, plan.fixed_leg, "per-leg", D.noise_v(), sens)
+    x = np.asarray(sj.geometry.leg_parameters(nominal))
+    logdets, smin = [], []
+    for leg in range(6):
+        rows = slice(8 * leg, 8 * leg + 8)
+        jac = ref.eq13(x[leg], np.asarray(fk.rotation[rows]), np.asarray(fk.translation[rows]))
+        # the centred residual's Gram matrix is the pairwise one divided by m
+        gram = jac.T @ jac / 8
+        logdets.append(np.linalg.slogdet(gram)[1])
+        smin.append(np.sqrt(np.linalg.eigvalsh(gram)[0]))
+    np.testing.assert_allclose(float(v["d-opt"]), -np.mean(logdets) / 6, rtol=1e-9)
+    np.testing.assert_allclose(float(v["o3"]), -np.mean(np.log(smin)), rtol=1e-9)
+
+
+def test_predicted_parameter_error_matches_monte_carlo(nominal):
+    """a-opt's first-order covariance against the spread of actual per-leg identifications
+    of noisy measurements of one plan (noise V, 400 draws)."""
+    plan = D.random_plan(jax.random.PRNGKey(5), nominal, 10)
+    sens = jnp.zeros((1, 3, 6, 7))
+    v = D.objective_values(nominal, plan.commands, plan.fixed_leg, "per-leg", D.noise_v(), sens)
+    trials = 400
+    commands = np.broadcast_to(plan.commands, (trials,) + plan.commands.shape)
+    errors, reached = D.plan_parameter_errors(
+        jax.random.PRNGKey(6), nominal, commands, "per-leg", perturbation=(0.0, 0.0)
+    )
+    assert reached.min() == 1.0
+    measured = np.sqrt(np.mean(errors**2))
+    assert 0.85 < measured / float(v["a-opt"]) < 1.15
+
+
+def test_random_plans_are_feasible_structured_and_deterministic(nominal):
+    a = D.random_plans(jax.random.PRNGKey(7), nominal, 7, "per-leg", CONSTRAINTS, count=3)
+    b = D.random_plans(jax.random.PRNGKey(7), nominal, 7, "per-leg", CONSTRAINTS, count=3)
+    np.testing.assert_array_equal(a, b)
+    layout = D.plan_layout("per-leg", 7)
+    for plan in a:
+        assert np.asarray(D.feasible(nominal, plan, CONSTRAINTS)).all()
+        for leg in range(1, 7):
+            held = plan[layout == leg, leg - 1]
+            assert np.all(held == held[0])
+
+
+def test_feasibility_agrees_with_a_direct_check(nominal):
+    """`feasible` against numpy: angles and tilt from the FK pose, stroke box, condition
+    number, and reachability within the (untightened) limits on the perturbed platforms."""
+    c = D.DesignConstraints(joint_angle_rad=math.radians(70), max_tilt_rad=math.radians(20))
+    lo, hi = 0.99, 1.335  # some rows outside the tightened box
+    rows = np.asarray(jax.random.uniform(jax.random.PRNGKey(8), (3000, 6), minval=lo, maxval=hi))
+    ok = np.asarray(D.feasible(nominal, rows, c))
+    fk = sj.forward_kinematics(nominal, rows)
+    R, t, valid = np.asarray(fk.rotation), np.asarray(fk.translation), np.asarray(fk.valid)
+    base, plate = np.asarray(nominal.base), np.asarray(nominal.plate)
+    expect = valid & np.all((rows >= c.box[0]) & (rows <= c.box[1]), axis=1)
+    margin = c.angle_margin_rad
+    for k in np.flatnonzero(expect):
+        leg = (R[k] @ plate.T).T + t[k] - base  # base joint -> plate joint
+        d = leg / np.linalg.norm(leg, axis=1, keepdims=True)
+        z = R[k][:, 2]
+        angles = np.concatenate([np.arccos(d[:, 2]), np.arccos(d @ z)])
+        tilt = np.arccos(z[2])
+        u = -d
+        jac = -np.concatenate([np.cross((R[k] @ plate.T).T, u), u], axis=1)
+        expect[k] = (
+            angles.max() < c.joint_angle_rad - margin
+            and tilt < c.max_tilt_rad - margin
+            and np.linalg.cond(jac) < c.max_fk_condition
+        )
+    for i in range(c.robust_platforms):
+        other = sj.perturb_geometry(jax.random.PRNGKey(i), nominal, c.robust_m, c.robust_m)
+        limits = sj.WorkingMode(max_tilt_rad=c.max_tilt_rad, max_joint_angle_rad=c.joint_angle_rad)
+        expect &= np.asarray(sj.forward_kinematics(other, rows, mode=limits).valid)
+    assert 0.05 < expect.mean() < 0.95  # the check is not trivially all or nothing
+    np.testing.assert_array_equal(ok, expect)
+
+
+def test_design_returns_a_feasible_plan_better_than_its_start(nominal, small_design):
+    result, _ = small_design
+    plan = result.plan
+    assert plan.commands.shape == (42, 6)
+    assert np.asarray(D.feasible(nominal, plan.commands, CONSTRAINTS)).all()
+    lo, hi = CONSTRAINTS.box
+    assert plan.commands.min() >= lo and plan.commands.max() <= hi
+    for leg in range(1, 7):
+        held = plan.commands[plan.fixed_leg == leg, leg - 1]
+        assert np.all(held == held[0])
+    assert result.objective < 0.7 * result.start_objective
+    assert result.trace.shape == (31, 2) and np.all(np.isfinite(result.trace))
+    # the kept restart's trace ends at the reported objective (log scale for a-opt)
+    np.testing.assert_allclose(np.exp(result.trace[-1, result.restart]), result.objective)
+
+
+def test_design_is_deterministic_for_a_key(nominal, small_design):
+    result, kw = small_design
+    again = D.design(jax.random.PRNGKey(3), nominal, 7, **kw)
+    np.testing.assert_array_equal(again.plan.commands, result.plan.commands)
+    np.testing.assert_array_equal(again.trace, result.trace)
+
+
+def test_joint_design_improves_and_stays_feasible(nominal):
+    result = D.design(
+        jax.random.PRNGKey(4), nominal, 2, method="joint", objective="d-opt", restarts=2,
+        steps=20,
+    )  # fmt: skip
+    assert (result.plan.fixed_leg == 0).all() and result.plan.commands.shape == (12, 6)
+    assert np.asarray(D.feasible(nominal, result.plan.commands, CONSTRAINTS)).all()
+    assert result.objective < result.start_objective
+
+
+def test_designed_plan_beats_random_plans_in_monte_carlo(nominal, small_design):
+    """The point of the design: identified parameters closer to the truth (a small Monte
+    Carlo here; benchmarks/design.py runs 1000 trials)."""
+    result, _ = small_design
+    trials = 200
+    designed = np.broadcast_to(result.plan.commands, (trials,) + result.plan.commands.shape)
+    random = D.random_plans(jax.random.PRNGKey(9), nominal, 7, "per-leg", CONSTRAINTS, trials)
+    e_d, r_d = D.plan_parameter_errors(jax.random.PRNGKey(10), nominal, designed, "per-leg",
+                                       perturbation=(0.002, 0.002))  # fmt: skip
+    e_r, _ = D.plan_parameter_errors(jax.random.PRNGKey(10), nominal, random, "per-leg",
+                                     perturbation=(0.002, 0.002))  # fmt: skip
+    assert r_d.mean() > 0.99
+    ok_d, ok_r = np.isfinite(e_d), np.isfinite(e_r)
+    assert ok_d.mean() > 0.95
+    assert np.sqrt(np.mean(e_d[ok_d] ** 2)) * 3 < np.sqrt(np.mean(e_r[ok_r] ** 2))
+
+
+def test_plan_csv_round_trip_and_errors(tmp_path, nominal):
+    plan = D.random_plan(jax.random.PRNGKey(11), nominal, 7)
+    path = tmp_path / "plan.csv"
+    save_plan(plan.fixed_leg, plan.commands, path)
+    fixed, commands = load_plan(path)
+    np.testing.assert_array_equal(fixed, plan.fixed_leg)
+    np.testing.assert_array_equal(commands, plan.commands)
+    lines = path.read_text().splitlines()
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join([lines[0], lines[1].replace(lines[1].split(",")[3], "-1")]) + "\n")
+    with pytest.raises(sj.io.InputError, match=r"bad.csv: row 2, column l3: .* not positive"):
+        load_plan(bad)
+    bad.write_text("\n".join([lines[0], lines[1], "1" + lines[2][1:].replace(",1.", ",0.9", 1)]))
+    with pytest.raises(sj.io.InputError, match=r"leg 1: the fixed leg's reading l1 varies"):
+        load_plan(bad)
+
+
+def test_cli_design_then_simulate_the_plan(tmp_path, capsys):
+    plan = tmp_path / "plan.csv"
+    args = ["design", "--configurations", "7", "--restarts", "2", "--steps", "30",
+            "--seed", "3", "--output", str(plan)]  # fmt: skip
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "predicted RMS parameter error" in out
+    fixed, commands = load_plan(plan)
+    assert len(fixed) == 42 and np.asarray(D.feasible(sj.zhuang_roth_1993(), commands,
+                                                      CONSTRAINTS)).all()  # fmt: skip
+    sim = tmp_path / "sim"
+    assert main(["simulate", "--plan", str(plan), "--noise", "V", "--perturbation", "0.002",
+                 "--offset-perturbation", "0.002", "--output-dir", str(sim)]) == 0  # fmt: skip
+    m = sj.io.load_measurements(sim / "measurements.csv")
+    np.testing.assert_array_equal(m.commands, commands)
+    assert main(["calibrate", "--method", "per-leg", "--nominal", str(sim / "nominal.json"),
+                 "--measurements", str(sim / "measurements.csv"),
+                 "--output", str(tmp_path / "cal.json")]) == 0  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--configurations", "5"], "too few for the per-leg method"),
+        (["--configurations", "7", "--stroke", "1.3", "1.0"], "stroke: min 1.3 must be below"),
+        (["--configurations", "7", "--joint-angle", "100"], "joint_angle_rad"),
+        (["--configurations", "7", "--steps", "0"], "--steps: must be at least 1"),
+    ],
+)
+def test_cli_design_bad_arguments_exit_2_with_one_line(tmp_path, capsys, extra, message):
+    out = tmp_path / "plan.csv"
+    assert main(["design", "--output", str(out), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not out.exists()
