@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax import Array
+from tqdm import tqdm
 
 from .geometry import Geometry, as_float64, leg_parameters, perturb_geometry
 from .identification import identify_legs, leg_jacobian
@@ -629,8 +630,6 @@ def design(
         )(commands, opt_state)
 
     trace, moved, done = [], np.zeros(restarts), 0
-    from tqdm.auto import tqdm
-
     with tqdm(total=steps, desc="design", unit="step", disable=not progress) as bar:
         while done < steps:
             n = min(chunk, steps - done)
@@ -747,3 +746,67 @@ def plan_parameter_errors(
         errors.append(np.asarray(e))
         reached.append(np.asarray(r))
     return np.concatenate(errors), np.concatenate(reached)
+
+
+def compare_with_random(
+    key: Array,
+    nominal: Geometry,
+    configurations: int,
+    *,
+    method: str = "per-leg",
+    objective: str = "a-opt",
+    constraints: DesignConstraints = DesignConstraints(),
+    trials: int = 1000,
+    noise: str = "V",
+    perturbation: tuple[float, float] = (0.002, 0.002),
+    restarts: int = 8,
+    steps: int = 300,
+    progress: bool = False,
+) -> dict:
+    """Design a plan, then Monte Carlo it against uniformly random feasible plans with the
+    same configuration count and constraints (a fresh random plan per trial): per trial a
+    true platform (`perturbation`, m), Table II `noise`, identification by `method`.
+
+    Returns the designed result, the per-trial RMS parameter errors of both, and summary
+    numbers: RMS over trials (trials whose identification failed are counted and left out),
+    the ratio random / designed, medians, and the share of planned rows reached."""
+    k_design, k_random, k_mc = jax.random.split(key, 3)
+    result = design(k_design, nominal, configurations, method=method, objective=objective,
+                    constraints=constraints, restarts=restarts, steps=steps,
+                    progress=progress)  # fmt: skip
+    random = random_plans(k_random, nominal, configurations, method, constraints, trials)
+    designed = np.broadcast_to(result.plan.commands, (trials,) + result.plan.commands.shape)
+    err_d, reach_d = plan_parameter_errors(k_mc, nominal, designed, method, noise=noise,
+                                           perturbation=perturbation)  # fmt: skip
+    err_r, reach_r = plan_parameter_errors(k_mc, nominal, random, method, noise=noise,
+                                           perturbation=perturbation)  # fmt: skip
+
+    def rms(e):
+        ok = np.isfinite(e)
+        return float(np.sqrt(np.mean(e[ok] ** 2))), int((~ok).sum())
+
+    (rms_d, failed_d), (rms_r, failed_r) = rms(err_d), rms(err_r)
+    return {
+        "result": result,
+        "designed_errors": err_d,
+        "random_errors": err_r,
+        "summary": {
+            "method": method,
+            "objective": objective,
+            "configurations": int(len(result.plan.fixed_leg)),
+            "trials": trials,
+            "noise": noise,
+            "perturbation_m": list(perturbation),
+            "designed_rms_m": rms_d,
+            "random_rms_m": rms_r,
+            "ratio": rms_r / rms_d,
+            "designed_median_m": float(np.nanmedian(err_d)),
+            "random_median_m": float(np.nanmedian(err_r)),
+            "designed_failed_trials": failed_d,
+            "random_failed_trials": failed_r,
+            "designed_rows_reached": float(reach_d.mean()),
+            "random_rows_reached": float(reach_r.mean()),
+            "predicted_designed_rms_m": result.values["a-opt"],
+            "predicted_start_rms_m": result.start_values["a-opt"],
+        },
+    }

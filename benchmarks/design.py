@@ -1,0 +1,82 @@
+"""Designed vs random calibration configurations: a Monte Carlo at equal configuration count
+and the same constraints (issue: gradient-based configuration design).
+
+    python -m benchmarks.design [--quick]
+
+For each case, `stewart_jax.planning.compare_with_random` designs a plan (Adam, vmapped
+restarts) and runs 1000 trials (Table II noise V, true platforms within +-2 mm of the
+nominal): the designed plan against a fresh uniformly random feasible plan per trial.
+Writes benchmarks/design_results.json and benchmarks/design_results.md.
+"""
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax
+
+import stewart_jax as sj
+from stewart_jax.planning import compare_with_random
+
+HERE = Path(__file__).parent
+CASES = [  # (method, configurations, objective)
+    ("per-leg", 8, "a-opt"),
+    ("per-leg", 18, "a-opt"),
+    ("per-leg", 8, "d-opt"),
+    ("joint", 3, "a-opt"),
+]
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="200 trials, short designs")
+    args = parser.parse_args(argv)
+    trials, restarts, steps = (200, 4, 100) if args.quick else (1000, 8, 300)
+    nominal = sj.zhuang_roth_1993()
+    rows = []
+    for k, (method, m, objective) in enumerate(CASES):
+        t0 = time.perf_counter()
+        out = compare_with_random(jax.random.PRNGKey(k), nominal, m, method=method,
+                                  objective=objective, trials=trials, restarts=restarts,
+                                  steps=steps, progress=True)  # fmt: skip
+        s = out["summary"] | {"seconds": time.perf_counter() - t0}
+        rows.append(s)
+        print(
+            f"{method} M={m} {objective}: RMS parameter error designed {s['designed_rms_m']:.3g} m"
+            f" vs random {s['random_rms_m']:.3g} m: {s['ratio']:.1f}x ({s['seconds']:.0f} s)"
+        )
+    meta = {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{os.cpu_count()} {platform.machine()} cores ({jax.devices()[0].platform})",
+        "jax": jax.__version__,
+        "trials": trials,
+        "restarts": restarts,
+        "steps": steps,
+    }
+    (HERE / "design_results.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    lines = [
+        f"Measured {meta['date']} on {meta['machine']}, jax {meta['jax']}; {trials} trials a "
+        f"case, Table II noise V, true platforms within +-2 mm; design: {restarts} restarts x "
+        f"{steps} Adam steps.",
+        "",
+        "| method | configurations | objective | designed RMS error | random RMS error | ratio "
+        "| median ratio | rows reached (designed) | failed trials (designed / random) | time |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for s in rows:
+        lines.append(
+            f"| {s['method']} | {s['configurations']} | {s['objective']} | "
+            f"{s['designed_rms_m']:.3g} m | {s['random_rms_m']:.3g} m | {s['ratio']:.1f}x | "
+            f"{s['random_median_m'] / s['designed_median_m']:.1f}x | "
+            f"{100 * s['designed_rows_reached']:.2f} % | "
+            f"{s['designed_failed_trials']} / {s['random_failed_trials']} | {s['seconds']:.0f} s |"
+        )
+    (HERE / "design_results.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
