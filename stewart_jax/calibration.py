@@ -33,6 +33,7 @@ from .identification import (
     squared_leg_lengths,
 )
 from .joint import identify_joint
+from .kinematics import ANY_MODE
 from .lift import MIN_JOINT_LIFT, MIN_PER_LEG_LIFT, joint_lift, per_leg_lift
 from .measurement import Measurements
 from .uncertainty import chi_square_bounds, covariance, observability, predicted_pose_error
@@ -279,7 +280,10 @@ def calibrate(
             bounds = chi_square_bounds(fixed.shape[0] - 7)
     predicted = None
     if predict:
-        predicted = predicted_pose_error(geometry, jnp.asarray(cov), measurements.commands)
+        predicted = predicted_pose_error(  # FK from the measured poses: any frame
+            geometry, jnp.asarray(cov), measurements.commands, mode=ANY_MODE,
+            initial=(jnp.asarray(measurements.rotation), jnp.asarray(measurements.translation)),
+        )  # fmt: skip
     return Calibration(
         geometry=geometry,
         diagnostics=diag,

@@ -1,4 +1,5 @@
-"""`stewart-jax` command line: simulate, calibrate, design, reproduce. It only wires.
+"""`stewart-jax` command line: simulate, calibrate, verify, design, reproduce. It only
+wires.
 
 Bad input exits with status 2 and one line on stderr naming the file and the row, column or
 leg; nothing is written then, and no input is ever overwritten.
@@ -20,15 +21,18 @@ from . import __version__
 from .calibration import LIFT_CONDITION_LIMIT, METHODS, Calibration, calibrate
 from .geometry import perturb_geometry, zhuang_roth_1993
 from .io import (
+    UNITS,
     InputError,
     atomic_write_text,
-    geometry_to_dict,
     load_geometry,
-    load_measurements,
     load_plan,
+    load_targets,
+    load_transform,
+    read_campaign,
     save_geometry,
     save_measurements,
     save_plan,
+    save_point_measurements,
 )
 from .measurement import (
     NOISE_TYPES,
@@ -40,6 +44,8 @@ from .measurement import (
     simulate_measurements,
 )
 from .planning import DESIGN_METHODS, OBJECTIVES, DesignConstraints, design
+from .tracker import apply_transform, invert_transform, target_points
+from .verification import verification_residuals
 
 
 class _Parser(argparse.ArgumentParser):
@@ -167,11 +173,41 @@ def _summary(cal: Calibration) -> str:
     return "\n".join(lines)
 
 
+def _data_inputs(args) -> list[str]:
+    return [p for p in (args.measurements, args.targets, args.world_to_base) if p]
+
+
+def _read_data(args, require_groups: bool):
+    """The measurements of `--measurements` (poses, or target points with `--targets`), in
+    metres, mapped into {B} with `--world-to-base`; prints the rows a pose fit rejected."""
+    if args.max_fit_residual is not None and not args.max_fit_residual > 0:
+        raise InputError(f"--max-fit-residual: must be positive, got {args.max_fit_residual}")
+    targets = load_targets(args.targets, args.units) if args.targets else None
+    transform = load_transform(args.world_to_base, args.units) if args.world_to_base else None
+    campaign = read_campaign(
+        args.measurements, require_groups=require_groups, units=args.units, targets=targets,
+        max_fit_residual_m=args.max_fit_residual, world_to_base=transform,
+    )  # fmt: skip
+    if campaign.fit_rms_m is not None:
+        print(
+            f"pose fits of {len(campaign.rows)} rows to {len(targets)} targets: RMS residual "
+            f"median {np.median(campaign.fit_rms_m):.3g} m, max {campaign.fit_rms_m.max():.3g} m"
+        )
+    if campaign.rejected_rows:
+        rows = ", ".join(str(r) for r in campaign.rejected_rows[:20])
+        more = " ..." if len(campaign.rejected_rows) > 20 else ""
+        print(
+            f"rejected {len(campaign.rejected_rows)} rows with a pose-fit residual above "
+            f"{args.max_fit_residual:g} m: rows {rows}{more}"
+        )
+    return campaign
+
+
 def cmd_calibrate(args) -> int:
-    inputs = [args.measurements] + ([args.nominal] if args.nominal else [])
+    inputs = _data_inputs(args) + ([args.nominal] if args.nominal else [])
     out = _output_file(args.output, inputs)
-    nominal = load_geometry(args.nominal) if args.nominal else None
-    measurements = load_measurements(args.measurements, require_groups=args.method == "per-leg")
+    nominal = load_geometry(args.nominal, args.units) if args.nominal else None
+    measurements = _read_data(args, require_groups=args.method == "per-leg").measurements
     if args.pose_noise is not None and not all(np.isfinite(v) and v >= 0 for v in args.pose_noise):
         raise InputError(f"--pose-noise: expected two numbers >= 0, got {args.pose_noise}")
     try:
@@ -184,7 +220,8 @@ def cmd_calibrate(args) -> int:
     problems = cal.problems()
     if problems:
         raise InputError(f"{args.measurements}: " + "; ".join(problems))
-    if not all(np.isfinite(v).all() for v in geometry_to_dict(cal.geometry).values()):
+    g = cal.geometry
+    if not all(np.isfinite(np.asarray(v)).all() for v in (g.base, g.plate, g.offsets)):
         raise InputError(f"{args.measurements}: identification produced non-finite values")
     save_geometry(cal.geometry, out, diagnostics=_diagnostics_dict(cal))
     print(_summary(cal))
@@ -192,27 +229,116 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def cmd_verify(args) -> int:
+    inputs = [args.geometry] + _data_inputs(args)
+    out = _output_file(args.output, inputs) if args.output else None
+    geometry = load_geometry(args.geometry, args.units)
+    campaign = _read_data(args, require_groups=False)
+    m = campaign.measurements
+    errors = verification_residuals(geometry, m.commands, m.rotation, m.translation)
+    ok = np.asarray(errors.valid)
+    pos, rot = np.asarray(errors.position_m), np.asarray(errors.rotation_rad)
+    rows = campaign.rows
+    if not ok.any():
+        raise InputError(
+            f"{args.measurements}: the geometry {args.geometry} reaches none of the measured "
+            "configurations (wrong frame or units?)"
+        )
+
+    def stats(x):
+        x = x[ok]
+        return {"mean": float(x.mean()), "rms": float(np.sqrt(np.mean(x**2))),
+                "p95": float(np.percentile(x, 95)), "max": float(x.max())}  # fmt: skip
+
+    report = {
+        "units": "m, rad",
+        "rows": int(len(rows)),
+        "unreachable_rows": [int(r) for r in rows[~ok]],
+        "position_m": stats(pos),
+        "rotation_rad": stats(rot),
+        "per_row": [
+            {
+                "row": int(r),
+                "fixed_leg": int(f),
+                "position_m": _finite(p),
+                "rotation_rad": _finite(q),
+            }  # fmt: skip
+            for r, f, p, q in zip(rows, np.asarray(m.fixed_leg), pos, rot)
+        ],
+    }
+    worst = np.argsort(np.where(ok, pos, -np.inf))[::-1][:5]
+    p, q = report["position_m"], report["rotation_rad"]
+    print(f"verified {args.geometry} on {ok.sum()} of {len(rows)} configurations of "
+          f"{args.measurements}")  # fmt: skip
+    print(f"  position error:    mean {p['mean']:.3g} m, RMS {p['rms']:.3g} m, "
+          f"95 % {p['p95']:.3g} m, max {p['max']:.3g} m")  # fmt: skip
+    print(f"  orientation error: mean {q['mean']:.3g} rad, RMS {q['rms']:.3g} rad, "
+          f"95 % {q['p95']:.3g} rad, max {q['max']:.3g} rad")  # fmt: skip
+    print("  worst rows (position): " + ", ".join(f"row {rows[i]} {pos[i]:.3g} m" for i in worst))
+    if not ok.all():
+        print(f"  {int((~ok).sum())} rows the geometry cannot reach: rows "
+              + ", ".join(str(r) for r in rows[~ok][:20]))  # fmt: skip
+    if out is not None:
+        atomic_write_text(out, json.dumps(report, indent=2, allow_nan=False) + "\n")
+        print(f"wrote {out}")
+    return 0
+
+
 def cmd_simulate(args) -> int:
     files = ["nominal.json", "truth.json", "measurements.csv"]
-    inputs = [p for p in (args.nominal, args.plan) if p]
+    inputs = [
+        p for p in (args.nominal, args.plan, args.targets, args.world_to_base, args.truth) if p
+    ]
     out = _output_dir(args.output_dir, files, inputs)
-    nominal = load_geometry(args.nominal) if args.nominal else zhuang_roth_1993()
+    nominal = load_geometry(args.nominal, args.units) if args.nominal else zhuang_roth_1993()
     if args.configurations < 1:
         raise InputError(f"--configurations: must be at least 1, got {args.configurations}")
     if not args.span[0] < args.span[1]:
         raise InputError(f"--span: low {args.span[0]} must be below high {args.span[1]}")
     key_truth, key_meas = jax.random.split(jax.random.PRNGKey(args.seed))
-    truth = perturb_geometry(key_truth, nominal, args.perturbation, args.offset_perturbation)
+    if args.truth:  # measure a given platform (e.g. held-back data of an earlier run's)
+        truth = load_geometry(args.truth, args.units)
+    else:
+        truth = perturb_geometry(key_truth, nominal, args.perturbation, args.offset_perturbation)
     if args.plan:
         measurements, note = _measure_plan(args, key_meas, truth)
     else:
         measurements, note = _random_campaign(args, key_meas, truth)
+    points = None
+    if args.targets:
+        points = _tracker_points(args, key_meas, measurements)
+        note += f", {points.shape[1]} targets a row in the tracker frame ({args.units})"
+    elif args.tracker_noise is not None or args.world_to_base:
+        raise InputError("--tracker-noise and --world-to-base need --targets")
     out.mkdir(exist_ok=True)
     save_geometry(nominal, out / "nominal.json")
     save_geometry(truth, out / "truth.json")
-    save_measurements(measurements, out / "measurements.csv")
+    if points is None:
+        save_measurements(measurements, out / "measurements.csv")
+    else:
+        save_point_measurements(measurements.fixed_leg, measurements.commands, points,
+                                out / "measurements.csv", args.units)  # fmt: skip
     print(f"simulated {note} in {out}/: {', '.join(files)}")
     return 0
+
+
+def _tracker_points(args, key, measurements):
+    """What a tracker in frame {W} would read: each target at `R p_k + t` in {B}, mapped into
+    {W} (`--world-to-base` gives {W} -> {B}), plus Gaussian noise `--tracker-noise` (m,
+    per coordinate). The pose noise of `--noise` is not added on top."""
+    targets = load_targets(args.targets, args.units)
+    sigma = args.tracker_noise or 0.0
+    if not (np.isfinite(sigma) and sigma >= 0):
+        raise InputError(f"--tracker-noise: expected a number >= 0, got {args.tracker_noise}")
+    if args.noise != "none":
+        raise InputError("--noise is for pose measurements; with --targets use --tracker-noise")
+    rot, trans = np.asarray(measurements.rotation), np.asarray(measurements.translation)
+    if args.world_to_base:
+        base_to_world = invert_transform(load_transform(args.world_to_base, args.units))
+        rot, trans = apply_transform(base_to_world, rot, trans)
+    points = target_points(targets, rot, trans)
+    noise = np.asarray(jax.random.normal(jax.random.fold_in(key, 7), points.shape))
+    return points + sigma * noise
 
 
 def _random_campaign(args, key, truth):
@@ -332,6 +458,15 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def _data_arguments(p) -> None:
+    p.add_argument("--targets", help="targets JSON: the measurements are target points")
+    p.add_argument("--units", default="m", choices=list(UNITS),
+                   help="lengths in the input files (outputs are in metres)")  # fmt: skip
+    p.add_argument("--world-to-base", help="transform JSON {W} -> {B} for the measured poses")
+    p.add_argument("--max-fit-residual", type=float, metavar="M",
+                   help="reject rows whose pose-fit RMS residual exceeds this, m")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="stewart-jax",
@@ -357,7 +492,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="device pose noise, standard deviations per axis: weight the joint residuals",
     )
     p.add_argument("--max-iterations", type=int, default=100)
+    _data_arguments(p)
     p.set_defaults(run=cmd_calibrate)
+
+    p = sub.add_parser("verify", help="score a calibration on held-back measured configurations")
+    p.add_argument("--geometry", required=True, help="calibrated geometry JSON")
+    p.add_argument("--measurements", required=True, help="measurements CSV (poses or points)")
+    p.add_argument("--output", help="JSON report to write (per row and summarised)")
+    _data_arguments(p)
+    p.set_defaults(run=cmd_verify)
 
     p = sub.add_parser("simulate", help="simulate a fixed-leg measurement campaign")
     p.add_argument("--output-dir", required=True, help="directory for the three files")
@@ -372,6 +515,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--plan", help="plan CSV (stewart-jax design): measure these configurations instead"
     )
+    p.add_argument("--truth", help="true geometry JSON to measure (default: a perturbed nominal)")
+    p.add_argument("--targets", help="targets JSON: write target points as a tracker would")
+    p.add_argument("--tracker-noise", type=float, help="tracker point noise, m (std, per axis)")
+    p.add_argument("--world-to-base", help="transform JSON {W} -> {B}: where the tracker is")
+    p.add_argument("--units", default="m", choices=list(UNITS), help="lengths in the files")
     p.set_defaults(run=cmd_simulate)
 
     p = sub.add_parser("design", help="design the calibration configurations (a plan CSV)")

@@ -1,4 +1,5 @@
-"""Files: geometry JSON and measurement CSV, with checks that name what is wrong.
+"""Files: geometry, targets and transform JSON; measurement and plan CSV. Checks name what
+is wrong.
 
 Every problem with an input raises `InputError` (a `ValueError`) whose message is one line
 naming the file and the row, column or leg. Rows are numbered as in a spreadsheet: the
@@ -7,6 +8,7 @@ file in the same directory, then a rename), so an interrupted write leaves no pa
 """
 
 import csv
+import dataclasses
 import io as _io
 import json
 import math
@@ -21,6 +23,7 @@ from .geometry import Geometry
 from .identification import MIN_CONFIGURATIONS, MIN_JOINT_CONFIGURATIONS
 from .measurement import Measurements
 from .rotations import matrix_to_quaternion, quaternion_to_matrix
+from .tracker import apply_transform, fit_poses, target_layout_problem
 
 MEASUREMENT_COLUMNS = (
     "fixed_leg",
@@ -38,9 +41,12 @@ MEASUREMENT_COLUMNS = (
     "qy",
     "qz",
 )
+PLAN_COLUMNS = MEASUREMENT_COLUMNS[:7]
 QUATERNION_NORM_TOLERANCE = 1e-6
+MAX_ABS_VALUE = 1e6  # larger numbers in an input file are typos (or would overflow), not data
 FIXED_READING_TOLERANCE_M = 1e-9
-GEOMETRY_KEYS = ("base", "plate", "offsets", "diagnostics")
+GEOMETRY_KEYS = ("base", "plate", "offsets", "units", "diagnostics")
+UNITS = {"m": 1.0, "mm": 1e-3}  # metres per unit of an input file
 
 
 class InputError(ValueError):
@@ -90,8 +96,10 @@ def _float_array(path, key, value, shape):
         for j, v in enumerate(row):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise InputError(f"{where}[{j}]: not a number: {json.dumps(v)[:40]}")
-            if not math.isfinite(v):
-                raise InputError(f"{where}[{j}]: not finite: {v}")
+            if abs(v) > MAX_ABS_VALUE:  # before isfinite: a huge int cannot become a float
+                what = "not finite" if isinstance(v, float) and not math.isfinite(v) else (
+                    "out of range (|value| > 1e6)")  # fmt: skip
+                raise InputError(f"{where}[{j}]: {str(v)[:20]} is {what}")
         out.append([float(v) for v in row])
     arr = np.array(out, dtype=np.float64)
     return arr if len(shape) == 2 else arr[0]
@@ -101,10 +109,15 @@ def _finite_constant(token: str):
     raise ValueError(token)
 
 
-def load_geometry(path: str | os.PathLike) -> Geometry:
-    """Read a geometry JSON: `{"base": 6x[x,y,z], "plate": 6x[x,y,z], "offsets": [6]}`
-    (metres; `offsets` optional, default 0; a `"diagnostics"` object is ignored)."""
-    path = Path(path)
+def _units_scale(where, units) -> float:
+    if units not in UNITS:
+        raise InputError(f"{where}: unknown units {str(units)[:20]!r} (expected m or mm)")
+    return UNITS[units]
+
+
+def _load_json_object(path: Path, keys: tuple[str, ...], required: tuple[str, ...], units: str):
+    """A JSON object with only `keys`, all of `required`; returns `(doc, metres per unit)`,
+    the unit from the file's own `"units"` if present, else `units`."""
     text = _read_text(path)
     try:
         doc = json.loads(text, parse_constant=_finite_constant)
@@ -117,26 +130,36 @@ def load_geometry(path: str | os.PathLike) -> Geometry:
     except RecursionError:
         raise InputError(f"{path}: invalid JSON: nested too deeply") from None
     if not isinstance(doc, dict):
-        raise InputError(f'{path}: expected a JSON object with "base" and "plate"')
-    unknown = sorted(set(doc) - set(GEOMETRY_KEYS))
+        raise InputError(f"{path}: expected a JSON object with {', '.join(required)}")
+    unknown = sorted(set(doc) - set(keys))
     if unknown:
-        raise InputError(
-            f'{path}: unknown key "{unknown[0]}" (expected {", ".join(GEOMETRY_KEYS)})'
-        )
-    for key in ("base", "plate"):
+        raise InputError(f'{path}: unknown key "{unknown[0][:40]}" (expected {", ".join(keys)})')
+    for key in required:
         if key not in doc:
             raise InputError(f'{path}: missing key "{key}"')
+    if "units" in doc and not isinstance(doc["units"], str):
+        raise InputError(f'{path}: "units": expected "m" or "mm"')
+    return doc, _units_scale(f'{path}: "units"', doc.get("units", units))
+
+
+def load_geometry(path: str | os.PathLike, units: str = "m") -> Geometry:
+    """Read a geometry JSON: `{"base": 6x[x,y,z], "plate": 6x[x,y,z], "offsets": [6]}`
+    (`offsets` optional, default 0; a `"diagnostics"` object is ignored) in the file's
+    `"units"` ("m" or "mm"), or `units` when it names none. Returns metres."""
+    path = Path(path)
+    doc, scale = _load_json_object(path, GEOMETRY_KEYS, ("base", "plate"), units)
     base = _float_array(path, "base", doc["base"], (6, 3))
     plate = _float_array(path, "plate", doc["plate"], (6, 3))
     offsets = (
         _float_array(path, "offsets", doc["offsets"], (6,)) if "offsets" in doc else np.zeros(6)
     )
-    return Geometry(base=base, plate=plate, offsets=offsets)
+    return Geometry(base=base * scale, plate=plate * scale, offsets=offsets * scale)
 
 
 def geometry_to_dict(geometry: Geometry) -> dict:
-    """The geometry JSON object (metres) of `geometry`."""
+    """The geometry JSON object (metres, said in `"units"`) of `geometry`."""
     return {
+        "units": "m",
         "base": np.asarray(geometry.base, np.float64).tolist(),
         "plate": np.asarray(geometry.plate, np.float64).tolist(),
         "offsets": np.asarray(geometry.offsets, np.float64).tolist(),
@@ -166,6 +189,8 @@ def _parse_number(path, row, column, token):
         raise InputError(f"{where}: not a number: {token[:40]!r}") from None
     if not math.isfinite(value):
         raise InputError(f"{where}: not a finite number: {token[:40]!r}")
+    if abs(value) > MAX_ABS_VALUE:
+        raise InputError(f"{where}: {token[:40]!r} is out of range (|value| > {MAX_ABS_VALUE:g})")
     return value
 
 
@@ -233,26 +258,85 @@ def _check_groups(path, row_numbers, fixed, commands):
             )
 
 
-def load_measurements(path: str | os.PathLike, *, require_groups: bool = True) -> Measurements:
-    """Read a measurements CSV with header `fixed_leg,l1..l6,x,y,z,qw,qx,qy,qz` (any column
-    order): one configuration a row, readings and position in metres, unit quaternion scalar
-    first; `fixed_leg` 1-6 for a fixed-leg group, 0 for a free configuration. Checks every
-    value, every quaternion's norm (within 1e-6 of 1; then normalised) and every leg group
-    (the fixed reading constant). With `require_groups` (the per-leg method), every leg needs
-    a group of at least 7 rows (Lemma 1); otherwise (the joint method) the file needs at least
-    8 rows in all."""
+@dataclasses.dataclass(frozen=True)
+class Campaign:
+    """A measurements file as read: the measurements (metres, poses in the frame the file's
+    poses or points are in, or in {B} after a world-to-base transform), their spreadsheet
+    row numbers, and for a target-point file each row's pose-fit RMS residual (m) and the
+    rows rejected for a residual above the threshold."""
+
+    measurements: Measurements
+    rows: np.ndarray
+    fit_rms_m: np.ndarray | None = None
+    rejected_rows: tuple[int, ...] = ()
+
+
+def read_campaign(
+    path: str | os.PathLike,
+    *,
+    require_groups: bool = True,
+    units: str = "m",
+    targets: np.ndarray | None = None,
+    max_fit_residual_m: float | None = None,
+    world_to_base: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Campaign:
+    """Read a measurements CSV of either kind:
+
+    - poses: header `fixed_leg,l1..l6,x,y,z,qw,qx,qy,qz` (any column order);
+    - target points: `fixed_leg,l1..l6` and `tk_x,tk_y,tk_z` for each target k = 1..K of
+      `targets (K, 3)` (in {P}, metres, from `load_targets`), measured in the tracker frame;
+      each row's pose is the SVD rigid fit of the targets to its points, and a row whose fit
+      RMS residual exceeds `max_fit_residual_m` is rejected (listed in `rejected_rows`).
+
+    Lengths in the file are in `units` ("m" or "mm"); `fixed_leg` is 1-6 for a fixed-leg
+    group, 0 for a free configuration. Checks every value, every quaternion's norm (within
+    1e-6 of 1; then normalised) and every leg group (the fixed reading constant). With
+    `require_groups` (the per-leg method), every leg needs a group of at least 7 rows
+    (Lemma 1); otherwise (the joint method) at least 8 rows in all. `world_to_base` `(R, t)`
+    maps the poses into {B}."""
     path = Path(path)
-    row_numbers, values = _read_table(path, MEASUREMENT_COLUMNS)
-    for r, row in enumerate(row_numbers):
-        q = values[r, 10:14]
-        norm = float(np.linalg.norm(q))
-        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-            raise InputError(
-                f"{path}: row {row}, columns qw,qx,qy,qz: quaternion norm {norm:.9g} is not 1 "
-                f"(tolerance {QUATERNION_NORM_TOLERANCE:g})"
-            )
+    scale = _units_scale("--units", units)
+    header = _header(path)
+    if targets is None:
+        if "t1_x" in header:
+            raise InputError(f"{path}: target-point columns (t1_x, ...) need a targets file")
+        columns = MEASUREMENT_COLUMNS
+    else:
+        if "qw" in header:
+            raise InputError(f"{path}: pose columns (x, y, z, qw, ...) with a targets file "
+                             "given; a targets file is for target-point measurements")  # fmt: skip
+        columns = PLAN_COLUMNS + target_columns(len(targets))
+    row_numbers, values = _read_table(path, columns)
     fixed = values[:, 0].astype(np.int64)
-    commands = values[:, 1:7]
+    commands = values[:, 1:7] * scale
+    _check_groups(path, row_numbers, fixed, commands)
+    fit_rms, rejected = None, ()
+    if targets is None:
+        for r, row in enumerate(row_numbers):
+            norm = float(np.linalg.norm(values[r, 10:14]))
+            if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+                raise InputError(
+                    f"{path}: row {row}, columns qw,qx,qy,qz: quaternion norm {norm:.9g} is "
+                    f"not 1 (tolerance {QUATERNION_NORM_TOLERANCE:g})"
+                )
+        quats = values[:, 10:14] / np.linalg.norm(values[:, 10:14], axis=1, keepdims=True)
+        rotation = np.asarray(jax.vmap(quaternion_to_matrix)(quats))
+        translation = values[:, 7:10] * scale
+    else:
+        points = values[:, 7:].reshape(len(values), len(targets), 3) * scale
+        rotation, translation, fit_rms = fit_poses(targets, points)
+        if max_fit_residual_m is not None:
+            bad = fit_rms > max_fit_residual_m
+            rejected = tuple(int(r) for r in row_numbers[bad])
+            keep = ~bad
+            row_numbers, fixed, commands = row_numbers[keep], fixed[keep], commands[keep]
+            rotation, translation, fit_rms = rotation[keep], translation[keep], fit_rms[keep]
+            if not len(row_numbers):
+                raise InputError(
+                    f"{path}: every row's pose-fit residual exceeds {max_fit_residual_m:g} m"
+                )
+    if world_to_base is not None:
+        rotation, translation = apply_transform(world_to_base, rotation, translation)
     if not require_groups and len(row_numbers) < MIN_JOINT_CONFIGURATIONS:
         raise InputError(
             f"{path}: {len(row_numbers)} configurations; the joint method needs at least "
@@ -263,15 +347,36 @@ def load_measurements(path: str | os.PathLike, *, require_groups: bool = True) -
             count = int(np.sum(fixed == leg))
             if count < MIN_CONFIGURATIONS:
                 raise InputError(
-                    f"{path}: leg {leg}: {count} configurations with fixed_leg={leg}; "
-                    f"at least {MIN_CONFIGURATIONS} are needed (Lemma 1)"
+                    f"{path}: leg {leg}: {count} configurations with fixed_leg={leg}"
+                    + (" after rejecting rows" if rejected else "")
+                    + f"; at least {MIN_CONFIGURATIONS} are needed (Lemma 1)"
                 )
-    _check_groups(path, row_numbers, fixed, commands)
-    quats = values[:, 10:14] / np.linalg.norm(values[:, 10:14], axis=1, keepdims=True)
-    rotation = np.asarray(jax.vmap(quaternion_to_matrix)(quats))
-    return Measurements(
-        fixed_leg=fixed, commands=commands, rotation=rotation, translation=values[:, 7:10]
-    )
+    m = Measurements(fixed_leg=fixed, commands=commands, rotation=rotation,
+                     translation=translation)  # fmt: skip
+    return Campaign(m, row_numbers, fit_rms, rejected)
+
+
+def load_measurements(
+    path: str | os.PathLike, *, require_groups: bool = True, units: str = "m"
+) -> Measurements:
+    """Read a pose measurements CSV (see `read_campaign`): header
+    `fixed_leg,l1..l6,x,y,z,qw,qx,qy,qz`, one configuration a row, readings and position in
+    `units`, unit quaternion scalar first. Returns metres."""
+    return read_campaign(path, require_groups=require_groups, units=units).measurements
+
+
+def target_columns(count: int) -> tuple[str, ...]:
+    """`t1_x, t1_y, t1_z, ..., tK_z` for `count` targets."""
+    return tuple(f"t{k}_{c}" for k in range(1, count + 1) for c in "xyz")
+
+
+def _header(path: Path) -> list[str]:
+    text = _read_text(path)
+    for line in _io.StringIO(text, newline=""):
+        fields = [f.strip() for f in line.split(",")]
+        if any(fields):
+            return fields
+    return []
 
 
 def save_measurements(measurements: Measurements, path: str | os.PathLike) -> None:
@@ -290,9 +395,99 @@ def save_measurements(measurements: Measurements, path: str | os.PathLike) -> No
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
-# --- plans -------------------------------------------------------------------------------
+# --- targets and frames ----------------------------------------------------------------
 
-PLAN_COLUMNS = MEASUREMENT_COLUMNS[:7]
+TARGETS_KEYS = ("targets", "units", "tool_to_plate")
+TRANSFORM_KEYS = ("matrix", "quaternion", "translation", "units")
+ORTHONORMAL_TOLERANCE = 1e-6
+
+
+def _point_list(path, key, value):
+    if not isinstance(value, list) or not value:
+        raise InputError(f'{path}: "{key}": expected a list of [x, y, z] points')
+    return _float_array(path, key, value, (len(value), 3))
+
+
+def load_transform(path: str | os.PathLike, units: str = "m") -> tuple[np.ndarray, np.ndarray]:
+    """Read a rigid transform JSON, `{"matrix": 4x4}` (homogeneous, rotation part
+    orthonormal with determinant +1, last row 0 0 0 1) or `{"quaternion": [w, x, y, z],
+    "translation": [x, y, z]}`, translation in the file's `"units"` or `units`. Returns
+    `(R (3, 3), t (3,))` with t in metres; it maps a point `x` to `R x + t`."""
+    path = Path(path)
+    doc, scale = _load_json_object(path, TRANSFORM_KEYS, (), units)
+    return _transform_from(path, "", doc, scale)
+
+
+def _transform_from(path, prefix, doc, scale):
+    if not isinstance(doc, dict):
+        raise InputError(f'{path}: "{prefix.rstrip(".")}": expected an object with "matrix" or '
+                         '"quaternion" and "translation"')  # fmt: skip
+    unknown = sorted(set(doc) - set(TRANSFORM_KEYS))
+    if unknown:
+        raise InputError(f'{path}: unknown key "{prefix}{unknown[0][:40]}"')
+    if "matrix" in doc:
+        if "quaternion" in doc or "translation" in doc:
+            raise InputError(f'{path}: give "{prefix}matrix" or "{prefix}quaternion" and '
+                             f'"{prefix}translation", not both')  # fmt: skip
+        m = _float_array(path, prefix + "matrix", doc["matrix"], (4, 4))
+        if np.abs(m[3] - [0, 0, 0, 1]).max() > 0:
+            raise InputError(f'{path}: "{prefix}matrix": last row must be 0, 0, 0, 1')
+        r, t = m[:3, :3], m[:3, 3]
+        if np.abs(r.T @ r - np.eye(3)).max() > ORTHONORMAL_TOLERANCE or np.linalg.det(r) < 0:
+            raise InputError(
+                f'{path}: "{prefix}matrix": the 3x3 part is not a rotation (orthonormal, '
+                f"determinant +1, tolerance {ORTHONORMAL_TOLERANCE:g})"
+            )
+    elif "quaternion" in doc and "translation" in doc:
+        q = _float_array(path, prefix + "quaternion", doc["quaternion"], (4,))
+        t = _float_array(path, prefix + "translation", doc["translation"], (3,))
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise InputError(f'{path}: "{prefix}quaternion": norm {norm:.9g} is not 1')
+        r = np.asarray(quaternion_to_matrix(q / norm))
+    else:
+        raise InputError(f'{path}: expected "{prefix}matrix", or "{prefix}quaternion" and '
+                         f'"{prefix}translation"')  # fmt: skip
+    return r, t * scale
+
+
+def load_targets(path: str | os.PathLike, units: str = "m") -> np.ndarray:
+    """Read a targets JSON: `{"targets": [[x, y, z], ...]}`, the positions of the plate's
+    measured targets in {P} (at least 3, not collinear), in the file's `"units"` or
+    `units`; with `"tool_to_plate"` (a transform object as in `load_transform`, translation
+    in the same units) the targets are given in a tool frame {T} and mapped into {P}.
+    Returns `(K, 3)` metres."""
+    path = Path(path)
+    doc, scale = _load_json_object(path, TARGETS_KEYS, ("targets",), units)
+    targets = _point_list(path, "targets", doc["targets"]) * scale
+    if "tool_to_plate" in doc:
+        r, t = _transform_from(path, "tool_to_plate.", doc["tool_to_plate"], scale)
+        targets = targets @ r.T + t
+    problem = target_layout_problem(targets)
+    if problem:
+        raise InputError(f'{path}: "targets": {problem}')
+    return targets
+
+
+def save_point_measurements(
+    fixed_leg, commands, points, path: str | os.PathLike, units: str = "m"
+) -> None:
+    """Write a target-point measurements CSV (`fixed_leg,l1..l6,t1_x..tK_z`), lengths in
+    `units`, atomically; refuses NaN or infinite values."""
+    scale = _units_scale("units", units)
+    commands = np.asarray(commands, np.float64) / scale
+    points = np.asarray(points, np.float64) / scale
+    if not (np.isfinite(commands).all() and np.isfinite(points).all()):
+        raise ValueError("measurements contain NaN or infinite values; nothing written")
+    k = points.shape[1]
+    lines = [",".join(PLAN_COLUMNS + target_columns(k))]
+    for leg, c, w in zip(np.asarray(fixed_leg), commands, points):
+        nums = np.concatenate([c, w.ravel()])
+        lines.append(f"{int(leg)}," + ",".join(f"{v:.17g}" for v in nums))
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+# --- plans -------------------------------------------------------------------------------
 
 
 def load_plan(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:

@@ -48,6 +48,11 @@ class WorkingMode:
     )
 
 
+# No working-mode test at all: for FK continued from a known (measured) pose, in any frame
+# (e.g. a tracker frame whose z-axis is not the base normal).
+ANY_MODE = WorkingMode(min_height_m=-math.inf, max_tilt_rad=math.pi, max_joint_angle_rad=math.pi)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class ForwardKinematics:

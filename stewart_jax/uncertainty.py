@@ -68,8 +68,8 @@ def _pose_sensitivity(geometry, lengths, rotation, translation):
 
 
 @functools.partial(jax.jit, static_argnames=("samples", "mode"))
-def _pose_error_draws(geometry, covariances, commands, key, samples, mode):
-    fk = forward_kinematics(geometry, commands, mode=mode)
+def _pose_error_draws(geometry, covariances, commands, initial, key, samples, mode):
+    fk = forward_kinematics(geometry, commands, initial, mode=mode)
     safe_r = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
     safe_t = jnp.where(fk.valid[:, None], fk.translation, 0.0)
     sens = jax.vmap(lambda c, r, t: _pose_sensitivity(geometry, c, r, t))(commands, safe_r, safe_t)
@@ -91,15 +91,18 @@ def predicted_pose_error(
     key: Array | None = None,
     samples: int = 2000,
     mode: WorkingMode = WorkingMode(),
+    initial: tuple[Array, Array] | None = None,
 ) -> dict:
     """Predicted verification error of `geometry` at leg commands `(n, 6)` given per-leg
     parameter covariances `(6, 7, 7)` (`[b, p, Δl]`): mean and 95 % bound of the position
     error (m) and of the orientation error (rad), by sampling the propagated pose covariance
-    (`samples` Gaussian draws per command set, a fixed key by default)."""
+    (`samples` Gaussian draws per command set, a fixed key by default). `initial` poses
+    (e.g. the measured ones, with `mode=ANY_MODE` for data in any frame) start the FK."""
     key = jax.random.PRNGKey(0) if key is None else key
     valid, pos, rot = _pose_error_draws(
-        geometry, jnp.asarray(covariances), jnp.asarray(commands, jnp.float64), key, samples, mode
-    )
+        geometry, jnp.asarray(covariances), jnp.asarray(commands, jnp.float64), initial, key,
+        samples, mode,
+    )  # fmt: skip
     ok = np.asarray(valid)
     if not ok.any():
         return {"poses": 0}

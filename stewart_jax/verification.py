@@ -14,7 +14,7 @@ from jax import Array
 
 from .batching import vmap_leading
 from .geometry import Geometry
-from .kinematics import WorkingMode, forward_kinematics
+from .kinematics import ANY_MODE, WorkingMode, forward_kinematics
 from .rotations import rotation_angle
 
 
@@ -74,3 +74,24 @@ def pose_errors(
     """
     a = forward_kinematics(reference, commands, mode=mode)
     return pose_errors_from(a.rotation, a.translation, geometry, commands, mode=mode)
+
+
+@jax.jit
+def verification_residuals(
+    geometry: Geometry, commands: Array, rotation: Array, translation: Array
+) -> PoseErrors:
+    """How far measured poses `(rotation (n, 3, 3), translation (n, 3))` are from where the
+    calibrated `geometry` puts the plate for their leg commands `(n, 6)`: FK under
+    `geometry` from each measured pose, then the position distance (m) and the angle of the
+    relative rotation (rad). Frame-agnostic: geometry and poses must share a frame."""
+    fk = forward_kinematics(
+        geometry, commands, (rotation, translation), mode=ANY_MODE
+    )  # continued from the measured pose
+    position = jnp.linalg.norm(fk.translation - translation, axis=-1)
+    angle = jax.vmap(rotation_angle)(jnp.swapaxes(rotation, -1, -2) @ fk.rotation)
+    nan = jnp.nan
+    return PoseErrors(
+        position_m=jnp.where(fk.valid, position, nan),
+        rotation_rad=jnp.where(fk.valid, angle, nan),
+        valid=fk.valid,
+    )

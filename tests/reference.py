@@ -81,3 +81,25 @@ def fk_scipy(base, plate, offsets, lengths, x0):
 
     sol = least_squares(res, x0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     return Rotation.from_rotvec(sol.x[:3]).as_matrix(), sol.x[3:], np.max(np.abs(sol.fun))
+
+
+def horn_fit(targets, points):
+    """Absolute orientation by Horn's (1987) unit-quaternion method, an algorithm
+    independent of the SVD one: `points ≈ R targets + t` for one row."""
+    p0, w0 = targets.mean(0), points.mean(0)
+    s = (targets - p0).T @ (points - w0)  # s[a, b] = sum p_a w_b
+    (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = s
+    n = np.array([
+        [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
+        [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
+        [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
+        [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
+    ])  # fmt: skip
+    q = np.linalg.eigh(n)[1][:, -1]
+    w, x, y, z = q
+    r = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+    return r, w0 - r @ p0
