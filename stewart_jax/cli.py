@@ -577,6 +577,9 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as e:
         print(f"stewart-jax: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `stewart-jax verify ... | head`: stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":
