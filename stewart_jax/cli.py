@@ -203,11 +203,21 @@ def _read_data(args, require_groups: bool):
     return campaign
 
 
+def _fit_dict(campaign) -> dict:
+    """Per-row pose-fit residuals of a target-point file, for the JSON outputs."""
+    return {
+        "rows": [int(r) for r in campaign.rows],
+        "rms_residual_m": [_finite(v) for v in campaign.fit_rms_m],
+        "rejected_rows": list(campaign.rejected_rows),
+    }
+
+
 def cmd_calibrate(args) -> int:
     inputs = _data_inputs(args) + ([args.nominal] if args.nominal else [])
     out = _output_file(args.output, inputs)
     nominal = load_geometry(args.nominal, args.units) if args.nominal else None
-    measurements = _read_data(args, require_groups=args.method == "per-leg").measurements
+    campaign = _read_data(args, require_groups=args.method == "per-leg")
+    measurements = campaign.measurements
     if args.pose_noise is not None and not all(np.isfinite(v) and v >= 0 for v in args.pose_noise):
         raise InputError(f"--pose-noise: expected two numbers >= 0, got {args.pose_noise}")
     try:
@@ -223,7 +233,10 @@ def cmd_calibrate(args) -> int:
     g = cal.geometry
     if not all(np.isfinite(np.asarray(v)).all() for v in (g.base, g.plate, g.offsets)):
         raise InputError(f"{args.measurements}: identification produced non-finite values")
-    save_geometry(cal.geometry, out, diagnostics=_diagnostics_dict(cal))
+    diagnostics = _diagnostics_dict(cal)
+    if campaign.fit_rms_m is not None:
+        diagnostics["pose_fit"] = _fit_dict(campaign)
+    save_geometry(cal.geometry, out, diagnostics=diagnostics)
     print(_summary(cal))
     print(f"wrote {out}")
     return 0
@@ -266,6 +279,8 @@ def cmd_verify(args) -> int:
             for r, f, p, q in zip(rows, np.asarray(m.fixed_leg), pos, rot)
         ],
     }
+    if campaign.fit_rms_m is not None:
+        report["pose_fit"] = _fit_dict(campaign)
     worst = np.argsort(np.where(ok, pos, -np.inf))[::-1][:5]
     p, q = report["position_m"], report["rotation_rad"]
     print(f"verified {args.geometry} on {ok.sum()} of {len(rows)} configurations of "

@@ -120,6 +120,9 @@ def test_tracker_campaign_calibrates_and_verifies_end_to_end(tracker_campaign, c
     rep = json.loads(report.read_text())
     assert rep["rows"] == 108 and not rep["unreachable_rows"] and len(rep["per_row"]) == 108
     assert rep["position_m"]["mean"] < 1e-4  # 10 µm point noise
+    fit = json.loads((d / "cal.json").read_text())["diagnostics"]["pose_fit"]
+    assert len(fit["rms_residual_m"]) == 108 and max(fit["rms_residual_m"]) < 5e-5
+    assert rep["pose_fit"]["rows"][0] == 2 and not rep["pose_fit"]["rejected_rows"]
     # the uncalibrated nominal is centimetres off on the same held-back data
     assert main(["verify", "--geometry", str(d / "cal" / "nominal.json"), "--measurements",
                  str(d / "held" / "measurements.csv"), "--output", str(d / "v0.json"),
