@@ -11,6 +11,7 @@ converged solution of least cost, so a far-off or missing nominal does no harm.
 """
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +34,6 @@ from .identification import (
     squared_leg_lengths,
 )
 from .joint import identify_joint
-from .kinematics import ANY_MODE
 from .lift import MIN_JOINT_LIFT, MIN_PER_LEG_LIFT, joint_lift, per_leg_lift
 from .measurement import Measurements
 from .uncertainty import chi_square_bounds, covariance, observability, predicted_pose_error
@@ -173,6 +173,34 @@ def _add_lift(starts, names, lift, needed):
     return cond
 
 
+# One compiled computation per step (an eager `vmap` would dispatch, and at a cold start
+# compile, every primitive on its own).
+_per_leg_lifts = jax.jit(jax.vmap(per_leg_lift))
+
+
+@functools.partial(jax.jit, static_argnames=("max_iterations",))
+def _per_leg_from_starts(starts, rot, trans, mask, fixed, max_iterations):
+    solve = lambda x0: identify_legs(x0, rot, trans, mask, fixed, max_iterations)  # noqa: E731
+    return jax.vmap(solve)(starts)
+
+
+@jax.jit
+def _joint_lifts(rot, trans, cmds, mask):
+    return jax.vmap(lambda c: joint_lift(rot, trans, c, mask), in_axes=1)(cmds)
+
+
+@functools.partial(jax.jit, static_argnames=("max_iterations",))
+def _joint_from_starts(starts, rot, trans, cmds, mask, noise, max_iterations):
+    solve = lambda x0: identify_joint(x0, rot, trans, cmds, mask, noise, max_iterations)  # noqa: E731
+    return jax.vmap(solve)(starts)
+
+
+@functools.partial(jax.jit, static_argnames=("known_noise",))
+def _joint_covariances(jac, res, known_noise):
+    n = jac.shape[1]
+    return jax.vmap(lambda j, r: covariance(j, r, n, known_noise))(jac, res)
+
+
 def _per_leg(nominal, measurements, max_iterations, with_covariance=True):
     rot, trans, mask, fixed = group_by_leg(measurements)
     counts = mask.sum(axis=1)
@@ -180,12 +208,13 @@ def _per_leg(nominal, measurements, max_iterations, with_covariance=True):
     if nominal is not None:
         starts.append(np.asarray(leg_parameters(nominal)))
         names.append("nominal")
-    lift = jax.vmap(per_leg_lift)(rot, trans, mask) if counts.min() >= MIN_PER_LEG_LIFT else None
+    lift = _per_leg_lifts(rot, trans, mask) if counts.min() >= MIN_PER_LEG_LIFT else None
     lift_cond = _add_lift(
         starts, names, lift, f"{MIN_PER_LEG_LIFT} configurations in every leg group"
     )
-    solve = jax.vmap(lambda x0: identify_legs(x0, rot, trans, mask, fixed, max_iterations))
-    x, offsets, diag = solve(jnp.asarray(np.stack(starts)))
+    x, offsets, diag = _per_leg_from_starts(
+        np.stack(starts), rot, trans, mask, fixed, max_iterations
+    )
     pick = _best(np.asarray(diag.cost), np.asarray(diag.converged))
     x, offsets, diag = _take((x, offsets, diag), pick)
     cov = None  # not needed when the estimate only starts the joint method
@@ -196,11 +225,11 @@ def _per_leg(nominal, measurements, max_iterations, with_covariance=True):
 
 
 def _joint(nominal, measurements, per_leg, pose_noise, max_iterations):
-    rot = jnp.asarray(measurements.rotation)
-    trans = jnp.asarray(measurements.translation)
-    cmds = jnp.asarray(measurements.commands)
+    rot = np.asarray(measurements.rotation, np.float64)
+    trans = np.asarray(measurements.translation, np.float64)
+    cmds = np.asarray(measurements.commands, np.float64)
     n = rot.shape[0]
-    mask = jnp.ones(n)
+    mask = np.ones(n)
     starts, names = [], []
     if per_leg is not None:
         starts.append(np.asarray(joint_parameters(per_leg)))
@@ -210,14 +239,15 @@ def _joint(nominal, measurements, per_leg, pose_noise, max_iterations):
         names.append("nominal")
     lift = None
     if n >= MIN_JOINT_LIFT:
-        lift = jax.vmap(lambda c: joint_lift(rot, trans, c, mask), in_axes=1)(cmds)
+        lift = _joint_lifts(rot, trans, cmds, mask)
     lift_cond = _add_lift(starts, names, lift, f"{MIN_JOINT_LIFT} configurations")
-    noise = None if pose_noise is None else jnp.asarray(pose_noise, jnp.float64)
-    solve = jax.vmap(lambda x0: identify_joint(x0, rot, trans, cmds, mask, noise, max_iterations))
-    x, diag, jac, res = solve(jnp.asarray(np.stack(starts)))
+    noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
+    x, diag, jac, res = _joint_from_starts(
+        np.stack(starts), rot, trans, cmds, mask, noise, max_iterations
+    )
     pick = _best(np.asarray(diag.cost), np.asarray(diag.converged))
     x, diag, jac, res = _take((x, diag, jac, res), pick)
-    cov = np.asarray(jax.vmap(lambda j, r: covariance(j, r, n, noise is not None))(jac, res))
+    cov = np.asarray(_joint_covariances(jac, res, noise is not None))
     geometry = from_joint_parameters(x)
     chi2 = None if noise is None else np.asarray(diag.cost) / (n - 7)
     return geometry, diag, cov, tuple(names[k] for k in pick), lift_cond, chi2
@@ -280,9 +310,9 @@ def calibrate(
             bounds = chi_square_bounds(fixed.shape[0] - 7)
     predicted = None
     if predict:
-        predicted = predicted_pose_error(  # FK from the measured poses: any frame
-            geometry, jnp.asarray(cov), measurements.commands, mode=ANY_MODE,
-            initial=(jnp.asarray(measurements.rotation), jnp.asarray(measurements.translation)),
+        predicted = predicted_pose_error(  # at the measured poses: any frame, no FK solve
+            geometry, cov, measurements.commands,
+            poses=(measurements.rotation, measurements.translation),
         )  # fmt: skip
     return Calibration(
         geometry=geometry,

@@ -98,10 +98,12 @@ def perturb_geometry(
 
 def as_float64(geometry: Geometry) -> Geometry:
     """`geometry` with float64 arrays, after checking the shapes: base and plate `(6, 3)`,
-    offsets `(6,)`. Raises `ValueError` (at trace time under jit) on a wrong shape."""
-    base = jnp.asarray(geometry.base, jnp.float64)
-    plate = jnp.asarray(geometry.plate, jnp.float64)
-    offsets = jnp.asarray(geometry.offsets, jnp.float64)
+    offsets `(6,)`. Raises `ValueError` (at trace time under jit) on a wrong shape. A
+    geometry of plain numbers stays numpy (no JAX dispatch at the input boundary)."""
+    xp = jnp if any(isinstance(a, jax.Array) for a in jax.tree.leaves(geometry)) else np
+    base = xp.asarray(geometry.base, xp.float64)
+    plate = xp.asarray(geometry.plate, xp.float64)
+    offsets = xp.asarray(geometry.offsets, xp.float64)
     for name, arr, shape in (
         ("base", base, (6, 3)),
         ("plate", plate, (6, 3)),
@@ -113,9 +115,10 @@ def as_float64(geometry: Geometry) -> Geometry:
 
 
 def joint_parameters(geometry: Geometry) -> Array:
-    """`(6, 7)` per-leg vectors `[b_i, p_i, Δl_i]` of the joint problem, metres."""
-    geometry = as_float64(geometry)
-    return jnp.concatenate([geometry.base, geometry.plate, geometry.offsets[:, None]], axis=-1)
+    """`(6, 7)` per-leg vectors `[b_i, p_i, Δl_i]` of the joint problem, metres (numpy for a
+    numpy geometry, else JAX)."""
+    g = as_float64(geometry)
+    return _xp(g).concatenate([g.base, g.plate, g.offsets[:, None]], axis=-1)
 
 
 def from_joint_parameters(x: Array) -> Geometry:
@@ -124,6 +127,13 @@ def from_joint_parameters(x: Array) -> Geometry:
 
 
 def leg_parameters(geometry: Geometry) -> Array:
-    """`(6, 6)` per-leg parameter vectors `x_i = [b_i, p_i]` (section 3.2), metres."""
-    geometry = as_float64(geometry)
-    return jnp.concatenate([geometry.base, geometry.plate], axis=-1)
+    """`(6, 6)` per-leg parameter vectors `x_i = [b_i, p_i]` (section 3.2), metres (numpy
+    for a numpy geometry, else JAX)."""
+    g = as_float64(geometry)
+    return _xp(g).concatenate([g.base, g.plate], axis=-1)
+
+
+def _xp(geometry: Geometry):
+    """numpy when every field is a numpy array (no JAX dispatch at the boundary)."""
+    numpy = all(isinstance(a, np.ndarray) for a in jax.tree.leaves(geometry))
+    return np if numpy else jnp

@@ -140,7 +140,7 @@ def _identify_leg(x0, rotation, translation, mask, fixed_commands, max_iteration
     return x, offset, diag
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations", "record_history"))
+@functools.partial(jax.jit, static_argnames=("max_iterations", "record_history"), inline=True)
 def identify_legs(
     x0: Array,
     rotation: Array,

@@ -320,7 +320,7 @@ def read_campaign(
                     f"not 1 (tolerance {QUATERNION_NORM_TOLERANCE:g})"
                 )
         quats = values[:, 10:14] / np.linalg.norm(values[:, 10:14], axis=1, keepdims=True)
-        rotation = np.asarray(jax.vmap(quaternion_to_matrix)(quats))
+        rotation = quaternion_to_matrix(quats)
         translation = values[:, 7:10] * scale
     else:
         points = values[:, 7:].reshape(len(values), len(targets), 3) * scale
@@ -444,7 +444,7 @@ def _transform_from(path, prefix, doc, scale):
         norm = float(np.linalg.norm(q))
         if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
             raise InputError(f'{path}: "{prefix}quaternion": norm {norm:.9g} is not 1')
-        r = np.asarray(quaternion_to_matrix(q / norm))
+        r = quaternion_to_matrix(q / norm)
     else:
         raise InputError(f'{path}: expected "{prefix}matrix", or "{prefix}quaternion" and '
                          f'"{prefix}translation"')  # fmt: skip

@@ -77,7 +77,7 @@ def _identify_joint_leg(x0, rotation, translation, commands, mask, pose_noise, m
     return sol.value, diag, jac, r
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations",))
+@functools.partial(jax.jit, static_argnames=("max_iterations",), inline=True)
 def identify_joint(
     x0: Array,
     rotation: Array,

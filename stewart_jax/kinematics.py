@@ -85,7 +85,7 @@ def _inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array)
     return lengths - geometry.offsets
 
 
-@jax.jit
+@functools.partial(jax.jit, inline=True)
 def inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) -> Array:
     """Transducer readings `l_i0` that put the plate at pose (R, t) (problems 2 and 4).
 
@@ -289,7 +289,7 @@ def _forward_kinematics(
     )
 
 
-@functools.partial(jax.jit, static_argnames=("mode", "max_iterations", "tolerance_m"))
+@functools.partial(jax.jit, static_argnames=("mode", "max_iterations", "tolerance_m"), inline=True)
 def forward_kinematics(
     geometry: Geometry,
     lengths: Array,

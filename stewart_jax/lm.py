@@ -42,6 +42,7 @@ class LMResult:
 @functools.partial(
     jax.jit,
     static_argnames=("fn", "jacobian", "max_iterations", "xtol", "ftol", "gtol", "record_history"),
+    inline=True,
 )
 def levenberg_marquardt(
     fn: Callable[[Array, object], Array],

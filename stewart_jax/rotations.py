@@ -5,6 +5,7 @@ Single-instance functions; callers batch with `jax.vmap`. Quaternions are scalar
 """
 
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 
@@ -48,16 +49,17 @@ def rotation_angle(rotation: Array) -> Array:
 
 
 def quaternion_to_matrix(q: Array) -> Array:
-    """Rotation matrix (3, 3) of a quaternion `(qw, qx, qy, qz)`; `q` is normalised first."""
-    q = q / jnp.linalg.norm(q)
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.stack(
-        [
-            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
-            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
-        ]
-    )
+    """Rotation matrices `(..., 3, 3)` of quaternions `(..., 4)` = `(qw, qx, qy, qz)`, each
+    normalised first. Numpy in, numpy out (file reading needs no JAX dispatch); else JAX."""
+    xp = np if isinstance(q, np.ndarray) else jnp
+    q = q / xp.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return xp.stack([xp.stack(row, axis=-1) for row in rows], axis=-2)
 
 
 def matrix_to_quaternion(rotation: Array) -> Array:

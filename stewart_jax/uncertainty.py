@@ -26,8 +26,9 @@ from .rotations import so3_exp
 def observability(singular_values: Array) -> dict[str, Array]:
     """O1-O4 of singular values `(..., n)` sorted descending."""
     s = singular_values
+    xp = np if isinstance(s, np.ndarray) else jnp
     return {
-        "O1": jnp.prod(s, axis=-1),
+        "O1": xp.prod(s, axis=-1),
         "O2": s[..., 0] / s[..., -1],
         "O3": s[..., -1],
         "O4": s[..., -1] ** 2 / s[..., 0],
@@ -67,11 +68,9 @@ def _pose_sensitivity(geometry, lengths, rotation, translation):
     return -jnp.linalg.solve(f_pose, f_x)
 
 
-@functools.partial(jax.jit, static_argnames=("samples", "mode"))
-def _pose_error_draws(geometry, covariances, commands, initial, key, samples, mode):
-    fk = forward_kinematics(geometry, commands, initial, mode=mode)
-    safe_r = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
-    safe_t = jnp.where(fk.valid[:, None], fk.translation, 0.0)
+def _draws_at(geometry, covariances, commands, rotation, translation, valid, key, samples):
+    safe_r = jnp.where(valid[:, None, None], rotation, jnp.eye(3))
+    safe_t = jnp.where(valid[:, None], translation, 0.0)
     sens = jax.vmap(lambda c, r, t: _pose_sensitivity(geometry, c, r, t))(commands, safe_r, safe_t)
     big = jax.scipy.linalg.block_diag(*covariances)  # (42, 42), legs independent
     pose_cov = sens @ big @ jnp.swapaxes(sens, -1, -2)  # (k, 6, 6)
@@ -80,7 +79,21 @@ def _pose_error_draws(geometry, covariances, commands, initial, key, samples, mo
     draws = jnp.einsum("kij,sj->ksi", chol, z)  # (k, samples, 6)
     rot = jnp.linalg.norm(draws[..., :3], axis=-1)
     pos = jnp.linalg.norm(draws[..., 3:], axis=-1)
-    return fk.valid, pos, rot
+    return valid, pos, rot
+
+
+@functools.partial(jax.jit, static_argnames=("samples", "mode"))
+def _pose_error_draws(geometry, covariances, commands, key, samples, mode):
+    fk = forward_kinematics(geometry, commands, mode=mode)
+    return _draws_at(geometry, covariances, commands, fk.rotation, fk.translation, fk.valid,
+                     key, samples)  # fmt: skip
+
+
+@functools.partial(jax.jit, static_argnames=("samples",))
+def _pose_error_draws_at(geometry, covariances, commands, rotation, translation, key, samples):
+    valid = jnp.all(jnp.isfinite(translation), axis=-1)
+    return _draws_at(geometry, covariances, commands, rotation, translation, valid, key,
+                     samples)  # fmt: skip
 
 
 def predicted_pose_error(
@@ -91,18 +104,28 @@ def predicted_pose_error(
     key: Array | None = None,
     samples: int = 2000,
     mode: WorkingMode = WorkingMode(),
-    initial: tuple[Array, Array] | None = None,
+    poses: tuple[Array, Array] | None = None,
 ) -> dict:
     """Predicted verification error of `geometry` at leg commands `(n, 6)` given per-leg
     parameter covariances `(6, 7, 7)` (`[b, p, Δl]`): mean and 95 % bound of the position
     error (m) and of the orientation error (rad), by sampling the propagated pose covariance
-    (`samples` Gaussian draws per command set, a fixed key by default). `initial` poses
-    (e.g. the measured ones, with `mode=ANY_MODE` for data in any frame) start the FK."""
-    key = jax.random.PRNGKey(0) if key is None else key
-    valid, pos, rot = _pose_error_draws(
-        geometry, jnp.asarray(covariances), jnp.asarray(commands, jnp.float64), initial, key,
-        samples, mode,
-    )  # fmt: skip
+    (`samples` Gaussian draws per command set, a fixed key by default).
+
+    The sensitivities are taken at the FK poses of `geometry` (in `mode`), or, given
+    `poses (rotation (n, 3, 3), translation (n, 3))`, at those: the measured poses, which
+    are within the device noise of the FK poses (the result is first order anyway), work in
+    any frame and cost no FK solve."""
+    if key is None:  # PRNGKey(0); for the default generator without a dispatch
+        threefry = jax.config.jax_default_prng_impl == "threefry2x32"
+        key = np.zeros(2, np.uint32) if threefry else jax.random.PRNGKey(0)
+    covariances = np.asarray(covariances, np.float64)
+    commands = np.asarray(commands, np.float64)
+    if poses is None:
+        valid, pos, rot = _pose_error_draws(geometry, covariances, commands, key, samples, mode)
+    else:
+        rotation, translation = (np.asarray(a, np.float64) for a in poses)
+        valid, pos, rot = _pose_error_draws_at(geometry, covariances, commands, rotation,
+                                               translation, key, samples)  # fmt: skip
     ok = np.asarray(valid)
     if not ok.any():
         return {"poses": 0}
