@@ -194,10 +194,9 @@ def _parse_number(path, row, column, token):
     return value
 
 
-def _read_table(path: Path, columns: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """Parse a CSV whose header names exactly `columns` (any order; the first is
-    `fixed_leg`): `(row numbers (n,), values (n, len(columns)))` in `columns` order, every
-    value a finite number and every `fixed_leg` a leg number 0-6."""
+def _csv_rows(path: Path) -> list[tuple[int, list[str]]]:
+    """The non-blank rows of a CSV file as `(spreadsheet row number, stripped fields)`; the
+    first is the header."""
     text = _read_text(path)
     try:
         rows = list(csv.reader(_io.StringIO(text, newline="")))
@@ -207,6 +206,16 @@ def _read_table(path: Path, columns: tuple[str, ...]) -> tuple[np.ndarray, np.nd
     numbered = [(n, r) for n, r in numbered if any(r)]
     if not numbered:
         raise InputError(f"{path}: file is empty")
+    return numbered
+
+
+def _read_table(
+    path: Path, columns: tuple[str, ...], numbered: list[tuple[int, list[str]]] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Parse a CSV (or its `_csv_rows`) whose header names exactly `columns` (any order; the
+    first is `fixed_leg`): `(row numbers (n,), values (n, len(columns)))` in `columns`
+    order, every value a finite number and every `fixed_leg` a leg number 0-6."""
+    numbered = _csv_rows(path) if numbered is None else numbered
     header_row, header = numbered[0]
     seen = set()
     for name in header:
@@ -296,7 +305,8 @@ def read_campaign(
     maps the poses into {B}."""
     path = Path(path)
     scale = _units_scale("--units", units)
-    header = _header(path)
+    numbered = _csv_rows(path)  # the file is read once
+    header = numbered[0][1]
     if targets is None:
         if "t1_x" in header:
             raise InputError(f"{path}: target-point columns (t1_x, ...) need a targets file")
@@ -306,7 +316,7 @@ def read_campaign(
             raise InputError(f"{path}: pose columns (x, y, z, qw, ...) with a targets file "
                              "given; a targets file is for target-point measurements")  # fmt: skip
         columns = PLAN_COLUMNS + target_columns(len(targets))
-    row_numbers, values = _read_table(path, columns)
+    row_numbers, values = _read_table(path, columns, numbered)
     fixed = values[:, 0].astype(np.int64)
     commands = values[:, 1:7] * scale
     _check_groups(path, row_numbers, fixed, commands)
@@ -368,15 +378,6 @@ def load_measurements(
 def target_columns(count: int) -> tuple[str, ...]:
     """`t1_x, t1_y, t1_z, ..., tK_z` for `count` targets."""
     return tuple(f"t{k}_{c}" for k in range(1, count + 1) for c in "xyz")
-
-
-def _header(path: Path) -> list[str]:
-    text = _read_text(path)
-    for line in _io.StringIO(text, newline=""):
-        fields = [f.strip() for f in line.split(",")]
-        if any(fields):
-            return fields
-    return []
 
 
 def save_measurements(measurements: Measurements, path: str | os.PathLike) -> None:

@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from .geometry import Geometry, as_float64, leg_parameters, perturb_geometry
 from .identification import identify_legs, leg_jacobian
-from .joint import identify_joint, residual_std
+from .joint import identify_joint, joint_residuals, residual_std
 from .kinematics import (
     WorkingMode,
     _fk_residual_and_jacobian,
@@ -260,14 +260,12 @@ def _leg_covariances_per_leg(x, rotation, translation, noise):
 
 
 def _joint_jacobian(x7, rotation, translation, noise):
-    """Weighted joint Jacobian `(N, 7)` of one leg (rows divided by their noise std)."""
-    v = x7[:3] - jnp.sum(rotation * x7[3:6], axis=-1) - translation
-    u = v / jnp.linalg.norm(v, axis=-1, keepdims=True)
-    jac = jnp.concatenate(
-        [u, -jnp.sum(rotation * u[:, :, None], axis=-2), -jnp.ones((u.shape[0], 1))], -1
-    )
+    """Weighted joint Jacobian `(N, 7)` of one leg: the Jacobian of the joint method's own
+    residual (`joint_residuals`) with each row divided by its noise std."""
     pn = jnp.stack([noise.rotation_rad, noise.position_m])
-    return jac / residual_std(x7, rotation, translation, pn)[:, None]
+    weights = 1.0 / residual_std(x7, rotation, translation, pn)
+    commands = jnp.zeros(rotation.shape[0])  # the readings do not enter the Jacobian
+    return jax.jacfwd(joint_residuals)(x7, (rotation, translation, commands, weights))
 
 
 def _information(nominal, rotation, translation, fixed_leg, method, noise):
