@@ -3,11 +3,20 @@
 - `method="per-leg"`: the paper's method (eqs. 7-10): each leg's fixed-leg group gives
   `b_i, p_i`, then `Δl_i` by eq. (9).
 - `method="joint"` (default): every configuration constrains every leg (`joint.py`),
-  7 parameters a leg, started from the per-leg estimates.
+  7 parameters a leg (8 with `leg_scale`: the reading scale `s_i`), started from the
+  per-leg estimates.
 
 Starts: the nominal (when given) and, where the data allow, the closed-form lift (`lift.py`,
 no nominal needed). LM runs from every available start at once and keeps, per leg, the
 converged solution of least cost, so a far-off or missing nominal does no harm.
+
+Real data (beyond the paper): a robust loss (`loss`, IRLS inside the LM core) refits from
+the least-squares solution with a soft margin from the residuals' robust scale; after every
+fit, rows whose leg residual exceeds `outlier_threshold` robust standard deviations are
+named, and `reject_outliers` refits without them (at most 10 % of the rows). The
+covariance, the predicted pose error and the diagnostics use the rows actually used, with
+the final robust weights. `folds` adds a k-fold cross-validated leg residual, the measure
+`compare_models` uses to tell whether the data support the reading-scale model.
 """
 
 import dataclasses
@@ -18,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .geometry import (
+    PARAMETER_NAMES,
     Geometry,
     as_float64,
     from_joint_parameters,
@@ -25,21 +35,43 @@ from .geometry import (
     leg_parameters,
 )
 from .identification import (
-    MIN_CONFIGURATIONS,
-    MIN_JOINT_CONFIGURATIONS,
     LegDiagnostics,
     group_by_leg,
+    group_rows,
     identify_legs,
+    leg_jacobian,
     leg_residuals,
     squared_leg_lengths,
 )
 from .joint import identify_joint
 from .lift import MIN_JOINT_LIFT, MIN_PER_LEG_LIFT, joint_lift, per_leg_lift
-from .measurement import Measurements
+from .lm import LOSSES, robust_weights
+from .measurement import (
+    MIN_CONFIGURATIONS,
+    MIN_JOINT_CONFIGURATIONS,
+    MIN_SCALE_CONFIGURATIONS,
+    Measurements,
+)
 from .uncertainty import chi_square_bounds, covariance, observability, predicted_pose_error
 
 METHODS = ("joint", "per-leg")
 LIFT_CONDITION_LIMIT = 1e8  # a lift worse conditioned than this is not used as a start
+MAD_TO_STD = 1.4826  # robust standard deviation of Gaussian residuals from their MAD
+# Default robust margin f = factor * robust std of the least-squares residuals. Not the
+# Gaussian 95 %-efficiency constants (Huber 1.345, Cauchy 2.385): pose noise is often bounded
+# (Table II's is uniform), and on noise-V campaigns Huber at 1.345 sigma lost 14 % (up to
+# 41 %) of the least-squares accuracy on clean data, at 2 sigma 2 %; Cauchy was best at 3-5.
+F_SCALE_FACTORS = {"huber": 2.0, "soft-l1": 2.0, "cauchy": 3.0}
+RESIDUAL_FLOOR_M = 1e-9  # robust std floor: noise-free data's rounding is no noise scale
+MAX_REJECT_FRACTION = 0.10  # reject_outliers refuses to drop more rows than this
+# Parameters are named undetermined when the column-equilibrated Jacobian has a singular value
+# below UNDETERMINED_RTOL of its largest, poorly determined below POORLY_DETERMINED_RTOL.
+# (A normal joint campaign's equilibrated ratio is 1e-4-1e-2.) Also poorly determined: a
+# standard deviation above POORLY_DETERMINED_STD (lengths m, the reading scale s).
+UNDETERMINED_RTOL = 1e-8
+POORLY_DETERMINED_RTOL = 1e-6
+POORLY_DETERMINED_STD = {"m": 1e-3, "s": 1e-3}
+SCALE_SUPPORT_GAIN = 0.05  # the scale model must lower the CV residual by 5 % to be preferred
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,20 +79,41 @@ class Calibration:
     """Result of `calibrate`.
 
     Attributes:
-        geometry: the identified geometry.
+        geometry: the identified geometry (`scale` identified with `leg_scale`, else 0).
         diagnostics: per-leg `LegDiagnostics` of the final solve (cost: eq. (7) for
             per-leg, sum of squared (weighted) length residuals for joint).
         method: "per-leg" or "joint".
-        covariance: `(6, 7, 7)` covariance of each leg's `[b, p, Δl]` (m^2).
+        covariance: `(6, n, n)` covariance of each leg's `[b, p, Δl]` (n = 7, m^2) or
+            `[b, p, Δl, s]` (n = 8) from the rows used, with the final robust weights.
         start: per leg, the start the kept solution came from ("nominal", "lift",
             "per-leg").
         lift_condition: `(6,)` condition number of the closed-form lift (NaN if not used).
         chi_square: `(6,)` normalised chi-square of the weighted residuals when a device
             noise was given, else None; `chi_square_bounds` its 99 % consistent range.
-        predicted: predicted verification error at the measured leg commands (mean and
-            95 % bound, position m, orientation rad).
+        predicted: predicted verification error at the measured leg commands of the rows
+            used (mean and 95 % bound, position m, orientation rad).
         per_leg_diagnostics: the per-leg problem's diagnostics when it was solved (also as
             the joint method's start), for its observability.
+        leg_scale: whether the reading scales were identified.
+        loss, f_scale_m: the loss and its soft margin per leg `(6,)`, metres (None for
+            least squares).
+        residuals_m: `(N, 6)` leg residuals in metres of every row under the identified
+            geometry, as the method sees them (per-leg: a group row's leg length minus the
+            group's; NaN where the method does not use a row's leg).
+        robust_std_m: `(6,)` robust standard deviation (1.4826 MAD) of each leg's residuals
+            over the rows used, floored at 1 nm.
+        outlier_threshold: rows with a residual beyond this many robust standard
+            deviations are `outliers`.
+        outliers: row indices (0-based, into the measurements) of the suspected outliers
+            among the rows of the final fit.
+        rejected: row indices left out of the final fit (`reject_outliers`).
+        cross_validation: `{"folds", "rms_m", "per_leg_rms_m"}`, the k-fold cross-validated
+            RMS leg residual (every leg of every held-out row), or None.
+        undetermined: per flagged leg, `{"leg", "parameters", "severity", "ratio",
+            "max_std", "reading_spread_m"}`: parameters the data cannot determine
+            ("undetermined", from the equilibrated Jacobian) or determine poorly ("poorly
+            determined": a near rank deficiency, or a standard deviation above 1 mm, 1e-3
+            for a scale; `max_std` is the largest std over that limit).
     """
 
     geometry: Geometry
@@ -73,11 +126,27 @@ class Calibration:
     chi_square_bounds: tuple[float, float] | None = None
     predicted: dict | None = None
     per_leg_diagnostics: LegDiagnostics | None = None
+    leg_scale: bool = False
+    loss: str = "linear"
+    f_scale_m: np.ndarray | None = None
+    residuals_m: np.ndarray | None = None
+    robust_std_m: np.ndarray | None = None
+    outlier_threshold: float = 5.0
+    outliers: tuple[int, ...] = ()
+    rejected: tuple[int, ...] = ()
+    cross_validation: dict | None = None
+    undetermined: tuple[dict, ...] = ()
 
     @property
     def std(self) -> np.ndarray:
-        """`(6, 7)` standard deviations of each leg's `[b, p, Δl]`, metres."""
+        """`(6, n)` standard deviations of each leg's `[b, p, Δl]` (metres) and, with the
+        scale model, `s` (dimensionless)."""
         return np.sqrt(np.diagonal(self.covariance, axis1=-2, axis2=-1))
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        """Names of the columns of `std` and `covariance`."""
+        return PARAMETER_NAMES[: self.covariance.shape[-1]]
 
     def observability(self, problem: str | None = None) -> dict[str, np.ndarray]:
         """O1-O4 per leg (see `uncertainty.observability`) of the identification Jacobian
@@ -92,23 +161,58 @@ class Calibration:
         return {k: np.asarray(v) for k, v in observability(d.singular_values).items()}
 
     def problems(self) -> list[str]:
-        """One line per leg whose identification is not trustworthy (empty when all good)."""
+        """One line per leg whose identification is not trustworthy (empty when all good):
+        rank-deficient (naming the parameters the data cannot determine) or not
+        converged."""
         d = jax.tree.map(np.asarray, self.diagnostics)
         n = d.singular_values.shape[-1]
+        named = {u["leg"]: u for u in self.undetermined if u["severity"] == "undetermined"}
         lines = []
         for i in range(6):
-            if d.rank[i] < n:
+            if d.rank[i] < n or i + 1 in named:
+                u = named.get(i + 1)
+                what = (
+                    f"the data cannot determine {', '.join(u['parameters'])}" if u else
+                    "the identification Jacobian is rank-deficient"
+                )  # fmt: skip
+                hint = (
+                    f"its readings vary by only {u['reading_spread_m']:.3g} m (std), too "
+                    "little to tell the reading scale from the offset"
+                    if u and "s" in u["parameters"] else
+                    "the configurations must change the plate orientation, not only its "
+                    "position (eq. 13)"
+                )  # fmt: skip
                 lines.append(
-                    f"leg {i + 1}: identification Jacobian is rank-deficient (rank "
-                    f"{d.rank[i]} of {n}, condition number {d.condition_number[i]:.3g}); the "
-                    "configurations must change the plate orientation, not only its position "
-                    "(eq. 13)"
+                    f"leg {i + 1}: {what} (rank {min(d.rank[i], n - 1)} of {n}, condition "
+                    f"number {d.condition_number[i]:.3g}); {hint}"
                 )
             elif not d.converged[i]:
                 lines.append(
                     f"leg {i + 1}: identification did not converge in {d.iterations[i]} "
                     f"iterations (cost {d.cost[i]:.3g})"
                 )
+        return lines
+
+    def warnings(self) -> list[str]:
+        """Lines on what the calibration could not do well though it succeeded: poorly
+        determined parameters, suspected outliers left in the fit."""
+        lines = []
+        for u in self.undetermined:
+            if u["severity"] == "poorly determined":
+                extra = (
+                    f"; its readings vary by {u['reading_spread_m']:.3g} m (std)"
+                    if "s" in u["parameters"] else ""
+                )  # fmt: skip
+                lines.append(
+                    f"leg {u['leg']}: {', '.join(u['parameters'])} poorly determined (std up "
+                    f"to {u['max_std']:.3g}x its limit of 1 mm or 1e-3 for a scale; "
+                    f"equilibrated singular value ratio {u['ratio']:.2g}){extra}"
+                )
+        if self.outliers:
+            lines.append(
+                f"{len(self.outliers)} suspected outlier rows are in the fit: the "
+                "covariance and the predicted pose error assume they are not outliers"
+            )
         return lines
 
 
@@ -178,10 +282,26 @@ def _add_lift(starts, names, lift, needed):
 _per_leg_lifts = jax.jit(jax.vmap(per_leg_lift))
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations",))
-def _per_leg_from_starts(starts, rot, trans, mask, fixed, max_iterations):
-    solve = lambda x0: identify_legs(x0, rot, trans, mask, fixed, max_iterations)  # noqa: E731
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
+def _per_leg_from_starts(starts, rot, trans, mask, fixed, f_scale, loss, max_iterations):
+    def solve(x0):
+        return identify_legs(x0, rot, trans, mask, fixed, max_iterations, loss=loss,
+                             f_scale_m=f_scale)  # fmt: skip
+
     return jax.vmap(solve)(starts)
+
+
+_per_leg_jacobians = jax.jit(jax.vmap(lambda x, r, t, m: leg_jacobian(x, (r, t, m))))
+_squared_leg_lengths = jax.jit(jax.vmap(squared_leg_lengths))
+
+
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
+def _per_leg_folds(x, rot, trans, masks, fixed, f_scale, loss, max_iterations):
+    def solve(mask):
+        return identify_legs(x, rot, trans, mask, fixed, max_iterations, loss=loss,
+                             f_scale_m=f_scale)  # fmt: skip
+
+    return jax.vmap(solve)(masks)
 
 
 @jax.jit
@@ -189,19 +309,118 @@ def _joint_lifts(rot, trans, cmds, mask):
     return jax.vmap(lambda c: joint_lift(rot, trans, c, mask), in_axes=1)(cmds)
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations",))
-def _joint_from_starts(starts, rot, trans, cmds, mask, noise, max_iterations):
-    solve = lambda x0: identify_joint(x0, rot, trans, cmds, mask, noise, max_iterations)  # noqa: E731
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
+def _joint_from_starts(starts, rot, trans, cmds, mask, noise, f_scale, loss, max_iterations):
+    def solve(x0):
+        return identify_joint(x0, rot, trans, cmds, mask, noise, max_iterations, loss=loss,
+                              f_scale_m=f_scale)  # fmt: skip
+
     return jax.vmap(solve)(starts)
 
 
 @functools.partial(jax.jit, static_argnames=("known_noise",))
-def _joint_covariances(jac, res, known_noise):
-    n = jac.shape[1]
-    return jax.vmap(lambda j, r: covariance(j, r, n, known_noise))(jac, res)
+def _joint_covariances(jac, res, dof_rows, known_noise):
+    return jax.vmap(lambda j, r: covariance(j, r, dof_rows, known_noise))(jac, res)
 
 
-def _per_leg(nominal, measurements, max_iterations, with_covariance=True):
+def leg_residuals_m(geometry: Geometry, measurements: Measurements) -> np.ndarray:
+    """`(N, 6)` leg residuals `||b_i - R_j p_i - t_j|| - ((1 + s_i) l_ij0 + Δl_i)` of every
+    row and leg under `geometry`, metres (numpy)."""
+    g = jax.tree.map(lambda a: np.asarray(a, np.float64), geometry)
+    rot = np.asarray(measurements.rotation, np.float64)
+    trans = np.asarray(measurements.translation, np.float64)
+    cmds = np.asarray(measurements.commands, np.float64)
+    v = g.base - np.einsum("nij,kj->nki", rot, g.plate) - trans[:, None, :]
+    return np.linalg.norm(v, axis=-1) - ((1.0 + g.scale) * cmds + g.offsets)
+
+
+def _method_residuals(method, geometry, measurements):
+    """`leg_residuals_m` as the method sees them: per-leg uses only each group row's fixed
+    leg (NaN elsewhere)."""
+    r = leg_residuals_m(geometry, measurements)
+    if method == "per-leg":
+        fixed = np.asarray(measurements.fixed_leg)
+        r = np.where(fixed[:, None] == np.arange(1, 7), r, np.nan)
+    return r
+
+
+def robust_std(residuals: np.ndarray, used: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`(std (6,), median (6,))`: 1.4826 MAD and median of each leg's residuals `(N, 6)`
+    over the `used` rows (NaN entries ignored), the std floored at `RESIDUAL_FLOOR_M`."""
+    r = np.where(used[:, None], residuals, np.nan)
+    have = np.isfinite(r).any(axis=0)
+    r = np.where(have, r, 0.0)  # a leg with no residual at all: std at the floor
+    med = np.nanmedian(r, axis=0)
+    mad = np.nanmedian(np.abs(r - med), axis=0)
+    return np.maximum(MAD_TO_STD * mad, RESIDUAL_FLOOR_M), med
+
+
+def find_outliers(residuals: np.ndarray, used: np.ndarray, threshold: float) -> np.ndarray:
+    """Indices of the `used` rows with a leg residual more than `threshold` robust standard
+    deviations (`robust_std`) from its leg's median."""
+    std, med = robust_std(residuals, used)
+    score = np.abs(residuals - med) / std
+    score = np.nanmax(np.where(np.isfinite(score), score, -np.inf), axis=1)
+    return np.flatnonzero(used & (score > threshold))
+
+
+def _default_f_scale(loss, residuals, used):
+    """The robust margin per leg: `F_SCALE_FACTORS[loss]` times the robust std of the
+    least-squares residuals."""
+    return F_SCALE_FACTORS[loss] * robust_std(residuals, used)[0]
+
+
+def _undetermined(jacobians, masks, names, readings, cov):
+    """Per leg, the parameters the data cannot determine or determine poorly:
+
+    - "undetermined": the dominant components of the right singular vectors of the
+      column-equilibrated Jacobian whose singular value is below `UNDETERMINED_RTOL` of the
+      largest (a rank deficiency, whatever the noise);
+    - "poorly determined": the same below `POORLY_DETERMINED_RTOL`, and every parameter
+      whose standard deviation exceeds `POORLY_DETERMINED_STD` (1 mm for lengths, 1e-3 for a
+      reading scale).
+    """
+    out = []
+    std = np.sqrt(np.diagonal(np.asarray(cov), axis1=-2, axis2=-1))
+    limit = np.array([POORLY_DETERMINED_STD["s" if k == "s" else "m"] for k in names])
+    for i in range(6):
+        jac = np.asarray(jacobians[i])[np.asarray(masks[i]) > 0]
+        norms = np.linalg.norm(jac, axis=0)
+        _, sv, vt = np.linalg.svd(jac / np.where(norms > 0, norms, 1.0), full_matrices=False)
+        ratio = sv / sv[0]
+        weak = ratio < POORLY_DETERMINED_RTOL
+        involved = std[i, : len(names)] > limit
+        if weak.any():
+            v = np.abs(vt[weak])
+            involved |= np.any(v >= 0.3 * v.max(axis=1, keepdims=True), axis=0)
+        if not involved.any():
+            continue
+        r = np.asarray(readings[i])
+        out.append({
+            "leg": i + 1,
+            "parameters": [names[k] for k in np.flatnonzero(involved)],
+            "severity": "undetermined" if ratio[-1] < UNDETERMINED_RTOL else "poorly determined",
+            "ratio": float(ratio[-1]),
+            "max_std": float(np.max(std[i, : len(names)] / limit)),
+            "reading_spread_m": float(np.std(r)) if len(r) else 0.0,
+        })  # fmt: skip
+    return tuple(out)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Fit:
+    geometry: Geometry
+    diagnostics: LegDiagnostics
+    covariance: np.ndarray | None
+    start: tuple[str, ...]
+    lift_condition: np.ndarray
+    f_scale_m: np.ndarray | None
+    undetermined: tuple[dict, ...]
+    chi_square: np.ndarray | None = None
+
+
+def _per_leg(nominal, measurements, max_iterations, with_covariance=True, loss="linear",
+             f_scale_m=None):  # fmt: skip
     rot, trans, mask, fixed = group_by_leg(measurements)
     counts = mask.sum(axis=1)
     starts, names = [], []
@@ -213,18 +432,37 @@ def _per_leg(nominal, measurements, max_iterations, with_covariance=True):
         starts, names, lift, f"{MIN_PER_LEG_LIFT} configurations in every leg group"
     )
     x, offsets, diag = _per_leg_from_starts(
-        np.stack(starts), rot, trans, mask, fixed, max_iterations
+        np.stack(starts), rot, trans, mask, fixed, 1.0, "linear", max_iterations
     )
     pick = _best(np.asarray(diag.cost), np.asarray(diag.converged))
     x, offsets, diag = _take((x, offsets, diag), pick)
-    cov = None  # not needed when the estimate only starts the joint method
-    if with_covariance:
-        cov = np.asarray(_per_leg_covariance(jnp.asarray(x), rot, trans, mask))
     geometry = Geometry(base=x[:, :3], plate=x[:, 3:], offsets=offsets)
-    return geometry, diag, cov, tuple(names[k] for k in pick), lift_cond
+    f = None
+    weights = mask
+    if loss != "linear":
+        used = np.ones(len(measurements.fixed_leg), bool)
+        residuals = _method_residuals("per-leg", geometry, measurements)
+        f = _default_f_scale(loss, residuals, used) if f_scale_m is None else (
+            np.broadcast_to(np.asarray(f_scale_m, np.float64), (6,)))  # fmt: skip
+        x, offsets, diag = _per_leg_from_starts(x[None], rot, trans, mask, fixed, f, loss,
+                                                max_iterations)  # fmt: skip
+        x, offsets, diag = _take((x, offsets, diag), np.zeros(6, int))
+        geometry = Geometry(base=x[:, :3], plate=x[:, 3:], offsets=offsets)
+        lengths = np.sqrt(np.asarray(_squared_leg_lengths(x, rot, trans)))
+        weights = mask * np.asarray(robust_weights(loss, lengths - (fixed + offsets[:, None]),
+                                                   f[:, None]))  # fmt: skip
+    cov = undetermined = None
+    if with_covariance:  # not needed when the estimate only starts the joint method
+        cov = np.asarray(_per_leg_covariance(jnp.asarray(x), rot, trans, weights))
+        jac = np.asarray(_per_leg_jacobians(x, rot, trans, mask))
+        # [b, p] from the centred residual (Δl follows by eq. 9)
+        undetermined = _undetermined(jac, mask, PARAMETER_NAMES[:6], [[]] * 6, cov[:, :6, :6])
+    return _Fit(geometry, diag, cov, tuple(names[k] for k in pick), lift_cond, f,
+                undetermined or ())  # fmt: skip
 
 
-def _joint(nominal, measurements, per_leg, pose_noise, max_iterations):
+def _joint(nominal, measurements, per_leg, pose_noise, max_iterations, leg_scale=False,
+           loss="linear", f_scale_m=None):  # fmt: skip
     rot = np.asarray(measurements.rotation, np.float64)
     trans = np.asarray(measurements.translation, np.float64)
     cmds = np.asarray(measurements.commands, np.float64)
@@ -241,16 +479,67 @@ def _joint(nominal, measurements, per_leg, pose_noise, max_iterations):
     if n >= MIN_JOINT_LIFT:
         lift = _joint_lifts(rot, trans, cmds, mask)
     lift_cond = _add_lift(starts, names, lift, f"{MIN_JOINT_LIFT} configurations")
+    starts = np.stack(starts)
+    if leg_scale:  # every start at zero scale error (the lifts absorb it in the offset)
+        starts = np.concatenate([starts, np.zeros(starts.shape[:2] + (1,))], axis=-1)
     noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
-    x, diag, jac, res = _joint_from_starts(
-        np.stack(starts), rot, trans, cmds, mask, noise, max_iterations
-    )
-    pick = _best(np.asarray(diag.cost), np.asarray(diag.converged))
-    x, diag, jac, res = _take((x, diag, jac, res), pick)
-    cov = np.asarray(_joint_covariances(jac, res, noise is not None))
+    out = _joint_from_starts(starts, rot, trans, cmds, mask, noise, 1.0, "linear",
+                             max_iterations)  # fmt: skip
+    pick = _best(np.asarray(out[1].cost), np.asarray(out[1].converged))
+    x, diag, jac, res, _ = _take(out, pick)
+    f = None
+    if loss != "linear":
+        residuals = leg_residuals_m(from_joint_parameters(x), measurements)
+        f = _default_f_scale(loss, residuals, mask > 0) if f_scale_m is None else (
+            np.broadcast_to(np.asarray(f_scale_m, np.float64), (6,)))  # fmt: skip
+        out = _joint_from_starts(x[None], rot, trans, cmds, mask, noise, f, loss,
+                                 max_iterations)  # fmt: skip
+        x, diag, jac, res, _ = _take(out, np.zeros(6, int))
+    n_par = x.shape[-1]
+    cov = np.asarray(_joint_covariances(jac, res, n, noise is not None))
     geometry = from_joint_parameters(x)
-    chi2 = None if noise is None else np.asarray(diag.cost) / (n - 7)
-    return geometry, diag, cov, tuple(names[k] for k in pick), lift_cond, chi2
+    chi2 = None if noise is None else np.asarray(diag.cost) / (n - n_par)
+    undetermined = _undetermined(jac, np.broadcast_to(mask, (6, n)), PARAMETER_NAMES[:n_par],
+                                 cmds.T, cov)  # fmt: skip
+    return _Fit(geometry, diag, cov, tuple(names[k] for k in pick), lift_cond, f,
+                undetermined, chi2)  # fmt: skip
+
+
+def _subset(measurements: Measurements, rows: np.ndarray) -> Measurements:
+    return jax.tree.map(lambda a: np.asarray(a)[rows], measurements)
+
+
+def _check_counts(measurements, method, leg_scale, note=""):
+    fixed = np.asarray(measurements.fixed_leg)
+    counts = np.array([np.sum(fixed == i + 1) for i in range(6)])
+    if method == "per-leg" and counts.min() < MIN_CONFIGURATIONS:
+        leg = int(np.argmin(counts))
+        raise ValueError(
+            f"leg {leg + 1}: {counts[leg]} configurations with this leg fixed{note}; at least "
+            f"{MIN_CONFIGURATIONS} are needed (Lemma 1)"
+        )
+    need = MIN_SCALE_CONFIGURATIONS if leg_scale else MIN_JOINT_CONFIGURATIONS
+    if method == "joint" and fixed.shape[0] < need:
+        raise ValueError(
+            f"{fixed.shape[0]} configurations{note}; the joint method needs at least {need}"
+            + (" with the reading scale (8 parameters a leg)" if leg_scale else "")
+        )
+    return counts
+
+
+def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, loss,
+         f_scale_m):  # fmt: skip
+    counts = _check_counts(measurements, method, leg_scale)
+    groups_ok = counts.min() >= MIN_CONFIGURATIONS
+    per_leg = None
+    if groups_ok and (nominal is not None or counts.min() >= MIN_PER_LEG_LIFT):
+        per_leg = _per_leg(nominal, measurements, max_iterations, method == "per-leg",
+                           loss if method == "per-leg" else "linear", f_scale_m)  # fmt: skip
+    if method == "per-leg":
+        return per_leg, None
+    fit = _joint(nominal, measurements, None if per_leg is None else per_leg.geometry,
+                 pose_noise, max_iterations, leg_scale, loss, f_scale_m)  # fmt: skip
+    return fit, None if per_leg is None else per_leg.diagnostics
 
 
 def calibrate(
@@ -261,6 +550,12 @@ def calibrate(
     pose_noise: tuple[float, float] | None = None,
     max_iterations: int = 100,
     predict: bool = True,
+    leg_scale: bool = False,
+    loss: str = "linear",
+    f_scale_m: float | None = None,
+    outlier_threshold: float = 5.0,
+    reject_outliers: bool = False,
+    folds: int = 0,
 ) -> Calibration:
     """Identify the platform's parameters from measured configurations (problem 3).
 
@@ -275,54 +570,211 @@ def calibrate(
             residual by its propagated variance and reports a normalised chi-square.
         max_iterations: LM iteration limit per leg.
         predict: compute the predicted verification error at the measured commands.
+        leg_scale: identify each leg's reading scale `s_i` too (joint method; actual length
+            `(1 + s_i) l_i0 + Δl_i`, 8 parameters a leg). The per-leg method cannot: a fixed
+            leg's reading is one value in its group, so `s_i l_i0` and `Δl_i` are one number.
+        loss: "linear" (least squares, default), "huber", "soft-l1" or "cauchy": refit from
+            the least-squares solution with that robust loss.
+        f_scale_m: the robust loss's soft margin, metres of leg residual; default
+            `F_SCALE_FACTORS[loss]` times the robust std (1.4826 MAD) of the least-squares
+            residuals, per leg.
+        outlier_threshold: rows with a leg residual beyond this many robust standard
+            deviations are reported as suspected outliers (`Calibration.outliers`).
+        reject_outliers: refit without the suspected outliers (refused, with a
+            `ValueError`, when they are more than 10 % of the rows).
+        folds: k >= 2 adds a k-fold cross-validated RMS leg residual (rows dealt to folds
+            in turn, row j to fold j mod k); 0 skips it.
     Returns:
-        `Calibration`; see `Calibration.problems()` for rank-deficient or non-converged legs.
+        `Calibration`; see `Calibration.problems()` for rank-deficient or non-converged legs
+        and `Calibration.warnings()` for poorly determined parameters and outliers.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    if loss not in LOSSES:
+        raise ValueError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
+    if f_scale_m is not None and not (np.isfinite(f_scale_m) and f_scale_m > 0):
+        raise ValueError(f"f_scale_m: must be a positive number of metres, got {f_scale_m}")
+    if not (np.isfinite(outlier_threshold) and outlier_threshold > 0):
+        raise ValueError(f"outlier_threshold: must be positive, got {outlier_threshold}")
+    if folds and (folds < 2 or folds != int(folds)):
+        raise ValueError(f"folds: must be 0 or an integer >= 2, got {folds}")
+    if leg_scale and method == "per-leg":
+        raise ValueError(
+            "the per-leg method cannot identify the reading scale: within each fixed-leg "
+            "group the fixed leg's reading is one value, so its scale s_i and offset Δl_i "
+            "enter as one number; use the joint method for the leg-scale model"
+        )
     nominal = None if nominal is None else as_float64(nominal)
-    fixed = np.asarray(measurements.fixed_leg)
-    counts = np.array([np.sum(fixed == i + 1) for i in range(6)])
-    groups_ok = counts.min() >= MIN_CONFIGURATIONS
-    if method == "per-leg" and not groups_ok:
-        leg = int(np.argmin(counts))
-        raise ValueError(
-            f"leg {leg + 1}: {counts[leg]} configurations with this leg fixed; at least "
-            f"{MIN_CONFIGURATIONS} are needed (Lemma 1)"
-        )
-    if method == "joint" and fixed.shape[0] < MIN_JOINT_CONFIGURATIONS:
-        raise ValueError(
-            f"{fixed.shape[0]} configurations; the joint method needs at least "
-            f"{MIN_JOINT_CONFIGURATIONS}"
-        )
-    chi2 = bounds = None
-    per_leg = None
-    if groups_ok and (nominal is not None or counts.min() >= MIN_PER_LEG_LIFT):
-        per_leg = _per_leg(nominal, measurements, max_iterations, method == "per-leg")
-    if method == "per-leg":
-        geometry, diag, cov, start, lift_cond = per_leg
-    else:
-        geometry, diag, cov, start, lift_cond, chi2 = _joint(
-            nominal, measurements, None if per_leg is None else per_leg[0], pose_noise,
-            max_iterations,
-        )  # fmt: skip
-        if chi2 is not None:
-            bounds = chi_square_bounds(fixed.shape[0] - 7)
+    n_rows = len(np.asarray(measurements.fixed_leg))
+    used = np.ones(n_rows, bool)
+    fit, per_leg_diag = _fit(nominal, measurements, method, pose_noise, max_iterations,
+                             leg_scale, loss, f_scale_m)  # fmt: skip
+    residuals = _method_residuals(method, fit.geometry, measurements)
+    outliers = find_outliers(residuals, used, outlier_threshold)
+    rejected = ()
+    if reject_outliers and len(outliers):
+        limit = int(MAX_REJECT_FRACTION * n_rows)
+        if len(outliers) > limit:
+            raise ValueError(
+                f"{len(outliers)} of {n_rows} rows are suspected outliers (beyond "
+                f"{outlier_threshold:g} robust standard deviations), more than 10 % "
+                f"({limit}): refusing to reject them; check the data (units, frames, the "
+                "model) or raise the outlier threshold"
+            )
+        rejected = tuple(int(i) for i in outliers)
+        used[outliers] = False
+        kept = np.flatnonzero(used)
+        sub = _subset(measurements, kept)
+        _check_counts(sub, method, leg_scale, " after rejecting outliers")
+        fit, per_leg_diag = _fit(nominal, sub, method, pose_noise, max_iterations, leg_scale,
+                                 loss, f_scale_m)  # fmt: skip
+        residuals = _method_residuals(method, fit.geometry, measurements)
+        outliers = find_outliers(residuals, used, outlier_threshold)
+    std, _ = robust_std(residuals, used)
+    cv = None
+    if folds:
+        cv = cross_validate(fit.geometry, measurements, used, folds, method=method,
+                            pose_noise=pose_noise, max_iterations=max_iterations,
+                            leg_scale=leg_scale, loss=loss, f_scale_m=fit.f_scale_m)  # fmt: skip
     predicted = None
     if predict:
         predicted = predicted_pose_error(  # at the measured poses: any frame, no FK solve
-            geometry, cov, measurements.commands,
-            poses=(measurements.rotation, measurements.translation),
+            fit.geometry, fit.covariance, np.asarray(measurements.commands)[used],
+            poses=(np.asarray(measurements.rotation)[used],
+                   np.asarray(measurements.translation)[used]),
         )  # fmt: skip
+    n_par = fit.covariance.shape[-1]
+    bounds = None
+    if fit.chi_square is not None:
+        bounds = chi_square_bounds(int(used.sum()) - n_par)
     return Calibration(
-        geometry=geometry,
-        diagnostics=diag,
+        geometry=fit.geometry,
+        diagnostics=fit.diagnostics,
         method=method,
-        covariance=cov,
-        start=start,
-        lift_condition=lift_cond,
-        chi_square=chi2,
+        covariance=fit.covariance,
+        start=fit.start,
+        lift_condition=fit.lift_condition,
+        chi_square=fit.chi_square,
         chi_square_bounds=bounds,
         predicted=predicted,
-        per_leg_diagnostics=None if per_leg is None else per_leg[1],
+        per_leg_diagnostics=per_leg_diag,
+        leg_scale=leg_scale,
+        loss=loss,
+        f_scale_m=fit.f_scale_m,
+        residuals_m=residuals,
+        robust_std_m=std,
+        outlier_threshold=float(outlier_threshold),
+        outliers=tuple(int(i) for i in outliers),
+        rejected=rejected,
+        cross_validation=cv,
+        undetermined=fit.undetermined,
     )
+
+
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
+def _joint_folds(x, rot, trans, cmds, masks, noise, f_scale, loss, max_iterations):
+    def solve(mask):
+        return identify_joint(x, rot, trans, cmds, mask, noise, max_iterations, loss=loss,
+                              f_scale_m=f_scale)[:2]  # fmt: skip
+
+    return jax.vmap(solve)(masks)
+
+
+def cross_validate(
+    geometry: Geometry,
+    measurements: Measurements,
+    used: np.ndarray,
+    folds: int,
+    *,
+    method: str = "joint",
+    pose_noise=None,
+    max_iterations: int = 100,
+    leg_scale: bool = False,
+    loss: str = "linear",
+    f_scale_m=None,
+) -> dict:
+    """k-fold cross-validated RMS leg residual of a calibration: the `used` rows are dealt
+    to `folds` folds in turn; each fold's rows are predicted by the model fitted (from
+    `geometry`) on the other folds' rows, and every leg residual of every held-out row
+    (`leg_residuals_m`, metres) enters the RMS. Returns `{"folds", "rms_m",
+    "per_leg_rms_m", "converged_folds"}`, or `{"folds", "skipped": why}` when a fold's
+    training rows are too few for the model."""
+    n = len(np.asarray(measurements.fixed_leg))
+    fold_of = np.full(n, -1)
+    fold_of[np.flatnonzero(used)] = np.arange(int(used.sum())) % folds
+    train = np.stack([(fold_of >= 0) & (fold_of != k) for k in range(folds)])  # (k, N)
+    f = 1.0 if f_scale_m is None else np.asarray(f_scale_m, np.float64)
+    fixed = np.asarray(measurements.fixed_leg)
+    if method == "per-leg":
+        rows = group_rows(fixed)  # (6, M)
+        masks = np.where(rows[None] >= 0, train[:, np.maximum(rows, 0)], False)
+        low = masks.sum(axis=-1).min()
+        if low < MIN_CONFIGURATIONS:
+            return {"folds": folds, "skipped": f"a fold leaves a leg group {low} rows "
+                    f"(at least {MIN_CONFIGURATIONS} needed)"}  # fmt: skip
+        rot, trans, _, fixed_cmd = group_by_leg(measurements)
+        x0 = np.asarray(leg_parameters(geometry))
+        x, offsets, diag = _per_leg_folds(x0, rot, trans, masks.astype(np.float64), fixed_cmd,
+                                          f, loss, max_iterations)  # fmt: skip
+        x = np.concatenate([np.asarray(x), np.asarray(offsets)[..., None]], axis=-1)
+    else:
+        need = MIN_SCALE_CONFIGURATIONS if leg_scale else MIN_JOINT_CONFIGURATIONS
+        low = int(train.sum(axis=1).min())
+        if low < need:
+            return {"folds": folds, "skipped": f"a fold leaves {low} training rows "
+                    f"(at least {need} needed)"}  # fmt: skip
+        x0 = np.asarray(joint_parameters(geometry, leg_scale))
+        noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
+        x, diag = _joint_folds(x0, np.asarray(measurements.rotation, np.float64),
+                               np.asarray(measurements.translation, np.float64),
+                               np.asarray(measurements.commands, np.float64),
+                               train.astype(np.float64), noise, f, loss,
+                               max_iterations)  # fmt: skip
+        x = np.asarray(x)
+    held = []
+    for k in range(folds):
+        rows_k = np.flatnonzero(fold_of == k)
+        held.append(leg_residuals_m(from_joint_parameters(x[k]), _subset(measurements, rows_k)))
+    held = np.concatenate(held)
+    return {
+        "folds": folds,
+        "rms_m": float(np.sqrt(np.mean(held**2))),
+        "per_leg_rms_m": np.sqrt(np.mean(held**2, axis=0)).tolist(),
+        "converged_folds": int(np.all(np.asarray(diag.converged), axis=-1).sum()),
+    }
+
+
+def compare_models(
+    nominal: Geometry | None, measurements: Measurements, *, folds: int = 5, **kwargs
+) -> dict:
+    """Calibrate with the geometric model (7 parameters a leg) and the reading-scale model
+    (8), joint method, each with a `folds`-fold cross-validated RMS leg residual, and say
+    which the data support: the scale model when it lowers the cross-validated residual by
+    at least `SCALE_SUPPORT_GAIN` (5 %), else the geometric model (fewer parameters).
+
+    Returns `{"geometric": Calibration, "leg_scale": Calibration, "supported":
+    "geometric" | "leg scale", "cv_rms_m": {...}, "verdict": one line}`; `kwargs` go to
+    `calibrate` (method must be joint)."""
+    kwargs = {k: v for k, v in kwargs.items() if k not in ("leg_scale", "folds")}
+    if kwargs.get("method", "joint") != "joint":
+        raise ValueError("comparing models needs the joint method (the per-leg method "
+                         "cannot identify the reading scale)")  # fmt: skip
+    cals = {
+        name: calibrate(nominal, measurements, leg_scale=scale, folds=folds, **kwargs)
+        for name, scale in (("geometric", False), ("leg_scale", True))
+    }
+    cv = {k: c.cross_validation.get("rms_m") for k, c in cals.items()}
+    if cv["geometric"] is None or cv["leg_scale"] is None:
+        why = cals["leg_scale"].cross_validation.get("skipped") or cals[
+            "geometric"].cross_validation.get("skipped")  # fmt: skip
+        raise ValueError(f"cannot compare the models by cross-validation: {why}")
+    gain = 1.0 - cv["leg_scale"] / cv["geometric"]
+    supported = "leg scale" if gain >= SCALE_SUPPORT_GAIN else "geometric"
+    if supported == "leg scale":
+        verdict = (f"the data support the leg-scale model: its cross-validated residual is "
+                   f"{cv['geometric'] / cv['leg_scale']:.3g}x lower")  # fmt: skip
+    else:
+        verdict = (f"the data support the geometric model: the leg scale changes the "
+                   f"cross-validated residual by {-100 * gain:+.1f} % (less than "
+                   f"{100 * SCALE_SUPPORT_GAIN:.0f} % better)")  # fmt: skip
+    return {**cals, "supported": supported, "cv_rms_m": cv, "verdict": verdict}

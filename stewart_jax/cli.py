@@ -18,7 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import __version__
-from .calibration import LIFT_CONDITION_LIMIT, METHODS, Calibration, calibrate
+from .calibration import (
+    LIFT_CONDITION_LIMIT,
+    MAX_REJECT_FRACTION,
+    METHODS,
+    Calibration,
+    calibrate,
+    compare_models,
+)
 from .geometry import perturb_geometry, zhuang_roth_1993
 from .io import (
     UNITS,
@@ -34,13 +41,16 @@ from .io import (
     save_plan,
     save_point_measurements,
 )
+from .lm import LOSSES
 from .measurement import (
+    DEFAULT_WORKSPACE,
     NOISE_TYPES,
     PAPER_FIXED_LENGTH_M,
     PAPER_SPAN_M,
     Measurements,
     measure_commands,
     noise_half_widths,
+    simulate_free_poses,
     simulate_measurements,
 )
 from .planning import DESIGN_METHODS, OBJECTIVES, DesignConstraints, design
@@ -84,7 +94,12 @@ def _finite(x):
     return x if np.isfinite(x) else None
 
 
-def _diagnostics_dict(cal: Calibration) -> dict:
+def _row_list(indices, rows) -> list[int]:
+    """Spreadsheet row numbers of measurement row indices."""
+    return [int(rows[i]) for i in indices]
+
+
+def _diagnostics_dict(cal: Calibration, rows: np.ndarray) -> dict:
     d = jax.tree.map(np.asarray, cal.diagnostics)
     obs = cal.observability()
     std = cal.std
@@ -111,7 +126,11 @@ def _diagnostics_dict(cal: Calibration) -> dict:
                 "std_base_m": std[i, :3].tolist(),
                 "std_plate_m": std[i, 3:6].tolist(),
                 "std_offset_m": float(std[i, 6]),
+                **({"scale": float(np.asarray(cal.geometry.scale)[i]),
+                    "std_scale": float(std[i, 7])} if cal.leg_scale else {}),  # fmt: skip
                 "covariance_m2": cal.covariance[i].tolist(),
+                "robust_residual_std_m": float(cal.robust_std_m[i]),
+                "f_scale_m": None if cal.f_scale_m is None else float(cal.f_scale_m[i]),
                 "normalised_chi_square": (
                     None if cal.chi_square is None else float(cal.chi_square[i])
                 ),
@@ -119,12 +138,27 @@ def _diagnostics_dict(cal: Calibration) -> dict:
             for i in range(6)
         ],
     }
+    out["model"] = "leg scale" if cal.leg_scale else "geometric"
+    out["parameters"] = list(cal.parameter_names)
+    out["loss"] = cal.loss
+    out["outlier_threshold"] = cal.outlier_threshold
+    out["outlier_rows"] = _row_list(cal.outliers, rows)
+    out["rejected_rows"] = _row_list(cal.rejected, rows)
+    out["rows_used"] = int(len(rows) - len(cal.rejected))
+    out["undetermined"] = [dict(u) for u in cal.undetermined]
+    out["problems"] = cal.problems()
+    out["warnings"] = _warnings(cal, rows)
+    if cal.cross_validation is not None:
+        out["cross_validation"] = cal.cross_validation
     if cal.chi_square is not None:
         lo, hi = cal.chi_square_bounds
         out["chi_square_consistent_range"] = [lo, hi]
         out["noise_consistent"] = bool(np.all((cal.chi_square >= lo) & (cal.chi_square <= hi)))
     if cal.predicted is not None:
-        out["predicted_pose_error_at_measured_commands"] = cal.predicted
+        out["predicted_pose_error_at_measured_commands"] = {
+            **cal.predicted, "rows": out["rows_used"],
+            "outliers_in_fit": bool(cal.outliers),
+        }  # fmt: skip
     if cal.method == "joint" and cal.per_leg_diagnostics is not None:
         per_leg = cal.observability("per-leg")
         out["per_leg_problem_observability"] = [
@@ -133,14 +167,34 @@ def _diagnostics_dict(cal: Calibration) -> dict:
     return out
 
 
-def _summary(cal: Calibration) -> str:
+def _warnings(cal: Calibration, rows: np.ndarray) -> list[str]:
+    """`Calibration.warnings()` with the outlier rows named by spreadsheet row number."""
+    lines = [w for w in cal.warnings() if "suspected outlier rows" not in w]
+    if cal.outliers:
+        names = ", ".join(str(r) for r in _row_list(cal.outliers, rows)[:20])
+        more = " ..." if len(cal.outliers) > 20 else ""
+        lines.append(
+            f"rows {names}{more}: suspected outliers (a leg residual beyond "
+            f"{cal.outlier_threshold:g} robust standard deviations); they are in the fit, so "
+            "the covariance and the predicted pose error assume they are not outliers "
+            "(--reject-outliers refits without them, --loss huber bounds their influence)"
+        )
+    return lines
+
+
+def _summary(cal: Calibration, rows: np.ndarray) -> str:
     d = jax.tree.map(np.asarray, cal.diagnostics)
     off = np.asarray(cal.geometry.offsets)
+    scale = np.asarray(cal.geometry.scale)
     std = cal.std
+    model = "leg-scale model (8 parameters a leg)" if cal.leg_scale else "geometric model"
+    loss = "" if cal.loss == "linear" else f", {cal.loss} loss"
     lines = [
-        f"method {cal.method}",
+        f"method {cal.method}, {model}{loss}, {len(rows) - len(cal.rejected)} of {len(rows)} "
+        "rows used",
         "leg  configs  iters  converged  rank  condition  start    max std b,p m  "
-        "offset m (std)" + ("  chi2/dof" if cal.chi_square is not None else ""),
+        "offset m (std)" + ("  scale (std)      " if cal.leg_scale else "")
+        + ("  chi2/dof" if cal.chi_square is not None else ""),
     ]
     for i in range(6):
         lines.append(
@@ -148,8 +202,29 @@ def _summary(cal: Calibration) -> str:
             f"{'yes' if d.converged[i] else 'NO':>9}  {d.rank[i]:>4}  "
             f"{d.condition_number[i]:>9.3g}  {cal.start[i]:<7}  {std[i, :6].max():>13.2e}  "
             f"{off[i]:>+9.6f} ({std[i, 6]:.1e})"
+            + (f"  {scale[i]:>+9.6f} ({std[i, 7]:.1e})" if cal.leg_scale else "")
             + (f"  {cal.chi_square[i]:>8.3f}" if cal.chi_square is not None else "")
         )
+    if cal.loss != "linear":
+        lines.append(
+            f"{cal.loss} loss, soft margin f per leg {np.min(cal.f_scale_m):.2e}-"
+            f"{np.max(cal.f_scale_m):.2e} m"
+        )
+    if cal.rejected:
+        names = ", ".join(str(r) for r in _row_list(cal.rejected, rows)[:20])
+        lines.append(
+            f"rejected {len(cal.rejected)} outlier rows (beyond {cal.outlier_threshold:g} "
+            f"robust standard deviations) and refitted without them: rows {names}"
+            + (" ..." if len(cal.rejected) > 20 else "")
+        )
+    cv = cal.cross_validation
+    if cv is not None:
+        if "skipped" in cv:
+            lines.append(f"cross-validation skipped: {cv['skipped']}")
+        else:
+            lines.append(
+                f"cross-validated RMS leg residual ({cv['folds']} folds): {cv['rms_m']:.3e} m"
+            )
     if cal.chi_square is not None:
         lo, hi = cal.chi_square_bounds
         ok = np.all((cal.chi_square >= lo) & (cal.chi_square <= hi))
@@ -166,10 +241,17 @@ def _summary(cal: Calibration) -> str:
     p = cal.predicted
     if p and p.get("poses"):
         lines.append(
-            f"predicted pose error at the {p['poses']} measured commands: position mean "
+            f"predicted pose error at the {p['poses']} measured commands used: position mean "
             f"{p['pos_err_mean_m']:.2e} m (95 %: {p['pos_err_p95_m']:.2e} m), orientation mean "
             f"{p['rot_err_mean_rad']:.2e} rad (95 %: {p['rot_err_p95_rad']:.2e} rad)"
+            + (" -- assuming no outliers" if cal.outliers else "")
         )
+    if not cal.outliers:
+        lines.append(
+            f"no suspected outlier rows (threshold {cal.outlier_threshold:g} robust standard "
+            "deviations)"
+        )
+    lines += [f"WARNING: {w}" for w in _warnings(cal, rows)]
     return "\n".join(lines)
 
 
@@ -203,6 +285,29 @@ def _read_data(args, require_groups: bool):
     return campaign
 
 
+def _check_calibrate_arguments(args) -> None:
+    """The calibrate options' values, before any file is read."""
+    if args.pose_noise is not None and not all(np.isfinite(v) and v >= 0 for v in args.pose_noise):
+        raise InputError(f"--pose-noise: expected two numbers >= 0, got {args.pose_noise}")
+    if args.f_scale is not None and not (np.isfinite(args.f_scale) and args.f_scale > 0):
+        raise InputError(f"--f-scale: must be a positive number of metres, got {args.f_scale}")
+    if args.f_scale is not None and args.loss == "linear":
+        raise InputError("--f-scale: needs a robust --loss (huber, soft-l1 or cauchy)")
+    if not (np.isfinite(args.outlier_threshold) and args.outlier_threshold > 0):
+        raise InputError(
+            f"--outlier-threshold: must be a positive number, got {args.outlier_threshold}"
+        )
+    if args.folds and args.folds < 2:
+        raise InputError(f"--folds: must be 0 (none) or at least 2, got {args.folds}")
+    if args.method == "per-leg" and (args.leg_scale or args.compare_models):
+        flag = "--leg-scale" if args.leg_scale else "--compare-models"
+        raise InputError(
+            f"{flag}: the per-leg method cannot identify the reading scale (a fixed leg's "
+            "reading is one value in its group, so its scale and offset are one number); use "
+            "--method joint"
+        )
+
+
 def _fit_dict(campaign) -> dict:
     """Per-row pose-fit residuals of a target-point file, for the JSON outputs."""
     return {
@@ -215,31 +320,65 @@ def _fit_dict(campaign) -> dict:
 def cmd_calibrate(args) -> int:
     inputs = _data_inputs(args) + ([args.nominal] if args.nominal else [])
     out = _output_file(args.output, inputs)
+    _check_calibrate_arguments(args)
     nominal = load_geometry(args.nominal, args.units) if args.nominal else None
     campaign = _read_data(args, require_groups=args.method == "per-leg")
     measurements = campaign.measurements
-    if args.pose_noise is not None and not all(np.isfinite(v) and v >= 0 for v in args.pose_noise):
-        raise InputError(f"--pose-noise: expected two numbers >= 0, got {args.pose_noise}")
+    settings = dict(
+        method=args.method, max_iterations=args.max_iterations,
+        pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
+        loss=args.loss, f_scale_m=args.f_scale, outlier_threshold=args.outlier_threshold,
+        reject_outliers=args.reject_outliers,
+    )  # fmt: skip
+    comparison = None
     try:
-        cal = calibrate(
-            nominal, measurements, method=args.method, max_iterations=args.max_iterations,
-            pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
-        )  # fmt: skip
+        if args.compare_models:
+            comparison = compare_models(nominal, measurements, folds=args.folds or 5, **settings)
+            cal = comparison["leg_scale" if args.leg_scale else "geometric"]
+        else:
+            cal = calibrate(nominal, measurements, leg_scale=args.leg_scale, folds=args.folds,
+                            **settings)  # fmt: skip
     except ValueError as e:  # e.g. no nominal and too few configurations for the lift
         raise InputError(f"{args.measurements}: {e}") from None
     problems = cal.problems()
     if problems:
         raise InputError(f"{args.measurements}: " + "; ".join(problems))
     g = cal.geometry
-    if not all(np.isfinite(np.asarray(v)).all() for v in (g.base, g.plate, g.offsets)):
+    if not all(np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves(g)):
         raise InputError(f"{args.measurements}: identification produced non-finite values")
-    diagnostics = _diagnostics_dict(cal)
+    diagnostics = _diagnostics_dict(cal, campaign.rows)
     if campaign.fit_rms_m is not None:
         diagnostics["pose_fit"] = _fit_dict(campaign)
-    save_geometry(cal.geometry, out, diagnostics=diagnostics)
-    print(_summary(cal))
+    if comparison is not None:
+        diagnostics["model_comparison"] = {
+            "cross_validated_rms_m": {"geometric": comparison["cv_rms_m"]["geometric"],
+                                      "leg scale": comparison["cv_rms_m"]["leg_scale"]},
+            "folds": comparison["geometric"].cross_validation["folds"],
+            "supported": comparison["supported"],
+            "verdict": comparison["verdict"],
+        }  # fmt: skip
+    save_geometry(cal.geometry, out, diagnostics=diagnostics, leg_scale=cal.leg_scale)
+    print(_summary(cal, campaign.rows))
+    if comparison is not None:
+        print(_comparison_text(comparison, args.leg_scale))
     print(f"wrote {out}")
     return 0
+
+
+def _comparison_text(comparison, leg_scale: bool) -> str:
+    cv = comparison["cv_rms_m"]
+    folds = comparison["geometric"].cross_validation["folds"]
+    lines = [
+        f"model comparison ({folds}-fold cross-validated RMS leg residual):",
+        f"  geometric  (7 parameters a leg)  {cv['geometric']:.3e} m",
+        f"  leg scale  (8 parameters a leg)  {cv['leg_scale']:.3e} m",
+        f"  {comparison['verdict']}",
+    ]
+    written = "leg scale" if leg_scale else "geometric"
+    if written != comparison["supported"]:
+        hint = "add --leg-scale" if comparison["supported"] == "leg scale" else "drop --leg-scale"
+        lines.append(f"  (the {written} model was written; {hint} to write the other)")
+    return "\n".join(lines)
 
 
 def cmd_verify(args) -> int:
@@ -310,13 +449,29 @@ def cmd_simulate(args) -> int:
         raise InputError(f"--configurations: must be at least 1, got {args.configurations}")
     if not args.span[0] < args.span[1]:
         raise InputError(f"--span: low {args.span[0]} must be below high {args.span[1]}")
+    if not (np.isfinite(args.scale_perturbation) and 0 <= args.scale_perturbation < 0.5):
+        raise InputError(
+            f"--scale-perturbation: expected a half-width in [0, 0.5), got "
+            f"{args.scale_perturbation}"
+        )
+    if args.free is not None and args.plan:
+        raise InputError("--free and --plan: give one campaign, not both")
+    if args.workspace is not None and args.free is None:
+        raise InputError("--workspace needs --free N")
+    if args.free is not None and args.free < 1:
+        raise InputError(f"--free: must be at least 1, got {args.free}")
+    if args.workspace is not None and not all(np.isfinite(v) and v >= 0 for v in args.workspace):
+        raise InputError(f"--workspace: expected four numbers >= 0, got {args.workspace}")
     key_truth, key_meas = jax.random.split(jax.random.PRNGKey(args.seed))
     if args.truth:  # measure a given platform (e.g. held-back data of an earlier run's)
         truth = load_geometry(args.truth, args.units)
     else:
-        truth = perturb_geometry(key_truth, nominal, args.perturbation, args.offset_perturbation)
+        truth = perturb_geometry(key_truth, nominal, args.perturbation, args.offset_perturbation,
+                                 args.scale_perturbation)  # fmt: skip
     if args.plan:
         measurements, note = _measure_plan(args, key_meas, truth)
+    elif args.free is not None:
+        measurements, note = _free_campaign(args, key_meas, truth)
     else:
         measurements, note = _random_campaign(args, key_meas, truth)
     points = None
@@ -376,6 +531,27 @@ def _random_campaign(args, key, truth):
     note = (
         f"{6 * args.configurations} configurations ({args.configurations} a leg, "
         f"noise {args.noise})"
+    )
+    return campaign.measurements, note
+
+
+def _free_campaign(args, key, truth):
+    """`--free N` poses drawn uniformly in `--workspace` around the home pose, commanded by
+    inverse kinematics under the truth (`fixed_leg` 0)."""
+    workspace = tuple(args.workspace) if args.workspace else DEFAULT_WORKSPACE
+    campaign = simulate_free_poses(key, truth, args.free, workspace=workspace, noise=args.noise,
+                                   span=tuple(args.span))  # fmt: skip
+    found, drawn = int(campaign.reachable[0]), int(campaign.drawn[0])
+    if found < args.free:
+        raise InputError(
+            f"--free: only {found} valid poses in {drawn} random draws in the workspace "
+            f"{workspace} (m, m, m, deg) with every leg within --span {tuple(args.span)}; "
+            "shrink --workspace or widen --span"
+        )
+    dx, dy, dz, tilt = workspace
+    note = (
+        f"{found} free poses (workspace +-{dx:g}, {dy:g}, {dz:g} m, tilt {tilt:g} deg, "
+        f"{drawn} drawn; noise {args.noise})"
     )
     return campaign.measurements, note
 
@@ -507,6 +683,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="device pose noise, standard deviations per axis: weight the joint residuals",
     )
     p.add_argument("--max-iterations", type=int, default=100)
+    p.add_argument("--leg-scale", action="store_true",
+                   help="identify each leg's reading scale s_i too: actual length "
+                   "(1 + s_i) l_i0 + dl_i, 8 parameters a leg (joint method)")  # fmt: skip
+    p.add_argument("--compare-models", action="store_true",
+                   help="fit the geometric and the leg-scale model, print their "
+                   "cross-validated residuals and which one the data support")  # fmt: skip
+    p.add_argument("--loss", default="linear", choices=list(LOSSES),
+                   help="robust loss (refit from the least-squares solution)")  # fmt: skip
+    p.add_argument("--f-scale", type=float, metavar="M",
+                   help="robust loss soft margin, m of leg residual (default: from the "
+                   "residuals' robust scale)")  # fmt: skip
+    p.add_argument("--outlier-threshold", type=float, default=5.0, metavar="K",
+                   help="name rows with a leg residual beyond K robust standard deviations")
+    p.add_argument("--reject-outliers", action="store_true",
+                   help="refit without the suspected outliers (at most "
+                   f"{100 * MAX_REJECT_FRACTION:.0f} %% of the rows)")  # fmt: skip
+    p.add_argument("--folds", type=int, default=5,
+                   help="k-fold cross-validated RMS leg residual (0: skip)")  # fmt: skip
     _data_arguments(p)
     p.set_defaults(run=cmd_calibrate)
 
@@ -525,6 +719,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--perturbation", type=float, default=0.03, help="joint error half-width, m")
     p.add_argument("--offset-perturbation", type=float, default=0.01, help="offset half-width, m")
+    p.add_argument("--scale-perturbation", type=float, default=0.0, metavar="H",
+                   help="true reading scale errors drawn in +-H (dimensionless, e.g. 0.005)")
+    p.add_argument("--free", type=int, metavar="N",
+                   help="a free-pose campaign: N poses in the workspace, commanded by IK "
+                   "(fixed_leg 0), instead of the fixed-leg procedure")  # fmt: skip
+    p.add_argument("--workspace", type=float, nargs=4, metavar=("DX", "DY", "DZ", "TILT_DEG"),
+                   help="free poses: +-DX, DY, DZ m around the home pose, tilt up to TILT_DEG "
+                   f"(default {' '.join(f'{v:g}' for v in DEFAULT_WORKSPACE)})")  # fmt: skip
     p.add_argument("--fixed-length", type=float, default=PAPER_FIXED_LENGTH_M, help="m")
     p.add_argument("--span", type=float, nargs=2, default=PAPER_SPAN_M, metavar=("LOW", "HIGH"))
     p.add_argument(

@@ -20,8 +20,6 @@ from jax import Array
 from .lm import levenberg_marquardt
 from .measurement import Measurements
 
-MIN_CONFIGURATIONS = 7  # Lemma 1, corollary
-MIN_JOINT_CONFIGURATIONS = 8  # joint method: 7 parameters a leg, one more row
 RANK_RTOL = 1e-10  # singular values below this fraction of the largest count as zero
 
 
@@ -108,14 +106,21 @@ class LegDiagnostics:
     history: Array | None = None
 
 
-def _identify_leg(x0, rotation, translation, mask, fixed_commands, max_iterations, record_history):
+def _identify_leg(
+    x0, rotation, translation, mask, fixed_commands, f_scale_m, loss, max_iterations,
+    record_history,
+):  # fmt: skip
     """One leg: LM on the centred residual, then eq. (9) offset and diagnostics."""
     data = (rotation, translation, mask)
+    # a robust margin of f metres of leg length is 2 L f in the squared-length residual
+    f = 2.0 * jnp.sqrt(squared_leg_lengths(x0, rotation, translation)) * f_scale_m
     sol = levenberg_marquardt(
         leg_residuals,
         x0,
         data,
         jacobian=leg_jacobian,
+        loss=loss,
+        f_scale=jnp.where(mask > 0, f, 1.0),
         max_iterations=max_iterations,
         record_history=record_history,
     )
@@ -140,7 +145,9 @@ def _identify_leg(x0, rotation, translation, mask, fixed_commands, max_iteration
     return x, offset, diag
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations", "record_history"), inline=True)
+@functools.partial(
+    jax.jit, static_argnames=("max_iterations", "record_history", "loss"), inline=True
+)
 def identify_legs(
     x0: Array,
     rotation: Array,
@@ -149,6 +156,9 @@ def identify_legs(
     fixed_commands: Array,
     max_iterations: int = 50,
     record_history: bool = False,
+    *,
+    loss: str = "linear",
+    f_scale_m: Array | float = 1.0,
 ) -> tuple[Array, Array, LegDiagnostics]:
     """All six per-leg problems as one vmapped LM solve (array level, jit-compiled).
 
@@ -158,19 +168,24 @@ def identify_legs(
         translation: `(6, M, 3)` metres.
         mask: `(6, M)` 1 for a measured row, 0 for padding.
         fixed_commands: `(6, M)` the fixed leg's transducer reading in each row, metres.
+        loss: a robust loss of `lm.LOSSES` (default least squares) on the centred residual.
+        f_scale_m: its soft margin in metres of leg length, scalar or per leg `(6,)`
+            (`2 L f` in the squared-length residual).
     Returns:
         `(x (6, 6), offsets (6,), LegDiagnostics)`.
     """
     solve = functools.partial(
-        _identify_leg, max_iterations=max_iterations, record_history=record_history
+        _identify_leg, loss=loss, max_iterations=max_iterations, record_history=record_history
     )
-    return jax.vmap(solve)(x0, rotation, translation, mask, fixed_commands)
+    f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), (6,))
+    return jax.vmap(solve)(x0, rotation, translation, mask, fixed_commands, f)
 
 
 def group_by_leg(measurements: Measurements):
     """Pad each fixed-leg group to a common length: `(rotation (6, M, 3, 3), translation
     (6, M, 3), mask (6, M), fixed_commands (6, M))` as numpy arrays. Padding repeats the
-    group's first row (or identity poses for an empty group) with mask 0."""
+    group's first row (or identity poses for an empty group) with mask 0. `group_rows`
+    gives the row index of each slot."""
     fixed = np.asarray(measurements.fixed_leg)
     rot = np.asarray(measurements.rotation, np.float64)
     trans = np.asarray(measurements.translation, np.float64)
@@ -188,3 +203,15 @@ def group_by_leg(measurements: Measurements):
         out_r[i], out_t[i], out_c[i] = rot[idx], trans[idx], cmds[idx, i]
         out_m[i, : len(rows)] = 1.0
     return out_r, out_t, out_m, out_c
+
+
+def group_rows(fixed_leg) -> np.ndarray:
+    """`(6, M)` the measurement row index of each slot of `group_by_leg`'s arrays, -1 for
+    padding."""
+    fixed = np.asarray(fixed_leg)
+    groups = [np.flatnonzero(fixed == i + 1) for i in range(6)]
+    size = max(1, max(len(g) for g in groups))
+    out = np.full((6, size), -1)
+    for i, rows in enumerate(groups):
+        out[i, : len(rows)] = rows
+    return out

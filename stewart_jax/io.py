@@ -20,8 +20,7 @@ import jax
 import numpy as np
 
 from .geometry import Geometry
-from .identification import MIN_CONFIGURATIONS, MIN_JOINT_CONFIGURATIONS
-from .measurement import Measurements
+from .measurement import MIN_CONFIGURATIONS, MIN_JOINT_CONFIGURATIONS, Measurements
 from .rotations import matrix_to_quaternion, quaternion_to_matrix
 from .tracker import apply_transform, fit_poses, target_layout_problem
 
@@ -45,7 +44,8 @@ PLAN_COLUMNS = MEASUREMENT_COLUMNS[:7]
 QUATERNION_NORM_TOLERANCE = 1e-6
 MAX_ABS_VALUE = 1e6  # larger numbers in an input file are typos (or would overflow), not data
 FIXED_READING_TOLERANCE_M = 1e-9
-GEOMETRY_KEYS = ("base", "plate", "offsets", "units", "diagnostics")
+GEOMETRY_KEYS = ("base", "plate", "offsets", "scale", "units", "diagnostics")
+MAX_ABS_SCALE = 0.5  # a reading scale error beyond +-50 % is a wrong file, not a drive
 UNITS = {"m": 1.0, "mm": 1e-3}  # metres per unit of an input file
 
 
@@ -143,34 +143,51 @@ def _load_json_object(path: Path, keys: tuple[str, ...], required: tuple[str, ..
 
 
 def load_geometry(path: str | os.PathLike, units: str = "m") -> Geometry:
-    """Read a geometry JSON: `{"base": 6x[x,y,z], "plate": 6x[x,y,z], "offsets": [6]}`
-    (`offsets` optional, default 0; a `"diagnostics"` object is ignored) in the file's
-    `"units"` ("m" or "mm"), or `units` when it names none. Returns metres."""
+    """Read a geometry JSON: `{"base": 6x[x,y,z], "plate": 6x[x,y,z], "offsets": [6],
+    "scale": [6]}` (`offsets` and the dimensionless reading `scale` errors optional, default
+    0; a `"diagnostics"` object is ignored) in the file's `"units"` ("m" or "mm"), or
+    `units` when it names none. Returns metres."""
     path = Path(path)
-    doc, scale = _load_json_object(path, GEOMETRY_KEYS, ("base", "plate"), units)
+    doc, unit = _load_json_object(path, GEOMETRY_KEYS, ("base", "plate"), units)
     base = _float_array(path, "base", doc["base"], (6, 3))
     plate = _float_array(path, "plate", doc["plate"], (6, 3))
     offsets = (
         _float_array(path, "offsets", doc["offsets"], (6,)) if "offsets" in doc else np.zeros(6)
     )
-    return Geometry(base=base * scale, plate=plate * scale, offsets=offsets * scale)
+    scale = _float_array(path, "scale", doc["scale"], (6,)) if "scale" in doc else np.zeros(6)
+    bad = np.flatnonzero(np.abs(scale) >= MAX_ABS_SCALE)
+    if len(bad):
+        raise InputError(
+            f'{path}: "scale"[{bad[0]}]: {scale[bad[0]]:g} is out of range (a reading scale '
+            f"error, dimensionless: |s| < {MAX_ABS_SCALE:g})"
+        )
+    return Geometry(base=base * unit, plate=plate * unit, offsets=offsets * unit, scale=scale)
 
 
-def geometry_to_dict(geometry: Geometry) -> dict:
-    """The geometry JSON object (metres, said in `"units"`) of `geometry`."""
-    return {
+def geometry_to_dict(geometry: Geometry, leg_scale: bool | None = None) -> dict:
+    """The geometry JSON object (metres, said in `"units"`) of `geometry`; `"scale"` is
+    written when `leg_scale` is True, or (None) when any scale is non-zero."""
+    scale = np.asarray(geometry.scale, np.float64)
+    doc = {
         "units": "m",
         "base": np.asarray(geometry.base, np.float64).tolist(),
         "plate": np.asarray(geometry.plate, np.float64).tolist(),
         "offsets": np.asarray(geometry.offsets, np.float64).tolist(),
     }
+    if leg_scale or (leg_scale is None and np.any(scale != 0)):
+        doc["scale"] = scale.tolist()
+    return doc
 
 
 def save_geometry(
-    geometry: Geometry, path: str | os.PathLike, diagnostics: dict | None = None
+    geometry: Geometry,
+    path: str | os.PathLike,
+    diagnostics: dict | None = None,
+    leg_scale: bool | None = None,
 ) -> None:
-    """Write `geometry` as JSON (metres), atomically, with an optional diagnostics object."""
-    doc = geometry_to_dict(geometry)
+    """Write `geometry` as JSON (metres), atomically, with an optional diagnostics object;
+    the reading scales are written with `leg_scale` (or, by default, when non-zero)."""
+    doc = geometry_to_dict(geometry, leg_scale)
     if diagnostics is not None:
         doc["diagnostics"] = diagnostics
     atomic_write_text(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")

@@ -2,9 +2,9 @@
 
 Beyond the paper (its section 5 suggests it): leg i's actual length in configuration j is
 `l_ij0 + Δl_i = ||b_i - R_j p_i - t_j||`, for every row j, fixed-leg or free. The residual
-`r_ij = ||b_i - R_j p_i - t_j|| - l_ij0 - Δl_i` (metres) has 7 unknowns per leg and the
-problem separates by leg: one vmapped LM over six legs, started from the per-leg or
-closed-form estimates.
+`r_ij = ||b_i - R_j p_i - t_j|| - l_ij0 - Δl_i` (metres) has 7 unknowns per leg (8 with the
+reading scale: `- (1 + s_i) l_ij0`) and the problem separates by leg: one vmapped LM over
+six legs, started from the per-leg or closed-form estimates.
 
 Weighted (maximum-likelihood) form: with device pose noise of standard deviation
 `σ_rot` (rad, per axis, applied in {B}) and `σ_pos` (m, per axis), the residual's
@@ -18,17 +18,19 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .identification import LegDiagnostics
-from .lm import levenberg_marquardt
+from .identification import RANK_RTOL, LegDiagnostics
+from .lm import levenberg_marquardt, robust_weights
 
 
 def joint_residuals(x: Array, data: tuple[Array, Array, Array, Array]) -> Array:
-    """Weighted residuals `w_j (||b - R_j p - t_j|| - l_j - Δl)` (N,) of one leg;
-    `x = [b, p, Δl]` (7,), `data = (rotation (N, 3, 3), translation (N, 3), commands (N,),
-    weights (N,))` (weight 0 for padding)."""
+    """Weighted residuals `w_j (||b - R_j p - t_j|| - (1 + s) l_j - Δl)` (N,) of one leg;
+    `x = [b, p, Δl]` (7,) or, with the reading scale, `[b, p, Δl, s]` (8,); `data =
+    (rotation (N, 3, 3), translation (N, 3), commands (N,), weights (N,))` (weight 0 for
+    padding)."""
     rotation, translation, commands, weights = data
     v = x[:3] - jnp.einsum("nij,j->ni", rotation, x[3:6]) - translation
-    return weights * (jnp.linalg.norm(v, axis=-1) - commands - x[6])
+    reading = commands * (1.0 + x[7]) if x.shape[0] == 8 else commands
+    return weights * (jnp.linalg.norm(v, axis=-1) - reading - x[6])
 
 
 def residual_std(x: Array, rotation: Array, translation: Array, pose_noise: Array) -> Array:
@@ -41,7 +43,9 @@ def residual_std(x: Array, rotation: Array, translation: Array, pose_noise: Arra
     return jnp.sqrt(pose_noise[1] ** 2 + pose_noise[0] ** 2 * lever)
 
 
-def _identify_joint_leg(x0, rotation, translation, commands, mask, pose_noise, max_iterations):
+def _identify_joint_leg(
+    x0, rotation, translation, commands, mask, pose_noise, f_scale_m, loss, max_iterations
+):
     weighted = pose_noise is not None
 
     def weights_at(x):
@@ -50,9 +54,12 @@ def _identify_joint_leg(x0, rotation, translation, commands, mask, pose_noise, m
         return mask / residual_std(x, rotation, translation, pose_noise)
 
     def solve(x, w):
+        # the robust margin is in metres of leg residual: per row, in the weighted unit
+        f = jnp.where(w > 0, w * f_scale_m, 1.0)
         return levenberg_marquardt(
-            joint_residuals, x, (rotation, translation, commands, w), max_iterations=max_iterations
-        )
+            joint_residuals, x, (rotation, translation, commands, w), loss=loss, f_scale=f,
+            max_iterations=max_iterations,
+        )  # fmt: skip
 
     w = weights_at(x0)
     sol = solve(x0, w)
@@ -61,7 +68,11 @@ def _identify_joint_leg(x0, rotation, translation, commands, mask, pose_noise, m
         sol = solve(sol.value, w)
     data = (rotation, translation, commands, w)
     r = joint_residuals(sol.value, data)
-    jac = jax.jacfwd(joint_residuals)(sol.value, data)
+    metres = joint_residuals(sol.value, (rotation, translation, commands, mask))
+    irls = robust_weights(loss, metres, f_scale_m) * mask
+    root = jnp.sqrt(irls)
+    r = root * r  # the final IRLS weights: what the covariance and the diagnostics see
+    jac = root[:, None] * jax.jacfwd(joint_residuals)(sol.value, data)
     s = jnp.linalg.svd(jac, compute_uv=False)
     count = jnp.sum(mask)
     diag = LegDiagnostics(
@@ -71,13 +82,13 @@ def _identify_joint_leg(x0, rotation, translation, commands, mask, pose_noise, m
         cost=jnp.sum(r * r),
         rms_residual=jnp.sqrt(jnp.sum(r * r) / count),
         singular_values=s,
-        rank=jnp.sum(s > 1e-10 * s[0]),
+        rank=jnp.sum(s > RANK_RTOL * s[0]),
         condition_number=s[0] / s[-1],
     )
-    return sol.value, diag, jac, r
+    return sol.value, diag, jac, r, metres
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations",), inline=True)
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"), inline=True)
 def identify_joint(
     x0: Array,
     rotation: Array,
@@ -86,23 +97,33 @@ def identify_joint(
     mask: Array,
     pose_noise: Array | None = None,
     max_iterations: int = 100,
+    *,
+    loss: str = "linear",
+    f_scale_m: Array | float = 1.0,
 ):
     """All six joint problems as one vmapped LM solve.
 
     Args:
-        x0: `(6, 7)` starting `[b_i, p_i, Δl_i]`, metres.
+        x0: `(6, 7)` starting `[b_i, p_i, Δl_i]`, metres, or `(6, 8)` `[b_i, p_i, Δl_i, s_i]`
+            to identify the reading scales too.
         rotation, translation: `(N, 3, 3)`, `(N, 3)` every measured pose.
         commands: `(N, 6)` transducer readings.
         mask: `(N,)` 1 for a row to use.
         pose_noise: optional `(σ_rot rad, σ_pos m)`: weight residuals by their propagated
             standard deviation (then the cost is a chi-square).
+        loss: a robust loss of `lm.LOSSES` (default least squares).
+        f_scale_m: its soft margin, metres of leg residual; scalar or one per leg `(6,)`.
     Returns:
-        `(x (6, 7), LegDiagnostics, jacobian (6, N, 7), residuals (6, N))`; `cost` is the sum
-        of squared (weighted) residuals.
+        `(x (6, n), LegDiagnostics, jacobian (6, N, n), residuals (6, N), residuals_m (6,
+        N))`: the Jacobian and residuals as weighted in the fit (device noise and final
+        robust weights), their `cost` the sum of squares; `residuals_m` the unweighted leg
+        residuals in metres (masked rows 0).
     """
     solve = functools.partial(
-        _identify_joint_leg, pose_noise=pose_noise, max_iterations=max_iterations
+        _identify_joint_leg, pose_noise=pose_noise, loss=loss, max_iterations=max_iterations
     )
-    return jax.vmap(solve, in_axes=(0, None, None, 1, None))(
-        x0, rotation, translation, commands, mask
-    )
+    f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), (6,))
+    return jax.vmap(
+        lambda x, c, f: solve(x, rotation, translation, c, mask, f_scale_m=f),
+        in_axes=(0, 1, 0),
+    )(x0, commands, f)

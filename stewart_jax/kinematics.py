@@ -2,8 +2,9 @@
 
 Conventions: `R` maps plate-frame vectors into the base frame, so a plate joint is at
 `R p_i + t` in {B}; the leg vector is `v_i = b_i - R p_i - t` and the actual leg length is
-`||v_i|| = l_i0 + Δl_i` (eqs. 1-2), where `l_i0` is the transducer reading ("length" or
-"command" below). Metres and radians throughout.
+`||v_i|| = (1 + s_i) l_i0 + Δl_i` (eqs. 1-2, with the reading scale `s_i` of `Geometry`,
+zero in the paper's model), where `l_i0` is the transducer reading ("length" or "command"
+below). Metres and radians throughout.
 
 Every public function is a single-instance function batched over leading dimensions with
 `jax.vmap`, and jit-compiled.
@@ -18,7 +19,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from .batching import vmap_leading
-from .geometry import Geometry, as_float64
+from .geometry import Geometry, actual_lengths, as_float64, readings_of
 from .linalg import cholesky_solve_unrolled
 from .rotations import matrix_to_quaternion, so3_exp
 
@@ -63,7 +64,7 @@ class ForwardKinematics:
         translation: `(..., 3)` plate origin t in {B}, metres; NaN where not `valid`.
         converged: `(...,)` the Newton solve met the tolerance.
         valid: `(...,)` converged and in the working mode (see `WorkingMode`).
-        residual: `(...,)` max over legs of | ||v_i|| - (l_i0 + Δl_i) |, metres.
+        residual: `(...,)` max over legs of | ||v_i|| - ((1 + s_i) l_i0 + Δl_i) |, metres.
         iterations: `(...,)` Newton iterations used.
     """
 
@@ -82,14 +83,14 @@ def _leg_vectors(geometry: Geometry, rotation: Array, translation: Array) -> Arr
 
 def _inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) -> Array:
     lengths = jnp.linalg.norm(_leg_vectors(geometry, rotation, translation), axis=-1)
-    return lengths - geometry.offsets
+    return readings_of(geometry, lengths)
 
 
 @functools.partial(jax.jit, inline=True)
 def inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) -> Array:
     """Transducer readings `l_i0` that put the plate at pose (R, t) (problems 2 and 4).
 
-    Closed form from eq. (2): `l_i0 = ||b_i - R p_i - t|| - Δl_i`. With an identified
+    Closed form from eq. (2): `l_i0 = (||b_i - R p_i - t|| - Δl_i) / (1 + s_i)`. With an identified
     geometry this is the accuracy compensation of problem 4.
 
     Args:
@@ -111,8 +112,8 @@ def compensate(geometry: Geometry, rotation: Array, translation: Array) -> Array
 
 def home_pose(geometry: Geometry, lengths: Array) -> tuple[Array, Array]:
     """A starting pose for FK: R = I, plate origin on the base z-axis, at the height whose
-    mean squared leg length matches the actual lengths `lengths + offsets` (6,)."""
-    actual = lengths + geometry.offsets
+    mean squared leg length matches the actual lengths `(1 + scale) lengths + offsets` (6,)."""
+    actual = actual_lengths(geometry, lengths)
     d = geometry.base - geometry.plate
     horizontal = jnp.mean(jnp.sum(d[:, :2] ** 2, axis=-1))
     height = jnp.mean(d[:, 2]) + jnp.sqrt(jnp.maximum(jnp.mean(actual**2) - horizontal, 1e-6))
@@ -272,7 +273,7 @@ def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iteration
 def _forward_kinematics(
     geometry, lengths, rotation0, translation0, mode, max_iterations, tolerance_m
 ):
-    actual = lengths + geometry.offsets
+    actual = actual_lengths(geometry, lengths)
     rotation, translation, it, res, finite = _newton_scalar_form(
         geometry, actual, rotation0, translation0, max_iterations, tolerance_m
     )
@@ -301,7 +302,8 @@ def forward_kinematics(
 ) -> ForwardKinematics:
     """Plate pose from transducer readings (problem 1), by damped Newton iteration.
 
-    Solves the six equations `||b_i - R p_i - t|| = l_i0 + Δl_i` (eq. 2) for (R, t). The
+    Solves the six equations `||b_i - R p_i - t|| = (1 + s_i) l_i0 + Δl_i` (eq. 2) for
+    (R, t). The
     rotation is updated multiplicatively, `R <- exp(δ) R` with a rotation vector δ: the
     unknown is minimal (6 equations, 6 unknowns, a square Newton system), has no gimbal-lock
     singularity, and R stays exactly orthogonal. Steps are capped at 0.3 rad / 0.3 m.

@@ -17,6 +17,39 @@ from jax import Array
 
 from .linalg import spd_solve
 
+LOSSES = ("linear", "huber", "soft-l1", "cauchy")
+
+
+def robust_loss(loss: str, z: Array) -> tuple[Array, Array]:
+    """`(ρ(z), ρ'(z))` of a robust loss at `z = (r / f)^2` (scipy's definitions, so the
+    robust cost is `0.5 f^2 Σ ρ(z)`):
+
+    - `linear`: `ρ = z` (ordinary least squares);
+    - `huber`: `ρ = z` for `z <= 1`, else `2 sqrt(z) - 1`;
+    - `soft-l1`: `ρ = 2 (sqrt(1 + z) - 1)`;
+    - `cauchy`: `ρ = log(1 + z)`.
+
+    `ρ'(z)` is the iteratively-reweighted-least-squares weight of a residual (1 for an inlier
+    of every loss at z -> 0, falling for outliers: huber and soft-l1 as `1/|r|`, cauchy as
+    `1/r^2`)."""
+    if loss == "linear":
+        return z, jnp.ones_like(z)
+    if loss == "huber":
+        root = jnp.sqrt(jnp.maximum(z, 1.0))
+        return jnp.where(z <= 1.0, z, 2.0 * root - 1.0), jnp.where(z <= 1.0, 1.0, 1.0 / root)
+    if loss == "soft-l1":
+        root = jnp.sqrt(1.0 + z)
+        return 2.0 * (root - 1.0), 1.0 / root
+    if loss == "cauchy":
+        return jnp.log1p(z), 1.0 / (1.0 + z)
+    raise ValueError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
+
+
+def robust_weights(loss: str, residuals: Array, f_scale: Array) -> Array:
+    """IRLS weights `ρ'((r / f)^2)` of `residuals` for `loss` with soft margin `f_scale`
+    (same unit as the residuals, scalar or per residual)."""
+    return robust_loss(loss, (residuals / f_scale) ** 2)[1]
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -27,7 +60,7 @@ class LMResult:
         value: `(n,)` the final parameters.
         iterations: number of LM iterations taken (accepted and rejected steps).
         converged: the step-size or gradient test was met before `max_iterations`.
-        cost: `0.5 * ||r(value)||^2`.
+        cost: `0.5 * ||r(value)||^2`, or for a robust loss `0.5 Σ f^2 ρ((r / f)^2)`.
         history: `(max_iterations + 1, n)` parameters after each iteration (row 0 is `x0`;
             rows past `iterations` repeat the final value), or `None` unless requested.
     """
@@ -41,15 +74,19 @@ class LMResult:
 
 @functools.partial(
     jax.jit,
-    static_argnames=("fn", "jacobian", "max_iterations", "xtol", "ftol", "gtol", "record_history"),
+    static_argnames=(
+        "fn", "jacobian", "loss", "max_iterations", "xtol", "ftol", "gtol", "record_history"
+    ),
     inline=True,
-)
+)  # fmt: skip
 def levenberg_marquardt(
     fn: Callable[[Array, object], Array],
     x0: Array,
     args: object = None,
     *,
     jacobian: Callable[[Array, object], Array] | None = None,
+    loss: str = "linear",
+    f_scale: Array | float = 1.0,
     max_iterations: int = 50,
     xtol: float = 1e-12,
     ftol: float = 1e-18,
@@ -57,7 +94,8 @@ def levenberg_marquardt(
     initial_damping: float = 1e-6,
     record_history: bool = False,
 ) -> LMResult:
-    """Minimise `0.5 * ||fn(x, args)||^2` by Levenberg-Marquardt.
+    """Minimise `0.5 * ||fn(x, args)||^2` (or a robust `0.5 Σ f^2 ρ((r / f)^2)`) by
+    Levenberg-Marquardt.
 
     The Jacobian is `jax.jacfwd(fn)` unless `jacobian` is given. Each step solves
     `(JᵀJ + λ D) δ = -Jᵀr` with Marquardt's scaling `D = diag(JᵀJ)` (plus a tiny floor so
@@ -66,6 +104,11 @@ def levenberg_marquardt(
     elementwise, so a vmapped batch of small problems runs as vectorised loops; a damped
     matrix that is not numerically positive definite gives a non-finite step, which is
     rejected like any bad step (λ grows).
+
+    Robust losses (`loss`, see `robust_loss`) by iteratively reweighted least squares inside
+    the same loop: each step weights the normal equations by `ρ'((r / f)^2)` at the current
+    iterate, `(JᵀWJ + λ D) δ = -JᵀWr` (`JᵀWr` is the exact gradient of the robust cost), and
+    accepts a step by the robust cost itself.
 
     Convergence (`converged`), tested on each proposed step while the damping is moderate
     (λ <= 1, so the step is close to Gauss-Newton and not just damped small): the step is
@@ -86,6 +129,9 @@ def levenberg_marquardt(
         xtol, ftol, gtol: tolerances as above.
         initial_damping: λ at the start, relative to `diag(JᵀJ)`.
         record_history: store the iterate after every iteration (for convergence plots).
+        loss: `"linear"` (least squares, the default) or a robust loss of `LOSSES`.
+        f_scale: the robust loss's soft margin between inlier and outlier residuals, in the
+            residuals' unit; a scalar or one per residual `(m,)`.
     """
     jac_fn = jax.jacfwd(fn) if jacobian is None else jacobian
     n = x0.shape[0]
@@ -93,9 +139,12 @@ def levenberg_marquardt(
     def linearise(x):
         r = fn(x, args)
         jac = jac_fn(x, args)
-        return r, jac, 0.5 * jnp.dot(r, r)
+        if loss == "linear":
+            return r, jac, 0.5 * jnp.dot(r, r), jnp.ones_like(r)
+        rho, weight = robust_loss(loss, (r / f_scale) ** 2)
+        return r, jac, 0.5 * jnp.sum(f_scale**2 * rho), weight
 
-    r0, j0, c0 = linearise(x0)
+    r0, j0, c0, w0 = linearise(x0)
     history0 = (
         jnp.broadcast_to(x0, (max_iterations + 1, n)) if record_history else jnp.zeros((0, n))
     )
@@ -104,6 +153,7 @@ def levenberg_marquardt(
         r=r0,
         jac=j0,
         cost=c0,
+        weight=w0,
         lam=jnp.asarray(initial_damping, x0.dtype),
         nu=jnp.asarray(2.0, x0.dtype),
         it=jnp.asarray(0),
@@ -117,14 +167,15 @@ def levenberg_marquardt(
 
     def body(s):
         x, r, jac, cost, lam, nu = s["x"], s["r"], s["jac"], s["cost"], s["lam"], s["nu"]
-        # JᵀJ and Jᵀr as broadcast sums (not matmuls): elementwise under vmap.
-        a = jnp.sum(jac[:, :, None] * jac[:, None, :], axis=0)
-        g = jnp.sum(jac * r[:, None], axis=0)
+        # JᵀWJ and JᵀWr as broadcast sums (not matmuls): elementwise under vmap.
+        wjac = jac if loss == "linear" else jac * s["weight"][:, None]
+        a = jnp.sum(wjac[:, :, None] * jac[:, None, :], axis=0)
+        g = jnp.sum(wjac * r[:, None], axis=0)
         d = jnp.diag(a)
         d = d + 1e-12 * jnp.max(d) + jnp.finfo(x.dtype).tiny
         step = -spd_solve(a + lam * jnp.diag(d), g)
         x_new = x + step
-        r_new, jac_new, cost_new = linearise(x_new)
+        r_new, jac_new, cost_new, weight_new = linearise(x_new)
         predicted = -(jnp.sum(step * g) + 0.5 * jnp.sum(step * jnp.sum(a * step, axis=1)))
         rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
         small_step = jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(x) + xtol)
@@ -164,6 +215,7 @@ def levenberg_marquardt(
             r=pick(r_new, r),
             jac=pick(jac_new, jac),
             cost=pick(cost_new, cost),
+            weight=pick(weight_new, s["weight"]),
             lam=lam_new,
             nu=nu_new,
             it=it,

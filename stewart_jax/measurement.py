@@ -11,10 +11,12 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from .geometry import Geometry, as_float64
-from .kinematics import WorkingMode, forward_kinematics
+from .kinematics import WorkingMode, forward_kinematics, home_pose, in_working_mode
+from .kinematics import inverse_kinematics as _inverse_kinematics
 from .rotations import so3_exp
 
 # Table II, as (orientation half-width in rad, position half-width in m). The table's
@@ -29,6 +31,11 @@ NOISE_TYPES: dict[str, tuple[float, float]] = {
     "IV": (0.0, 2e-5),
     "V": (2e-4, 2e-5),
 }
+
+# What an identification needs of a data set (checked by the loaders and by `calibrate`).
+MIN_CONFIGURATIONS = 7  # per-leg method: rows a fixed-leg group (Lemma 1, corollary)
+MIN_JOINT_CONFIGURATIONS = 8  # joint method: 7 parameters a leg, one more row
+MIN_SCALE_CONFIGURATIONS = 9  # joint method with the reading scale: 8 parameters a leg
 
 PAPER_SPAN_M = (1.2 - 0.125, 1.2 + 0.125)
 PAPER_FIXED_LENGTH_M = 1.0
@@ -356,4 +363,106 @@ def simulate_measurements(
         span,
         max_draws or 256 * configurations,
         mode,
+    )
+
+
+DEFAULT_WORKSPACE = (0.05, 0.05, 0.05, 10.0)  # free poses: +-DX, DY, DZ m, tilt deg
+FREE_POSE_TOLERANCE_M = 1e-9  # FK from home must return the drawn pose this closely
+
+
+@functools.partial(jax.jit, static_argnames=("count", "mode"))
+def _free_pose_round(key, geometry, centre, half_widths, tilt_rad, span, count, mode):
+    """`count` candidate poses: translation uniform in `centre ± half_widths`, rotation
+    vector uniform in the ball of radius `tilt_rad` (by rejection from its cube, 0.52
+    accepted); a candidate is valid when its commands (IK under `geometry`) lie in `span`,
+    it is in the working mode, and FK from the home pose returns it (the machine's own
+    assembly branch)."""
+    kt, kr = jax.random.split(key)
+    t = centre + jax.random.uniform(kt, (count, 3), minval=-1.0, maxval=1.0) * half_widths
+    w = jax.random.uniform(kr, (count, 3), minval=-1.0, maxval=1.0)
+    in_ball = jnp.sum(w * w, axis=-1) <= 1.0
+    rot = jax.vmap(so3_exp)(w * tilt_rad)
+    cmds = _inverse_kinematics(geometry, rot, t)
+    fk = forward_kinematics(geometry, cmds, mode=mode)
+    back = jnp.max(jnp.abs(fk.translation - t), axis=-1) <= FREE_POSE_TOLERANCE_M
+    back &= jnp.max(jnp.abs(fk.rotation - rot), axis=(-2, -1)) <= FREE_POSE_TOLERANCE_M
+    in_span = jnp.all((cmds >= span[0]) & (cmds <= span[1]), axis=-1)
+    mode_ok = jax.vmap(lambda r, x: in_working_mode(geometry, r, x, mode))(rot, t)
+    valid = in_ball & in_span & mode_ok & fk.valid & back
+    return cmds, rot, t, valid
+
+
+def simulate_free_poses(
+    key: Array,
+    geometry: Geometry,
+    count: int,
+    *,
+    workspace: tuple[float, float, float, float] = DEFAULT_WORKSPACE,
+    noise: str | tuple[float, float] = "none",
+    span: tuple[float, float] = PAPER_SPAN_M,
+    centre: Array | None = None,
+    mode: WorkingMode = WorkingMode(),
+    max_rounds: int = 64,
+) -> SimulatedCampaign:
+    """A free-pose campaign, as a controller that takes Cartesian commands measures it:
+    `count` poses drawn uniformly in a workspace around the home pose, commanded by inverse
+    kinematics under the platform `geometry` (the truth, reading scale included), rows with
+    `fixed_leg` 0, and Table II `noise` on the measured poses.
+
+    Args:
+        key: PRNG key (the campaign is a pure function of it).
+        geometry: the platform measured.
+        count: poses to draw.
+        workspace: `(DX, DY, DZ, TILT_DEG)`: translation within ± DX, DY, DZ (m) of the
+            centre, rotation vector within a ball of TILT_DEG degrees.
+        noise: a Table II type or `(rotation_rad, position_m)` half-widths.
+        span: the readings every pose's commands must lie in, metres.
+        centre: `(3,)` workspace centre in {B}; default the home pose of `home_pose` with
+            every reading at the middle of `span`.
+        mode: the working mode every pose must be in.
+        max_rounds: rounds of `4 count` candidates before giving up.
+    Returns:
+        `SimulatedCampaign`: `reachable` and `drawn` are `(1,)` (poses kept, drawn),
+        `complete` `(1,)`; missing rows (when not complete) have NaN values.
+    """
+    geometry = as_float64(geometry)
+    dx, dy, dz, tilt_deg = (float(v) for v in workspace)
+    if min(dx, dy, dz, tilt_deg) < 0:
+        raise ValueError(f"workspace: half-widths must be >= 0, got {workspace}")
+    span = (float(span[0]), float(span[1]))
+    if centre is None:
+        centre = home_pose(geometry, jnp.full(6, 0.5 * (span[0] + span[1])))[1]
+    centre = jnp.asarray(centre, jnp.float64)
+    rot_w, pos_w = noise_half_widths(noise)
+    batch = 4 * count
+    cmds, rots, trans = [], [], []
+    found = drawn = 0
+    for r in range(max_rounds):
+        c, rot, t, ok = _free_pose_round(
+            jax.random.fold_in(key, r), geometry, centre, jnp.array([dx, dy, dz]),
+            jnp.deg2rad(tilt_deg), span, batch, mode,
+        )  # fmt: skip
+        ok = np.asarray(ok)
+        keep = np.flatnonzero(ok)[: count - found]
+        cmds.append(np.asarray(c)[keep])
+        rots.append(np.asarray(rot)[keep])
+        trans.append(np.asarray(t)[keep])
+        found += len(keep)
+        drawn += batch if found < count else int(np.flatnonzero(ok)[len(keep) - 1]) + 1
+        if found >= count:
+            break
+    pad = count - found
+    cmds = np.concatenate(cmds + [np.full((pad, 6), np.nan)])
+    rots = np.concatenate(rots + [np.full((pad, 3, 3), np.nan)])
+    trans = np.concatenate(trans + [np.full((pad, 3), np.nan)])
+    noisy_r, noisy_t = jax.vmap(lambda k, r, t: add_pose_noise(k, r, t, rot_w, pos_w))(
+        jax.random.split(jax.random.fold_in(key, max_rounds), count), rots, trans
+    )
+    return SimulatedCampaign(
+        measurements=Measurements(np.zeros(count, np.int64), cmds, noisy_r, noisy_t),
+        true_rotation=rots,
+        true_translation=trans,
+        reachable=np.array([found]),
+        drawn=np.array([drawn]),
+        complete=np.array([found >= count]),
     )

@@ -40,6 +40,7 @@ def paper_truth(key: jax.Array) -> Geometry:
         base=truth.base.at[0].set(actual[:3]),
         plate=truth.plate.at[0].set(actual[3:]),
         offsets=truth.offsets,
+        scale=truth.scale,
     )
 
 

@@ -53,8 +53,8 @@ DESIGN_METHODS = ("per-leg", "joint")
 
 
 @jax.custom_jvp
-def _implicit_pose(base, plate, offsets, lengths):
-    fk = forward_kinematics(Geometry(base, plate, offsets), lengths)
+def _implicit_pose(base, plate, offsets, scale, lengths):
+    fk = forward_kinematics(Geometry(base, plate, offsets, scale), lengths)
     return fk.rotation, fk.translation
 
 
@@ -62,9 +62,9 @@ def _implicit_pose(base, plate, offsets, lengths):
 def _implicit_pose_jvp(primals, tangents):
     rotation, translation = _implicit_pose(*primals)
 
-    def residual(dpose, base, plate, offsets, lengths):  # eq. (2), zero at the solution
+    def residual(dpose, base, plate, offsets, scale, lengths):  # eq. (2), zero at the solution
         r = so3_exp(dpose[:3]) @ rotation
-        g = Geometry(base, plate, offsets)
+        g = Geometry(base, plate, offsets, scale)
         return inverse_kinematics(g, r, translation + dpose[3:]) - lengths
 
     zero = jnp.zeros(6)
@@ -81,8 +81,9 @@ def implicit_forward_kinematics(geometry: Geometry, lengths: Array) -> tuple[Arr
     (the rotation tangent is `[ω]× R`). NaN where the FK has no valid solution."""
     geometry = as_float64(geometry)
     return _implicit_pose(
-        geometry.base, geometry.plate, geometry.offsets, jnp.asarray(lengths, jnp.float64)
-    )
+        geometry.base, geometry.plate, geometry.offsets, geometry.scale,
+        jnp.asarray(lengths, jnp.float64),
+    )  # fmt: skip
 
 
 # --- constraints ----------------------------------------------------------------------------

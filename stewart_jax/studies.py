@@ -169,7 +169,7 @@ def _run_trials(keys, nominal, truths, ms, noises, settings, record_history):
         return jax.vmap(per_point)(ms, noises)
 
     x, offsets, diag = jax.vmap(per_trial)(rot, trans, found, unit)  # (n, P, 6, ...)
-    identified = Geometry(base=x[..., :3], plate=x[..., 3:], offsets=offsets)
+    identified = Geometry(x[..., :3], x[..., 3:], offsets, jnp.zeros_like(offsets))
 
     # verification: FK under each point's identified geometry and under the nominal,
     # against the true poses the sampler solved (one FK call site for all of them)

@@ -53,10 +53,10 @@ def chi_square_bounds(dof: float, level: float = 0.99) -> tuple[float, float]:
     return tuple(max(0.0, (1 - k + sign * z * math.sqrt(k)) ** 3) for sign in (-1.0, 1.0))
 
 
-def _pose_sensitivity(geometry, lengths, rotation, translation):
-    """`(6, 42)` d(pose)/d(x) at one FK solution: pose as (δrotation, δt) in {B}, x the
-    legs' `[b_i, p_i, Δl_i]` stacked (6 x 7)."""
-    x = joint_parameters(geometry)
+def _pose_sensitivity(geometry, lengths, rotation, translation, n=7):
+    """`(6, 6 n)` d(pose)/d(x) at one FK solution: pose as (δrotation, δt) in {B}, x the
+    legs' `[b_i, p_i, Δl_i]` (n = 7) or `[b_i, p_i, Δl_i, s_i]` (n = 8) stacked (6 x n)."""
+    x = joint_parameters(geometry, leg_scale=n == 8)
 
     def residual(dpose, x):  # eq. (2) at the perturbed pose, zero at the solution
         r = so3_exp(dpose[:3]) @ rotation
@@ -64,15 +64,18 @@ def _pose_sensitivity(geometry, lengths, rotation, translation):
 
     zero = jnp.zeros(6)
     f_pose = jax.jacfwd(residual, argnums=0)(zero, x)  # (6, 6)
-    f_x = jax.jacfwd(residual, argnums=1)(zero, x).reshape(6, 42)
+    f_x = jax.jacfwd(residual, argnums=1)(zero, x).reshape(6, 6 * n)
     return -jnp.linalg.solve(f_pose, f_x)
 
 
 def _draws_at(geometry, covariances, commands, rotation, translation, valid, key, samples):
     safe_r = jnp.where(valid[:, None, None], rotation, jnp.eye(3))
     safe_t = jnp.where(valid[:, None], translation, 0.0)
-    sens = jax.vmap(lambda c, r, t: _pose_sensitivity(geometry, c, r, t))(commands, safe_r, safe_t)
-    big = jax.scipy.linalg.block_diag(*covariances)  # (42, 42), legs independent
+    n = covariances.shape[-1]
+    sens = jax.vmap(lambda c, r, t: _pose_sensitivity(geometry, c, r, t, n))(
+        commands, safe_r, safe_t
+    )
+    big = jax.scipy.linalg.block_diag(*covariances)  # (6 n, 6 n), legs independent
     pose_cov = sens @ big @ jnp.swapaxes(sens, -1, -2)  # (k, 6, 6)
     z = jax.random.normal(key, (samples, 6))
     chol = jnp.linalg.cholesky(pose_cov + 1e-30 * jnp.eye(6))
@@ -107,8 +110,9 @@ def predicted_pose_error(
     poses: tuple[Array, Array] | None = None,
 ) -> dict:
     """Predicted verification error of `geometry` at leg commands `(n, 6)` given per-leg
-    parameter covariances `(6, 7, 7)` (`[b, p, Δl]`): mean and 95 % bound of the position
-    error (m) and of the orientation error (rad), by sampling the propagated pose covariance
+    parameter covariances `(6, 7, 7)` (`[b, p, Δl]`) or `(6, 8, 8)` (`[b, p, Δl, s]`): mean
+    and 95 % bound of the position error (m) and of the orientation error (rad), by sampling
+    the propagated pose covariance
     (`samples` Gaussian draws per command set, a fixed key by default).
 
     The sensitivities are taken at the FK poses of `geometry` (in `mode`), or, given
