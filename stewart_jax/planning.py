@@ -40,6 +40,7 @@ from .kinematics import (
     WorkingMode,
     _fk_residual_and_jacobian,
     forward_kinematics,
+    home_pose,
     inverse_kinematics,
 )
 from .measurement import measure_commands, noise_half_widths
@@ -139,30 +140,96 @@ class DesignConstraints:
                            max_joint_angle_rad=self.joint_angle_rad - m)  # fmt: skip
 
 
-def _slacks(geometry, rotation, translation, constraints):
-    """`(k,)` constraint slacks of one pose, each positive inside the tightened limits:
-    cosines of the joint and tilt angles above their tightened limits, and the FK
-    Jacobian's inverse condition number above its limit's inverse."""
+def _angle_slacks(geometry, rotation, translation, constraints):
+    """`(13,)` cosines of the joint (base, plate) and tilt angles above their tightened
+    limits, each positive inside."""
     mode = constraints.mode()
     v = geometry.base - geometry.plate @ rotation.T - translation
     d = -v / jnp.linalg.norm(v, axis=-1, keepdims=True)
     z = rotation[:, 2]
     cos_joint = math.cos(mode.max_joint_angle_rad)
-    _, jac = _fk_residual_and_jacobian(geometry, rotation, translation, jnp.zeros(6))
-    s = jnp.linalg.svd(jac, compute_uv=False)
-    return jnp.concatenate([
-        d[:, 2] - cos_joint,
-        d @ z - cos_joint,
-        jnp.array([z[2] - math.cos(mode.max_tilt_rad),
-                   s[-1] / s[0] - 1.0 / constraints.max_fk_condition]),
-    ])  # fmt: skip
+    return jnp.concatenate([d[:, 2] - cos_joint, d @ z - cos_joint,
+                            jnp.array([z[2] - math.cos(mode.max_tilt_rad)])])  # fmt: skip
+
+
+def _fk_jacobian(geometry, rotation, translation):
+    return _fk_residual_and_jacobian(geometry, rotation, translation, jnp.zeros(6))[1]
+
+
+def _condition_slack(singular_values, constraints):
+    return singular_values[-1] / singular_values[0] - 1.0 / constraints.max_fk_condition
+
+
+def _slacks(geometry, rotation, translation, constraints):
+    """`(14,)` constraint slacks of one pose, each positive inside the tightened limits:
+    cosines of the joint and tilt angles above their tightened limits, and the FK
+    Jacobian's inverse condition number above its limit's inverse."""
+    jac = _fk_jacobian(geometry, rotation, translation)
+    finite = jnp.all(jnp.isfinite(jac))  # LAPACK's SVD may not return on NaN input
+    s = jnp.linalg.svd(jnp.where(finite, jac, jnp.eye(6)), compute_uv=False)
+    s = jnp.where(finite, s, jnp.nan)
+    return jnp.concatenate([_angle_slacks(geometry, rotation, translation, constraints),
+                            _condition_slack(s, constraints)[None]])  # fmt: skip
+
+
+def robust_slacks(geometry, rotation, translation, constraints):
+    """`(14,)` the slacks of `_slacks` that hold, to first order, on every platform whose
+    joints and offsets are anywhere within `± robust_m` of `geometry` (the leg readings
+    fixed, the pose moving with the platform by the implicit function theorem, `dpose/dθ =
+    -(∂F/∂pose)⁻¹ ∂F/∂θ` for the leg equations F):
+
+    - angle slacks minus their worst-case loss `robust_m Σ_θ |ds/dθ|` over the 42
+      `[b_i, p_i, Δl_i]`;
+    - the inverse condition number from the extreme singular values moved by their
+      worst-case first-order change, `robust_m Σ_θ |u_iᵀ (dJ/dθ) v_i|` (u_i, v_i the
+      singular vectors of the FK Jacobian J).
+    """
+    theta0 = jnp.concatenate([geometry.base, geometry.plate, geometry.offsets[:, None]], -1)
+
+    def at(theta, dpose):
+        g = Geometry(theta[:, :3], theta[:, 3:6], theta[:, 6], geometry.scale)
+        return g, so3_exp(dpose[:3]) @ rotation, translation + dpose[3:]
+
+    def legs(theta, dpose):  # leg length minus offset: (1 + s) l, fixed by the readings
+        g, r, t = at(theta, dpose)
+        return jnp.linalg.norm(g.base - g.plate @ r.T - t, axis=-1) - g.offsets
+
+    def total(fn):  # d fn / d theta along the platform's FK solution, (..., 42)
+        f_theta = jax.jacfwd(fn, argnums=0)(theta0, zero)
+        f_pose = jax.jacfwd(fn, argnums=1)(theta0, zero)
+        return f_theta.reshape(f_theta.shape[:-2] + (42,)) + f_pose @ dpose
+
+    zero = jnp.zeros(6)
+    dpose = -jnp.linalg.solve(
+        jax.jacfwd(legs, argnums=1)(theta0, zero),
+        jax.jacfwd(legs, argnums=0)(theta0, zero).reshape(6, 42),
+    )  # (6, 42)
+    m = constraints.robust_m
+    angles = _angle_slacks(geometry, rotation, translation, constraints)
+    d_angles = total(lambda th, dp: _angle_slacks(*at(th, dp), constraints))
+    jac = _fk_jacobian(geometry, rotation, translation)
+    d_jac = total(lambda th, dp: _fk_jacobian(*at(th, dp)))  # (6, 6, 42)
+    finite = jnp.all(jnp.isfinite(jac))  # LAPACK's SVD may not return on NaN input
+    u, s, vt = jnp.linalg.svd(jnp.where(finite, jax.lax.stop_gradient(jac), jnp.eye(6)))
+    ends = np.array([0, 5])  # the largest and the smallest singular value
+    ds = jnp.einsum("ik,ijp,jk->kp", u[:, ends], d_jac, vt[ends].T)  # (2, 42)
+    delta = m * jnp.sum(jnp.abs(ds), axis=-1)
+    moved = jnp.where(finite, jnp.stack([s[0] + delta[0], s[-1] - delta[1]]), jnp.nan)
+    return jnp.concatenate([angles - m * jnp.sum(jnp.abs(d_angles), axis=-1),
+                            _condition_slack(moved, constraints)[None]])  # fmt: skip
 
 
 def _row_feasible(geometry, commands, rotation, translation, valid, constraints):
     lo, hi = constraints.box
     in_box = jnp.all((commands >= lo - 1e-12) & (commands <= hi + 1e-12))
-    slack = _slacks(geometry, jnp.where(valid, rotation, jnp.eye(3)),
-                    jnp.where(valid, translation, 0.0), constraints)  # fmt: skip
+    # an unreachable row's (NaN) pose is replaced by the home pose: no NaN reaches LAPACK
+    home_r, home_t = home_pose(geometry, commands)
+    rotation = jnp.where(valid, rotation, home_r)
+    translation = jnp.where(valid, translation, home_t)
+    if constraints.robust_m > 0:  # inside the tightened limits on every platform of the margin
+        slack = robust_slacks(geometry, rotation, translation, constraints)
+    else:
+        slack = _slacks(geometry, rotation, translation, constraints)
     return valid & in_box & jnp.all(slack > 0)
 
 
@@ -193,6 +260,50 @@ def feasible(geometry: Geometry, commands: Array, constraints: DesignConstraints
         commands, fk.rotation[0], fk.translation[0], fk.valid[0]
     )
     return ok & jnp.all(fk.valid[1:], axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=("constraints", "platforms"))
+def plan_validity(
+    key: Array,
+    nominal: Geometry,
+    commands: Array,
+    constraints: DesignConstraints,
+    platforms: int = 1000,
+) -> dict[str, Array]:
+    """Monte Carlo check of a plan's margin: on `platforms` random true platforms whose
+    joints and offsets are uniform within `± constraints.robust_m` of `nominal`, whether each
+    planned configuration `(n, 6)` is valid: FK converges, in the working mode of the
+    untightened cone and tilt limits, with the FK Jacobian's condition number within its
+    limit. Checked twice: FK from the home pose, and continued from the nominal's FK pose.
+
+    Returns `{"home": (platforms, n), "continued": (platforms, n)}` bool arrays."""
+    nominal = as_float64(nominal)
+    margin = constraints.robust_m
+    truths = jax.vmap(lambda k: perturb_geometry(k, nominal, margin, margin))(
+        jax.random.split(key, platforms)
+    )
+    start = forward_kinematics(nominal, commands, mode=constraints.mode(False))
+    r0 = jnp.where(start.valid[:, None, None], start.rotation, jnp.eye(3))
+    t0 = jnp.where(start.valid[:, None], start.translation, 0.0)
+    mode = constraints.mode(False)
+
+    def valid(g, fk):
+        def condition_ok(r, t):
+            _, jac = _fk_residual_and_jacobian(g, r, t, jnp.zeros(6))
+            s = jnp.linalg.svd(jac, compute_uv=False)
+            return s[0] <= constraints.max_fk_condition * s[-1]
+
+        safe_r = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
+        safe_t = jnp.where(fk.valid[:, None], fk.translation, 0.0)
+        return fk.valid & jax.vmap(condition_ok)(safe_r, safe_t)
+
+    def one(g):
+        home = forward_kinematics(g, commands, mode=mode)
+        continued = forward_kinematics(g, commands, (r0, t0), mode=mode)
+        return valid(g, home), valid(g, continued) & start.valid
+
+    home, continued = jax.vmap(one)(truths)
+    return {"home": home, "continued": continued}
 
 
 # --- plans and objectives -------------------------------------------------------------------
