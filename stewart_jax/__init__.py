@@ -10,7 +10,7 @@ jax.config.update("jax_enable_x64", True)
 
 __version__ = "0.1.0"
 
-from .calibration import Calibration, calibrate  # noqa: E402
+from .calibration import Calibration, calibrate, compare_models  # noqa: E402
 from .geometry import Geometry, perturb_geometry, table1_leg1, zhuang_roth_1993  # noqa: E402
 from .identification import (  # noqa: E402
     LegDiagnostics,
@@ -44,6 +44,7 @@ from .measurement import (  # noqa: E402
     add_pose_noise,
     sample_commands,
     sample_reachable,
+    simulate_free_poses,
     simulate_measurements,
 )
 from .planning import (  # noqa: E402
@@ -75,6 +76,7 @@ __all__ = [
     "WorkingMode",
     "add_pose_noise",
     "calibrate",
+    "compare_models",
     "compensate",
     "design",
     "forward_kinematics",
@@ -100,6 +102,7 @@ __all__ = [
     "sample_reachable",
     "save_geometry",
     "save_measurements",
+    "simulate_free_poses",
     "simulate_measurements",
     "table1_leg1",
     "zhuang_roth_1993",

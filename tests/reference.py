@@ -103,3 +103,34 @@ def horn_fit(targets, points):
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])  # fmt: skip
     return r, w0 - r @ p0
+
+
+def robust_weight(loss, r, f):
+    """IRLS weight rho'(z), z = (r / f)^2, of scipy's robust losses, written out by case."""
+    z = (np.asarray(r, float) / f) ** 2
+    if loss == "linear":
+        return np.ones_like(z)
+    if loss == "huber":
+        return np.array([1.0 if zi <= 1.0 else zi**-0.5 for zi in z.ravel()]).reshape(z.shape)
+    if loss == "soft-l1":
+        return (1.0 + z) ** -0.5
+    if loss == "cauchy":
+        return 1.0 / (1.0 + z)
+    raise ValueError(loss)
+
+
+def joint8_fit(x0, R, t, cmds, loss="linear", f_scale=1.0):
+    """Joint identification with a reading scale, 8 parameters a leg:
+    ||b - R_j p - t_j|| = (1 + s) l_j + dl, by scipy least_squares per leg."""
+    out = []
+    for i in range(6):
+
+        def r(x, i=i):
+            v = x[:3] - np.einsum("nij,j->ni", R, x[3:6]) - t
+            return np.linalg.norm(v, axis=1) - (1 + x[7]) * cmds[:, i] - x[6]
+
+        f = f_scale[i] if np.ndim(f_scale) else f_scale
+        method = "lm" if loss == "linear" else "trf"
+        out.append(least_squares(r, x0[i], method=method, loss=loss.replace("-", "_"),
+                                 f_scale=f, xtol=1e-15, ftol=1e-15, gtol=1e-15).x)  # fmt: skip
+    return np.array(out)
