@@ -479,14 +479,17 @@ def _joint(nominal, measurements, per_leg, pose_noise, max_iterations, leg_scale
     if n >= MIN_JOINT_LIFT:
         lift = _joint_lifts(rot, trans, cmds, mask)
     lift_cond = _add_lift(starts, names, lift, f"{MIN_JOINT_LIFT} configurations")
-    starts = np.stack(starts)
-    if leg_scale:  # every start at zero scale error (the lifts absorb it in the offset)
-        starts = np.concatenate([starts, np.zeros(starts.shape[:2] + (1,))], axis=-1)
     noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
-    out = _joint_from_starts(starts, rot, trans, cmds, mask, noise, 1.0, "linear",
+    out = _joint_from_starts(np.stack(starts), rot, trans, cmds, mask, noise, 1.0, "linear",
                              max_iterations)  # fmt: skip
     pick = _best(np.asarray(out[1].cost), np.asarray(out[1].converged))
     x, diag, jac, res, _ = _take(out, pick)
+    if leg_scale:  # from the geometric solution at zero scale error: a small extension of it
+        # (from the other starts, the scale model has far, unphysical minima, e.g. s = -2)
+        x = np.concatenate([x, np.zeros((6, 1))], axis=-1)
+        out = _joint_from_starts(x[None], rot, trans, cmds, mask, noise, 1.0, "linear",
+                                 max_iterations)  # fmt: skip
+        x, diag, jac, res, _ = _take(out, np.zeros(6, int))
     f = None
     if loss != "linear":
         residuals = leg_residuals_m(from_joint_parameters(x), measurements)
@@ -621,14 +624,25 @@ def calibrate(
                 f"({limit}): refusing to reject them; check the data (units, frames, the "
                 "model) or raise the outlier threshold"
             )
-        rejected = tuple(int(i) for i in outliers)
-        used[outliers] = False
-        kept = np.flatnonzero(used)
-        sub = _subset(measurements, kept)
-        _check_counts(sub, method, leg_scale, " after rejecting outliers")
-        fit, per_leg_diag = _fit(nominal, sub, method, pose_noise, max_iterations, leg_scale,
-                                 loss, f_scale_m)  # fmt: skip
-        residuals = _method_residuals(method, fit.geometry, measurements)
+        # reject, refit, and judge every row again under the refit: a gross outlier smears
+        # the first fit's residuals onto good rows, which the refit gives back (at most 3
+        # rounds, until the rejected set is stable)
+        for _ in range(3):
+            rejected = tuple(int(i) for i in outliers)
+            used = np.ones(n_rows, bool)
+            used[list(rejected)] = False
+            sub = _subset(measurements, np.flatnonzero(used))
+            _check_counts(sub, method, leg_scale, " after rejecting outliers")
+            fit, per_leg_diag = _fit(nominal, sub, method, pose_noise, max_iterations,
+                                     leg_scale, loss, f_scale_m)  # fmt: skip
+            residuals = _method_residuals(method, fit.geometry, measurements)
+            std, med = robust_std(residuals, used)  # the scale of the rows used
+            score = np.nanmax(np.where(np.isfinite(residuals), np.abs(residuals - med) / std,
+                                       -np.inf), axis=1)  # fmt: skip
+            again = np.flatnonzero(score > outlier_threshold)
+            if len(again) > limit or tuple(int(i) for i in again) == rejected or not len(again):
+                break
+            outliers = again
         outliers = find_outliers(residuals, used, outlier_threshold)
     std, _ = robust_std(residuals, used)
     cv = None

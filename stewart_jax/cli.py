@@ -754,7 +754,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-condition", type=float, default=DesignConstraints().max_fk_condition,
                    help="FK Jacobian condition number limit")  # fmt: skip
     p.add_argument("--margin", type=float, default=DesignConstraints().robust_m,
-                   help="reachability margin: platforms this far off reach it, m")  # fmt: skip
+                   help="margin, m: every planned configuration stays valid on platforms "
+                   "whose joints and offsets are anywhere within +-M of the nominal")  # fmt: skip
     p.add_argument("--restarts", type=int, default=8)
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)

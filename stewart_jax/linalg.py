@@ -36,3 +36,28 @@ def spd_solve(matrix: Array, rhs: Array) -> Array:
     n = rhs.shape[0]
     a = {(i, j): matrix[i, j] for i in range(n) for j in range(i + 1)}
     return jnp.stack(cholesky_solve_unrolled(a, [rhs[i] for i in range(n)]))
+
+
+def symmetric_eigh_jacobi(a: Array, sweeps: int = 8) -> tuple[Array, Array]:
+    """Eigenvalues `(n,)` (ascending) and eigenvectors `(n, n)` (columns) of one small
+    symmetric matrix by cyclic Jacobi rotations, unrolled: pure elementwise arithmetic, so a
+    vmapped batch runs without a LAPACK call per instance (and never hands LAPACK a NaN).
+    Converges quadratically; `sweeps` = 8 reaches float64 rounding for n = 6."""
+    n = a.shape[0]
+    v = jnp.eye(n, dtype=a.dtype)
+    for _ in range(sweeps):
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = a[p, q]
+                tau = (a[q, q] - a[p, p]) / (2.0 * jnp.where(apq == 0, 1.0, apq))
+                t = jnp.sign(tau + (tau == 0)) / (jnp.abs(tau) + jnp.sqrt(1.0 + tau * tau))
+                t = jnp.where(apq == 0, 0.0, t)
+                c = 1.0 / jnp.sqrt(1.0 + t * t)
+                s = t * c
+                rot = jnp.eye(n, dtype=a.dtype)
+                rot = rot.at[p, p].set(c).at[q, q].set(c).at[p, q].set(s).at[q, p].set(-s)
+                a = rot.T @ a @ rot
+                v = v @ rot
+    w = jnp.diagonal(a)
+    order = jnp.argsort(w)
+    return w[order], v[:, order]

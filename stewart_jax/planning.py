@@ -43,6 +43,7 @@ from .kinematics import (
     home_pose,
     inverse_kinematics,
 )
+from .linalg import spd_solve, symmetric_eigh_jacobi
 from .measurement import measure_commands, noise_half_widths
 from .rotations import skew, so3_exp
 
@@ -104,10 +105,13 @@ class DesignConstraints:
             distance from singular configurations and from the workspace boundary).
         stroke_margin_m, angle_margin_rad: how far inside the stroke and angle limits every
             planned configuration stays.
-        robust_m, robust_platforms: reachability margin: every planned configuration must
-            also have a valid FK solution on `robust_platforms` fixed platforms that differ
-            from the nominal by up to `robust_m` in every joint coordinate and offset (a
-            real platform differs from its nominal by millimetres).
+        robust_m, robust_platforms: the margin M: every planned configuration must stay
+            valid (inside the tightened cone and tilt limits and the FK condition limit) on
+            every platform whose joints and offsets are anywhere within `± robust_m` of the
+            nominal, to first order (`robust_slacks`: worst-case slack losses through the
+            implicit FK derivative), and FK from the home pose must converge inside the
+            limits on `robust_platforms` fixed platforms at that distance (a nonlinear
+            check); `plan_validity` checks it by Monte Carlo.
     """
 
     stroke: tuple[float, float] = (1.0, 1.325)
@@ -200,21 +204,27 @@ def robust_slacks(geometry, rotation, translation, constraints):
         return f_theta.reshape(f_theta.shape[:-2] + (42,)) + f_pose @ dpose
 
     zero = jnp.zeros(6)
-    dpose = -jnp.linalg.solve(
-        jax.jacfwd(legs, argnums=1)(theta0, zero),
-        jax.jacfwd(legs, argnums=0)(theta0, zero).reshape(6, 42),
+    f_pose = jax.jacfwd(legs, argnums=1)(theta0, zero)
+    f_theta = jax.jacfwd(legs, argnums=0)(theta0, zero).reshape(6, 42)
+    # No LAPACK here (a batched LAPACK call in this graph stalled on some batches): the
+    # implicit-function solve by unrolled Cholesky of the normal equations, the singular
+    # values and vectors by unrolled Jacobi rotations of JᵀJ.
+    normal = f_pose.T @ f_pose
+    dpose = -jax.vmap(lambda col: spd_solve(normal, col), in_axes=1, out_axes=1)(
+        f_pose.T @ f_theta
     )  # (6, 42)
     m = constraints.robust_m
     angles = _angle_slacks(geometry, rotation, translation, constraints)
     d_angles = total(lambda th, dp: _angle_slacks(*at(th, dp), constraints))
     jac = _fk_jacobian(geometry, rotation, translation)
     d_jac = total(lambda th, dp: _fk_jacobian(*at(th, dp)))  # (6, 6, 42)
-    finite = jnp.all(jnp.isfinite(jac))  # LAPACK's SVD may not return on NaN input
-    u, s, vt = jnp.linalg.svd(jnp.where(finite, jax.lax.stop_gradient(jac), jnp.eye(6)))
-    ends = np.array([0, 5])  # the largest and the smallest singular value
-    ds = jnp.einsum("ik,ijp,jk->kp", u[:, ends], d_jac, vt[ends].T)  # (2, 42)
+    eigenvalues, v = symmetric_eigh_jacobi(jax.lax.stop_gradient(jac.T @ jac))
+    s = jnp.sqrt(jnp.maximum(eigenvalues[jnp.array([-1, 0])], 0.0))  # largest, smallest
+    v = v[:, jnp.array([-1, 0])]
+    u = (jac @ v) / jnp.where(s > 0, s, 1.0)
+    ds = jnp.einsum("ik,ijp,jk->kp", u, d_jac, v)  # (2, 42): dσ = uᵀ dJ v
     delta = m * jnp.sum(jnp.abs(ds), axis=-1)
-    moved = jnp.where(finite, jnp.stack([s[0] + delta[0], s[-1] - delta[1]]), jnp.nan)
+    moved = jnp.stack([s[0] + delta[0], s[1] - delta[1]])
     return jnp.concatenate([angles - m * jnp.sum(jnp.abs(d_angles), axis=-1),
                             _condition_slack(moved, constraints)[None]])  # fmt: skip
 
@@ -896,6 +906,18 @@ def compare_with_random(
         return float(np.sqrt(np.mean(e[ok] ** 2))), int((~ok).sum())
 
     (rms_d, failed_d), (rms_r, failed_r) = rms(err_d), rms(err_r)
+    validity = {}
+    if constraints.robust_m > 0:  # the margin, checked on random platforms within it
+        k_valid = jax.random.fold_in(key, 5)
+        v_d = plan_validity(k_valid, nominal, jnp.asarray(result.plan.commands), constraints)
+        v_r = plan_validity(k_valid, nominal, jnp.asarray(random[0]), constraints)
+        validity = {
+            "margin_m": constraints.robust_m,
+            "designed_rows_valid_home": float(np.mean(v_d["home"])),
+            "designed_rows_valid_continued": float(np.mean(v_d["continued"])),
+            "designed_worst_row_valid": float(np.min(np.mean(v_d["home"], axis=0))),
+            "random_rows_valid_home": float(np.mean(v_r["home"])),
+        }
     return {
         "result": result,
         "designed_errors": err_d,
@@ -918,5 +940,6 @@ def compare_with_random(
             "random_rows_reached": float(reach_r.mean()),
             "predicted_designed_rms_m": result.values["a-opt"],
             "predicted_start_rms_m": result.start_values["a-opt"],
+            **validity,
         },
     }
