@@ -183,8 +183,8 @@ class Calibration:
                     "position (eq. 13)"
                 )  # fmt: skip
                 lines.append(
-                    f"leg {i + 1}: {what} (rank {min(d.rank[i], n - 1)} of {n}, condition "
-                    f"number {d.condition_number[i]:.3g}); {hint}"
+                    f"leg {i + 1}: {what} (rank-deficient: rank {min(d.rank[i], n - 1)} of "
+                    f"{n}, condition number {d.condition_number[i]:.3g}); {hint}"
                 )
             elif not d.converged[i]:
                 lines.append(

@@ -177,7 +177,7 @@ def identify_legs(
     solve = functools.partial(
         _identify_leg, loss=loss, max_iterations=max_iterations, record_history=record_history
     )
-    f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), (6,))
+    f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), x0.shape[:1])
     return jax.vmap(solve)(x0, rotation, translation, mask, fixed_commands, f)
 
 

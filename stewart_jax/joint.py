@@ -122,7 +122,7 @@ def identify_joint(
     solve = functools.partial(
         _identify_joint_leg, pose_noise=pose_noise, loss=loss, max_iterations=max_iterations
     )
-    f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), (6,))
+    f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), x0.shape[:1])
     return jax.vmap(
         lambda x, c, f: solve(x, rotation, translation, c, mask, f_scale_m=f),
         in_axes=(0, 1, 0),

@@ -4,6 +4,7 @@ Under `jax.vmap` a LAPACK call runs once per instance; these unrolled forms are 
 elementwise arithmetic, so a batch becomes long vectorised loops.
 """
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -40,24 +41,35 @@ def spd_solve(matrix: Array, rhs: Array) -> Array:
 
 def symmetric_eigh_jacobi(a: Array, sweeps: int = 8) -> tuple[Array, Array]:
     """Eigenvalues `(n,)` (ascending) and eigenvectors `(n, n)` (columns) of one small
-    symmetric matrix by cyclic Jacobi rotations, unrolled: pure elementwise arithmetic, so a
-    vmapped batch runs without a LAPACK call per instance (and never hands LAPACK a NaN).
+    symmetric matrix by cyclic Jacobi rotations: pure elementwise arithmetic, so a vmapped
+    batch runs without a LAPACK call per instance (and never hands LAPACK a NaN). One sweep
+    is unrolled (each rotation updates two rows and columns), the sweeps are a loop.
     Converges quadratically; `sweeps` = 8 reaches float64 rounding for n = 6."""
     n = a.shape[0]
-    v = jnp.eye(n, dtype=a.dtype)
-    for _ in range(sweeps):
+
+    def rotate(p, q, a, v):
+        apq = a[p, q]
+        tau = (a[q, q] - a[p, p]) / (2.0 * jnp.where(apq == 0, 1.0, apq))
+        t = jnp.sign(tau + (tau == 0)) / (jnp.abs(tau) + jnp.sqrt(1.0 + tau * tau))
+        t = jnp.where(apq == 0, 0.0, t)
+        c = 1.0 / jnp.sqrt(1.0 + t * t)
+        s = t * c
+        cp, cq = a[:, p], a[:, q]  # A <- A R: columns p, q
+        a = a.at[:, p].set(c * cp - s * cq).at[:, q].set(s * cp + c * cq)
+        rp, rq = a[p, :], a[q, :]  # A <- Rᵀ A: rows p, q
+        a = a.at[p, :].set(c * rp - s * rq).at[q, :].set(s * rp + c * rq)
+        vp, vq = v[:, p], v[:, q]
+        v = v.at[:, p].set(c * vp - s * vq).at[:, q].set(s * vp + c * vq)
+        return a, v
+
+    def sweep(_, state):
+        a, v = state
         for p in range(n - 1):
             for q in range(p + 1, n):
-                apq = a[p, q]
-                tau = (a[q, q] - a[p, p]) / (2.0 * jnp.where(apq == 0, 1.0, apq))
-                t = jnp.sign(tau + (tau == 0)) / (jnp.abs(tau) + jnp.sqrt(1.0 + tau * tau))
-                t = jnp.where(apq == 0, 0.0, t)
-                c = 1.0 / jnp.sqrt(1.0 + t * t)
-                s = t * c
-                rot = jnp.eye(n, dtype=a.dtype)
-                rot = rot.at[p, p].set(c).at[q, q].set(c).at[p, q].set(s).at[q, p].set(-s)
-                a = rot.T @ a @ rot
-                v = v @ rot
+                a, v = rotate(p, q, a, v)
+        return a, v
+
+    a, v = jax.lax.fori_loop(0, sweeps, sweep, (a, jnp.eye(n, dtype=a.dtype)))
     w = jnp.diagonal(a)
     order = jnp.argsort(w)
     return w[order], v[:, order]

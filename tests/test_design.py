@@ -267,3 +267,42 @@ def test_cli_design_bad_arguments_exit_2_with_one_line(tmp_path, capsys, extra, 
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not out.exists()
+
+
+def test_margin_holds_on_a_thousand_random_platforms(nominal, small_design):
+    """Issue 11: every planned row stays valid (converged, in the working mode, FK condition
+    within its limit) on random true platforms whose joints and offsets are anywhere within
+    the margin: >= 99.5 % of rows on 1000 platforms, for a design (default 3 mm margin) and
+    for a random plan at a 1 cm margin."""
+    result, _ = small_design
+    v = D.plan_validity(jax.random.PRNGKey(11), nominal, jnp.asarray(result.plan.commands),
+                        CONSTRAINTS)  # fmt: skip
+    assert np.mean(v["home"]) >= 0.995 and np.mean(v["continued"]) >= 0.995
+    wide = D.DesignConstraints(stroke=(1.075, 1.325), robust_m=0.01)
+    plan = D.random_plan(jax.random.PRNGKey(4), nominal, 8, "per-leg", wide)
+    v = D.plan_validity(jax.random.PRNGKey(12), nominal, jnp.asarray(plan.commands), wide)
+    assert v["home"].shape == (1000, 48)
+    assert np.mean(v["home"]) >= 0.995 and np.mean(v["continued"]) >= 0.995
+
+
+def test_robust_slacks_bound_the_slacks_of_perturbed_platforms(nominal):
+    """The first-order worst case over the margin box is below every slack seen on random
+    platforms inside it (up to second order: 1 cm moves a slack by ~1e-4 beyond first order),
+    and strictly below the nominal slack."""
+    wide = D.DesignConstraints(stroke=(1.075, 1.325), robust_m=0.01)
+    plan = D.random_plan(jax.random.PRNGKey(5), nominal, 4, "joint", wide)
+    fk = sj.forward_kinematics(nominal, plan.commands)
+    robust = jax.vmap(lambda r, t: D.robust_slacks(nominal, r, t, wide))(fk.rotation,
+                                                                        fk.translation)
+    plain = jax.vmap(lambda r, t: D._slacks(nominal, r, t, wide))(fk.rotation, fk.translation)
+    assert np.all(np.asarray(robust) < np.asarray(plain))
+    truths = jax.vmap(lambda k: sj.perturb_geometry(k, nominal, 0.01, 0.01))(
+        jax.random.split(jax.random.PRNGKey(6), 200)
+    )
+
+    def slacks_on(g):
+        f = sj.forward_kinematics(g, plan.commands, (fk.rotation, fk.translation))
+        return jax.vmap(lambda r, t: D._slacks(g, r, t, wide))(f.rotation, f.translation)
+
+    seen = np.asarray(jax.vmap(slacks_on)(truths))  # (200, rows, 14)
+    assert np.all(seen.min(axis=0) >= np.asarray(robust) - 1e-3)

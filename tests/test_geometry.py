@@ -27,7 +27,7 @@ def test_table1_actual_is_within_paper_perturbation():
 
 def test_geometry_is_a_frozen_pytree(paper):
     leaves = jax.tree.leaves(paper)
-    assert [leaf.shape for leaf in leaves] == [(6, 3), (6, 3), (6,)]
+    assert [leaf.shape for leaf in leaves] == [(6, 3), (6, 3), (6,), (6,)]
     with pytest.raises(dataclasses.FrozenInstanceError):
         paper.base = None
     doubled = jax.jit(lambda g: jax.tree.map(lambda x: 2 * x, g))(paper)

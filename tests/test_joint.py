@@ -96,7 +96,7 @@ def monte_carlo(unseen, unseen_campaigns):
     fit = jax.jit(
         jax.vmap(lambda r, t: sj.identify_joint(x0, r, t, m.commands, jnp.ones(n), sigma))
     )
-    x, diag, jac, res = fit(*noisy)
+    x, diag, jac, res, _ = fit(*noisy)
     known = jax.vmap(jax.vmap(lambda j, r: covariance(j, r, n, True)))(jac, res)
     estimated = jax.vmap(jax.vmap(lambda j, r: covariance(j, r, n, False)))(jac, res)
     return (
