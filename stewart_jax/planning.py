@@ -183,7 +183,8 @@ def robust_slacks(geometry, rotation, translation, constraints):
     -(∂F/∂pose)⁻¹ ∂F/∂θ` for the leg equations F):
 
     - angle slacks minus their worst-case loss `robust_m Σ_θ |ds/dθ|` over the 42
-      `[b_i, p_i, Δl_i]`;
+      `[b_i, p_i, Δl_i]` (the tilt also with its angle grown by the worst-case plate
+      rotation `robust_m Σ_θ |dω/dθ|`, since its cosine is flat at zero tilt);
     - the inverse condition number from the extreme singular values moved by their
       worst-case first-order change, `robust_m Σ_θ |u_iᵀ (dJ/dθ) v_i|` (u_i, v_i the
       singular vectors of the FK Jacobian J).
@@ -225,8 +226,15 @@ def robust_slacks(geometry, rotation, translation, constraints):
     ds = jnp.einsum("ik,ijp,jk->kp", u, d_jac, v)  # (2, 42): dσ = uᵀ dJ v
     delta = m * jnp.sum(jnp.abs(ds), axis=-1)
     moved = jnp.stack([s[0] + delta[0], s[1] - delta[1]])
-    return jnp.concatenate([angles - m * jnp.sum(jnp.abs(d_angles), axis=-1),
-                            _condition_slack(moved, constraints)[None]])  # fmt: skip
+    robust_angles = angles - m * jnp.sum(jnp.abs(d_angles), axis=-1)
+    # the tilt's cosine has no first-order change at zero tilt: bound the tilt angle by the
+    # worst-case plate rotation instead, tilt + M Σ_θ |dω/dθ|
+    tilt = jnp.arccos(jnp.clip(rotation[2, 2], -1.0, 1.0))
+    turn = m * jnp.sum(jnp.linalg.norm(dpose[:3], axis=0))
+    cos_limit = math.cos(constraints.mode().max_tilt_rad)
+    tilt_slack = jnp.cos(jnp.minimum(tilt + turn, jnp.pi)) - cos_limit
+    robust_angles = robust_angles.at[12].set(jnp.minimum(robust_angles[12], tilt_slack))
+    return jnp.concatenate([robust_angles, _condition_slack(moved, constraints)[None]])
 
 
 def _row_feasible(geometry, commands, rotation, translation, valid, constraints):

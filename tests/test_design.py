@@ -135,7 +135,10 @@ def test_random_plans_are_feasible_structured_and_deterministic(nominal):
 def test_feasibility_agrees_with_a_direct_check(nominal):
     """`feasible` against numpy: angles and tilt from the FK pose, stroke box, condition
     number, and reachability within the (untightened) limits on the perturbed platforms."""
-    c = D.DesignConstraints(joint_angle_rad=math.radians(70), max_tilt_rad=math.radians(20))
+    # robust_m = 0: the plain constraints (the margin's robust slacks are checked against
+    # perturbed platforms in test_robust_slacks_bound_the_slacks_of_perturbed_platforms)
+    c = D.DesignConstraints(joint_angle_rad=math.radians(70), max_tilt_rad=math.radians(20),
+                            robust_m=0.0)  # fmt: skip
     lo, hi = 0.99, 1.335  # some rows outside the tightened box
     rows = np.asarray(jax.random.uniform(jax.random.PRNGKey(8), (3000, 6), minval=lo, maxval=hi))
     ok = np.asarray(D.feasible(nominal, rows, c))
@@ -295,7 +298,8 @@ def test_robust_slacks_bound_the_slacks_of_perturbed_platforms(nominal):
     robust = jax.vmap(lambda r, t: D.robust_slacks(nominal, r, t, wide))(fk.rotation,
                                                                         fk.translation)
     plain = jax.vmap(lambda r, t: D._slacks(nominal, r, t, wide))(fk.rotation, fk.translation)
-    assert np.all(np.asarray(robust) < np.asarray(plain))
+    assert np.all(np.asarray(robust) <= np.asarray(plain))  # tilt: zero first order at R = I
+    assert np.all(np.asarray(robust)[:, :12] < np.asarray(plain)[:, :12])
     truths = jax.vmap(lambda k: sj.perturb_geometry(k, nominal, 0.01, 0.01))(
         jax.random.split(jax.random.PRNGKey(6), 200)
     )
