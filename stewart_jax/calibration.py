@@ -283,25 +283,24 @@ _per_leg_lifts = jax.jit(jax.vmap(per_leg_lift))
 
 
 @functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
-def _per_leg_from_starts(starts, rot, trans, mask, fixed, f_scale, loss, max_iterations):
-    def solve(x0):
+def _per_leg_solves(starts, masks, rot, trans, fixed, f_scale, loss, max_iterations):
+    """The per-leg solve from each start `(k, 6, 6)` with each row mask `(k, 6, M)`: the
+    starts of one calibration, or the folds of a cross-validation."""
+
+    def solve(x0, mask):
         return identify_legs(x0, rot, trans, mask, fixed, max_iterations, loss=loss,
                              f_scale_m=f_scale)  # fmt: skip
 
-    return jax.vmap(solve)(starts)
+    return jax.vmap(solve)(starts, masks)
+
+
+def _per_leg_from_starts(starts, rot, trans, mask, fixed, f_scale, loss, max_iterations):
+    masks = np.broadcast_to(mask, (len(starts),) + mask.shape)
+    return _per_leg_solves(starts, masks, rot, trans, fixed, f_scale, loss, max_iterations)
 
 
 _per_leg_jacobians = jax.jit(jax.vmap(lambda x, r, t, m: leg_jacobian(x, (r, t, m))))
 _squared_leg_lengths = jax.jit(jax.vmap(squared_leg_lengths))
-
-
-@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
-def _per_leg_folds(x, rot, trans, masks, fixed, f_scale, loss, max_iterations):
-    def solve(mask):
-        return identify_legs(x, rot, trans, mask, fixed, max_iterations, loss=loss,
-                             f_scale_m=f_scale)  # fmt: skip
-
-    return jax.vmap(solve)(masks)
 
 
 @jax.jit
@@ -728,8 +727,9 @@ def cross_validate(
                     f"(at least {MIN_CONFIGURATIONS} needed)"}  # fmt: skip
         rot, trans, _, fixed_cmd = group_by_leg(measurements)
         x0 = np.asarray(leg_parameters(geometry))
-        x, offsets, diag = _per_leg_folds(x0, rot, trans, masks.astype(np.float64), fixed_cmd,
-                                          f, loss, max_iterations)  # fmt: skip
+        x, offsets, diag = _per_leg_solves(np.broadcast_to(x0, (folds,) + x0.shape),
+                                           masks.astype(np.float64), rot, trans, fixed_cmd, f,
+                                           loss, max_iterations)  # fmt: skip
         x = np.concatenate([np.asarray(x), np.asarray(offsets)[..., None]], axis=-1)
     else:
         need = MIN_SCALE_CONFIGURATIONS if leg_scale else MIN_JOINT_CONFIGURATIONS
