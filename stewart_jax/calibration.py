@@ -357,10 +357,15 @@ def robust_std(residuals: np.ndarray, used: np.ndarray) -> tuple[np.ndarray, np.
 def find_outliers(residuals: np.ndarray, used: np.ndarray, threshold: float) -> np.ndarray:
     """Indices of the `used` rows with a leg residual more than `threshold` robust standard
     deviations (`robust_std`) from its leg's median."""
+    return np.flatnonzero(used & (row_scores(residuals, used) > threshold))
+
+
+def row_scores(residuals: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """`(N,)` each row's largest `|r_ij - median_i| / σ_i` over legs, with the median and
+    robust std `σ_i` of `robust_std` over the `used` rows (-inf for a row with no residual)."""
     std, med = robust_std(residuals, used)
     score = np.abs(residuals - med) / std
-    score = np.nanmax(np.where(np.isfinite(score), score, -np.inf), axis=1)
-    return np.flatnonzero(used & (score > threshold))
+    return np.nanmax(np.where(np.isfinite(score), score, -np.inf), axis=1)
 
 
 def _default_f_scale(loss, residuals, used):
@@ -635,10 +640,8 @@ def calibrate(
             fit, per_leg_diag = _fit(nominal, sub, method, pose_noise, max_iterations,
                                      leg_scale, loss, f_scale_m)  # fmt: skip
             residuals = _method_residuals(method, fit.geometry, measurements)
-            std, med = robust_std(residuals, used)  # the scale of the rows used
-            score = np.nanmax(np.where(np.isfinite(residuals), np.abs(residuals - med) / std,
-                                       -np.inf), axis=1)  # fmt: skip
-            again = np.flatnonzero(score > outlier_threshold)
+            # every row, the rejected ones too, judged on the scale of the rows used
+            again = np.flatnonzero(row_scores(residuals, used) > outlier_threshold)
             if len(again) > limit or tuple(int(i) for i in again) == rejected or not len(again):
                 break
             outliers = again
