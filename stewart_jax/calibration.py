@@ -309,12 +309,20 @@ def _joint_lifts(rot, trans, cmds, mask):
 
 
 @functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
-def _joint_from_starts(starts, rot, trans, cmds, mask, noise, f_scale, loss, max_iterations):
-    def solve(x0):
+def _joint_solves(starts, masks, rot, trans, cmds, noise, f_scale, loss, max_iterations):
+    """The joint solve from each start `(k, 6, n)` with each row mask `(k, N)`: the starts of
+    one calibration, or the folds of a cross-validation."""
+
+    def solve(x0, mask):
         return identify_joint(x0, rot, trans, cmds, mask, noise, max_iterations, loss=loss,
                               f_scale_m=f_scale)  # fmt: skip
 
-    return jax.vmap(solve)(starts)
+    return jax.vmap(solve)(starts, masks)
+
+
+def _joint_from_starts(starts, rot, trans, cmds, mask, noise, f_scale, loss, max_iterations):
+    masks = np.broadcast_to(mask, (len(starts),) + mask.shape)
+    return _joint_solves(starts, masks, rot, trans, cmds, noise, f_scale, loss, max_iterations)
 
 
 @functools.partial(jax.jit, static_argnames=("known_noise",))
@@ -687,15 +695,6 @@ def calibrate(
     )
 
 
-@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
-def _joint_folds(x, rot, trans, cmds, masks, noise, f_scale, loss, max_iterations):
-    def solve(mask):
-        return identify_joint(x, rot, trans, cmds, mask, noise, max_iterations, loss=loss,
-                              f_scale_m=f_scale)[:2]  # fmt: skip
-
-    return jax.vmap(solve)(masks)
-
-
 def cross_validate(
     geometry: Geometry,
     measurements: Measurements,
@@ -742,11 +741,12 @@ def cross_validate(
                     f"(at least {need} needed)"}  # fmt: skip
         x0 = np.asarray(joint_parameters(geometry, leg_scale))
         noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
-        x, diag = _joint_folds(x0, np.asarray(measurements.rotation, np.float64),
-                               np.asarray(measurements.translation, np.float64),
-                               np.asarray(measurements.commands, np.float64),
-                               train.astype(np.float64), noise, f, loss,
-                               max_iterations)  # fmt: skip
+        x, diag = _joint_solves(np.broadcast_to(x0, (folds,) + x0.shape),
+                                train.astype(np.float64),
+                                np.asarray(measurements.rotation, np.float64),
+                                np.asarray(measurements.translation, np.float64),
+                                np.asarray(measurements.commands, np.float64), noise, f, loss,
+                                max_iterations)[:2]  # fmt: skip
         x = np.asarray(x)
     held = []
     for k in range(folds):
