@@ -29,10 +29,12 @@ from .io import (  # noqa: E402
 )
 from .joint import identify_joint, joint_residuals  # noqa: E402
 from .kinematics import (  # noqa: E402
+    ANY_MODE,
     ForwardKinematics,
     WorkingMode,
     compensate,
     forward_kinematics,
+    implicit_forward_kinematics,
     inverse_kinematics,
 )
 from .lm import LMResult, levenberg_marquardt  # noqa: E402
@@ -52,13 +54,13 @@ from .planning import (  # noqa: E402
     DesignResult,
     Plan,
     design,
-    implicit_forward_kinematics,
     random_plans,
 )
 from .uncertainty import observability, predicted_pose_error  # noqa: E402
 from .verification import PoseErrors, pose_errors, pose_errors_from  # noqa: E402
 
 __all__ = [
+    "ANY_MODE",
     "NOISE_TYPES",
     "Calibration",
     "DesignConstraints",

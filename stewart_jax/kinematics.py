@@ -21,7 +21,7 @@ from jax import Array
 from .batching import vmap_leading
 from .geometry import Geometry, actual_lengths, as_float64, readings_of
 from .linalg import cholesky_solve_unrolled
-from .rotations import matrix_to_quaternion, so3_exp
+from .rotations import matrix_to_quaternion, skew, so3_exp
 
 
 @jax.tree_util.register_dataclass
@@ -129,6 +129,13 @@ def _fk_residual_and_jacobian(geometry, rotation, translation, actual):
     u = v / norm[:, None]
     jac = -jnp.concatenate([jnp.cross(a, u), u], axis=-1)
     return norm - actual, jac
+
+
+def fk_jacobian(geometry: Geometry, rotation: Array, translation: Array) -> Array:
+    """`(6, 6)` Jacobian of the leg lengths `||v_i||` at pose (R, t) with respect to a local
+    rotation-vector increment δ (`R <- exp(δ) R`, rad) and a translation increment (m) in {B}:
+    row i is `-[R p_i × u_i, u_i]`, `u_i` the unit leg vector. Singular where the platform is."""
+    return _fk_residual_and_jacobian(geometry, rotation, translation, jnp.zeros(6))[1]
 
 
 def in_working_mode(geometry: Geometry, rotation: Array, translation: Array, mode: WorkingMode):
@@ -332,3 +339,62 @@ def forward_kinematics(
         _forward_kinematics, mode=mode, max_iterations=max_iterations, tolerance_m=tolerance_m
     )
     return vmap_leading(solve, (1, 2, 1))(geometry, lengths, rotation0, translation0)
+
+
+# --- differentiable forward kinematics ----------------------------------------------------
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(7,))
+def _implicit_pose(base, plate, offsets, scale, lengths, rotation0, translation0, mode):
+    geometry = Geometry(base, plate, offsets, scale)
+    fk = _forward_kinematics(geometry, lengths, rotation0, translation0, mode, 20, 1e-13)
+    return fk.rotation, fk.translation
+
+
+@_implicit_pose.defjvp
+def _implicit_pose_jvp(mode, primals, tangents):
+    rotation, translation = _implicit_pose(*primals, mode)
+    theta, theta_dot = primals[:5], tangents[:5]  # the start pose has no first-order effect
+
+    def residual(dpose, base, plate, offsets, scale, lengths):  # eq. (2), zero at the solution
+        r = so3_exp(dpose[:3]) @ rotation
+        g = Geometry(base, plate, offsets, scale)
+        return _inverse_kinematics(g, r, translation + dpose[3:]) - lengths
+
+    zero = jnp.zeros(6)
+    f_pose = jax.jacfwd(residual)(zero, *theta)
+    _, f_dot = jax.jvp(lambda *th: residual(zero, *th), theta, theta_dot)
+    d = -jnp.linalg.solve(f_pose, f_dot)  # implicit function theorem
+    return (rotation, translation), (skew(d[:3]) @ rotation, d[3:])
+
+
+@functools.partial(jax.jit, static_argnames=("mode",), inline=True)
+def implicit_forward_kinematics(
+    geometry: Geometry,
+    lengths: Array,
+    initial: tuple[Array, Array] | None = None,
+    *,
+    mode: WorkingMode = WorkingMode(),
+) -> tuple[Array, Array]:
+    """Differentiable forward kinematics: the plate pose `(rotation (3, 3), translation (3,))`
+    in {B} for one set of readings `lengths (6,)` (metres), as `forward_kinematics` solves it
+    (from `initial`, default the home pose; `mode` as there), with derivatives (forward and
+    reverse mode) with respect to `lengths` and every geometry field by the implicit function
+    theorem: `dpose = -(∂F/∂pose)⁻¹ ∂F/∂θ dθ` for the leg equations `F = IK(pose) - lengths`
+    (eq. 2; the rotation tangent is `[ω]× R`). The Newton loop itself is never
+    differentiated, and the start pose has no derivative. NaN where the FK has no valid
+    solution (then its derivatives are NaN too).
+
+    Continuation: pass the pose of a nearby solution (for example, the nominal's FK at the
+    same readings) as `initial` and `mode=ANY_MODE` to stay on its assembly branch in any
+    frame."""
+    geometry = as_float64(geometry)
+    lengths = jnp.asarray(lengths, jnp.float64)
+    if initial is None:
+        rotation0, translation0 = home_pose(geometry, lengths)
+    else:
+        rotation0, translation0 = (jnp.asarray(a, jnp.float64) for a in initial)
+    return _implicit_pose(
+        geometry.base, geometry.plate, geometry.offsets, geometry.scale, lengths,
+        rotation0, translation0, mode,
+    )  # fmt: skip

@@ -38,54 +38,18 @@ from .identification import identify_legs, leg_jacobian
 from .joint import identify_joint, joint_residuals, residual_std
 from .kinematics import (
     WorkingMode,
-    _fk_residual_and_jacobian,
+    fk_jacobian,
     forward_kinematics,
     home_pose,
+    implicit_forward_kinematics,
     inverse_kinematics,
 )
 from .linalg import spd_solve, symmetric_eigh_jacobi
 from .measurement import measure_commands, noise_half_widths
-from .rotations import skew, so3_exp
+from .rotations import so3_exp
 
 OBJECTIVES = ("d-opt", "o3", "o4", "a-opt", "pose")
 DESIGN_METHODS = ("per-leg", "joint")
-
-
-# --- differentiable forward kinematics ----------------------------------------------------
-
-
-@jax.custom_jvp
-def _implicit_pose(base, plate, offsets, scale, lengths):
-    fk = forward_kinematics(Geometry(base, plate, offsets, scale), lengths)
-    return fk.rotation, fk.translation
-
-
-@_implicit_pose.defjvp
-def _implicit_pose_jvp(primals, tangents):
-    rotation, translation = _implicit_pose(*primals)
-
-    def residual(dpose, base, plate, offsets, scale, lengths):  # eq. (2), zero at the solution
-        r = so3_exp(dpose[:3]) @ rotation
-        g = Geometry(base, plate, offsets, scale)
-        return inverse_kinematics(g, r, translation + dpose[3:]) - lengths
-
-    zero = jnp.zeros(6)
-    f_pose = jax.jacfwd(residual)(zero, *primals)
-    _, f_dot = jax.jvp(lambda *theta: residual(zero, *theta), primals, tangents)
-    d = -jnp.linalg.solve(f_pose, f_dot)  # implicit function theorem
-    return (rotation, translation), (skew(d[:3]) @ rotation, d[3:])
-
-
-def implicit_forward_kinematics(geometry: Geometry, lengths: Array) -> tuple[Array, Array]:
-    """Plate pose `(rotation (3, 3), translation (3,))` for one leg-command set `(6,)`, with
-    derivatives (forward and reverse mode) with respect to `lengths` and the geometry by the
-    implicit function theorem: `dpose = -(∂F/∂pose)⁻¹ ∂F/∂θ dθ` for `F = IK(pose) - lengths`
-    (the rotation tangent is `[ω]× R`). NaN where the FK has no valid solution."""
-    geometry = as_float64(geometry)
-    return _implicit_pose(
-        geometry.base, geometry.plate, geometry.offsets, geometry.scale,
-        jnp.asarray(lengths, jnp.float64),
-    )  # fmt: skip
 
 
 # --- constraints ----------------------------------------------------------------------------
@@ -156,10 +120,6 @@ def _angle_slacks(geometry, rotation, translation, constraints):
                             jnp.array([z[2] - math.cos(mode.max_tilt_rad)])])  # fmt: skip
 
 
-def _fk_jacobian(geometry, rotation, translation):
-    return _fk_residual_and_jacobian(geometry, rotation, translation, jnp.zeros(6))[1]
-
-
 def _condition_slack(singular_values, constraints):
     return singular_values[-1] / singular_values[0] - 1.0 / constraints.max_fk_condition
 
@@ -168,7 +128,7 @@ def _slacks(geometry, rotation, translation, constraints):
     """`(14,)` constraint slacks of one pose, each positive inside the tightened limits:
     cosines of the joint and tilt angles above their tightened limits, and the FK
     Jacobian's inverse condition number above its limit's inverse."""
-    jac = _fk_jacobian(geometry, rotation, translation)
+    jac = fk_jacobian(geometry, rotation, translation)
     finite = jnp.all(jnp.isfinite(jac))  # LAPACK's SVD may not return on NaN input
     s = jnp.linalg.svd(jnp.where(finite, jac, jnp.eye(6)), compute_uv=False)
     s = jnp.where(finite, s, jnp.nan)
@@ -217,8 +177,8 @@ def robust_slacks(geometry, rotation, translation, constraints):
     m = constraints.robust_m
     angles = _angle_slacks(geometry, rotation, translation, constraints)
     d_angles = total(lambda th, dp: _angle_slacks(*at(th, dp), constraints))
-    jac = _fk_jacobian(geometry, rotation, translation)
-    d_jac = total(lambda th, dp: _fk_jacobian(*at(th, dp)))  # (6, 6, 42)
+    jac = fk_jacobian(geometry, rotation, translation)
+    d_jac = total(lambda th, dp: fk_jacobian(*at(th, dp)))  # (6, 6, 42)
     eigenvalues, v = symmetric_eigh_jacobi(jax.lax.stop_gradient(jac.T @ jac))
     s = jnp.sqrt(jnp.maximum(eigenvalues[jnp.array([-1, 0])], 0.0))  # largest, smallest
     v = v[:, jnp.array([-1, 0])]
@@ -307,7 +267,7 @@ def plan_validity(
 
     def valid(g, fk):
         def condition_ok(r, t):
-            _, jac = _fk_residual_and_jacobian(g, r, t, jnp.zeros(6))
+            jac = fk_jacobian(g, r, t)
             s = jnp.linalg.svd(jac, compute_uv=False)
             return s[0] <= constraints.max_fk_condition * s[-1]
 

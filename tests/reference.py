@@ -134,3 +134,14 @@ def joint8_fit(x0, R, t, cmds, loss="linear", f_scale=1.0):
         out.append(least_squares(r, x0[i], method=method, loss=loss.replace("-", "_"),
                                  f_scale=f, xtol=1e-15, ftol=1e-15, gtol=1e-15).x)  # fmt: skip
     return np.array(out)
+
+
+def central_difference(f, x, eps=1e-6):
+    """Jacobian of `f` at `x` by central differences, `(*f.shape, *x.shape)` flattened over x."""
+    x = np.asarray(x, np.float64)
+    cols = []
+    for i in range(x.size):
+        d = np.zeros_like(x)
+        d.flat[i] = eps
+        cols.append((np.asarray(f(x + d)) - np.asarray(f(x - d))) / (2 * eps))
+    return np.stack(cols, axis=-1)

@@ -27,48 +27,6 @@ def small_design(nominal):
     return D.design(jax.random.PRNGKey(3), nominal, 7, **kw), kw
 
 
-def _central_difference(f, x, eps=1e-6):
-    x = np.asarray(x, np.float64)
-    cols = []
-    for i in range(x.size):
-        d = np.zeros_like(x)
-        d.flat[i] = eps
-        cols.append((np.asarray(f(x + d)) - np.asarray(f(x - d))) / (2 * eps))
-    return np.stack(cols, axis=-1)
-
-
-def test_implicit_fk_derivative_equals_finite_differences(nominal):
-    lengths = jnp.asarray(D.random_plan(jax.random.PRNGKey(0), nominal, 7).commands[10])
-
-    def pose(c):  # (12,): rotation's first two columns and translation
-        r, t = D.implicit_forward_kinematics(nominal, c)
-        return jnp.concatenate([r[:, 0], r[:, 1], t])
-
-    fwd = jax.jacfwd(pose)(lengths)
-    rev = jax.jacrev(pose)(lengths)
-    fd = _central_difference(pose, lengths)
-    np.testing.assert_allclose(fwd, fd, rtol=1e-6, atol=1e-8)
-    np.testing.assert_allclose(rev, fwd, rtol=1e-12, atol=1e-13)
-
-    def position_of_base(b):  # derivative with respect to the geometry too
-        g = sj.Geometry(b.reshape(6, 3), nominal.plate, nominal.offsets)
-        return D.implicit_forward_kinematics(g, lengths)[1]
-
-    b0 = np.asarray(nominal.base).ravel()
-    np.testing.assert_allclose(
-        jax.jacfwd(position_of_base)(jnp.asarray(b0)),
-        _central_difference(position_of_base, b0),
-        rtol=1e-6,
-        atol=1e-8,
-    )
-
-
-def test_implicit_fk_primal_is_the_fk_solution(nominal):
-    lengths = jnp.asarray(D.random_plan(jax.random.PRNGKey(1), nominal, 7).commands[:5])
-    r, t = jax.vmap(lambda c: D.implicit_forward_kinematics(nominal, c))(lengths)
-    np.testing.assert_allclose(sj.inverse_kinematics(nominal, r, t), lengths, atol=1e-12)
-
-
 @pytest.mark.parametrize("method", D.DESIGN_METHODS)
 def test_every_objective_has_a_finite_gradient(nominal, method):
     plan = D.random_plan(jax.random.PRNGKey(2), nominal, 7, method)

@@ -1,3 +1,4 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -165,3 +166,57 @@ def test_fast_newton_equals_the_readable_matrix_form(paper):
     np.testing.assert_array_equal(np.asarray(resm) <= 1e-13, np.asarray(ress) <= 1e-13)
     np.testing.assert_allclose(np.asarray(ts)[both], np.asarray(tm)[both], atol=1e-12)
     np.testing.assert_allclose(np.asarray(rs)[both], np.asarray(rm)[both], atol=1e-12)
+
+
+def _poses_near_home(n, seed):
+    rng = np.random.default_rng(seed)
+    return ref.random_rotations(rng, n, 0.15), rng.uniform(-0.08, 0.08, (n, 3)) + [0, 0, 1.05]
+
+
+def test_implicit_fk_derivative_equals_finite_differences(paper):
+    r0, t0 = _poses_near_home(1, 0)
+    lengths = jnp.asarray(sj.inverse_kinematics(paper, r0[0], t0[0]))
+
+    def pose(c):  # (12,): rotation's first two columns and translation
+        r, t = sj.implicit_forward_kinematics(paper, c)
+        return jnp.concatenate([r[:, 0], r[:, 1], t])
+
+    fwd = jax.jacfwd(pose)(lengths)
+    rev = jax.jacrev(pose)(lengths)
+    # central differences of step 1e-6 m: truncation ~1e-12, rounding ~1e-10
+    np.testing.assert_allclose(fwd, ref.central_difference(pose, lengths), rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(rev, fwd, rtol=1e-12, atol=1e-13)
+
+    def position_of(theta):  # every geometry field: base, plate, offsets, scale
+        g = sj.Geometry(theta[:18].reshape(6, 3), theta[18:36].reshape(6, 3), theta[36:42],
+                        theta[42:])  # fmt: skip
+        return sj.implicit_forward_kinematics(g, lengths)[1]
+
+    theta0 = np.concatenate([np.ravel(paper.base), np.ravel(paper.plate), paper.offsets,
+                             np.full(6, 1e-3)])  # fmt: skip
+    np.testing.assert_allclose(
+        jax.jacfwd(position_of)(jnp.asarray(theta0)),
+        ref.central_difference(position_of, theta0),
+        rtol=1e-6,
+        atol=1e-8,
+    )
+
+
+def test_implicit_fk_primal_is_the_fk_solution_and_continues_from_a_start(paper):
+    r0, t0 = _poses_near_home(5, 1)
+    lengths = sj.inverse_kinematics(paper, r0, t0)
+    r, t = jax.vmap(lambda c: sj.implicit_forward_kinematics(paper, c))(lengths)
+    np.testing.assert_allclose(sj.inverse_kinematics(paper, r, t), lengths, atol=1e-12)
+    # continued from a start 1 cm and 0.02 rad away, with no working-mode test
+    start = (np.einsum("ij,njk->nik", Rotation.from_rotvec([0.02, 0, 0]).as_matrix(), r0),
+             t0 + 0.01)  # fmt: skip
+    rc, tc = jax.vmap(
+        lambda c, a, b: sj.implicit_forward_kinematics(paper, c, (a, b), mode=sj.ANY_MODE)
+    )(lengths, *start)
+    np.testing.assert_allclose(rc, r0, atol=1e-12)
+    np.testing.assert_allclose(tc, t0, atol=1e-12)
+    # the start pose carries no derivative
+    d_start = jax.jacfwd(
+        lambda b: sj.implicit_forward_kinematics(paper, lengths[0], (start[0][0], b))[1]
+    )(jnp.asarray(start[1][0]))
+    np.testing.assert_array_equal(d_start, 0.0)
