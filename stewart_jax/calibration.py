@@ -50,19 +50,15 @@ from .measurement import (
     MIN_CONFIGURATIONS,
     MIN_JOINT_CONFIGURATIONS,
     MIN_SCALE_CONFIGURATIONS,
+    DistanceSetup,
     Measurements,
 )
+from .outliers import default_f_scale, find_outliers, robust_std, row_scores
+from .output_error import OutputErrorCalibration, calibrate_output_error
 from .uncertainty import chi_square_bounds, covariance, observability, predicted_pose_error
 
-METHODS = ("joint", "per-leg")
+METHODS = ("joint", "per-leg", "output-error")
 LIFT_CONDITION_LIMIT = 1e8  # a lift worse conditioned than this is not used as a start
-MAD_TO_STD = 1.4826  # robust standard deviation of Gaussian residuals from their MAD
-# Default robust margin f = factor * robust std of the least-squares residuals. Not the
-# Gaussian 95 %-efficiency constants (Huber 1.345, Cauchy 2.385): pose noise is often bounded
-# (Table II's is uniform), and on noise-V campaigns Huber at 1.345 sigma lost 14 % (up to
-# 41 %) of the least-squares accuracy on clean data, at 2 sigma 2 %; Cauchy was best at 3-5.
-F_SCALE_FACTORS = {"huber": 2.0, "soft-l1": 2.0, "cauchy": 3.0}
-RESIDUAL_FLOOR_M = 1e-9  # robust std floor: noise-free data's rounding is no noise scale
 MAX_REJECT_FRACTION = 0.10  # reject_outliers refuses to drop more rows than this
 # Parameters are named undetermined when the column-equilibrated Jacobian has a singular value
 # below UNDETERMINED_RTOL of its largest, poorly determined below POORLY_DETERMINED_RTOL.
@@ -351,37 +347,6 @@ def _method_residuals(method, geometry, measurements):
     return r
 
 
-def robust_std(residuals: np.ndarray, used: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`(std (6,), median (6,))`: 1.4826 MAD and median of each leg's residuals `(N, 6)`
-    over the `used` rows (NaN entries ignored), the std floored at `RESIDUAL_FLOOR_M`."""
-    r = np.where(used[:, None], residuals, np.nan)
-    have = np.isfinite(r).any(axis=0)
-    r = np.where(have, r, 0.0)  # a leg with no residual at all: std at the floor
-    med = np.nanmedian(r, axis=0)
-    mad = np.nanmedian(np.abs(r - med), axis=0)
-    return np.maximum(MAD_TO_STD * mad, RESIDUAL_FLOOR_M), med
-
-
-def find_outliers(residuals: np.ndarray, used: np.ndarray, threshold: float) -> np.ndarray:
-    """Indices of the `used` rows with a leg residual more than `threshold` robust standard
-    deviations (`robust_std`) from its leg's median."""
-    return np.flatnonzero(used & (row_scores(residuals, used) > threshold))
-
-
-def row_scores(residuals: np.ndarray, used: np.ndarray) -> np.ndarray:
-    """`(N,)` each row's largest `|r_ij - median_i| / σ_i` over legs, with the median and
-    robust std `σ_i` of `robust_std` over the `used` rows (-inf for a row with no residual)."""
-    std, med = robust_std(residuals, used)
-    score = np.abs(residuals - med) / std
-    return np.nanmax(np.where(np.isfinite(score), score, -np.inf), axis=1)
-
-
-def _default_f_scale(loss, residuals, used):
-    """The robust margin per leg: `F_SCALE_FACTORS[loss]` times the robust std of the
-    least-squares residuals."""
-    return F_SCALE_FACTORS[loss] * robust_std(residuals, used)[0]
-
-
 def _undetermined(jacobians, masks, names, readings, cov):
     """Per leg, the parameters the data cannot determine or determine poorly:
 
@@ -454,7 +419,7 @@ def _per_leg(nominal, measurements, max_iterations, with_covariance=True, loss="
     if loss != "linear":
         used = np.ones(len(measurements.fixed_leg), bool)
         residuals = _method_residuals("per-leg", geometry, measurements)
-        f = _default_f_scale(loss, residuals, used) if f_scale_m is None else (
+        f = default_f_scale(loss, residuals, used) if f_scale_m is None else (
             np.broadcast_to(np.asarray(f_scale_m, np.float64), (6,)))  # fmt: skip
         x, offsets, diag = _per_leg_from_starts(x[None], rot, trans, mask, fixed, f, loss,
                                                 max_iterations)  # fmt: skip
@@ -505,7 +470,7 @@ def _joint(nominal, measurements, per_leg, pose_noise, max_iterations, leg_scale
     f = None
     if loss != "linear":
         residuals = leg_residuals_m(from_joint_parameters(x), measurements)
-        f = _default_f_scale(loss, residuals, mask > 0) if f_scale_m is None else (
+        f = default_f_scale(loss, residuals, mask > 0) if f_scale_m is None else (
             np.broadcast_to(np.asarray(f_scale_m, np.float64), (6,)))  # fmt: skip
         out = _joint_from_starts(x[None], rot, trans, cmds, mask, noise, f, loss,
                                  max_iterations)  # fmt: skip
@@ -571,7 +536,11 @@ def calibrate(
     outlier_threshold: float = 5.0,
     reject_outliers: bool = False,
     folds: int = 0,
-) -> Calibration:
+    targets: np.ndarray | None = None,
+    distance_setup: DistanceSetup | None = None,
+    estimate_targets: bool = False,
+    world_frame: bool = False,
+) -> Calibration | OutputErrorCalibration:
     """Identify the platform's parameters from measured configurations (problem 3).
 
     Args:
@@ -579,7 +548,10 @@ def calibrate(
             16 configurations in every leg group for per-leg, 17 rows for joint).
         measurements: the measured configurations; `fixed_leg` 0 rows (free configurations)
             are used by the joint method only.
-        method: "joint" (default) or "per-leg" (the paper's).
+        method: "joint" (default), "per-leg" (the paper's) or "output-error" (measured
+            minus FK-predicted instrument readings, `output_error.py`: the method for target
+            points of any number, distances and, as an alternative, full poses; it returns
+            an `OutputErrorCalibration`).
         pose_noise: the device's pose noise `(σ_rot rad, σ_pos m)`, standard deviations per
             axis (a uniform U[-a, a] has σ = a / sqrt(3)); the joint method then weights each
             residual by its propagated variance and reports a normalised chi-square.
@@ -598,13 +570,34 @@ def calibrate(
         reject_outliers: refit without the suspected outliers (refused, with a
             `ValueError`, when they are more than 10 % of the rows).
         folds: k >= 2 adds a k-fold cross-validated RMS leg residual (rows dealt to folds
-            in turn, row j to fold j mod k); 0 skips it.
+            in turn, row j to fold j mod k); 0 skips it (joint and per-leg).
+        targets: output-error with `PointMeasurements`: the targets `(K, 3)` in {P}, m.
+        distance_setup: output-error with `DistanceMeasurements`: the pivot and tool point.
+        estimate_targets: output-error: the targets (or the pivot and tool point) are
+            unknowns too, their given values first guesses.
+        world_frame: output-error: the points or poses are in a tracker frame {W} whose
+            transform to {B} is estimated (else they are in {B}).
     Returns:
         `Calibration`; see `Calibration.problems()` for rank-deficient or non-converged legs
         and `Calibration.warnings()` for poorly determined parameters and outliers.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    if method == "output-error":
+        if folds:
+            raise ValueError("folds: cross-validation is for the joint and per-leg methods")
+        return calibrate_output_error(
+            nominal, measurements, targets=targets, setup=distance_setup,
+            estimate=estimate_targets, world=world_frame, leg_scale=leg_scale,
+            pose_noise=pose_noise, loss=loss, f_scale_m=f_scale_m,
+            max_iterations=max_iterations, outlier_threshold=outlier_threshold,
+            reject_outliers=reject_outliers,
+        )  # fmt: skip
+    if not isinstance(measurements, Measurements):
+        raise ValueError(
+            f"{type(measurements).__name__}: the {method} method needs full poses; "
+            "method='output-error' calibrates from target points of any number or distances"
+        )
     if loss not in LOSSES:
         raise ValueError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
     if f_scale_m is not None and not (np.isfinite(f_scale_m) and f_scale_m > 0):

@@ -31,11 +31,15 @@ from .io import (
     UNITS,
     InputError,
     atomic_write_text,
+    load_distance_setup,
     load_geometry,
     load_plan,
     load_targets,
     load_transform,
+    measurement_kind,
     read_campaign,
+    read_partial,
+    save_distance_measurements,
     save_geometry,
     save_measurements,
     save_plan,
@@ -49,6 +53,7 @@ from .measurement import (
     PAPER_SPAN_M,
     Measurements,
     measure_commands,
+    measured_distances,
     noise_half_widths,
     simulate_free_poses,
     simulate_measurements,
@@ -299,6 +304,17 @@ def _check_calibrate_arguments(args) -> None:
         )
     if args.folds and args.folds < 2:
         raise InputError(f"--folds: must be 0 (none) or at least 2, got {args.folds}")
+    if args.method != "output-error":
+        for flag, given in (("--distance-setup", args.distance_setup),
+                            ("--estimate-targets", args.estimate_targets)):  # fmt: skip
+            if given:
+                raise InputError(f"{flag}: needs --method output-error")
+    elif args.compare_models:
+        raise InputError("--compare-models: compares the joint method's two models; with "
+                         "--method output-error run it twice, with and without --leg-scale")
+    elif args.max_fit_residual is not None:
+        raise InputError("--max-fit-residual: the output-error method fits no poses to the "
+                         "points; --reject-outliers names and drops bad rows")  # fmt: skip
     if args.method == "per-leg" and (args.leg_scale or args.compare_models):
         flag = "--leg-scale" if args.leg_scale else "--compare-models"
         raise InputError(
@@ -318,10 +334,15 @@ def _fit_dict(campaign) -> dict:
 
 
 def cmd_calibrate(args) -> int:
-    inputs = _data_inputs(args) + ([args.nominal] if args.nominal else [])
+    inputs = _data_inputs(args) + [p for p in (args.nominal, args.distance_setup) if p]
     out = _output_file(args.output, inputs)
     _check_calibrate_arguments(args)
     nominal = load_geometry(args.nominal, args.units) if args.nominal else None
+    if args.method == "output-error":
+        return _calibrate_output_error(args, out, nominal)
+    if measurement_kind(args.measurements) == "distances":
+        raise InputError(f"{args.measurements}: distance measurements (column d) need "
+                         "--method output-error and --distance-setup")  # fmt: skip
     campaign = _read_data(args, require_groups=args.method == "per-leg")
     measurements = campaign.measurements
     settings = dict(
@@ -363,6 +384,186 @@ def cmd_calibrate(args) -> int:
         print(_comparison_text(comparison, args.leg_scale))
     print(f"wrote {out}")
     return 0
+
+
+# --- output-error ------------------------------------------------------------------------
+
+KIND_TEXT = {"points": "target points", "poses": "full poses", "distances": "distances"}
+
+
+def _read_partial_data(args, transform):
+    """`(measurements, rows, keyword arguments of calibrate)` for the output-error method."""
+    kind = measurement_kind(args.measurements)
+    if kind == "distances":
+        if not args.distance_setup:
+            raise InputError(f"{args.measurements}: a distance file (column d) needs "
+                             "--distance-setup (the pivot in {B} and the tool point in {P})")
+        if args.targets:
+            raise InputError(f"--targets: {args.measurements} holds distances, not points")
+        setup = load_distance_setup(args.distance_setup, args.units, transform)
+        campaign = read_partial(args.measurements, units=args.units)
+        return campaign.measurements, campaign.rows, dict(distance_setup=setup)
+    if args.distance_setup:
+        raise InputError(f"--distance-setup: {args.measurements} holds {KIND_TEXT[kind]}, "
+                         "not distances (column d)")  # fmt: skip
+    if kind == "points":
+        if not args.targets:
+            raise InputError(f"{args.measurements}: target-point columns (t1_x, ...) need a "
+                             "targets file (--targets)")  # fmt: skip
+        targets = load_targets(args.targets, args.units, for_poses=False)
+        campaign = read_partial(args.measurements, units=args.units, targets=len(targets),
+                                world_to_base=transform)  # fmt: skip
+        return campaign.measurements, campaign.rows, dict(targets=targets)
+    if args.estimate_targets:
+        raise InputError(f"--estimate-targets: {args.measurements} holds full poses; there "
+                         "are no targets to estimate")  # fmt: skip
+    campaign = read_campaign(args.measurements, require_groups=False, units=args.units,
+                             targets=None, world_to_base=transform)  # fmt: skip
+    return campaign.measurements, campaign.rows, {}
+
+
+def _calibrate_output_error(args, out, nominal) -> int:
+    if nominal is None:
+        raise InputError("--method output-error needs --nominal: the nominal's forward "
+                         "kinematics starts every prediction")  # fmt: skip
+    transform = load_transform(args.world_to_base, args.units) if args.world_to_base else None
+    measurements, rows, kw = _read_partial_data(args, transform)
+    try:
+        cal = calibrate(
+            nominal, measurements, method="output-error", leg_scale=args.leg_scale,
+            pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
+            loss=args.loss, f_scale_m=args.f_scale, outlier_threshold=args.outlier_threshold,
+            reject_outliers=args.reject_outliers, max_iterations=args.max_iterations,
+            estimate_targets=args.estimate_targets,
+            world_frame=transform is None and "distance_setup" not in kw, **kw,
+        )  # fmt: skip
+    except ValueError as e:
+        raise InputError(f"{args.measurements}: {e}") from None
+    if cal.problems():
+        raise InputError(f"{args.measurements}: " + "; ".join(cal.problems()))
+    extra = {}
+    if cal.targets is not None:
+        extra["targets"] = np.asarray(cal.targets).tolist()
+    if cal.pivot is not None:
+        extra["pivot"], extra["tool"] = cal.pivot.tolist(), cal.tool.tolist()
+    if cal.world_to_base is not None:
+        r, t = cal.world_to_base
+        extra["world_to_base"] = {"matrix": np.vstack([np.c_[r, t], [0, 0, 0, 1]]).tolist(),
+                                  "units": "m"}  # fmt: skip
+    save_geometry(cal.geometry, out, diagnostics=_output_error_dict(cal, rows),
+                  leg_scale=cal.leg_scale, extra=extra)  # fmt: skip
+    print(_output_error_summary(cal, rows))
+    print(f"wrote {out}")
+    return 0
+
+
+def _output_error_warnings(cal, rows) -> list[str]:
+    lines = [w for w in cal.warnings() if "suspected outlier rows" not in w]
+    if cal.outliers:
+        names = ", ".join(str(rows[i]) for i in cal.outliers[:20])
+        lines.append(
+            f"rows {names}{' ...' if len(cal.outliers) > 20 else ''}: suspected outliers (an "
+            f"error beyond {cal.outlier_threshold:g} robust standard deviations); they are in "
+            "the fit (--reject-outliers refits without them, --loss huber bounds them)"
+        )
+    if cal.unusable:
+        names = ", ".join(str(rows[i]) for i in cal.unusable[:20])
+        lines.append(f"rows {names}{' ...' if len(cal.unusable) > 20 else ''}: not used (the "
+                     "nominal's forward kinematics has no solution at their readings)")  # fmt: skip
+    return lines
+
+
+def _output_error_dict(cal, rows) -> dict:
+    std = cal.std
+    used = len(rows) - len(cal.rejected) - len(cal.unusable)
+    return {
+        "method": "output-error",
+        "measurement": cal.kind,
+        "units": "m",
+        "stewart_jax_version": __version__,
+        "model": "leg scale" if cal.leg_scale else "geometric",
+        "loss": cal.loss,
+        "f_scale_m": None if cal.f_scale_m is None else cal.f_scale_m.tolist(),
+        "rows_used": int(used),
+        "unusable_rows": [int(rows[i]) for i in cal.unusable],
+        "outlier_threshold": cal.outlier_threshold,
+        "outlier_rows": [int(rows[i]) for i in cal.outliers],
+        "rejected_rows": [int(rows[i]) for i in cal.rejected],
+        "iterations": cal.iterations,
+        "converged": cal.converged,
+        "cost": cal.cost,
+        "rms_error": cal.rms_residual,
+        "robust_error_std": cal.robust_std_m.tolist(),
+        "sigma": cal.sigma,
+        "identifiability": {
+            "parameters": len(cal.parameter_names),
+            "rank": cal.rank,
+            "gauge": list(cal.gauge),
+            "gauge_dimension": cal.gauge_dimension,
+            "dependent_parameters": list(cal.dependent_parameters),
+            "undetermined": [dict(u) for u in cal.undetermined],
+            "poorly_determined": [dict(u) for u in cal.poorly_determined],
+        },
+        "parameter_names": list(cal.parameter_names),
+        "std": std.tolist(),
+        "covariance": cal.covariance.tolist(),
+        "predicted_error_at_measured_readings": dict(cal.predicted),
+        "problems": cal.problems(),
+        "warnings": _output_error_warnings(cal, rows),
+    }
+
+
+def _output_error_summary(cal, rows) -> str:
+    used = len(rows) - len(cal.rejected) - len(cal.unusable)
+    per_row = {"points": f", {len(cal.targets)} a row" if cal.targets is not None else "",
+               "poses": "", "distances": ""}[cal.kind]  # fmt: skip
+    model = "leg-scale model (8 parameters a leg)" if cal.leg_scale else "geometric model"
+    loss = "" if cal.loss == "linear" else f", {cal.loss} loss"
+    p = len(cal.parameter_names)
+    lines = [
+        f"method output-error ({KIND_TEXT[cal.kind]}{per_row}), {model}{loss}, {used} of "
+        f"{len(rows)} rows used",
+        f"converged in {cal.iterations} iterations; RMS error {cal.rms_residual:.3e}"
+        + (" (m, rad)" if cal.kind == "poses" else " m"),
+        f"identifiability: rank {cal.rank} of {p} unknowns; {cal.gauge_dimension} directions "
+        "are the frame gauge (fixed: the solution closest to the nominal)",
+    ]
+    lines += [f"  gauge {g}" for g in cal.gauge]
+    if cal.undetermined:
+        lines.append(f"{len(cal.undetermined)} more directions the data cannot determine "
+                     "(kept at the nominal):")  # fmt: skip
+        lines += ["  " + " ".join(f"{c:+.2f} {n}" for n, c in zip(u["parameters"],
+                                                                 u["coefficients"]))
+                  for u in cal.undetermined]  # fmt: skip
+    else:
+        lines.append("every parameter combination beyond the gauge is determined")
+    if cal.dependent_parameters:
+        dep = ", ".join(cal.dependent_parameters[:12])
+        more = " ..." if len(cal.dependent_parameters) > 12 else ""
+        lines.append(f"dependent parameters (QR with column pivoting): {dep}{more}")
+    std = cal.std
+    names = list(cal.parameter_names)
+    if cal.targets is not None:
+        for k, t in enumerate(np.asarray(cal.targets)):
+            i = names.index(f"target {k + 1} x") if f"target {k + 1} x" in names else None
+            sd = "" if i is None else f" (std {std[i:i + 3].max():.1e})"
+            lines.append(f"target {k + 1} in {{P}}: {np.round(t, 6).tolist()} m{sd}")
+    if cal.pivot is not None:
+        lines.append(f"pivot in {{B}}: {np.round(cal.pivot, 6).tolist()} m, tool in {{P}}: "
+                     f"{np.round(cal.tool, 6).tolist()} m")  # fmt: skip
+    if cal.world_to_base is not None:
+        r, t = cal.world_to_base
+        angle = math.degrees(math.acos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
+        lines.append(f"estimated world-to-base transform: rotation {angle:.4f} deg, "
+                     f"translation {np.round(t, 6).tolist()} m")  # fmt: skip
+    pr = cal.predicted
+    lines.append(f"predicted {pr['unit'].split(',')[0]} error at the {pr['rows']} measured "
+                 f"readings used: mean {pr['mean']:.2e} m (95 %: {pr['p95']:.2e} m)")  # fmt: skip
+    if not cal.outliers:
+        lines.append(f"no suspected outlier rows (threshold {cal.outlier_threshold:g} robust "
+                     "standard deviations)")  # fmt: skip
+    lines += [f"WARNING: {w}" for w in _output_error_warnings(cal, rows)]
+    return "\n".join(lines)
 
 
 def _comparison_text(comparison, leg_scale: bool) -> str:
@@ -440,9 +641,8 @@ def cmd_verify(args) -> int:
 
 def cmd_simulate(args) -> int:
     files = ["nominal.json", "truth.json", "measurements.csv"]
-    inputs = [
-        p for p in (args.nominal, args.plan, args.targets, args.world_to_base, args.truth) if p
-    ]
+    inputs = [p for p in (args.nominal, args.plan, args.targets, args.world_to_base,
+                          args.truth, args.distance_setup) if p]  # fmt: skip
     out = _output_dir(args.output_dir, files, inputs)
     nominal = load_geometry(args.nominal, args.units) if args.nominal else zhuang_roth_1993()
     if args.configurations < 1:
@@ -474,16 +674,24 @@ def cmd_simulate(args) -> int:
         measurements, note = _free_campaign(args, key_meas, truth)
     else:
         measurements, note = _random_campaign(args, key_meas, truth)
-    points = None
+    points = distances = None
+    if args.targets and args.distance_setup:
+        raise InputError("--targets and --distance-setup: give one instrument, not both")
     if args.targets:
         points = _tracker_points(args, key_meas, measurements)
         note += f", {points.shape[1]} targets a row in the tracker frame ({args.units})"
+    elif args.distance_setup:
+        distances = _distances(args, key_meas, measurements)
+        note += f", one distance a row ({args.units})"
     elif args.tracker_noise is not None or args.world_to_base:
-        raise InputError("--tracker-noise and --world-to-base need --targets")
+        raise InputError("--tracker-noise and --world-to-base need --targets or --distance-setup")
     out.mkdir(exist_ok=True)
     save_geometry(nominal, out / "nominal.json")
     save_geometry(truth, out / "truth.json")
-    if points is None:
+    if distances is not None:
+        save_distance_measurements(measurements.fixed_leg, measurements.commands, distances,
+                                   out / "measurements.csv", args.units)  # fmt: skip
+    elif points is None:
         save_measurements(measurements, out / "measurements.csv")
     else:
         save_point_measurements(measurements.fixed_leg, measurements.commands, points,
@@ -496,7 +704,7 @@ def _tracker_points(args, key, measurements):
     """What a tracker in frame {W} would read: each target at `R p_k + t` in {B}, mapped into
     {W} (`--world-to-base` gives {W} -> {B}), plus Gaussian noise `--tracker-noise` (m,
     per coordinate). The pose noise of `--noise` is not added on top."""
-    targets = load_targets(args.targets, args.units)
+    targets = load_targets(args.targets, args.units, for_poses=False)
     sigma = args.tracker_noise or 0.0
     if not (np.isfinite(sigma) and sigma >= 0):
         raise InputError(f"--tracker-noise: expected a number >= 0, got {args.tracker_noise}")
@@ -509,6 +717,21 @@ def _tracker_points(args, key, measurements):
     points = target_points(targets, rot, trans)
     noise = np.asarray(jax.random.normal(jax.random.fold_in(key, 7), points.shape))
     return points + sigma * noise
+
+
+def _distances(args, key, measurements):
+    """What a distance instrument of `--distance-setup` would read (pivot in {B}, or in {W}
+    with `--world-to-base`), plus Gaussian noise `--tracker-noise` (m)."""
+    transform = load_transform(args.world_to_base, args.units) if args.world_to_base else None
+    setup = load_distance_setup(args.distance_setup, args.units, transform)
+    sigma = args.tracker_noise or 0.0
+    if not (np.isfinite(sigma) and sigma >= 0):
+        raise InputError(f"--tracker-noise: expected a number >= 0, got {args.tracker_noise}")
+    if args.noise != "none":
+        raise InputError("--noise is for pose measurements; with --distance-setup use "
+                         "--tracker-noise")  # fmt: skip
+    d = measured_distances(setup, measurements.rotation, measurements.translation)
+    return d + sigma * np.asarray(jax.random.normal(jax.random.fold_in(key, 8), d.shape))
 
 
 def _random_campaign(args, key, truth):
@@ -700,7 +923,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refit without the suspected outliers (at most "
                    f"{100 * MAX_REJECT_FRACTION:.0f} %% of the rows)")  # fmt: skip
     p.add_argument("--folds", type=int, default=5,
-                   help="k-fold cross-validated RMS leg residual (0: skip)")  # fmt: skip
+                   help="k-fold cross-validated RMS leg residual (0: skip; joint and per-leg)")
+    p.add_argument("--distance-setup", metavar="JSON",
+                   help="distance instrument setup (pivot in {B}, tool point in {P}) for a "
+                   "distance file fixed_leg,l1..l6,d (--method output-error)")  # fmt: skip
+    p.add_argument("--estimate-targets", action="store_true",
+                   help="output-error: estimate the targets (or the pivot and tool point) "
+                   "too; the file's values are first guesses")  # fmt: skip
     _data_arguments(p)
     p.set_defaults(run=cmd_calibrate)
 
@@ -734,7 +963,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--truth", help="true geometry JSON to measure (default: a perturbed nominal)")
     p.add_argument("--targets", help="targets JSON: write target points as a tracker would")
-    p.add_argument("--tracker-noise", type=float, help="tracker point noise, m (std, per axis)")
+    p.add_argument("--distance-setup", metavar="JSON",
+                   help="distance instrument setup JSON: write one distance a row")
+    p.add_argument("--tracker-noise", type=float,
+                   help="instrument noise, m (std): per point coordinate, or per distance")
     p.add_argument("--world-to-base", help="transform JSON {W} -> {B}: where the tracker is")
     p.add_argument("--units", default="m", choices=list(UNITS), help="lengths in the files")
     p.set_defaults(run=cmd_simulate)

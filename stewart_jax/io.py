@@ -20,7 +20,14 @@ import jax
 import numpy as np
 
 from .geometry import Geometry
-from .measurement import MIN_CONFIGURATIONS, MIN_JOINT_CONFIGURATIONS, Measurements
+from .measurement import (
+    MIN_CONFIGURATIONS,
+    MIN_JOINT_CONFIGURATIONS,
+    DistanceMeasurements,
+    DistanceSetup,
+    Measurements,
+    PointMeasurements,
+)
 from .rotations import matrix_to_quaternion, quaternion_to_matrix
 from .tracker import apply_transform, fit_poses, target_layout_problem
 
@@ -44,7 +51,9 @@ PLAN_COLUMNS = MEASUREMENT_COLUMNS[:7]
 QUATERNION_NORM_TOLERANCE = 1e-6
 MAX_ABS_VALUE = 1e6  # larger numbers in an input file are typos (or would overflow), not data
 FIXED_READING_TOLERANCE_M = 1e-9
-GEOMETRY_KEYS = ("base", "plate", "offsets", "scale", "units", "diagnostics")
+GEOMETRY_KEYS = ("base", "plate", "offsets", "scale", "units", "diagnostics",
+                 # written by the output-error method, not part of the geometry:
+                 "targets", "pivot", "tool", "world_to_base")
 MAX_ABS_SCALE = 0.5  # a reading scale error beyond +-50 % is a wrong file, not a drive
 UNITS = {"m": 1.0, "mm": 1e-3}  # metres per unit of an input file
 
@@ -184,10 +193,14 @@ def save_geometry(
     path: str | os.PathLike,
     diagnostics: dict | None = None,
     leg_scale: bool | None = None,
+    extra: dict | None = None,
 ) -> None:
     """Write `geometry` as JSON (metres), atomically, with an optional diagnostics object;
-    the reading scales are written with `leg_scale` (or, by default, when non-zero)."""
+    the reading scales are written with `leg_scale` (or, by default, when non-zero). `extra`
+    adds top-level keys of `GEOMETRY_KEYS` (the output-error method's "targets", "pivot",
+    "tool", "world_to_base"; metres)."""
     doc = geometry_to_dict(geometry, leg_scale)
+    doc.update(extra or {})
     if diagnostics is not None:
         doc["diagnostics"] = diagnostics
     atomic_write_text(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
@@ -469,9 +482,12 @@ def _transform_from(path, prefix, doc, scale):
     return r, t * scale
 
 
-def load_targets(path: str | os.PathLike, units: str = "m") -> np.ndarray:
+def load_targets(
+    path: str | os.PathLike, units: str = "m", for_poses: bool = True
+) -> np.ndarray:
     """Read a targets JSON: `{"targets": [[x, y, z], ...]}`, the positions of the plate's
-    measured targets in {P} (at least 3, not collinear), in the file's `"units"` or
+    measured targets in {P} (with `for_poses`, at least 3, not collinear: a pose is fitted
+    to each row; else any number, for the output-error method), in the file's `"units"` or
     `units`; with `"tool_to_plate"` (a transform object as in `load_transform`, translation
     in the same units) the targets are given in a tool frame {T} and mapped into {P}.
     Returns `(K, 3)` metres."""
@@ -481,10 +497,114 @@ def load_targets(path: str | os.PathLike, units: str = "m") -> np.ndarray:
     if "tool_to_plate" in doc:
         r, t = _transform_from(path, "tool_to_plate.", doc["tool_to_plate"], scale)
         targets = targets @ r.T + t
-    problem = target_layout_problem(targets)
+    problem = target_layout_problem(targets) if for_poses else None
     if problem:
-        raise InputError(f'{path}: "targets": {problem}')
+        raise InputError(
+            f'{path}: "targets": {problem} to fit a pose to each row; --method output-error '
+            "calibrates from any number of targets"
+        )
     return targets
+
+
+DISTANCE_SETUP_KEYS = ("pivot", "tool", "frame", "units")
+
+
+def load_distance_setup(
+    path: str | os.PathLike,
+    units: str = "m",
+    world_to_base: tuple[np.ndarray, np.ndarray] | None = None,
+) -> DistanceSetup:
+    """Read a distance-instrument setup JSON: `{"pivot": [x, y, z], "tool": [x, y, z],
+    "frame": "base" | "world"}`: the fixed pivot in {B} (or, with `"frame": "world"`, in
+    the tracker frame {W}, mapped into {B} by `world_to_base`, then required) and the tool
+    point in {P}, in the file's `"units"` or `units`. Returns metres."""
+    path = Path(path)
+    doc, scale = _load_json_object(path, DISTANCE_SETUP_KEYS, ("pivot", "tool"), units)
+    pivot = _float_array(path, "pivot", doc["pivot"], (3,)) * scale
+    tool = _float_array(path, "tool", doc["tool"], (3,)) * scale
+    frame = doc.get("frame", "base")
+    if frame not in ("base", "world"):
+        raise InputError(f'{path}: "frame": expected "base" or "world", got {str(frame)[:40]!r}')
+    if frame == "world":
+        if world_to_base is None:
+            raise InputError(f'{path}: "frame": "world" needs --world-to-base (the pivot is '
+                             "given in the tracker frame)")  # fmt: skip
+        r, t = world_to_base
+        pivot = r @ pivot + t
+    return DistanceSetup(pivot=pivot, tool=tool)
+
+
+@dataclasses.dataclass(frozen=True)
+class PartialCampaign:
+    """A target-point or distance file as read for the output-error method: the
+    measurements (metres; points in the file's frame, or in {B} after a world-to-base
+    transform) and their spreadsheet row numbers."""
+
+    measurements: PointMeasurements | DistanceMeasurements
+    rows: np.ndarray
+
+
+DISTANCE_COLUMNS = PLAN_COLUMNS + ("d",)
+
+
+def measurement_kind(path: str | os.PathLike) -> str:
+    """"poses", "points" or "distances", from a measurements CSV's header."""
+    path = Path(path)
+    header = set(_csv_rows(path)[0][1])
+    if "d" in header:
+        return "distances"
+    if "t1_x" in header:
+        return "points"
+    return "poses"
+
+
+def read_partial(
+    path: str | os.PathLike,
+    *,
+    units: str = "m",
+    targets: int | None = None,
+    world_to_base: tuple[np.ndarray, np.ndarray] | None = None,
+) -> PartialCampaign:
+    """Read, for the output-error method, a target-point CSV (`fixed_leg,l1..l6`,
+    `tk_x,tk_y,tk_z` for k = 1..`targets`; points mapped into {B} by `world_to_base`) or,
+    with `targets` None, a distance CSV (`fixed_leg,l1..l6,d`). Lengths in `units`; every
+    value checked, every leg group's fixed reading constant."""
+    path = Path(path)
+    scale = _units_scale("--units", units)
+    numbered = _csv_rows(path)
+    columns = DISTANCE_COLUMNS if targets is None else PLAN_COLUMNS + target_columns(targets)
+    row_numbers, values = _read_table(path, columns, numbered)
+    fixed = values[:, 0].astype(np.int64)
+    commands = values[:, 1:7] * scale
+    _check_groups(path, row_numbers, fixed, commands)
+    if targets is None:
+        d = values[:, 7] * scale
+        bad = np.flatnonzero(d <= 0)
+        if len(bad):
+            raise InputError(f"{path}: row {row_numbers[bad[0]]}, column d: distance "
+                             f"{values[bad[0], 7]:g} is not positive")  # fmt: skip
+        return PartialCampaign(DistanceMeasurements(fixed, commands, d), row_numbers)
+    points = values[:, 7:].reshape(len(values), targets, 3) * scale
+    if world_to_base is not None:
+        r, t = world_to_base
+        points = points @ r.T + t
+    return PartialCampaign(PointMeasurements(fixed, commands, points), row_numbers)
+
+
+def save_distance_measurements(
+    fixed_leg, commands, distances, path: str | os.PathLike, units: str = "m"
+) -> None:
+    """Write a distance measurements CSV (`fixed_leg,l1..l6,d`), lengths in `units`,
+    atomically; refuses NaN or infinite values."""
+    scale = _units_scale("units", units)
+    commands = np.asarray(commands, np.float64) / scale
+    distances = np.asarray(distances, np.float64) / scale
+    if not (np.isfinite(commands).all() and np.isfinite(distances).all()):
+        raise ValueError("measurements contain NaN or infinite values; nothing written")
+    lines = [",".join(DISTANCE_COLUMNS)]
+    for leg, c, d in zip(np.asarray(fixed_leg), commands, distances):
+        lines.append(f"{int(leg)}," + ",".join(f"{v:.17g}" for v in [*c, d]))
+    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def save_point_measurements(

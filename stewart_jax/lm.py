@@ -51,6 +51,20 @@ def robust_weights(loss: str, residuals: Array, f_scale: Array) -> Array:
     return robust_loss(loss, (residuals / f_scale) ** 2)[1]
 
 
+def _min_norm_step(jac, r, weight, lam, rank_rtol):
+    """The Levenberg step `-(JᵀWJ + λ s_1² I)⁺ JᵀWr` on the directions of `W^½ J` whose
+    singular value is at least `rank_rtol s_1` (zero on the others): the minimum-norm
+    damped step. NaN (a rejected step) for a non-finite Jacobian; LAPACK never sees one."""
+    root = jnp.sqrt(weight)
+    wj, wr = root[:, None] * jac, root * r
+    finite = jnp.all(jnp.isfinite(wj)) & jnp.all(jnp.isfinite(wr))
+    u, sv, vt = jnp.linalg.svd(jnp.where(finite, wj, 0.0), full_matrices=False)
+    keep = sv > rank_rtol * sv[0]
+    coef = jnp.where(keep, sv * (u.T @ jnp.where(finite, wr, 0.0)), 0.0)
+    coef = coef / (sv**2 + lam * sv[0] ** 2 + jnp.finfo(sv.dtype).tiny)
+    return jnp.where(finite, -(vt.T @ coef), jnp.nan)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class LMResult:
@@ -75,7 +89,8 @@ class LMResult:
 @functools.partial(
     jax.jit,
     static_argnames=(
-        "fn", "jacobian", "loss", "max_iterations", "xtol", "ftol", "gtol", "record_history"
+        "fn", "jacobian", "loss", "max_iterations", "xtol", "ftol", "gtol", "record_history",
+        "solver", "rank_rtol",
     ),
     inline=True,
 )  # fmt: skip
@@ -93,6 +108,8 @@ def levenberg_marquardt(
     gtol: float = 0.0,
     initial_damping: float = 1e-6,
     record_history: bool = False,
+    solver: str = "cholesky",
+    rank_rtol: float = 1e-8,
 ) -> LMResult:
     """Minimise `0.5 * ||fn(x, args)||^2` (or a robust `0.5 Σ f^2 ρ((r / f)^2)`) by
     Levenberg-Marquardt.
@@ -132,7 +149,17 @@ def levenberg_marquardt(
         loss: `"linear"` (least squares, the default) or a robust loss of `LOSSES`.
         f_scale: the robust loss's soft margin between inlier and outlier residuals, in the
             residuals' unit; a scalar or one per residual `(m,)`.
+        solver: `"cholesky"` (default): Marquardt's scaling and the unrolled Cholesky solve
+            above, for the small per-leg problems (the code grows as n^3). `"min-norm"`: for
+            larger problems with a gauge freedom (n up to ~100): Levenberg damping `(JᵀWJ +
+            λ μ I) δ = -JᵀWr` (μ the largest eigenvalue of JᵀWJ), solved through the SVD of
+            `W^½ J` with the directions of singular value below `rank_rtol` times the largest
+            dropped: each step is the minimum-norm step in the units of `x`, so directions
+            the residuals cannot see (a frame gauge) keep their start values.
+        rank_rtol: the relative singular value below which `"min-norm"` drops a direction.
     """
+    if solver not in ("cholesky", "min-norm"):
+        raise ValueError(f"unknown solver {solver!r}; expected 'cholesky' or 'min-norm'")
     jac_fn = jax.jacfwd(fn) if jacobian is None else jacobian
     n = x0.shape[0]
 
@@ -167,13 +194,17 @@ def levenberg_marquardt(
 
     def body(s):
         x, r, jac, cost, lam, nu = s["x"], s["r"], s["jac"], s["cost"], s["lam"], s["nu"]
-        # JᵀWJ and JᵀWr as broadcast sums (not matmuls): elementwise under vmap.
         wjac = jac if loss == "linear" else jac * s["weight"][:, None]
-        a = jnp.sum(wjac[:, :, None] * jac[:, None, :], axis=0)
-        g = jnp.sum(wjac * r[:, None], axis=0)
-        d = jnp.diag(a)
-        d = d + 1e-12 * jnp.max(d) + jnp.finfo(x.dtype).tiny
-        step = -spd_solve(a + lam * jnp.diag(d), g)
+        if solver == "cholesky":
+            # JᵀWJ and JᵀWr as broadcast sums (not matmuls): elementwise under vmap.
+            a = jnp.sum(wjac[:, :, None] * jac[:, None, :], axis=0)
+            g = jnp.sum(wjac * r[:, None], axis=0)
+            d = jnp.diag(a)
+            d = d + 1e-12 * jnp.max(d) + jnp.finfo(x.dtype).tiny
+            step = -spd_solve(a + lam * jnp.diag(d), g)
+        else:
+            a, g = wjac.T @ jac, wjac.T @ r
+            step = _min_norm_step(jac, r, s["weight"], lam, rank_rtol)
         x_new = x + step
         r_new, jac_new, cost_new, weight_new = linearise(x_new)
         predicted = -(jnp.sum(step * g) + 0.5 * jnp.sum(step * jnp.sum(a * step, axis=1)))

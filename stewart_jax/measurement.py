@@ -61,6 +61,59 @@ class Measurements:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
+class PointMeasurements:
+    """Partial measurements: target points, one or more a row (a laser tracker's reflectors
+    on the plate), for the output-error method; no pose is fitted.
+
+    Attributes:
+        fixed_leg: `(m,)` int, 1-6 for a fixed-leg group, 0 for a free configuration.
+        commands: `(m, 6)` transducer readings `l_i0`, metres.
+        points: `(m, K, 3)` measured target positions, metres, in {B} (or in the tracker's
+            frame {W}, whose transform to {B} the method then estimates).
+    """
+
+    fixed_leg: Array
+    commands: Array
+    points: Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DistanceMeasurements:
+    """Partial measurements: one distance a row, between a fixed pivot and a tool point on
+    the plate (a ball bar, a wire potentiometer or an interferometer), for the output-error
+    method.
+
+    Attributes:
+        fixed_leg: `(m,)` int, 1-6 for a fixed-leg group, 0 for a free configuration.
+        commands: `(m, 6)` transducer readings `l_i0`, metres.
+        distances: `(m,)` measured pivot-to-tool distances, metres.
+    """
+
+    fixed_leg: Array
+    commands: Array
+    distances: Array
+
+
+@dataclasses.dataclass(frozen=True)
+class DistanceSetup:
+    """Where a distance instrument is: its fixed `pivot (3,)` in {B} and its `tool (3,)`
+    point in {P}, metres (a ball bar's two ball centres). `measured_distances` gives what it
+    reads."""
+
+    pivot: np.ndarray
+    tool: np.ndarray
+
+
+def measured_distances(setup: DistanceSetup, rotation: Array, translation: Array) -> np.ndarray:
+    """`(m,)` pivot-to-tool distances `||c - (R_j u + t_j)||` of poses `(m, 3, 3)`, `(m, 3)`
+    in {B} (numpy)."""
+    tool = np.einsum("nij,j->ni", np.asarray(rotation), np.asarray(setup.tool))
+    return np.linalg.norm(np.asarray(setup.pivot) - tool - np.asarray(translation), axis=-1)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class SimulatedCampaign:
     """Output of `simulate_measurements`.
 

@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 
 import stewart_jax as sj
-from stewart_jax.calibration import find_outliers, leg_residuals_m
+from stewart_jax.calibration import leg_residuals_m
 from stewart_jax.cli import main
 from stewart_jax.geometry import joint_parameters
 from stewart_jax.joint import joint_residuals
 from stewart_jax.lm import LOSSES, robust_weights
 from stewart_jax.measurement import simulate_free_poses
+from stewart_jax.outliers import find_outliers
 from tests import reference as ref
 
 SIGMA_V = (2e-4 / np.sqrt(3), 2e-5 / np.sqrt(3))  # Table II type V as standard deviations

@@ -1,0 +1,780 @@
+"""Output-error calibration through the differentiable forward kinematics (beyond the paper).
+
+The leg-length residual of eqs. (7)-(13) needs the whole plate pose of every row. A tracker
+with one reflector gives three numbers a row, a ball bar one. The output-error method
+predicts what the instrument reads from the forward kinematics of the candidate geometry
+at the row's readings, and minimises measured minus predicted:
+
+- target points (`PointMeasurements`, K >= 1 targets in {P}): `R_j q_k + t_j`;
+- full poses (`Measurements`): the plate origin `t_j` (m) and the rotation error, the
+  vector part of `R_pred R_measᵀ` (rad, times `rotation_length_m` or divided by the pose
+  noise);
+- distances (`DistanceMeasurements`, a `DistanceSetup`): `||c - R_j u - t_j||`.
+
+`(R_j, t_j) = implicit_forward_kinematics(geometry, l_j)` continued from the nominal's FK
+pose at the same readings, so the Jacobian runs through the FK solve by the implicit
+function theorem. Unknowns: the geometry (7 a leg, 8 with the reading scale), optionally
+the targets (or the pivot and tool point), and, for data in an unknown tracker frame {W},
+the {B} -> {W} transform (rotation vector applied to a rigid-fit start, and a translation).
+
+Gauge: some parameter combinations change no prediction (the plate frame about a single
+target, the tracker frame when its transform is estimated, ...). Every LM step is the
+minimum-norm step (`lm.levenberg_marquardt(solver="min-norm")`), and after the solve the
+unobservable components of `x - x_nominal` are projected out and the fit restored (twice):
+the reported geometry is the one closest to the nominal (Euclidean in the units of x:
+metres, radians, the dimensionless scale) among those that fit equally well. The rank and
+the undetermined combinations come from the column-scaled Jacobian (QR with column
+pivoting, as the base-parameter method of serial-robot calibration).
+"""
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from .geometry import PARAMETER_NAMES, Geometry, as_float64, from_joint_parameters, joint_parameters
+from .kinematics import ANY_MODE, forward_kinematics, implicit_forward_kinematics
+from .lm import LOSSES, levenberg_marquardt, robust_weights
+from .measurement import DistanceMeasurements, DistanceSetup, Measurements, PointMeasurements
+from .outliers import default_f_scale, find_outliers, robust_std, row_scores
+from .rotations import so3_exp
+from .tracker import fit_poses, target_layout_problem
+
+KINDS = ("points", "poses", "distances")
+RANK_RTOL = 1e-8  # relative singular value of an unobservable direction
+POORLY_DETERMINED_RTOL = 1e-6
+GAUGE_ROUNDS = 2  # gauge projections after the first solve, each followed by a re-solve
+MAX_REJECT_FRACTION = 0.10
+OUTLIER_ROUNDS = 3
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=[],
+                   meta_fields=["kind", "leg_columns", "targets", "estimate", "world"])  # fmt: skip
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """The output-error problem's layout (static: no arrays).
+
+    Attributes:
+        kind: "points", "poses" or "distances".
+        leg_columns: 7 (`[b, p, Δl]` a leg) or 8 (with the reading scale `s`).
+        targets: K, the targets a row (points), else 0.
+        estimate: the targets (points) or the pivot and tool point (distances) are unknowns.
+        world: the data are in a tracker frame {W}: the {B} -> {W} transform is an unknown.
+    """
+
+    kind: str
+    leg_columns: int = 7
+    targets: int = 0
+    estimate: bool = False
+    world: bool = False
+
+    @property
+    def components(self) -> int:
+        """Measured numbers a row."""
+        return {"points": 3 * self.targets, "poses": 6, "distances": 1}[self.kind]
+
+    @property
+    def blocks(self) -> tuple[tuple[str, int], ...]:
+        out = [("geometry", 6 * self.leg_columns)]
+        if self.estimate and self.kind == "points":
+            out.append(("targets", 3 * self.targets))
+        if self.estimate and self.kind == "distances":
+            out.append(("pivot_tool", 6))
+        if self.world:
+            out.append(("world", 6))
+        return tuple(out)
+
+    @property
+    def parameters(self) -> int:
+        return sum(n for _, n in self.blocks)
+
+    def names(self) -> tuple[str, ...]:
+        """A name for every unknown, in order ("leg 1 b_x", "target 1 x", "world rot_x")."""
+        names = [f"leg {i + 1} {k}" for i in range(6) for k in PARAMETER_NAMES[: self.leg_columns]]
+        for block, _ in self.blocks[1:]:
+            if block == "targets":
+                names += [f"target {k + 1} {a}" for k in range(self.targets) for a in "xyz"]
+            elif block == "pivot_tool":
+                names += [f"pivot {a}" for a in "xyz"] + [f"tool {a}" for a in "xyz"]
+            else:
+                names += [f"world rot_{a}" for a in "xyz"] + [f"world t_{a}" for a in "xyz"]
+        return tuple(names)
+
+    def gauge(self, targets: np.ndarray | None) -> list[str]:
+        """The frame symmetries no data of this kind can fix, one line each (the count of
+        unobservable directions they give is in the line's leading number)."""
+        lines = []
+        if self.kind == "points":
+            if self.estimate:
+                lines.append("6: the plate frame (its origin and orientation; the targets move "
+                             "with it)")  # fmt: skip
+            else:
+                n = _plate_gauge_known_points(targets)
+                if n:
+                    lines.append(f"{n}: the plate frame's rotation about the known target"
+                                 + ("s' line" if n == 1 else ""))  # fmt: skip
+        if self.kind == "distances":
+            lines.append("3: the base frame's rotation about the pivot" if not self.estimate
+                         else "6: the base frame (the pivot moves with it)")  # fmt: skip
+            lines.append("3: the plate frame's rotation about the tool point" if not self.estimate
+                         else "6: the plate frame (the tool point moves with it)")  # fmt: skip
+        if self.world:
+            lines.append("6: the base frame within the tracker frame (the estimated transform "
+                         "moves with it)")  # fmt: skip
+        return lines
+
+
+def _plate_gauge_known_points(targets) -> int:
+    if targets is None or len(targets) == 0:
+        return 6
+    if len(targets) == 1:
+        return 3
+    return 1 if target_layout_problem(targets) else 0
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _Data:
+    commands: Array  # (N, 6)
+    start_rotation: Array  # (N, 3, 3) the nominal's FK poses in {B}
+    start_translation: Array  # (N, 3)
+    measured: Array  # (N, m) points / distances; poses: (N, 12) [t, R row-major]
+    mask: Array  # (N,) 1 for a row in the fit
+    weights: Array  # (m,) per component (poses: metres per radian, or 1 / noise)
+    targets: Array  # (K, 3) known (or first-guess) targets in {P}
+    pivot: Array  # (3,) in {B}
+    tool: Array  # (3,) in {P}
+    world_rotation: Array  # (3, 3) start of the {B} -> {W} rotation
+    world_translation: Array  # (3,)
+
+
+def unpack(x: Array, model: Model, data: _Data):
+    """`(geometry, targets (K, 3), pivot (3,), tool (3,), (R_bw, t_bw))` of an unknown vector."""
+    n = 6 * model.leg_columns
+    geometry = from_joint_parameters(x[:n].reshape(6, model.leg_columns))
+    targets, pivot, tool = data.targets, data.pivot, data.tool
+    i = n
+    for block, size in model.blocks[1:]:
+        if block == "targets":
+            targets = x[i : i + size].reshape(-1, 3)
+        elif block == "pivot_tool":
+            pivot, tool = x[i : i + 3], x[i + 3 : i + 6]
+        if block != "world":
+            i += size
+    if model.world:
+        rw = so3_exp(x[i : i + 3]) @ data.world_rotation
+        tw = data.world_translation + x[i + 3 : i + 6]
+    else:
+        rw, tw = jnp.eye(3), jnp.zeros(3)
+    return geometry, targets, pivot, tool, (rw, tw)
+
+
+def predicted_poses(geometry: Geometry, data: _Data) -> tuple[Array, Array]:
+    """FK poses `(N, 3, 3)`, `(N, 3)` in {B} at the rows' readings, continued from the
+    nominal's (differentiable)."""
+    return jax.vmap(
+        lambda c, r0, t0: implicit_forward_kinematics(geometry, c, (r0, t0), mode=ANY_MODE)
+    )(data.commands, data.start_rotation, data.start_translation)
+
+
+def _errors(x: Array, args) -> Array:
+    """`(N, m)` predicted minus measured, unweighted (poses: metres, then radians)."""
+    data, model = args
+    geometry, targets, pivot, tool, (rw, tw) = unpack(x, model, data)
+    r, t = predicted_poses(geometry, data)
+    n = r.shape[0]
+    if model.kind == "points":
+        points = jnp.einsum("nij,kj->nki", r, targets) + t[:, None, :]
+        return (points @ rw.T + tw).reshape(n, -1) - data.measured
+    if model.kind == "poses":
+        rp, tp = jnp.einsum("ij,njk->nik", rw, r), t @ rw.T + tw
+        e = rp @ jnp.swapaxes(data.measured[:, 3:].reshape(n, 3, 3), -1, -2)
+        rot = 0.5 * jnp.stack([e[:, 2, 1] - e[:, 1, 2], e[:, 0, 2] - e[:, 2, 0],
+                               e[:, 1, 0] - e[:, 0, 1]], -1)  # fmt: skip
+        return jnp.concatenate([tp - data.measured[:, :3], rot], -1)
+    d = jnp.linalg.norm(pivot - jnp.einsum("nij,j->ni", r, tool) - t, axis=-1)
+    return (d - data.measured[:, 0])[:, None]
+
+
+def output_residuals(x: Array, args) -> Array:
+    """`(N m,)` weighted output errors of the rows in the fit (0 for the others): the LM
+    residual. `args = (data, model)`."""
+    data, _ = args
+    e = _errors(x, args) * data.weights
+    return jnp.where(data.mask[:, None] > 0, e, 0.0).ravel()
+
+
+def _null_projector(jac, rtol):
+    _, sv, vt = jnp.linalg.svd(jnp.where(jnp.isfinite(jac), jac, 0.0), full_matrices=False)
+    v = vt * (sv < rtol * sv[0])[:, None]
+    return v.T @ v
+
+
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
+def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
+    """Minimum-norm LM from `x0`, then `GAUGE_ROUNDS` times: project the unobservable part of
+    `x - x_ref` out and re-solve. Returns `(x, iterations, converged, cost, jacobian (N m, P),
+    residuals (N m,))`, the Jacobian and residuals with the final robust weights' roots."""
+    args = (data, model)
+    lm = functools.partial(levenberg_marquardt, output_residuals, args=args, loss=loss,
+                           f_scale=f_scale, max_iterations=max_iterations, solver="min-norm",
+                           rank_rtol=RANK_RTOL)  # fmt: skip
+
+    def weighted_jacobian(x):
+        r = output_residuals(x, args)
+        root = jnp.sqrt(robust_weights(loss, r, f_scale))
+        return root[:, None] * jax.jacfwd(output_residuals)(x, args), root * r
+
+    def round_(k, carry):  # round 0: the solve; then gauge projection and re-solve
+        x, iterations, _, _ = carry
+        jac, _ = weighted_jacobian(x)
+        moved = x - _null_projector(jac, RANK_RTOL) @ (x - x_ref)
+        # second order off the fit, the projection must still have FK solutions everywhere
+        x = jnp.where((k > 0) & jnp.all(jnp.isfinite(output_residuals(moved, args))), moved, x)
+        s = lm(x0=x)
+        return s.value, iterations + s.iterations, s.converged, s.cost
+
+    zero = jnp.zeros((), jnp.int32)
+    x, iterations, converged, cost = jax.lax.fori_loop(
+        0, GAUGE_ROUNDS + 1, round_, (x0, zero, jnp.asarray(False), jnp.asarray(jnp.inf))
+    )
+    jac, res = weighted_jacobian(x)
+    return x, iterations, converged, cost, jac, res
+
+
+# --- the boundary -------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class OutputErrorCalibration:
+    """Result of `calibrate(..., method="output-error")`.
+
+    Attributes:
+        geometry: the identified geometry (gauge: closest to the nominal, see the module).
+        method: "output-error".
+        kind: "points", "poses" or "distances".
+        leg_scale: whether the reading scales were identified.
+        parameter_names: `(P,)` names of the unknowns (`Model.names`).
+        x: `(P,)` the unknowns; `covariance` `(P, P)` their covariance (pseudo-inverse on
+            the observable directions, so the gauge directions have zero variance).
+        targets: `(K, 3)` the targets in {P}, metres (estimated or as given), or None.
+        pivot, tool: the distance setup (`(3,)` in {B}, `(3,)` in {P}), or None.
+        world_to_base: `(R, t)` the {W} -> {B} transform (estimated), or None.
+        rank: numerical rank of the column-scaled output-error Jacobian (QR with pivoting).
+        gauge: the frame symmetries of the measurement kind (lines from `Model.gauge`).
+        gauge_dimension: the unobservable directions they account for.
+        undetermined: per unobservable direction beyond the gauge, `{"parameters": [...],
+            "coefficients": [...]}` (its dominant components, unit vector in x's units).
+        dependent_parameters: the QR-pivoted columns past the rank: parameters the data
+            fix only through the others (the gauge keeps them at their nominal values).
+        poorly_determined: the same for directions of singular value ratio below 1e-6.
+        iterations, converged, cost: of the LM solve (cost: half the weighted sum of
+            squares, or the robust cost).
+        residuals_m: `(N, m)` measured-quantity errors of every row (predicted - measured;
+            poses: metres then radians), NaN for rows that were not usable.
+        rms_residual: RMS of the rows used.
+        robust_std_m: `(m,)` robust std per component over the rows used.
+        outliers, rejected, unusable: row indices (0-based): suspected outliers in the fit,
+            rows left out by `reject_outliers`, rows the nominal FK could not solve (left
+            out, never in any fit).
+        predicted: predicted error of the measured quantity at the measured readings of
+            the rows used: `{"rows", "mean", "p95", "unit"}` (target position or distance
+            in m; poses: position m).
+        loss, f_scale_m, outlier_threshold: as in `calibrate`.
+        sigma: the residual standard deviation the covariance uses (1 with a known noise).
+        model, data: the problem's layout and data (rows used), for `predict`.
+    """
+
+    geometry: Geometry
+    kind: str
+    leg_scale: bool
+    parameter_names: tuple[str, ...]
+    x: np.ndarray
+    covariance: np.ndarray
+    targets: np.ndarray | None
+    pivot: np.ndarray | None
+    tool: np.ndarray | None
+    world_to_base: tuple[np.ndarray, np.ndarray] | None
+    rank: int
+    gauge: tuple[str, ...]
+    gauge_dimension: int
+    undetermined: tuple[dict, ...]
+    dependent_parameters: tuple[str, ...]
+    poorly_determined: tuple[dict, ...]
+    iterations: int
+    converged: bool
+    cost: float
+    residuals_m: np.ndarray
+    rms_residual: float
+    robust_std_m: np.ndarray
+    outliers: tuple[int, ...]
+    rejected: tuple[int, ...]
+    unusable: tuple[int, ...]
+    predicted: dict
+    loss: str
+    f_scale_m: np.ndarray | None
+    outlier_threshold: float
+    sigma: float
+    model: Model = dataclasses.field(default=None, repr=False)
+    data: _Data = dataclasses.field(default=None, repr=False)
+    method: str = "output-error"
+
+    @property
+    def std(self) -> np.ndarray:
+        """`(P,)` standard deviations of the unknowns (0 along the gauge)."""
+        return np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
+
+    @property
+    def leg_covariance(self) -> np.ndarray:
+        """`(6, n, n)` the covariance blocks of each leg's `[b, p, Δl(, s)]`."""
+        n = 8 if self.leg_scale else 7
+        return np.stack([self.covariance[i * n:(i + 1) * n, i * n:(i + 1) * n]
+                         for i in range(6)])  # fmt: skip
+
+    def problems(self) -> list[str]:
+        """Lines on what makes the result unusable (empty when none): no convergence."""
+        if not self.converged:
+            return [f"the output-error solve did not converge in {self.iterations} iterations "
+                    f"(cost {self.cost:.3g})"]  # fmt: skip
+        return []
+
+    def warnings(self) -> list[str]:
+        """Lines on what the data could not do: undetermined and poorly determined
+        combinations beyond the gauge, suspected outliers in the fit, unusable rows."""
+        lines = []
+        for u in self.undetermined:
+            lines.append("the data cannot determine the combination "
+                         + _combination_text(u) + "; it is kept at its nominal value")  # fmt: skip
+        for u in self.poorly_determined:
+            lines.append(f"poorly determined (singular value ratio {u['ratio']:.2g}): "
+                         + _combination_text(u))  # fmt: skip
+        if self.outliers:
+            lines.append(f"{len(self.outliers)} suspected outlier rows are in the fit: the "
+                         "covariance and the predicted error assume they are not outliers")
+        return lines
+
+
+def _combination_text(u) -> str:
+    parts = [f"{c:+.2f} {n}" for n, c in zip(u["parameters"], u["coefficients"])]
+    return " ".join(parts)
+
+
+def _kind_of(measurements) -> str:
+    if isinstance(measurements, PointMeasurements):
+        return "points"
+    if isinstance(measurements, DistanceMeasurements):
+        return "distances"
+    if isinstance(measurements, Measurements):
+        return "poses"
+    raise TypeError(
+        "measurements: expected Measurements, PointMeasurements or DistanceMeasurements, got "
+        f"{type(measurements).__name__}"
+    )
+
+
+def _measured(kind, measurements) -> np.ndarray:
+    if kind == "points":
+        p = np.asarray(measurements.points, np.float64)
+        return p.reshape(len(p), -1)
+    if kind == "distances":
+        return np.asarray(measurements.distances, np.float64)[:, None]
+    rot = np.asarray(measurements.rotation, np.float64)
+    return np.concatenate([np.asarray(measurements.translation, np.float64),
+                           rot.reshape(len(rot), 9)], 1)  # fmt: skip
+
+
+def _world_start(kind, measured, rot, trans, targets, length):
+    """The {B} -> {W} rigid fit of the nominal's predicted points to the measured ones (poses:
+    the plate origin and three axis points at `length`)."""
+    n = len(rot)
+    if kind == "points":
+        pred = np.einsum("nij,kj->nki", rot, targets) + trans[:, None]
+        meas = measured.reshape(n, -1, 3)
+    else:
+        axes = np.vstack([np.zeros(3), length * np.eye(3)])
+        pred = np.einsum("nij,kj->nki", rot, axes) + trans[:, None]
+        meas_r = measured[:, 3:].reshape(n, 3, 3)
+        meas = np.einsum("nij,kj->nki", meas_r, axes) + measured[:, None, :3]
+    r, t, _ = fit_poses(pred.reshape(-1, 3), meas.reshape(1, -1, 3))
+    return r[0], t[0]
+
+
+def _left_jacobian_inverse(phi):
+    theta = float(np.linalg.norm(phi))
+    k = np.array([[0, -phi[2], phi[1]], [phi[2], 0, -phi[0]], [-phi[1], phi[0], 0]])
+    if theta < 1e-8:
+        return np.eye(3) - 0.5 * k
+    c = 1.0 / theta**2 - (1 + math.cos(theta)) / (2 * theta * math.sin(theta))
+    return np.eye(3) - 0.5 * k + c * k @ k
+
+
+def gauge_basis(x: np.ndarray, model: Model, data: _Data) -> np.ndarray:
+    """`(P, g)` the tangents in x of the frame symmetries (`Model.gauge`): infinitesimal
+    rigid motions of the plate frame (fixing the known targets or tool point) and of the
+    base frame (fixing a known pivot; the estimated world transform compensating)."""
+    x = np.asarray(x, np.float64)
+    geometry, targets, pivot, tool, (rw, _) = jax.tree.map(np.asarray, unpack(x, model, data))
+    n = model.leg_columns
+    offsets = dict(zip([b for b, _ in model.blocks],
+                       np.cumsum([0] + [s for _, s in model.blocks])[:-1]))  # fmt: skip
+
+    def cross_rows(w, pts):
+        return np.cross(w, pts)
+
+    def motions():
+        return [(np.eye(3)[a], np.zeros(3)) for a in range(3)] + [
+            (np.zeros(3), np.eye(3)[a]) for a in range(3)]  # fmt: skip
+
+    def constrained(points):  # the (ω, v) that keep `points (k, 3)` fixed: ω × q + v = 0
+        if not len(points):
+            return np.eye(6)
+        m = np.zeros((3 * len(points), 6))
+        for k, q in enumerate(points):
+            for j, (w, v) in enumerate(motions()):
+                m[3 * k:3 * k + 3, j] = np.cross(w, q) + v
+        _, s, vt = np.linalg.svd(m)
+        rank = int(np.sum(s > 1e-9 * max(s[0], 1e-300)))
+        return vt[rank:].T  # (6, free)
+
+    columns = []
+    plate_known, base_known = [], []
+    if model.kind == "points" and not model.estimate:
+        plate_known = list(targets)
+    if model.kind == "distances" and not model.estimate:
+        plate_known, base_known = [tool], [pivot]
+    plate_free = model.kind in ("points", "distances")
+    base_free = model.world or model.kind == "distances"
+    if plate_free:
+        for c in constrained(np.asarray(plate_known)).T:
+            w, v = c[:3], c[3:]
+            t = np.zeros_like(x)
+            step = np.zeros((6, n))
+            step[:, 3:6] = cross_rows(w, geometry.plate) + v
+            t[: 6 * n] = step.ravel()
+            if model.estimate and model.kind == "points":
+                t[offsets["targets"]: offsets["targets"] + targets.size] = (
+                    cross_rows(w, targets) + v).ravel()  # fmt: skip
+            if model.estimate and model.kind == "distances":
+                t[offsets["pivot_tool"] + 3: offsets["pivot_tool"] + 6] = np.cross(w, tool) + v
+            columns.append(t)
+    if base_free:
+        for c in constrained(np.asarray(base_known)).T:
+            w, v = c[:3], c[3:]
+            t = np.zeros_like(x)
+            step = np.zeros((6, n))
+            step[:, :3] = cross_rows(w, geometry.base) + v
+            t[: 6 * n] = step.ravel()
+            if model.estimate and model.kind == "distances":
+                t[offsets["pivot_tool"]: offsets["pivot_tool"] + 3] = np.cross(w, pivot) + v
+            if model.world:
+                i = offsets["world"]
+                t[i:i + 3] = -_left_jacobian_inverse(x[i:i + 3]) @ (rw @ w)
+                t[i + 3:i + 6] = -rw @ v
+            columns.append(t)
+    if not columns:
+        return np.zeros((len(x), 0))
+    return np.stack(columns, 1)
+
+
+_errors_jit = jax.jit(_errors)
+_errors_jacobian = jax.jit(jax.jacfwd(_errors))
+_fk = jax.jit(forward_kinematics)
+
+
+def _gauge_count(model: Model, targets) -> int:
+    return sum(int(line.split(":")[0]) for line in model.gauge(targets))
+
+
+def _dominant(v, names, limit=8):
+    v = np.asarray(v)
+    v = v * np.sign(v[np.argmax(np.abs(v))])
+    order = [i for i in np.argsort(-np.abs(v)) if abs(v[i]) >= 0.3 * np.abs(v).max()][:limit]
+    return {"parameters": [names[i] for i in order],
+            "coefficients": [round(float(v[i]), 4) for i in order]}  # fmt: skip
+
+
+def identifiability(jacobian: np.ndarray, x: np.ndarray, model: Model, data: _Data) -> dict:
+    """The observable parameter combinations of an output-error Jacobian `(M, P)`:
+    `{"rank", "dependent", "undetermined", "poorly_determined"}`: the numerical rank and the
+    QR-pivoted dependent parameters of the column-scaled Jacobian, the unobservable
+    directions beyond the frame gauge (`gauge_basis`), and the directions with a singular
+    value ratio below `POORLY_DETERMINED_RTOL` (each as its dominant components)."""
+    names = model.names()
+    jac = np.asarray(jacobian, np.float64)
+    norms = np.linalg.norm(jac, axis=0)
+    scaled = jac / np.where(norms > 0, norms, 1.0)
+    _, r, perm = jax.scipy.linalg.qr(scaled, mode="economic", pivoting=True)
+    diag = np.abs(np.diag(np.asarray(r)))
+    rank = int(np.sum(diag > RANK_RTOL * diag[0])) if diag.size else 0
+    perm = np.asarray(perm)
+    _, sv, vt = np.linalg.svd(jac, full_matrices=False)
+    ratio = sv / sv[0]
+    null = vt[ratio < RANK_RTOL].T  # (P, k)
+    gauge = gauge_basis(x, model, data)
+    undetermined = []
+    if null.shape[1]:
+        if gauge.shape[1]:
+            q, _ = np.linalg.qr(gauge)
+            null = null - q @ (q.T @ null)
+        u, s, _ = np.linalg.svd(null, full_matrices=False)
+        undetermined = [_dominant(u[:, k], names) for k in np.flatnonzero(s > 0.5)]
+    poor = [dict(_dominant(vt[k], names), ratio=float(ratio[k]))
+            for k in np.flatnonzero((ratio >= RANK_RTOL) & (ratio < POORLY_DETERMINED_RTOL))]
+    return {
+        "rank": rank,
+        "dependent": tuple(names[i] for i in perm[rank:]),
+        "undetermined": tuple(undetermined),
+        "poorly_determined": tuple(poor),
+    }
+
+
+def _weights(kind, m, pose_noise, length):
+    if kind != "poses":
+        return np.ones(m)
+    if pose_noise is not None:
+        rot, pos = pose_noise
+        return np.array([1 / pos] * 3 + [1 / rot] * 3)
+    return np.array([1.0] * 3 + [length] * 3)
+
+
+def _start(kind, measurements, targets, setup, nominal, estimate, leg_scale):
+    x = [np.asarray(joint_parameters(nominal, leg_scale), np.float64).ravel()]
+    if estimate and kind == "points":
+        x.append(np.asarray(targets, np.float64).ravel())
+    if estimate and kind == "distances":
+        x += [np.asarray(setup.pivot, np.float64), np.asarray(setup.tool, np.float64)]
+    return x
+
+
+def _check_inputs(kind, measurements, targets, setup, estimate):
+    if kind == "points":
+        if targets is None:
+            raise ValueError("target-point measurements need the targets (first guesses with "
+                             "estimate=True)")  # fmt: skip
+        targets = np.asarray(targets, np.float64)
+        k = np.asarray(measurements.points).shape[1]
+        if targets.shape != (k, 3):
+            raise ValueError(f"targets: expected shape ({k}, 3) for {k} targets a row, got "
+                             f"{targets.shape}")  # fmt: skip
+    if kind == "distances" and setup is None:
+        raise ValueError("distance measurements need their setup (the pivot in {B} and the "
+                         "tool point in {P}): a DistanceSetup")  # fmt: skip
+    if kind == "poses" and estimate:
+        raise ValueError("estimate: full poses have no targets or distance setup to estimate")
+    return targets
+
+
+def calibrate_output_error(
+    nominal: Geometry,
+    measurements: Measurements | PointMeasurements | DistanceMeasurements,
+    *,
+    targets: np.ndarray | None = None,
+    setup: DistanceSetup | None = None,
+    estimate: bool = False,
+    world: bool = False,
+    leg_scale: bool = False,
+    pose_noise: tuple[float, float] | None = None,
+    rotation_length_m: float | None = None,
+    loss: str = "linear",
+    f_scale_m: float | None = None,
+    max_iterations: int = 100,
+    outlier_threshold: float = 5.0,
+    reject_outliers: bool = False,
+) -> OutputErrorCalibration:
+    """Output-error calibration (see the module): `calibrate(..., method="output-error")`.
+
+    Args:
+        nominal: the nominal geometry; its FK poses (in {B}, default working mode) start
+            every row's prediction. Rows it cannot solve are `unusable`.
+        measurements: `PointMeasurements` (with `targets (K, 3)` in {P}, m),
+            `DistanceMeasurements` (with `setup`) or `Measurements` (full poses).
+        estimate: the targets (points) or the pivot and tool point (distances) are unknowns,
+            their given values first guesses.
+        world: the points or poses are in a tracker frame {W}: estimate the {B} -> {W}
+            transform (started from a rigid fit of the nominal's predictions). Without it
+            they are in {B}. (Distances need no frame: their pivot is in {B}.)
+        leg_scale: identify the reading scales too (8 parameters a leg).
+        pose_noise: poses only, `(σ_rot rad, σ_pos m)`: weight the residuals by it (the
+            covariance then uses it as known); else a rotation error counts as the
+            displacement of a point `rotation_length_m` from the plate origin (default: the
+            RMS radius of the nominal's plate joints).
+        loss, f_scale_m, outlier_threshold, reject_outliers: as in `calibrate` (the margin
+            in the measured quantity's unit, per component; default from the robust std of
+            the least-squares errors).
+    """
+    kind = _kind_of(measurements)
+    if nominal is None:
+        raise ValueError("the output-error method needs a nominal geometry: its forward "
+                         "kinematics starts every prediction")  # fmt: skip
+    if loss not in LOSSES:
+        raise ValueError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
+    targets = _check_inputs(kind, measurements, targets, setup, estimate)
+    nominal = jax.tree.map(lambda a: np.asarray(a, np.float64), as_float64(nominal))
+    commands = np.asarray(measurements.commands, np.float64)
+    measured = _measured(kind, measurements)
+    n_rows = len(measured)
+    fk = _fk(nominal, commands)
+    start_r, start_t = np.asarray(fk.rotation), np.asarray(fk.translation)
+    ok = np.asarray(fk.valid) & np.isfinite(measured).all(axis=1) & np.isfinite(commands).all(1)
+    rows = np.flatnonzero(ok)
+    unusable = tuple(int(i) for i in np.flatnonzero(~ok))
+    model = Model(kind, 8 if leg_scale else 7, len(targets) if kind == "points" else 0,
+                  bool(estimate), bool(world) and kind != "distances")  # fmt: skip
+    m = model.components  # measured numbers a row (the data of a pose are 12)
+    gauge_lines = tuple(model.gauge(targets))
+    g_dim = _gauge_count(model, targets)
+    needed = model.parameters - g_dim + 1
+    if len(rows) * m < needed:
+        what = {"points": "target coordinates", "poses": "pose components",
+                "distances": "distances"}[kind]  # fmt: skip
+        raise ValueError(
+            f"{len(rows)} usable rows give {len(rows) * m} {what} for {model.parameters} "
+            f"unknowns ({model.parameters - g_dim} beyond the {g_dim}-dimensional frame gauge); "
+            f"the output-error method needs at least {math.ceil(needed / m)} rows"
+        )
+    length = rotation_length_m or float(
+        np.sqrt(np.mean(np.sum((nominal.plate - nominal.plate.mean(0)) ** 2, -1)))
+    )
+    wr, wt = np.eye(3), np.zeros(3)
+    if model.world:
+        wr, wt = _world_start(kind, measured[rows], start_r[rows], start_t[rows], targets, length)
+    data = _Data(
+        commands=commands[rows], start_rotation=start_r[rows], start_translation=start_t[rows],
+        measured=measured[rows], mask=np.ones(len(rows)),
+        weights=_weights(kind, m, pose_noise, length),
+        targets=np.zeros((0, 3)) if targets is None else targets,
+        pivot=np.zeros(3) if setup is None else np.asarray(setup.pivot, np.float64),
+        tool=np.zeros(3) if setup is None else np.asarray(setup.tool, np.float64),
+        world_rotation=wr, world_translation=wt,
+    )  # fmt: skip
+    x_ref = np.concatenate(
+        _start(kind, measurements, targets, setup, nominal, estimate, leg_scale)
+        + ([np.zeros(6)] if model.world else [])
+    )
+
+    def fit(used, x_start, loss_, f):
+        d = dataclasses.replace(data, mask=used.astype(np.float64))
+        out = solve(x_start, x_ref, d, model, f, loss_, max_iterations)
+        x = np.asarray(out[0])
+        return out, x, np.asarray(_errors_jit(x, (data, model)))
+
+    used = np.ones(len(rows), bool)
+    out, x, errors = fit(used, x_ref, "linear", 1.0)
+    outliers = find_outliers(errors, used, outlier_threshold)
+    rejected = np.zeros(0, int)
+    if reject_outliers and len(outliers):
+        limit = int(MAX_REJECT_FRACTION * len(rows))
+        if len(outliers) > limit:
+            raise ValueError(
+                f"{len(outliers)} of {len(rows)} rows are suspected outliers (beyond "
+                f"{outlier_threshold:g} robust standard deviations), more than 10 % ({limit}): "
+                "refusing to reject them; check the data (units, frames, targets)"
+            )
+        for _ in range(OUTLIER_ROUNDS):
+            rejected = outliers
+            used = np.ones(len(rows), bool)
+            used[rejected] = False
+            if used.sum() * m < needed:
+                raise ValueError(f"too few rows after rejecting {len(rejected)} outliers")
+            out, x, errors = fit(used, x_ref, "linear", 1.0)
+            again = np.flatnonzero(row_scores(errors, used) > outlier_threshold)
+            if len(again) > limit or np.array_equal(again, rejected) or not len(again):
+                break
+            outliers = again
+        outliers = find_outliers(errors, used, outlier_threshold)
+    f_comp = None
+    if loss != "linear":
+        f_comp = (default_f_scale(loss, errors, used) if f_scale_m is None
+                  else np.full(m, float(f_scale_m)))  # fmt: skip
+        f = np.broadcast_to(f_comp * data.weights, (len(rows), m)).ravel()
+        out, x, errors = fit(used, x, loss, f)
+        outliers = find_outliers(errors, used, outlier_threshold)
+    _, iterations, converged, cost, jac, res = (np.asarray(a) for a in out)
+    if not (np.isfinite(jac).all() and np.isfinite(res).all()):
+        raise ValueError(
+            f"the output-error solve failed after {int(iterations)} iterations: the forward "
+            "kinematics has no solution at the estimate for some rows (check the units, the "
+            "frames and the targets' first guesses)"
+        )
+    dof = max(int(used.sum()) * m - int(np.linalg.matrix_rank(jac)), 1)
+    known = kind == "poses" and pose_noise is not None
+    sigma = 1.0 if known else float(np.sqrt(np.sum(res**2) / dof))
+    _, sv, vt = np.linalg.svd(jac, full_matrices=False)
+    keep = sv > RANK_RTOL * sv[0]
+    cov = sigma**2 * (vt[keep].T / sv[keep] ** 2) @ vt[keep]
+    ident = identifiability(jac, x, model, data)
+    predicted = _predicted_error(x, dataclasses.replace(data, mask=used.astype(float)), model,
+                                 cov)  # fmt: skip
+    geometry, t_est, pivot, tool, (rw, tw) = jax.tree.map(np.asarray, unpack(x, model, data))
+    full = np.full((n_rows, m), np.nan)
+    full[rows] = errors
+    used_all = np.zeros(n_rows, bool)
+    used_all[rows[used]] = True
+    std, _ = robust_std(full, used_all)
+    return OutputErrorCalibration(
+        geometry=geometry, kind=kind, leg_scale=leg_scale, parameter_names=model.names(), x=x,
+        covariance=cov, targets=t_est if kind == "points" else None,
+        pivot=pivot if kind == "distances" else None,
+        tool=tool if kind == "distances" else None,
+        world_to_base=(rw.T, -rw.T @ tw) if model.world else None,
+        rank=ident["rank"], gauge=gauge_lines, gauge_dimension=g_dim,
+        undetermined=ident["undetermined"], dependent_parameters=ident["dependent"],
+        poorly_determined=ident["poorly_determined"], iterations=int(iterations),
+        converged=bool(converged), cost=float(cost), residuals_m=full,
+        rms_residual=float(np.sqrt(np.mean(errors[used] ** 2))), robust_std_m=std,
+        outliers=tuple(int(rows[i]) for i in outliers),
+        rejected=tuple(int(rows[i]) for i in rejected), unusable=unusable,
+        predicted=predicted, loss=loss, f_scale_m=f_comp,
+        outlier_threshold=float(outlier_threshold), sigma=sigma,
+        model=model, data=dataclasses.replace(data, mask=used.astype(float)),
+    )  # fmt: skip
+
+
+def _prediction_covariances(x, data, model, cov) -> np.ndarray:
+    """`(N, m, m)` covariance of each row's predicted measured quantity."""
+    jac = np.asarray(_errors_jacobian(x, (data, model)))  # (N, m, P)
+    return np.einsum("nap,pq,nbq->nab", jac, cov, jac)
+
+
+def _predicted_error(x, data, model, cov, samples=2000) -> dict:
+    """Mean and 95th percentile of the predicted error of the measured quantity (a target
+    point's position, a distance, a pose's position) at the rows in `data.mask`, by sampling
+    the propagated covariance (fixed seed)."""
+    c = _prediction_covariances(x, data, model, cov)[np.asarray(data.mask) > 0]
+    if model.kind == "poses":
+        c = c[:, :3, :3]
+    k = 3 if model.kind != "distances" else 1
+    blocks = c.reshape(len(c), -1, k, c.shape[-1] // k, k)
+    blocks = np.stack([blocks[:, j, :, j, :] for j in range(blocks.shape[1])], 1)  # (n, K, k, k)
+    w, v = np.linalg.eigh(blocks)
+    root = v * np.sqrt(np.maximum(w, 0.0))[..., None, :]
+    z = np.random.default_rng(0).standard_normal((samples, k))
+    norms = np.linalg.norm(np.einsum("nkab,sb->snka", root, z), axis=-1)
+    unit = {"points": "target position, m", "poses": "plate position, m",
+            "distances": "distance, m"}[model.kind]  # fmt: skip
+    return {"rows": int(len(c)), "mean": float(norms.mean()),
+            "p95": float(np.percentile(norms, 95)), "unit": unit}  # fmt: skip
+
+
+def predict(cal: OutputErrorCalibration, commands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What the calibrated instrument model reads at new readings `commands (n, 6)`:
+    `(values (n, m), covariance (n, m, m))`, values as in the measurements (points
+    flattened `(n, 3K)` in the data's frame, distances `(n, 1)`; poses: plate origin, then
+    zeros for the rotation error). FK of the identified geometry from the home pose in the
+    default working mode; rows it cannot solve are NaN."""
+    commands = np.asarray(commands, np.float64)
+    fk = _fk(cal.geometry, commands)
+    m = cal.data.measured.shape[1]
+    data = dataclasses.replace(
+        cal.data, commands=commands, start_rotation=np.asarray(fk.rotation),
+        start_translation=np.asarray(fk.translation),
+        measured=np.zeros((len(commands), m)), mask=np.ones(len(commands)),
+    )  # fmt: skip
+    values = np.asarray(_errors_jit(cal.x, (data, cal.model)))
+    if cal.kind == "poses":
+        values[:, 3:] = 0.0
+    return values, _prediction_covariances(cal.x, data, cal.model, cal.covariance)
