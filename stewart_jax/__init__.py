@@ -40,7 +40,10 @@ from .kinematics import (  # noqa: E402
 from .lm import LMResult, levenberg_marquardt  # noqa: E402
 from .measurement import (  # noqa: E402
     NOISE_TYPES,
+    DistanceMeasurements,
+    DistanceSetup,
     Measurements,
+    PointMeasurements,
     ReachableDraws,
     SimulatedCampaign,
     add_pose_noise,
@@ -49,6 +52,7 @@ from .measurement import (  # noqa: E402
     simulate_free_poses,
     simulate_measurements,
 )
+from .output_error import OutputErrorCalibration  # noqa: E402
 from .planning import (  # noqa: E402
     DesignConstraints,
     DesignResult,
@@ -65,13 +69,17 @@ __all__ = [
     "Calibration",
     "DesignConstraints",
     "DesignResult",
+    "DistanceMeasurements",
+    "DistanceSetup",
     "ForwardKinematics",
     "Geometry",
     "InputError",
     "LMResult",
     "LegDiagnostics",
     "Measurements",
+    "OutputErrorCalibration",
     "Plan",
+    "PointMeasurements",
     "PoseErrors",
     "ReachableDraws",
     "SimulatedCampaign",

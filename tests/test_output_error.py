@@ -229,6 +229,8 @@ def test_cli_single_target_tracker_campaign(tracker_campaign, tmp_path, capsys):
     four = _target_error(ref_out, d / "new" / "measurements.csv", WORLD)
     rms = {k: float(np.sqrt(np.mean(v**2))) for k, v in errors.items()}
     rms_four = float(np.sqrt(np.mean(four**2)))
+    print(f"RMS target error at 60 new readings: one target {rms['noisy']:.3e} m, four targets "
+          f"{rms_four:.3e} m")  # fmt: skip
     assert rms["noisy"] <= 2.0 * rms_four, (rms, rms_four)
 
 
@@ -297,3 +299,24 @@ def test_save_geometry_extra_keys_load_back(tmp_path, paper):
     save_geometry(paper, path, extra={"targets": TARGET.tolist(), "pivot": [0, 0, 0],
                                       "tool": [0, 0, 0.1]})  # fmt: skip
     np.testing.assert_array_equal(load_geometry(path).base, paper.base)
+
+
+def test_a_wrong_row_is_named_and_rejected(platform, one_target):
+    """One target point 5 mm off in row 17 of 40 (noise 0.01 mm): named, and the refit
+    without it predicts as the clean fit does."""
+    nominal, truth, camp, new = platform
+    rng = np.random.default_rng(1)
+    clean = _points(camp, TARGET) + 1e-5 * rng.standard_normal((40, 1, 3))
+    bad = clean.copy()
+    bad[17, 0, 1] += 5e-3
+    kw = dict(targets=TARGET + 0.003, estimate=True)
+    good = oe.calibrate_output_error(nominal, _point_data(camp, clean), **kw)
+    named = oe.calibrate_output_error(nominal, _point_data(camp, bad), **kw)
+    assert 17 in named.outliers
+    fixed = oe.calibrate_output_error(nominal, _point_data(camp, bad), reject_outliers=True, **kw)
+    assert fixed.rejected == (17,)
+    want = _points(new, TARGET)[:, 0]
+    err = {k: np.sqrt(np.mean(np.sum((oe.predict(c, np.asarray(new.commands))[0] - want) ** 2,
+                                     -1)))
+           for k, c in (("good", good), ("named", named), ("fixed", fixed))}  # fmt: skip
+    assert err["fixed"] <= 1.2 * err["good"] < err["named"], err
