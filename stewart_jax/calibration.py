@@ -53,13 +53,18 @@ from .measurement import (
     DistanceSetup,
     Measurements,
 )
-from .outliers import default_f_scale, find_outliers, robust_std, row_scores
+from .outliers import (
+    MAX_REJECT_FRACTION,
+    default_f_scale,
+    find_outliers,
+    robust_std,
+    row_scores,
+)
 from .output_error import OutputErrorCalibration, calibrate_output_error
 from .uncertainty import chi_square_bounds, covariance, observability, predicted_pose_error
 
 METHODS = ("joint", "per-leg", "output-error")
 LIFT_CONDITION_LIMIT = 1e8  # a lift worse conditioned than this is not used as a start
-MAX_REJECT_FRACTION = 0.10  # reject_outliers refuses to drop more rows than this
 # Parameters are named undetermined when the column-equilibrated Jacobian has a singular value
 # below UNDETERMINED_RTOL of its largest, poorly determined below POORLY_DETERMINED_RTOL.
 # (A normal joint campaign's equilibrated ratio is 1e-4-1e-2.) Also poorly determined: a

@@ -20,7 +20,6 @@ import numpy as np
 from . import __version__
 from .calibration import (
     LIFT_CONDITION_LIMIT,
-    MAX_REJECT_FRACTION,
     METHODS,
     Calibration,
     calibrate,
@@ -58,6 +57,7 @@ from .measurement import (
     simulate_free_poses,
     simulate_measurements,
 )
+from .outliers import MAX_REJECT_FRACTION
 from .planning import DESIGN_METHODS, OBJECTIVES, DesignConstraints, design
 from .tracker import apply_transform, invert_transform, target_points
 from .verification import verification_residuals

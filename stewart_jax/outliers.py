@@ -14,6 +14,7 @@ MAD_TO_STD = 1.4826  # robust standard deviation of Gaussian residuals from thei
 # 41 %) of the least-squares accuracy on clean data, at 2 sigma 2 %; Cauchy was best at 3-5.
 F_SCALE_FACTORS = {"huber": 2.0, "soft-l1": 2.0, "cauchy": 3.0}
 RESIDUAL_FLOOR_M = 1e-9  # robust std floor: noise-free data's rounding is no noise scale
+MAX_REJECT_FRACTION = 0.10  # reject_outliers refuses to drop more rows than this
 
 
 def robust_std(residuals: np.ndarray, used: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

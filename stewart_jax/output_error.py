@@ -40,7 +40,13 @@ from .geometry import PARAMETER_NAMES, Geometry, as_float64, from_joint_paramete
 from .kinematics import ANY_MODE, forward_kinematics, implicit_forward_kinematics
 from .lm import LOSSES, levenberg_marquardt, robust_weights
 from .measurement import DistanceMeasurements, DistanceSetup, Measurements, PointMeasurements
-from .outliers import default_f_scale, find_outliers, robust_std, row_scores
+from .outliers import (
+    MAX_REJECT_FRACTION,
+    default_f_scale,
+    find_outliers,
+    robust_std,
+    row_scores,
+)
 from .rotations import so3_exp
 from .tracker import fit_poses, target_layout_problem
 
@@ -48,7 +54,6 @@ KINDS = ("points", "poses", "distances")
 RANK_RTOL = 1e-8  # relative singular value of an unobservable direction
 POORLY_DETERMINED_RTOL = 1e-6
 GAUGE_ROUNDS = 2  # gauge projections after the first solve, each followed by a re-solve
-MAX_REJECT_FRACTION = 0.10
 OUTLIER_ROUNDS = 3
 
 

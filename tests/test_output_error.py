@@ -223,8 +223,8 @@ def test_cli_single_target_tracker_campaign(tracker_campaign, tmp_path, capsys):
     # 4 targets a row, poses fitted, joint method in {B}: the full-pose reference
     ref_out = tmp_path / "four.json"
     assert main(["calibrate", "--nominal", str(f["four"] / "nominal.json"), "--measurements",
-                 str(f["four"] / "measurements.csv"), "--targets", f["four_targets"], "--units", "mm",
-                 "--world-to-base", f["w2b"], "--output", str(ref_out)]) == 0  # fmt: skip
+                 str(f["four"] / "measurements.csv"), "--targets", f["four_targets"],
+                 "--units", "mm", "--world-to-base", f["w2b"], "--output", str(ref_out)]) == 0
     capsys.readouterr()
     four = _target_error(ref_out, d / "new" / "measurements.csv", WORLD)
     rms = {k: float(np.sqrt(np.mean(v**2))) for k, v in errors.items()}
@@ -301,12 +301,14 @@ def test_save_geometry_extra_keys_load_back(tmp_path, paper):
     np.testing.assert_array_equal(load_geometry(path).base, paper.base)
 
 
-def test_a_wrong_row_is_named_and_rejected(platform, one_target):
-    """One target point 5 mm off in row 17 of 40 (noise 0.01 mm): named, and the refit
-    without it predicts as the clean fit does."""
-    nominal, truth, camp, new = platform
+def test_a_wrong_row_is_named_and_rejected(platform):
+    """One target point 5 mm off in row 17 of 120 (noise 0.01 mm): named, and the refit
+    without it predicts as the clean fit does. (With 40 rows for 39 observable unknowns, a
+    left-out row's own prediction error is too large to judge it by: leverage.)"""
+    nominal, truth, _, new = platform
+    camp = simulate_free_poses(jax.random.PRNGKey(6), truth, 120).measurements
     rng = np.random.default_rng(1)
-    clean = _points(camp, TARGET) + 1e-5 * rng.standard_normal((40, 1, 3))
+    clean = _points(camp, TARGET) + 1e-5 * rng.standard_normal((120, 1, 3))
     bad = clean.copy()
     bad[17, 0, 1] += 5e-3
     kw = dict(targets=TARGET + 0.003, estimate=True)
