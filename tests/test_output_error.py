@@ -322,3 +322,19 @@ def test_a_wrong_row_is_named_and_rejected(platform):
                                      -1)))
            for k, c in (("good", good), ("named", named), ("fixed", fixed))}  # fmt: skip
     assert err["fixed"] <= 1.2 * err["good"] < err["named"], err
+
+
+def test_a_constant_reading_leaves_offset_and_scale_undetermined(platform):
+    """Built to lose a parameter beyond the gauge: only the rows that hold leg 3 fixed, with
+    the reading-scale model, so leg 3's scale and offset are one number. The report names
+    them; the poses they predict are still exact."""
+    nominal, truth, _, _ = platform
+    camp = sj.simulate_measurements(jax.random.PRNGKey(7), truth, configurations=18)
+    rows = np.flatnonzero(np.asarray(camp.measurements.fixed_leg) == 3)
+    sub = jax.tree.map(lambda a: np.asarray(a)[rows], camp.measurements)
+    cal = sj.calibrate(nominal, sub, method="output-error", leg_scale=True)
+    assert cal.gauge_dimension == 0 and cal.rank == 47
+    (u,) = cal.undetermined
+    assert set(u["parameters"]) == {"leg 3 dl", "leg 3 s"}
+    assert any("leg 3 dl" in w and "leg 3 s" in w for w in cal.warnings())
+    assert cal.rms_residual < 1e-11
