@@ -32,6 +32,7 @@ from .io import (
     atomic_write_text,
     load_distance_setup,
     load_geometry,
+    load_instrument,
     load_plan,
     load_targets,
     load_transform,
@@ -44,12 +45,14 @@ from .io import (
     save_plan,
     save_point_measurements,
 )
+from .kinematics import forward_kinematics
 from .lm import LOSSES
 from .measurement import (
     DEFAULT_WORKSPACE,
     NOISE_TYPES,
     PAPER_FIXED_LENGTH_M,
     PAPER_SPAN_M,
+    DistanceSetup,
     Measurements,
     measure_commands,
     measured_distances,
@@ -583,9 +586,17 @@ def _comparison_text(comparison, leg_scale: bool) -> str:
 
 
 def cmd_verify(args) -> int:
-    inputs = [args.geometry] + _data_inputs(args)
+    inputs = [args.geometry] + _data_inputs(args) + (
+        [args.distance_setup] if args.distance_setup else [])  # fmt: skip
     out = _output_file(args.output, inputs) if args.output else None
     geometry = load_geometry(args.geometry, args.units)
+    instrument = load_instrument(args.geometry, args.units)
+    kind = measurement_kind(args.measurements)
+    if kind == "distances" or (kind == "points" and "targets" in instrument):
+        return _verify_partial(args, out, geometry, instrument, kind)
+    if args.distance_setup:
+        raise InputError(f"--distance-setup: {args.measurements} holds {KIND_TEXT[kind]}, "
+                         "not distances (column d)")  # fmt: skip
     campaign = _read_data(args, require_groups=False)
     m = campaign.measurements
     errors = verification_residuals(geometry, m.commands, m.rotation, m.translation)
@@ -630,6 +641,68 @@ def cmd_verify(args) -> int:
     print(f"  orientation error: mean {q['mean']:.3g} rad, RMS {q['rms']:.3g} rad, "
           f"95 % {q['p95']:.3g} rad, max {q['max']:.3g} rad")  # fmt: skip
     print("  worst rows (position): " + ", ".join(f"row {rows[i]} {pos[i]:.3g} m" for i in worst))
+    if not ok.all():
+        print(f"  {int((~ok).sum())} rows the geometry cannot reach: rows "
+              + ", ".join(str(r) for r in rows[~ok][:20]))  # fmt: skip
+    if out is not None:
+        atomic_write_text(out, json.dumps(report, indent=2, allow_nan=False) + "\n")
+        print(f"wrote {out}")
+    return 0
+
+
+def _verify_partial(args, out, geometry, instrument, kind) -> int:
+    """Verify an output-error calibration on held-back target points or distances: the
+    instrument model (targets, tracker frame, pivot and tool point) is the calibration's own
+    where its JSON has it, else the files' (`--targets`, `--world-to-base`,
+    `--distance-setup`)."""
+    transform = load_transform(args.world_to_base, args.units) if args.world_to_base else None
+    if kind == "distances":
+        if "pivot" in instrument:
+            setup = DistanceSetup(instrument["pivot"], instrument["tool"])
+        elif args.distance_setup:
+            setup = load_distance_setup(args.distance_setup, args.units, transform)
+        else:
+            raise InputError(f"{args.measurements}: a distance file needs --distance-setup "
+                             f"(or a geometry JSON with a pivot and tool: {args.geometry} has "
+                             "none)")  # fmt: skip
+        campaign = read_partial(args.measurements, units=args.units)
+    else:
+        targets = instrument["targets"]
+        world = instrument.get("world_to_base", transform)
+        # the points stay in their frame; predictions are mapped into it
+        campaign = read_partial(args.measurements, units=args.units, targets=len(targets))
+    m = campaign.measurements
+    fk = forward_kinematics(geometry, jnp.asarray(m.commands))
+    ok = np.asarray(fk.valid)
+    rot, trans = np.asarray(fk.rotation), np.asarray(fk.translation)
+    if kind == "distances":
+        err = np.abs(measured_distances(setup, rot, trans) - np.asarray(m.distances))
+        what = "distance error"
+    else:
+        pred = target_points(targets, rot, trans)
+        if world is not None:  # {B} -> {W}: x_W = Rᵀ (x_B - t)
+            pred = (pred - world[1]) @ world[0]
+        err = np.linalg.norm(pred - np.asarray(m.points), axis=-1).max(axis=1)
+        what = "target position error (worst target of the row)"
+    rows = campaign.rows
+    if not ok.any():
+        raise InputError(f"{args.measurements}: the geometry {args.geometry} reaches none of "
+                         "the measured configurations (wrong frame or units?)")  # fmt: skip
+    e = err[ok]
+    stats = {"mean": float(e.mean()), "rms": float(np.sqrt(np.mean(e**2))),
+             "p95": float(np.percentile(e, 95)), "max": float(e.max())}  # fmt: skip
+    report = {
+        "units": "m",
+        "measurement": kind,
+        "rows": int(len(rows)),
+        "unreachable_rows": [int(r) for r in rows[~ok]],
+        "error_m": stats,
+        "per_row": [{"row": int(r), "error_m": _finite(v)} for r, v in zip(rows, err)],
+    }
+    print(f"verified {args.geometry} on {ok.sum()} of {len(rows)} configurations of "
+          f"{args.measurements}")  # fmt: skip
+    print(f"  {what}: mean {stats['mean']:.3g} m, RMS {stats['rms']:.3g} m, "
+          f"95 % {stats['p95']:.3g} m, max {stats['max']:.3g} m")  # fmt: skip
     if not ok.all():
         print(f"  {int((~ok).sum())} rows the geometry cannot reach: rows "
               + ", ".join(str(r) for r in rows[~ok][:20]))  # fmt: skip
@@ -935,8 +1008,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("verify", help="score a calibration on held-back measured configurations")
     p.add_argument("--geometry", required=True, help="calibrated geometry JSON")
-    p.add_argument("--measurements", required=True, help="measurements CSV (poses or points)")
+    p.add_argument("--measurements", required=True,
+                   help="measurements CSV (poses, points or distances)")
     p.add_argument("--output", help="JSON report to write (per row and summarised)")
+    p.add_argument("--distance-setup", metavar="JSON",
+                   help="distance instrument setup, for a distance file (default: the "
+                   "geometry JSON's pivot and tool)")  # fmt: skip
     _data_arguments(p)
     p.set_defaults(run=cmd_verify)
 

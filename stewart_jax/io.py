@@ -173,6 +173,27 @@ def load_geometry(path: str | os.PathLike, units: str = "m") -> Geometry:
     return Geometry(base=base * unit, plate=plate * unit, offsets=offsets * unit, scale=scale)
 
 
+def load_instrument(path: str | os.PathLike, units: str = "m") -> dict:
+    """The output-error method's additions to a geometry JSON, in metres: `{"targets": (K,
+    3) in {P}, "pivot": (3,) in {B}, "tool": (3,) in {P}, "world_to_base": (R, t)}`, each
+    present only when the file has it."""
+    path = Path(path)
+    doc, scale = _load_json_object(path, GEOMETRY_KEYS, ("base", "plate"), units)
+    out = {}
+    if "targets" in doc:
+        out["targets"] = _point_list(path, "targets", doc["targets"]) * scale
+    for key in ("pivot", "tool"):
+        if key in doc:
+            out[key] = _float_array(path, key, doc[key], (3,)) * scale
+    if "world_to_base" in doc:
+        w = doc["world_to_base"]
+        inner = _units_scale(f'{path}: "world_to_base.units"', w.get("units", "m")) if (
+            isinstance(w, dict)) else scale  # fmt: skip
+        body = {k: v for k, v in w.items() if k != "units"} if isinstance(w, dict) else w
+        out["world_to_base"] = _transform_from(path, "world_to_base.", body, inner)
+    return out
+
+
 def geometry_to_dict(geometry: Geometry, leg_scale: bool | None = None) -> dict:
     """The geometry JSON object (metres, said in `"units"`) of `geometry`; `"scale"` is
     written when `leg_scale` is True, or (None) when any scale is non-zero."""

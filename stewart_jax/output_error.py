@@ -213,6 +213,13 @@ def output_residuals(x: Array, args) -> Array:
     return jnp.where(data.mask[:, None] > 0, e, 0.0).ravel()
 
 
+def errors_and_jacobian(x: Array, args) -> tuple[Array, Array]:
+    """`(errors (N, m), d errors / dx (N, m, P))`: predicted minus measured, unweighted, and
+    its Jacobian through the implicit FK (one forward-mode pass)."""
+    jac, errors = jax.jacfwd(lambda v: (_errors(v, args),) * 2, has_aux=True)(x)
+    return errors, jac
+
+
 def _null_projector(jac, rtol):
     _, sv, vt = jnp.linalg.svd(jnp.where(jnp.isfinite(jac), jac, 0.0), full_matrices=False)
     v = vt * (sv < rtol * sv[0])[:, None]
@@ -223,7 +230,8 @@ def _null_projector(jac, rtol):
 def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
     """Minimum-norm LM from `x0`, then `GAUGE_ROUNDS` times: project the unobservable part of
     `x - x_ref` out and re-solve. Returns `(x, iterations, converged, cost, jacobian (N m, P),
-    residuals (N m,))`, the Jacobian and residuals with the final robust weights' roots."""
+    residuals (N m,), errors (N, m), error Jacobian (N, m, P))`: the LM Jacobian and
+    residuals with the final robust weights' roots, the errors unweighted."""
     args = (data, model)
     lm = functools.partial(levenberg_marquardt, output_residuals, args=args, loss=loss,
                            f_scale=f_scale, max_iterations=max_iterations, solver="min-norm",
@@ -248,7 +256,7 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
         0, GAUGE_ROUNDS + 1, round_, (x0, zero, jnp.asarray(False), jnp.asarray(jnp.inf))
     )
     jac, res = weighted_jacobian(x)
-    return x, iterations, converged, cost, jac, res
+    return (x, iterations, converged, cost, jac, res) + errors_and_jacobian(x, args)
 
 
 # --- the boundary -------------------------------------------------------------------------
@@ -485,8 +493,7 @@ def gauge_basis(x: np.ndarray, model: Model, data: _Data) -> np.ndarray:
     return np.stack(columns, 1)
 
 
-_errors_jit = jax.jit(_errors)
-_errors_jacobian = jax.jit(jax.jacfwd(_errors))
+_errors_and_jacobian = jax.jit(errors_and_jacobian)
 _fk = jax.jit(forward_kinematics)
 
 
@@ -665,7 +672,7 @@ def calibrate_output_error(
         d = dataclasses.replace(data, mask=used.astype(np.float64))
         out = solve(x_start, x_ref, d, model, f, loss_, max_iterations)
         x = np.asarray(out[0])
-        return out, x, np.asarray(_errors_jit(x, (data, model)))
+        return out, x, np.asarray(out[6])
 
     used = np.ones(len(rows), bool)
     out, x, errors = fit(used, x_ref, "linear", 1.0)
@@ -698,7 +705,7 @@ def calibrate_output_error(
         f = np.broadcast_to(f_comp * data.weights, (len(rows), m)).ravel()
         out, x, errors = fit(used, x, loss, f)
         outliers = find_outliers(errors, used, outlier_threshold)
-    _, iterations, converged, cost, jac, res = (np.asarray(a) for a in out)
+    _, iterations, converged, cost, jac, res, _, errors_jac = (np.asarray(a) for a in out)
     if not (np.isfinite(jac).all() and np.isfinite(res).all()):
         raise ValueError(
             f"the output-error solve failed after {int(iterations)} iterations: the forward "
@@ -712,8 +719,7 @@ def calibrate_output_error(
     keep = sv > RANK_RTOL * sv[0]
     cov = sigma**2 * (vt[keep].T / sv[keep] ** 2) @ vt[keep]
     ident = identifiability(jac, x, model, data)
-    predicted = _predicted_error(x, dataclasses.replace(data, mask=used.astype(float)), model,
-                                 cov)  # fmt: skip
+    predicted = _predicted_error(errors_jac[used], model, cov)
     geometry, t_est, pivot, tool, (rw, tw) = jax.tree.map(np.asarray, unpack(x, model, data))
     full = np.full((n_rows, m), np.nan)
     full[rows] = errors
@@ -739,17 +745,17 @@ def calibrate_output_error(
     )  # fmt: skip
 
 
-def _prediction_covariances(x, data, model, cov) -> np.ndarray:
-    """`(N, m, m)` covariance of each row's predicted measured quantity."""
-    jac = np.asarray(_errors_jacobian(x, (data, model)))  # (N, m, P)
+def _prediction_covariances(jac, cov) -> np.ndarray:
+    """`(N, m, m)` covariance of each row's predicted measured quantity, from the error
+    Jacobian `(N, m, P)`."""
     return np.einsum("nap,pq,nbq->nab", jac, cov, jac)
 
 
-def _predicted_error(x, data, model, cov, samples=2000) -> dict:
+def _predicted_error(jac, model, cov, samples=2000) -> dict:
     """Mean and 95th percentile of the predicted error of the measured quantity (a target
-    point's position, a distance, a pose's position) at the rows in `data.mask`, by sampling
-    the propagated covariance (fixed seed)."""
-    c = _prediction_covariances(x, data, model, cov)[np.asarray(data.mask) > 0]
+    point's position, a distance, a pose's position) at the rows of the error Jacobian `jac
+    (n, m, P)`, by sampling the propagated covariance (fixed seed)."""
+    c = _prediction_covariances(jac, cov)
     if model.kind == "poses":
         c = c[:, :3, :3]
     k = 3 if model.kind != "distances" else 1
@@ -779,7 +785,7 @@ def predict(cal: OutputErrorCalibration, commands: np.ndarray) -> tuple[np.ndarr
         start_translation=np.asarray(fk.translation),
         measured=np.zeros((len(commands), m)), mask=np.ones(len(commands)),
     )  # fmt: skip
-    values = np.asarray(_errors_jit(cal.x, (data, cal.model)))
+    values, jac = (np.array(a) for a in _errors_and_jacobian(cal.x, (data, cal.model)))
     if cal.kind == "poses":
         values[:, 3:] = 0.0
-    return values, _prediction_covariances(cal.x, data, cal.model, cal.covariance)
+    return values, _prediction_covariances(jac, cal.covariance)

@@ -180,6 +180,9 @@ def tracker_campaign(tmp_path_factory):
     # the same truth and readings, and new readings for the verification
     assert main(["simulate", "--free", "60", "--truth", str(d / "clean" / "truth.json"),
                  "--seed", "9", "--output-dir", str(d / "new")]) == 0  # fmt: skip
+    assert main(["simulate", "--free", "60", "--truth", str(d / "clean" / "truth.json"),
+                 "--seed", "9", "--targets", one, "--world-to-base", w2b, "--units", "mm",
+                 "--output-dir", str(d / "new_points")]) == 0  # fmt: skip
     guess = _write(d / "guess.json", {"targets": ((TARGET + [0.003, -0.004, 0.0]) * 1e3).tolist(),
                                       "units": "mm"})  # fmt: skip
     return d, dict(w2b=w2b, one=one, four_targets=four, guess=guess, **out)
@@ -220,6 +223,14 @@ def test_cli_single_target_tracker_campaign(tracker_campaign, tmp_path, capsys):
         assert len(doc["targets"]) == 1 and "world_to_base" in doc
         errors[name] = _target_error(out, d / "new" / "measurements.csv", WORLD)
     assert errors["clean"].max() <= 1e-8
+    # verify on held-back single-target points in the tracker frame, with the calibration's
+    # own target and tracker transform
+    report = tmp_path / "verify.json"
+    assert main(["verify", "--geometry", str(tmp_path / "clean.json"), "--measurements",
+                 str(d / "new_points" / "measurements.csv"), "--units", "mm",
+                 "--output", str(report)]) == 0  # fmt: skip
+    assert "target position error" in capsys.readouterr().out
+    assert json.loads(report.read_text())["error_m"]["max"] <= 1e-8
     # 4 targets a row, poses fitted, joint method in {B}: the full-pose reference
     ref_out = tmp_path / "four.json"
     assert main(["calibrate", "--nominal", str(f["four"] / "nominal.json"), "--measurements",
@@ -253,6 +264,13 @@ def test_cli_distances_round_trip(tmp_path, capsys):
     assert doc["pivot"] == pytest.approx([0.3, 0.2, 0.4])
     ident = doc["diagnostics"]["identifiability"]
     assert ident["rank"] + ident["gauge_dimension"] + len(ident["undetermined"]) == 42
+    held = tmp_path / "held"
+    assert main(["simulate", "--free", "30", "--truth", str(sim / "truth.json"), "--seed", "5",
+                 "--distance-setup", setup, "--units", "mm", "--output-dir", str(held)]) == 0
+    report = tmp_path / "verify.json"
+    assert main(["verify", "--geometry", str(out), "--measurements",
+                 str(held / "measurements.csv"), "--units", "mm", "--output", str(report)]) == 0
+    assert json.loads(report.read_text())["error_m"]["max"] <= 1e-8
 
 
 def _one_line_error(capsys, args, *needles):
