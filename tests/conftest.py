@@ -1,8 +1,16 @@
+import os
+
 import jax
 import numpy as np
 import pytest
 
 import stewart_jax as sj
+
+# In-process `main()` calls would turn JAX's persistent compilation cache on for the whole
+# test session; writing every test's executables there is slow, and twice a local run
+# segfaulted inside JAX's cache read/write. Tests compile in memory; the CLI's own default
+# (cache on) is unchanged for users.
+os.environ.setdefault("STEWART_JAX_NO_CACHE", "1")
 
 
 def ring(radius, degrees, z=0.0):

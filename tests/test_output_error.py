@@ -100,11 +100,13 @@ def test_gauge_step_leaves_the_predictions_unchanged(platform, one_target):
 
 
 def test_full_poses_output_error_equals_the_leg_residual_method(platform):
+    """Noise-free full poses in {B}, with the reading-scale model (the truth's scale is 0):
+    both methods recover the truth; no gauge, full rank."""
     nominal, truth, camp, _ = platform
-    joint = sj.calibrate(nominal, camp)
-    out = sj.calibrate(nominal, camp, method="output-error")
-    assert out.gauge_dimension == 0 and out.rank == 42 and not out.undetermined
-    for field in ("base", "plate", "offsets"):
+    joint = sj.calibrate(nominal, camp, leg_scale=True)
+    out = sj.calibrate(nominal, camp, method="output-error", leg_scale=True)
+    assert out.gauge_dimension == 0 and out.rank == 48 and not out.undetermined
+    for field in ("base", "plate", "offsets", "scale"):
         np.testing.assert_allclose(getattr(out.geometry, field), getattr(joint.geometry, field),
                                    atol=1e-9)  # fmt: skip
         np.testing.assert_allclose(getattr(out.geometry, field), getattr(truth, field),
@@ -320,22 +322,23 @@ def test_save_geometry_extra_keys_load_back(tmp_path, paper):
 
 
 def test_a_wrong_row_is_named_and_rejected(platform):
-    """One target point 5 mm off in row 17 of 120 (noise 0.01 mm): named, and the refit
-    without it predicts as the clean fit does. (With 40 rows for 39 observable unknowns, a
-    left-out row's own prediction error is too large to judge it by: leverage.)"""
+    """One target point 5 mm off in row 17 of 120 (tracker frame estimated, noise 0.01 mm):
+    named, and the refit without it predicts as the clean fit does. (With 40 rows for 39
+    observable unknowns, a left-out row's own prediction error is too large to judge it by:
+    leverage.) 120 rows in {W}, as the CLI campaign's: one compiled problem for both."""
     nominal, truth, _, new = platform
     camp = simulate_free_poses(jax.random.PRNGKey(6), truth, 120).measurements
     rng = np.random.default_rng(1)
-    clean = _points(camp, TARGET) + 1e-5 * rng.standard_normal((120, 1, 3))
+    clean = _points(camp, TARGET, WORLD) + 1e-5 * rng.standard_normal((120, 1, 3))
     bad = clean.copy()
     bad[17, 0, 1] += 5e-3
-    kw = dict(targets=TARGET + 0.003, estimate=True)
+    kw = dict(targets=TARGET + 0.003, estimate=True, world=True)
     good = oe.calibrate_output_error(nominal, _point_data(camp, clean), **kw)
     named = oe.calibrate_output_error(nominal, _point_data(camp, bad), **kw)
     assert 17 in named.outliers
     fixed = oe.calibrate_output_error(nominal, _point_data(camp, bad), reject_outliers=True, **kw)
     assert fixed.rejected == (17,)
-    want = _points(new, TARGET)[:, 0]
+    want = _points(new, TARGET, WORLD)[:, 0]
     err = {k: np.sqrt(np.mean(np.sum((oe.predict(c, np.asarray(new.commands))[0] - want) ** 2,
                                      -1)))
            for k, c in (("good", good), ("named", named), ("fixed", fixed))}  # fmt: skip
@@ -347,8 +350,10 @@ def test_a_constant_reading_leaves_offset_and_scale_undetermined(platform):
     the reading-scale model, so leg 3's scale and offset are one number. The report names
     them; the poses they predict are still exact."""
     nominal, truth, _, _ = platform
-    camp = sj.simulate_measurements(jax.random.PRNGKey(7), truth, configurations=18)
+    # 40 rows, as the full-pose test's: one compiled problem for both
+    camp = sj.simulate_measurements(jax.random.PRNGKey(7), truth, configurations=40)
     rows = np.flatnonzero(np.asarray(camp.measurements.fixed_leg) == 3)
+    assert len(rows) == 40
     sub = jax.tree.map(lambda a: np.asarray(a)[rows], camp.measurements)
     cal = sj.calibrate(nominal, sub, method="output-error", leg_scale=True)
     assert cal.gauge_dimension == 0 and cal.rank == 47
