@@ -509,6 +509,30 @@ def _dominant(v, names, limit=8):
             "coefficients": [round(float(v[i]), 4) for i in order]}  # fmt: skip
 
 
+def pivoted_qr(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`(|diag R| (n,), permutation (n,))` of the QR factorisation with column pivoting of
+    `a (m, n)`, m >= n (Businger-Golub: at each step the remaining column of largest norm is
+    eliminated next by a Householder reflection), so `|R_kk|` decreases and the first
+    `rank` permuted columns are a best-conditioned independent set. Numpy; n is tens."""
+    a = np.array(a, np.float64)
+    m, n = a.shape
+    perm = np.arange(n)
+    diag = np.zeros(n)
+    for k in range(min(m, n)):
+        j = k + int(np.argmax(np.sum(a[k:, k:] ** 2, axis=0)))
+        a[:, [k, j]], perm[[k, j]] = a[:, [j, k]], perm[[j, k]]
+        x = a[k:, k]
+        norm = np.linalg.norm(x)
+        diag[k] = norm
+        if norm == 0.0:
+            continue
+        v = x.copy()
+        v[0] += np.copysign(norm, x[0])
+        v /= np.linalg.norm(v)
+        a[k:, k:] -= 2.0 * np.outer(v, v @ a[k:, k:])
+    return diag, perm
+
+
 def identifiability(jacobian: np.ndarray, x: np.ndarray, model: Model, data: _Data) -> dict:
     """The observable parameter combinations of an output-error Jacobian `(M, P)`:
     `{"rank", "dependent", "undetermined", "poorly_determined"}`: the numerical rank and the
@@ -519,10 +543,8 @@ def identifiability(jacobian: np.ndarray, x: np.ndarray, model: Model, data: _Da
     jac = np.asarray(jacobian, np.float64)
     norms = np.linalg.norm(jac, axis=0)
     scaled = jac / np.where(norms > 0, norms, 1.0)
-    _, r, perm = jax.scipy.linalg.qr(scaled, mode="economic", pivoting=True)
-    diag = np.abs(np.diag(np.asarray(r)))
+    diag, perm = pivoted_qr(scaled)
     rank = int(np.sum(diag > RANK_RTOL * diag[0])) if diag.size else 0
-    perm = np.asarray(perm)
     _, sv, vt = np.linalg.svd(jac, full_matrices=False)
     ratio = sv / sv[0]
     null = vt[ratio < RANK_RTOL].T  # (P, k)

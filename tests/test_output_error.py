@@ -361,3 +361,16 @@ def test_a_constant_reading_leaves_offset_and_scale_undetermined(platform):
     assert set(u["parameters"]) == {"leg 3 dl", "leg 3 s"}
     assert any("leg 3 dl" in w and "leg 3 s" in w for w in cal.warnings())
     assert cal.rms_residual < 1e-11
+
+
+def test_pivoted_qr_equals_scipy():
+    import scipy.linalg
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((40, 9))
+    a[:, 5] = a[:, 1] - 2 * a[:, 2]  # one dependent column
+    diag, perm = oe.pivoted_qr(a)
+    _, r, want = scipy.linalg.qr(a, pivoting=True, mode="economic")
+    np.testing.assert_array_equal(perm, want)
+    np.testing.assert_allclose(diag, np.abs(np.diag(r)), rtol=1e-12, atol=1e-14)
+    assert diag[-1] < 1e-14 * diag[0] and diag[-2] > 1e-3 * diag[0]
