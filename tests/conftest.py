@@ -34,6 +34,16 @@ def unseen_geometry(seed=11):
     return nominal, truth, (home - 0.08, home + 0.08), home - 0.04
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_code():
+    """Drop JAX's compiled executables after each test module. One process compiling every
+    test's shapes kept thousands of executables' code mapped; late in full local runs XLA
+    then crashed while compiling (segfault or abort in `backend_compile_and_load`), in
+    whatever test came next. Modules share few shapes, so little is recompiled."""
+    yield
+    jax.clear_caches()
+
+
 @pytest.fixture(scope="session")
 def paper():
     return sj.zhuang_roth_1993()
