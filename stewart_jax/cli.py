@@ -603,23 +603,14 @@ def cmd_verify(args) -> int:
     ok = np.asarray(errors.valid)
     pos, rot = np.asarray(errors.position_m), np.asarray(errors.rotation_rad)
     rows = campaign.rows
-    if not ok.any():
-        raise InputError(
-            f"{args.measurements}: the geometry {args.geometry} reaches none of the measured "
-            "configurations (wrong frame or units?)"
-        )
-
-    def stats(x):
-        x = x[ok]
-        return {"mean": float(x.mean()), "rms": float(np.sqrt(np.mean(x**2))),
-                "p95": float(np.percentile(x, 95)), "max": float(x.max())}  # fmt: skip
+    _check_reached(args, ok)
 
     report = {
         "units": "m, rad",
         "rows": int(len(rows)),
         "unreachable_rows": [int(r) for r in rows[~ok]],
-        "position_m": stats(pos),
-        "rotation_rad": stats(rot),
+        "position_m": _error_stats(pos[ok]),
+        "rotation_rad": _error_stats(rot[ok]),
         "per_row": [
             {
                 "row": int(r),
@@ -641,6 +632,24 @@ def cmd_verify(args) -> int:
     print(f"  orientation error: mean {q['mean']:.3g} rad, RMS {q['rms']:.3g} rad, "
           f"95 % {q['p95']:.3g} rad, max {q['max']:.3g} rad")  # fmt: skip
     print("  worst rows (position): " + ", ".join(f"row {rows[i]} {pos[i]:.3g} m" for i in worst))
+    return _finish_verify(out, report, rows, ok)
+
+
+def _error_stats(x: np.ndarray) -> dict:
+    return {"mean": float(x.mean()), "rms": float(np.sqrt(np.mean(x**2))),
+            "p95": float(np.percentile(x, 95)), "max": float(x.max())}  # fmt: skip
+
+
+def _check_reached(args, ok: np.ndarray) -> None:
+    if not ok.any():
+        raise InputError(
+            f"{args.measurements}: the geometry {args.geometry} reaches none of the measured "
+            "configurations (wrong frame or units?)"
+        )
+
+
+def _finish_verify(out, report: dict, rows: np.ndarray, ok: np.ndarray) -> int:
+    """The unreachable rows and the JSON report, shared by both kinds of verification."""
     if not ok.all():
         print(f"  {int((~ok).sum())} rows the geometry cannot reach: rows "
               + ", ".join(str(r) for r in rows[~ok][:20]))  # fmt: skip
@@ -685,12 +694,8 @@ def _verify_partial(args, out, geometry, instrument, kind) -> int:
         err = np.linalg.norm(pred - np.asarray(m.points), axis=-1).max(axis=1)
         what = "target position error (worst target of the row)"
     rows = campaign.rows
-    if not ok.any():
-        raise InputError(f"{args.measurements}: the geometry {args.geometry} reaches none of "
-                         "the measured configurations (wrong frame or units?)")  # fmt: skip
-    e = err[ok]
-    stats = {"mean": float(e.mean()), "rms": float(np.sqrt(np.mean(e**2))),
-             "p95": float(np.percentile(e, 95)), "max": float(e.max())}  # fmt: skip
+    _check_reached(args, ok)
+    stats = _error_stats(err[ok])
     report = {
         "units": "m",
         "measurement": kind,
@@ -703,13 +708,7 @@ def _verify_partial(args, out, geometry, instrument, kind) -> int:
           f"{args.measurements}")  # fmt: skip
     print(f"  {what}: mean {stats['mean']:.3g} m, RMS {stats['rms']:.3g} m, "
           f"95 % {stats['p95']:.3g} m, max {stats['max']:.3g} m")  # fmt: skip
-    if not ok.all():
-        print(f"  {int((~ok).sum())} rows the geometry cannot reach: rows "
-              + ", ".join(str(r) for r in rows[~ok][:20]))  # fmt: skip
-    if out is not None:
-        atomic_write_text(out, json.dumps(report, indent=2, allow_nan=False) + "\n")
-        print(f"wrote {out}")
-    return 0
+    return _finish_verify(out, report, rows, ok)
 
 
 def cmd_simulate(args) -> int:

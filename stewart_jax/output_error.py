@@ -435,9 +435,6 @@ def gauge_basis(x: np.ndarray, model: Model, data: _Data) -> np.ndarray:
     offsets = dict(zip([b for b, _ in model.blocks],
                        np.cumsum([0] + [s for _, s in model.blocks])[:-1]))  # fmt: skip
 
-    def cross_rows(w, pts):
-        return np.cross(w, pts)
-
     def motions():
         return [(np.eye(3)[a], np.zeros(3)) for a in range(3)] + [
             (np.zeros(3), np.eye(3)[a]) for a in range(3)]  # fmt: skip
@@ -466,11 +463,11 @@ def gauge_basis(x: np.ndarray, model: Model, data: _Data) -> np.ndarray:
             w, v = c[:3], c[3:]
             t = np.zeros_like(x)
             step = np.zeros((6, n))
-            step[:, 3:6] = cross_rows(w, geometry.plate) + v
+            step[:, 3:6] = np.cross(w, geometry.plate) + v
             t[: 6 * n] = step.ravel()
             if model.estimate and model.kind == "points":
                 t[offsets["targets"]: offsets["targets"] + targets.size] = (
-                    cross_rows(w, targets) + v).ravel()  # fmt: skip
+                    np.cross(w, targets) + v).ravel()  # fmt: skip
             if model.estimate and model.kind == "distances":
                 t[offsets["pivot_tool"] + 3: offsets["pivot_tool"] + 6] = np.cross(w, tool) + v
             columns.append(t)
@@ -479,7 +476,7 @@ def gauge_basis(x: np.ndarray, model: Model, data: _Data) -> np.ndarray:
             w, v = c[:3], c[3:]
             t = np.zeros_like(x)
             step = np.zeros((6, n))
-            step[:, :3] = cross_rows(w, geometry.base) + v
+            step[:, :3] = np.cross(w, geometry.base) + v
             t[: 6 * n] = step.ravel()
             if model.estimate and model.kind == "distances":
                 t[offsets["pivot_tool"]: offsets["pivot_tool"] + 3] = np.cross(w, pivot) + v
@@ -575,7 +572,7 @@ def _weights(kind, m, pose_noise, length):
     return np.array([1.0] * 3 + [length] * 3)
 
 
-def _start(kind, measurements, targets, setup, nominal, estimate, leg_scale):
+def _start(kind, targets, setup, nominal, estimate, leg_scale):
     x = [np.asarray(joint_parameters(nominal, leg_scale), np.float64).ravel()]
     if estimate and kind == "points":
         x.append(np.asarray(targets, np.float64).ravel())
@@ -686,7 +683,7 @@ def calibrate_output_error(
         world_rotation=wr, world_translation=wt,
     )  # fmt: skip
     x_ref = np.concatenate(
-        _start(kind, measurements, targets, setup, nominal, estimate, leg_scale)
+        _start(kind, targets, setup, nominal, estimate, leg_scale)
         + ([np.zeros(6)] if model.world else [])
     )
 
@@ -734,11 +731,11 @@ def calibrate_output_error(
             "kinematics has no solution at the estimate for some rows (check the units, the "
             "frames and the targets' first guesses)"
         )
-    dof = max(int(used.sum()) * m - int(np.linalg.matrix_rank(jac)), 1)
+    _, sv, vt = np.linalg.svd(jac, full_matrices=False)
+    keep = sv > RANK_RTOL * sv[0]  # the observable directions, as the solver's steps see them
+    dof = max(int(used.sum()) * m - int(keep.sum()), 1)
     known = kind == "poses" and pose_noise is not None
     sigma = 1.0 if known else float(np.sqrt(np.sum(res**2) / dof))
-    _, sv, vt = np.linalg.svd(jac, full_matrices=False)
-    keep = sv > RANK_RTOL * sv[0]
     cov = sigma**2 * (vt[keep].T / sv[keep] ** 2) @ vt[keep]
     ident = identifiability(jac, x, model, data)
     predicted = _predicted_error(errors_jac[used], model, cov)
