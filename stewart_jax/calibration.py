@@ -91,8 +91,9 @@ class Calibration:
         lift_condition: `(6,)` condition number of the closed-form lift (NaN if not used).
         chi_square: `(6,)` normalised chi-square of the weighted residuals when a device
             noise was given, else None; `chi_square_bounds` its 99 % consistent range.
-        predicted: predicted verification error at the measured leg commands of the rows
-            used (mean and 95 % bound, position m, orientation rad).
+        predicted: (property, computed on first access) predicted verification error at
+            the measured leg commands of the rows used (mean and 95 % bound, position m,
+            orientation rad).
         per_leg_diagnostics: the per-leg problem's diagnostics when it was solved (also as
             the joint method's start), for its observability.
         leg_scale: whether the reading scales were identified.
@@ -125,7 +126,6 @@ class Calibration:
     lift_condition: np.ndarray
     chi_square: np.ndarray | None = None
     chi_square_bounds: tuple[float, float] | None = None
-    predicted: dict | None = None
     per_leg_diagnostics: LegDiagnostics | None = None
     leg_scale: bool = False
     loss: str = "linear"
@@ -137,6 +137,18 @@ class Calibration:
     rejected: tuple[int, ...] = ()
     cross_validation: dict | None = None
     undetermined: tuple[dict, ...] = ()
+    _prediction: tuple | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    @functools.cached_property
+    def predicted(self) -> dict | None:
+        """Predicted verification error at the measured leg commands of the rows used (mean
+        and 95 % bound, position m, orientation rad; `predicted_pose_error` at the measured
+        poses), computed on first access; None when `calibrate(..., predict=False)`."""
+        if self._prediction is None:
+            return None
+        commands, rotation, translation = self._prediction
+        return predicted_pose_error(self.geometry, self.covariance, commands,
+                                    poses=(rotation, translation))  # fmt: skip
 
     @property
     def std(self) -> np.ndarray:
@@ -217,23 +229,40 @@ class Calibration:
         return lines
 
 
-def _best(costs, converged):
-    """Index (per leg) of the start to keep: among converged starts (all, if none
-    converged), the first whose cost is within 1e-9 (relative) of the least, so that starts
-    reaching the same minimum are ranked by their order, not by rounding."""
-    costs = np.where(np.isfinite(costs), costs, np.inf)
-    eligible = np.where(converged.any(axis=0), converged, True)
-    c = np.where(eligible, costs, np.inf)
-    least = c.min(axis=0)
-    near = c <= least * (1 + 1e-9) + 1e-300
-    return np.argmax(near, axis=0)
+def padded_size(n: int) -> int:
+    """The row count a kernel is compiled for: `n` rounded up to one of four sizes per
+    octave (8, 10, 12, 14, 16, 20, ..., 96, 112, 128, 160, ...; at most 25 % padding, mask
+    0). Campaigns of nearby sizes share one compiled computation, in memory and in the
+    persistent compilation cache."""
+    if n <= 8:
+        return 8
+    step = 2 ** (int(np.log2(n)) - 2)
+    return -(-n // step) * step
+
+
+def _pad_rows(a, size, fill):
+    """`a` padded along axis 0 to `size` rows of `fill` (broadcast to a row's shape)."""
+    pad = np.broadcast_to(np.asarray(fill, np.float64), (size - a.shape[0],) + a.shape[1:])
+    return np.concatenate([np.asarray(a, np.float64), pad])
+
+
+def _best(costs, converged, valid):
+    """Index (per leg) of the start to keep among the `valid` starts: among converged
+    starts (all valid ones, if none converged), the first whose cost is within 1e-9
+    (relative) of the least, so that starts reaching the same minimum are ranked by their
+    order, not by rounding."""
+    costs = jnp.where(jnp.isfinite(costs) & valid[:, None], costs, jnp.inf)
+    converged = converged & valid[:, None]
+    eligible = jnp.where(converged.any(axis=0), converged, valid[:, None])
+    c = jnp.where(eligible, costs, jnp.inf)
+    near = c <= c.min(axis=0) * (1 + 1e-9) + 1e-300
+    return jnp.argmax(near, axis=0)
 
 
 def _take(tree, index):
-    return jax.tree.map(lambda a: np.asarray(a)[index, np.arange(6)], tree)
+    return jax.tree.map(lambda a: a[index, jnp.arange(6)], tree)
 
 
-@jax.jit
 def _per_leg_covariance(x, rot, trans, mask):
     """`(6, 7, 7)` covariance of each leg's `[b, p, Δl]` for the per-leg method: `[b, p]` from
     the centred residual (m - 1 independent rows); `Δl` (eq. 9: mean leg length minus the
@@ -260,75 +289,170 @@ def _per_leg_covariance(x, rot, trans, mask):
     return jax.vmap(one)(x, rot, trans, mask)
 
 
-def _add_lift(starts, names, lift, needed):
-    """Append the closed-form start `lift = (x, condition)` to `starts` when it exists and
-    is well-posed; returns its condition numbers (NaN when not computed). Raises when no
-    start is left: no nominal and too few configurations (`needed`) for the lift."""
-    cond = np.full(6, np.nan)
-    if lift is not None:
-        x, cond = np.asarray(lift[0]), np.asarray(lift[1])
-        if np.all(np.isfinite(x)) and cond.max() < LIFT_CONDITION_LIMIT:
-            starts.append(x)
-            names.append("lift")
-    if not starts:
-        raise ValueError(
-            "no nominal geometry and too few configurations for a closed-form start: it "
-            f"needs {needed} without a nominal"
-        )
-    return cond
+def _with_lift(starts, lift):
+    """Starts `(k, 6, n)` and their validity `(k,)` with the closed-form `lift = (x,
+    condition)` appended (valid when finite and conditioned better than
+    `LIFT_CONDITION_LIMIT`; an invalid lift runs from the first start instead, or zeros)."""
+    x, cond = lift
+    ok = jnp.all(jnp.isfinite(x)) & (jnp.max(cond) < LIFT_CONDITION_LIMIT)
+    fallback = starts[0] if starts else jnp.zeros_like(x)
+    return starts + [jnp.where(ok, x, fallback)], [True] * len(starts) + [ok], cond
 
 
-# One compiled computation per step (an eager `vmap` would dispatch, and at a cold start
-# compile, every primitive on its own).
-_per_leg_lifts = jax.jit(jax.vmap(per_leg_lift))
+def _equilibrated_svd(jac):
+    """Singular values and right vectors `(6, n)`, `(6, n, n)` of each leg's Jacobian with
+    unit-norm columns (masked rows are zero rows)."""
+    norms = jnp.linalg.norm(jac, axis=-2, keepdims=True)
+    _, s, vt = jnp.linalg.svd(jac / jnp.where(norms > 0, norms, 1.0), full_matrices=False)
+    return s, vt
 
 
-@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
-def _per_leg_solves(starts, masks, rot, trans, fixed, f_scale, loss, max_iterations):
-    """The per-leg solve from each start `(k, 6, 6)` with each row mask `(k, 6, M)`: the
-    starts of one calibration, or the folds of a cross-validation."""
+def _robust_margin(loss, residuals, used, f_scale_m):
+    """The robust loss's margin per leg: given, or `default_f_scale` of the least-squares
+    residuals `(N, 6)` (NaN where a method does not use an entry)."""
+    if f_scale_m is not None:
+        return jnp.broadcast_to(f_scale_m, (6,))
+    return default_f_scale(loss, residuals, used)
 
-    def solve(x0, mask):
+
+def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, full):
+    """The per-leg problem from the nominal and/or the lift (least squares), then, with a
+    robust `loss`, a refit from that solution; `full` adds the covariance and the
+    equilibrated SVD of the Jacobian. Returns a dict of arrays."""
+    rot, trans, mask, fixed = groups
+    starts = [] if nominal_x is None else [nominal_x[:, :6]]
+    valid, cond = [True] * len(starts), jnp.full(6, jnp.nan)
+    if lift:
+        starts, valid, cond = _with_lift(starts, jax.vmap(per_leg_lift)(rot, trans, mask))
+    valid = jnp.stack([jnp.asarray(v) for v in valid])
+
+    def solve(x0, f, loss):
         return identify_legs(x0, rot, trans, mask, fixed, max_iterations, loss=loss,
-                             f_scale_m=f_scale)  # fmt: skip
+                             f_scale_m=f)  # fmt: skip
 
-    return jax.vmap(solve)(starts, masks)
+    x, offsets, diag = jax.vmap(lambda x0: solve(x0, 1.0, "linear"))(jnp.stack(starts))
+    pick = _best(diag.cost, diag.converged, valid)
+    x, offsets, diag = _take((x, offsets, diag), pick)
+    out = {"pick": pick, "no_start": ~jnp.any(valid), "lift_condition": cond}
+    weights = mask
+    if loss != "linear":
+        lengths = jnp.sqrt(jax.vmap(squared_leg_lengths)(x, rot, trans))
+        r = jnp.where(mask > 0, lengths - (fixed + offsets[:, None]), jnp.nan)
+        f = _robust_margin(loss, r.T, jnp.ones(r.shape[1], bool), f_scale_m)
+        x, offsets, diag = solve(x, f, loss)
+        lengths = jnp.sqrt(jax.vmap(squared_leg_lengths)(x, rot, trans))
+        weights = mask * robust_weights(loss, lengths - (fixed + offsets[:, None]), f[:, None])
+        out["f_scale"] = f
+    out.update(x=jnp.concatenate([x, offsets[:, None]], axis=-1), diagnostics=diag)
+    if full:  # not needed when the estimate only starts the joint method
+        out["covariance"] = _per_leg_covariance(x, rot, trans, weights)
+        jac = jax.vmap(lambda x, r, t, m: leg_jacobian(x, (r, t, m)))(x, rot, trans, mask)
+        out["svd"] = _equilibrated_svd(jac)
+    return out
 
 
-def _per_leg_from_starts(starts, rot, trans, mask, fixed, f_scale, loss, max_iterations):
-    masks = np.broadcast_to(mask, (len(starts),) + mask.shape)
-    return _per_leg_solves(starts, masks, rot, trans, fixed, f_scale, loss, max_iterations)
+def _joint_stage(start, rows, noise, lift, leg_scale, loss, f_scale_m, max_iterations):
+    """The joint problem from `start` (the per-leg solution or the nominal) and/or the
+    lift; with `leg_scale` extended by the reading scale from the geometric solution; with a
+    robust `loss` refitted from the least-squares solution. Returns a dict of arrays."""
+    rot, trans, cmds, mask = rows
+    starts = [] if start is None else [start]
+    valid, cond = [True] * len(starts), jnp.full(6, jnp.nan)
+    if lift:
+        starts, valid, cond = _with_lift(
+            starts, jax.vmap(lambda c: joint_lift(rot, trans, c, mask), in_axes=1)(cmds)
+        )
+    valid = jnp.stack([jnp.asarray(v) for v in valid])
 
-
-_per_leg_jacobians = jax.jit(jax.vmap(lambda x, r, t, m: leg_jacobian(x, (r, t, m))))
-_squared_leg_lengths = jax.jit(jax.vmap(squared_leg_lengths))
-
-
-@jax.jit
-def _joint_lifts(rot, trans, cmds, mask):
-    return jax.vmap(lambda c: joint_lift(rot, trans, c, mask), in_axes=1)(cmds)
-
-
-@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
-def _joint_solves(starts, masks, rot, trans, cmds, noise, f_scale, loss, max_iterations):
-    """The joint solve from each start `(k, 6, n)` with each row mask `(k, N)`: the starts of
-    one calibration, or the folds of a cross-validation."""
-
-    def solve(x0, mask):
+    def solve(x0, f, loss):
         return identify_joint(x0, rot, trans, cmds, mask, noise, max_iterations, loss=loss,
-                              f_scale_m=f_scale)  # fmt: skip
+                              f_scale_m=f)  # fmt: skip
 
-    return jax.vmap(solve)(starts, masks)
+    out = jax.vmap(lambda x0: solve(x0, 1.0, "linear"))(jnp.stack(starts))
+    pick = _best(out[1].cost, out[1].converged, valid)
+    x, diag, jac, res, metres = _take(out, pick)
+    if leg_scale:  # from the geometric solution at zero scale error: a small extension of it
+        # (from the other starts, the scale model has far, unphysical minima, e.g. s = -2)
+        x, diag, jac, res, metres = solve(jnp.pad(x, ((0, 0), (0, 1))), 1.0, "linear")
+    result = {"pick": pick, "no_start": ~jnp.any(valid), "lift_condition": cond}
+    if loss != "linear":
+        f = _robust_margin(loss, jnp.where(mask[:, None] > 0, metres.T, jnp.nan), mask > 0,
+                           f_scale_m)  # fmt: skip
+        x, diag, jac, res, _ = solve(x, f, loss)
+        result["f_scale"] = f
+    count = jnp.sum(mask > 0)
+    result.update(
+        x=x,
+        diagnostics=diag,
+        covariance=jax.vmap(lambda j, r: covariance(j, r, count, noise is not None))(jac, res),
+        svd=_equilibrated_svd(jac),
+    )
+    if noise is not None:
+        result["chi_square"] = diag.cost / (count - x.shape[-1])
+    return result
 
 
-def _joint_from_starts(starts, rot, trans, cmds, mask, noise, f_scale, loss, max_iterations):
-    masks = np.broadcast_to(mask, (len(starts),) + mask.shape)
-    return _joint_solves(starts, masks, rot, trans, cmds, noise, f_scale, loss, max_iterations)
+@functools.partial(
+    jax.jit,
+    static_argnames=("method", "leg_scale", "loss", "max_iterations", "per_leg", "lifts"),
+)
+def _fit_kernel(nominal_x, groups, rows, noise, f_scale_m, *, method, leg_scale, loss,
+                max_iterations, per_leg, lifts):  # fmt: skip
+    """One compiled computation for a calibration's whole fit: the per-leg stage (when
+    `per_leg`), then, for the joint method, the joint stage from its solution. `lifts`:
+    (per-leg, joint) whether the closed-form starts are used."""
+    out = {}
+    if per_leg:
+        out["per_leg"] = _per_leg_stage(
+            nominal_x, groups, lifts[0], loss if method == "per-leg" else "linear",
+            f_scale_m, max_iterations, full=method == "per-leg",
+        )  # fmt: skip
+    if method == "joint":
+        if per_leg:
+            start = out["per_leg"]["x"]
+        elif nominal_x is not None:
+            start = nominal_x.at[:, 6].set(0.0)
+        else:
+            start = None
+        out["joint"] = _joint_stage(start, rows, noise, lifts[1], leg_scale, loss, f_scale_m,
+                                    max_iterations)  # fmt: skip
+    return out
 
 
-@functools.partial(jax.jit, static_argnames=("known_noise",))
-def _joint_covariances(jac, res, dof_rows, known_noise):
-    return jax.vmap(lambda j, r: covariance(j, r, dof_rows, known_noise))(jac, res)
+def _undetermined(svd, names, readings, cov):
+    """Per leg, the parameters the data cannot determine or determine poorly, from the
+    equilibrated Jacobian's SVD `(singular values (6, n), right vectors (6, n, n))`:
+
+    - "undetermined": the dominant components of the right singular vectors whose singular
+      value is below `UNDETERMINED_RTOL` of the largest (a rank deficiency, whatever the
+      noise);
+    - "poorly determined": the same below `POORLY_DETERMINED_RTOL`, and every parameter
+      whose standard deviation exceeds `POORLY_DETERMINED_STD` (1 mm for lengths, 1e-3 for a
+      reading scale).
+    """
+    out = []
+    sv_all, vt_all = (np.asarray(a) for a in svd)
+    std = np.sqrt(np.diagonal(np.asarray(cov), axis1=-2, axis2=-1))
+    limit = np.array([POORLY_DETERMINED_STD["s" if k == "s" else "m"] for k in names])
+    for i in range(6):
+        ratio = sv_all[i] / sv_all[i, 0]
+        weak = ratio < POORLY_DETERMINED_RTOL
+        involved = std[i, : len(names)] > limit
+        if weak.any():
+            v = np.abs(vt_all[i][weak])
+            involved |= np.any(v >= 0.3 * v.max(axis=1, keepdims=True), axis=0)
+        if not involved.any():
+            continue
+        r = np.asarray(readings[i])
+        out.append({
+            "leg": i + 1,
+            "parameters": [names[k] for k in np.flatnonzero(involved)],
+            "severity": "undetermined" if ratio[-1] < UNDETERMINED_RTOL else "poorly determined",
+            "ratio": float(ratio[-1]),
+            "max_std": float(np.max(std[i, : len(names)] / limit)),
+            "reading_spread_m": float(np.std(r)) if len(r) else 0.0,
+        })  # fmt: skip
+    return tuple(out)
 
 
 def leg_residuals_m(geometry: Geometry, measurements: Measurements) -> np.ndarray:
@@ -352,150 +476,21 @@ def _method_residuals(method, geometry, measurements):
     return r
 
 
-def _undetermined(jacobians, masks, names, readings, cov):
-    """Per leg, the parameters the data cannot determine or determine poorly:
-
-    - "undetermined": the dominant components of the right singular vectors of the
-      column-equilibrated Jacobian whose singular value is below `UNDETERMINED_RTOL` of the
-      largest (a rank deficiency, whatever the noise);
-    - "poorly determined": the same below `POORLY_DETERMINED_RTOL`, and every parameter
-      whose standard deviation exceeds `POORLY_DETERMINED_STD` (1 mm for lengths, 1e-3 for a
-      reading scale).
-    """
-    out = []
-    std = np.sqrt(np.diagonal(np.asarray(cov), axis1=-2, axis2=-1))
-    limit = np.array([POORLY_DETERMINED_STD["s" if k == "s" else "m"] for k in names])
-    for i in range(6):
-        jac = np.asarray(jacobians[i])[np.asarray(masks[i]) > 0]
-        norms = np.linalg.norm(jac, axis=0)
-        _, sv, vt = np.linalg.svd(jac / np.where(norms > 0, norms, 1.0), full_matrices=False)
-        ratio = sv / sv[0]
-        weak = ratio < POORLY_DETERMINED_RTOL
-        involved = std[i, : len(names)] > limit
-        if weak.any():
-            v = np.abs(vt[weak])
-            involved |= np.any(v >= 0.3 * v.max(axis=1, keepdims=True), axis=0)
-        if not involved.any():
-            continue
-        r = np.asarray(readings[i])
-        out.append({
-            "leg": i + 1,
-            "parameters": [names[k] for k in np.flatnonzero(involved)],
-            "severity": "undetermined" if ratio[-1] < UNDETERMINED_RTOL else "poorly determined",
-            "ratio": float(ratio[-1]),
-            "max_std": float(np.max(std[i, : len(names)] / limit)),
-            "reading_spread_m": float(np.std(r)) if len(r) else 0.0,
-        })  # fmt: skip
-    return tuple(out)
-
-
 @dataclasses.dataclass(frozen=True)
 class _Fit:
     geometry: Geometry
     diagnostics: LegDiagnostics
-    covariance: np.ndarray | None
+    covariance: np.ndarray
     start: tuple[str, ...]
     lift_condition: np.ndarray
     f_scale_m: np.ndarray | None
     undetermined: tuple[dict, ...]
     chi_square: np.ndarray | None = None
+    per_leg_diagnostics: LegDiagnostics | None = None
 
 
-def _per_leg(nominal, measurements, max_iterations, with_covariance=True, loss="linear",
-             f_scale_m=None):  # fmt: skip
-    rot, trans, mask, fixed = group_by_leg(measurements)
-    counts = mask.sum(axis=1)
-    starts, names = [], []
-    if nominal is not None:
-        starts.append(np.asarray(leg_parameters(nominal)))
-        names.append("nominal")
-    lift = _per_leg_lifts(rot, trans, mask) if counts.min() >= MIN_PER_LEG_LIFT else None
-    lift_cond = _add_lift(
-        starts, names, lift, f"{MIN_PER_LEG_LIFT} configurations in every leg group"
-    )
-    x, offsets, diag = _per_leg_from_starts(
-        np.stack(starts), rot, trans, mask, fixed, 1.0, "linear", max_iterations
-    )
-    pick = _best(np.asarray(diag.cost), np.asarray(diag.converged))
-    x, offsets, diag = _take((x, offsets, diag), pick)
-    geometry = Geometry(base=x[:, :3], plate=x[:, 3:], offsets=offsets)
-    f = None
-    weights = mask
-    if loss != "linear":
-        used = np.ones(len(measurements.fixed_leg), bool)
-        residuals = _method_residuals("per-leg", geometry, measurements)
-        f = default_f_scale(loss, residuals, used) if f_scale_m is None else (
-            np.broadcast_to(np.asarray(f_scale_m, np.float64), (6,)))  # fmt: skip
-        x, offsets, diag = _per_leg_from_starts(x[None], rot, trans, mask, fixed, f, loss,
-                                                max_iterations)  # fmt: skip
-        x, offsets, diag = _take((x, offsets, diag), np.zeros(6, int))
-        geometry = Geometry(base=x[:, :3], plate=x[:, 3:], offsets=offsets)
-        lengths = np.sqrt(np.asarray(_squared_leg_lengths(x, rot, trans)))
-        weights = mask * np.asarray(robust_weights(loss, lengths - (fixed + offsets[:, None]),
-                                                   f[:, None]))  # fmt: skip
-    cov = undetermined = None
-    if with_covariance:  # not needed when the estimate only starts the joint method
-        cov = np.asarray(_per_leg_covariance(jnp.asarray(x), rot, trans, weights))
-        jac = np.asarray(_per_leg_jacobians(x, rot, trans, mask))
-        # [b, p] from the centred residual (Δl follows by eq. 9)
-        undetermined = _undetermined(jac, mask, PARAMETER_NAMES[:6], [[]] * 6, cov[:, :6, :6])
-    return _Fit(geometry, diag, cov, tuple(names[k] for k in pick), lift_cond, f,
-                undetermined or ())  # fmt: skip
-
-
-def _joint(nominal, measurements, per_leg, pose_noise, max_iterations, leg_scale=False,
-           loss="linear", f_scale_m=None):  # fmt: skip
-    rot = np.asarray(measurements.rotation, np.float64)
-    trans = np.asarray(measurements.translation, np.float64)
-    cmds = np.asarray(measurements.commands, np.float64)
-    n = rot.shape[0]
-    mask = np.ones(n)
-    starts, names = [], []
-    if per_leg is not None:
-        starts.append(np.asarray(joint_parameters(per_leg)))
-        names.append("per-leg")
-    elif nominal is not None:
-        starts.append(np.concatenate([leg_parameters(nominal), np.zeros((6, 1))], 1))
-        names.append("nominal")
-    lift = None
-    if n >= MIN_JOINT_LIFT:
-        lift = _joint_lifts(rot, trans, cmds, mask)
-    lift_cond = _add_lift(starts, names, lift, f"{MIN_JOINT_LIFT} configurations")
-    noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
-    out = _joint_from_starts(np.stack(starts), rot, trans, cmds, mask, noise, 1.0, "linear",
-                             max_iterations)  # fmt: skip
-    pick = _best(np.asarray(out[1].cost), np.asarray(out[1].converged))
-    x, diag, jac, res, _ = _take(out, pick)
-    if leg_scale:  # from the geometric solution at zero scale error: a small extension of it
-        # (from the other starts, the scale model has far, unphysical minima, e.g. s = -2)
-        x = np.concatenate([x, np.zeros((6, 1))], axis=-1)
-        out = _joint_from_starts(x[None], rot, trans, cmds, mask, noise, 1.0, "linear",
-                                 max_iterations)  # fmt: skip
-        x, diag, jac, res, _ = _take(out, np.zeros(6, int))
-    f = None
-    if loss != "linear":
-        residuals = leg_residuals_m(from_joint_parameters(x), measurements)
-        f = default_f_scale(loss, residuals, mask > 0) if f_scale_m is None else (
-            np.broadcast_to(np.asarray(f_scale_m, np.float64), (6,)))  # fmt: skip
-        out = _joint_from_starts(x[None], rot, trans, cmds, mask, noise, f, loss,
-                                 max_iterations)  # fmt: skip
-        x, diag, jac, res, _ = _take(out, np.zeros(6, int))
-    n_par = x.shape[-1]
-    cov = np.asarray(_joint_covariances(jac, res, n, noise is not None))
-    geometry = from_joint_parameters(x)
-    chi2 = None if noise is None else np.asarray(diag.cost) / (n - n_par)
-    undetermined = _undetermined(jac, np.broadcast_to(mask, (6, n)), PARAMETER_NAMES[:n_par],
-                                 cmds.T, cov)  # fmt: skip
-    return _Fit(geometry, diag, cov, tuple(names[k] for k in pick), lift_cond, f,
-                undetermined, chi2)  # fmt: skip
-
-
-def _subset(measurements: Measurements, rows: np.ndarray) -> Measurements:
-    return jax.tree.map(lambda a: np.asarray(a)[rows], measurements)
-
-
-def _check_counts(measurements, method, leg_scale, note=""):
-    fixed = np.asarray(measurements.fixed_leg)
+def _check_counts(measurements, method, leg_scale, used, note=""):
+    fixed = np.asarray(measurements.fixed_leg)[used]
     counts = np.array([np.sum(fixed == i + 1) for i in range(6)])
     if method == "per-leg" and counts.min() < MIN_CONFIGURATIONS:
         leg = int(np.argmin(counts))
@@ -512,19 +507,107 @@ def _check_counts(measurements, method, leg_scale, note=""):
     return counts
 
 
+def _kernel_inputs(measurements, used):
+    """The kernel's arrays for the `used` rows, padded (mask 0) to `padded_size`: the
+    fixed-leg groups `(rotation, translation, mask, fixed readings)` and every row
+    `(rotation, translation, commands, mask)`."""
+    rot = np.asarray(measurements.rotation, np.float64)
+    trans = np.asarray(measurements.translation, np.float64)
+    cmds = np.asarray(measurements.commands, np.float64)
+    fixed = np.where(used, np.asarray(measurements.fixed_leg), 0)
+    groups = [np.flatnonzero(fixed == i + 1) for i in range(6)]
+    size = padded_size(max(len(g) for g in groups))
+    g_rot = np.broadcast_to(np.eye(3), (6, size, 3, 3)).copy()
+    g_trans, g_mask, g_fixed = np.zeros((6, size, 3)), np.zeros((6, size)), np.zeros((6, size))
+    for i, idx in enumerate(groups):
+        k = len(idx)
+        g_rot[i, :k], g_trans[i, :k], g_fixed[i, :k] = rot[idx], trans[idx], cmds[idx, i]
+        g_mask[i, :k] = 1.0
+    n = padded_size(len(rot))
+    rows = (_pad_rows(rot, n, np.eye(3)), _pad_rows(trans, n, 0.0), _pad_rows(cmds, n, 1.0),
+            _pad_rows(used.astype(np.float64), n, 0.0))  # fmt: skip
+    return (g_rot, g_trans, g_mask, g_fixed), rows
+
+
 def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, loss,
-         f_scale_m):  # fmt: skip
-    counts = _check_counts(measurements, method, leg_scale)
-    groups_ok = counts.min() >= MIN_CONFIGURATIONS
-    per_leg = None
-    if groups_ok and (nominal is not None or counts.min() >= MIN_PER_LEG_LIFT):
-        per_leg = _per_leg(nominal, measurements, max_iterations, method == "per-leg",
-                           loss if method == "per-leg" else "linear", f_scale_m)  # fmt: skip
-    if method == "per-leg":
-        return per_leg, None
-    fit = _joint(nominal, measurements, None if per_leg is None else per_leg.geometry,
-                 pose_noise, max_iterations, leg_scale, loss, f_scale_m)  # fmt: skip
-    return fit, None if per_leg is None else per_leg.diagnostics
+         f_scale_m, used):  # fmt: skip
+    """Identify from the `used` rows: one kernel call, one transfer back."""
+    counts = _check_counts(measurements, method, leg_scale, used)
+    n_used = int(used.sum())
+    per_leg = counts.min() >= MIN_CONFIGURATIONS and (
+        nominal is not None or counts.min() >= MIN_PER_LEG_LIFT)  # fmt: skip
+    lifts = (bool(counts.min() >= MIN_PER_LEG_LIFT), n_used >= MIN_JOINT_LIFT)
+    if method == "per-leg" and nominal is None and not lifts[0]:
+        needed = f"{MIN_PER_LEG_LIFT} configurations in every leg group"
+    elif method == "joint" and not per_leg and nominal is None and not lifts[1]:
+        needed = f"{MIN_JOINT_LIFT} configurations"
+    else:
+        needed = None
+    if needed:
+        raise ValueError("no nominal geometry and too few configurations for a closed-form "
+                         f"start: it needs {needed} without a nominal")  # fmt: skip
+    groups, rows = _kernel_inputs(measurements, used)
+    nominal_x = None if nominal is None else np.asarray(joint_parameters(nominal))
+    noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
+    f = None if f_scale_m is None else np.float64(f_scale_m)
+    out = jax.device_get(_fit_kernel(
+        nominal_x, groups, rows, noise, f, method=method, leg_scale=leg_scale, loss=loss,
+        max_iterations=max_iterations, per_leg=per_leg, lifts=lifts,
+    ))  # fmt: skip
+    fit = out["joint" if method == "joint" else "per_leg"]
+    if any(stage["no_start"] for stage in out.values()):
+        raise ValueError("no nominal geometry and the closed-form start is not usable "
+                         "(ill-conditioned): give a nominal")  # fmt: skip
+    first = "per-leg" if method == "joint" and per_leg else "nominal"
+    names = ([first] if per_leg and method == "joint" or nominal is not None else []) + [
+        "lift"]  # fmt: skip
+    # per-leg: [b, p] from the centred residual (Δl follows by eq. 9)
+    n_par = fit["svd"][0].shape[-1]
+    readings = [[]] * 6 if method == "per-leg" else np.asarray(
+        measurements.commands)[used].T  # fmt: skip
+    cov = fit["covariance"]
+    undetermined = _undetermined(fit["svd"], PARAMETER_NAMES[:n_par], readings,
+                                 cov[:, :n_par, :n_par])  # fmt: skip
+    return _Fit(
+        geometry=from_joint_parameters(fit["x"]),
+        diagnostics=fit["diagnostics"],
+        covariance=cov,
+        start=tuple(names[k] for k in fit["pick"]),
+        lift_condition=fit["lift_condition"],
+        f_scale_m=fit.get("f_scale"),
+        undetermined=undetermined,
+        chi_square=fit.get("chi_square"),
+        per_leg_diagnostics=out["per_leg"]["diagnostics"] if per_leg else None,
+    )
+
+
+
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
+def _per_leg_solves(starts, masks, rot, trans, fixed, f_scale, loss, max_iterations):
+    """The per-leg solve from each start `(k, 6, 6)` with each row mask `(k, 6, M)` (the
+    folds of a cross-validation)."""
+
+    def solve(x0, mask):
+        return identify_legs(x0, rot, trans, mask, fixed, max_iterations, loss=loss,
+                             f_scale_m=f_scale)  # fmt: skip
+
+    return jax.vmap(solve)(starts, masks)
+
+
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
+def _joint_solves(starts, masks, rot, trans, cmds, noise, f_scale, loss, max_iterations):
+    """The joint solve from each start `(k, 6, n)` with each row mask `(k, N)` (the folds of
+    a cross-validation)."""
+
+    def solve(x0, mask):
+        return identify_joint(x0, rot, trans, cmds, mask, noise, max_iterations, loss=loss,
+                              f_scale_m=f_scale)  # fmt: skip
+
+    return jax.vmap(solve)(starts, masks)
+
+
+def _subset(measurements: Measurements, rows: np.ndarray) -> Measurements:
+    return jax.tree.map(lambda a: np.asarray(a)[rows], measurements)
 
 
 def calibrate(
@@ -620,8 +703,8 @@ def calibrate(
     nominal = None if nominal is None else as_float64(nominal)
     n_rows = len(np.asarray(measurements.fixed_leg))
     used = np.ones(n_rows, bool)
-    fit, per_leg_diag = _fit(nominal, measurements, method, pose_noise, max_iterations,
-                             leg_scale, loss, f_scale_m)  # fmt: skip
+    fit = _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, loss,
+               f_scale_m, used)  # fmt: skip
     residuals = _method_residuals(method, fit.geometry, measurements)
     outliers = find_outliers(residuals, used, outlier_threshold)
     rejected = ()
@@ -636,15 +719,15 @@ def calibrate(
             )
         # reject, refit, and judge every row again under the refit: a gross outlier smears
         # the first fit's residuals onto good rows, which the refit gives back (at most 3
-        # rounds, until the rejected set is stable)
+        # rounds, until the rejected set is stable). The rows stay, masked: same shapes,
+        # no recompilation.
         for _ in range(3):
             rejected = tuple(int(i) for i in outliers)
             used = np.ones(n_rows, bool)
             used[list(rejected)] = False
-            sub = _subset(measurements, np.flatnonzero(used))
-            _check_counts(sub, method, leg_scale, " after rejecting outliers")
-            fit, per_leg_diag = _fit(nominal, sub, method, pose_noise, max_iterations,
-                                     leg_scale, loss, f_scale_m)  # fmt: skip
+            _check_counts(measurements, method, leg_scale, used, " after rejecting outliers")
+            fit = _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale,
+                       loss, f_scale_m, used)  # fmt: skip
             residuals = _method_residuals(method, fit.geometry, measurements)
             # every row, the rejected ones too, judged on the scale of the rows used
             again = np.flatnonzero(row_scores(residuals, used) > outlier_threshold)
@@ -658,13 +741,10 @@ def calibrate(
         cv = cross_validate(fit.geometry, measurements, used, folds, method=method,
                             pose_noise=pose_noise, max_iterations=max_iterations,
                             leg_scale=leg_scale, loss=loss, f_scale_m=fit.f_scale_m)  # fmt: skip
-    predicted = None
-    if predict:
-        predicted = predicted_pose_error(  # at the measured poses: any frame, no FK solve
-            fit.geometry, fit.covariance, np.asarray(measurements.commands)[used],
-            poses=(np.asarray(measurements.rotation)[used],
-                   np.asarray(measurements.translation)[used]),
-        )  # fmt: skip
+    prediction = None
+    if predict:  # at the measured poses (any frame, no FK solve), on first access
+        prediction = tuple(np.asarray(a)[used] for a in (
+            measurements.commands, measurements.rotation, measurements.translation))  # fmt: skip
     n_par = fit.covariance.shape[-1]
     bounds = None
     if fit.chi_square is not None:
@@ -678,8 +758,7 @@ def calibrate(
         lift_condition=fit.lift_condition,
         chi_square=fit.chi_square,
         chi_square_bounds=bounds,
-        predicted=predicted,
-        per_leg_diagnostics=per_leg_diag,
+        per_leg_diagnostics=fit.per_leg_diagnostics,
         leg_scale=leg_scale,
         loss=loss,
         f_scale_m=fit.f_scale_m,
@@ -690,6 +769,7 @@ def calibrate(
         rejected=rejected,
         cross_validation=cv,
         undetermined=fit.undetermined,
+        _prediction=prediction,
     )
 
 
