@@ -34,17 +34,23 @@ from stewart_jax.studies import StudyPoint, StudySettings, run_trials
 HERE = Path(__file__).parent
 
 
-def _time(fn, repeats=3):
-    """(compile seconds, best steady-state seconds) of fn(), results blocked on."""
+SPREAD = {}  # row name -> (best, worst) of its repeats, filled by _time's callers
+
+
+def _time(fn, repeats=3, spread=None):
+    """(compile seconds, best steady-state seconds) of fn(), results blocked on; `spread`
+    (a list) receives every repeat's time."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
     first = time.perf_counter() - t0
-    best = np.inf
+    times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return max(first - best, 0.0), best
+        times.append(time.perf_counter() - t0)
+    if spread is not None:
+        spread.extend(times)
+    return max(first - min(times), 0.0), min(times)
 
 
 def _loop_time(fn, items):
@@ -93,6 +99,7 @@ def fk_rows(geometry, sizes, subset):
                 f"scipy fsolve loop ({subset}, scaled)": fs * n,
             },
             "valid_share": float(valid.mean()),
+            **({"target_fk_per_s": 3e5} if n == 10**6 else {}),
             "worst_valid_residual_m": float(np.max(np.asarray(fk.residual)[valid])),
         })  # fmt: skip
     return rows
@@ -263,7 +270,143 @@ def monte_carlo_row(geometry, trials, baseline_trials):
         "project_per_s": trials / steady,
         "compile_s": compile_s,
         "baselines": {f"numpy/scipy pipeline ({baseline_trials} trials)": base_s},
+        "target_baseline_ratio": 600,
     }
+
+
+# --- the public API -----------------------------------------------------------------------
+
+
+def _scipy_joint(x0, m):
+    """Independent joint fit: scipy least_squares(lm) on ||b - R p - t|| - l - Δl per leg."""
+    R, t, cmds = (np.asarray(a) for a in (m.rotation, m.translation, m.commands))
+    out = []
+    for i in range(6):
+
+        def r(x, i=i):
+            return np.linalg.norm(x[:3] - np.einsum("nij,j->ni", R, x[3:6]) - t, axis=1) - (
+                cmds[:, i] + x[6])  # fmt: skip
+
+        out.append(least_squares(r, x0[i], method="lm", xtol=1e-12, ftol=1e-12).x)
+    return np.array(out)
+
+
+def _campaign(geometry, seed=1):
+    truth = sj.perturb_geometry(jax.random.PRNGKey(seed), geometry, 0.03, 0.01)
+    return sj.simulate_measurements(jax.random.PRNGKey(seed + 1), truth, configurations=18,
+                                    noise="V").measurements  # fmt: skip
+
+
+def _spread_row(row, times, baselines, compile_s, count=1, **extra):
+    best = min(times)
+    return {"row": row, "project_s": best, "project_per_s": count / best,
+            "compile_s": compile_s, "spread_s": [best, max(times)], "baselines": baselines,
+            **extra}  # fmt: skip
+
+
+def public_api_rows(geometry, repeats):
+    """`sj.calibrate` as a user calls it (108 rows, after compilation), next to the same
+    fit by scipy, and its compiled kernel alone."""
+    from stewart_jax.calibration import _fit_kernel, _kernel_inputs
+
+    m = _campaign(geometry)
+    x_nom = np.asarray(sj.geometry.joint_parameters(geometry))
+    scipy_joint = _loop_time(lambda _: _scipy_joint(x_nom, m), range(repeats))
+    rot, trans, mask, fixed = group_by_leg(m)
+    scipy_per_leg = _loop_time(
+        lambda _: _scipy_per_leg(x_nom[:, :6], rot, trans, mask, True), range(repeats))
+    groups, rows_in, _ = _kernel_inputs(m, np.ones(len(np.asarray(m.fixed_leg)), bool))
+    rows = []
+    for method, base in (("joint", scipy_joint), ("per-leg", scipy_per_leg)):
+        times = []
+        compile_s, _ = _time(lambda method=method: sj.calibrate(geometry, m, method=method),
+                             repeats=repeats, spread=times)  # fmt: skip
+        ours = sj.calibrate(geometry, m, method=method)
+        ref = _scipy_joint(x_nom, m) if method == "joint" else None
+        kt = []
+        _time(lambda method=method: _fit_kernel(
+            x_nom, groups, rows_in, None, None, method=method, leg_scale=False,
+            loss="linear", max_iterations=100, per_leg=True, lifts=(True, True)),
+            repeats=repeats, spread=kt)  # fmt: skip
+        name = "scipy joint fit (least_squares lm, 6 legs)" if method == "joint" else (
+            "scipy per-leg fit (eqs. 7-10, eq. 13 Jacobian)")  # fmt: skip
+        extra = {}
+        if ref is not None:
+            extra["max_difference_from_scipy_m"] = float(
+                np.abs(np.asarray(sj.geometry.joint_parameters(ours.geometry)) - ref).max())
+        rows.append(_spread_row(
+            f"sj.calibrate(g0, m{'' if method == 'joint' else ', method=per-leg'}), 108 rows",
+            times, {name: base}, compile_s, kernel_s=min(kt), target_ratio=20, **extra))
+    return rows
+
+
+def batch_row(geometry, batch, scipy_sets):
+    """`sj.calibrate_batch` over `batch` campaigns of 108 rows (joint, m = 18)."""
+    sets = [_campaign(geometry, seed=10 + 2 * k) for k in range(8)]
+    x_nom = np.asarray(sj.geometry.joint_parameters(geometry))
+    scipy_joint = _loop_time(lambda k: _scipy_joint(x_nom, sets[k % 8]), range(scipy_sets))
+    stacked = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]),
+                           *[sets[k % 8] for k in range(batch)])  # fmt: skip
+    times = []
+    compile_s, _ = _time(lambda: sj.calibrate_batch(geometry, stacked).covariance, repeats=3,
+                         spread=times)  # fmt: skip
+    return _spread_row(f"sj.calibrate_batch, joint, m = 18, batch {batch}", times,
+                       {f"scipy joint fit loop ({scipy_sets} sets, scaled)":
+                        scipy_joint * batch}, compile_s, count=batch,
+                       target_per_s=2e4)  # fmt: skip
+
+
+# --- what a user waits for in a fresh process ---------------------------------------------
+
+
+def _readme_quickstart():
+    text = (HERE.parent / "README.md").read_text()
+    start = text.index("## Python quick-start")
+    block = text[start:].split("```python\n", 1)[1].split("```", 1)[0]
+    return block
+
+
+def _wall(cmd, cwd, env, repeats=1):
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, cwd=cwd, env=env, check=True, capture_output=True)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def fresh_process_rows():
+    """The README's Python quick-start and `stewart-jax design --configurations 18`, each in
+    a fresh process, with the persistent compilation cache off (what a first run costs)
+    and warm (every later run)."""
+    exe = shutil.which("stewart-jax") or str(Path(sys.executable).with_name("stewart-jax"))
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        (tmp / "quick.py").write_text(_readme_quickstart())
+        env = dict(os.environ, STEWART_JAX_CACHE_DIR=str(tmp / "cache"))
+        off = dict(env, STEWART_JAX_NO_CACHE="1")
+        for row, cmd, target in (
+            ("README Python quick-start, fresh process", [sys.executable, "quick.py"], 15),
+            ("stewart-jax design --configurations 18, fresh process",
+             [exe, "design", "--configurations", "18", "--output", "plan.csv"], 30),
+        ):  # fmt: skip
+            cold = _wall(cmd, tmp, off)
+            _wall(cmd, tmp, env)  # fills the cache
+            warm = _wall(cmd, tmp, env, repeats=2)
+            rows.append(_spread_row(row, cold, {"same, warm compilation cache": min(warm)},
+                                    0.0, target_s=target))  # fmt: skip
+    return rows
+
+
+def suite_row():
+    """The README's test command (pytest part), wall time on this machine."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"],
+                   cwd=HERE.parent, check=True, capture_output=True)  # fmt: skip
+    wall = time.perf_counter() - t0
+    return _spread_row("README test command (python -m pytest)", [wall], {}, 0.0,
+                       target_s=360)
 
 
 # --- cold start -------------------------------------------------------------------------
@@ -288,51 +431,90 @@ def cold_start_row():
 
         no_cache = run({"STEWART_JAX_NO_CACHE": "1"})
         cold = run({})
-        warm = run({})
-    return {
-        "row": "cold start: stewart-jax calibrate, 108 rows, fresh process",
-        "project_s": warm,
-        "project_per_s": 1 / warm,
-        "compile_s": cold - warm,
-        "baselines": {"same, compilation cache off": no_cache, "same, empty cache": cold},
-    }
+        warm = [run({}) for _ in range(3)]
+    return _spread_row("cold start: stewart-jax calibrate, 108 rows, fresh process, warm cache",
+                       warm, {"same, compilation cache off": no_cache, "same, empty cache": cold},
+                       cold - min(warm), target_s=2.0, target_no_cache_s=4.0)  # fmt: skip
+
+
+def _target(r):
+    """The issue-13 target of a row and whether it is met."""
+    if "target_ratio" in r:
+        ratio = min(t for t in r["baselines"].values()) / r["project_s"]
+        return f"≥ {r['target_ratio']}x", ratio >= r["target_ratio"]
+    if "target_per_s" in r:
+        return f"≥ {r['target_per_s']:.0e}/s", r["project_per_s"] >= r["target_per_s"]
+    if "target_s" in r:
+        text, met = f"≤ {r['target_s']:g} s", r["project_s"] <= r["target_s"]
+        if "target_no_cache_s" in r:
+            off = r["baselines"]["same, compilation cache off"]
+            text += f" (cache off ≤ {r['target_no_cache_s']:g} s)"
+            met = met and off <= r["target_no_cache_s"]
+        return text, met
+    if "target_fk_per_s" in r:
+        return f"≥ {r['target_fk_per_s']:.0e}/s", r["project_per_s"] >= r["target_fk_per_s"]
+    if "target_baseline_ratio" in r:
+        ratio = max(r["baselines"].values()) / r["project_s"]
+        return f"≥ {r['target_baseline_ratio']}x", ratio >= r["target_baseline_ratio"]
+    return "", None
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--suite", action="store_true",
+                        help="also time the README's test command (minutes)")
     args = parser.parse_args(argv)
     g = sj.zhuang_roth_1993()
     q = args.quick
-    rows = fk_rows(g, [1000, 10000, 100000] if q else [1000, 10000, 100000, 1000000],
-                   subset=100 if q else 300)  # fmt: skip
+    rows = public_api_rows(g, repeats=5 if q else 20)
+    rows.append(batch_row(g, 200 if q else 1000, scipy_sets=4 if q else 10))
+    rows.append(cold_start_row())
+    rows += fresh_process_rows()
+    rows += fk_rows(g, [1000, 10000, 100000] if q else [1000, 10000, 100000, 1000000],
+                    subset=100 if q else 300)  # fmt: skip
     rows += identification_rows(g, [1000] if q else [1000, 10000], scipy_sets=5 if q else 20)
     rows.append(monte_carlo_row(g, 64 if q else 250, 1 if q else 2))
-    rows.append(cold_start_row())
+    if args.suite:
+        rows.append(suite_row())
     meta = {
         "date": time.strftime("%Y-%m-%d"),
         "jax": jax.__version__,
         "device": str(jax.devices()[0].device_kind),
         "cores": os.cpu_count(),
         "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
         "quick": q,
     }
+    for r in rows:
+        r["target"], r["target_met"] = _target(r)
     (HERE / "results.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
     lines = [
         f"Measured {meta['date']} on {meta['cores']} {meta['machine']} cores ({meta['device']}),"
-        f" jax {meta['jax']}{' (--quick)' if q else ''}.",
+        f" jax {meta['jax']}{' (--quick)' if q else ''}. Times are the best of the repeats"
+        " (their range in brackets); every baseline ran in the same run on the same machine.",
         "",
-        "| benchmark | stewart_jax | per second | compile | baseline | baseline time | ratio |",
-        "|---|---|---|---|---|---|---|",
+        "| benchmark | stewart_jax | per second | compile | baseline | baseline time | ratio "
+        "| target | met |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        for i, (name, t) in enumerate(r["baselines"].items()):
-            head = (
-                f"| {r['row']} | {_fmt(r['project_s'])} | {r['project_per_s']:.3g} "
-                f"| {r['compile_s']:.2g} s"
-                if i == 0 else "| | | |"
-            )  # fmt: skip
-            lines.append(f"{head} | {name} | {_fmt(t)} | {t / r['project_s']:.3g}x |")
+        spread = r.get("spread_s")
+        ours = _fmt(r["project_s"]) + (
+            f" [{_fmt(spread[0])}-{_fmt(spread[1])}]" if spread and len(spread) > 1
+            and spread[1] > spread[0] else "")  # fmt: skip
+        if "kernel_s" in r:
+            ours += f"; kernel {_fmt(r['kernel_s'])}"
+        met = {True: "yes", False: "no", None: ""}[r["target_met"]]
+        items = list(r["baselines"].items()) or [("—", None)]
+        for i, (name, t) in enumerate(items):
+            head = (f"| {r['row']} | {ours} | {r['project_per_s']:.3g} | {r['compile_s']:.2g} s"
+                    if i == 0 else "| | | |")  # fmt: skip
+            tail = f"| {r['target']} | {met} |" if i == 0 else "| | |"
+            if t is None:
+                lines.append(f"{head} | — | — | — {tail}")
+            else:
+                lines.append(f"{head} | {name} | {_fmt(t)} | {t / r['project_s']:.3g}x {tail}")
     text = "\n".join(lines) + "\n"
     (HERE / "results.md").write_text(text)
     print(text)

@@ -2,15 +2,32 @@
 
 Implements Zhuang & Roth (1993), "Method for Kinematic Calibration of Stewart Platforms",
 J. Robotic Systems 10(3). Float64 throughout: importing the package enables `jax_enable_x64`.
+
+Importing it before JAX's CPU backend starts also turns off XLA:CPU's concurrency-optimised
+scheduler (`XLA_FLAGS`, unless the flag is already set): with it, vmapped batches of the
+identification (calibrate_batch, 64 data sets and more) and of the design's robust slacks
+stalled forever in jaxlib 0.10 (every thread idle, the result never ready).
 """
 
-import jax
+import os
+
+_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
+if _FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FLAG}=false".strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
 __version__ = "0.1.0"
 
-from .calibration import Calibration, calibrate, compare_models  # noqa: E402
+from .calibration import (  # noqa: E402
+    Calibration,
+    CalibrationBatch,
+    calibrate,
+    calibrate_batch,
+    compare_models,
+)  # noqa: E402
 from .geometry import Geometry, perturb_geometry, table1_leg1, zhuang_roth_1993  # noqa: E402
 from .identification import (  # noqa: E402
     LegDiagnostics,
@@ -67,6 +84,7 @@ __all__ = [
     "ANY_MODE",
     "NOISE_TYPES",
     "Calibration",
+    "CalibrationBatch",
     "DesignConstraints",
     "DesignResult",
     "DistanceMeasurements",
@@ -86,6 +104,7 @@ __all__ = [
     "WorkingMode",
     "add_pose_noise",
     "calibrate",
+    "calibrate_batch",
     "compare_models",
     "compensate",
     "design",

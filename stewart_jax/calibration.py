@@ -508,25 +508,44 @@ def _check_counts(measurements, method, leg_scale, used, note=""):
 
 
 def _kernel_inputs(measurements, used):
-    """The kernel's arrays for the `used` rows, padded (mask 0) to `padded_size`: the
-    fixed-leg groups `(rotation, translation, mask, fixed readings)` and every row
-    `(rotation, translation, commands, mask)`."""
+    """The kernel's arrays for the `used` rows `(..., N)` of measurements with any leading
+    (batch) dimensions, padded (mask 0) to `padded_size`: the fixed-leg groups `(rotation
+    (..., 6, M, 3, 3), translation, mask (..., 6, M), fixed readings)` and every row
+    `(rotation, translation, commands, mask)`, and the group sizes `(..., 6)`."""
     rot = np.asarray(measurements.rotation, np.float64)
     trans = np.asarray(measurements.translation, np.float64)
     cmds = np.asarray(measurements.commands, np.float64)
-    fixed = np.where(used, np.asarray(measurements.fixed_leg), 0)
-    groups = [np.flatnonzero(fixed == i + 1) for i in range(6)]
-    size = padded_size(max(len(g) for g in groups))
-    g_rot = np.broadcast_to(np.eye(3), (6, size, 3, 3)).copy()
-    g_trans, g_mask, g_fixed = np.zeros((6, size, 3)), np.zeros((6, size)), np.zeros((6, size))
-    for i, idx in enumerate(groups):
-        k = len(idx)
-        g_rot[i, :k], g_trans[i, :k], g_fixed[i, :k] = rot[idx], trans[idx], cmds[idx, i]
-        g_mask[i, :k] = 1.0
-    n = padded_size(len(rot))
-    rows = (_pad_rows(rot, n, np.eye(3)), _pad_rows(trans, n, 0.0), _pad_rows(cmds, n, 1.0),
-            _pad_rows(used.astype(np.float64), n, 0.0))  # fmt: skip
-    return (g_rot, g_trans, g_mask, g_fixed), rows
+    n = rot.shape[-3]
+    member = np.where(used, np.asarray(measurements.fixed_leg), 0)[..., None, :] == (
+        np.arange(1, 7)[:, None])  # (..., 6, N)  # fmt: skip
+    counts = member.sum(axis=-1)
+    size = min(padded_size(int(counts.max())), n)
+    # each group's rows first, in their order; the slots past its count hold other rows,
+    # masked out
+    idx = np.argsort(~member, axis=-1, kind="stable")[..., :size]
+    mask = (np.arange(size) < counts[..., None]).astype(np.float64)
+
+    def gather(a):  # (..., N, *f) -> (..., 6, size, *f)
+        flat = idx.reshape(idx.shape[:-2] + (-1,))
+        out = np.take_along_axis(a, flat.reshape(flat.shape + (1,) * (a.ndim - flat.ndim)),
+                                 axis=flat.ndim - 1)  # fmt: skip
+        return out.reshape(idx.shape + a.shape[idx.ndim - 1:])
+
+    fixed_cmds = np.take_along_axis(np.swapaxes(cmds, -1, -2), idx, axis=-1)
+    groups = (gather(rot), gather(trans), mask, fixed_cmds)
+    rows_n = padded_size(n)
+
+    def pad(a, fill):
+        width = [(0, 0)] * a.ndim
+        width[used.ndim - 1] = (0, rows_n - n)
+        out = np.pad(a, width)
+        if fill is not None:
+            out[..., n:, :, :] = fill
+        return out
+
+    rows = (pad(rot, np.eye(3)), pad(trans, None), pad(cmds, None) + (
+        np.arange(rows_n) >= n)[:, None], pad(used.astype(np.float64), None))  # fmt: skip
+    return groups, rows, counts
 
 
 def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, loss,
@@ -546,7 +565,7 @@ def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, l
     if needed:
         raise ValueError("no nominal geometry and too few configurations for a closed-form "
                          f"start: it needs {needed} without a nominal")  # fmt: skip
-    groups, rows = _kernel_inputs(measurements, used)
+    groups, rows, _ = _kernel_inputs(measurements, used)
     nominal_x = None if nominal is None else np.asarray(joint_parameters(nominal))
     noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
     f = None if f_scale_m is None else np.float64(f_scale_m)
@@ -770,6 +789,130 @@ def calibrate(
         cross_validation=cv,
         undetermined=fit.undetermined,
         _prediction=prediction,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationBatch:
+    """Result of `calibrate_batch`: B calibrations, each field with a leading `(B,)`.
+
+    Attributes:
+        geometry: the identified geometries (every field `(B, ...)`).
+        diagnostics: `LegDiagnostics` of the final solve, fields `(B, 6)` (or `(B, 6, n)`).
+        method: "joint" or "per-leg".
+        covariance: `(B, 6, n, n)` each leg's parameter covariance (as `Calibration`'s).
+        start: `(B, 6)` the start each kept solution came from ("nominal", "lift",
+            "per-leg").
+        chi_square: `(B, 6)` normalised chi-square when a device noise was given, else None.
+    """
+
+    geometry: Geometry
+    diagnostics: LegDiagnostics
+    method: str
+    covariance: np.ndarray
+    start: np.ndarray
+    chi_square: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return self.covariance.shape[0]
+
+    @property
+    def std(self) -> np.ndarray:
+        """`(B, 6, n)` standard deviations of each leg's parameters."""
+        return np.sqrt(np.diagonal(self.covariance, axis1=-2, axis2=-1))
+
+    @property
+    def failed(self) -> np.ndarray:
+        """`(B, 6)` legs whose identification did not converge or is rank-deficient."""
+        d = self.diagnostics
+        n = np.asarray(d.singular_values).shape[-1]
+        return ~np.asarray(d.converged) | (np.asarray(d.rank) < n)
+
+    def problems(self) -> list[str]:
+        """One line per data set with failed legs (empty when all good)."""
+        d = self.diagnostics
+        n = np.asarray(d.singular_values).shape[-1]
+        lines = []
+        for b in np.flatnonzero(self.failed.any(axis=1)):
+            legs = []
+            for i in np.flatnonzero(self.failed[b]):
+                rank = int(np.asarray(d.rank)[b, i])
+                legs.append(f"leg {i + 1} " + (f"rank-deficient (rank {rank} of {n})"
+                            if rank < n else "did not converge"))  # fmt: skip
+            lines.append(f"data set {b}: " + "; ".join(legs))
+        return lines
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("method", "leg_scale", "loss", "max_iterations", "per_leg", "lifts"),
+)
+def _fit_batch(nominal_x, groups, rows, noise, f_scale_m, **static):
+    return jax.vmap(lambda g, r: _fit_kernel(nominal_x, g, r, noise, f_scale_m, **static))(
+        groups, rows
+    )
+
+
+def calibrate_batch(
+    nominal: Geometry | None,
+    measurements: Measurements,
+    *,
+    method: str = "joint",
+    pose_noise: tuple[float, float] | None = None,
+    max_iterations: int = 100,
+    leg_scale: bool = False,
+) -> CalibrationBatch:
+    """Calibrate B data sets at once: `calibrate`'s fit (the same starts, per-leg and joint
+    stages and covariance) vmapped over a leading batch dimension of `measurements` (every
+    field `(B, N, ...)`: B campaigns of N rows each, e.g. `jax.tree.map(lambda *a:
+    np.stack(a), *campaigns)`), one compiled computation and one transfer for the batch.
+
+    For Monte Carlo studies, design checks and fleets of machines. Least squares on every
+    row: no robust loss, outlier naming, cross-validation or predicted pose error (use
+    `calibrate` on a data set that needs them). A data set whose legs failed is named by
+    `CalibrationBatch.problems()`; the starts follow each data set's own data.
+    """
+    if method not in ("joint", "per-leg"):
+        raise ValueError(f"method {method!r}: calibrate_batch runs the joint and per-leg "
+                         "methods")  # fmt: skip
+    if not isinstance(measurements, Measurements) or np.ndim(measurements.fixed_leg) != 2:
+        raise ValueError("measurements: a Measurements with a leading batch dimension "
+                         "(fixed_leg (B, N)) is needed")  # fmt: skip
+    if leg_scale and method == "per-leg":
+        raise ValueError("the per-leg method cannot identify the reading scale")
+    nominal = None if nominal is None else as_float64(nominal)
+    fixed = np.asarray(measurements.fixed_leg)
+    used = np.ones(fixed.shape, bool)
+    groups, rows, counts = _kernel_inputs(measurements, used)
+    low = counts.min()
+    if method == "per-leg" and low < MIN_CONFIGURATIONS:
+        b, leg = np.unravel_index(np.argmin(counts), counts.shape)
+        raise ValueError(f"data set {b}, leg {leg + 1}: {low} configurations with this leg "
+                         f"fixed; at least {MIN_CONFIGURATIONS} are needed (Lemma 1)")  # fmt: skip
+    if method == "joint":
+        _check_counts(jax.tree.map(lambda a: a[0], measurements), method, leg_scale, used[0])
+    per_leg = low >= MIN_CONFIGURATIONS and (nominal is not None or low >= MIN_PER_LEG_LIFT)
+    lifts = (bool(low >= MIN_PER_LEG_LIFT), fixed.shape[1] >= MIN_JOINT_LIFT)
+    if nominal is None and not (lifts[0] if method == "per-leg" else per_leg or lifts[1]):
+        raise ValueError("no nominal geometry and too few configurations for a closed-form "
+                         "start: give a nominal")  # fmt: skip
+    nominal_x = None if nominal is None else np.asarray(joint_parameters(nominal))
+    noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
+    out = jax.device_get(_fit_batch(
+        nominal_x, groups, rows, noise, None, method=method, leg_scale=leg_scale,
+        loss="linear", max_iterations=max_iterations, per_leg=bool(per_leg), lifts=lifts,
+    ))  # fmt: skip
+    fit = out["joint" if method == "joint" else "per_leg"]
+    first = "per-leg" if method == "joint" and per_leg else "nominal"
+    names = np.array(([first] if per_leg and method == "joint" or nominal is not None
+                      else []) + ["lift"])  # fmt: skip
+    return CalibrationBatch(
+        geometry=from_joint_parameters(fit["x"]),
+        diagnostics=fit["diagnostics"],
+        method=method,
+        covariance=fit["covariance"],
+        start=names[fit["pick"]],
+        chi_square=fit.get("chi_square"),
     )
 
 

@@ -155,10 +155,10 @@ def joint_parameters(geometry: Geometry, leg_scale: bool = False) -> Array:
 
 
 def from_joint_parameters(x: Array) -> Geometry:
-    """The geometry of per-leg vectors `x (6, 7) = [b_i, p_i, Δl_i]` or `x (6, 8) = [b_i,
-    p_i, Δl_i, s_i]` (`joint_parameters`); scale zero for 7 columns."""
-    scale = x[:, 7] if x.shape[-1] == 8 else np.zeros(6)
-    return Geometry(base=x[:, :3], plate=x[:, 3:6], offsets=x[:, 6], scale=scale)
+    """The geometry of per-leg vectors `x (..., 6, 7) = [b_i, p_i, Δl_i]` or `x (..., 6, 8) =
+    [b_i, p_i, Δl_i, s_i]` (`joint_parameters`); scale zero for 7 columns."""
+    scale = x[..., 7] if x.shape[-1] == 8 else np.zeros(x.shape[:-1])
+    return Geometry(base=x[..., :3], plate=x[..., 3:6], offsets=x[..., 6], scale=scale)
 
 
 def leg_parameters(geometry: Geometry) -> Array:

@@ -151,6 +151,7 @@ def in_working_mode(geometry: Geometry, rotation: Array, translation: Array, mod
     return tilt_ok & base_ok & plate_ok & height_ok
 
 
+FK_CHUNK = 4096  # forward_kinematics solves larger (N, 6) batches in chunks of this size
 MAX_ROTATION_STEP_RAD = 0.3  # Newton step caps: damping far from the solution
 MAX_TRANSLATION_STEP_M = 0.3
 
@@ -234,16 +235,25 @@ def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iteration
     actual = [actual[i] for i in range(6)]
     q0 = matrix_to_quaternion(rotation0)
 
-    def body(_, state):
-        q, t, it, bad = state
+    def cond(state):
+        return (state[2] < max_iterations) & ~state[4]
+
+    def body(state):
+        q, t, it, bad, _ = state
         r, jac = _scalar_residual_jacobian(base, plate, actual, q, t)
         res = jnp.max(jnp.abs(jnp.stack(r)))
+        # done: converged (or a non-finite step); a done solve takes no step, and under vmap
+        # the loop ends when every solve of the batch (the chunk) is done. No "hopeless"
+        # exit: unreachable leg sets run all max_iterations (measured: stopping when the
+        # residual stops halving after 8-12 steps also stopped 0.04-0.2 % of the reachable
+        # sets, whose Newton residual rises before it converges)
+        done = bad | (res <= tolerance_m)
         a = {(i, j): sum(row[i] * row[j] for row in jac) for i in range(6) for j in range(i + 1)}
         g = [-sum(row[i] * ri for row, ri in zip(jac, r)) for i in range(6)]
         step = jnp.stack(cholesky_solve_unrolled(a, g))
         step = step * _capped(step)
         bad = bad | ~jnp.all(jnp.isfinite(step))
-        step = jnp.where(bad, 0.0, step)
+        step = jnp.where(bad | done, 0.0, step)
         theta2 = step[0] ** 2 + step[1] ** 2 + step[2] ** 2
         small = theta2 < 1e-12
         theta = jnp.sqrt(jnp.where(small, 1.0, theta2))
@@ -261,17 +271,16 @@ def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iteration
         q = tuple(qk * inv for qk in q)
         t = tuple(t[k] + step[3 + k] for k in range(3))
         # iterations: the steps taken before the residual first met the tolerance
-        return q, t, it + jnp.where(res > tolerance_m, 1, 0), bad
+        return q, t, it + jnp.where(done, 0, 1), bad, done
 
-    # A fixed number of steps (no per-iteration convergence test, which under vmap costs a
-    # select per state variable): a converged solve's further Newton steps are ~1e-16.
     init = (
         tuple(q0[k] for k in range(4)),
         tuple(translation0[k] for k in range(3)),
         jnp.asarray(0),
         jnp.asarray(False),
+        jnp.asarray(False),
     )
-    q, t, it, bad = jax.lax.fori_loop(0, max_iterations, body, init)
+    q, t, it, bad, _ = jax.lax.while_loop(cond, body, init)
     r, _ = _scalar_residual_jacobian(base, plate, actual, q, t)
     rotation = jnp.stack([jnp.stack(row) for row in _quaternion_matrix(q)])
     return rotation, jnp.stack(t), it, jnp.max(jnp.abs(jnp.stack(r))), ~bad
@@ -338,6 +347,11 @@ def forward_kinematics(
     solve = functools.partial(
         _forward_kinematics, mode=mode, max_iterations=max_iterations, tolerance_m=tolerance_m
     )
+    if lengths.ndim == 2 and lengths.shape[0] > FK_CHUNK:
+        # chunks of FK_CHUNK solves: a chunk's working set stays in cache, and a chunk's
+        # loop ends when its own solves are done
+        return jax.lax.map(lambda a: solve(geometry, *a), (lengths, rotation0, translation0),
+                           batch_size=FK_CHUNK)  # fmt: skip
     return vmap_leading(solve, (1, 2, 1))(geometry, lengths, rotation0, translation0)
 
 

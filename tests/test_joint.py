@@ -206,3 +206,53 @@ def test_free_configurations_count_in_the_joint_method(unseen, unseen_campaigns,
     assert np.abs(_x(cal.geometry) - _x(truth)).max() <= 1e-9
     per_leg = sj.calibrate(nominal, loaded, method="per-leg", predict=False)
     np.testing.assert_array_equal(per_leg.diagnostics.configurations, 18)
+
+
+@pytest.mark.parametrize("method", ["joint", "per-leg"])
+def test_calibrate_batch_equals_one_calibration_at_a_time(unseen, unseen_campaigns, method):
+    nominal, truth, span, fixed = unseen
+    third = sj.simulate_measurements(jax.random.PRNGKey(7), truth, configurations=18,
+                                     noise="II", span=span, fixed_lengths=fixed).measurements
+    sets = [unseen_campaigns["none"].measurements, unseen_campaigns["V"].measurements, third]
+    batch = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *sets)
+    out = sj.calibrate_batch(nominal, batch, method=method, pose_noise=None)
+    assert len(out) == 3 and out.problems() == [] and not out.failed.any()
+    for k, m in enumerate(sets):
+        one = sj.calibrate(nominal, m, method=method, predict=False)
+        np.testing.assert_allclose(out.geometry.base[k], one.geometry.base, atol=1e-12)
+        np.testing.assert_allclose(out.geometry.offsets[k], one.geometry.offsets, atol=1e-12)
+        np.testing.assert_allclose(out.covariance[k], one.covariance, rtol=1e-6, atol=1e-20)
+        if k:  # noise-free, several starts reach the same minimum: either may be kept
+            assert tuple(out.start[k]) == one.start
+    np.testing.assert_allclose(out.geometry.base[0], truth.base, atol=1e-9)  # noise-free set
+
+
+def test_calibrate_batch_names_what_it_cannot_do(unseen, unseen_campaigns):
+    nominal = unseen[0]
+    m = unseen_campaigns["V"].measurements
+    with pytest.raises(ValueError, match="leading batch dimension"):
+        sj.calibrate_batch(nominal, m)
+    batch = jax.tree.map(lambda a: np.stack([np.asarray(a)] * 2), m)
+    few = jax.tree.map(lambda a: a[:, np.asarray(m.fixed_leg) != 4][:, 3:], batch)
+    with pytest.raises(ValueError, match="data set 0, leg 4: 0 configurations"):
+        sj.calibrate_batch(nominal, few, method="per-leg")
+    with pytest.raises(ValueError, match="output-error"):
+        sj.calibrate_batch(nominal, batch, method="output-error")
+
+
+def test_padded_row_counts_give_the_unpadded_calibration(unseen, unseen_campaigns):
+    """Rows are padded (mask 0) to a few sizes per octave: 107 rows run as 112 and equal
+    the independent scipy fit of the 107 rows."""
+    from stewart_jax.calibration import padded_size
+
+    assert [padded_size(n) for n in (1, 8, 9, 15, 16, 17, 100, 108, 129)] == [
+        8, 8, 10, 16, 16, 20, 112, 112, 160]  # fmt: skip
+    assert all(padded_size(n) >= n and padded_size(n) <= 1.25 * n + 2 for n in range(9, 3000))
+    nominal = unseen[0]
+    m = unseen_campaigns["V"].measurements
+    keep = np.arange(len(np.asarray(m.fixed_leg))) != 5
+    sub = jax.tree.map(lambda a: np.asarray(a)[keep], m)
+    a = sj.calibrate(nominal, sub, predict=False)
+    # the same rows by the scipy reference, on the unpadded data
+    ref = _joint_scipy(_x(a.geometry), sub)
+    np.testing.assert_allclose(_x(a.geometry), ref, atol=1e-8)
