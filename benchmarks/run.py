@@ -375,27 +375,28 @@ def _wall(cmd, cwd, env, repeats=1):
     return times
 
 
-def fresh_process_rows():
+def fresh_process_rows(quick=False):
     """The README's Python quick-start and `stewart-jax design --configurations 18`, each in
-    a fresh process, with the persistent compilation cache off (what a first run costs)
-    and warm (every later run)."""
+    a fresh process: the first run (empty persistent compilation cache, which it fills) and
+    a later run (warm cache)."""
     exe = shutil.which("stewart-jax") or str(Path(sys.executable).with_name("stewart-jax"))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         (tmp / "quick.py").write_text(_readme_quickstart())
         env = dict(os.environ, STEWART_JAX_CACHE_DIR=str(tmp / "cache"))
-        off = dict(env, STEWART_JAX_NO_CACHE="1")
         for row, cmd, target in (
-            ("README Python quick-start, fresh process", [sys.executable, "quick.py"], 15),
-            ("stewart-jax design --configurations 18, fresh process",
+            ("README Python quick-start, fresh process, empty cache", [sys.executable, "quick.py"],
+             15),
+            ("stewart-jax design --configurations 18, fresh process, empty cache",
              [exe, "design", "--configurations", "18", "--output", "plan.csv"], 30),
         ):  # fmt: skip
-            cold = _wall(cmd, tmp, off)
-            _wall(cmd, tmp, env)  # fills the cache
-            warm = _wall(cmd, tmp, env, repeats=2)
-            rows.append(_spread_row(row, cold, {"same, warm compilation cache": min(warm)},
-                                    0.0, target_s=target))  # fmt: skip
+            shutil.rmtree(tmp / "cache", ignore_errors=True)
+            cold = _wall(cmd, tmp, env)
+            slow = target >= 30
+            warm = [] if slow and quick else _wall(cmd, tmp, env, repeats=1 if slow else 2)
+            base = {"same, warm compilation cache": min(warm)} if warm else {}
+            rows.append(_spread_row(row, cold, base, 0.0, target_s=target))
     return rows
 
 
@@ -470,7 +471,7 @@ def main(argv=None):
     rows = public_api_rows(g, repeats=5 if q else 20)
     rows.append(batch_row(g, 200 if q else 1000, scipy_sets=4 if q else 10))
     rows.append(cold_start_row())
-    rows += fresh_process_rows()
+    rows += fresh_process_rows(q)
     rows += fk_rows(g, [1000, 10000, 100000] if q else [1000, 10000, 100000, 1000000],
                     subset=100 if q else 300)  # fmt: skip
     rows += identification_rows(g, [1000] if q else [1000, 10000], scipy_sets=5 if q else 20)

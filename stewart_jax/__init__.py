@@ -21,6 +21,7 @@ jax.config.update("jax_enable_x64", True)
 
 __version__ = "0.1.0"
 
+from .cache import use_compilation_cache  # noqa: E402
 from .calibration import (  # noqa: E402
     Calibration,
     CalibrationBatch,
@@ -105,6 +106,7 @@ __all__ = [
     "add_pose_noise",
     "calibrate",
     "calibrate_batch",
+    "use_compilation_cache",
     "compare_models",
     "compensate",
     "design",

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import __version__
+from .cache import use_compilation_cache
 from .calibration import (
     LIFT_CONDITION_LIMIT,
     METHODS,
@@ -1079,25 +1080,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _enable_compilation_cache() -> None:
-    """JAX's persistent compilation cache in the user's cache directory, so that a second
-    run of a command skips most compilation; `STEWART_JAX_NO_CACHE=1` turns it off and
-    `STEWART_JAX_CACHE_DIR` moves it."""
-    if os.environ.get("STEWART_JAX_NO_CACHE", "") not in ("", "0"):
-        return
-    default = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "stewart_jax"
-    path = Path(os.environ.get("STEWART_JAX_CACHE_DIR", default))
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError:  # an unwritable home: run without the cache
-        return
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    _enable_compilation_cache()
+    use_compilation_cache()
     try:
         return args.run(args)
     except InputError as e:

@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -332,3 +333,21 @@ def test_bad_pose_noise(data, tmp_path, capsys):
                str(tmp_path / "o.json"), "--pose-noise", "-1", "nan"])  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--pose-noise" in err[0]
+
+
+def test_use_compilation_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("STEWART_JAX_NO_CACHE", "1")
+    assert sj.use_compilation_cache(tmp_path) is None
+    monkeypatch.delenv("STEWART_JAX_NO_CACHE")
+    before = (jax.config.jax_compilation_cache_dir,
+              jax.config.jax_persistent_cache_min_compile_time_secs)  # fmt: skip
+    try:
+        assert sj.use_compilation_cache(tmp_path / "c") == tmp_path / "c"
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
+        assert (tmp_path / "c").is_dir()
+        blocked = tmp_path / "file"
+        blocked.write_text("")
+        assert sj.use_compilation_cache(blocked / "c") is None  # cannot be created
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before[0])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])

@@ -1,0 +1,26 @@
+"""JAX's persistent compilation cache for the package's users: the second run of a script or
+command loads its compiled computations from disk instead of compiling them again."""
+
+import os
+from pathlib import Path
+
+import jax
+
+
+def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+    """Turn on JAX's persistent compilation cache (every compiled computation is kept, however
+    fast it compiled) in `path`, default `STEWART_JAX_CACHE_DIR` or the user's cache
+    directory (`$XDG_CACHE_HOME/stewart_jax`, `~/.cache/stewart_jax`). The command line does
+    this for every command. Returns the directory, or None when `STEWART_JAX_NO_CACHE=1`
+    turns the cache off or the directory cannot be created (then it runs without one)."""
+    if os.environ.get("STEWART_JAX_NO_CACHE", "") not in ("", "0"):
+        return None
+    default = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "stewart_jax"
+    where = Path(path if path is not None else os.environ.get("STEWART_JAX_CACHE_DIR", default))
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+    except OSError:  # an unwritable home: run without the cache
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(where))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    return where
