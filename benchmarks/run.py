@@ -34,9 +34,6 @@ from stewart_jax.studies import StudyPoint, StudySettings, run_trials
 HERE = Path(__file__).parent
 
 
-SPREAD = {}  # row name -> (best, worst) of its repeats, filled by _time's callers
-
-
 def _time(fn, repeats=3, spread=None):
     """(compile seconds, best steady-state seconds) of fn(), results blocked on; `spread`
     (a list) receives every repeat's time."""

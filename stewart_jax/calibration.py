@@ -240,12 +240,6 @@ def padded_size(n: int) -> int:
     return -(-n // step) * step
 
 
-def _pad_rows(a, size, fill):
-    """`a` padded along axis 0 to `size` rows of `fill` (broadcast to a row's shape)."""
-    pad = np.broadcast_to(np.asarray(fill, np.float64), (size - a.shape[0],) + a.shape[1:])
-    return np.concatenate([np.asarray(a, np.float64), pad])
-
-
 def _best(costs, converged, valid):
     """Index (per leg) of the start to keep among the `valid` starts: among converged
     starts (all valid ones, if none converged), the first whose cost is within 1e-9
@@ -548,23 +542,34 @@ def _kernel_inputs(measurements, used):
     return groups, rows, counts
 
 
-def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, loss,
-         f_scale_m, used):  # fmt: skip
-    """Identify from the `used` rows: one kernel call, one transfer back."""
-    counts = _check_counts(measurements, method, leg_scale, used)
-    n_used = int(used.sum())
-    per_leg = counts.min() >= MIN_CONFIGURATIONS and (
-        nominal is not None or counts.min() >= MIN_PER_LEG_LIFT)  # fmt: skip
-    lifts = (bool(counts.min() >= MIN_PER_LEG_LIFT), n_used >= MIN_JOINT_LIFT)
-    if method == "per-leg" and nominal is None and not lifts[0]:
+def _stages(method, have_nominal, group_rows_min, rows):
+    """What the kernel runs for a method given the data's size: `(per_leg, lifts, names)`:
+    whether the per-leg stage runs (the per-leg method, or the joint method's start), whether
+    the (per-leg, joint) closed-form lifts are used, and the names of the final stage's
+    starts in order. Raises when there is no start: no nominal and too few rows for a
+    lift."""
+    per_leg = bool(group_rows_min >= MIN_CONFIGURATIONS and (
+        have_nominal or group_rows_min >= MIN_PER_LEG_LIFT))  # fmt: skip
+    lifts = (bool(group_rows_min >= MIN_PER_LEG_LIFT), rows >= MIN_JOINT_LIFT)
+    if method == "per-leg" and not have_nominal and not lifts[0]:
         needed = f"{MIN_PER_LEG_LIFT} configurations in every leg group"
-    elif method == "joint" and not per_leg and nominal is None and not lifts[1]:
+    elif method == "joint" and not per_leg and not have_nominal and not lifts[1]:
         needed = f"{MIN_JOINT_LIFT} configurations"
     else:
         needed = None
     if needed:
         raise ValueError("no nominal geometry and too few configurations for a closed-form "
                          f"start: it needs {needed} without a nominal")  # fmt: skip
+    first = "per-leg" if method == "joint" and per_leg else "nominal"
+    names = ([first] if per_leg and method == "joint" or have_nominal else []) + ["lift"]
+    return per_leg, lifts, names
+
+
+def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, loss,
+         f_scale_m, used):  # fmt: skip
+    """Identify from the `used` rows: one kernel call, one transfer back."""
+    counts = _check_counts(measurements, method, leg_scale, used)
+    per_leg, lifts, names = _stages(method, nominal is not None, counts.min(), int(used.sum()))
     groups, rows, _ = _kernel_inputs(measurements, used)
     nominal_x = None if nominal is None else np.asarray(joint_parameters(nominal))
     noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
@@ -577,9 +582,6 @@ def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, l
     if any(stage["no_start"] for stage in out.values()):
         raise ValueError("no nominal geometry and the closed-form start is not usable "
                          "(ill-conditioned): give a nominal")  # fmt: skip
-    first = "per-leg" if method == "joint" and per_leg else "nominal"
-    names = ([first] if per_leg and method == "joint" or nominal is not None else []) + [
-        "lift"]  # fmt: skip
     # per-leg: [b, p] from the centred residual (Δl follows by eq. 9)
     n_par = fit["svd"][0].shape[-1]
     readings = [[]] * 6 if method == "per-leg" else np.asarray(
@@ -598,7 +600,6 @@ def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, l
         chi_square=fit.get("chi_square"),
         per_leg_diagnostics=out["per_leg"]["diagnostics"] if per_leg else None,
     )
-
 
 
 @functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
@@ -891,27 +892,25 @@ def calibrate_batch(
                          f"fixed; at least {MIN_CONFIGURATIONS} are needed (Lemma 1)")  # fmt: skip
     if method == "joint":
         _check_counts(jax.tree.map(lambda a: a[0], measurements), method, leg_scale, used[0])
-    per_leg = low >= MIN_CONFIGURATIONS and (nominal is not None or low >= MIN_PER_LEG_LIFT)
-    lifts = (bool(low >= MIN_PER_LEG_LIFT), fixed.shape[1] >= MIN_JOINT_LIFT)
-    if nominal is None and not (lifts[0] if method == "per-leg" else per_leg or lifts[1]):
-        raise ValueError("no nominal geometry and too few configurations for a closed-form "
-                         "start: give a nominal")  # fmt: skip
+    per_leg, lifts, names = _stages(method, nominal is not None, low, fixed.shape[1])
     nominal_x = None if nominal is None else np.asarray(joint_parameters(nominal))
     noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
     out = jax.device_get(_fit_batch(
         nominal_x, groups, rows, noise, None, method=method, leg_scale=leg_scale,
-        loss="linear", max_iterations=max_iterations, per_leg=bool(per_leg), lifts=lifts,
+        loss="linear", max_iterations=max_iterations, per_leg=per_leg, lifts=lifts,
     ))  # fmt: skip
     fit = out["joint" if method == "joint" else "per_leg"]
-    first = "per-leg" if method == "joint" and per_leg else "nominal"
-    names = np.array(([first] if per_leg and method == "joint" or nominal is not None
-                      else []) + ["lift"])  # fmt: skip
+    no_start = np.any([stage["no_start"] for stage in out.values()], axis=0)
+    if no_start.any():
+        raise ValueError(f"data sets {', '.join(map(str, np.flatnonzero(no_start)))}: no "
+                         "nominal geometry and the closed-form start is not usable "
+                         "(ill-conditioned): give a nominal")  # fmt: skip
     return CalibrationBatch(
         geometry=from_joint_parameters(fit["x"]),
         diagnostics=fit["diagnostics"],
         method=method,
         covariance=fit["covariance"],
-        start=names[fit["pick"]],
+        start=np.array(names)[fit["pick"]],
         chi_square=fit.get("chi_square"),
     )
 

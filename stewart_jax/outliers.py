@@ -28,7 +28,7 @@ def _nanmedian(xp, a):
     k = xp.sum(xp.isfinite(a), axis=0)
     s = xp.sort(a, axis=0)
     lo = xp.take_along_axis(s, xp.maximum((k - 1) // 2, 0)[None], axis=0)[0]
-    hi = xp.take_along_axis(s, xp.maximum(k // 2 - (k == 0), 0)[None], axis=0)[0]
+    hi = xp.take_along_axis(s, (k // 2)[None], axis=0)[0]  # k = 0: any entry, masked
     return xp.where(k > 0, 0.5 * (lo + hi), np.nan)
 
 

@@ -2,6 +2,7 @@
 cross-validated model choice."""
 
 import json
+import warnings
 from pathlib import Path
 
 import jax
@@ -308,3 +309,27 @@ def test_scale_enters_ik_fk_and_residuals(unseen):
     np.testing.assert_allclose(sj.forward_kinematics(g, cmds).translation, t, atol=1e-10)
     m = sj.Measurements(np.zeros(1), np.asarray(cmds)[None], r[None], t[None])
     np.testing.assert_allclose(leg_residuals_m(g, m), 0.0, atol=1e-12)
+
+
+def test_robust_std_equals_numpy_on_numpy_and_jax_arrays():
+    """The sort-based NaN median behind the robust scale, against numpy's nanmedian (rows
+    of 1-7, NaN entries, an all-NaN column), on numpy and on jax arrays."""
+    from stewart_jax.outliers import MAD_TO_STD, RESIDUAL_FLOOR_M, robust_std
+
+    rng = np.random.default_rng(1)
+    for n in range(1, 8):
+        r = rng.normal(size=(n, 5)) * 1e-4
+        r[rng.random((n, 5)) < 0.4] = np.nan
+        r[:, 0] = np.nan
+        used = rng.random(n) < 0.8
+        ref = np.where(used[:, None], r, np.nan)
+        ref = np.where(np.isfinite(ref).any(axis=0), ref, 0.0)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(ref, axis=0)
+            std = np.maximum(MAD_TO_STD * np.nanmedian(np.abs(ref - med), axis=0),
+                             RESIDUAL_FLOOR_M)  # fmt: skip
+        for xp in (np, jnp):
+            got_std, got_med = robust_std(xp.asarray(r), xp.asarray(used))
+            np.testing.assert_allclose(np.asarray(got_med), med, rtol=1e-15, atol=0)
+            np.testing.assert_allclose(np.asarray(got_std), std, rtol=1e-15, atol=0)
