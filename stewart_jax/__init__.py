@@ -78,8 +78,15 @@ from .planning import (  # noqa: E402
     design,
     random_plans,
 )
-from .uncertainty import observability, predicted_pose_error  # noqa: E402
-from .verification import PoseErrors, pose_errors, pose_errors_from  # noqa: E402
+from .reports import Report, report  # noqa: E402
+from .uncertainty import observability, pose_error_rms, predicted_pose_error  # noqa: E402
+from .verification import (  # noqa: E402
+    PoseErrors,
+    Verification,
+    pose_errors,
+    pose_errors_from,
+    verify,
+)
 
 __all__ = [
     "ANY_MODE",
@@ -101,7 +108,9 @@ __all__ = [
     "PointMeasurements",
     "PoseErrors",
     "ReachableDraws",
+    "Report",
     "SimulatedCampaign",
+    "Verification",
     "WorkingMode",
     "add_pose_noise",
     "calibrate",
@@ -125,10 +134,12 @@ __all__ = [
     "observability",
     "pairwise_residuals",
     "perturb_geometry",
+    "pose_error_rms",
     "pose_errors",
     "pose_errors_from",
     "predicted_pose_error",
     "random_plans",
+    "report",
     "sample_commands",
     "sample_reachable",
     "save_geometry",
@@ -136,5 +147,6 @@ __all__ = [
     "simulate_free_poses",
     "simulate_measurements",
     "table1_leg1",
+    "verify",
     "zhuang_roth_1993",
 ]

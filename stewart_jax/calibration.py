@@ -21,6 +21,7 @@ the final robust weights. `folds` adds a k-fold cross-validated leg residual, th
 
 import dataclasses
 import functools
+import time
 
 import jax
 import jax.numpy as jnp
@@ -116,6 +117,10 @@ class Calibration:
             ("undetermined", from the equilibrated Jacobian) or determine poorly ("poorly
             determined": a near rank deficiency, or a standard deviation above 1 mm, 1e-3
             for a scale; `max_std` is the largest std over that limit).
+        pose_noise: the device pose noise `(σ_rot rad, σ_pos m)` given to `calibrate`, or
+            None.
+        timings_s: wall-clock seconds of the stages `calibrate` ran ("fit", "outlier
+            refits", "cross-validation").
     """
 
     geometry: Geometry
@@ -137,6 +142,8 @@ class Calibration:
     rejected: tuple[int, ...] = ()
     cross_validation: dict | None = None
     undetermined: tuple[dict, ...] = ()
+    pose_noise: tuple[float, float] | None = None
+    timings_s: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
     _prediction: tuple | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @functools.cached_property
@@ -723,10 +730,13 @@ def calibrate(
     nominal = None if nominal is None else as_float64(nominal)
     n_rows = len(np.asarray(measurements.fixed_leg))
     used = np.ones(n_rows, bool)
+    clock = time.perf_counter()
+    timings = {}
     fit = _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, loss,
                f_scale_m, used)  # fmt: skip
     residuals = _method_residuals(method, fit.geometry, measurements)
     outliers = find_outliers(residuals, used, outlier_threshold)
+    timings["fit"] = time.perf_counter() - clock
     rejected = ()
     if reject_outliers and len(outliers):
         limit = int(MAX_REJECT_FRACTION * n_rows)
@@ -755,12 +765,15 @@ def calibrate(
                 break
             outliers = again
         outliers = find_outliers(residuals, used, outlier_threshold)
+        timings["outlier refits"] = time.perf_counter() - clock - timings["fit"]
     std, _ = robust_std(residuals, used)
     cv = None
     if folds:
+        clock = time.perf_counter()
         cv = cross_validate(fit.geometry, measurements, used, folds, method=method,
                             pose_noise=pose_noise, max_iterations=max_iterations,
                             leg_scale=leg_scale, loss=loss, f_scale_m=fit.f_scale_m)  # fmt: skip
+        timings["cross-validation"] = time.perf_counter() - clock
     prediction = None
     if predict:  # at the measured poses (any frame, no FK solve), on first access
         prediction = tuple(np.asarray(a)[used] for a in (
@@ -789,6 +802,8 @@ def calibrate(
         rejected=rejected,
         cross_validation=cv,
         undetermined=fit.undetermined,
+        pose_noise=None if pose_noise is None else (float(pose_noise[0]), float(pose_noise[1])),
+        timings_s=timings,
         _prediction=prediction,
     )
 

@@ -11,6 +11,7 @@ import math
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import jax
@@ -46,7 +47,6 @@ from .io import (
     save_plan,
     save_point_measurements,
 )
-from .kinematics import forward_kinematics
 from .lm import LOSSES
 from .measurement import (
     DEFAULT_WORKSPACE,
@@ -63,8 +63,9 @@ from .measurement import (
 )
 from .outliers import MAX_REJECT_FRACTION
 from .planning import DESIGN_METHODS, OBJECTIVES, DesignConstraints, design
+from .reports import check_report_directory, report, report_files
 from .tracker import apply_transform, invert_transform, target_points
-from .verification import verification_residuals
+from .verification import Verification, verify
 
 
 class _Parser(argparse.ArgumentParser):
@@ -95,6 +96,42 @@ def _output_dir(path: str, files: list[str], inputs: list[str]) -> Path:
             if Path(src).resolve() == (out / name).resolve():
                 raise InputError(f"{out / name}: output would overwrite the input {src}")
     return out
+
+
+def _report_dir(args, kind: str, inputs: list[str]) -> Path | None:
+    """The `--report` directory, checked before any work: a directory or a new one in an
+    existing parent, whose files would overwrite no input and not the `--output` file."""
+    if not getattr(args, "report", None):
+        return None
+    try:
+        d = check_report_directory(args.report)
+    except ValueError as e:
+        raise InputError(f"--report {e}") from None
+    outputs = [args.output] if getattr(args, "output", None) else []
+    for name in report_files(kind):
+        for src in inputs + outputs:
+            if Path(src).resolve() == (d / name).resolve():
+                raise InputError(f"--report {d / name}: would overwrite {src}")
+    return d
+
+
+def _write_report(args, result, directory, timings, **kw) -> None:
+    """Build and write the report of `result`; its own stages are timed in it."""
+    sources = {"command": "stewart-jax " + " ".join(args.argv)}
+    r = report(result, directory, sources=sources, timings_s=timings, progress=True, **kw)
+    print(f"wrote {directory / 'index.html'} ({len(r.figures)} figures, report.json)")
+
+
+class _Clock:
+    """Wall-clock seconds of named stages, in order."""
+
+    def __init__(self):
+        self.stages, self._t = {}, time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.stages[name] = self.stages.get(name, 0.0) + now - self._t
+        self._t = now
 
 
 def _finite(x):
@@ -338,17 +375,20 @@ def _fit_dict(campaign) -> dict:
 
 
 def cmd_calibrate(args) -> int:
+    clock = _Clock()
     inputs = _data_inputs(args) + [p for p in (args.nominal, args.distance_setup) if p]
     out = _output_file(args.output, inputs)
+    report_dir = _report_dir(args, "calibration", inputs)
     _check_calibrate_arguments(args)
     nominal = load_geometry(args.nominal, args.units) if args.nominal else None
     if args.method == "output-error":
-        return _calibrate_output_error(args, out, nominal)
+        return _calibrate_output_error(args, out, nominal, report_dir, clock)
     if measurement_kind(args.measurements) == "distances":
         raise InputError(f"{args.measurements}: distance measurements (column d) need "
                          "--method output-error and --distance-setup")  # fmt: skip
     campaign = _read_data(args, require_groups=args.method == "per-leg")
     measurements = campaign.measurements
+    clock.lap("read the measurements")
     settings = dict(
         method=args.method, max_iterations=args.max_iterations,
         pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
@@ -365,13 +405,15 @@ def cmd_calibrate(args) -> int:
                             **settings)  # fmt: skip
     except ValueError as e:  # e.g. no nominal and too few configurations for the lift
         raise InputError(f"{args.measurements}: {e}") from None
+    clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
     problems = cal.problems()
     if problems:
         raise InputError(f"{args.measurements}: " + "; ".join(problems))
     g = cal.geometry
     if not all(np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves(g)):
         raise InputError(f"{args.measurements}: identification produced non-finite values")
-    diagnostics = _diagnostics_dict(cal, campaign.rows)
+    diagnostics = _diagnostics_dict(cal, campaign.rows)  # computes the predicted pose error
+    clock.lap("predicted pose error, diagnostics")
     if campaign.fit_rms_m is not None:
         diagnostics["pose_fit"] = _fit_dict(campaign)
     if comparison is not None:
@@ -383,11 +425,31 @@ def cmd_calibrate(args) -> int:
             "verdict": comparison["verdict"],
         }  # fmt: skip
     save_geometry(cal.geometry, out, diagnostics=diagnostics, leg_scale=cal.leg_scale)
+    clock.lap("write the geometry")
     print(_summary(cal, campaign.rows))
     if comparison is not None:
         print(_comparison_text(comparison, args.leg_scale))
     print(f"wrote {out}")
+    if report_dir is not None:
+        timings = {**clock.stages, **{f"  of which {k}": v for k, v in cal.timings_s.items()}}
+        extra = [] if comparison is None else [comparison["verdict"]]
+        if campaign.fit_rms_m is not None:
+            level = "warning" if campaign.rejected_rows else "note"
+            extra.append({"level": level, "text": _fit_line(args, campaign)})
+        _write_report(args, cal, report_dir, timings, measurements=measurements,
+                      nominal=nominal, rows=campaign.rows, notes=extra)  # fmt: skip
     return 0
+
+
+def _fit_line(args, campaign) -> str:
+    """One line on the pose fits of a target-point campaign."""
+    line = (f"pose fits of {len(campaign.rows)} rows to the targets: RMS residual median "
+            f"{np.median(campaign.fit_rms_m):.3g} m, max {campaign.fit_rms_m.max():.3g} m")
+    if campaign.rejected_rows:
+        line += (f"; {len(campaign.rejected_rows)} rows rejected above "
+                 f"{args.max_fit_residual:g} m: rows "
+                 + ", ".join(str(r) for r in campaign.rejected_rows[:20]))  # fmt: skip
+    return line
 
 
 # --- output-error ------------------------------------------------------------------------
@@ -426,12 +488,13 @@ def _read_partial_data(args, transform):
     return campaign.measurements, campaign.rows, {}
 
 
-def _calibrate_output_error(args, out, nominal) -> int:
+def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
     if nominal is None:
         raise InputError("--method output-error needs --nominal: the nominal's forward "
                          "kinematics starts every prediction")  # fmt: skip
     transform = load_transform(args.world_to_base, args.units) if args.world_to_base else None
     measurements, rows, kw = _read_partial_data(args, transform)
+    clock.lap("read the measurements")
     try:
         cal = calibrate(
             nominal, measurements, method="output-error", leg_scale=args.leg_scale,
@@ -443,6 +506,7 @@ def _calibrate_output_error(args, out, nominal) -> int:
         )  # fmt: skip
     except ValueError as e:
         raise InputError(f"{args.measurements}: {e}") from None
+    clock.lap("calibrate")
     if cal.problems():
         raise InputError(f"{args.measurements}: " + "; ".join(cal.problems()))
     extra = {}
@@ -456,8 +520,12 @@ def _calibrate_output_error(args, out, nominal) -> int:
                                   "units": "m"}  # fmt: skip
     save_geometry(cal.geometry, out, diagnostics=_output_error_dict(cal, rows),
                   leg_scale=cal.leg_scale, extra=extra)  # fmt: skip
+    clock.lap("write the geometry")
     print(_output_error_summary(cal, rows))
     print(f"wrote {out}")
+    if report_dir is not None:
+        _write_report(args, cal, report_dir, clock.stages, measurements=measurements,
+                      nominal=nominal, rows=rows)  # fmt: skip
     return 0
 
 
@@ -587,84 +655,55 @@ def _comparison_text(comparison, leg_scale: bool) -> str:
 
 
 def cmd_verify(args) -> int:
-    inputs = [args.geometry] + _data_inputs(args) + (
-        [args.distance_setup] if args.distance_setup else [])  # fmt: skip
+    clock = _Clock()
+    inputs = [args.geometry] + _data_inputs(args) + [
+        p for p in (args.distance_setup, args.nominal) if p]  # fmt: skip
     out = _output_file(args.output, inputs) if args.output else None
+    report_dir = _report_dir(args, "verification", inputs)
     geometry = load_geometry(args.geometry, args.units)
+    nominal = load_geometry(args.nominal, args.units) if args.nominal else None
     instrument = load_instrument(args.geometry, args.units)
     kind = measurement_kind(args.measurements)
     if kind == "distances" or (kind == "points" and "targets" in instrument):
-        return _verify_partial(args, out, geometry, instrument, kind)
-    if args.distance_setup:
-        raise InputError(f"--distance-setup: {args.measurements} holds {KIND_TEXT[kind]}, "
-                         "not distances (column d)")  # fmt: skip
-    campaign = _read_data(args, require_groups=False)
-    m = campaign.measurements
-    errors = verification_residuals(geometry, m.commands, m.rotation, m.translation)
-    ok = np.asarray(errors.valid)
-    pos, rot = np.asarray(errors.position_m), np.asarray(errors.rotation_rad)
-    rows = campaign.rows
-    _check_reached(args, ok)
-
-    report = {
-        "units": "m, rad",
-        "rows": int(len(rows)),
-        "unreachable_rows": [int(r) for r in rows[~ok]],
-        "position_m": _error_stats(pos[ok]),
-        "rotation_rad": _error_stats(rot[ok]),
-        "per_row": [
-            {
-                "row": int(r),
-                "fixed_leg": int(f),
-                "position_m": _finite(p),
-                "rotation_rad": _finite(q),
-            }  # fmt: skip
-            for r, f, p, q in zip(rows, np.asarray(m.fixed_leg), pos, rot)
-        ],
-    }
-    if campaign.fit_rms_m is not None:
+        m, rows, kw = _partial_verification_data(args, instrument, kind)
+        fixed = None
+    else:
+        if args.distance_setup:
+            raise InputError(f"--distance-setup: {args.measurements} holds {KIND_TEXT[kind]}, "
+                             "not distances (column d)")  # fmt: skip
+        campaign = _read_data(args, require_groups=False)
+        m, rows, kw = campaign.measurements, campaign.rows, {}
+        fixed = np.asarray(m.fixed_leg)
+    clock.lap("read the measurements")
+    ver = verify(geometry, m, nominal=nominal, **kw)
+    clock.lap("verify" + (" (calibrated and nominal)" if nominal is not None else ""))
+    _check_reached(args, ver.valid)
+    report = _verification_dict(ver, rows, fixed)
+    if fixed is not None and campaign.fit_rms_m is not None:
         report["pose_fit"] = _fit_dict(campaign)
-    worst = np.argsort(np.where(ok, pos, -np.inf))[::-1][:5]
-    p, q = report["position_m"], report["rotation_rad"]
-    print(f"verified {args.geometry} on {ok.sum()} of {len(rows)} configurations of "
+    print(f"verified {args.geometry} on {ver.valid.sum()} of {len(rows)} configurations of "
           f"{args.measurements}")  # fmt: skip
-    print(f"  position error:    mean {p['mean']:.3g} m, RMS {p['rms']:.3g} m, "
-          f"95 % {p['p95']:.3g} m, max {p['max']:.3g} m")  # fmt: skip
-    print(f"  orientation error: mean {q['mean']:.3g} rad, RMS {q['rms']:.3g} rad, "
-          f"95 % {q['p95']:.3g} rad, max {q['max']:.3g} rad")  # fmt: skip
-    print("  worst rows (position): " + ", ".join(f"row {rows[i]} {pos[i]:.3g} m" for i in worst))
-    return _finish_verify(out, report, rows, ok)
-
-
-def _error_stats(x: np.ndarray) -> dict:
-    return {"mean": float(x.mean()), "rms": float(np.sqrt(np.mean(x**2))),
-            "p95": float(np.percentile(x, 95)), "max": float(x.max())}  # fmt: skip
-
-
-def _check_reached(args, ok: np.ndarray) -> None:
-    if not ok.any():
-        raise InputError(
-            f"{args.measurements}: the geometry {args.geometry} reaches none of the measured "
-            "configurations (wrong frame or units?)"
-        )
-
-
-def _finish_verify(out, report: dict, rows: np.ndarray, ok: np.ndarray) -> int:
-    """The unreachable rows and the JSON report, shared by both kinds of verification."""
-    if not ok.all():
-        print(f"  {int((~ok).sum())} rows the geometry cannot reach: rows "
-              + ", ".join(str(r) for r in rows[~ok][:20]))  # fmt: skip
+    _print_verification(ver, rows, "  ")
+    if nominal is not None:
+        print(f"nominal {args.nominal} on {ver.nominal.valid.sum()} of {len(rows)} "
+              "configurations:")  # fmt: skip
+        _print_verification(ver.nominal, rows, "  ")
+    if not ver.valid.all():
+        print(f"  {int((~ver.valid).sum())} rows the geometry cannot reach: rows "
+              + ", ".join(str(r) for r in rows[~ver.valid][:20]))  # fmt: skip
     if out is not None:
         atomic_write_text(out, json.dumps(report, indent=2, allow_nan=False) + "\n")
         print(f"wrote {out}")
+    clock.lap("write the results")
+    if report_dir is not None:
+        _write_report(args, ver, report_dir, clock.stages, rows=rows)
     return 0
 
 
-def _verify_partial(args, out, geometry, instrument, kind) -> int:
-    """Verify an output-error calibration on held-back target points or distances: the
-    instrument model (targets, tracker frame, pivot and tool point) is the calibration's own
-    where its JSON has it, else the files' (`--targets`, `--world-to-base`,
-    `--distance-setup`)."""
+def _partial_verification_data(args, instrument, kind):
+    """Held-back target points or distances and the instrument to score them with: the
+    calibration's own (targets, tracker frame, pivot and tool point) where its JSON has it,
+    else the files' (`--targets`, `--world-to-base`, `--distance-setup`)."""
     transform = load_transform(args.world_to_base, args.units) if args.world_to_base else None
     if kind == "distances":
         if "pivot" in instrument:
@@ -676,40 +715,66 @@ def _verify_partial(args, out, geometry, instrument, kind) -> int:
                              f"(or a geometry JSON with a pivot and tool: {args.geometry} has "
                              "none)")  # fmt: skip
         campaign = read_partial(args.measurements, units=args.units)
+        return campaign.measurements, campaign.rows, {"distance_setup": setup}
+    targets = instrument["targets"]
+    # the points stay in their frame; predictions are mapped into it
+    campaign = read_partial(args.measurements, units=args.units, targets=len(targets))
+    return campaign.measurements, campaign.rows, {
+        "targets": targets, "world_to_base": instrument.get("world_to_base", transform)}
+
+
+def _verification_dict(ver: Verification, rows: np.ndarray, fixed) -> dict:
+    """The `verify --output` JSON."""
+    stats = ver.stats()
+    if ver.kind == "poses":
+        report = {
+            "units": "m, rad", "rows": int(len(rows)),
+            "unreachable_rows": [int(r) for r in rows[~ver.valid]],
+            "position_m": stats["error_m"], "rotation_rad": stats["rotation_rad"],
+            "per_row": [{"row": int(r), "fixed_leg": int(f), "position_m": _finite(p),
+                         "rotation_rad": _finite(q)}
+                        for r, f, p, q in zip(rows, fixed, ver.error_m, ver.rotation_rad)],
+        }  # fmt: skip
     else:
-        targets = instrument["targets"]
-        world = instrument.get("world_to_base", transform)
-        # the points stay in their frame; predictions are mapped into it
-        campaign = read_partial(args.measurements, units=args.units, targets=len(targets))
-    m = campaign.measurements
-    fk = forward_kinematics(geometry, jnp.asarray(m.commands))
-    ok = np.asarray(fk.valid)
-    rot, trans = np.asarray(fk.rotation), np.asarray(fk.translation)
-    if kind == "distances":
-        err = np.abs(measured_distances(setup, rot, trans) - np.asarray(m.distances))
-        what = "distance error"
-    else:
-        pred = target_points(targets, rot, trans)
-        if world is not None:  # {B} -> {W}: x_W = Rᵀ (x_B - t)
-            pred = (pred - world[1]) @ world[0]
-        err = np.linalg.norm(pred - np.asarray(m.points), axis=-1).max(axis=1)
-        what = "target position error (worst target of the row)"
-    rows = campaign.rows
-    _check_reached(args, ok)
-    stats = _error_stats(err[ok])
-    report = {
-        "units": "m",
-        "measurement": kind,
-        "rows": int(len(rows)),
-        "unreachable_rows": [int(r) for r in rows[~ok]],
-        "error_m": stats,
-        "per_row": [{"row": int(r), "error_m": _finite(v)} for r, v in zip(rows, err)],
-    }
-    print(f"verified {args.geometry} on {ok.sum()} of {len(rows)} configurations of "
-          f"{args.measurements}")  # fmt: skip
-    print(f"  {what}: mean {stats['mean']:.3g} m, RMS {stats['rms']:.3g} m, "
-          f"95 % {stats['p95']:.3g} m, max {stats['max']:.3g} m")  # fmt: skip
-    return _finish_verify(out, report, rows, ok)
+        report = {
+            "units": "m", "measurement": ver.kind, "rows": int(len(rows)),
+            "unreachable_rows": [int(r) for r in rows[~ver.valid]], "error_m": stats["error_m"],
+            "per_row": [{"row": int(r), "error_m": _finite(v)} for r, v in zip(rows, ver.error_m)],
+        }  # fmt: skip
+    if ver.nominal is not None:  # the same keys as the calibrated geometry's
+        n = ver.nominal.stats()
+        report["nominal"] = {"unreachable_rows": [int(r) for r in rows[~ver.nominal.valid]]}
+        if ver.kind == "poses":
+            report["nominal"].update(position_m=n["error_m"], rotation_rad=n["rotation_rad"])
+        else:
+            report["nominal"]["error_m"] = n["error_m"]
+    return report
+
+
+def _print_verification(ver: Verification, rows: np.ndarray, indent: str) -> None:
+    stats = ver.stats()
+    p = stats["error_m"]
+    if p["mean"] is None:
+        print(f"{indent}no row reached")
+        return
+    label = "position error:   " if ver.kind == "poses" else f"{ver.quantity}:"
+    print(f"{indent}{label} mean {p['mean']:.3g} m, RMS {p['rms']:.3g} m, "
+          f"95 % {p['p95']:.3g} m, max {p['max']:.3g} m")  # fmt: skip
+    if ver.rotation_rad is not None:
+        q = stats["rotation_rad"]
+        print(f"{indent}orientation error: mean {q['mean']:.3g} rad, RMS {q['rms']:.3g} rad, "
+              f"95 % {q['p95']:.3g} rad, max {q['max']:.3g} rad")  # fmt: skip
+    worst = np.argsort(np.where(ver.valid, ver.error_m, -np.inf))[::-1][:5]
+    print(f"{indent}worst rows ({'position' if ver.kind == 'poses' else 'error'}): "
+          + ", ".join(f"row {rows[i]} {ver.error_m[i]:.3g} m" for i in worst if ver.valid[i]))
+
+
+def _check_reached(args, ok: np.ndarray) -> None:
+    if not ok.any():
+        raise InputError(
+            f"{args.measurements}: the geometry {args.geometry} reaches none of the measured "
+            "configurations (wrong frame or units?)"
+        )
 
 
 def cmd_simulate(args) -> int:
@@ -1003,6 +1068,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimate-targets", action="store_true",
                    help="output-error: estimate the targets (or the pivot and tool point) "
                    "too; the file's values are first guesses")  # fmt: skip
+    p.add_argument("--report", metavar="DIR",
+                   help="write an HTML report (DIR/index.html, its PNG figures and "
+                   "report.json) of the calibration")  # fmt: skip
     _data_arguments(p)
     p.set_defaults(run=cmd_calibrate)
 
@@ -1014,6 +1082,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distance-setup", metavar="JSON",
                    help="distance instrument setup, for a distance file (default: the "
                    "geometry JSON's pivot and tool)")  # fmt: skip
+    p.add_argument("--nominal", metavar="JSON",
+                   help="nominal geometry JSON, scored beside the calibrated one")
+    p.add_argument("--report", metavar="DIR",
+                   help="write an HTML report (DIR/index.html, its PNG figures and "
+                   "report.json) of the verification")  # fmt: skip
     _data_arguments(p)
     p.set_defaults(run=cmd_verify)
 
@@ -1082,6 +1155,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     use_compilation_cache()
     try:
         return args.run(args)

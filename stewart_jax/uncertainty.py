@@ -68,15 +68,21 @@ def _pose_sensitivity(geometry, lengths, rotation, translation, n=7):
     return -jnp.linalg.solve(f_pose, f_x)
 
 
-def _draws_at(geometry, covariances, commands, rotation, translation, valid, key, samples):
+def _pose_covariances(geometry, big, commands, rotation, translation, valid):
+    """`(k, 6, 6)` pose covariances (δrotation, δt) at k poses from the `(6 n, 6 n)`
+    covariance `big` of the legs' stacked parameters (first order)."""
     safe_r = jnp.where(valid[:, None, None], rotation, jnp.eye(3))
     safe_t = jnp.where(valid[:, None], translation, 0.0)
-    n = covariances.shape[-1]
+    n = big.shape[-1] // 6
     sens = jax.vmap(lambda c, r, t: _pose_sensitivity(geometry, c, r, t, n))(
         commands, safe_r, safe_t
     )
+    return sens @ big @ jnp.swapaxes(sens, -1, -2)
+
+
+def _draws_at(geometry, covariances, commands, rotation, translation, valid, key, samples):
     big = jax.scipy.linalg.block_diag(*covariances)  # (6 n, 6 n), legs independent
-    pose_cov = sens @ big @ jnp.swapaxes(sens, -1, -2)  # (k, 6, 6)
+    pose_cov = _pose_covariances(geometry, big, commands, rotation, translation, valid)
     z = jax.random.normal(key, (samples, 6))
     chol = jnp.linalg.cholesky(pose_cov + 1e-30 * jnp.eye(6))
     draws = jnp.einsum("kij,sj->ksi", chol, z)  # (k, samples, 6)
@@ -141,3 +147,32 @@ def predicted_pose_error(
         "rot_err_mean_rad": float(rot.mean()),
         "rot_err_p95_rad": float(np.percentile(rot, 95)),
     }
+
+
+@jax.jit
+def _pose_error_rms(geometry, big, rotation, translation):
+    commands = inverse_kinematics(geometry, rotation, translation)
+    valid = jnp.all(jnp.isfinite(commands), axis=-1)
+    cov = _pose_covariances(geometry, big, commands, rotation, translation, valid)
+    rot = jnp.sqrt(jnp.trace(cov[:, :3, :3], axis1=-2, axis2=-1))
+    pos = jnp.sqrt(jnp.trace(cov[:, 3:, 3:], axis1=-2, axis2=-1))
+    return jnp.where(valid, pos, jnp.nan), jnp.where(valid, rot, jnp.nan)
+
+
+def pose_error_rms(
+    geometry: Geometry, covariance: Array, rotation: Array, translation: Array
+) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted RMS position error (m) and RMS orientation error (rad) `(k,)` of the plate
+    at k desired poses `(rotation (k, 3, 3), translation (k, 3))` commanded through the
+    identified `geometry` (accuracy compensation, problem 4), from its parameter covariance:
+    per leg `(6, n, n)` (legs independent, `Calibration.covariance`) or `(6 n, 6 n)` over
+    the legs' stacked `[b, p, Δl(, s)]` (cross-leg terms, e.g. the output-error method's
+    geometric block). First order and deterministic: `sqrt(trace)` of the position and
+    orientation blocks of the propagated pose covariance (RMS of the error norm; the mean
+    of `predicted_pose_error` is a little smaller)."""
+    covariance = np.asarray(covariance, np.float64)
+    if covariance.ndim == 3:
+        covariance = np.asarray(jax.scipy.linalg.block_diag(*covariance))
+    pos, rot = _pose_error_rms(geometry, covariance, np.asarray(rotation, np.float64),
+                               np.asarray(translation, np.float64))  # fmt: skip
+    return np.asarray(pos), np.asarray(rot)

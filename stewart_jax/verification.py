@@ -10,12 +10,15 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from .batching import vmap_leading
 from .geometry import Geometry
 from .kinematics import ANY_MODE, WorkingMode, forward_kinematics
+from .measurement import DistanceMeasurements, PointMeasurements, measured_distances
 from .rotations import rotation_angle
+from .tracker import target_points
 
 
 @jax.tree_util.register_dataclass
@@ -95,3 +98,111 @@ def verification_residuals(
         rotation_rad=jnp.where(fk.valid, angle, nan),
         valid=fk.valid,
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class Verification:
+    """Result of `verify`: how far held-back measurements are from where a geometry puts
+    the plate (numpy arrays, one entry per measurement row).
+
+    Attributes:
+        kind: "poses", "points" or "distances".
+        error_m: `(N,)` metres: the plate position error (poses), the worst target's
+            position error of the row (points) or the absolute distance error (distances);
+            NaN where the geometry cannot reach the row's readings.
+        rotation_rad: `(N,)` orientation error (poses), else None.
+        valid: `(N,)` FK of the geometry reached the row.
+        quantity: what `error_m` measures, in words.
+        nominal: the same for a second geometry (the nominal, uncalibrated), or None.
+    """
+
+    kind: str
+    error_m: np.ndarray
+    rotation_rad: np.ndarray | None
+    valid: np.ndarray
+    quantity: str
+    nominal: "Verification | None" = None
+
+    def stats(self) -> dict:
+        """Mean, RMS, 95th percentile and maximum over the reached rows of the position
+        error (`"error_m"`) and, for poses, of the orientation error (`"rotation_rad"`)."""
+        out = {"error_m": _stats(self.error_m[self.valid])}
+        if self.rotation_rad is not None:
+            out["rotation_rad"] = _stats(self.rotation_rad[self.valid])
+        return out
+
+
+def _stats(x: np.ndarray) -> dict:
+    if not len(x):
+        return {"mean": None, "rms": None, "p95": None, "max": None}
+    return {"mean": float(x.mean()), "rms": float(np.sqrt(np.mean(x**2))),
+            "p95": float(np.percentile(x, 95)), "max": float(x.max())}  # fmt: skip
+
+
+QUANTITIES = {
+    "poses": "plate position error",
+    "points": "target position error (worst target of the row)",
+    "distances": "distance error",
+}
+
+
+def verify(
+    geometry: Geometry,
+    measurements,
+    *,
+    targets: np.ndarray | None = None,
+    world_to_base: tuple[np.ndarray, np.ndarray] | None = None,
+    distance_setup=None,
+    nominal: Geometry | None = None,
+) -> Verification:
+    """Score `geometry` on held-back measured configurations (section 4.2, on measurements):
+    FK of the geometry at each row's leg readings, compared with what was measured.
+
+    Args:
+        geometry: the calibrated geometry, in the frame of the measurements.
+        measurements: `Measurements` (full poses: FK continued from each measured pose, any
+            frame), `PointMeasurements` (target points; FK from the home pose) or
+            `DistanceMeasurements`.
+        targets: `(K, 3)` the targets in {P}, metres, for point measurements.
+        world_to_base: `(R, t)` {W} -> {B} for point measurements taken in a tracker frame
+            {W} (the predictions are mapped into {W}), or None when they are in {B}.
+        distance_setup: the pivot and tool point, for distance measurements.
+        nominal: a second geometry scored the same way (`Verification.nominal`), to show
+            what the calibration gained.
+    Returns:
+        `Verification`.
+    """
+    if isinstance(measurements, PointMeasurements):
+        kind = "points"
+        if targets is None:
+            raise ValueError("verify: point measurements need the targets (K, 3) in {P}")
+    elif isinstance(measurements, DistanceMeasurements):
+        kind = "distances"
+        if distance_setup is None:
+            raise ValueError("verify: distance measurements need the distance setup")
+    else:
+        kind = "poses"
+    m = measurements
+    if kind == "poses":
+        e = verification_residuals(geometry, m.commands, m.rotation, m.translation)
+        ok = np.asarray(e.valid)
+        err, rot = np.asarray(e.position_m), np.asarray(e.rotation_rad)
+    else:
+        fk = forward_kinematics(geometry, jnp.asarray(m.commands))
+        ok = np.asarray(fk.valid)
+        r, t = np.asarray(fk.rotation), np.asarray(fk.translation)
+        rot = None
+        if kind == "distances":
+            err = np.abs(measured_distances(distance_setup, r, t) - np.asarray(m.distances))
+        else:
+            pred = target_points(np.asarray(targets), r, t)
+            if world_to_base is not None:  # {B} -> {W}: x_W = Rᵀ (x_B - t)
+                pred = (pred - world_to_base[1]) @ world_to_base[0]
+            err = np.linalg.norm(pred - np.asarray(m.points), axis=-1).max(axis=1)
+        err = np.where(ok, err, np.nan)
+    base = None
+    if nominal is not None:
+        base = verify(geometry=nominal, measurements=m, targets=targets,
+                      world_to_base=world_to_base, distance_setup=distance_setup)  # fmt: skip
+    return Verification(kind=kind, error_m=err, rotation_rad=rot, valid=ok,
+                        quantity=QUANTITIES[kind], nominal=base)  # fmt: skip
