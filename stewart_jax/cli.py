@@ -431,7 +431,11 @@ def cmd_calibrate(args) -> int:
         print(_comparison_text(comparison, args.leg_scale))
     print(f"wrote {out}")
     if report_dir is not None:
-        timings = {**clock.stages, **{f"  of which {k}": v for k, v in cal.timings_s.items()}}
+        timings = {}
+        for stage, seconds in clock.stages.items():  # calibrate's own stages under it
+            timings[stage] = seconds
+            if stage.startswith("calibrate"):
+                timings.update({f"calibrate, of which: {k}": v for k, v in cal.timings_s.items()})
         extra = [] if comparison is None else [comparison["verdict"]]
         if campaign.fit_rms_m is not None:
             level = "warning" if campaign.rejected_rows else "note"
