@@ -8,6 +8,7 @@ show.
 import numpy as np
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
+from matplotlib.ticker import NullLocator
 
 OUTLIER = "#d62728"
 REJECTED = "0.45"
@@ -18,11 +19,13 @@ def _arr(values) -> np.ndarray:
     return np.array([np.nan if v is None else v for v in values], np.float64)
 
 
-def _symlog_if_wide(ax, values, floor):
-    """A symmetric log axis when the values span more than two decades above `floor`."""
+def _symlog_if_wide(ax, values, limit):
+    """A symmetric log axis, linear inside ±`limit` (the outlier threshold), when values
+    reach more than ten times beyond it."""
     big = np.nanmax(np.abs(values)) if np.isfinite(values).any() else 0.0
-    if floor > 0 and big > 100 * floor:
-        ax.set_yscale("symlog", linthresh=floor)
+    if limit > 0 and big > 10 * limit:
+        ax.set_yscale("symlog", linthresh=limit, linscale=2.0)
+        ax.yaxis.set_minor_locator(NullLocator())
 
 
 def residuals(data: dict) -> Figure:
@@ -47,7 +50,7 @@ def residuals(data: dict) -> Figure:
                            label=f"±{res['threshold']:g} robust std" if s > 0 else None)
         if p["signed"]:
             ax.axhline(0, color="0.7", lw=0.6)
-            _symlog_if_wide(ax, v, (lim or 0) / res["threshold"])
+            _symlog_if_wide(ax, v, lim or 0)
         elif np.nanmax(v) > 100 * max(np.nanmin(v[v > 0]) if (v > 0).any() else 1, 1e-300):
             ax.set_yscale("log")
         for mask, color, mark, label in ((marked, OUTLIER, "o", "suspected outlier"),
