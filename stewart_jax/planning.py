@@ -604,18 +604,20 @@ def _optimizer(learning_rate, steps):
 @functools.partial(
     jax.jit,
     static_argnames=("layout_key", "method", "objective", "constraints", "learning_rate",
-                     "total_steps", "steps"),
+                     "total_steps", "chunk"),
 )  # fmt: skip
 def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout_key, method, objective,
-               constraints, learning_rate, total_steps, steps):  # fmt: skip
-    """`steps` projected Adam steps of one restart; every iterate stays feasible."""
+               constraints, learning_rate, total_steps, chunk, steps):  # fmt: skip
+    """`steps` (traced, at most `chunk`) projected Adam steps of one restart; every iterate
+    stays feasible. The scan has the static length `chunk` and leaves the state unchanged
+    after `steps`, so a last, shorter chunk does not compile a second program."""
     layout = np.asarray(layout_key)
     optimizer = _optimizer(learning_rate, total_steps)
     lo, hi = constraints.box
     value_and_grad = jax.value_and_grad(_penalised, has_aux=True)
     onehot = layout[:, None] == np.arange(1, 7)
 
-    def step(carry, _):
+    def step(carry, active):
         commands, opt_state, moved = carry
         (_, scaled), grad = value_and_grad(commands, nominal, layout, method, objective,
                                            noise, sensitivity, constraints)  # fmt: skip
@@ -635,11 +637,12 @@ def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout_key, met
             new = jnp.where(taken[layout - 1][:, None], by_group, by_row)
         else:
             ((new, _),) = _backtrack(nominal, commands, [delta], [rows], constraints)
-        moved = moved + jnp.mean(jnp.any(new != commands, axis=-1))
-        return (new, opt_state, moved), scaled
+        new_moved = moved + jnp.mean(jnp.any(new != commands, axis=-1))
+        out = (new, opt_state, new_moved)
+        return jax.tree.map(lambda a, b: jnp.where(active, a, b), out, carry), scaled
 
     (commands, opt_state, moved), trace = jax.lax.scan(
-        step, (commands, opt_state, jnp.zeros(())), None, length=steps
+        step, (commands, opt_state, jnp.zeros(())), jnp.arange(chunk) < steps
     )
     return commands, opt_state, trace, moved
 
@@ -713,6 +716,7 @@ def design(
                 constraints,
                 learning_rate,
                 steps,
+                chunk,
                 n,
             )  # fmt: skip
         )(commands, opt_state)
@@ -722,14 +726,18 @@ def design(
         while done < steps:
             n = min(chunk, steps - done)
             commands, opt_state, values, m = run(commands, opt_state, n)
-            trace.append(np.asarray(values).T)
+            trace.append(np.asarray(values).T[:n])
             moved += np.asarray(m)
             done += n
             bar.update(n)
-    final = np.asarray(_scaled_values(commands, nominal, layout_key, method, objective, noise,
-                                      sensitivity))  # fmt: skip
+    # the final objective of each restart through the one compiled `_values_jit` (also used
+    # for the reported values), not a second, vmapped program
+    final = np.array([float(_scaled(objective, _values_dict(
+        nominal, c, layout_key, method, noise, sensitivity)[objective])) for c in commands])
     trace = np.concatenate(trace + [final[None]], axis=0)
-    rows_ok = np.asarray(jax.vmap(lambda c: feasible(nominal, c, constraints))(commands))
+    # the random starts' compiled feasibility shape: no second compile
+    rows_ok = _feasible_rows(nominal, np.asarray(commands).reshape(-1, 6), constraints)
+    rows_ok = rows_ok.reshape(restarts, -1)
     score = np.where(rows_ok.all(axis=1) & np.isfinite(final), final, np.inf)
     if not np.isfinite(score).any():
         raise RuntimeError("no restart ended feasible (a bug: every iterate stays feasible)")
@@ -747,16 +755,6 @@ def design(
         restart=best,
         feasible_share=moved / steps,
     )
-
-
-@functools.partial(jax.jit, static_argnames=("layout_key", "method", "objective"))
-def _scaled_values(commands, nominal, layout_key, method, objective, noise, sensitivity):
-    layout = np.asarray(layout_key)
-    return jax.vmap(
-        lambda c: _scaled(
-            objective, objective_values(nominal, c, layout, method, noise, sensitivity)[objective]
-        )  # fmt: skip
-    )(commands)
 
 
 @functools.partial(jax.jit, static_argnames=("layout_key", "method"))
