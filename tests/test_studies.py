@@ -87,11 +87,17 @@ def test_unreachable_campaigns_are_counted(paper):
 
 
 def test_study_chunks_do_not_change_results(paper, batch):
-    keys, out = batch
-    del keys
-    a = run_study(jax.random.PRNGKey(5), paper, POINTS[:1], 6, chunk=4)
-    b = run_study(jax.random.PRNGKey(5), paper, POINTS[:1], 6, chunk=6)
-    np.testing.assert_allclose(a.parameters_m, b.parameters_m, rtol=0, atol=1e-12)
+    # 9 trials in chunks of 8 (the last, of 1 trial, padded to 8) and of 1: the shapes that
+    # `batch` and `trial` compiled, so no new compile
+    a = run_study(jax.random.PRNGKey(5), paper, POINTS, TRIALS + 1, chunk=TRIALS)
+    b = run_study(jax.random.PRNGKey(5), paper, POINTS, TRIALS + 1, chunk=1)
+    assert a.valid.shape == (TRIALS + 1, len(POINTS))
+    np.testing.assert_array_equal(a.valid, b.valid)
+    ok = a.valid  # rank-deficient (m = 6) solutions are not unique: not compared
+    assert ok[:, :3].all()
+    for name in ("parameters_m", "pos_err_mean_m", "rot_err_mean_rad"):
+        np.testing.assert_allclose(getattr(a, name)[ok], getattr(b, name)[ok], rtol=0,
+                                   atol=1e-12, err_msg=name)  # fmt: skip
 
 
 SHARDING_SCRIPT = textwrap.dedent(
