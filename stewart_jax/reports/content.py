@@ -87,9 +87,9 @@ def _parameters(leg, names, nominal, value, std, scale, std_limits, relative_lim
         limit = std_limits[_unit(name)]
         reasons = []
         if sd > limit:
-            reasons.append(f"std {sd:.2g} {_unit(name)} > {limit:g}")
+            reasons.append(f"std {sd:.3g} {_unit(name)} > {limit:g}")
         if rel > relative_limit:
-            reasons.append(f"relative std {rel:.2g} > {relative_limit:g}")
+            reasons.append(f"relative std {rel:.3g} > {relative_limit:g}")
         out.append({
             "name": leg_parameter_name(leg, name),
             "unit": _unit(name),
@@ -363,6 +363,9 @@ def _verdicts(cal, legs, rows, rows_used):
                             "given pose noise: normalised chi-square " + ", ".join(
                                 f"leg {i + 1} {cal.chi_square[i]:.3g}" for i in bad)
                             + f" outside {lo:.3g}-{hi:.3g} (99 %)"})  # fmt: skip
+        cv = cal.cross_validation
+        if cv is not None and "skipped" in cv:
+            out.append({"level": "note", "text": f"cross-validation skipped: {cv['skipped']}"})
         ill = np.flatnonzero(cal.lift_condition >= LIFT_CONDITION_LIMIT)
         if ill.size:
             out.append({"level": "warning", "text": "closed-form start ill-conditioned for legs "
@@ -370,12 +373,12 @@ def _verdicts(cal, legs, rows, rows_used):
     for u in getattr(cal, "unusable", ()):
         out.append({"level": "warning", "text": f"row {int(rows[u])} not used: the nominal's "
                     "forward kinematics has no solution at its readings"})  # fmt: skip
-    if not out:
+    if not any(v["level"] in ("problem", "warning") for v in out):
         what = ("every leg converged and is well determined" if isinstance(cal, Calibration)
                 else "the fit converged and every parameter combination beyond the frame "
                 "gauge is determined")  # fmt: skip
-        out.append({"level": "ok", "text": f"{what}; no suspected outlier rows (threshold "
-                    f"{cal.outlier_threshold:g} robust std)"})  # fmt: skip
+        out.insert(0, {"level": "ok", "text": f"{what}; no suspected outlier rows (threshold "
+                       f"{cal.outlier_threshold:g} robust std)"})  # fmt: skip
     return out
 
 
