@@ -1,24 +1,19 @@
-"""The notebooks run top to bottom (they import the package and define no API)."""
+"""The notebooks run top to bottom (they import the package and define no API). The two
+heaviest notebooks have files of their own (test_notebook_design.py,
+test_notebook_partial.py), so the test workers share the notebooks' time evenly."""
 
-from pathlib import Path
-
-import nbformat
 import pytest
-from nbclient import NotebookClient
 
-NOTEBOOKS = sorted((Path(__file__).parents[1] / "notebooks").glob("*.ipynb"))
+from tests.notebooks import NOTEBOOKS, run_notebook
+
+HEAVY = ("03_configuration_design.ipynb", "04_partial_measurements.ipynb")
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [p for p in NOTEBOOKS if p.name not in HEAVY],
+                         ids=lambda p: p.name)  # fmt: skip
 def test_notebook_runs(path, monkeypatch):
-    monkeypatch.setenv("STEWART_JAX_NOTEBOOK_TRIALS", "32")  # --quick-sized studies
-    nb = nbformat.read(path, as_version=4)
-    NotebookClient(nb, timeout=300, kernel_name="python3").execute()
-    errors = [
-        o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"
-    ]
-    assert not errors
+    run_notebook(path, monkeypatch)
 
 
 def test_there_are_notebooks():
-    assert NOTEBOOKS
+    assert NOTEBOOKS and all(any(p.name == h for p in NOTEBOOKS) for h in HEAVY)
