@@ -32,6 +32,7 @@ from .io import (
     UNITS,
     InputError,
     atomic_write_text,
+    check_output_directory,
     load_distance_setup,
     load_geometry,
     load_instrument,
@@ -63,7 +64,7 @@ from .measurement import (
 )
 from .outliers import MAX_REJECT_FRACTION
 from .planning import DESIGN_METHODS, OBJECTIVES, DesignConstraints, design
-from .reports import check_report_directory, report, report_files
+from .reports import report, report_files
 from .tracker import apply_transform, invert_transform, target_points
 from .verification import Verification, verify
 
@@ -86,11 +87,7 @@ def _output_file(path: str, inputs: list[str]) -> Path:
 
 
 def _output_dir(path: str, files: list[str], inputs: list[str]) -> Path:
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a directory")
-    if not out.exists() and not out.parent.is_dir():
-        raise InputError(f"{out}: parent directory {out.parent} does not exist")
+    out = check_output_directory(path)
     for name in files:
         for src in inputs:
             if Path(src).resolve() == (out / name).resolve():
@@ -104,8 +101,8 @@ def _report_dir(args, kind: str, inputs: list[str]) -> Path | None:
     if not getattr(args, "report", None):
         return None
     try:
-        d = check_report_directory(args.report)
-    except ValueError as e:
+        d = check_output_directory(args.report)
+    except InputError as e:
         raise InputError(f"--report {e}") from None
     outputs = [args.output] if getattr(args, "output", None) else []
     for name in report_files(kind):

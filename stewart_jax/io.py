@@ -681,6 +681,17 @@ def save_plan(fixed_leg: np.ndarray, commands: np.ndarray, path: str | os.PathLi
 # --- writing ----------------------------------------------------------------------------
 
 
+def check_output_directory(path: str | os.PathLike) -> Path:
+    """`path` as a Path when files can be written in it: an existing directory, or a new
+    one whose parent exists; else an `InputError` naming it."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a directory")
+    if not out.exists() and not out.parent.is_dir():
+        raise InputError(f"{out}: parent directory {out.parent} does not exist")
+    return out
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write `text` (UTF-8) to `path` via a temporary file in the same directory and a
     rename."""

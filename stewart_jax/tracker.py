@@ -31,6 +31,16 @@ def target_layout_problem(targets: np.ndarray) -> str | None:
     return None
 
 
+def nearest_rotation(m: np.ndarray) -> np.ndarray:
+    """The rotation nearest to each matrix `(..., 3, 3)` in the Frobenius norm: `U diag(1, 1,
+    d) Vᵀ` of its SVD `U S Vᵀ`, `d = sign det(U Vᵀ)` (a rotation, never a reflection)."""
+    u, _, vt = np.linalg.svd(np.asarray(m, np.float64))
+    d = np.sign(np.linalg.det(u @ vt))
+    fix = np.ones(u.shape[:-1])
+    fix[..., 2] = np.where(d == 0, 1.0, d)
+    return (u * fix[..., None, :]) @ vt
+
+
 def fit_poses(targets: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Least-squares rigid fits `w_k ≈ R p_k + t` of targets `p (k, 3)` in {P} to measured
     points `w (n, k, 3)`, one per row.
@@ -45,12 +55,7 @@ def fit_poses(targets: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.n
     p0 = targets.mean(axis=0)
     w0 = points.mean(axis=1)
     cov = np.einsum("nki,kj->nij", points - w0[:, None], targets - p0)
-    u, _, vt = np.linalg.svd(cov)
-    d = np.sign(np.linalg.det(u @ vt))
-    d = np.where(d == 0, 1.0, d)
-    fix = np.ones((len(points), 3))
-    fix[:, 2] = d
-    rotation = (u * fix[:, None, :]) @ vt
+    rotation = nearest_rotation(cov)
     translation = w0 - rotation @ p0
     residual = points - (np.einsum("nij,kj->nki", rotation, targets) + translation[:, None])
     rms = np.sqrt(np.mean(np.sum(residual**2, axis=-1), axis=-1))

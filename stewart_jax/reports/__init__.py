@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from ..calibration import Calibration
-from ..io import atomic_write_bytes, atomic_write_text
+from ..io import atomic_write_bytes, atomic_write_text, check_output_directory
 from ..output_error import OutputErrorCalibration
 from ..verification import Verification
 from .content import FIGURES, RELATIVE_STD_LIMIT, calibration_content, verification_content
@@ -38,17 +38,6 @@ class Report:
     figures: dict
     html: str
     directory: Path | None = None
-
-
-def check_report_directory(directory) -> Path:
-    """`directory` as a Path when a report can be written there (an existing directory, or a
-    new one whose parent exists); else a `ValueError` naming it."""
-    d = Path(directory)
-    if d.exists() and not d.is_dir():
-        raise ValueError(f"{d}: exists and is not a directory")
-    if not d.exists() and not d.parent.is_dir():
-        raise ValueError(f"{d}: parent directory {d.parent} does not exist")
-    return d
 
 
 def report_files(data_kind: str) -> tuple[str, ...]:
@@ -106,7 +95,7 @@ def report(
     from .figures import DRAW  # matplotlib: imported when a report is made
 
     if directory is not None:
-        directory = check_report_directory(directory)
+        directory = check_output_directory(directory)
     if isinstance(result, Verification):
         data = verification_content(result, rows=rows)
         page = verification_page

@@ -16,7 +16,9 @@ from ..geometry import PARAMETER_NAMES, Geometry, actual_lengths, joint_paramete
 from ..joint import residual_std
 from ..kinematics import forward_kinematics, inverse_kinematics
 from ..measurement import Measurements
+from ..outliers import robust_std
 from ..output_error import OutputErrorCalibration
+from ..tracker import nearest_rotation
 from ..uncertainty import pose_error_rms
 from ..verification import Verification
 
@@ -134,11 +136,6 @@ def _rows_of(rows, n):
     return rows, "row of the CSV file"
 
 
-def _mean_rotation(rotation):
-    u, _, vt = np.linalg.svd(np.mean(rotation, axis=0))
-    return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-
-
 def _slice_frame(geometry, translation):
     """`(origin, axes (3, 3) rows x, y, normal, label)` of the plane of the pose error map:
     the base frame when the base joints lie in (about) its xy-plane, else the plane of the
@@ -181,7 +178,7 @@ def pose_error_map(geometry: Geometry, covariance, measurements, points: int = M
     where = origin + grid @ axes
     # {B}: the home orientation R = I (the slice axes); a tracker frame has no home
     # orientation to name, so the mean measured one
-    r0 = axes.T if frame.startswith("base") else _mean_rotation(rot)
+    r0 = axes.T if frame.startswith("base") else nearest_rotation(np.mean(rot, axis=0))
     rs = np.broadcast_to(r0, (len(where), 3, 3))
     pos, ang = pose_error_rms(geometry, covariance, rs, where)
     readings = np.asarray(inverse_kinematics(geometry, rs, where))
@@ -302,8 +299,8 @@ def _residual_panels(cal, measurements, rows_used):
 
 def _outlier_lines(cal, rows, rows_used):
     r = np.asarray(cal.residuals_m, np.float64)
-    med = np.nanmedian(np.where(rows_used[:, None], r, np.nan), axis=0)
-    score = np.abs(r - med) / np.asarray(cal.robust_std_m)
+    std, med = robust_std(r, rows_used)  # the scale the outliers were judged on
+    score = np.abs(r - med) / std
     pose_kind = getattr(cal, "kind", None) == "poses"
     lines = []
     for i in sorted(set(cal.outliers) | set(cal.rejected)):

@@ -51,7 +51,7 @@ def residuals(data: dict) -> Figure:
         if p["signed"]:
             ax.axhline(0, color="0.7", lw=0.6)
             _symlog_if_wide(ax, v, lim or 0)
-        elif np.nanmax(v) > 100 * max(np.nanmin(v[v > 0]) if (v > 0).any() else 1, 1e-300):
+        elif (v > 0).any() and np.nanmax(v) > 100 * np.nanmin(v[v > 0]):
             ax.set_yscale("log")
         for mask, color, mark, label in ((marked, OUTLIER, "o", "suspected outlier"),
                                          (dropped, REJECTED, "x", "rejected")):  # fmt: skip
@@ -222,14 +222,20 @@ def pose_error_map(data: dict) -> Figure | None:
     return fig
 
 
+def _verify_keys(data):
+    """`(key, unit, label)` of the verification errors shown: position, orientation."""
+    keys = [("error_m", "m", data["summary"]["quantity"])]
+    if data["per_row"].get("rotation_rad") is not None:
+        keys.append(("rotation_rad", "rad", "orientation error"))
+    return keys
+
+
 def verify_errors(data: dict) -> Figure:
     """Per row: the verification errors of the calibrated geometry (and of the nominal when
     given), log scale, unreachable rows marked."""
     pr = data["per_row"]
     rows = np.asarray(pr["rows"])
-    keys = [("error_m", "m", data["summary"]["quantity"])]
-    if pr.get("rotation_rad") is not None:
-        keys.append(("rotation_rad", "rad", "orientation error"))
+    keys = _verify_keys(data)
     fig = Figure(figsize=(10, 2.6 * len(keys) + 0.9))
     axes = fig.subplots(len(keys), 1, sharex=True, squeeze=False)[:, 0]
     bad = set(data["unreachable_rows"])
@@ -262,9 +268,7 @@ def verify_errors(data: dict) -> Figure:
 def verify_histogram(data: dict) -> Figure:
     """Histogram of the verification errors (log-spaced bins), calibrated and nominal."""
     pr = data["per_row"]
-    keys = [("error_m", "m", data["summary"]["quantity"])]
-    if pr.get("rotation_rad") is not None:
-        keys.append(("rotation_rad", "rad", "orientation error"))
+    keys = _verify_keys(data)
     fig = Figure(figsize=(5.2 * len(keys), 3.9))
     axes = fig.subplots(1, len(keys), squeeze=False)[0]
     for ax, (key, unit, what) in zip(axes, keys):
