@@ -420,6 +420,56 @@ def _fit_kernel(nominal_x, groups, rows, noise, f_scale_m, *, method, leg_scale,
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class RowLayout:
+    """How a campaign's rows group by fixed leg, known before any data (a static plan of
+    the kernel's inputs): `index (6, M)` the rows of each leg's group in order, padded with
+    any row; `count (6,)` the group sizes. Hashable: it is a static argument."""
+
+    rows: int
+    index: tuple[tuple[int, ...], ...]
+    count: tuple[int, ...]
+
+    @classmethod
+    def of(cls, fixed_leg) -> "RowLayout":
+        """The layout of rows whose fixed legs are `fixed_leg (N,)` (1-6, 0 for none)."""
+        fixed = np.asarray(fixed_leg)
+        member = fixed[None, :] == np.arange(1, 7)[:, None]
+        count = member.sum(axis=-1)
+        size = max(1, int(count.max()))
+        index = np.argsort(~member, axis=-1, kind="stable")[:, :size]
+        return cls(int(fixed.shape[0]), tuple(map(tuple, index.tolist())),
+                   tuple(int(c) for c in count))  # fmt: skip
+
+    def stages(self, method: str, have_nominal: bool = True):
+        """`_stages` for this layout: `(per_leg, lifts, start names)`."""
+        return _stages(method, have_nominal, min(self.count), self.rows)
+
+
+def fit_rows(nominal_x, rotation, translation, commands, used, layout: RowLayout, *, method,
+             leg_scale=False, pose_noise=None, max_iterations=100, stages=None):  # fmt: skip
+    """`calibrate`'s least-squares fit as a traceable function (for studies inside `jit` and
+    `vmap`): rows `rotation (N, 3, 3)`, `translation (N, 3)`, `commands (N, 6)` with the
+    row mask `used (N,)` (unused rows must hold finite values), grouped as `layout` says.
+    The stages `(per_leg, lifts)` follow the layout's full group sizes, as `calibrate` would
+    choose them for a campaign with every row, unless `stages` is given. Returns `{"x": (6,
+    n), "diagnostics", "no_start"}` of the final stage."""
+    per_leg, lifts = stages or layout.stages(method, nominal_x is not None)[:2]
+    index = jnp.asarray(layout.index)
+    slot = jnp.arange(index.shape[1]) < jnp.asarray(layout.count)[:, None]
+    mask = jnp.where(slot, used[index], 0.0)
+    fixed = jnp.take_along_axis(commands[index], jnp.arange(6)[:, None, None], axis=-1)[..., 0]
+    groups = (rotation[index], translation[index], mask, fixed)
+    rows = (rotation, translation, commands, used)
+    noise = None if pose_noise is None else jnp.asarray(pose_noise, jnp.float64)
+    out = _fit_kernel(nominal_x, groups, rows, noise, None, method=method, leg_scale=leg_scale,
+                      loss="linear", max_iterations=max_iterations, per_leg=per_leg,
+                      lifts=lifts)  # fmt: skip
+    fit = out["joint" if method == "joint" else "per_leg"]
+    no_start = jnp.any(jnp.stack([stage["no_start"] for stage in out.values()]))
+    return {"x": fit["x"], "diagnostics": fit["diagnostics"], "no_start": no_start}
+
+
 def _undetermined(svd, names, readings, cov):
     """Per leg, the parameters the data cannot determine or determine poorly, from the
     equilibrated Jacobian's SVD `(singular values (6, n), right vectors (6, n, n))`:

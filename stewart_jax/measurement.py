@@ -445,6 +445,56 @@ def _free_pose_round(key, geometry, centre, half_widths, tilt_rad, span, count, 
     return cmds, rot, t, valid
 
 
+@functools.partial(jax.jit, static_argnames=("count", "max_rounds", "mode"))
+def sample_free_poses(
+    key: Array,
+    geometry: Geometry,
+    count: int,
+    centre: Array,
+    workspace: Array,
+    span: Array,
+    *,
+    max_rounds: int = 64,
+    mode: WorkingMode = WorkingMode(),
+) -> ReachableDraws:
+    """The first `count` valid free poses of `key`'s stream (pure, jit- and vmap-friendly):
+    round r draws `4 count` candidates from `fold_in(key, r)` in `centre ± workspace[:3]`
+    (m) with a rotation vector in the ball of `workspace[3]` (rad), valid as
+    `_free_pose_round` says, until `count` are kept or `max_rounds` have run. Returns
+    `ReachableDraws` with one item (`found`, `drawn` scalars); missing rows are NaN."""
+    batch = 4 * count
+
+    def body(state):
+        r, found, drawn, cmds, rot, trans = state
+        c, R, t, ok = _free_pose_round(jax.random.fold_in(key, r), geometry, centre,
+                                       workspace[:3], workspace[3], span, batch, mode)  # fmt: skip
+        row = found + jnp.cumsum(ok) - 1
+        keep = ok & (row < count)
+        at = jnp.where(keep, row, count)  # out of range: dropped
+        cmds = cmds.at[at].set(c, mode="drop")
+        rot = rot.at[at].set(R, mode="drop")
+        trans = trans.at[at].set(t, mode="drop")
+        new = found + jnp.sum(keep)
+        last = jnp.max(jnp.where(keep, jnp.arange(1, batch + 1), 0))
+        drawn = drawn + jnp.where(new >= count, last, batch)
+        return r + 1, new, drawn, cmds, rot, trans
+
+    def cond(state):
+        return (state[0] < max_rounds) & (state[1] < count)
+
+    nan = jnp.nan
+    init = (0, jnp.asarray(0), jnp.asarray(0), jnp.full((count, 6), nan),
+            jnp.full((count, 3, 3), nan), jnp.full((count, 3), nan))  # fmt: skip
+    _, found, drawn, cmds, rot, trans = jax.lax.while_loop(cond, body, init)
+    return ReachableDraws(cmds, rot, trans, found, drawn)
+
+
+def free_pose_centre(geometry: Geometry, span: tuple[float, float]) -> Array:
+    """The default centre of a free-pose workspace: the home pose (`home_pose`) with every
+    reading at the middle of `span`."""
+    return home_pose(geometry, jnp.full(6, 0.5 * (span[0] + span[1])))[1]
+
+
 def simulate_free_poses(
     key: Array,
     geometry: Geometry,
@@ -484,30 +534,15 @@ def simulate_free_poses(
         raise ValueError(f"workspace: half-widths must be >= 0, got {workspace}")
     span = (float(span[0]), float(span[1]))
     if centre is None:
-        centre = home_pose(geometry, jnp.full(6, 0.5 * (span[0] + span[1])))[1]
+        centre = free_pose_centre(geometry, span)
     centre = jnp.asarray(centre, jnp.float64)
     rot_w, pos_w = noise_half_widths(noise)
-    batch = 4 * count
-    cmds, rots, trans = [], [], []
-    found = drawn = 0
-    for r in range(max_rounds):
-        c, rot, t, ok = _free_pose_round(
-            jax.random.fold_in(key, r), geometry, centre, jnp.array([dx, dy, dz]),
-            jnp.deg2rad(tilt_deg), span, batch, mode,
-        )  # fmt: skip
-        ok = np.asarray(ok)
-        keep = np.flatnonzero(ok)[: count - found]
-        cmds.append(np.asarray(c)[keep])
-        rots.append(np.asarray(rot)[keep])
-        trans.append(np.asarray(t)[keep])
-        found += len(keep)
-        drawn += batch if found < count else int(np.flatnonzero(ok)[len(keep) - 1]) + 1
-        if found >= count:
-            break
-    pad = count - found
-    cmds = np.concatenate(cmds + [np.full((pad, 6), np.nan)])
-    rots = np.concatenate(rots + [np.full((pad, 3, 3), np.nan)])
-    trans = np.concatenate(trans + [np.full((pad, 3), np.nan)])
+    d = sample_free_poses(
+        key, geometry, count, centre, jnp.array([dx, dy, dz, np.deg2rad(tilt_deg)]),
+        jnp.asarray(span), max_rounds=max_rounds, mode=mode,
+    )  # fmt: skip
+    found, drawn = int(d.found), int(d.drawn)
+    cmds, rots, trans = (np.asarray(a) for a in (d.commands, d.rotation, d.translation))
     noisy_r, noisy_t = jax.vmap(lambda k, r, t: add_pose_noise(k, r, t, rot_w, pos_w))(
         jax.random.split(jax.random.fold_in(key, max_rounds), count), rots, trans
     )

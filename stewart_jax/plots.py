@@ -1,7 +1,10 @@
-"""Figures of the paper's simulation study (Figs. 4-6), drawn from a reproduction report.
+"""Figures of the paper's simulation study (Figs. 4-6), drawn from a reproduction report, and
+of a platform study (`stewart-jax study`).
 
 Matplotlib with the non-interactive Agg backend; each function writes one PNG.
 """
+
+from pathlib import Path
 
 import matplotlib
 
@@ -119,3 +122,51 @@ def fig6_configurations(report: dict, path) -> None:
         ax.set_xlabel("configurations per leg, m")
     axes[0].legend(fontsize=8, loc="upper right")
     _save(fig, path)
+
+
+def _band(ax, x, points, key, label, color):
+    st = [p[key] for p in points]
+    mean = np.array([s["mean"] if s["mean"] is not None else np.nan for s in st], float)
+    lo = np.array([s["p5"] if s["p5"] is not None else np.nan for s in st], float)
+    hi = np.array([s["p95"] if s["p95"] is not None else np.nan for s in st], float)
+    ax.fill_between(x, np.maximum(lo, FLOOR), np.maximum(hi, FLOOR), alpha=0.2, color=color)
+    ax.semilogy(x, np.maximum(mean, FLOOR), "o-", color=color, label=label)
+
+
+def study_figures(summary: dict, directory) -> list[str]:
+    """The figures of a platform study (`stewart-jax study`): position and joint errors
+    against the configurations a leg (one line a noise scale) and against the noise scale
+    (one line a configuration count), means with 5-95 % bands; a figure is drawn when its
+    axis has two values or more. Returns the file names written."""
+    pts = summary["points"]
+    configs = sorted({p["configurations"] for p in pts})
+    scales = sorted({p["noise_scale"] for p in pts})
+    written = []
+    panels = (("pos_err_mean_m", "mean position error (m)"),
+              ("param_err_rms_m", "RMS joint-centre error (m)"))  # fmt: skip
+    for name, axis, other, key_x, key_line, fmt in (
+        ("error_vs_configurations.png", configs, scales, "configurations", "noise_scale",
+         "noise x{:g}"),
+        ("error_vs_noise.png", scales, configs, "noise_scale", "configurations", "m = {}"),
+    ):  # fmt: skip
+        if len(axis) < 2:
+            continue
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+        for k, value in enumerate(other):
+            line = sorted((p for p in pts if p[key_line] == value), key=lambda p: p[key_x])
+            x = [p[key_x] for p in line]
+            for ax, (key, _) in zip(axes, panels):
+                _band(ax, x, line, key, fmt.format(value), f"C{k}")
+        for ax, (_, ylabel) in zip(axes, panels):
+            ax.set_ylabel(ylabel)
+            ax.set_xlabel("configurations a leg" if key_x == "configurations" else
+                          f"noise scale (x Table II type {summary['noise']['type']})")  # fmt: skip
+            if key_x == "noise_scale" and min(axis) > 0:
+                ax.set_xscale("log")
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(title="mean, 5-95 % band", fontsize=8)
+        fig.suptitle(f"{summary['nominal']['name']}: {summary['method']} method, "
+                     f"{summary['trials']} trials a point")  # fmt: skip
+        _save(fig, Path(directory) / name)
+        written.append(name)
+    return written

@@ -349,7 +349,8 @@ _SUMMARY_FIELDS = (
 )
 
 
-def _stats(values) -> dict:
+def stats(values) -> dict:
+    """`{"mean", "median", "p5", "p95"}` of the finite `values` (None when there are none)."""
     v = np.asarray(values)
     v = v[np.isfinite(v)]
     if v.size == 0:
@@ -380,12 +381,12 @@ def summarize(results: TrialResults, point: int = 0) -> dict:
         ),
     }
     for name in _SUMMARY_FIELDS:
-        st = _stats(getattr(r, name)[:, point][ok])
+        st = stats(getattr(r, name)[:, point][ok])
         out[name] = st["mean"]
         for k in ("median", "p5", "p95"):
             out[f"{name}_{k}"] = st[k]
     for name in ("nominal_pos_err_mean_m", "nominal_rot_err_mean_rad"):
-        out[name] = _stats(getattr(r, name)[ok])["mean"]
+        out[name] = stats(getattr(r, name)[ok])["mean"]
     out["iterations_median"] = float(np.median(r.iterations[:, point][ok])) if ok.any() else None
     out["condition_number_median"] = (
         float(np.median(r.condition_number[:, point][ok])) if ok.any() else None
