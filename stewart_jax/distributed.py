@@ -208,17 +208,22 @@ class BlockStore:
 # --- blocks over devices and processes --------------------------------------------------
 
 
-def block_function(fn: Callable, block: int) -> Callable:
-    """`fn(keys (block, 2)) -> pytree (block, ...)` for all local devices at once: keys
-    `(k block, 2)` for k local devices, each device computing its own block (`shard_map`,
-    no communication); plain `jit` on one device."""
-    devices = jax.local_devices()
-    if len(devices) == 1:
+def block_function(fn: Callable, devices: int) -> Callable:
+    """`fn(keys (block, 2), *args) -> pytree (block, ...)` jitted for `devices` local
+    devices at once: keys `(devices block, 2)`, each device computing its own block
+    (`shard_map`, no communication; the other arguments replicated); plain `jit` on one
+    device."""
+    if devices == 1:
         return jax.jit(fn)
-    mesh = Mesh(np.array(devices), ("blocks",))
-    spec = PartitionSpec("blocks")
-    # check_vma=False: the solvers start loops from constants (not device-varying)
-    return jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+    mesh = Mesh(np.array(jax.local_devices()[:devices]), ("blocks",))
+
+    def sharded(keys, *args):
+        specs = (PartitionSpec("blocks"),) + (PartitionSpec(),) * len(args)
+        # check_vma=False: the solvers start loops from constants (not device-varying)
+        return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("blocks"),
+                             check_vma=False)(keys, *args)  # fmt: skip
+
+    return jax.jit(sharded)
 
 
 def run_blocks(

@@ -47,6 +47,7 @@ from .measurement import (
     PAPER_FIXED_LENGTH_M,
     PAPER_SPAN_M,
     SLOTS,
+    Measurements,
     campaign_items,
     free_pose_centre,
     sample_free_poses,
@@ -330,11 +331,11 @@ def _complete(used, layout, study):
     return jnp.all(counts >= MIN_CONFIGURATIONS)
 
 
-@functools.partial(jax.jit, static_argnames=("study", "groups"))
-def _calibration_trials(keys, nominal, truths, plan_commands, ms, noises, study, groups):
+def _calibration_trials(keys, nominal, plan_commands, ms, noises, study, groups):
     """`groups`: per static stage configuration, `((per_leg, lifts), layout, point
     indices)`."""
     n = keys.shape[0]
+    truths = _truths(keys, nominal, study)
     split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
     k_campaign, k_noise, k_verify = split[:, 0], split[:, 1], split[:, 2]
     (rot, trans, cmds, available), found, ver = _campaign(
@@ -468,14 +469,27 @@ def calibration_trials(
         if study.campaign == "fixed-leg" and pt.configurations < low:
             raise ValueError(f"{pt.name}: the {study.method} method needs at least {low} "
                              "configurations a leg")  # fmt: skip
-    nominal = as_float64(nominal)
-    keys = jnp.asarray(keys)
-    truths = _truths(keys, nominal, study)
-    plan_commands = jnp.zeros((1, 6)) if plan is None else jnp.asarray(plan[1], jnp.float64)
-    ms = jnp.array([pt.configurations for pt in points])
-    noises = jnp.array([pt.noise for pt in points], jnp.float64)
-    groups = _point_groups(study, points, plan_fixed)
-    return _calibration_trials(keys, nominal, truths, plan_commands, ms, noises, study, groups)
+    fn, args = _trials_call(nominal, points, study, plan, devices=1)
+    return fn(jnp.asarray(keys), *args)
+
+
+def _trials_call(nominal, points, study, plan, devices):
+    """The compiled trials function for `devices` local devices and its arguments after
+    the keys."""
+    plan_fixed = None if plan is None else np.asarray(plan[0])
+    plan_commands = np.zeros((1, 6)) if plan is None else np.asarray(plan[1], np.float64)
+    ms = np.array([pt.configurations for pt in points])
+    noises = np.array([pt.noise for pt in points], np.float64)
+    fn = _compiled_trials(study, _point_groups(study, points, plan_fixed), devices)
+    return fn, (as_float64(nominal), plan_commands, ms, noises)
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled_trials(study, groups, devices):
+    """One jitted trials function per study, point grouping and local device count
+    (cached: a notebook's second study of the same shape does not recompile)."""
+    fn = functools.partial(_calibration_trials, study=study, groups=groups)
+    return block_function(fn, devices)
 
 
 RESULT_FIELDS = tuple(f.name for f in dataclasses.fields(CalibrationTrials))
@@ -520,15 +534,14 @@ def block_computation(key: Array, nominal: Geometry, points: Sequence[StudyPoint
     """`compute(ids)` for `distributed.run_blocks`: the trials of blocks `ids` (one per local
     device) as numpy `{field: (len(ids), block, ...)}`."""
     points = tuple(points)
-
-    def fn(keys):
-        return calibration_trials(keys, nominal, points, study, plan=plan)
-
-    run = block_function(fn, block)
+    if (study.campaign == "plan") != (plan is not None):
+        raise ValueError("a plan campaign needs plan=(fixed_leg, commands), and only it")
+    study.check(None if plan is None else plan[0])
+    run, args = _trials_call(nominal, points, study, plan, jax.local_device_count())
 
     def compute(ids):
         keys = jnp.concatenate([trial_keys(key, b * block, block) for b in ids])
-        out = jax.device_get(run(keys))
+        out = jax.device_get(run(keys, *args))
         return {k: np.asarray(v).reshape((len(ids), block) + v.shape[1:])
                 for k, v in vars(out).items()}  # fmt: skip
 
@@ -623,3 +636,43 @@ def summary_markdown(summary: dict) -> str:
     if summary.get("figures"):
         lines += ["", *[f"![{f}]({f})" for f in summary["figures"]]]
     return "\n".join(lines) + "\n"
+
+
+@functools.partial(jax.jit, static_argnames=("study",))
+def _trial_campaign(keys, truths, plan_commands, m, noise, study):
+    split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
+    (rot, trans, cmds, available), _, _ = _campaign(
+        split[:, 0], split[:, 2], truths, plan_commands, study
+    )
+    rows = rot.shape[1]
+    unit = jax.random.uniform(split[0, 1], (2, rows, 3), minval=-1.0, maxval=1.0)
+    used = available[0]
+    if study.campaign == "fixed-leg":
+        used = used & (jnp.arange(rows) % study.capacity < m)
+    r, t = jax.vmap(lambda w, e, R, T: scaled_pose_noise(w, e, R, T, *noise))(
+        unit[0], unit[1], rot[0], trans[0]
+    )
+    return r, t, cmds[0], used
+
+
+def trial_campaign(key: Array, index: int, nominal: Geometry, point: StudyPoint,
+                   study: CalibrationStudy = CalibrationStudy(), *, plan=None):  # fmt: skip
+    """The true platform and the measured campaign of trial `index` of a study with `key`
+    at `point` (the rows its fit used, in the campaign's order), as `(truth Geometry,
+    Measurements)`: to look at one trial, or to calibrate it with `calibrate`."""
+    nominal = as_float64(nominal)
+    keys = trial_keys(key, index, 1)
+    truths = _truths(keys, nominal, study)
+    plan_commands = jnp.zeros((1, 6)) if plan is None else jnp.asarray(plan[1], jnp.float64)
+    noise = jnp.asarray(point.noise)
+    r, t, c, used = jax.device_get(
+        _trial_campaign(keys, truths, plan_commands, point.configurations, noise, study)
+    )
+    fixed = np.zeros(study.layout(None if plan is None else plan[0]).rows, int)
+    if study.campaign == "fixed-leg":
+        fixed = np.repeat(np.arange(1, 7), study.capacity)
+    elif study.campaign == "plan":
+        fixed = np.asarray(plan[0])
+    keep = np.flatnonzero(used)
+    truth = jax.tree.map(lambda a: np.asarray(a[0]), truths)
+    return truth, Measurements(fixed[keep], c[keep], r[keep], t[keep])
