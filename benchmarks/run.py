@@ -271,6 +271,36 @@ def monte_carlo_row(geometry, trials, baseline_trials):
     }
 
 
+def study_processes_row(trials, chunk):
+    """`stewart-jax study` (m = 18, noise V, joint) in 1 and 2 processes on 127.0.0.1, each
+    a fresh command with the compilation cache off: the steady trials per second after the
+    first round (which compiles), from each run's summary, and the scaling efficiency."""
+    exe = shutil.which("stewart-jax") or str(Path(sys.executable).with_name("stewart-jax"))
+    rates, walls = {}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, STEWART_JAX_NO_CACHE="1")
+        for n in (1, 2):
+            out = Path(tmp) / f"p{n}"
+            cmd = [exe, "study", "--noise", "V", "--configurations", "18", "--trials",
+                   str(trials), "--chunk", str(chunk), "--output-dir", str(out),
+                   "--processes", str(n)]  # fmt: skip
+            walls[n] = _wall(cmd, tmp, env)[0]
+            run = json.loads((out / "summary.json").read_text())["run"]
+            rates[n] = run["steady_trials_per_s"]
+    speedup = rates[2] / rates[1]
+    return {
+        "row": f"stewart-jax study, {trials} trials (m = 18, noise V), 2 processes vs 1",
+        "project_s": 1.0 / rates[2],
+        "project_per_s": rates[2],
+        "compile_s": 0.0,
+        "baselines": {"1 process (per trial)": 1.0 / rates[1]},
+        "speedup": speedup,
+        "efficiency": speedup / 2,
+        "wall_s": walls,
+        "target": f"efficiency {speedup / 2:.0%}",
+    }
+
+
 # --- the public API -----------------------------------------------------------------------
 
 
@@ -473,6 +503,7 @@ def main(argv=None):
                     subset=100 if q else 300)  # fmt: skip
     rows += identification_rows(g, [1000] if q else [1000, 10000], scipy_sets=5 if q else 20)
     rows.append(monte_carlo_row(g, 64 if q else 250, 1 if q else 2))
+    rows.append(study_processes_row(512 if q else 2048, 64))
     if args.suite:
         rows.append(suite_row())
     meta = {
@@ -485,6 +516,9 @@ def main(argv=None):
         "quick": q,
     }
     for r in rows:
+        if "efficiency" in r:  # a measurement, not a target
+            r["target_met"] = None
+            continue
         r["target"], r["target_met"] = _target(r)
     (HERE / "results.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
     lines = [

@@ -1152,6 +1152,14 @@ def _json_clean(x):
     return x
 
 
+def _steady_rate(info, chunk) -> float | None:
+    """Trials a second after the first round (which compiles): a longer study's rate."""
+    later = info["round_s"][1:]
+    if not later:
+        return None
+    return sum(b for b, _ in later) * chunk / sum(t for _, t in later)
+
+
 def cmd_study(args) -> int:
     from .distributed import ENV_COORDINATOR, BlockStore, initialize, launch_local
 
@@ -1232,6 +1240,9 @@ def _run_study(args, setup, store, joined) -> int:
         "chunks_computed": info["blocks_computed"],
         "trials_computed": computed,
         "trials_per_s": computed / elapsed if computed and elapsed > 0 else None,
+        # after the first round (which compiles): the rate a longer study runs at
+        "first_round_s": info["round_s"][0][1] if info["round_s"] else None,
+        "steady_trials_per_s": _steady_rate(info, args.chunk),
         "jax": jax.__version__,
         "stewart_jax": __version__,
         "command": "stewart-jax " + " ".join(args.argv),

@@ -21,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -119,8 +120,6 @@ def launch_local(argv: list[str], processes: int, timeout_s: float | None = None
 
 def _wait_all(children, timeout_s) -> int:
     """Wait for every child; the first non-zero status stops the others."""
-    import time
-
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
     while True:
         codes = [c.poll() for c in children]
@@ -256,8 +255,9 @@ def run_blocks(
     todo = [int(b) for b in np.flatnonzero(~done)]
     width = local * processes
     rounds = -(-len(todo) // width)
-    kept = {}
+    kept, seconds = {}, []
     for r in range(rounds):
+        t0 = time.perf_counter()
         ids = todo[r * width : (r + 1) * width]
         mine = ids[rank * local : (rank + 1) * local]
         mine = (mine + [ids[-1]] * local)[:local]  # a short last round repeats a block
@@ -274,7 +274,9 @@ def run_blocks(
                     store.write(b, arrays)
             if progress is not None:
                 progress(len(ids))
-    info = {"blocks_on_disk": int(done.sum()), "blocks_computed": len(todo), "rounds": rounds}
+        seconds.append((len(ids), time.perf_counter() - t0))
+    info = {"blocks_on_disk": int(done.sum()), "blocks_computed": len(todo), "rounds": rounds,
+            "round_s": seconds}  # fmt: skip
     if store is None and rank == 0 and kept:
         info["results"] = {k: np.concatenate([kept[b][k] for b in sorted(kept)])
                            for k in kept[min(kept)]}  # fmt: skip
