@@ -1,10 +1,19 @@
 import os
 
-import jax
-import numpy as np
-import pytest
+# The suite compiles far more than it computes (most programs run a few times on small
+# data), and LLVM's optimisation passes are most of XLA:CPU's compile time: at level 0 a
+# study trial compiles in 10 s instead of 16 s and runs 1.4x slower. Subprocesses inherit
+# the flag (tests that set XLA_FLAGS for a child append to it), so runs compared bitwise are
+# compiled alike. Users' programs keep XLA's default level.
+_FAST_COMPILE = "--xla_backend_optimization_level=0"
+if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
 
-import stewart_jax as sj
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import stewart_jax as sj  # noqa: E402
 
 # In-process `main()` calls would turn JAX's persistent compilation cache on for the whole
 # test session; writing every test's executables there is slow, and twice a local run

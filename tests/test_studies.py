@@ -120,7 +120,8 @@ SHARDING_SCRIPT = textwrap.dedent(
 
 
 def test_sharded_study_equals_single_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"
+    env = dict(os.environ, XLA_FLAGS=flags)
     run = subprocess.run([sys.executable, "-c", SHARDING_SCRIPT], env=env, capture_output=True,
                          text=True, timeout=600)  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]

@@ -1,14 +1,12 @@
-"""`stewart-jax study`: the same numbers in 1 and 2 processes (JAX distributed on
-127.0.0.1), on 1 and 2 devices, and after an interruption; the files it writes."""
+"""`stewart-jax study`: the same numbers in 1 process on 1 device and in 2 processes
+(JAX distributed on 127.0.0.1) of 2 devices each, and after an interruption; the files it
+writes; the numbers are `calibrate`'s."""
 
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import threading
-import time
 
 import jax
 import numpy as np
@@ -17,6 +15,7 @@ import pytest
 import stewart_jax as sj
 from stewart_jax import platform_study as ps
 from stewart_jax.cli import main
+from stewart_jax.distributed import BlockStore
 from stewart_jax.studies import StudyPoint
 
 ARGS = ["study", "--noise", "V", "--configurations", "8", "10", "--noise-scale", "1", "3",
@@ -57,63 +56,58 @@ def _results(out):
     return {k: v for k, v in s.items() if k != "run"}, s["run"]
 
 
-def _interrupt(out, proc, result):
-    """Kill `proc` (SIGKILL) as soon as its first chunk file is on disk (a thread); then
-    `result["left"]` is the chunk files it left, or `result["error"]` what went wrong."""
-    deadline = time.monotonic() + TIMEOUT_S
-    while not _blocks(out):
-        if proc.poll() is not None:
-            result["error"] = proc.stderr.read().decode()[-2000:]
-            return
-        if time.monotonic() > deadline:
-            result["error"] = "no chunk file in time"
-            return
-        time.sleep(0.005)
-    proc.send_signal(signal.SIGKILL)
-    proc.communicate()
-    result["left"] = len(_blocks(out))
+class _Interrupted(BaseException):
+    pass
 
 
-def test_study_is_the_same_in_processes_devices_and_after_an_interruption(tmp_path, capsys):
-    a, b, two_processes, two_devices = (tmp_path / n for n in ("a", "b", "procs", "devs"))
-    # two processes on 127.0.0.1, and one process with two devices that is killed mid-run
-    procs = _spawn(two_processes, "--processes", "2")
-    devs = _spawn(two_devices, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
-    killed = {}
-    watcher = threading.Thread(target=_interrupt, args=(two_devices, devs, killed))
-    watcher.start()
+def test_study_is_the_same_in_processes_devices_and_after_an_interruption(
+    tmp_path, capsys, monkeypatch
+):
+    a, b, procs_dir, cut = (tmp_path / n for n in ("a", "b", "procs", "cut"))
+    # two processes on 127.0.0.1 with two devices each (shard_map inside each process)
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    procs = _spawn(procs_dir, "--processes", "2", env={"XLA_FLAGS": flags})
     try:
         assert main(ARGS + ["--output-dir", str(a)]) == 0  # one process, one device
         printed = capsys.readouterr().out
-        watcher.join(TIMEOUT_S)
+
+        # interrupted after its second chunk file (as by Ctrl-C), then resumed
+        write = BlockStore.write
+        calls = []
+
+        def write_then_stop(self, block, arrays):
+            write(self, block, arrays)
+            calls.append(block)
+            if len(calls) == 2:
+                raise _Interrupted
+
+        monkeypatch.setattr(BlockStore, "write", write_then_stop)
+        with pytest.raises(_Interrupted):
+            main(ARGS + ["--output-dir", str(cut)])
+        monkeypatch.undo()
+        assert len(_blocks(cut)) == 2 and not (cut / "summary.json").exists()
+        assert main(ARGS + ["--output-dir", str(cut)]) == 0
+        assert f"resumed: 2 of {BLOCKS} chunks were on disk" in capsys.readouterr().out
         procs_out, procs_err = procs.communicate(timeout=TIMEOUT_S)
     finally:
-        for p in (procs, devs):
-            if p.poll() is None:
-                p.kill()
-            p.communicate()
-    assert "error" not in killed, killed.get("error")
-    left = killed["left"]
+        if procs.poll() is None:
+            procs.kill()
+        procs.communicate()
     assert procs.returncode == 0, procs_err.decode()[-2000:]
     results, run = _results(a)
     assert run["processes"] == 1 and run["devices"] == 1 and run["chunks_computed"] == BLOCKS
 
-    # 2 processes: every chunk and every number equal
-    _same_arrays(_arrays(a), _arrays(two_processes))
-    results2, run2 = _results(two_processes)
+    # 2 processes x 2 devices: every chunk and every number equal
+    _same_arrays(_arrays(a), _arrays(procs_dir))
+    results2, run2 = _results(procs_dir)
     assert results2 == results
-    assert run2["processes"] == 2 and run2["devices"] == 2 and run2["distributed"]
-    assert "wrote summary.json" in procs_out.decode()
+    assert run2["processes"] == 2 and run2["devices"] == 4 and run2["local_devices"] == 2
+    assert run2["distributed"] and "wrote summary.json" in procs_out.decode()
 
-    # interrupted on 2 devices, resumed here on 1: the chunks it wrote are this run's
-    assert 0 < left < BLOCKS
-    _same_arrays({k: v for k, v in _arrays(a).items() if k in _arrays(two_devices)},
-                 _arrays(two_devices))  # fmt: skip
-    assert main(ARGS + ["--output-dir", str(two_devices)]) == 0
-    assert f"resumed: {left} of {BLOCKS} chunks were on disk" in capsys.readouterr().out
-    _same_arrays(_arrays(a), _arrays(two_devices))
-    resumed, run3 = _results(two_devices)
-    assert resumed == results and run3["chunks_computed"] == BLOCKS - left
+    # the interrupted run, resumed: the same chunks and numbers
+    _same_arrays(_arrays(a), _arrays(cut))
+    resumed, run3 = _results(cut)
+    assert resumed == results and run3["chunks_computed"] == BLOCKS - 2
 
     # chunks lost (or never written) are computed again, to the same numbers
     shutil.copytree(a, b)
