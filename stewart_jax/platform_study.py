@@ -46,16 +46,12 @@ from .measurement import (
     MIN_SCALE_CONFIGURATIONS,
     PAPER_FIXED_LENGTH_M,
     PAPER_SPAN_M,
-    SLOTS,
     Measurements,
-    campaign_items,
     free_pose_centre,
     sample_free_poses,
-    sample_reachable,
     scaled_pose_noise,
 )
-from .studies import StudyPoint, stats
-from .verification import pose_errors_from
+from .studies import StudyPoint, _sample, stats, verification_errors
 
 CAMPAIGNS = ("fixed-leg", "free", "plan")
 
@@ -252,34 +248,14 @@ def _truths(keys, nominal, study):
 
 
 def _sample_fixed_leg(k_campaign, k_verify, truths, study, campaign):
-    """Fixed-leg groups `(T, 6 capacity)` rows (when `campaign`) and the verification draws,
-    in one sampler call (see `studies._sample`)."""
-    n, cap, v = k_campaign.shape[0], study.capacity, study.verification_poses
-    keys, geo, legs, lengths, need = [k_verify], [jnp.arange(n)], [jnp.full(n, -1)], [
-        jnp.zeros(n)], [jnp.full(n, v)]  # fmt: skip
-    if campaign:
-        item_keys, item_legs, item_lengths = jax.vmap(
-            lambda k: campaign_items(k, jnp.full(6, study.fixed_length_m))
-        )(k_campaign)
-        keys.insert(0, item_keys.reshape(6 * n, -1))
-        geo.insert(0, jnp.repeat(jnp.arange(n), 6))
-        legs.insert(0, item_legs.reshape(-1))
-        lengths.insert(0, item_lengths.reshape(-1))
-        need.insert(0, jnp.full(6 * n, cap))
-    size = max(cap, v) if campaign else v
-    d = sample_reachable(
-        jnp.concatenate(keys), truths, jnp.concatenate(geo), jnp.concatenate(legs),
-        jnp.concatenate(lengths), jnp.concatenate(need), capacity=size,
-        span=tuple(study.span_m), max_draws=study.draws_per_configuration * size, slots=SLOTS,
-        mode=study.mode,
-    )  # fmt: skip
-    ver = jax.tree.map(lambda a: a[-n:] if a.ndim == 1 else a[-n:, :v], d)
+    """Fixed-leg groups `(T, 6 capacity)` rows and their sizes found `(T, 6)` (when
+    `campaign`), and the verification draws, in one sampler call (`studies._sample`)."""
+    rows, ver = _sample(k_campaign, k_verify, truths, study, campaign)
     if not campaign:
         return None, ver
-    rows = jax.tree.map(lambda a: a[: 6 * n] if a.ndim == 1 else a[: 6 * n, :cap], d)
+    n, cap = k_verify.shape[0], study.capacity
     found = rows.found.reshape(n, 6)
-    slot = jnp.arange(cap)
-    available = (slot < found[..., None]).reshape(n, 6 * cap)
+    available = (jnp.arange(cap) < found[..., None]).reshape(n, 6 * cap)
     camp = (
         rows.rotation.reshape(n, 6 * cap, 3, 3),
         rows.translation.reshape(n, 6 * cap, 3),
@@ -334,7 +310,6 @@ def _complete(used, layout, study):
 def _calibration_trials(keys, nominal, plan_commands, ms, noises, study, groups):
     """`groups`: per static stage configuration, `((per_leg, lifts), layout, point
     indices)`."""
-    n = keys.shape[0]
     truths = _truths(keys, nominal, study)
     split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
     k_campaign, k_noise, k_verify = split[:, 0], split[:, 1], split[:, 2]
@@ -388,17 +363,7 @@ def _calibration_trials(keys, nominal, plan_commands, ms, noises, study, groups)
         return jax.tree.map(lambda *a: jnp.concatenate(a, axis=1)[:, inverse], *parts)
 
     x, diag, no_start, used, complete = (cat(p) for p in (xs, diags, no_starts, useds, completes))
-    identified = from_joint_parameters(x)  # (n, P, ...)
-    stacked = jax.tree.map(
-        lambda a, b: jnp.concatenate([a, jnp.broadcast_to(b, (n, 1) + b.shape)], axis=1),
-        identified,
-        jax.tree.map(jnp.asarray, nominal),
-    )
-    err = jax.vmap(
-        lambda r, t, c, g: jax.vmap(lambda gp: pose_errors_from(r, t, gp, c, mode=study.mode))(g)
-    )(ver.rotation, ver.translation, ver.commands, stacked)  # (n, P + 1, V)
-    nominal_err = jax.tree.map(lambda a: a[:, -1], err)
-    err = jax.tree.map(lambda a: a[:, :-1], err)
+    err, nominal_err = verification_errors(ver, from_joint_parameters(x), nominal, study.mode)
     true_x = jnp.concatenate([truths.base, truths.plate], axis=-1)[:, None]  # (n, 1, 6, 6)
     dx = x[..., :6] - true_x
     scale = x[..., 7] if x.shape[-1] == 8 else jnp.zeros(x.shape[:-1])

@@ -106,30 +106,36 @@ class TrialResults:
     leg1_history_rms_m: Array | None = None  # (T, P, max_iterations + 1) when recorded
 
 
-def _sample(k_campaign, k_verify, truths, settings):
+def _sample(k_campaign, k_verify, truths, settings, campaign=True):
     """One sampler call for all of a batch's draws: (trial, leg) campaign items, each
-    `capacity` configurations, then one verification item per trial (free legs)."""
-    n = k_campaign.shape[0]
+    `capacity` configurations (when `campaign`), then one verification item per trial (free
+    legs). Returns `(campaign draws or None, verification draws)`. `settings` is a
+    `StudySettings` or anything with its sampling fields."""
+    n = k_verify.shape[0]
     cap, v = settings.capacity, settings.verification_poses
-    item_keys, legs, lengths = jax.vmap(
-        lambda k: campaign_items(k, jnp.full(6, settings.fixed_length_m))
-    )(k_campaign)
+    keys, geo, legs, lengths, need = [k_verify], [jnp.arange(n)], [jnp.full(n, -1)], [
+        jnp.zeros(n)], [jnp.full(n, v)]  # fmt: skip
+    if campaign:
+        item_keys, item_legs, item_lengths = jax.vmap(
+            lambda k: campaign_items(k, jnp.full(6, settings.fixed_length_m))
+        )(k_campaign)
+        keys.insert(0, item_keys.reshape(6 * n, -1))
+        geo.insert(0, jnp.repeat(jnp.arange(n), 6))
+        legs.insert(0, item_legs.reshape(-1))
+        lengths.insert(0, item_lengths.reshape(-1))
+        need.insert(0, jnp.full(6 * n, cap))
+    size = max(cap, v) if campaign else v
     d = sample_reachable(
-        jnp.concatenate([item_keys.reshape(6 * n, -1), k_verify]),
-        truths,
-        jnp.concatenate([jnp.repeat(jnp.arange(n), 6), jnp.arange(n)]),
-        jnp.concatenate([legs.reshape(-1), jnp.full(n, -1)]),
-        jnp.concatenate([lengths.reshape(-1), jnp.zeros(n)]),
-        jnp.concatenate([jnp.full(6 * n, cap), jnp.full(n, v)]),
-        capacity=max(cap, v),
-        span=settings.span_m,
-        max_draws=settings.draws_per_configuration * max(cap, v),
-        slots=SLOTS,
-        mode=settings.mode,
-    )
-    campaign = jax.tree.map(lambda a: a[: 6 * n] if a.ndim == 1 else a[: 6 * n, :cap], d)
-    verify = jax.tree.map(lambda a: a[6 * n :] if a.ndim == 1 else a[6 * n :, :v], d)
-    return campaign, verify
+        jnp.concatenate(keys), truths, jnp.concatenate(geo), jnp.concatenate(legs),
+        jnp.concatenate(lengths), jnp.concatenate(need), capacity=size,
+        span=tuple(settings.span_m), max_draws=settings.draws_per_configuration * size,
+        slots=SLOTS, mode=settings.mode,
+    )  # fmt: skip
+    verify = jax.tree.map(lambda a: a[-n:] if a.ndim == 1 else a[-n:, :v], d)
+    if not campaign:
+        return None, verify
+    draws = jax.tree.map(lambda a: a[: 6 * n] if a.ndim == 1 else a[: 6 * n, :cap], d)
+    return draws, verify
 
 
 def _identify_point(x0, rot, trans, found, unit_w, unit_e, m, noise, settings, record_history):
@@ -141,6 +147,22 @@ def _identify_point(x0, rot, trans, found, unit_w, unit_e, m, noise, settings, r
     r, t = noisy(unit_w, unit_e, rot, trans)
     fixed = jnp.full((6, cap), settings.fixed_length_m)
     return identify_legs(x0, r, t, mask, fixed, settings.max_iterations, record_history)
+
+
+def verification_errors(ver, identified: Geometry, nominal: Geometry, mode: WorkingMode):
+    """Pose errors `(n, P, V)` of each trial's identified geometries `(n, P, ...)` and
+    `(n, V)` of the nominal on the verification draws `ver` `(n, V)`: FK under each geometry
+    against the true poses the sampler solved (one FK call site for all of them)."""
+    n = ver.found.shape[0]
+    stacked = jax.tree.map(
+        lambda a, b: jnp.concatenate([a, jnp.broadcast_to(b, (n, 1) + b.shape)], axis=1),
+        identified,
+        jax.tree.map(jnp.asarray, nominal),
+    )
+    err = jax.vmap(
+        lambda r, t, c, g: jax.vmap(lambda gp: pose_errors_from(r, t, gp, c, mode=mode))(g)
+    )(ver.rotation, ver.translation, ver.commands, stacked)  # (n, P + 1, V)
+    return jax.tree.map(lambda a: a[:, :-1], err), jax.tree.map(lambda a: a[:, -1], err)
 
 
 @functools.partial(jax.jit, static_argnames=("settings", "record_history"))
@@ -171,18 +193,7 @@ def _run_trials(keys, nominal, truths, ms, noises, settings, record_history):
     x, offsets, diag = jax.vmap(per_trial)(rot, trans, found, unit)  # (n, P, 6, ...)
     identified = Geometry(x[..., :3], x[..., 3:], offsets, jnp.zeros_like(offsets))
 
-    # verification: FK under each point's identified geometry and under the nominal,
-    # against the true poses the sampler solved (one FK call site for all of them)
-    stacked = jax.tree.map(
-        lambda a, b: jnp.concatenate([a, jnp.broadcast_to(b, (n, 1) + b.shape)], axis=1),
-        identified,
-        nominal,
-    )
-    err = jax.vmap(
-        lambda r, t, c, g: jax.vmap(lambda gp: pose_errors_from(r, t, gp, c, mode=settings.mode))(g)
-    )(ver.rotation, ver.translation, ver.commands, stacked)  # (n, P + 1, V)
-    nominal_err = jax.tree.map(lambda a: a[:, -1], err)
-    err = jax.tree.map(lambda a: a[:, :-1], err)
+    err, nominal_err = verification_errors(ver, identified, nominal, settings.mode)
     true_x = jnp.concatenate([truths.base, truths.plate], axis=-1)[:, None]  # (n, 1, 6, 6)
     dx = x - true_x
     campaign_complete = jnp.all(found[:, None, :] >= ms[None, :, None], axis=-1)  # (n, P)

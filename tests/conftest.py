@@ -10,6 +10,16 @@ if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
 
 import jax  # noqa: E402
+
+
+def child_xla_flags(*extra: str) -> str:
+    """`XLA_FLAGS` for a child process: this one's (the fast-compile level), less the
+    scheduler flag that importing stewart_jax added here (the child's import decides it for
+    its own device count), plus `extra`."""
+    mine = [f for f in os.environ.get("XLA_FLAGS", "").split()
+            if "concurrency_optimized_scheduler" not in f]  # fmt: skip
+    return " ".join(mine + list(extra))
+
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 

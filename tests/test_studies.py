@@ -7,6 +7,7 @@ import textwrap
 import jax
 import numpy as np
 import pytest
+from conftest import child_xla_flags
 
 from stewart_jax.cli import main
 from stewart_jax.studies import StudyPoint, StudySettings, run_study, run_trials, summarize, trial
@@ -120,7 +121,7 @@ SHARDING_SCRIPT = textwrap.dedent(
 
 
 def test_sharded_study_equals_single_device():
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"
+    flags = child_xla_flags("--xla_force_host_platform_device_count=4")
     env = dict(os.environ, XLA_FLAGS=flags)
     run = subprocess.run([sys.executable, "-c", SHARDING_SCRIPT], env=env, capture_output=True,
                          text=True, timeout=600)  # fmt: skip

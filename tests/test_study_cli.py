@@ -11,6 +11,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from conftest import child_xla_flags
 
 import stewart_jax as sj
 from stewart_jax import platform_study as ps
@@ -65,7 +66,7 @@ def test_study_is_the_same_in_processes_devices_and_after_an_interruption(
 ):
     a, b, procs_dir, cut = (tmp_path / n for n in ("a", "b", "procs", "cut"))
     # two processes on 127.0.0.1 with two devices each (shard_map inside each process)
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    flags = child_xla_flags("--xla_force_host_platform_device_count=2")
     procs = _spawn(procs_dir, "--processes", "2", env={"XLA_FLAGS": flags})
     try:
         assert main(ARGS + ["--output-dir", str(a)]) == 0  # one process, one device
