@@ -492,9 +492,17 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--suite", action="store_true",
                         help="also time the README's test command (minutes)")
+    parser.add_argument("--only-study", action="store_true",
+                        help="run only the study processes row and update the saved tables")
     args = parser.parse_args(argv)
     g = sj.zhuang_roth_1993()
     q = args.quick
+    if args.only_study:  # one row, merged into the last full run's results
+        saved = json.loads((HERE / "results.json").read_text())
+        row = study_processes_row(512 if q else 2048, 64)
+        rows = [r for r in saved["rows"] if not r["row"].startswith("stewart-jax study")]
+        _write(saved["meta"] | {"study_row_date": time.strftime("%Y-%m-%d")}, rows + [row], q)
+        return
     rows = public_api_rows(g, repeats=5 if q else 20)
     rows.append(batch_row(g, 200 if q else 1000, scipy_sets=4 if q else 10))
     rows.append(cold_start_row())
@@ -515,16 +523,22 @@ def main(argv=None):
         "processor": platform.processor() or platform.machine(),
         "quick": q,
     }
+    _write(meta, rows, q)
+
+
+def _write(meta, rows, q):
     for r in rows:
         if "efficiency" in r:  # a measurement, not a target
             r["target_met"] = None
             continue
         r["target"], r["target_met"] = _target(r)
     (HERE / "results.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+    study = f" (the study row {meta['study_row_date']})" if "study_row_date" in meta else ""
     lines = [
-        f"Measured {meta['date']} on {meta['cores']} {meta['machine']} cores ({meta['device']}),"
-        f" jax {meta['jax']}{' (--quick)' if q else ''}. Times are the best of the repeats"
-        " (their range in brackets); every baseline ran in the same run on the same machine.",
+        f"Measured {meta['date']}{study} on {meta['cores']} {meta['machine']} cores "
+        f"({meta['device']}), jax {meta['jax']}{' (--quick)' if q else ''}. Times are the best "
+        "of the repeats (their range in brackets); every baseline ran in the same run on the "
+        "same machine.",
         "",
         "| benchmark | stewart_jax | per second | compile | baseline | baseline time | ratio "
         "| target | met |",

@@ -6,7 +6,7 @@ import os
 # the flag (tests that set XLA_FLAGS for a child append to it), so runs compared bitwise are
 # compiled alike. Users' programs keep XLA's default level.
 _FAST_COMPILE = "--xla_backend_optimization_level=0"
-if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):  # unless set
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
 
 import jax  # noqa: E402
