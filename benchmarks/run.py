@@ -501,7 +501,8 @@ def main(argv=None):
         saved = json.loads((HERE / "results.json").read_text())
         row = study_processes_row(512 if q else 2048, 64)
         rows = [r for r in saved["rows"] if not r["row"].startswith("stewart-jax study")]
-        _write(saved["meta"] | {"study_row_date": time.strftime("%Y-%m-%d")}, rows + [row], q)
+        meta = saved["meta"] | {"study_row_date": time.strftime("%Y-%m-%d")}
+        _write(meta, rows + [row], meta.get("quick", False))
         return
     rows = public_api_rows(g, repeats=5 if q else 20)
     rows.append(batch_row(g, 200 if q else 1000, scipy_sets=4 if q else 10))
