@@ -445,6 +445,12 @@ class RowLayout:
         """`_stages` for this layout: `(per_leg, lifts, start names)`."""
         return _stages(method, have_nominal, min(self.count), self.rows)
 
+    def group_mask(self, used):
+        """`(6, M)` each group's entries of the row mask `used (N,)` (0 past its size)."""
+        index = jnp.asarray(self.index)
+        slot = jnp.arange(index.shape[1]) < jnp.asarray(self.count)[:, None]
+        return jnp.where(slot, used[index], jnp.zeros((), used.dtype))
+
 
 def fit_rows(nominal_x, rotation, translation, commands, used, layout: RowLayout, *, method,
              leg_scale=False, pose_noise=None, max_iterations=100, stages=None):  # fmt: skip
@@ -456,8 +462,7 @@ def fit_rows(nominal_x, rotation, translation, commands, used, layout: RowLayout
     n), "diagnostics", "no_start"}` of the final stage."""
     per_leg, lifts = stages or layout.stages(method, nominal_x is not None)[:2]
     index = jnp.asarray(layout.index)
-    slot = jnp.arange(index.shape[1]) < jnp.asarray(layout.count)[:, None]
-    mask = jnp.where(slot, used[index], 0.0)
+    mask = layout.group_mask(used)
     fixed = jnp.take_along_axis(commands[index], jnp.arange(6)[:, None, None], axis=-1)[..., 0]
     groups = (rotation[index], translation[index], mask, fixed)
     rows = (rotation, translation, commands, used)

@@ -1192,12 +1192,10 @@ def _run_study(args, setup, store, joined) -> int:
 
     rank = jax.process_index()
     n_blocks = -(-args.trials // args.chunk)
-    done = None
+    done = bar = None
     if rank == 0:
         store.open()
         done = store.done(n_blocks, RESULT_FIELDS)
-    bar = None
-    if rank == 0:
         bar = tqdm(total=args.trials, initial=min(int(done.sum()) * args.chunk, args.trials),
                    unit="trial", desc="study", disable=None)  # fmt: skip
 

@@ -179,19 +179,17 @@ class CalibrationStudy:
         need = MIN_SCALE_CONFIGURATIONS if self.leg_scale else MIN_JOINT_CONFIGURATIONS
         return -(-need // 6)
 
+    def fixed_legs(self, plan_fixed_leg=None) -> np.ndarray:
+        """`(N,)` the fixed leg (1-6, 0 for none) of each campaign row."""
+        if self.campaign == "fixed-leg":
+            return np.repeat(np.arange(1, 7), self.capacity)
+        if self.campaign == "free":
+            return np.zeros(self.free_poses, int)
+        return np.asarray(plan_fixed_leg)
+
     def layout(self, plan_fixed_leg=None) -> RowLayout:
         """The campaign's rows by fixed leg."""
-        if self.campaign == "fixed-leg":
-            return RowLayout.of(np.repeat(np.arange(1, 7), self.capacity))
-        if self.campaign == "free":
-            return RowLayout.of(np.zeros(self.free_poses, int))
-        return RowLayout.of(plan_fixed_leg)
-
-    def rows(self, configurations: int, plan_fixed_leg=None) -> int:
-        """Rows of a point's campaign."""
-        if self.campaign == "fixed-leg":
-            return 6 * configurations
-        return self.layout(plan_fixed_leg).rows
+        return RowLayout.of(self.fixed_legs(plan_fixed_leg))
 
     def stages(self, configurations: int, plan_fixed_leg=None):
         """The fit's stages for a point, as `calibrate` would choose them for that
@@ -247,12 +245,10 @@ def _truths(keys, nominal, study):
     ))(keys)  # fmt: skip
 
 
-def _sample_fixed_leg(k_campaign, k_verify, truths, study, campaign):
-    """Fixed-leg groups `(T, 6 capacity)` rows and their sizes found `(T, 6)` (when
-    `campaign`), and the verification draws, in one sampler call (`studies._sample`)."""
-    rows, ver = _sample(k_campaign, k_verify, truths, study, campaign)
-    if not campaign:
-        return None, ver
+def _sample_fixed_leg(k_campaign, k_verify, truths, study):
+    """Fixed-leg groups `(T, 6 capacity)` rows and their sizes found `(T, 6)`, and the
+    verification draws, in one sampler call (`studies._sample`)."""
+    rows, ver = _sample(k_campaign, k_verify, truths, study)
     n, cap = k_verify.shape[0], study.capacity
     found = rows.found.reshape(n, 6)
     available = (jnp.arange(cap) < found[..., None]).reshape(n, 6 * cap)
@@ -283,17 +279,29 @@ def _campaign(k_campaign, k_verify, truths, plan_commands, study):
     ...)`, its fixed-leg group sizes found `(T, 6)` (fixed-leg) and its verification draws
     `ReachableDraws` `(T, V)`."""
     if study.campaign == "fixed-leg":
-        (rows, found), ver = _sample_fixed_leg(k_campaign, k_verify, truths, study, True)
+        (rows, found), ver = _sample_fixed_leg(k_campaign, k_verify, truths, study)
         return rows, found, ver
     if study.campaign == "free":
         d = _free(k_campaign, truths, study, study.free_poses)
         ver = _free(k_verify, truths, study, study.verification_poses)
         available = jnp.arange(study.free_poses) < d.found[:, None]
         return (d.rotation, d.translation, d.commands, available), None, ver
-    _, ver = _sample_fixed_leg(k_campaign, k_verify, truths, study, False)
+    _, ver = _sample(k_campaign, k_verify, truths, study, campaign=False)
     fk = jax.vmap(lambda g: forward_kinematics(g, plan_commands, mode=study.mode))(truths)
     cmds = jnp.broadcast_to(plan_commands, fk.translation.shape[:-1] + (6,))
     return (fk.rotation, fk.translation, cmds, fk.valid), None, ver
+
+
+def _point_rows(study, available, unit, rotation, translation, m, noise):
+    """A point's used rows `(N,)` (for a fixed-leg campaign the first m configurations of
+    each group) and its noisy poses, from a trial's rows and unit noise draws `(2, N, 3)`."""
+    used = available
+    if study.campaign == "fixed-leg":
+        used = available & (jnp.arange(available.shape[0]) % study.capacity < m)
+    r, t = jax.vmap(lambda w, e, R, T: scaled_pose_noise(w, e, R, T, *noise))(
+        unit[0], unit[1], rotation, translation
+    )
+    return used, r, t
 
 
 def _complete(used, layout, study):
@@ -301,9 +309,7 @@ def _complete(used, layout, study):
     need = MIN_SCALE_CONFIGURATIONS if study.leg_scale else MIN_JOINT_CONFIGURATIONS
     if study.method == "joint":
         return jnp.sum(used) >= need
-    index = jnp.asarray(layout.index)
-    slot = jnp.arange(index.shape[1]) < jnp.asarray(layout.count)[:, None]
-    counts = jnp.sum(jnp.where(slot, used[index], False), axis=-1)
+    counts = jnp.sum(layout.group_mask(used), axis=-1)
     return jnp.all(counts >= MIN_CONFIGURATIONS)
 
 
@@ -326,15 +332,9 @@ def _calibration_trials(keys, nominal, plan_commands, ms, noises, study, groups)
         k_noise
     )
     nominal_x = joint_parameters(nominal)
-    slot = jnp.arange(rows) % study.capacity if study.campaign == "fixed-leg" else None
 
     def per_point(stages, layout, rot, trans, cmds, available, unit, m, noise):
-        used = available
-        if slot is not None:  # the first m configurations of each leg's group
-            used = available & (slot < m)
-        r, t = jax.vmap(lambda w, e, R, T: scaled_pose_noise(w, e, R, T, *noise))(
-            unit[0], unit[1], rot, trans
-        )
+        used, r, t = _point_rows(study, available, unit, rot, trans, m, noise)
         fit = fit_rows(
             nominal_x, r, t, cmds, used.astype(jnp.float64), layout, method=study.method,
             leg_scale=study.leg_scale, pose_noise=study.pose_noise,
@@ -422,10 +422,17 @@ def calibration_trials(
     batching, devices and processes change nothing.
     """
     points = tuple(points)
-    plan_fixed = None if plan is None else np.asarray(plan[0])
+    _check(study, points, plan)
+    fn, args = _trials_call(nominal, points, study, plan, devices=1)
+    return fn(jnp.asarray(keys), *args)
+
+
+def _check(study, points, plan) -> None:
+    """`ValueError` naming what the study cannot run: the study itself, a plan given for
+    the wrong campaign, a point's configurations."""
     if (study.campaign == "plan") != (plan is not None):
         raise ValueError("a plan campaign needs plan=(fixed_leg, commands), and only it")
-    study.check(plan_fixed)
+    study.check(None if plan is None else np.asarray(plan[0]))
     for pt in points:
         if study.campaign == "fixed-leg" and not 1 <= pt.configurations <= study.capacity:
             raise ValueError(f"{pt.name}: configurations must be in 1..{study.capacity}, "
@@ -434,8 +441,6 @@ def calibration_trials(
         if study.campaign == "fixed-leg" and pt.configurations < low:
             raise ValueError(f"{pt.name}: the {study.method} method needs at least {low} "
                              "configurations a leg")  # fmt: skip
-    fn, args = _trials_call(nominal, points, study, plan, devices=1)
-    return fn(jnp.asarray(keys), *args)
 
 
 def _trials_call(nominal, points, study, plan, devices):
@@ -499,9 +504,7 @@ def block_computation(key: Array, nominal: Geometry, points: Sequence[StudyPoint
     """`compute(ids)` for `distributed.run_blocks`: the trials of blocks `ids` (one per local
     device) as numpy `{field: (len(ids), block, ...)}`."""
     points = tuple(points)
-    if (study.campaign == "plan") != (plan is not None):
-        raise ValueError("a plan campaign needs plan=(fixed_leg, commands), and only it")
-    study.check(None if plan is None else plan[0])
+    _check(study, points, plan)
     run, args = _trials_call(nominal, points, study, plan, jax.local_device_count())
 
     def compute(ids):
@@ -611,12 +614,7 @@ def _trial_campaign(keys, truths, plan_commands, m, noise, study):
     )
     rows = rot.shape[1]
     unit = jax.random.uniform(split[0, 1], (2, rows, 3), minval=-1.0, maxval=1.0)
-    used = available[0]
-    if study.campaign == "fixed-leg":
-        used = used & (jnp.arange(rows) % study.capacity < m)
-    r, t = jax.vmap(lambda w, e, R, T: scaled_pose_noise(w, e, R, T, *noise))(
-        unit[0], unit[1], rot[0], trans[0]
-    )
+    used, r, t = _point_rows(study, available[0], unit, rot[0], trans[0], m, noise)
     return r, t, cmds[0], used
 
 
@@ -633,11 +631,7 @@ def trial_campaign(key: Array, index: int, nominal: Geometry, point: StudyPoint,
     r, t, c, used = jax.device_get(
         _trial_campaign(keys, truths, plan_commands, point.configurations, noise, study)
     )
-    fixed = np.zeros(study.layout(None if plan is None else plan[0]).rows, int)
-    if study.campaign == "fixed-leg":
-        fixed = np.repeat(np.arange(1, 7), study.capacity)
-    elif study.campaign == "plan":
-        fixed = np.asarray(plan[0])
+    fixed = study.fixed_legs(None if plan is None else plan[0])
     keep = np.flatnonzero(used)
     truth = jax.tree.map(lambda a: np.asarray(a[0]), truths)
     return truth, Measurements(fixed[keep], c[keep], r[keep], t[keep])
