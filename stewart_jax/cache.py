@@ -12,7 +12,14 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     fast it compiled) in `path`, default `STEWART_JAX_CACHE_DIR` or the user's cache
     directory (`$XDG_CACHE_HOME/stewart_jax`, `~/.cache/stewart_jax`). The command line does
     this for every command. Returns the directory, or None when `STEWART_JAX_NO_CACHE=1`
-    turns the cache off or the directory cannot be created (then it runs without one)."""
+    turns the cache off or the directory cannot be created (then it runs without one).
+
+    Conventions:
+        - Frame: No frame.
+        - Units: No units.
+        - Shape: No shape.
+        - Paper: No equation (a runtime setting).
+    """
     if os.environ.get("STEWART_JAX_NO_CACHE", "") not in ("", "0"):
         return None
     default = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "stewart_jax"

@@ -121,6 +121,16 @@ class Calibration:
             None.
         timings_s: wall-clock seconds of the stages `calibrate` ran ("fit", "outlier
             refits", "cross-validation").
+
+    Conventions:
+        - Frame: The measurements' frame: base joints `b_i` and poses in {B} (or the tracker frame
+          the poses were measured in), plate joints `p_i` in {P}.
+        - Units: Metres for joints, offsets and residuals, m^2 for covariances; reading scales
+          dimensionless; radians for orientation errors.
+        - Shape: Per-leg fields `(6, ...)`; `covariance (6, n, n)` with n = 7 (`[b, p, Δl]`) or 8
+          (`[b, p, Δl, s]`); `residuals_m (N, 6)` over the N measurement rows.
+        - Paper: Problem 3; the per-leg cost is eq. (7), offsets eq. (9); the joint method,
+          covariance, outliers and cross-validation are beyond the paper.
     """
 
     geometry: Geometry
@@ -750,6 +760,15 @@ def calibrate(
     Returns:
         `Calibration`; see `Calibration.problems()` for rank-deficient or non-converged legs
         and `Calibration.warnings()` for poorly determined parameters and outliers.
+
+    Conventions:
+        - Frame: The measurements' frame: `b_i` and poses in {B} (or the tracker frame of the data;
+          output-error estimates {W} -> {B} with `world_frame`), `p_i` in {P}.
+        - Units: Metres, radians; reading scales dimensionless.
+        - Shape: `Measurements` of N rows: `commands (N, 6)`, `rotation (N, 3, 3)`, `translation (N,
+          3)`.
+        - Paper: Problem 3: eq. (7)-(13) per leg (method "per-leg"), offsets eq. (9); the joint and
+          output-error methods are beyond the paper.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -875,6 +894,12 @@ class CalibrationBatch:
         start: `(B, 6)` the start each kept solution came from ("nominal", "lift",
             "per-leg").
         chi_square: `(B, 6)` normalised chi-square when a device noise was given, else None.
+
+    Conventions:
+        - Frame: As `Calibration`: {B} (the measurements' frame) for `b_i`, {P} for `p_i`.
+        - Units: Metres; m^2 for covariances; scales dimensionless.
+        - Shape: Every field of `Calibration`'s shape with a leading `(B,)`.
+        - Paper: Problem 3, eq. (7)-(9) for the per-leg stage; batching beyond the paper.
     """
 
     geometry: Geometry
@@ -942,6 +967,12 @@ def calibrate_batch(
     row: no robust loss, outlier naming, cross-validation or predicted pose error (use
     `calibrate` on a data set that needs them). A data set whose legs failed is named by
     `CalibrationBatch.problems()`; the starts follow each data set's own data.
+
+    Conventions:
+        - Frame: As `calibrate`: {B} (the measurements' frame) and {P}.
+        - Units: Metres; reading scales dimensionless.
+        - Shape: `measurements` fields `(B, N, ...)`; results `(B, ...)`.
+        - Paper: Problem 3, eq. (7)-(9) for the per-leg stage.
     """
     if method not in ("joint", "per-leg"):
         raise ValueError(f"method {method!r}: calibrate_batch runs the joint and per-leg "
@@ -1061,7 +1092,15 @@ def compare_models(
 
     Returns `{"geometric": Calibration, "leg_scale": Calibration, "supported":
     "geometric" | "leg scale", "cv_rms_m": {...}, "verdict": one line}`; `kwargs` go to
-    `calibrate` (method must be joint)."""
+    `calibrate` (method must be joint).
+
+    Conventions:
+        - Frame: As `calibrate`: {B} and {P}.
+        - Units: Metres (`cv_rms_m`).
+        - Shape: Scalars per model, `Calibration`s as `calibrate`'s.
+        - Paper: Eq. (2) with and without the reading scale `s_i` (`l_i0 + Δl_i` vs `(1 + s_i) l_i0
+          + Δl_i`).
+    """
     kwargs = {k: v for k, v in kwargs.items() if k not in ("leg_scale", "folds")}
     if kwargs.get("method", "joint") != "joint":
         raise ValueError("comparing models needs the joint method (the per-leg method "

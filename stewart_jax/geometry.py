@@ -29,6 +29,13 @@ class Geometry:
         scale: `(6,)` reading scale errors `s_i`, dimensionless; the actual length is
             `(1 + s_i) l_i0 + Δl_i` for transducer reading `l_i0`. Defaults to zeros (the
             paper's model `l_i0 + Δl_i`).
+
+    Conventions:
+        - Frame: `base` in {B}; `plate` in {P}.
+        - Units: Metres; `scale` dimensionless.
+        - Shape: `base (6, 3)`, `plate (6, 3)`, `offsets (6,)`, `scale (6,)`; batched geometries add
+          leading dims to every field.
+        - Paper: Eq. (1)-(2); the reading scale `s_i` is beyond the paper.
     """
 
     base: Array
@@ -57,6 +64,12 @@ def zhuang_roth_1993() -> Geometry:
     Base: radius 1.0 m, joints at 70, 110, 190, 230, 310, 350 degrees. Plate: radius 0.6 m,
     joints at 60, 120, 180, 240, 300, 0 degrees. Both planar (z = 0), offsets zero. Leg 1 is
     Table I's nominal leg: b1 = (0.3420, 0.9397, 0), p1 = (0.3000, 0.5196, 0) to 4 decimals.
+
+    Conventions:
+        - Frame: `base` in {B}, `plate` in {P}.
+        - Units: Metres.
+        - Shape: A `Geometry`: `base (6, 3)`, `plate (6, 3)`, `offsets (6,)`.
+        - Paper: Section 4.2, Fig. 3, Table I.
     """
     return Geometry(
         base=jnp.asarray(_ring(BASE_RADIUS_M, BASE_ANGLES_DEG)),
@@ -82,6 +95,12 @@ def table1_leg1() -> dict[str, np.ndarray]:
     """Table I of the paper: leg 1's nominal and "actual" parameters, metres.
 
     Returns `{"nominal": (6,), "actual": (6,)}` ordered `(b_x, b_y, b_z, p_x, p_y, p_z)`.
+
+    Conventions:
+        - Frame: `b` in {B}, `p` in {P}.
+        - Units: Metres.
+        - Shape: `{"nominal": (6,), "actual": (6,)}`.
+        - Paper: Table I.
     """
     return {
         "nominal": np.array([0.3420, 0.9397, 0.0000, 0.3000, 0.5196, 0.0000]),
@@ -103,6 +122,12 @@ def perturb_geometry(
     U[-scale_half_width, scale_half_width] (dimensionless; drawn from its own stream, so
     adding it leaves the joints and offsets of a key unchanged). The paper's "5%" errors are
     read as 5% of the plate radius 0.6 m, i.e. the default 0.03 m, which covers Table I.
+
+    Conventions:
+        - Frame: As `geometry`: `base` in {B}, `plate` in {P}.
+        - Units: Metres; scale dimensionless.
+        - Shape: The geometry's shapes (`(6, 3)`, `(6,)`).
+        - Paper: Section 4.2's simulated true platform (Table I).
     """
     kb, kp, ko = jax.random.split(key, 3)
     base = jnp.asarray(geometry.base)

@@ -32,7 +32,14 @@ def squared_leg_lengths(x: Array, rotation: Array, translation: Array) -> Array:
 
 
 def pairwise_residuals(x: Array, rotation: Array, translation: Array) -> Array:
-    """Eq. (10): `h_a = f_j - f_k` for all pairs j < k, `(m (m - 1) / 2,)` in m^2."""
+    """Eq. (10): `h_a = f_j - f_k` for all pairs j < k, `(m (m - 1) / 2,)` in m^2.
+
+    Conventions:
+        - Frame: `b_i` in {B}, `p_i` in {P}, poses in {B}.
+        - Units: M^2.
+        - Shape: `x (6,)`, `rotation (m, 3, 3)`, `translation (m, 3)` -> `(m (m - 1) / 2,)`.
+        - Paper: Eq. (10).
+    """
     f = squared_leg_lengths(x, rotation, translation)
     j, k = np.triu_indices(f.shape[0], 1)
     return f[j] - f[k]
@@ -43,6 +50,12 @@ def leg_residuals(x: Array, data: tuple[Array, Array, Array]) -> Array:
     mask)` with `mask (m,)` 1 for a measured row and 0 for padding.
 
     `m * sum(leg_residuals**2)` equals eq. (7)'s `J_i` over the masked rows.
+
+    Conventions:
+        - Frame: `b_i` in {B}, `p_i` in {P}, poses in {B}.
+        - Units: M^2.
+        - Shape: `x (6,)`; `data` of m rows -> `(m,)`.
+        - Paper: Eq. (7) and (10), centred.
     """
     rotation, translation, mask = data
     f = squared_leg_lengths(x, rotation, translation)
@@ -66,14 +79,28 @@ def leg_jacobian(x: Array, data: tuple[Array, Array, Array]) -> Array:
 
 
 def leg_cost(x: Array, rotation: Array, translation: Array) -> Array:
-    """Eq. (7): `J_i = sum_{j<k} (f_j - f_k)^2`, m^4, computed in the centred form."""
+    """Eq. (7): `J_i = sum_{j<k} (f_j - f_k)^2`, m^4, computed in the centred form.
+
+    Conventions:
+        - Frame: `b_i` in {B}, `p_i` in {P}, poses in {B}.
+        - Units: M^4.
+        - Shape: `x (6,)`, `rotation (m, 3, 3)`, `translation (m, 3)` -> scalar.
+        - Paper: Eq. (7).
+    """
     r = leg_residuals(x, (rotation, translation, jnp.ones(rotation.shape[0])))
     return rotation.shape[0] * jnp.sum(r * r)
 
 
 def identification_jacobian(x: Array, rotation: Array, translation: Array) -> Array:
     """Eq. (13): the `(m (m - 1) / 2, 6)` identification Jacobian of `pairwise_residuals`,
-    by automatic differentiation."""
+    by automatic differentiation.
+
+    Conventions:
+        - Frame: Derivatives with respect to `b_i` in {B} and `p_i` in {P}.
+        - Units: M (entries of d(m^2)/dm).
+        - Shape: `(m (m - 1) / 2, 6)` for m configurations.
+        - Paper: Eq. (13).
+    """
     return jax.jacfwd(pairwise_residuals)(x, rotation, translation)
 
 
@@ -93,6 +120,14 @@ class LegDiagnostics:
         condition_number: largest over smallest singular value.
         history: `(6, max_iterations + 1, 6)` LM iterates `[b_i, p_i]` (row 0 the start), or
             `None` unless requested (for convergence plots, Fig. 4).
+
+    Conventions:
+        - Frame: None (scalars per leg); the Jacobian is with respect to `b_i` in {B} and `p_i` in
+          {P}.
+        - Units: `cost` m^4, `rms_residual` m^2, singular values in m (of eq. (13)'s Jacobian),
+          counts unitless.
+        - Shape: Every field `(6,)`, `singular_values (6, 6)`, `history (6, max_iterations + 1, 6)`.
+        - Paper: Eq. (7) and eq. (13); Fig. 4 from `history`.
     """
 
     configurations: Array
@@ -173,6 +208,13 @@ def identify_legs(
             (`2 L f` in the squared-length residual).
     Returns:
         `(x (6, 6), offsets (6,), LegDiagnostics)`.
+
+    Conventions:
+        - Frame: `b_i` and poses in {B}, `p_i` in {P}.
+        - Units: Metres.
+        - Shape: `x0 (6, 6)`, `rotation (6, M, 3, 3)`, `translation (6, M, 3)`, `mask`,
+          `fixed_commands (6, M)`.
+        - Paper: Eq. (7)-(13) per leg, offsets eq. (9).
     """
     solve = functools.partial(
         _identify_leg, loss=loss, max_iterations=max_iterations, record_history=record_history

@@ -59,7 +59,14 @@ UNITS = {"m": 1.0, "mm": 1e-3}  # metres per unit of an input file
 
 
 class InputError(ValueError):
-    """An input file (or argument) is unusable; the message is one line for the user."""
+    """An input file (or argument) is unusable; the message is one line for the user.
+
+    Conventions:
+        - Frame: No frame (an exception).
+        - Units: No units.
+        - Shape: No shape: a one-line message naming the file, row, column or leg.
+        - Paper: No equation.
+    """
 
 
 def _read_text(path: Path) -> str:
@@ -155,7 +162,14 @@ def load_geometry(path: str | os.PathLike, units: str = "m") -> Geometry:
     """Read a geometry JSON: `{"base": 6x[x,y,z], "plate": 6x[x,y,z], "offsets": [6],
     "scale": [6]}` (`offsets` and the dimensionless reading `scale` errors optional, default
     0; a `"diagnostics"` object is ignored) in the file's `"units"` ("m" or "mm"), or
-    `units` when it names none. Returns metres."""
+    `units` when it names none. Returns metres.
+
+    Conventions:
+        - Frame: `base` in {B}, `plate` in {P}.
+        - Units: The file's (m or mm), returned in metres.
+        - Shape: A `Geometry`: `base (6, 3)`, `plate (6, 3)`, `offsets (6,)`, `scale (6,)`.
+        - Paper: The parameters of eq. (1)-(2).
+    """
     path = Path(path)
     doc, unit = _load_json_object(path, GEOMETRY_KEYS, ("base", "plate"), units)
     base = _float_array(path, "base", doc["base"], (6, 3))
@@ -219,7 +233,14 @@ def save_geometry(
     """Write `geometry` as JSON (metres), atomically, with an optional diagnostics object;
     the reading scales are written with `leg_scale` (or, by default, when non-zero). `extra`
     adds top-level keys of `GEOMETRY_KEYS` (the output-error method's "targets", "pivot",
-    "tool", "world_to_base"; metres)."""
+    "tool", "world_to_base"; metres).
+
+    Conventions:
+        - Frame: `base` in {B}, `plate` in {P}.
+        - Units: Metres.
+        - Shape: A `Geometry`'s `(6, 3)` and `(6,)` fields as JSON lists.
+        - Paper: The parameters of eq. (1)-(2).
+    """
     doc = geometry_to_dict(geometry, leg_scale)
     doc.update(extra or {})
     if diagnostics is not None:
@@ -422,7 +443,14 @@ def load_measurements(
 ) -> Measurements:
     """Read a pose measurements CSV (see `read_campaign`): header
     `fixed_leg,l1..l6,x,y,z,qw,qx,qy,qz`, one configuration a row, readings and position in
-    `units`, unit quaternion scalar first. Returns metres."""
+    `units`, unit quaternion scalar first. Returns metres.
+
+    Conventions:
+        - Frame: Pose of {P} in {B} (or in the tracker frame the poses were measured in).
+        - Units: The file's `units` (m or mm), returned in metres.
+        - Shape: A `Measurements` of N rows (`commands (N, 6)`, ...).
+        - Paper: Section 3.1's measurement procedure, one row per configuration.
+    """
     return read_campaign(path, require_groups=require_groups, units=units).measurements
 
 
@@ -433,7 +461,14 @@ def target_columns(count: int) -> tuple[str, ...]:
 
 def save_measurements(measurements: Measurements, path: str | os.PathLike) -> None:
     """Write measurements as CSV (the `load_measurements` format), atomically, with 17
-    significant digits so a round trip is exact to the last bit."""
+    significant digits so a round trip is exact to the last bit.
+
+    Conventions:
+        - Frame: Pose of {P} in {B} (as measured).
+        - Units: Metres; quaternion unitless.
+        - Shape: N rows of `fixed_leg,l1..l6,x,y,z,qw,qx,qy,qz`.
+        - Paper: Section 3.1's measurement rows.
+    """
     fixed = np.asarray(measurements.fixed_leg)
     cmds = np.asarray(measurements.commands, np.float64)
     trans = np.asarray(measurements.translation, np.float64)

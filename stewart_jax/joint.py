@@ -26,7 +26,14 @@ def joint_residuals(x: Array, data: tuple[Array, Array, Array, Array]) -> Array:
     """Weighted residuals `w_j (||b - R_j p - t_j|| - (1 + s) l_j - Δl)` (N,) of one leg;
     `x = [b, p, Δl]` (7,) or, with the reading scale, `[b, p, Δl, s]` (8,); `data =
     (rotation (N, 3, 3), translation (N, 3), commands (N,), weights (N,))` (weight 0 for
-    padding)."""
+    padding).
+
+    Conventions:
+        - Frame: `b` in {B}, `p` in {P}, poses in {B}.
+        - Units: Metres (weighted: divided by their std when weights are 1/σ).
+        - Shape: `x (7,)` or `(8,)` -> `(N,)`.
+        - Paper: Eq. (2)'s leg-length residual; the joint fit is beyond the paper.
+    """
     rotation, translation, commands, weights = data
     v = x[:3] - jnp.einsum("nij,j->ni", rotation, x[3:6]) - translation
     reading = commands * (1.0 + x[7]) if x.shape[0] == 8 else commands
@@ -118,6 +125,13 @@ def identify_joint(
         N))`: the Jacobian and residuals as weighted in the fit (device noise and final
         robust weights), their `cost` the sum of squares; `residuals_m` the unweighted leg
         residuals in metres (masked rows 0).
+
+    Conventions:
+        - Frame: `b_i` and poses in {B} (the measurements' frame), `p_i` in {P}.
+        - Units: Metres; scales dimensionless.
+        - Shape: `x0 (6, 7)` or `(6, 8)`; `rotation (N, 3, 3)`, `translation (N, 3)`, `commands (N,
+          6)`, `mask (N,)`.
+        - Paper: Eq. (2) fitted over all poses (the joint refinement, beyond the paper).
     """
     solve = functools.partial(
         _identify_joint_leg, pose_noise=pose_noise, loss=loss, max_iterations=max_iterations

@@ -40,6 +40,13 @@ class WorkingMode:
     the plate plane (joint angle below 90 degrees). They reject the mirrored and flipped
     modes and accept the paper's whole campaign (whose plate joints reach 80 degrees). Set
     the ball joints' real cone limits and the machine's tilt limit here.
+
+    Conventions:
+        - Frame: Heights and tilts against the base plane and normal of {B}; joint angles against
+          the base normal at `b_i` and the plate normal of {P} at `p_i`.
+        - Units: Metres (`min_height_m`), radians (`max_tilt_rad`, `max_joint_angle_rad`).
+        - Shape: Scalars (static fields).
+        - Paper: Problem 1's assembly modes; not in the paper's equations.
     """
 
     min_height_m: float = dataclasses.field(default=0.0, metadata=dict(static=True))
@@ -52,6 +59,15 @@ class WorkingMode:
 # No working-mode test at all: for FK continued from a known (measured) pose, in any frame
 # (e.g. a tracker frame whose z-axis is not the base normal).
 ANY_MODE = WorkingMode(min_height_m=-math.inf, max_tilt_rad=math.pi, max_joint_angle_rad=math.pi)
+"""A `WorkingMode` that accepts every solution.
+
+Conventions:
+    - Frame: None: no working-mode test at all, for FK continued from a known pose in any frame (a
+      tracker frame whose z-axis is not the base normal).
+    - Units: Metres and radians (its limits are -inf m, pi rad, pi rad).
+    - Shape: Scalar limits (a `WorkingMode`).
+    - Paper: Not in the paper.
+"""
 
 
 @jax.tree_util.register_dataclass
@@ -66,6 +82,12 @@ class ForwardKinematics:
         valid: `(...,)` converged and in the working mode (see `WorkingMode`).
         residual: `(...,)` max over legs of | ||v_i|| - ((1 + s_i) l_i0 + Δl_i) |, metres.
         iterations: `(...,)` Newton iterations used.
+
+    Conventions:
+        - Frame: R maps {P} to {B}; t is the plate origin in {B}.
+        - Units: Metres (translation, residual), radians implied by R.
+        - Shape: `rotation (..., 3, 3)`, `translation (..., 3)`, flags and counts `(...,)`.
+        - Paper: Problem 1, solving eq. (2).
     """
 
     rotation: Array
@@ -99,6 +121,12 @@ def inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) 
         translation: `(..., 3)` t in {B}, metres.
     Returns:
         `(..., 6)` leg commands, metres.
+
+    Conventions:
+        - Frame: R maps {P} to {B}; t in {B}.
+        - Units: Metres.
+        - Shape: `rotation (..., 3, 3)`, `translation (..., 3)` -> `(..., 6)`.
+        - Paper: Problems 2 and 4, eq. (2) in closed form.
     """
     geometry = as_float64(geometry)
     return vmap_leading(_inverse_kinematics, (2, 1))(geometry, rotation, translation)
@@ -106,7 +134,14 @@ def inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) 
 
 def compensate(geometry: Geometry, rotation: Array, translation: Array) -> Array:
     """Accuracy compensation (problem 4): leg commands that reach the desired pose (R, t)
-    under the identified `geometry`. Identical to `inverse_kinematics` (as the paper notes)."""
+    under the identified `geometry`. Identical to `inverse_kinematics` (as the paper notes).
+
+    Conventions:
+        - Frame: R maps {P} to {B}, t in {B}.
+        - Units: Metres.
+        - Shape: `rotation (..., 3, 3)`, `translation (..., 3)` -> `(..., 6)`.
+        - Paper: Problem 4 (closed form from eq. (2)).
+    """
     return inverse_kinematics(geometry, rotation, translation)
 
 
@@ -335,6 +370,12 @@ def forward_kinematics(
         tolerance_m: convergence when every leg-length residual is at most this.
     Returns:
         `ForwardKinematics`; poses are NaN where a leg set has no valid solution.
+
+    Conventions:
+        - Frame: R maps {P} to {B}; t in {B}.
+        - Units: Metres.
+        - Shape: `lengths (..., 6)` -> `rotation (..., 3, 3)`, `translation (..., 3)`.
+        - Paper: Problem 1, eq. (2).
     """
     geometry = as_float64(geometry)
     lengths = jnp.asarray(lengths, jnp.float64)
@@ -401,7 +442,15 @@ def implicit_forward_kinematics(
 
     Continuation: pass the pose of a nearby solution (for example, the nominal's FK at the
     same readings) as `initial` and `mode=ANY_MODE` to stay on its assembly branch in any
-    frame."""
+    frame.
+
+    Conventions:
+        - Frame: R maps {P} to {B}; t in {B}.
+        - Units: Metres; derivatives in the units of pose over parameter.
+        - Shape: `lengths (6,)` -> `rotation (3, 3)`, `translation (3,)`; vmap for batches.
+        - Paper: Problem 1 (eq. (2)), differentiated by the implicit function theorem (beyond the
+          paper).
+    """
     geometry = as_float64(geometry)
     lengths = jnp.asarray(lengths, jnp.float64)
     if initial is None:

@@ -77,6 +77,13 @@ class LMResult:
         cost: `0.5 * ||r(value)||^2`, or for a robust loss `0.5 Σ f^2 ρ((r / f)^2)`.
         history: `(max_iterations + 1, n)` parameters after each iteration (row 0 is `x0`;
             rows past `iterations` repeat the final value), or `None` unless requested.
+
+    Conventions:
+        - Frame: The parameters' own (per-leg: {B} and {P} joint coordinates).
+        - Units: The parameters' own (metres for the identifications); `cost` in the residuals' unit
+          squared.
+        - Shape: `value (n,)`, `history (max_iterations + 1, n)`; batched results add leading dims.
+        - Paper: Section 4.2's Gauss-Newton iteration on eq. (10)-(13), damped: Levenberg-Marquardt.
     """
 
     value: Array
@@ -157,6 +164,12 @@ def levenberg_marquardt(
             dropped: each step is the minimum-norm step in the units of `x`, so directions
             the residuals cannot see (a frame gauge) keep their start values.
         rank_rtol: the relative singular value below which `"min-norm"` drops a direction.
+
+    Conventions:
+        - Frame: The parameters' own.
+        - Units: The residuals' and parameters' own.
+        - Shape: `x0 (n,)`, `fn(x, args) -> (m,)`.
+        - Paper: Section 4.2's Gauss-Newton iteration, damped (Levenberg-Marquardt).
     """
     if solver not in ("cholesky", "min-norm"):
         raise ValueError(f"unknown solver {solver!r}; expected 'cholesky' or 'min-norm'")

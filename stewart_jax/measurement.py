@@ -31,6 +31,17 @@ NOISE_TYPES: dict[str, tuple[float, float]] = {
     "IV": (0.0, 2e-5),
     "V": (2e-4, 2e-5),
 }
+"""Table II's measurement noise types: name -> `(rotation_rad, position_m)`, the half-widths of
+uniform noise `U[-a, a]` on each rotation-vector and position component.
+
+Conventions:
+    - Frame: Orientation noise is a rotation vector applied in {B} (`R_measured = exp(w) R`);
+      position noise is added to t in {B}.
+    - Units: `(orientation half-width rad, position half-width m)`; the table's position column
+      (labelled mm) is read literally: type III is ±2 µm, IV and V ±20 µm.
+    - Shape: Name -> `(2,)` tuple; keys "none", "I".."V".
+    - Paper: Table II (section 4.2).
+"""
 
 # What an identification needs of a data set (checked by the loaders and by `calibrate`).
 MIN_CONFIGURATIONS = 7  # per-leg method: rows a fixed-leg group (Lemma 1, corollary)
@@ -51,6 +62,12 @@ class Measurements:
         commands: `(m, 6)` transducer readings `l_i0`, metres.
         rotation: `(m, 3, 3)` measured R ({P} -> {B}).
         translation: `(m, 3)` measured plate origin t in {B}, metres.
+
+    Conventions:
+        - Frame: R maps {P} to {B} (or to the tracker frame they were measured in); t in that frame.
+        - Units: Metres; unit rotation matrices.
+        - Shape: `fixed_leg (m,)`, `commands (m, 6)`, `rotation (m, 3, 3)`, `translation (m, 3)`.
+        - Paper: The measurement procedure of section 3.1 (Fig. 2), one row per configuration j.
     """
 
     fixed_leg: Array
@@ -70,6 +87,12 @@ class PointMeasurements:
         commands: `(m, 6)` transducer readings `l_i0`, metres.
         points: `(m, K, 3)` measured target positions, metres, in {B} (or in the tracker's
             frame {W}, whose transform to {B} the method then estimates).
+
+    Conventions:
+        - Frame: Points in {B}, or in the tracker frame {W}; targets (given to `calibrate`) in {P}.
+        - Units: Metres.
+        - Shape: `fixed_leg (m,)`, `commands (m, 6)`, `points (m, K, 3)`.
+        - Paper: Eq. (2) gives the pose behind each row; point measurement is beyond the paper.
     """
 
     fixed_leg: Array
@@ -88,6 +111,14 @@ class DistanceMeasurements:
         fixed_leg: `(m,)` int, 1-6 for a fixed-leg group, 0 for a free configuration.
         commands: `(m, 6)` transducer readings `l_i0`, metres.
         distances: `(m,)` measured pivot-to-tool distances, metres.
+
+    Conventions:
+        - Frame: Readings have none; the distance is between the pivot in {B} and the tool point in
+          {P}.
+        - Units: Metres.
+        - Shape: `fixed_leg (m,)`, `commands (m, 6)`, `distances (m,)`.
+        - Paper: Eq. (2) gives the pose behind each reading; output-error measurement is beyond the
+          paper.
     """
 
     fixed_leg: Array
@@ -99,7 +130,14 @@ class DistanceMeasurements:
 class DistanceSetup:
     """Where a distance instrument is: its fixed `pivot (3,)` in {B} and its `tool (3,)`
     point in {P}, metres (a ball bar's two ball centres). `measured_distances` gives what it
-    reads."""
+    reads.
+
+    Conventions:
+        - Frame: `pivot` in {B}, `tool` in {P}.
+        - Units: Metres.
+        - Shape: `pivot (3,)`, `tool (3,)`.
+        - Paper: Not in the paper (an output-error instrument).
+    """
 
     pivot: np.ndarray
     tool: np.ndarray
@@ -125,6 +163,13 @@ class SimulatedCampaign:
         drawn: `(6,)` random command sets tried per leg.
         complete: `(6,)` bool, whether each leg got all its configurations; where False,
             that leg's missing rows have NaN poses.
+
+    Conventions:
+        - Frame: Poses: R maps {P} to {B}, t in {B}.
+        - Units: Metres.
+        - Shape: `true_rotation (m, 3, 3)`, `true_translation (m, 3)`, `reachable`, `drawn`,
+          `complete (6,)` (`(1,)` for free poses).
+        - Paper: Section 4.2's simulated measurements with Table II noise.
     """
 
     measurements: Measurements
@@ -152,7 +197,14 @@ def add_pose_noise(
     key: Array, rotation: Array, translation: Array, rotation_rad: float, position_m: float
 ) -> tuple[Array, Array]:
     """Table II measurement noise on one pose: `exp(w) R`, `t + e` with `w`, `e` uniform
-    in `[-rotation_rad, rotation_rad]^3`, `[-position_m, position_m]^3`."""
+    in `[-rotation_rad, rotation_rad]^3`, `[-position_m, position_m]^3`.
+
+    Conventions:
+        - Frame: `w` applied in {B} (`exp(w) R`), `e` added to t in {B}.
+        - Units: Radians, metres.
+        - Shape: `rotation (..., 3, 3)`, `translation (..., 3)`.
+        - Paper: Table II (section 4.2).
+    """
     kw, ke = jax.random.split(key)
     w = jax.random.uniform(kw, (3,), minval=-1.0, maxval=1.0)
     e = jax.random.uniform(ke, (3,), minval=-1.0, maxval=1.0)
@@ -205,6 +257,13 @@ class ReachableDraws:
         translation: `(G, capacity, 3)` metres (NaN past `found`).
         found: `(G,)` reachable command sets kept (at most the item's `need`).
         drawn: `(G,)` random command sets tried.
+
+    Conventions:
+        - Frame: Poses: R maps {P} to {B}, t in {B}.
+        - Units: Metres.
+        - Shape: `commands (G, capacity, 6)`, `rotation (G, capacity, 3, 3)`, `translation (G,
+          capacity, 3)`, `found`, `drawn (G,)`.
+        - Paper: The random configurations of section 4.2 (Fig. 2 procedure).
     """
 
     commands: Array
@@ -241,6 +300,12 @@ def sample_reachable(
     platforms (2-40 % in the paper's setup), and a vmapped loop runs every item as long as
     the slowest. Here each round hands out `slots` candidate draws only to unfinished items,
     in proportion to what each still needs, and solves them as one batch.
+
+    Conventions:
+        - Frame: Poses under the item's geometry in {B}.
+        - Units: Metres.
+        - Shape: `keys (G,)`, per-item settings `(G,)` -> `ReachableDraws` of `(G, capacity, ...)`.
+        - Paper: The random configurations of section 4.2 (Fig. 2 procedure).
     """
     fixed_leg = jnp.asarray(fixed_leg)
     fixed_length = jnp.asarray(fixed_length, jnp.float64)
@@ -326,6 +391,12 @@ def sample_commands(
     Returns `(commands (n, 6), rotation (n, 3, 3), translation (n, 3), found)`: the poses are
     FK under `geometry`; if `found < n` (after `max_draws`, default `64 n`, draws) the
     missing rows are NaN.
+
+    Conventions:
+        - Frame: Poses: R maps {P} to {B}, t in {B}.
+        - Units: Metres.
+        - Shape: `(n, 6)`, `(n, 3, 3)`, `(n, 3)`, scalar `found`.
+        - Paper: Section 4.2's verification commands.
     """
     geometry = as_float64(geometry)
     batch = jax.tree.map(lambda a: a[None], geometry)
@@ -403,6 +474,13 @@ def simulate_measurements(
         mode: the working mode a pose must be in.
     Returns:
         `SimulatedCampaign`; check `complete` before using the data.
+
+    Conventions:
+        - Frame: Poses: R maps {P} to {B}, t in {B}.
+        - Units: Metres; noise half-widths in rad and m.
+        - Shape: `6 * configurations` rows: `commands (6 m, 6)`, `rotation (6 m, 3, 3)`,
+          `translation (6 m, 3)`.
+        - Paper: Section 3.1's procedure (Fig. 2), section 4.2, Table II.
     """
     rot_w, pos_w = noise_half_widths(noise)
     fixed = jnp.broadcast_to(jnp.asarray(fixed_lengths, jnp.float64), (6,))
@@ -527,6 +605,13 @@ def simulate_free_poses(
     Returns:
         `SimulatedCampaign`: `reachable` and `drawn` are `(1,)` (poses kept, drawn),
         `complete` `(1,)`; missing rows (when not complete) have NaN values.
+
+    Conventions:
+        - Frame: Poses in {B}: R maps {P} to {B}, `centre` in {B}.
+        - Units: Metres, degrees for `TILT_DEG`, radians for noise.
+        - Shape: `count` rows: `commands (count, 6)`, `rotation (count, 3, 3)`, `translation (count,
+          3)`.
+        - Paper: Problem 2 (IK) for each pose, Table II noise; free poses are beyond the paper.
     """
     geometry = as_float64(geometry)
     dx, dy, dz, tilt_deg = (float(v) for v in workspace)

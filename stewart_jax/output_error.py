@@ -300,6 +300,14 @@ class OutputErrorCalibration:
         loss, f_scale_m, outlier_threshold: as in `calibrate`.
         sigma: the residual standard deviation the covariance uses (1 with a known noise).
         model, data: the problem's layout and data (rows used), for `predict`.
+
+    Conventions:
+        - Frame: Joints as `Geometry` ({B}, {P}); targets in {P}; `world_to_base` maps the tracker
+          frame {W} to {B}.
+        - Units: Metres; radians for pose residuals' orientation part; reading scales dimensionless.
+        - Shape: `x (P,)`, `covariance (P, P)`, `targets (K, 3)`, `residuals_m (N, m)`.
+        - Paper: Problem 3 solved on eq. (2) through FK (problem 1); the output-error formulation is
+          beyond the paper.
     """
 
     geometry: Geometry

@@ -76,6 +76,15 @@ class DesignConstraints:
             implicit FK derivative), and FK from the home pose must converge inside the
             limits on `robust_platforms` fixed platforms at that distance (a nonlinear
             check); `plan_validity` checks it by Monte Carlo.
+
+    Conventions:
+        - Frame: Angles against the base normal (z of {B}) at the base joints and the plate normal
+          (z of {P}) at the plate joints.
+        - Units: Metres (`stroke`, `stroke_margin_m`, `robust_m`), radians (angles), unitless
+          (`max_fk_condition`, `robust_platforms`).
+        - Shape: Scalars; `stroke (2,)` = `(min, max)`.
+        - Paper: Section 3.1's procedure with ≥ 7 configurations a leg (Lemma 1); the limits are
+          beyond the paper (section 3.2 expects roll-pitch angles of at most about ±15 degrees).
     """
 
     stroke: tuple[float, float] = (1.0, 1.325)
@@ -290,7 +299,14 @@ def plan_validity(
 @dataclasses.dataclass(frozen=True)
 class Plan:
     """Planned leg commands: `commands (n, 6)` metres and `fixed_leg (n,)` (1-6 for a
-    fixed-leg group row, 0 for a free configuration), in the measurements CSV's order."""
+    fixed-leg group row, 0 for a free configuration), in the measurements CSV's order.
+
+    Conventions:
+        - Frame: None: leg commands are transducer readings.
+        - Units: Metres.
+        - Shape: `commands (n, 6)`, `fixed_leg (n,)`.
+        - Paper: The configurations of section 3.1's procedure (Fig. 2).
+    """
 
     commands: np.ndarray
     fixed_leg: np.ndarray
@@ -469,7 +485,14 @@ def random_plans(
     rejection sampling: each row's free legs uniform in the tightened stroke box, each
     group's shared fixed length uniform in it too (per-leg), a row kept when `feasible`
     (the first feasible of its candidates, round by round). Deterministic for a given key.
-    Raises `ValueError` when the constraints leave too little room."""
+    Raises `ValueError` when the constraints leave too little room.
+
+    Conventions:
+        - Frame: None: leg commands are readings.
+        - Units: Metres.
+        - Shape: `(count, n, 6)`.
+        - Paper: Section 4.2's random configurations, constrained.
+    """
     layout = plan_layout(method, configurations)
     nominal = as_float64(nominal)
     lo, hi = constraints.box
@@ -547,6 +570,15 @@ class DesignResult:
         restart: index of the restart kept.
         feasible_share: `(restarts,)` mean share of rows that moved in a step (a move that
             would leave the feasible set is cut back, or refused).
+
+    Conventions:
+        - Frame: The plan's leg commands are transducer readings (no frame); the objectives are
+          errors of the plate pose in {B}.
+        - Units: Plan in metres; objectives as `objective_values` reports them (m, rad, or unitless
+          for condition numbers).
+        - Shape: `trace (steps + 1, restarts)`, `feasible_share (restarts,)`, scalars otherwise.
+        - Paper: Not in the paper (section 3.2 calls the selection of configurations an open
+          problem).
     """
 
     plan: Plan
@@ -675,6 +707,13 @@ def design(
             joint weighting; default Table II type V.
         restarts, steps, learning_rate: optimiser settings (step in metres of leg length).
         progress: show a progress bar.
+
+    Conventions:
+        - Frame: The nominal's: `b_i` in {B}, `p_i` in {P}; commands are readings.
+        - Units: Metres (plan, steps), radians (limits).
+        - Shape: A `Plan` of `commands (n, 6)`, n = 6 M rows.
+        - Paper: Lemma 1's minimum of 7 configurations a leg; configuration selection is beyond the
+          paper (section 3.2 calls it open).
     """
     if objective not in OBJECTIVES:
         raise ValueError(f"objective: {objective!r} is not one of {', '.join(OBJECTIVES)}")

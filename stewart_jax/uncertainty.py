@@ -24,7 +24,15 @@ from .rotations import so3_exp
 
 
 def observability(singular_values: Array) -> dict[str, Array]:
-    """O1-O4 of singular values `(..., n)` sorted descending."""
+    """O1-O4 of singular values `(..., n)` sorted descending.
+
+    Conventions:
+        - Frame: None (singular values of an identification Jacobian).
+        - Units: The singular values' (m for eq. (13)'s Jacobian).
+        - Shape: `singular_values (..., n)` -> each index `(...,)`.
+        - Paper: The condition number O2 is section 3.2's concern (eq. (13)); O1, O3, O4 are beyond
+          the paper.
+    """
     s = singular_values
     xp = np if isinstance(s, np.ndarray) else jnp
     return {
@@ -124,7 +132,14 @@ def predicted_pose_error(
     The sensitivities are taken at the FK poses of `geometry` (in `mode`), or, given
     `poses (rotation (n, 3, 3), translation (n, 3))`, at those: the measured poses, which
     are within the device noise of the FK poses (the result is first order anyway), work in
-    any frame and cost no FK solve."""
+    any frame and cost no FK solve.
+
+    Conventions:
+        - Frame: Poses in {B} (or the measurements' frame with `poses`).
+        - Units: Metres, radians.
+        - Shape: `commands (n, 6)`, covariances `(6, 7, 7)` or `(6, 8, 8)`.
+        - Paper: Section 4.2's verification error, predicted (beyond the paper).
+    """
     if key is None:  # PRNGKey(0); for the default generator without a dispatch
         threefry = jax.config.jax_default_prng_impl == "threefry2x32"
         key = np.zeros(2, np.uint32) if threefry else jax.random.PRNGKey(0)
@@ -169,7 +184,14 @@ def pose_error_rms(
     the legs' stacked `[b, p, Δl(, s)]` (cross-leg terms, e.g. the output-error method's
     geometric block). First order and deterministic: `sqrt(trace)` of the position and
     orientation blocks of the propagated pose covariance (RMS of the error norm; the mean
-    of `predicted_pose_error` is a little smaller)."""
+    of `predicted_pose_error` is a little smaller).
+
+    Conventions:
+        - Frame: Poses: R maps {P} to {B}, t in {B}.
+        - Units: Metres, radians.
+        - Shape: `rotation (k, 3, 3)`, `translation (k, 3)` -> two `(k,)`.
+        - Paper: Problem 4's commands; error propagation beyond the paper.
+    """
     covariance = np.asarray(covariance, np.float64)
     if covariance.ndim == 3:
         covariance = np.asarray(jax.scipy.linalg.block_diag(*covariance))

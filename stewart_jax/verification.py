@@ -30,6 +30,12 @@ class PoseErrors:
         position_m: `||t_ref - t||`, metres; NaN where not `valid`.
         rotation_rad: angle of `R_refᵀ R`, radians; NaN where not `valid`.
         valid: FK had a valid solution under both geometries.
+
+    Conventions:
+        - Frame: Both poses in {B}; the rotation error is the angle of `R_refᵀ R`.
+        - Units: Metres, radians.
+        - Shape: Each field the commands' batch shape `(...,)`.
+        - Paper: Section 4.2's verification (pose error after calibration).
     """
 
     position_m: Array
@@ -56,7 +62,14 @@ def pose_errors_from(
 ) -> PoseErrors:
     """Pose errors of `geometry` against known reference poses `(rotation (..., 3, 3),
     translation (..., 3))` reached by `commands (..., 6)`; a NaN reference pose is invalid.
-    FK under `geometry` starts from the home pose."""
+    FK under `geometry` starts from the home pose.
+
+    Conventions:
+        - Frame: Reference and FK poses in {B}.
+        - Units: Metres, radians.
+        - Shape: `rotation (..., 3, 3)`, `translation (..., 3)`, `commands (..., 6)`.
+        - Paper: Section 4.2's verification.
+    """
     valid = jnp.all(jnp.isfinite(translation), axis=-1)
     fn = vmap_leading(lambda g, r, t, v, c: _pose_error(r, t, v > 0, g, c, mode), (2, 1, 0, 1))
     position, angle, ok = fn(geometry, rotation, translation, valid.astype(jnp.float64), commands)
@@ -74,6 +87,12 @@ def pose_errors(
     """Pose errors of `geometry` against `reference` over leg commands `(..., 6)` (metres).
 
     Both FK solves start from the same home pose, so they stay on the same branch.
+
+    Conventions:
+        - Frame: Both FK poses in {B}.
+        - Units: Metres, radians.
+        - Shape: `commands (..., 6)` -> `PoseErrors` of shape `(...,)`.
+        - Paper: Section 4.2's verification (problem 1 under both geometries).
     """
     a = forward_kinematics(reference, commands, mode=mode)
     return pose_errors_from(a.rotation, a.translation, geometry, commands, mode=mode)
@@ -114,6 +133,12 @@ class Verification:
         valid: `(N,)` FK of the geometry reached the row.
         quantity: what `error_m` measures, in words.
         nominal: the same for a second geometry (the nominal, uncalibrated), or None.
+
+    Conventions:
+        - Frame: The measurements' frame ({B}, or {W} for tracker points with `world_to_base`).
+        - Units: Metres, radians.
+        - Shape: `error_m`, `rotation_rad`, `valid (N,)` over the N rows.
+        - Paper: Section 4.2's verification, on measured data.
     """
 
     kind: str
@@ -171,6 +196,12 @@ def verify(
             what the calibration gained.
     Returns:
         `Verification`.
+
+    Conventions:
+        - Frame: The measurements' frame ({B}, or {W} with `world_to_base`).
+        - Units: Metres, radians.
+        - Shape: Rows `(N, ...)` -> `Verification` of `(N,)` fields.
+        - Paper: Section 4.2's verification, on measured data.
     """
     if isinstance(measurements, PointMeasurements):
         kind = "points"

@@ -32,6 +32,13 @@ class Report:
         figures: name -> matplotlib `Figure` (displayed inline in a notebook).
         html: the page.
         directory: where it was written, or None.
+
+    Conventions:
+        - Frame: As the result it reports (the calibration's or verification's frame).
+        - Units: Metres, radians, dimensionless scales, seconds for timings, as labelled in the
+          page.
+        - Shape: No shape: `data` a JSON-ready dict, `figures` a dict of matplotlib figures.
+        - Paper: Not in the paper (a report of problem 3's result).
     """
 
     data: dict
@@ -89,6 +96,12 @@ def report(
         progress: show a progress bar over the figures.
     Returns:
         `Report` with the data, the figures and the HTML.
+
+    Conventions:
+        - Frame: The result's (the calibration's or verification's frame).
+        - Units: Metres, radians, dimensionless scales, seconds.
+        - Shape: No shape: figures and a JSON-ready dict.
+        - Paper: Not in the paper (it reports problem 3's result).
     """
     from tqdm import tqdm
 
