@@ -7,6 +7,7 @@ leg; nothing is written then, and no input is ever overwritten.
 
 import argparse
 import dataclasses
+import importlib.resources
 import json
 import math
 import os
@@ -32,6 +33,7 @@ from .geometry import perturb_geometry, zhuang_roth_1993
 from .io import (
     UNITS,
     InputError,
+    atomic_write_bytes,
     atomic_write_text,
     check_output_directory,
     geometry_to_dict,
@@ -1301,6 +1303,35 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+EXAMPLE_FILES = {
+    "nominal.json": "the paper's nominal geometry (section 4.2)",
+    "measurements.csv": "a fixed-leg campaign of a perturbed platform: 18 configurations a leg, "
+    "Table II noise V",
+    "holdout.csv": "40 free poses of the same platform, held back for verify",
+    "truth.json": "the platform that was measured (simulated), to compare with",
+}
+
+
+def cmd_example(args) -> int:
+    out = check_output_directory(args.output_dir)
+    for name in EXAMPLE_FILES:
+        if (out / name).exists():
+            raise InputError(f"{out / name}: exists (the example never overwrites a file)")
+    out.mkdir(exist_ok=True)
+    source = importlib.resources.files("stewart_jax") / "data" / "example"
+    for name in EXAMPLE_FILES:
+        atomic_write_bytes(out / name, (source / name).read_bytes())
+    width = max(map(len, EXAMPLE_FILES))
+    for name, what in EXAMPLE_FILES.items():
+        print(f"  {out / name!s:<{width + len(str(out)) + 1}}  {what}")
+    print("next:\n"
+          f"  stewart-jax calibrate --nominal {out}/nominal.json --measurements "
+          f"{out}/measurements.csv --output {out}/calibrated.json\n"
+          f"  stewart-jax verify --geometry {out}/calibrated.json --measurements "
+          f"{out}/holdout.csv --nominal {out}/nominal.json")  # fmt: skip
+    return 0
+
+
 def _data_arguments(p) -> None:
     p.add_argument("--targets", help="targets JSON: the measurements are target points")
     p.add_argument("--units", default="m", choices=list(UNITS),
@@ -1489,6 +1520,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a small, fast run (for tests)")
     p.add_argument("--seed", type=int, default=1993)
     p.set_defaults(run=cmd_reproduce)
+
+    p = sub.add_parser("example", help="write the shipped example data set (a first calibration)")
+    p.add_argument("--output-dir", default="stewart_jax_example",
+                   help="directory to write into (created if its parent exists)")  # fmt: skip
+    p.set_defaults(run=cmd_example)
     return parser
 
 
