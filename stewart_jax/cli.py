@@ -1357,7 +1357,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--measurements", required=True, help="measurements CSV")
     p.add_argument("--output", required=True, help="identified geometry JSON to write")
-    p.add_argument("--method", default="joint", choices=list(METHODS))
+    p.add_argument("--method", default="joint", choices=list(METHODS),
+                   help="joint: every row constrains every leg (default); per-leg: the "
+                   "paper's eq. (7)-(10); output-error: target points, distances or poses "
+                   "through FK")  # fmt: skip
     p.add_argument(
         "--pose-noise",
         type=float,
@@ -1365,7 +1368,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("ROT_RAD", "POS_M"),
         help="device pose noise, standard deviations per axis: weight the joint residuals",
     )
-    p.add_argument("--max-iterations", type=int, default=100)
+    p.add_argument("--max-iterations", type=int, default=100,
+                   help="LM iteration limit a leg")
     p.add_argument("--leg-scale", action="store_true",
                    help="identify each leg's reading scale s_i too: actual length "
                    "(1 + s_i) l_i0 + dl_i, 8 parameters a leg (joint method)")  # fmt: skip
@@ -1417,7 +1421,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nominal", help="nominal geometry JSON (default: the paper's)")
     p.add_argument("--noise", default="none", choices=list(NOISE_TYPES), help="Table II type")
     p.add_argument("--configurations", type=int, default=18, help="configurations per leg")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed of the true platform and the campaign")
     p.add_argument("--perturbation", type=float, default=0.03, help="joint error half-width, m")
     p.add_argument("--offset-perturbation", type=float, default=0.01, help="offset half-width, m")
     p.add_argument("--scale-perturbation", type=float, default=0.0, metavar="H",
@@ -1454,8 +1459,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--configurations", type=int, required=True,
         help="configurations per leg group (per-leg), or 6 M free ones (joint)",
     )  # fmt: skip
-    p.add_argument("--method", default="per-leg", choices=list(DESIGN_METHODS))
-    p.add_argument("--objective", default="a-opt", choices=list(OBJECTIVES))
+    p.add_argument("--method", default="per-leg", choices=list(DESIGN_METHODS),
+                   help="the identification the plan feeds: per-leg (six fixed-leg groups) "
+                   "or joint (free rows)")  # fmt: skip
+    p.add_argument("--objective", default="a-opt", choices=list(OBJECTIVES),
+                   help="what the design minimises (a-opt: predicted RMS parameter "
+                   "error)")  # fmt: skip
     p.add_argument("--stroke", type=float, nargs=2, metavar=("MIN", "MAX"),
                    default=DesignConstraints().stroke, help="leg stroke, m")  # fmt: skip
     p.add_argument("--joint-angle", type=float, default=80.0, help="ball-joint cone limit, deg")
@@ -1465,9 +1474,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--margin", type=float, default=DesignConstraints().robust_m,
                    help="margin, m: every planned configuration stays valid on platforms "
                    "whose joints and offsets are anywhere within +-M of the nominal")  # fmt: skip
-    p.add_argument("--restarts", type=int, default=8)
-    p.add_argument("--steps", type=int, default=300)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--restarts", type=int, default=8,
+                   help="random feasible starts, optimised at once")
+    p.add_argument("--steps", type=int, default=300,
+                   help="Adam steps a restart")
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed of the starts")
     p.add_argument("--output", required=True, help="plan CSV to write")
     p.set_defaults(run=cmd_design)
 
@@ -1486,7 +1498,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="noise multipliers, a point each (default 1)")
     p.add_argument("--pose-noise", type=float, nargs=2, metavar=("ROT_RAD", "POS_M"),
                    help="weight the joint fit by this device noise (std), as calibrate does")
-    p.add_argument("--method", default="joint", choices=["joint", "per-leg"])
+    p.add_argument("--method", default="joint", choices=["joint", "per-leg"],
+                   help="the identification each trial runs, as calibrate --method")
     p.add_argument("--leg-scale", action="store_true",
                    help="identify the reading scales (8 parameters a leg, joint method)")
     p.add_argument("--fixed-length", type=float, metavar="L",
@@ -1505,7 +1518,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trials", type=int, required=True, help="trials a point")
     p.add_argument("--output-dir", required=True,
                    help="directory for the results; rerun with the same arguments to resume")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed of the study (trial i uses fold_in(key, i))")
     p.add_argument("--chunk", type=int, default=64,
                    help="trials a chunk file (one device's share of a round; default 64)")
     p.add_argument("--processes", type=int, default=1,
@@ -1515,10 +1529,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=cmd_study)
 
     p = sub.add_parser("reproduce", help="the paper's simulation study on its geometry")
-    p.add_argument("--output-dir", default="reproduce_output")
+    p.add_argument("--output-dir", default="reproduce_output",
+                   help="directory to write into (created if its parent exists)")
     p.add_argument("--trials", type=int, help="trials per point (default 1000; --quick 32)")
     p.add_argument("--quick", action="store_true", help="a small, fast run (for tests)")
-    p.add_argument("--seed", type=int, default=1993)
+    p.add_argument("--seed", type=int, default=1993,
+                   help="random seed of the study")
     p.set_defaults(run=cmd_reproduce)
 
     p = sub.add_parser("example", help="write the shipped example data set (a first calibration)")

@@ -113,7 +113,8 @@ def identify_joint(
     Args:
         x0: `(6, 7)` starting `[b_i, p_i, Δl_i]`, metres, or `(6, 8)` `[b_i, p_i, Δl_i, s_i]`
             to identify the reading scales too.
-        rotation, translation: `(N, 3, 3)`, `(N, 3)` every measured pose.
+        rotation: `(N, 3, 3)` every measured orientation.
+        translation: `(N, 3)` every measured plate origin, metres.
         commands: `(N, 6)` transducer readings.
         mask: `(N,)` 1 for a row to use.
         pose_noise: optional `(σ_rot rad, σ_pos m)`: weight residuals by their propagated

@@ -150,7 +150,9 @@ def levenberg_marquardt(
         x0: `(n,)` start.
         args: pytree of data passed to `fn`.
         max_iterations: iteration limit; fixed shapes make the loop vmap-friendly.
-        xtol, ftol, gtol: tolerances as above.
+        xtol: relative step tolerance, as above.
+        ftol: relative predicted-reduction tolerance, as above.
+        gtol: gradient tolerance `||Jᵀr||_inf`, as above (0: not used).
         initial_damping: λ at the start, relative to `diag(JᵀJ)`.
         record_history: store the iterate after every iteration (for convergence plots).
         loss: `"linear"` (least squares, the default) or a robust loss of `LOSSES`.

@@ -705,7 +705,9 @@ def design(
         constraints: stroke, cone, tilt and FK-condition limits with margins.
         noise: device pose noise (standard deviations) for the error objectives and the
             joint weighting; default Table II type V.
-        restarts, steps, learning_rate: optimiser settings (step in metres of leg length).
+        restarts: random feasible starts, optimised at once (vmapped); the best is kept.
+        steps: Adam steps a restart.
+        learning_rate: Adam's first step, metres of leg length (cosine-decayed).
         progress: show a progress bar.
 
     Conventions:

@@ -16,7 +16,13 @@ from jax import Array
 from .batching import vmap_leading
 from .geometry import Geometry
 from .kinematics import ANY_MODE, WorkingMode, forward_kinematics
-from .measurement import DistanceMeasurements, PointMeasurements, measured_distances
+from .measurement import (
+    DistanceMeasurements,
+    DistanceSetup,
+    Measurements,
+    PointMeasurements,
+    measured_distances,
+)
 from .rotations import rotation_angle
 from .tracker import target_points
 
@@ -173,11 +179,11 @@ QUANTITIES = {
 
 def verify(
     geometry: Geometry,
-    measurements,
+    measurements: Measurements | PointMeasurements | DistanceMeasurements,
     *,
     targets: np.ndarray | None = None,
     world_to_base: tuple[np.ndarray, np.ndarray] | None = None,
-    distance_setup=None,
+    distance_setup: DistanceSetup | None = None,
     nominal: Geometry | None = None,
 ) -> Verification:
     """Score `geometry` on held-back measured configurations (section 4.2, on measurements):

@@ -9,11 +9,16 @@ import dataclasses
 import datetime
 import io
 import json
+import os
 import time
 from pathlib import Path
 
+import numpy as np
+
 from ..calibration import Calibration
+from ..geometry import Geometry
 from ..io import atomic_write_bytes, atomic_write_text, check_output_directory
+from ..measurement import DistanceMeasurements, Measurements, PointMeasurements
 from ..output_error import OutputErrorCalibration
 from ..verification import Verification
 from .content import FIGURES, RELATIVE_STD_LIMIT, calibration_content, verification_content
@@ -54,11 +59,11 @@ def report_files(data_kind: str) -> tuple[str, ...]:
 
 def report(
     result: Calibration | OutputErrorCalibration | Verification,
-    directory=None,
+    directory: str | os.PathLike | None = None,
     *,
-    measurements=None,
-    nominal=None,
-    rows=None,
+    measurements: Measurements | PointMeasurements | DistanceMeasurements | None = None,
+    nominal: Geometry | None = None,
+    rows: np.ndarray | None = None,
     title: str | None = None,
     sources: dict | None = None,
     timings_s: dict | None = None,
