@@ -49,6 +49,8 @@ def test_strict_build_has_every_page_and_public_name(site):
                  "guides/design/index.html", "guides/studies/index.html",
                  "guides/reports/index.html"]:  # fmt: skip
         assert (site / page).is_file(), page
+    for page in site.rglob("*.html"):  # a code fence that did not open or close shows as text
+        assert "```" not in page.read_text(), page.relative_to(site)
     api = "".join(p.read_text() for p in (site / "api").rglob("index.html"))
     for name in sj.__all__:
         assert f'id="stewart_jax.{name}"' in api, name
