@@ -93,3 +93,24 @@ def test_wheel_installs_and_runs_in_a_fresh_venv(tmp_path):
     assert lines[0].startswith("[] "), lines  # no failed leg; the largest std follows
     assert 0 < float(lines[0].split()[1]) < 1e-3
     assert 0 < float(lines[1]) < 1e-3, lines  # mean position error after calibration, m
+
+
+def test_example_writes_the_shipped_files_and_never_overwrites(tmp_path, capsys):
+    from stewart_jax.cli import EXAMPLE_FILES, main
+
+    out = tmp_path / "ex"
+    assert main(["example", "--output-dir", str(out)]) == 0
+    shipped = ROOT / "stewart_jax" / "data" / "example"
+    for name in EXAMPLE_FILES:
+        assert (out / name).read_bytes() == (shipped / name).read_bytes(), name
+    m = sj.load_measurements(out / "measurements.csv")
+    assert m.commands.shape == (108, 6)
+    assert f"stewart-jax calibrate --nominal {out}/nominal.json" in capsys.readouterr().out
+    (out / "holdout.csv").write_text("mine\n")
+    assert main(["example", "--output-dir", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"stewart-jax: error: {out}/nominal.json: exists (the example never " \
+        "overwrites a file)"
+    assert (out / "holdout.csv").read_text() == "mine\n"
+    assert main(["example", "--output-dir", str(tmp_path / "no" / "such")]) == 2
+    assert "parent directory" in capsys.readouterr().err
