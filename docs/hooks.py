@@ -6,7 +6,8 @@
   one `::: stewart_jax.NAME` entry and a docstring with a Conventions section that gives its
   frame, units, shape and the paper's equation (or says there is none). Anything missing is
   a warning, which `mkdocs build --strict` turns into a failed build.
-- Links to the repository's files (`notebooks/...`, `examples/...`) must name files that exist.
+- Links to the repository's files (`{repo_url}/blob/main/notebooks/...`, `examples/...`)
+  must name files that exist, and every notebook is linked.
 """
 
 from __future__ import annotations
@@ -134,18 +135,18 @@ def check_api(docs_dir: Path, root: Path = ROOT) -> list[str]:
     return problems
 
 
-REPO_LINK = re.compile(r"\]\((?:https://github\.com/stewart-jax/stewart_jax/blob/main/)"
-                       r"([^)#\s]+)")
-
-
-def check_repo_links(docs_dir: Path) -> list[str]:
+def check_repo_links(docs_dir: Path, repo_url: str) -> list[str]:
+    """Problems with the links to the repository's files (`{repo_url}/blob/main/PATH`, the
+    site's `repo_url`): a PATH that is not in this checkout, a notebook no page links."""
+    link = re.compile(rf"\]\({re.escape(repo_url.rstrip('/'))}/blob/main/([^)#\s]+)")
+    pages = {page: page.read_text() for page in sorted(docs_dir.rglob("*.md"))}
     problems = []
-    for page in sorted(docs_dir.rglob("*.md")):
-        for target in REPO_LINK.findall(page.read_text()):
+    for page, text in pages.items():
+        for target in link.findall(text):
             if not (ROOT / target).exists():
                 problems.append(f"{page.relative_to(docs_dir)}: links to {target}, "
                                 "which is not in the repository")
-    linked = "\n".join(p.read_text() for p in docs_dir.rglob("*.md"))
+    linked = "\n".join(pages.values())
     for notebook in sorted((ROOT / "notebooks").glob("*.ipynb")):
         if f"notebooks/{notebook.name}" not in linked:
             problems.append(f"notebooks/{notebook.name} is not linked from the docs")
@@ -154,5 +155,5 @@ def check_repo_links(docs_dir: Path) -> list[str]:
 
 def on_pre_build(config) -> None:
     docs_dir = Path(config["docs_dir"])
-    for problem in check_api(docs_dir) + check_repo_links(docs_dir):
+    for problem in check_api(docs_dir) + check_repo_links(docs_dir, config["repo_url"]):
         log.warning(problem)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 import stewart_jax as sj
 from stewart_jax import io
@@ -20,6 +21,10 @@ from stewart_jax.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
+
+
+def _repo_url() -> str:
+    return yaml.safe_load((ROOT / "mkdocs.yml").read_text())["repo_url"]
 
 
 def _hooks():
@@ -79,7 +84,7 @@ def test_cli_reference_is_the_parser(site):
 def test_api_check_names_what_is_missing(tmp_path):
     hooks = _hooks()
     assert hooks.check_api(DOCS) == []
-    assert hooks.check_repo_links(DOCS) == []
+    assert hooks.check_repo_links(DOCS, _repo_url()) == []
     # a page without one entry
     docs = tmp_path / "docs"
     shutil.copytree(DOCS / "api", docs / "api")
@@ -113,7 +118,7 @@ def test_a_renamed_notebook_breaks_the_links(tmp_path):
     shutil.copytree(DOCS, docs, ignore=shutil.ignore_patterns("images"))
     for page in docs.rglob("*.md"):  # every link to the notebook, as after a rename
         page.write_text(page.read_text().replace("02_monte_carlo_noise", "02_noise"))
-    problems = hooks.check_repo_links(docs)
+    problems = hooks.check_repo_links(docs, _repo_url())
     assert "notebooks.md: links to notebooks/02_noise.ipynb, which is not in the repository" \
         in problems
     assert "notebooks/02_monte_carlo_noise.ipynb is not linked from the docs" in problems
