@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .frames import estimate_world_to_base, frame_report, to_base
 from .geometry import (
     PARAMETER_NAMES,
     Geometry,
@@ -51,6 +52,7 @@ from .measurement import (
     MIN_CONFIGURATIONS,
     MIN_JOINT_CONFIGURATIONS,
     MIN_SCALE_CONFIGURATIONS,
+    DistanceMeasurements,
     DistanceSetup,
     Measurements,
 )
@@ -119,6 +121,9 @@ class Calibration:
             for a scale; `max_std` is the largest std over that limit).
         pose_noise: the device pose noise `(σ_rot rad, σ_pos m)` given to `calibrate`, or
             None.
+        world_to_base: `(R, t)` the {W} -> {B} transform the measurements were mapped by
+            (given or estimated, `frame` says which), or None for data in {B}.
+        frame: the frames of the calibration (`frames.frame_report`).
         timings_s: wall-clock seconds of the stages `calibrate` ran ("fit", "outlier
             refits", "cross-validation").
 
@@ -154,6 +159,8 @@ class Calibration:
     undetermined: tuple[dict, ...] = ()
     pose_noise: tuple[float, float] | None = None
     timings_s: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
+    world_to_base: tuple[np.ndarray, np.ndarray] | None = None
+    frame: dict = dataclasses.field(default_factory=lambda: frame_report(None, None))
     _prediction: tuple | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @functools.cached_property
@@ -719,6 +726,7 @@ def calibrate(
     targets: np.ndarray | None = None,
     distance_setup: DistanceSetup | None = None,
     estimate_targets: bool = False,
+    world_to_base: tuple[np.ndarray, np.ndarray] | None = None,
     world_frame: bool = False,
 ) -> Calibration | OutputErrorCalibration:
     """Identify the platform's parameters from measured configurations (problem 3).
@@ -755,15 +763,20 @@ def calibrate(
         distance_setup: output-error with `DistanceMeasurements`: the pivot and tool point.
         estimate_targets: output-error: the targets (or the pivot and tool point) are
             unknowns too, their given values first guesses.
-        world_frame: output-error: the points or poses are in a tracker frame {W} whose
-            transform to {B} is estimated (else they are in {B}).
+        world_to_base: `(R, t)`, the points or poses are in a frame {W} (a tracker's, a
+            motion-capture room's) that this transform maps into {B} (x_B = R x_W + t):
+            they are mapped before the fit, and the result keeps the transform.
+        world_frame: the points or poses are in a frame {W} whose transform to {B} is
+            estimated (`frames`: {B} is then where the identified base joints' rigid fit
+            to the nominal's is the identity); needs the nominal. Without either, the
+            points or poses are in {B}. Distances have no frame (their pivot is in {B}).
     Returns:
         `Calibration`; see `Calibration.problems()` for rank-deficient or non-converged legs
         and `Calibration.warnings()` for poorly determined parameters and outliers.
 
     Conventions:
-        - Frame: The measurements' frame: `b_i` and poses in {B} (or the tracker frame of the data;
-          output-error estimates {W} -> {B} with `world_frame`), `p_i` in {P}.
+        - Frame: `b_i` and poses in {B}: the measurements' frame, or the frame that a given
+          (`world_to_base`) or estimated (`world_frame`) transform maps them into; `p_i` in {P}.
         - Units: Metres, radians; reading scales dimensionless.
         - Shape: `Measurements` of N rows: `commands (N, 6)`, `rotation (N, 3, 3)`, `translation (N,
           3)`.
@@ -772,12 +785,49 @@ def calibrate(
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    settings = dict(
+        method=method, pose_noise=pose_noise, max_iterations=max_iterations, predict=predict,
+        leg_scale=leg_scale, loss=loss, f_scale_m=f_scale_m,
+        outlier_threshold=outlier_threshold, reject_outliers=reject_outliers, folds=folds,
+        targets=targets, distance_setup=distance_setup, estimate_targets=estimate_targets,
+    )  # fmt: skip
+    source = None
+    if world_frame or world_to_base is not None:
+        if isinstance(measurements, DistanceMeasurements):
+            raise ValueError("distances have no frame: give the distance setup's pivot in "
+                             "{B} (world_to_base and world_frame are for points and poses)")
+        if world_frame and world_to_base is not None:
+            raise ValueError("world_to_base and world_frame: give the transform or estimate "
+                             "it, not both")  # fmt: skip
+        source = "given"
+    if world_frame:
+        if nominal is None:
+            raise ValueError("world_frame: estimating the {W} -> {B} transform needs the "
+                             "nominal ({B} is where the base joints fit the nominal's)")
+        nominal = as_float64(nominal)
+        first = dict(settings, folds=0, predict=False)
+        world_to_base = estimate_world_to_base(
+            nominal, measurements, lambda m: _calibrate(nominal, m, **first).geometry,
+            targets=targets)  # fmt: skip
+        source = "estimated"
+    cal = _calibrate(nominal, to_base(measurements, world_to_base), **settings)
+    if source is None:
+        return cal
+    transform = tuple(np.asarray(a, np.float64) for a in world_to_base)
+    return dataclasses.replace(cal, world_to_base=transform,
+                               frame=frame_report(source, transform))  # fmt: skip
+
+
+def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, predict,
+               leg_scale, loss, f_scale_m, outlier_threshold, reject_outliers, folds, targets,
+               distance_setup, estimate_targets):
+    """`calibrate` of measurements in {B}."""
     if method == "output-error":
         if folds:
             raise ValueError("folds: cross-validation is for the joint and per-leg methods")
         return calibrate_output_error(
             nominal, measurements, targets=targets, setup=distance_setup,
-            estimate=estimate_targets, world=world_frame, leg_scale=leg_scale,
+            estimate=estimate_targets, leg_scale=leg_scale,
             pose_noise=pose_noise, loss=loss, f_scale_m=f_scale_m,
             max_iterations=max_iterations, outlier_threshold=outlier_threshold,
             reject_outliers=reject_outliers,

@@ -29,6 +29,7 @@ from .calibration import (
     calibrate,
     compare_models,
 )
+from .frames import frame_line, to_base
 from .geometry import perturb_geometry, zhuang_roth_1993
 from .io import (
     UNITS,
@@ -252,6 +253,7 @@ def _summary(cal: Calibration, rows: np.ndarray) -> str:
             + (f"  {scale[i]:>+9.6f} ({std[i, 7]:.1e})" if cal.leg_scale else "")
             + (f"  {cal.chi_square[i]:>8.3f}" if cal.chi_square is not None else "")
         )
+    lines.append(frame_line(cal.frame))
     if cal.loss != "linear":
         lines.append(
             f"{cal.loss} loss, soft margin f per leg {np.min(cal.f_scale_m):.2e}-"
@@ -306,13 +308,73 @@ def _data_inputs(args) -> list[str]:
     return [p for p in (args.measurements, args.targets, args.world_to_base) if p]
 
 
-def _read_data(args, require_groups: bool):
+def _given_transform(args):
+    """`--world-to-base`, read, or None."""
+    return load_transform(args.world_to_base, args.units) if args.world_to_base else None
+
+
+def _calibration_frame(args, kind: str) -> tuple:
+    """`(transform, estimate)` for `calibrate`: the measurements are in {B} unless
+    `--measurement-frame world` or `--world-to-base` says they are in {W}; then the transform
+    is the file's or, without one, estimated. Distances have no frame: `--world-to-base` only
+    places a distance setup given in {W}."""
+    frame = args.measurement_frame
+    if kind == "distances":
+        if frame == "world":
+            raise InputError(f"--measurement-frame world: {args.measurements} holds distances, "
+                             "which have no frame (a distance setup in {W} needs \"frame\": "
+                             "\"world\" and --world-to-base)")  # fmt: skip
+        return None, False
+    if frame == "base" and args.world_to_base:
+        raise InputError("--measurement-frame base and --world-to-base: the transform says the "
+                         "measurements are in {W}; give one of them")  # fmt: skip
+    if args.world_to_base:
+        return _given_transform(args), False
+    return None, frame == "world"
+
+
+def _verification_frame(args, instrument: dict, kind: str):
+    """The {W} -> {B} transform of held-back poses or points for `verify`, the same for every
+    kind: `--world-to-base` when given, else the one stored with the geometry (its
+    calibration data were in {W}: held-back data of that instrument are too), else None
+    (the data are in {B}). `--measurement-frame base` says the data are in {B} whatever is
+    stored; `--measurement-frame world` with no transform to use is refused. Distances have
+    no frame (None)."""
+    stored = instrument.get("world_to_base")
+    frame = args.measurement_frame
+    if kind == "distances":
+        if frame == "world":
+            raise InputError(f"--measurement-frame world: {args.measurements} holds distances, "
+                             "which have no frame")  # fmt: skip
+        return None
+    if frame == "base":
+        if args.world_to_base:
+            raise InputError("--measurement-frame base and --world-to-base: the transform "
+                             "says the measurements are in {W}; give one of them")  # fmt: skip
+        return None
+    if args.world_to_base:
+        given = _given_transform(args)
+        if stored is not None and not all(np.allclose(a, b, rtol=0, atol=1e-12)
+                                          for a, b in zip(given, stored)):  # fmt: skip
+            print(f"frame: {args.measurements} mapped into {{B}} by --world-to-base "
+                  f"{args.world_to_base}, not by the transform stored in {args.geometry}")
+        return given
+    if stored is None and frame == "world":
+        raise InputError(f"--measurement-frame world: no {{W}} -> {{B}} transform; give "
+                         f"--world-to-base ({args.geometry} stores none: its calibration data "
+                         "were in {B})")  # fmt: skip
+    if stored is not None:
+        print(f"frame: {args.measurements} is in {{W}}, mapped into {{B}} by the transform "
+              f"stored in {args.geometry} (--measurement-frame base if it is in {{B}})")
+    return stored
+
+
+def _read_data(args, require_groups: bool, transform=None):
     """The measurements of `--measurements` (poses, or target points with `--targets`), in
-    metres, mapped into {B} with `--world-to-base`; prints the rows a pose fit rejected."""
+    metres, mapped into {B} with `transform`; prints the rows a pose fit rejected."""
     if args.max_fit_residual is not None and not args.max_fit_residual > 0:
         raise InputError(f"--max-fit-residual: must be positive, got {args.max_fit_residual}")
     targets = load_targets(args.targets, args.units) if args.targets else None
-    transform = load_transform(args.world_to_base, args.units) if args.world_to_base else None
     campaign = read_campaign(
         args.measurements, require_groups=require_groups, units=args.units, targets=targets,
         max_fit_residual_m=args.max_fit_residual, world_to_base=transform,
@@ -387,6 +449,7 @@ def cmd_calibrate(args) -> int:
     if measurement_kind(args.measurements) == "distances":
         raise InputError(f"{args.measurements}: distance measurements (column d) need "
                          "--method output-error and --distance-setup")  # fmt: skip
+    transform, estimate = _calibration_frame(args, "poses")
     campaign = _read_data(args, require_groups=args.method == "per-leg")
     measurements = campaign.measurements
     clock.lap("read the measurements")
@@ -394,7 +457,7 @@ def cmd_calibrate(args) -> int:
         method=args.method, max_iterations=args.max_iterations,
         pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
         loss=args.loss, f_scale_m=args.f_scale, outlier_threshold=args.outlier_threshold,
-        reject_outliers=args.reject_outliers,
+        reject_outliers=args.reject_outliers, world_to_base=transform, world_frame=estimate,
     )  # fmt: skip
     comparison = None
     try:
@@ -407,6 +470,7 @@ def cmd_calibrate(args) -> int:
     except ValueError as e:  # e.g. no nominal and too few configurations for the lift
         raise InputError(f"{args.measurements}: {e}") from None
     clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
+    measurements = to_base(measurements, cal.world_to_base)  # for the report: in {B}
     problems = cal.problems()
     if problems:
         raise InputError(f"{args.measurements}: " + "; ".join(problems))
@@ -425,7 +489,9 @@ def cmd_calibrate(args) -> int:
             "supported": comparison["supported"],
             "verdict": comparison["verdict"],
         }  # fmt: skip
-    save_geometry(cal.geometry, out, diagnostics=diagnostics, leg_scale=cal.leg_scale)
+    diagnostics["frame"] = cal.frame
+    save_geometry(cal.geometry, out, diagnostics=diagnostics, leg_scale=cal.leg_scale,
+                  extra=_frame_extra(cal))  # fmt: skip
     clock.lap("write the geometry")
     print(_summary(cal, campaign.rows))
     if comparison is not None:
@@ -444,6 +510,15 @@ def cmd_calibrate(args) -> int:
         _write_report(args, cal, report_dir, timings, measurements=measurements,
                       nominal=nominal, rows=campaign.rows, notes=extra)  # fmt: skip
     return 0
+
+
+def _frame_extra(cal) -> dict:
+    """The geometry JSON's "world_to_base" (metres) of a calibration from data in {W}."""
+    if cal.world_to_base is None:
+        return {}
+    r, t = cal.world_to_base
+    return {"world_to_base": {"matrix": np.vstack([np.c_[r, t], [0, 0, 0, 1]]).tolist(),
+                              "units": "m"}}  # fmt: skip
 
 
 def _fit_line(args, campaign) -> str:
@@ -497,8 +572,10 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
     if nominal is None:
         raise InputError("--method output-error needs --nominal: the nominal's forward "
                          "kinematics starts every prediction")  # fmt: skip
-    transform = load_transform(args.world_to_base, args.units) if args.world_to_base else None
-    measurements, rows, kw = _read_partial_data(args, transform)
+    kind = measurement_kind(args.measurements)
+    transform, estimate = _calibration_frame(args, kind)
+    measurements, rows, kw = _read_partial_data(
+        args, _given_transform(args) if kind == "distances" else None)
     clock.lap("read the measurements")
     try:
         cal = calibrate(
@@ -506,11 +583,12 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
             pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
             loss=args.loss, f_scale_m=args.f_scale, outlier_threshold=args.outlier_threshold,
             reject_outliers=args.reject_outliers, max_iterations=args.max_iterations,
-            estimate_targets=args.estimate_targets,
-            world_frame=transform is None and "distance_setup" not in kw, **kw,
+            estimate_targets=args.estimate_targets, world_to_base=transform,
+            world_frame=estimate, **kw,
         )  # fmt: skip
     except ValueError as e:
         raise InputError(f"{args.measurements}: {e}") from None
+    measurements = to_base(measurements, cal.world_to_base)  # for the report: in {B}
     clock.lap("calibrate")
     if cal.problems():
         raise InputError(f"{args.measurements}: " + "; ".join(cal.problems()))
@@ -519,10 +597,7 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
         extra["targets"] = np.asarray(cal.targets).tolist()
     if cal.pivot is not None:
         extra["pivot"], extra["tool"] = cal.pivot.tolist(), cal.tool.tolist()
-    if cal.world_to_base is not None:
-        r, t = cal.world_to_base
-        extra["world_to_base"] = {"matrix": np.vstack([np.c_[r, t], [0, 0, 0, 1]]).tolist(),
-                                  "units": "m"}  # fmt: skip
+    extra.update(_frame_extra(cal))
     save_geometry(cal.geometry, out, diagnostics=_output_error_dict(cal, rows),
                   leg_scale=cal.leg_scale, extra=extra)  # fmt: skip
     clock.lap("write the geometry")
@@ -587,6 +662,7 @@ def _output_error_dict(cal, rows) -> dict:
         "predicted_error_at_measured_readings": dict(cal.predicted),
         "problems": cal.problems(),
         "warnings": _output_error_warnings(cal, rows),
+        "frame": cal.frame,
     }
 
 
@@ -628,11 +704,8 @@ def _output_error_summary(cal, rows) -> str:
     if cal.pivot is not None:
         lines.append(f"pivot in {{B}}: {np.round(cal.pivot, 6).tolist()} m, tool in {{P}}: "
                      f"{np.round(cal.tool, 6).tolist()} m")  # fmt: skip
-    if cal.world_to_base is not None:
-        r, t = cal.world_to_base
-        angle = math.degrees(math.acos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
-        lines.append(f"estimated world-to-base transform: rotation {angle:.4f} deg, "
-                     f"translation {np.round(t, 6).tolist()} m")  # fmt: skip
+    if cal.kind != "distances":
+        lines.append(frame_line(cal.frame))
     pr = cal.predicted
     lines.append(f"predicted {pr['unit'].split(',')[0]} error at the {pr['rows']} measured "
                  f"readings used: mean {pr['mean']:.2e} m (95 %: {pr['p95']:.2e} m)")  # fmt: skip
@@ -669,14 +742,15 @@ def cmd_verify(args) -> int:
     nominal = load_geometry(args.nominal, args.units) if args.nominal else None
     instrument = load_instrument(args.geometry, args.units)
     kind = measurement_kind(args.measurements)
+    transform = _verification_frame(args, instrument, kind)
     if kind == "distances" or (kind == "points" and "targets" in instrument):
-        m, rows, kw = _partial_verification_data(args, instrument, kind)
+        m, rows, kw = _partial_verification_data(args, instrument, kind, transform)
         fixed = None
     else:
         if args.distance_setup:
             raise InputError(f"--distance-setup: {args.measurements} holds {KIND_TEXT[kind]}, "
                              "not distances (column d)")  # fmt: skip
-        campaign = _read_data(args, require_groups=False)
+        campaign = _read_data(args, require_groups=False, transform=transform)
         m, rows, kw = campaign.measurements, campaign.rows, {}
         fixed = np.asarray(m.fixed_leg)
     clock.lap("read the measurements")
@@ -705,16 +779,15 @@ def cmd_verify(args) -> int:
     return 0
 
 
-def _partial_verification_data(args, instrument, kind):
+def _partial_verification_data(args, instrument, kind, transform):
     """Held-back target points or distances and the instrument to score them with: the
-    calibration's own (targets, tracker frame, pivot and tool point) where its JSON has it,
-    else the files' (`--targets`, `--world-to-base`, `--distance-setup`)."""
-    transform = load_transform(args.world_to_base, args.units) if args.world_to_base else None
+    calibration's own (targets, pivot and tool point) where its JSON has it, else the files'
+    (`--targets`, `--distance-setup`); points in {W} are scored there through `transform`."""
     if kind == "distances":
         if "pivot" in instrument:
             setup = DistanceSetup(instrument["pivot"], instrument["tool"])
         elif args.distance_setup:
-            setup = load_distance_setup(args.distance_setup, args.units, transform)
+            setup = load_distance_setup(args.distance_setup, args.units, _given_transform(args))
         else:
             raise InputError(f"{args.measurements}: a distance file needs --distance-setup "
                              f"(or a geometry JSON with a pivot and tool: {args.geometry} has "
@@ -724,8 +797,7 @@ def _partial_verification_data(args, instrument, kind):
     targets = instrument["targets"]
     # the points stay in their frame; predictions are mapped into it
     campaign = read_partial(args.measurements, units=args.units, targets=len(targets))
-    return campaign.measurements, campaign.rows, {
-        "targets": targets, "world_to_base": instrument.get("world_to_base", transform)}
+    return campaign.measurements, campaign.rows, {"targets": targets, "world_to_base": transform}
 
 
 def _verification_dict(ver: Verification, rows: np.ndarray, fixed) -> dict:
@@ -825,8 +897,11 @@ def cmd_simulate(args) -> int:
     elif args.distance_setup:
         distances = _distances(args, key_meas, measurements)
         note += f", one distance a row ({args.units})"
-    elif args.tracker_noise is not None or args.world_to_base:
-        raise InputError("--tracker-noise and --world-to-base need --targets or --distance-setup")
+    elif args.tracker_noise is not None:
+        raise InputError("--tracker-noise needs --targets or --distance-setup")
+    elif args.world_to_base:  # poses as a motion-capture system in {W} would give them
+        measurements = to_base(measurements, invert_transform(_given_transform(args)))
+        note += " (poses in the frame {W} of --world-to-base)"
     out.mkdir(exist_ok=True)
     save_geometry(nominal, out / "nominal.json")
     save_geometry(truth, out / "truth.json")
@@ -1336,7 +1411,12 @@ def _data_arguments(p) -> None:
     p.add_argument("--targets", help="targets JSON: the measurements are target points")
     p.add_argument("--units", default="m", choices=list(UNITS),
                    help="lengths in the input files (outputs are in metres)")  # fmt: skip
-    p.add_argument("--world-to-base", help="transform JSON {W} -> {B} for the measured poses")
+    p.add_argument("--world-to-base", help="transform JSON {W} -> {B}: the poses or points are "
+                   "in {W} (a distance setup's \"frame\": \"world\" too)")
+    p.add_argument("--measurement-frame", choices=["base", "world"],
+                   help="the poses' or points' frame: base ({B}, the default without "
+                   "--world-to-base) or world ({W}: --world-to-base maps it; calibrate "
+                   "estimates the transform without one, verify uses the geometry's)")  # fmt: skip
     p.add_argument("--max-fit-residual", type=float, metavar="M",
                    help="reject rows whose pose-fit RMS residual exceeds this, m")  # fmt: skip
 
@@ -1449,7 +1529,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="distance instrument setup JSON: write one distance a row")
     p.add_argument("--tracker-noise", type=float,
                    help="instrument noise, m (std): per point coordinate, or per distance")
-    p.add_argument("--world-to-base", help="transform JSON {W} -> {B}: where the tracker is")
+    p.add_argument("--world-to-base", help="transform JSON {W} -> {B}: where the tracker is "
+                   "(points, poses and a distance pivot are written in {W})")
     p.add_argument("--units", default="m", choices=list(UNITS), help="lengths in the files")
     p.set_defaults(run=cmd_simulate)
 

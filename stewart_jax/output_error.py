@@ -14,11 +14,11 @@ at the row's readings, and minimises measured minus predicted:
 `(R_j, t_j) = implicit_forward_kinematics(geometry, l_j)` continued from the nominal's FK
 pose at the same readings, so the Jacobian runs through the FK solve by the implicit
 function theorem. Unknowns: the geometry (7 a leg, 8 with the reading scale), optionally
-the targets (or the pivot and tool point), and, for data in an unknown tracker frame {W},
-the {B} -> {W} transform (rotation vector applied to a rigid-fit start, and a translation).
+the targets (or the pivot and tool point). Data in a tracker frame {W} are mapped into {B}
+before the fit, by a given or an estimated transform (`frames`, `calibrate(world_frame=...)`).
 
 Gauge: some parameter combinations change no prediction (the plate frame about a single
-target, the tracker frame when its transform is estimated, ...). Every LM step is the
+target, the base frame's rotation about a distance pivot, ...). Every LM step is the
 minimum-norm step (`lm.levenberg_marquardt(solver="min-norm")`), and after the solve the
 unobservable components of `x - x_nominal` are projected out and the fit restored (twice):
 the reported geometry is the one closest to the nominal (Euclidean in the units of x:
@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .frames import frame_report
 from .geometry import PARAMETER_NAMES, Geometry, as_float64, from_joint_parameters, joint_parameters
 from .kinematics import ANY_MODE, forward_kinematics, implicit_forward_kinematics
 from .lm import LOSSES, levenberg_marquardt, robust_weights
@@ -47,8 +48,7 @@ from .outliers import (
     robust_std,
     row_scores,
 )
-from .rotations import so3_exp
-from .tracker import fit_poses, target_layout_problem
+from .tracker import target_layout_problem
 
 KINDS = ("points", "poses", "distances")
 RANK_RTOL = 1e-8  # relative singular value of an unobservable direction
@@ -58,7 +58,7 @@ OUTLIER_ROUNDS = 3
 
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=[],
-                   meta_fields=["kind", "leg_columns", "targets", "estimate", "world"])  # fmt: skip
+                   meta_fields=["kind", "leg_columns", "targets", "estimate"])  # fmt: skip
 @dataclasses.dataclass(frozen=True)
 class Model:
     """The output-error problem's layout (static: no arrays).
@@ -68,14 +68,12 @@ class Model:
         leg_columns: 7 (`[b, p, Δl]` a leg) or 8 (with the reading scale `s`).
         targets: K, the targets a row (points), else 0.
         estimate: the targets (points) or the pivot and tool point (distances) are unknowns.
-        world: the data are in a tracker frame {W}: the {B} -> {W} transform is an unknown.
     """
 
     kind: str
     leg_columns: int = 7
     targets: int = 0
     estimate: bool = False
-    world: bool = False
 
     @property
     def components(self) -> int:
@@ -89,8 +87,6 @@ class Model:
             out.append(("targets", 3 * self.targets))
         if self.estimate and self.kind == "distances":
             out.append(("pivot_tool", 6))
-        if self.world:
-            out.append(("world", 6))
         return tuple(out)
 
     @property
@@ -98,15 +94,13 @@ class Model:
         return sum(n for _, n in self.blocks)
 
     def names(self) -> tuple[str, ...]:
-        """A name for every unknown, in order ("leg 1 b_x", "target 1 x", "world rot_x")."""
+        """A name for every unknown, in order ("leg 1 b_x", "target 1 x", "pivot x")."""
         names = [f"leg {i + 1} {k}" for i in range(6) for k in PARAMETER_NAMES[: self.leg_columns]]
         for block, _ in self.blocks[1:]:
             if block == "targets":
                 names += [f"target {k + 1} {a}" for k in range(self.targets) for a in "xyz"]
-            elif block == "pivot_tool":
-                names += [f"pivot {a}" for a in "xyz"] + [f"tool {a}" for a in "xyz"]
             else:
-                names += [f"world rot_{a}" for a in "xyz"] + [f"world t_{a}" for a in "xyz"]
+                names += [f"pivot {a}" for a in "xyz"] + [f"tool {a}" for a in "xyz"]
         return tuple(names)
 
     def gauge(self, targets: np.ndarray | None) -> list[str]:
@@ -127,9 +121,6 @@ class Model:
                          else "6: the base frame (the pivot moves with it)")  # fmt: skip
             lines.append("3: the plate frame's rotation about the tool point" if not self.estimate
                          else "6: the plate frame (the tool point moves with it)")  # fmt: skip
-        if self.world:
-            lines.append("6: the base frame within the tracker frame (the estimated transform "
-                         "moves with it)")  # fmt: skip
         return lines
 
 
@@ -153,12 +144,10 @@ class _Data:
     targets: Array  # (K, 3) known (or first-guess) targets in {P}
     pivot: Array  # (3,) in {B}
     tool: Array  # (3,) in {P}
-    world_rotation: Array  # (3, 3) start of the {B} -> {W} rotation
-    world_translation: Array  # (3,)
 
 
 def unpack(x: Array, model: Model, data: _Data):
-    """`(geometry, targets (K, 3), pivot (3,), tool (3,), (R_bw, t_bw))` of an unknown vector."""
+    """`(geometry, targets (K, 3), pivot (3,), tool (3,))` of an unknown vector."""
     n = 6 * model.leg_columns
     geometry = from_joint_parameters(x[:n].reshape(6, model.leg_columns))
     targets, pivot, tool = data.targets, data.pivot, data.tool
@@ -166,16 +155,10 @@ def unpack(x: Array, model: Model, data: _Data):
     for block, size in model.blocks[1:]:
         if block == "targets":
             targets = x[i : i + size].reshape(-1, 3)
-        elif block == "pivot_tool":
+        else:
             pivot, tool = x[i : i + 3], x[i + 3 : i + 6]
-        if block != "world":
-            i += size
-    if model.world:
-        rw = so3_exp(x[i : i + 3]) @ data.world_rotation
-        tw = data.world_translation + x[i + 3 : i + 6]
-    else:
-        rw, tw = jnp.eye(3), jnp.zeros(3)
-    return geometry, targets, pivot, tool, (rw, tw)
+        i += size
+    return geometry, targets, pivot, tool
 
 
 def predicted_poses(geometry: Geometry, data: _Data) -> tuple[Array, Array]:
@@ -189,18 +172,17 @@ def predicted_poses(geometry: Geometry, data: _Data) -> tuple[Array, Array]:
 def _errors(x: Array, args) -> Array:
     """`(N, m)` predicted minus measured, unweighted (poses: metres, then radians)."""
     data, model = args
-    geometry, targets, pivot, tool, (rw, tw) = unpack(x, model, data)
+    geometry, targets, pivot, tool = unpack(x, model, data)
     r, t = predicted_poses(geometry, data)
     n = r.shape[0]
     if model.kind == "points":
         points = jnp.einsum("nij,kj->nki", r, targets) + t[:, None, :]
-        return (points @ rw.T + tw).reshape(n, -1) - data.measured
+        return points.reshape(n, -1) - data.measured
     if model.kind == "poses":
-        rp, tp = jnp.einsum("ij,njk->nik", rw, r), t @ rw.T + tw
-        e = rp @ jnp.swapaxes(data.measured[:, 3:].reshape(n, 3, 3), -1, -2)
+        e = r @ jnp.swapaxes(data.measured[:, 3:].reshape(n, 3, 3), -1, -2)
         rot = 0.5 * jnp.stack([e[:, 2, 1] - e[:, 1, 2], e[:, 0, 2] - e[:, 2, 0],
                                e[:, 1, 0] - e[:, 0, 1]], -1)  # fmt: skip
-        return jnp.concatenate([tp - data.measured[:, :3], rot], -1)
+        return jnp.concatenate([t - data.measured[:, :3], rot], -1)
     d = jnp.linalg.norm(pivot - jnp.einsum("nij,j->ni", r, tool) - t, axis=-1)
     return (d - data.measured[:, 0])[:, None]
 
@@ -211,6 +193,21 @@ def output_residuals(x: Array, args) -> Array:
     data, _ = args
     e = _errors(x, args) * data.weights
     return jnp.where(data.mask[:, None] > 0, e, 0.0).ravel()
+
+
+def _staged_residuals(x: Array, args) -> Array:
+    """`output_residuals` with the unknowns outside `free` held at `start`: `args = (data,
+    model, start, free)`."""
+    data, model, start, free = args
+    return output_residuals(jnp.where(free, x, start), (data, model))
+
+
+def _scale_mask(model: Model) -> np.ndarray:
+    """`(P,)` True at the reading scales' unknowns."""
+    mask = np.zeros(model.parameters, bool)
+    if model.leg_columns == 8:
+        mask[7 : 6 * 8 : 8] = True
+    return mask
 
 
 def errors_and_jacobian(x: Array, args) -> tuple[Array, Array]:
@@ -229,13 +226,17 @@ def _null_projector(jac, rtol):
 @functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
 def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
     """Minimum-norm LM from `x0`, then `GAUGE_ROUNDS` times: project the unobservable part of
-    `x - x_ref` out and re-solve. Returns `(x, iterations, converged, cost, jacobian (N m, P),
-    residuals (N m,), errors (N, m), error Jacobian (N, m, P))`: the LM Jacobian and
+    `x - x_ref` out and re-solve. With the reading scales, the first solve holds them at
+    their start (the geometric problem first: from a nominal centimetres off, the joint
+    scale-and-geometry solve alone can stall far from the fit). Returns `(x, iterations,
+    converged, cost, jacobian (N m, P), residuals (N m,), errors (N, m), error Jacobian (N,
+    m, P))`: the LM Jacobian and
     residuals with the final robust weights' roots, the errors unweighted."""
     args = (data, model)
-    lm = functools.partial(levenberg_marquardt, output_residuals, args=args, loss=loss,
-                           f_scale=f_scale, max_iterations=max_iterations, solver="min-norm",
+    lm = functools.partial(levenberg_marquardt, _staged_residuals, loss=loss, f_scale=f_scale,
+                           max_iterations=max_iterations, solver="min-norm",
                            rank_rtol=RANK_RTOL)  # fmt: skip
+    scales = jnp.asarray(_scale_mask(model))
 
     def weighted_jacobian(x):
         r = output_residuals(x, args)
@@ -248,7 +249,7 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
         moved = x - _null_projector(jac, RANK_RTOL) @ (x - x_ref)
         # second order off the fit, the projection must still have FK solutions everywhere
         x = jnp.where((k > 0) & jnp.all(jnp.isfinite(output_residuals(moved, args))), moved, x)
-        s = lm(x0=x)
+        s = lm(x0=x, args=(data, model, x, (k > 0) | ~scales))
         return s.value, iterations + s.iterations, s.converged, s.cost
 
     zero = jnp.zeros((), jnp.int32)
@@ -276,7 +277,9 @@ class OutputErrorCalibration:
             the observable directions, so the gauge directions have zero variance).
         targets: `(K, 3)` the targets in {P}, metres (estimated or as given), or None.
         pivot, tool: the distance setup (`(3,)` in {B}, `(3,)` in {P}), or None.
-        world_to_base: `(R, t)` the {W} -> {B} transform (estimated), or None.
+        world_to_base: `(R, t)` the {W} -> {B} transform the measurements were mapped by
+            (given or estimated, `frame` says which), or None for data in {B}.
+        frame: the frames of the calibration (`frames.frame_report`).
         rank: numerical rank of the column-scaled output-error Jacobian (QR with pivoting).
         gauge: the frame symmetries of the measurement kind (lines from `Model.gauge`).
         gauge_dimension: the unobservable directions they account for.
@@ -343,6 +346,7 @@ class OutputErrorCalibration:
     model: Model = dataclasses.field(default=None, repr=False)
     data: _Data = dataclasses.field(default=None, repr=False)
     method: str = "output-error"
+    frame: dict = dataclasses.field(default_factory=lambda: frame_report(None, None))
 
     @property
     def std(self) -> np.ndarray:
@@ -408,37 +412,12 @@ def _measured(kind, measurements) -> np.ndarray:
                            rot.reshape(len(rot), 9)], 1)  # fmt: skip
 
 
-def _world_start(kind, measured, rot, trans, targets, length):
-    """The {B} -> {W} rigid fit of the nominal's predicted points to the measured ones (poses:
-    the plate origin and three axis points at `length`)."""
-    n = len(rot)
-    if kind == "points":
-        pred = np.einsum("nij,kj->nki", rot, targets) + trans[:, None]
-        meas = measured.reshape(n, -1, 3)
-    else:
-        axes = np.vstack([np.zeros(3), length * np.eye(3)])
-        pred = np.einsum("nij,kj->nki", rot, axes) + trans[:, None]
-        meas_r = measured[:, 3:].reshape(n, 3, 3)
-        meas = np.einsum("nij,kj->nki", meas_r, axes) + measured[:, None, :3]
-    r, t, _ = fit_poses(pred.reshape(-1, 3), meas.reshape(1, -1, 3))
-    return r[0], t[0]
-
-
-def _left_jacobian_inverse(phi):
-    theta = float(np.linalg.norm(phi))
-    k = np.array([[0, -phi[2], phi[1]], [phi[2], 0, -phi[0]], [-phi[1], phi[0], 0]])
-    if theta < 1e-8:
-        return np.eye(3) - 0.5 * k
-    c = 1.0 / theta**2 - (1 + math.cos(theta)) / (2 * theta * math.sin(theta))
-    return np.eye(3) - 0.5 * k + c * k @ k
-
-
 def gauge_basis(x: np.ndarray, model: Model, data: _Data) -> np.ndarray:
     """`(P, g)` the tangents in x of the frame symmetries (`Model.gauge`): infinitesimal
     rigid motions of the plate frame (fixing the known targets or tool point) and of the
-    base frame (fixing a known pivot; the estimated world transform compensating)."""
+    base frame (fixing a known pivot)."""
     x = np.asarray(x, np.float64)
-    geometry, targets, pivot, tool, (rw, _) = jax.tree.map(np.asarray, unpack(x, model, data))
+    geometry, targets, pivot, tool = jax.tree.map(np.asarray, unpack(x, model, data))
     n = model.leg_columns
     offsets = dict(zip([b for b, _ in model.blocks],
                        np.cumsum([0] + [s for _, s in model.blocks])[:-1]))  # fmt: skip
@@ -465,7 +444,7 @@ def gauge_basis(x: np.ndarray, model: Model, data: _Data) -> np.ndarray:
     if model.kind == "distances" and not model.estimate:
         plate_known, base_known = [tool], [pivot]
     plate_free = model.kind in ("points", "distances")
-    base_free = model.world or model.kind == "distances"
+    base_free = model.kind == "distances"
     if plate_free:
         for c in constrained(np.asarray(plate_known)).T:
             w, v = c[:3], c[3:]
@@ -488,10 +467,6 @@ def gauge_basis(x: np.ndarray, model: Model, data: _Data) -> np.ndarray:
             t[: 6 * n] = step.ravel()
             if model.estimate and model.kind == "distances":
                 t[offsets["pivot_tool"]: offsets["pivot_tool"] + 3] = np.cross(w, pivot) + v
-            if model.world:
-                i = offsets["world"]
-                t[i:i + 3] = -_left_jacobian_inverse(x[i:i + 3]) @ (rw @ w)
-                t[i + 3:i + 6] = -rw @ v
             columns.append(t)
     if not columns:
         return np.zeros((len(x), 0))
@@ -614,7 +589,6 @@ def calibrate_output_error(
     targets: np.ndarray | None = None,
     setup: DistanceSetup | None = None,
     estimate: bool = False,
-    world: bool = False,
     leg_scale: bool = False,
     pose_noise: tuple[float, float] | None = None,
     rotation_length_m: float | None = None,
@@ -633,9 +607,6 @@ def calibrate_output_error(
             `DistanceMeasurements` (with `setup`) or `Measurements` (full poses).
         estimate: the targets (points) or the pivot and tool point (distances) are unknowns,
             their given values first guesses.
-        world: the points or poses are in a tracker frame {W}: estimate the {B} -> {W}
-            transform (started from a rigid fit of the nominal's predictions). Without it
-            they are in {B}. (Distances need no frame: their pivot is in {B}.)
         leg_scale: identify the reading scales too (8 parameters a leg).
         pose_noise: poses only, `(σ_rot rad, σ_pos m)`: weight the residuals by it (the
             covariance then uses it as known); else a rotation error counts as the
@@ -662,7 +633,7 @@ def calibrate_output_error(
     rows = np.flatnonzero(ok)
     unusable = tuple(int(i) for i in np.flatnonzero(~ok))
     model = Model(kind, 8 if leg_scale else 7, len(targets) if kind == "points" else 0,
-                  bool(estimate), bool(world) and kind != "distances")  # fmt: skip
+                  bool(estimate))  # fmt: skip
     m = model.components  # measured numbers a row (the data of a pose are 12)
     gauge_lines = tuple(model.gauge(targets))
     g_dim = _gauge_count(model, targets)
@@ -678,9 +649,6 @@ def calibrate_output_error(
     length = rotation_length_m or float(
         np.sqrt(np.mean(np.sum((nominal.plate - nominal.plate.mean(0)) ** 2, -1)))
     )
-    wr, wt = np.eye(3), np.zeros(3)
-    if model.world:
-        wr, wt = _world_start(kind, measured[rows], start_r[rows], start_t[rows], targets, length)
     data = _Data(
         commands=commands[rows], start_rotation=start_r[rows], start_translation=start_t[rows],
         measured=measured[rows], mask=np.ones(len(rows)),
@@ -688,12 +656,8 @@ def calibrate_output_error(
         targets=np.zeros((0, 3)) if targets is None else targets,
         pivot=np.zeros(3) if setup is None else np.asarray(setup.pivot, np.float64),
         tool=np.zeros(3) if setup is None else np.asarray(setup.tool, np.float64),
-        world_rotation=wr, world_translation=wt,
     )  # fmt: skip
-    x_ref = np.concatenate(
-        _start(kind, targets, setup, nominal, estimate, leg_scale)
-        + ([np.zeros(6)] if model.world else [])
-    )
+    x_ref = np.concatenate(_start(kind, targets, setup, nominal, estimate, leg_scale))
 
     def fit(used, x_start, loss_, f):
         d = dataclasses.replace(data, mask=used.astype(np.float64))
@@ -747,7 +711,7 @@ def calibrate_output_error(
     cov = sigma**2 * (vt[keep].T / sv[keep] ** 2) @ vt[keep]
     ident = identifiability(jac, x, model, data)
     predicted = _predicted_error(errors_jac[used], model, cov)
-    geometry, t_est, pivot, tool, (rw, tw) = jax.tree.map(np.asarray, unpack(x, model, data))
+    geometry, t_est, pivot, tool = jax.tree.map(np.asarray, unpack(x, model, data))
     full = np.full((n_rows, m), np.nan)
     full[rows] = errors
     used_all = np.zeros(n_rows, bool)
@@ -758,7 +722,7 @@ def calibrate_output_error(
         covariance=cov, targets=t_est if kind == "points" else None,
         pivot=pivot if kind == "distances" else None,
         tool=tool if kind == "distances" else None,
-        world_to_base=(rw.T, -rw.T @ tw) if model.world else None,
+        world_to_base=None,
         rank=ident["rank"], gauge=gauge_lines, gauge_dimension=g_dim,
         undetermined=ident["undetermined"], dependent_parameters=ident["dependent"],
         poorly_determined=ident["poorly_determined"], iterations=int(iterations),
@@ -801,8 +765,9 @@ def _predicted_error(jac, model, cov, samples=2000) -> dict:
 def predict(cal: OutputErrorCalibration, commands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """What the calibrated instrument model reads at new readings `commands (n, 6)`:
     `(values (n, m), covariance (n, m, m))`, values as in the measurements (points
-    flattened `(n, 3K)` in the data's frame, distances `(n, 1)`; poses: plate origin, then
-    zeros for the rotation error). FK of the identified geometry from the home pose in the
+    flattened `(n, 3K)`, distances `(n, 1)`; poses: plate origin, then zeros for the
+    rotation error), in the measurements' frame: {W} when the calibration has a
+    `world_to_base`, else {B}. FK of the identified geometry from the home pose in the
     default working mode; rows it cannot solve are NaN."""
     commands = np.asarray(commands, np.float64)
     fk = _fk(cal.geometry, commands)
@@ -815,4 +780,10 @@ def predict(cal: OutputErrorCalibration, commands: np.ndarray) -> tuple[np.ndarr
     values, jac = (np.array(a) for a in _errors_and_jacobian(cal.x, (data, cal.model)))
     if cal.kind == "poses":
         values[:, 3:] = 0.0
+    if cal.world_to_base is not None and cal.kind != "distances":  # {B} -> {W}, per point
+        r, t = cal.world_to_base
+        block = np.kron(np.eye(m // 3), r.T)  # x_W = Rᵀ (x_B - t), each 3-vector
+        shift = np.tile(t, m // 3) if cal.kind == "points" else np.r_[t, 0.0, 0.0, 0.0]
+        values = (values - shift) @ block.T
+        jac = np.einsum("ab,nbp->nap", block, jac)
     return values, _prediction_covariances(jac, cal.covariance)

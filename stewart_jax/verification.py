@@ -14,6 +14,7 @@ import numpy as np
 from jax import Array
 
 from .batching import vmap_leading
+from .frames import to_base
 from .geometry import Geometry
 from .kinematics import ANY_MODE, WorkingMode, forward_kinematics
 from .measurement import (
@@ -195,8 +196,10 @@ def verify(
             frame), `PointMeasurements` (target points; FK from the home pose) or
             `DistanceMeasurements`.
         targets: `(K, 3)` the targets in {P}, metres, for point measurements.
-        world_to_base: `(R, t)` {W} -> {B} for point measurements taken in a tracker frame
-            {W} (the predictions are mapped into {W}), or None when they are in {B}.
+        world_to_base: `(R, t)` {W} -> {B} for poses or points measured in a frame {W}
+            (a calibration's `world_to_base`, or the instrument's): poses are mapped into
+            {B}, point predictions into {W}; None when the measurements are in {B}.
+            Distances have no frame (their setup's pivot is in {B}).
         distance_setup: the pivot and tool point, for distance measurements.
         nominal: a second geometry scored the same way (`Verification.nominal`), to show
             what the calibration gained.
@@ -204,7 +207,8 @@ def verify(
         `Verification`.
 
     Conventions:
-        - Frame: The measurements' frame ({B}, or {W} with `world_to_base`).
+        - Frame: The geometry in {B}; the measurements in {B}, or in {W} with `world_to_base`
+          (errors of points in {W}, of poses in {B}: a rigid map keeps their lengths).
         - Units: Metres, radians.
         - Shape: Rows `(N, ...)` -> `Verification` of `(N,)` fields.
         - Paper: Section 4.2's verification, on measured data.
@@ -221,6 +225,8 @@ def verify(
         kind = "poses"
     m = measurements
     if kind == "poses":
+        if world_to_base is not None:
+            m = to_base(m, world_to_base)
         e = verification_residuals(geometry, m.commands, m.rotation, m.translation)
         ok = np.asarray(e.valid)
         err, rot = np.asarray(e.position_m), np.asarray(e.rotation_rad)
@@ -239,7 +245,7 @@ def verify(
         err = np.where(ok, err, np.nan)
     base = None
     if nominal is not None:
-        base = verify(geometry=nominal, measurements=m, targets=targets,
+        base = verify(geometry=nominal, measurements=measurements, targets=targets,
                       world_to_base=world_to_base, distance_setup=distance_setup)  # fmt: skip
     return Verification(kind=kind, error_m=err, rotation_rad=rot, valid=ok,
                         quantity=QUANTITIES[kind], nominal=base)  # fmt: skip

@@ -215,14 +215,16 @@ def test_cli_single_target_tracker_campaign(tracker_campaign, tmp_path, capsys):
         args = ["calibrate", "--method", "output-error", "--nominal",
                 str(f[name] / "nominal.json"), "--measurements", str(f[name] / "measurements.csv"),
                 "--targets", f["guess"], "--estimate-targets", "--units", "mm",
-                "--output", str(out)]  # fmt: skip
+                "--measurement-frame", "world", "--output", str(out)]  # fmt: skip
         assert main(args) == 0
         text = capsys.readouterr().out
-        assert "rank 39 of 51" in text and "gauge 6: the plate frame" in text
+        assert "rank 39 of 45" in text and "gauge 6: the plate frame" in text
+        assert "frame: measurements in {W}; estimated {W} -> {B}" in text
         doc = json.loads(out.read_text())
         ident = doc["diagnostics"]["identifiability"]
-        assert ident["rank"] == 39 and ident["gauge_dimension"] == 12
+        assert ident["rank"] == 39 and ident["gauge_dimension"] == 6
         assert len(doc["targets"]) == 1 and "world_to_base" in doc
+        assert doc["diagnostics"]["frame"]["world_to_base"] == "estimated"
         errors[name] = _target_error(out, d / "new" / "measurements.csv", WORLD)
     assert errors["clean"].max() <= 1e-8
     # verify on held-back single-target points in the tracker frame, with the calibration's
@@ -332,11 +334,12 @@ def test_a_wrong_row_is_named_and_rejected(platform):
     clean = _points(camp, TARGET, WORLD) + 1e-5 * rng.standard_normal((120, 1, 3))
     bad = clean.copy()
     bad[17, 0, 1] += 5e-3
-    kw = dict(targets=TARGET + 0.003, estimate=True, world=True)
-    good = oe.calibrate_output_error(nominal, _point_data(camp, clean), **kw)
-    named = oe.calibrate_output_error(nominal, _point_data(camp, bad), **kw)
+    kw = dict(method="output-error", targets=TARGET + 0.003, estimate_targets=True,
+              world_frame=True)  # fmt: skip
+    good = sj.calibrate(nominal, _point_data(camp, clean), **kw)
+    named = sj.calibrate(nominal, _point_data(camp, bad), **kw)
     assert 17 in named.outliers
-    fixed = oe.calibrate_output_error(nominal, _point_data(camp, bad), reject_outliers=True, **kw)
+    fixed = sj.calibrate(nominal, _point_data(camp, bad), reject_outliers=True, **kw)
     assert fixed.rejected == (17,)
     want = _points(new, TARGET, WORLD)[:, 0]
     err = {k: np.sqrt(np.mean(np.sum((oe.predict(c, np.asarray(new.commands))[0] - want) ** 2,
