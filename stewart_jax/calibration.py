@@ -818,6 +818,23 @@ def calibrate(
                                frame=frame_report(source, transform))  # fmt: skip
 
 
+def _equation_error_start(nominal, measurements, leg_scale, max_iterations):
+    """The joint method's least-squares geometry from full poses, the output-error method's
+    start (from a nominal centimetres off, the FK-based solve alone can stall), or None
+    where the joint method cannot calibrate these rows."""
+    try:
+        cal = _calibrate(nominal, measurements, method="joint", pose_noise=None,
+                         max_iterations=max_iterations, predict=False, leg_scale=leg_scale,
+                         loss="linear", f_scale_m=None, outlier_threshold=5.0,
+                         reject_outliers=False, folds=0, targets=None, distance_setup=None,
+                         estimate_targets=False)  # fmt: skip
+    except ValueError:
+        return None
+    ok = not cal.problems() and all(np.isfinite(np.asarray(a)).all()
+                                    for a in jax.tree.leaves(cal.geometry))  # fmt: skip
+    return cal.geometry if ok else None
+
+
 def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, predict,
                leg_scale, loss, f_scale_m, outlier_threshold, reject_outliers, folds, targets,
                distance_setup, estimate_targets):
@@ -825,12 +842,15 @@ def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, pre
     if method == "output-error":
         if folds:
             raise ValueError("folds: cross-validation is for the joint and per-leg methods")
+        start = None
+        if isinstance(measurements, Measurements) and nominal is not None:
+            start = _equation_error_start(nominal, measurements, leg_scale, max_iterations)
         return calibrate_output_error(
             nominal, measurements, targets=targets, setup=distance_setup,
             estimate=estimate_targets, leg_scale=leg_scale,
             pose_noise=pose_noise, loss=loss, f_scale_m=f_scale_m,
             max_iterations=max_iterations, outlier_threshold=outlier_threshold,
-            reject_outliers=reject_outliers,
+            reject_outliers=reject_outliers, start=start,
         )  # fmt: skip
     if not isinstance(measurements, Measurements):
         raise ValueError(

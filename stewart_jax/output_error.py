@@ -136,7 +136,7 @@ def _plate_gauge_known_points(targets) -> int:
 @dataclasses.dataclass(frozen=True)
 class _Data:
     commands: Array  # (N, 6)
-    start_rotation: Array  # (N, 3, 3) the nominal's FK poses in {B}
+    start_rotation: Array  # (N, 3, 3) FK starts in {B}: measured poses, or the nominal's FK
     start_translation: Array  # (N, 3)
     measured: Array  # (N, m) points / distances; poses: (N, 12) [t, R row-major]
     mask: Array  # (N,) 1 for a row in the fit
@@ -295,8 +295,8 @@ class OutputErrorCalibration:
         rms_residual: RMS of the rows used.
         robust_std_m: `(m,)` robust std per component over the rows used.
         outliers, rejected, unusable: row indices (0-based): suspected outliers in the fit,
-            rows left out by `reject_outliers`, rows the nominal FK could not solve (left
-            out, never in any fit).
+            rows left out by `reject_outliers`, rows with a non-finite value or (points,
+            distances) that the nominal FK could not solve (left out, never in any fit).
         predicted: predicted error of the measured quantity at the measured readings of
             the rows used: `{"rows", "mean", "p95", "unit"}` (target position or distance
             in m; poses: position m).
@@ -597,12 +597,15 @@ def calibrate_output_error(
     max_iterations: int = 100,
     outlier_threshold: float = 5.0,
     reject_outliers: bool = False,
+    start: Geometry | None = None,
 ) -> OutputErrorCalibration:
     """Output-error calibration (see the module): `calibrate(..., method="output-error")`.
 
     Args:
-        nominal: the nominal geometry; its FK poses (in {B}, default working mode) start
-            every row's prediction. Rows it cannot solve are `unusable`.
+        nominal: the nominal geometry: the gauge's reference and the LM's start; its FK
+            poses (in {B}, default working mode) start every row's prediction of points and
+            distances (rows it cannot solve are `unusable`); a full pose's prediction
+            continues from the measured pose.
         measurements: `PointMeasurements` (with `targets (K, 3)` in {P}, m),
             `DistanceMeasurements` (with `setup`) or `Measurements` (full poses).
         estimate: the targets (points) or the pivot and tool point (distances) are unknowns,
@@ -615,6 +618,8 @@ def calibrate_output_error(
         loss, f_scale_m, outlier_threshold, reject_outliers: as in `calibrate` (the margin
             in the measured quantity's unit, per component; default from the robust std of
             the least-squares errors).
+        start: the LM's first geometry instead of the nominal (`calibrate` gives the joint
+            method's solution for full poses: an equation-error start).
     """
     kind = _kind_of(measurements)
     if nominal is None:
@@ -627,9 +632,14 @@ def calibrate_output_error(
     commands = np.asarray(measurements.commands, np.float64)
     measured = _measured(kind, measurements)
     n_rows = len(measured)
-    fk = _fk(nominal, commands)
-    start_r, start_t = np.asarray(fk.rotation), np.asarray(fk.translation)
-    ok = np.asarray(fk.valid) & np.isfinite(measured).all(axis=1) & np.isfinite(commands).all(1)
+    ok = np.isfinite(measured).all(axis=1) & np.isfinite(commands).all(1)
+    if kind == "poses":  # each row's FK continues from its measured pose
+        start_r = np.asarray(measurements.rotation, np.float64)
+        start_t = np.asarray(measurements.translation, np.float64)
+    else:  # from the nominal's FK pose at the row's readings
+        fk = _fk(nominal, commands)
+        start_r, start_t = np.asarray(fk.rotation), np.asarray(fk.translation)
+        ok &= np.asarray(fk.valid)
     rows = np.flatnonzero(ok)
     unusable = tuple(int(i) for i in np.flatnonzero(~ok))
     model = Model(kind, 8 if leg_scale else 7, len(targets) if kind == "points" else 0,
@@ -658,6 +668,10 @@ def calibrate_output_error(
         tool=np.zeros(3) if setup is None else np.asarray(setup.tool, np.float64),
     )  # fmt: skip
     x_ref = np.concatenate(_start(kind, targets, setup, nominal, estimate, leg_scale))
+    x_first = x_ref.copy()
+    if start is not None:
+        geometry_block = np.asarray(joint_parameters(as_float64(start), leg_scale)).ravel()
+        x_first[: len(geometry_block)] = geometry_block
 
     def fit(used, x_start, loss_, f):
         d = dataclasses.replace(data, mask=used.astype(np.float64))
@@ -666,7 +680,7 @@ def calibrate_output_error(
         return out, x, np.asarray(out[6])
 
     used = np.ones(len(rows), bool)
-    out, x, errors = fit(used, x_ref, "linear", 1.0)
+    out, x, errors = fit(used, x_first, "linear", 1.0)
     outliers = find_outliers(errors, used, outlier_threshold)
     rejected = np.zeros(0, int)
     if reject_outliers and len(outliers):
@@ -683,7 +697,7 @@ def calibrate_output_error(
             used[rejected] = False
             if used.sum() * m < needed:
                 raise ValueError(f"too few rows after rejecting {len(rejected)} outliers")
-            out, x, errors = fit(used, x_ref, "linear", 1.0)
+            out, x, errors = fit(used, x_first, "linear", 1.0)
             again = np.flatnonzero(row_scores(errors, used) > outlier_threshold)
             if len(again) > limit or np.array_equal(again, rejected) or not len(again):
                 break

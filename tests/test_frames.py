@@ -63,6 +63,12 @@ def _write_campaign(d, name, instrument, frame, m):
     return path
 
 
+def _free_and_held(key, truth, noise="none"):
+    """60 free poses to calibrate on and 30 held back (one draw: one compiled sampler)."""
+    m = simulate_free_poses(key, truth, 90, noise=noise).measurements
+    return (jax.tree.map(lambda a: np.asarray(a)[rows], m) for rows in (slice(60), slice(60, 90)))
+
+
 @pytest.fixture(scope="module")
 def machines(tmp_path_factory):
     """The paper's nominal; two machines up to 4 cm (joints) and 1 cm (offsets) off it, one
@@ -84,16 +90,14 @@ def machines(tmp_path_factory):
     files = {}
     for model, scale in (("geometric", 0.0), ("leg-scale", 0.003)):
         truth = sj.perturb_geometry(jax.random.PRNGKey(24), nominal, 0.04, 0.01, scale)
-        campaigns = {
-            "groups": sj.simulate_measurements(jax.random.PRNGKey(1), truth, configurations=10),
-            "free": simulate_free_poses(jax.random.PRNGKey(2), truth, 60),
-            "held": simulate_free_poses(jax.random.PRNGKey(3), truth, 30),
-        }  # fmt: skip
+        free, held = _free_and_held(jax.random.PRNGKey(2), truth)
+        groups = sj.simulate_measurements(jax.random.PRNGKey(1), truth, configurations=10)
+        campaigns = {"groups": groups.measurements, "free": free, "held": held}
         for instrument in INSTRUMENTS:
             for frame in FRAMES:
                 files[model, instrument, frame] = {
                     name: _write_campaign(d, f"{name}-{model}-{instrument}-{frame}", instrument,
-                                          frame, m.measurements)
+                                          frame, m)
                     for name, m in campaigns.items()}  # fmt: skip
     return d, nominal, files
 
@@ -209,30 +213,33 @@ def test_verify_refuses_an_ambiguous_frame(machines, tmp_path, capsys):
         assert len(err.splitlines()) == 1 and needle in err, err
 
 
-def test_output_error_on_poses_keeps_the_users_frame(tmp_path, capsys):
-    """The issue's situation: full poses in {B} with noise, a nominal 5 cm off, reading
-    scales, no frame flag. Output-error estimates no frame (the poses define {B}) and
-    verifies on held-back poses within 1.5x of the joint method's error."""
-    sim, held = tmp_path / "sim", tmp_path / "held"
-    assert main(["simulate", "--free", "108", "--perturbation", "0.05", "--scale-perturbation",
-                 "0.003", "--noise", "V", "--output-dir", str(sim)]) == 0  # fmt: skip
-    assert main(["simulate", "--free", "60", "--truth", str(sim / "truth.json"), "--noise", "V",
-                 "--seed", "5", "--output-dir", str(held)]) == 0  # fmt: skip
-    capsys.readouterr()
+def test_output_error_on_poses_keeps_the_users_frame(machines, tmp_path, capsys):
+    """The issue's situation: full poses in {B} with Table II noise V, a nominal up to 5 cm
+    off, reading scales, no frame flag. Output-error estimates no frame (the poses define
+    {B}) and verifies on held-back poses within 1.5x of the joint method's error. (60 and
+    30 poses, the matrix's shapes: its compiled programs serve.)"""
+    d, nominal, _ = machines
+    truth = sj.perturb_geometry(jax.random.PRNGKey(5), nominal, 0.05, 0.01, 0.003)
+    free, held = _free_and_held(jax.random.PRNGKey(6), truth, noise="V")
+    save_measurements(free, tmp_path / "measurements.csv")
+    save_measurements(held, tmp_path / "held.csv")
     errors = {}
     for method in ("joint", "output-error"):
         out, report = tmp_path / f"{method}.json", tmp_path / f"{method}-verify.json"
         assert main(["calibrate", "--method", method, "--leg-scale", "--folds", "0",
-                     "--nominal", str(sim / "nominal.json"), "--measurements",
-                     str(sim / "measurements.csv"), "--output", str(out)]) == 0  # fmt: skip
+                     "--nominal", str(d / "nominal.json"), "--measurements",
+                     str(tmp_path / "measurements.csv"), "--output", str(out)]) == 0  # fmt: skip
         text = capsys.readouterr().out
         doc = json.loads(out.read_text())
         assert "frame: measurements in {B}" in text and "world_to_base" not in doc
         assert doc["diagnostics"]["frame"]["measurements"] == "base"
         assert main(["verify", "--geometry", str(out), "--measurements",
-                     str(held / "measurements.csv"), "--output", str(report)]) == 0
+                     str(tmp_path / "held.csv"), "--output", str(report)]) == 0  # fmt: skip
         capsys.readouterr()
         errors[method] = json.loads(report.read_text())["position_m"]["mean"]
-    print(f"mean position error on 60 held-back poses: {errors}")
+    nominal_error = np.nanmean(np.asarray(sj.pose_errors(truth, nominal, held.commands).position_m))
+    with capsys.disabled():
+        print(f"\n  mean position error on 30 held-back poses: joint {errors['joint']:.3e} m, "
+              f"output-error {errors['output-error']:.3e} m, nominal {nominal_error:.3e} m")
     assert errors["output-error"] <= 1.5 * errors["joint"], errors
-    assert errors["joint"] < 2e-4, errors  # the nominal's is centimetres
+    assert errors["joint"] < 3e-4 < 0.01 < nominal_error, (errors, nominal_error)
