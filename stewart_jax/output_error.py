@@ -238,26 +238,31 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
                            rank_rtol=RANK_RTOL)  # fmt: skip
     scales = jnp.asarray(_scale_mask(model))
 
-    def weighted_jacobian(x):
-        r = output_residuals(x, args)
+    def evaluate(x):  # one forward-mode pass: the LM Jacobian and residuals, and the errors
+        errors, error_jac = errors_and_jacobian(x, args)
+        used = data.mask[:, None] > 0
+        r = jnp.where(used, errors * data.weights, 0.0).ravel()
+        jac = jnp.where(used[..., None], error_jac * data.weights[:, None], 0.0)
         root = jnp.sqrt(robust_weights(loss, r, f_scale))
-        return root[:, None] * jax.jacfwd(output_residuals)(x, args), root * r
+        return root[:, None] * jac.reshape(r.shape[0], -1), root * r, errors, error_jac
 
     def round_(k, carry):  # round 0: the solve; then gauge projection and re-solve
-        x, iterations, _, _ = carry
-        jac, _ = weighted_jacobian(x)
+        x, iterations, _, _, (jac, *_) = carry  # jac: at x (unused in round 0)
         moved = x - _null_projector(jac, RANK_RTOL) @ (x - x_ref)
         # second order off the fit, the projection must still have FK solutions everywhere
         x = jnp.where((k > 0) & jnp.all(jnp.isfinite(output_residuals(moved, args))), moved, x)
         s = lm(x0=x, args=(data, model, x, (k > 0) | ~scales))
-        return s.value, iterations + s.iterations, s.converged, s.cost
+        return s.value, iterations + s.iterations, s.converged, s.cost, evaluate(s.value)
 
     zero = jnp.zeros((), jnp.int32)
-    x, iterations, converged, cost = jax.lax.fori_loop(
-        0, GAUGE_ROUNDS + 1, round_, (x0, zero, jnp.asarray(False), jnp.asarray(jnp.inf))
-    )
-    jac, res = weighted_jacobian(x)
-    return (x, iterations, converged, cost, jac, res) + errors_and_jacobian(x, args)
+    n, m = data.measured.shape[0], model.components
+    p = x0.shape[0]
+    blank = (jnp.zeros((n * m, p)), jnp.zeros(n * m), jnp.zeros((n, m)), jnp.zeros((n, m, p)))
+    x, iterations, converged, cost, (jac, res, errors, error_jac) = jax.lax.fori_loop(
+        0, GAUGE_ROUNDS + 1, round_,
+        (x0, zero, jnp.asarray(False), jnp.asarray(jnp.inf), blank),
+    )  # fmt: skip
+    return x, iterations, converged, cost, jac, res, errors, error_jac
 
 
 # --- the boundary -------------------------------------------------------------------------
