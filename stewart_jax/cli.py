@@ -316,8 +316,9 @@ def _given_transform(args):
 def _calibration_frame(args, kind: str) -> tuple:
     """`(transform, estimate)` for `calibrate`: the measurements are in {B} unless
     `--measurement-frame world` or `--world-to-base` says they are in {W}; then the transform
-    is the file's or, without one, estimated. Distances have no frame: `--world-to-base` only
-    places a distance setup given in {W}."""
+    is the file's or, without one, estimated. A `--nominal` JSON with a stored transform
+    makes it the default, as `verify` does with its geometry's. Distances have no frame:
+    `--world-to-base` only places a distance setup given in {W}."""
     frame = args.measurement_frame
     if kind == "distances":
         if frame == "world":
@@ -330,6 +331,13 @@ def _calibration_frame(args, kind: str) -> tuple:
                          "measurements are in {W}; give one of them")  # fmt: skip
     if args.world_to_base:
         return _given_transform(args), False
+    stored = load_instrument(args.nominal, args.units).get("world_to_base") if (
+        args.nominal and frame is None) else None  # fmt: skip
+    if stored is not None:
+        print(f"frame: {args.measurements} is in {{W}}, mapped into {{B}} by the transform "
+              f"stored in {args.nominal} (--measurement-frame base if it is in {{B}}, world "
+              "to estimate it anew)")  # fmt: skip
+        return stored, False
     return None, frame == "world"
 
 

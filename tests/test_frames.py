@@ -65,8 +65,8 @@ def _write_campaign(d, name, instrument, frame, m):
 
 def _free_and_held(key, truth, noise="none"):
     """60 free poses to calibrate on and 30 held back (one draw: one compiled sampler)."""
-    m = simulate_free_poses(key, truth, 90, noise=noise).measurements
-    return (jax.tree.map(lambda a: np.asarray(a)[rows], m) for rows in (slice(60), slice(60, 90)))
+    m = jax.tree.map(np.asarray, simulate_free_poses(key, truth, 90, noise=noise).measurements)
+    return jax.tree.map(lambda a: a[:60], m), jax.tree.map(lambda a: a[60:], m)
 
 
 @pytest.fixture(scope="module")
@@ -243,3 +243,28 @@ def test_output_error_on_poses_keeps_the_users_frame(machines, tmp_path, capsys)
               f"output-error {errors['output-error']:.3e} m, nominal {nominal_error:.3e} m")
     assert errors["output-error"] <= 1.5 * errors["joint"], errors
     assert errors["joint"] < 3e-4 < 0.01 < nominal_error, (errors, nominal_error)
+
+
+def test_a_stored_transform_is_the_default_frame(machines, tmp_path, capsys):
+    """A geometry JSON's stored transform is the default frame of later data: `calibrate
+    --nominal` with it maps new {W} poses as `verify` does, and says so;
+    `--measurement-frame base` overrides it (and the {W} data then verify centimetres off)."""
+    d, _, files = machines
+    measured, held = (files["geometric", "poses", "given"][k] for k in ("free", "held"))
+    first, again = tmp_path / "first.json", tmp_path / "again.json"
+    assert main(["calibrate", "--nominal", str(d / "nominal.json"), "--measurements",
+                 str(measured), "--world-to-base", str(d / "world.json"), "--folds", "0",
+                 "--output", str(first)]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(["calibrate", "--nominal", str(first), "--measurements", str(measured),
+                 "--folds", "0", "--output", str(again)]) == 0  # fmt: skip
+    assert f"mapped into {{B}} by the transform stored in {first}" in capsys.readouterr().out
+    a, b = (json.loads(p.read_text()) for p in (first, again))
+    assert b["diagnostics"]["frame"]["world_to_base"] == "given"
+    np.testing.assert_allclose(b["world_to_base"]["matrix"], a["world_to_base"]["matrix"])
+    np.testing.assert_allclose(b["base"], a["base"], atol=1e-9)
+    report = tmp_path / "verify.json"
+    assert main(["verify", "--geometry", str(again), "--measurements", str(held),
+                 "--measurement-frame", "base", "--output", str(report)]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert json.loads(report.read_text())["position_m"]["max"] > 1e-2
