@@ -511,7 +511,7 @@ def cmd_calibrate(args) -> int:
             timings[stage] = seconds
             if stage.startswith("calibrate"):
                 timings.update({f"calibrate, of which: {k}": v for k, v in cal.timings_s.items()})
-        extra = [] if comparison is None else [comparison["verdict"]]
+        extra = [frame_line(cal.frame)] + ([] if comparison is None else [comparison["verdict"]])
         if campaign.fit_rms_m is not None:
             level = "warning" if campaign.rejected_rows else "note"
             extra.append({"level": level, "text": _fit_line(args, campaign)})
@@ -613,8 +613,14 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
     print(f"wrote {out}")
     if report_dir is not None:
         _write_report(args, cal, report_dir, clock.stages, measurements=measurements,
-                      nominal=nominal, rows=rows)  # fmt: skip
+                      nominal=nominal, rows=rows, notes=[_output_error_frame(cal)])  # fmt: skip
     return 0
+
+
+def _output_error_frame(cal) -> str:
+    if cal.kind == "distances":
+        return "frame: distances have no frame; the geometry and the pivot are in {B}"
+    return frame_line(cal.frame)
 
 
 def _output_error_warnings(cal, rows) -> list[str]:
@@ -712,8 +718,7 @@ def _output_error_summary(cal, rows) -> str:
     if cal.pivot is not None:
         lines.append(f"pivot in {{B}}: {np.round(cal.pivot, 6).tolist()} m, tool in {{P}}: "
                      f"{np.round(cal.tool, 6).tolist()} m")  # fmt: skip
-    if cal.kind != "distances":
-        lines.append(frame_line(cal.frame))
+    lines.append(_output_error_frame(cal))
     pr = cal.predicted
     lines.append(f"predicted {pr['unit'].split(',')[0]} error at the {pr['rows']} measured "
                  f"readings used: mean {pr['mean']:.2e} m (95 %: {pr['p95']:.2e} m)")  # fmt: skip
