@@ -619,7 +619,8 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
 
 def _output_error_frame(cal) -> str:
     if cal.kind == "distances":
-        return "frame: distances have no frame; the geometry and the pivot are in {B}"
+        return ("frame: distances have no frame; the geometry and the pivot are in {B}, its "
+                "rotation about the pivot fixed closest to the nominal")
     return frame_line(cal.frame)
 
 

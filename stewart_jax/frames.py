@@ -114,9 +114,15 @@ def estimate_world_to_base(nominal: Geometry, measurements, fit, targets=None) -
     return compose(base_alignment(geometry.base, nominal.base), first)
 
 
-def frame_report(source: str | None, world_to_base: Transform | None) -> dict:
+def frame_report(source: str | None, world_to_base: Transform | None,
+                 distances: bool = False) -> dict:
     """The frame entry of a calibration's JSON and summary: `{"measurements": "base" |
-    "world", "world_to_base": None | "given" | "estimated", "geometry", "transform"}`."""
+    "world", "world_to_base": None | "given" | "estimated", "geometry", "transform"}`
+    (`distances`: a distance campaign's, which has no frame of its own)."""
+    if distances:
+        return {"measurements": "base", "world_to_base": None, "transform": None,
+                "geometry": "{B}: the frame of the distance setup's pivot; the rotation "
+                "about the pivot, which no distance sees, is fixed closest to the nominal"}
     if source is None:
         return {"measurements": "base", "world_to_base": None,
                 "geometry": "{B}: the measurements' frame", "transform": None}  # fmt: skip

@@ -741,7 +741,7 @@ def calibrate_output_error(
         covariance=cov, targets=t_est if kind == "points" else None,
         pivot=pivot if kind == "distances" else None,
         tool=tool if kind == "distances" else None,
-        world_to_base=None,
+        world_to_base=None, frame=frame_report(None, None, distances=kind == "distances"),
         rank=ident["rank"], gauge=gauge_lines, gauge_dimension=g_dim,
         undetermined=ident["undetermined"], dependent_parameters=ident["dependent"],
         poorly_determined=ident["poorly_determined"], iterations=int(iterations),
