@@ -313,22 +313,27 @@ def _given_transform(args):
     return load_transform(args.world_to_base, args.units) if args.world_to_base else None
 
 
+def _check_frame_flags(args, kind: str) -> None:
+    """The frame flags that contradict each other or the measurements, refused."""
+    if kind == "distances" and args.measurement_frame == "world":
+        raise InputError(f"--measurement-frame world: {args.measurements} holds distances, "
+                         "which have no frame (a distance setup in {W} needs \"frame\": "
+                         "\"world\" and --world-to-base)")  # fmt: skip
+    if args.measurement_frame == "base" and args.world_to_base:
+        raise InputError("--measurement-frame base and --world-to-base: the transform says the "
+                         "measurements are in {W}; give one of them")  # fmt: skip
+
+
 def _calibration_frame(args, kind: str) -> tuple:
     """`(transform, estimate)` for `calibrate`: the measurements are in {B} unless
     `--measurement-frame world` or `--world-to-base` says they are in {W}; then the transform
     is the file's or, without one, estimated. A `--nominal` JSON with a stored transform
     makes it the default, as `verify` does with its geometry's. Distances have no frame:
     `--world-to-base` only places a distance setup given in {W}."""
+    _check_frame_flags(args, kind)
     frame = args.measurement_frame
     if kind == "distances":
-        if frame == "world":
-            raise InputError(f"--measurement-frame world: {args.measurements} holds distances, "
-                             "which have no frame (a distance setup in {W} needs \"frame\": "
-                             "\"world\" and --world-to-base)")  # fmt: skip
         return None, False
-    if frame == "base" and args.world_to_base:
-        raise InputError("--measurement-frame base and --world-to-base: the transform says the "
-                         "measurements are in {W}; give one of them")  # fmt: skip
     if args.world_to_base:
         return _given_transform(args), False
     stored = load_instrument(args.nominal, args.units).get("world_to_base") if (
@@ -341,40 +346,34 @@ def _calibration_frame(args, kind: str) -> tuple:
     return None, frame == "world"
 
 
-def _verification_frame(args, instrument: dict, kind: str):
-    """The {W} -> {B} transform of held-back poses or points for `verify`, the same for every
-    kind: `--world-to-base` when given, else the one stored with the geometry (its
-    calibration data were in {W}: held-back data of that instrument are too), else None
-    (the data are in {B}). `--measurement-frame base` says the data are in {B} whatever is
-    stored; `--measurement-frame world` with no transform to use is refused. Distances have
-    no frame (None)."""
+def _verification_frame(args, instrument: dict, kind: str) -> tuple:
+    """`(transform, line)`: the {W} -> {B} transform of held-back poses or points for
+    `verify`, the same for every kind, and a line saying which: `--world-to-base` when given,
+    else the one stored with the geometry (its calibration data were in {W}: held-back data
+    of that instrument are too), else None (the data are in {B}). `--measurement-frame
+    base` says the data are in {B} whatever is stored; `--measurement-frame world` with no
+    transform to use is refused. Distances have no frame (None)."""
+    _check_frame_flags(args, kind)
     stored = instrument.get("world_to_base")
     frame = args.measurement_frame
     if kind == "distances":
-        if frame == "world":
-            raise InputError(f"--measurement-frame world: {args.measurements} holds distances, "
-                             "which have no frame")  # fmt: skip
-        return None
-    if frame == "base":
-        if args.world_to_base:
-            raise InputError("--measurement-frame base and --world-to-base: the transform "
-                             "says the measurements are in {W}; give one of them")  # fmt: skip
-        return None
+        return None, "frame: distances have no frame; the pivot is in {B}"
+    if frame == "base" or (frame is None and stored is None and not args.world_to_base):
+        return None, f"frame: {args.measurements} is in {{B}}"
     if args.world_to_base:
         given = _given_transform(args)
+        line = f"frame: {args.measurements} mapped into {{B}} by --world-to-base"
         if stored is not None and not all(np.allclose(a, b, rtol=0, atol=1e-12)
                                           for a, b in zip(given, stored)):  # fmt: skip
-            print(f"frame: {args.measurements} mapped into {{B}} by --world-to-base "
-                  f"{args.world_to_base}, not by the transform stored in {args.geometry}")
-        return given
-    if stored is None and frame == "world":
+            line += f", not by the transform stored in {args.geometry}"
+        return given, line
+    if stored is None:
         raise InputError(f"--measurement-frame world: no {{W}} -> {{B}} transform; give "
                          f"--world-to-base ({args.geometry} stores none: its calibration data "
                          "were in {B})")  # fmt: skip
-    if stored is not None:
-        print(f"frame: {args.measurements} is in {{W}}, mapped into {{B}} by the transform "
-              f"stored in {args.geometry} (--measurement-frame base if it is in {{B}})")
-    return stored
+    return stored, (f"frame: {args.measurements} is in {{W}}, mapped into {{B}} by the "
+                    f"transform stored in {args.geometry} (--measurement-frame base if it is "
+                    "in {B})")  # fmt: skip
 
 
 def _read_data(args, require_groups: bool, transform=None):
@@ -756,7 +755,8 @@ def cmd_verify(args) -> int:
     nominal = load_geometry(args.nominal, args.units) if args.nominal else None
     instrument = load_instrument(args.geometry, args.units)
     kind = measurement_kind(args.measurements)
-    transform = _verification_frame(args, instrument, kind)
+    transform, frame_text = _verification_frame(args, instrument, kind)
+    print(frame_text)
     if kind == "distances" or (kind == "points" and "targets" in instrument):
         m, rows, kw = _partial_verification_data(args, instrument, kind, transform)
         fixed = None
@@ -772,6 +772,7 @@ def cmd_verify(args) -> int:
     clock.lap("verify" + (" (calibrated and nominal)" if nominal is not None else ""))
     _check_reached(args, ver.valid)
     report = _verification_dict(ver, rows, fixed)
+    report["frame"] = frame_text
     if fixed is not None and campaign.fit_rms_m is not None:
         report["pose_fit"] = _fit_dict(campaign)
     print(f"verified {args.geometry} on {ver.valid.sum()} of {len(rows)} configurations of "
@@ -789,7 +790,7 @@ def cmd_verify(args) -> int:
         print(f"wrote {out}")
     clock.lap("write the results")
     if report_dir is not None:
-        _write_report(args, ver, report_dir, clock.stages, rows=rows)
+        _write_report(args, ver, report_dir, clock.stages, rows=rows, notes=[frame_text])
     return 0
 
 
