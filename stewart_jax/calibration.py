@@ -128,8 +128,8 @@ class Calibration:
             refits", "cross-validation").
 
     Conventions:
-        - Frame: The measurements' frame: base joints `b_i` and poses in {B} (or the tracker frame
-          the poses were measured in), plate joints `p_i` in {P}.
+        - Frame: Base joints `b_i` and poses in {B} (the measurements', or the frame
+          `world_to_base` maps them into), plate joints `p_i` in {P}.
         - Units: Metres for joints, offsets and residuals, m^2 for covariances; reading scales
           dimensionless; radians for orientation errors.
         - Shape: Per-leg fields `(6, ...)`; `covariance (6, n, n)` with n = 7 (`[b, p, Δl]`) or 8

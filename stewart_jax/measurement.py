@@ -64,7 +64,8 @@ class Measurements:
         translation: `(m, 3)` measured plate origin t in {B}, metres.
 
     Conventions:
-        - Frame: R maps {P} to {B} (or to the tracker frame they were measured in); t in that frame.
+        - Frame: R maps {P} to {B} (or to a frame {W} that `calibrate`'s `world_to_base` or
+          `world_frame` maps into {B}); t in that frame.
         - Units: Metres; unit rotation matrices.
         - Shape: `fixed_leg (m,)`, `commands (m, 6)`, `rotation (m, 3, 3)`, `translation (m, 3)`.
         - Paper: The measurement procedure of section 3.1 (Fig. 2), one row per configuration j.
@@ -85,8 +86,9 @@ class PointMeasurements:
     Attributes:
         fixed_leg: `(m,)` int, 1-6 for a fixed-leg group, 0 for a free configuration.
         commands: `(m, 6)` transducer readings `l_i0`, metres.
-        points: `(m, K, 3)` measured target positions, metres, in {B} (or in the tracker's
-            frame {W}, whose transform to {B} the method then estimates).
+        points: `(m, K, 3)` measured target positions, metres, in {B} (or in a tracker
+            frame {W}: `calibrate(..., world_to_base=...)` maps them, `world_frame=True`
+            estimates the transform).
 
     Conventions:
         - Frame: Points in {B}, or in the tracker frame {W}; targets (given to `calibrate`) in {P}.
