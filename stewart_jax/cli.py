@@ -29,7 +29,7 @@ from .calibration import (
     calibrate,
     compare_models,
 )
-from .frames import frame_line, to_base
+from .frames import FRAMES, frame_line, to_base
 from .geometry import perturb_geometry, zhuang_roth_1993
 from .io import (
     UNITS,
@@ -612,15 +612,9 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
     print(f"wrote {out}")
     if report_dir is not None:
         _write_report(args, cal, report_dir, clock.stages, measurements=measurements,
-                      nominal=nominal, rows=rows, notes=[_output_error_frame(cal)])  # fmt: skip
+                      nominal=nominal, rows=rows,
+                      notes=[frame_line(cal.frame, cal.kind == "distances")])  # fmt: skip
     return 0
-
-
-def _output_error_frame(cal) -> str:
-    if cal.kind == "distances":
-        return ("frame: distances have no frame; the geometry and the pivot are in {B}, its "
-                "rotation about the pivot fixed closest to the nominal")
-    return frame_line(cal.frame)
 
 
 def _output_error_warnings(cal, rows) -> list[str]:
@@ -718,7 +712,7 @@ def _output_error_summary(cal, rows) -> str:
     if cal.pivot is not None:
         lines.append(f"pivot in {{B}}: {np.round(cal.pivot, 6).tolist()} m, tool in {{P}}: "
                      f"{np.round(cal.tool, 6).tolist()} m")  # fmt: skip
-    lines.append(_output_error_frame(cal))
+    lines.append(frame_line(cal.frame, cal.kind == "distances"))
     pr = cal.predicted
     lines.append(f"predicted {pr['unit'].split(',')[0]} error at the {pr['rows']} measured "
                  f"readings used: mean {pr['mean']:.2e} m (95 %: {pr['p95']:.2e} m)")  # fmt: skip
@@ -946,7 +940,7 @@ def _tracker_points(args, key, measurements):
         raise InputError("--noise is for pose measurements; with --targets use --tracker-noise")
     rot, trans = np.asarray(measurements.rotation), np.asarray(measurements.translation)
     if args.world_to_base:
-        base_to_world = invert_transform(load_transform(args.world_to_base, args.units))
+        base_to_world = invert_transform(_given_transform(args))
         rot, trans = apply_transform(base_to_world, rot, trans)
     points = target_points(targets, rot, trans)
     noise = np.asarray(jax.random.normal(jax.random.fold_in(key, 7), points.shape))
@@ -956,8 +950,7 @@ def _tracker_points(args, key, measurements):
 def _distances(args, key, measurements):
     """What a distance instrument of `--distance-setup` would read (pivot in {B}, or in {W}
     with `--world-to-base`), plus Gaussian noise `--tracker-noise` (m)."""
-    transform = load_transform(args.world_to_base, args.units) if args.world_to_base else None
-    setup = load_distance_setup(args.distance_setup, args.units, transform)
+    setup = load_distance_setup(args.distance_setup, args.units, _given_transform(args))
     sigma = args.tracker_noise or 0.0
     if not (np.isfinite(sigma) and sigma >= 0):
         raise InputError(f"--tracker-noise: expected a number >= 0, got {args.tracker_noise}")
@@ -1428,7 +1421,7 @@ def _data_arguments(p) -> None:
                    help="lengths in the input files (outputs are in metres)")  # fmt: skip
     p.add_argument("--world-to-base", help="transform JSON {W} -> {B}: the poses or points are "
                    "in {W} (a distance setup's \"frame\": \"world\" too)")
-    p.add_argument("--measurement-frame", choices=["base", "world"],
+    p.add_argument("--measurement-frame", choices=list(FRAMES),
                    help="the poses' or points' frame: base ({B}, the default without "
                    "--world-to-base) or world ({W}: --world-to-base maps it; calibrate "
                    "estimates the transform without one, verify uses the geometry's)")  # fmt: skip

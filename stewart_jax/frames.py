@@ -26,9 +26,10 @@ import dataclasses
 
 import numpy as np
 
-from .geometry import Geometry
+from .geometry import Geometry, plate_rms_radius
 from .kinematics import forward_kinematics
 from .measurement import DistanceMeasurements, PointMeasurements
+from .rotations import rotation_angle
 from .tracker import apply_transform, fit_poses, invert_transform, target_points
 
 FRAMES = ("base", "world")
@@ -58,18 +59,13 @@ def to_base(measurements, world_to_base: Transform | None):
 
 
 def rotation_deg(r: np.ndarray) -> float:
-    """The angle of a rotation matrix, degrees (atan2 of its sine and cosine: exact near 0)."""
-    r = np.asarray(r, np.float64)
-    sine = 0.5 * np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    return float(np.degrees(np.arctan2(sine, (np.trace(r) - 1.0) / 2.0)))
+    """The angle of a rotation matrix, degrees (`rotations.rotation_angle`: exact near 0)."""
+    return float(np.degrees(rotation_angle(np.asarray(r, np.float64))))
 
 
-def _frame_points(rotation, translation, targets, length):
-    """Points that fix a pose: the targets (points) or the origin and three axis points at
-    `length` (poses), `(n, k, 3)`."""
-    if targets is None:
-        targets = np.vstack([np.zeros(3), length * np.eye(3)])
-    return target_points(np.asarray(targets, np.float64), rotation, translation)
+def _axis_points(rotation, translation, length):
+    """Points that fix a pose: its origin and three axis points at `length`, `(n, 4, 3)`."""
+    return target_points(np.vstack([np.zeros(3), length * np.eye(3)]), rotation, translation)
 
 
 def initial_world_to_base(nominal: Geometry, measurements, targets=None) -> Transform:
@@ -83,12 +79,10 @@ def initial_world_to_base(nominal: Geometry, measurements, targets=None) -> Tran
         ok &= np.isfinite(measured).all(axis=(1, 2))
         predicted = target_points(targets, np.asarray(fk.rotation), np.asarray(fk.translation))
     else:
-        plate = np.asarray(nominal.plate, np.float64)
-        length = float(np.sqrt(np.mean(np.sum((plate - plate.mean(0)) ** 2, -1))))
-        predicted = _frame_points(np.asarray(fk.rotation), np.asarray(fk.translation), None,
-                                  length)  # fmt: skip
-        measured = _frame_points(np.asarray(measurements.rotation, np.float64),
-                                 np.asarray(measurements.translation, np.float64), None, length)
+        length = plate_rms_radius(nominal)
+        predicted = _axis_points(np.asarray(fk.rotation), np.asarray(fk.translation), length)
+        measured = _axis_points(np.asarray(measurements.rotation, np.float64),
+                                np.asarray(measurements.translation, np.float64), length)
         ok &= np.isfinite(measured).all(axis=(1, 2))
     if ok.sum() < 3:
         raise ValueError(
@@ -136,8 +130,12 @@ def frame_report(source: str | None, world_to_base: Transform | None,
                           "translation_m": np.asarray(t, np.float64).tolist()}}  # fmt: skip
 
 
-def frame_line(frame: dict) -> str:
-    """One summary line on the frames of a calibration (`frame_report`)."""
+def frame_line(frame: dict, distances: bool = False) -> str:
+    """One summary line on the frames of a calibration (`frame_report`; `distances`: of a
+    distance campaign)."""
+    if distances:
+        return ("frame: distances have no frame; the geometry and the pivot are in {B}, its "
+                "rotation about the pivot fixed closest to the nominal")
     if frame["measurements"] == "base":
         return "frame: measurements in {B}; the geometry is in their frame"
     tr = frame["transform"]

@@ -108,6 +108,12 @@ def table1_leg1() -> dict[str, np.ndarray]:
     }
 
 
+def plate_rms_radius(geometry: Geometry) -> float:
+    """RMS distance of the plate joints from their centroid, metres."""
+    plate = np.asarray(geometry.plate, np.float64)
+    return float(np.sqrt(np.mean(np.sum((plate - plate.mean(0)) ** 2, -1))))
+
+
 def perturb_geometry(
     key: Array,
     geometry: Geometry,

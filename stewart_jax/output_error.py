@@ -11,11 +11,12 @@ at the row's readings, and minimises measured minus predicted:
   noise);
 - distances (`DistanceMeasurements`, a `DistanceSetup`): `||c - R_j u - t_j||`.
 
-`(R_j, t_j) = implicit_forward_kinematics(geometry, l_j)` continued from the nominal's FK
-pose at the same readings, so the Jacobian runs through the FK solve by the implicit
-function theorem. Unknowns: the geometry (7 a leg, 8 with the reading scale), optionally
-the targets (or the pivot and tool point). Data in a tracker frame {W} are mapped into {B}
-before the fit, by a given or an estimated transform (`frames`, `calibrate(world_frame=...)`).
+`(R_j, t_j) = implicit_forward_kinematics(geometry, l_j)` continued from the measured pose
+(full poses) or from the nominal's FK pose at the same readings, so the Jacobian runs
+through the FK solve by the implicit function theorem. Unknowns: the geometry (7 a leg, 8
+with the reading scale), optionally the targets (or the pivot and tool point). Data in a
+tracker frame {W} are mapped into {B} before the fit, by a given or an estimated transform
+(`frames`, `calibrate(world_frame=...)`).
 
 Gauge: some parameter combinations change no prediction (the plate frame about a single
 target, the base frame's rotation about a distance pivot, ...). Every LM step is the
@@ -37,7 +38,14 @@ import numpy as np
 from jax import Array
 
 from .frames import frame_report
-from .geometry import PARAMETER_NAMES, Geometry, as_float64, from_joint_parameters, joint_parameters
+from .geometry import (
+    PARAMETER_NAMES,
+    Geometry,
+    as_float64,
+    from_joint_parameters,
+    joint_parameters,
+    plate_rms_radius,
+)
 from .kinematics import ANY_MODE, forward_kinematics, implicit_forward_kinematics
 from .lm import LOSSES, levenberg_marquardt, robust_weights
 from .measurement import DistanceMeasurements, DistanceSetup, Measurements, PointMeasurements
@@ -191,8 +199,12 @@ def output_residuals(x: Array, args) -> Array:
     """`(N m,)` weighted output errors of the rows in the fit (0 for the others): the LM
     residual. `args = (data, model)`."""
     data, _ = args
-    e = _errors(x, args) * data.weights
-    return jnp.where(data.mask[:, None] > 0, e, 0.0).ravel()
+    return _in_fit(_errors(x, args) * data.weights, data).ravel()
+
+
+def _in_fit(a: Array, data: _Data) -> Array:
+    """`a (N, ...)` with the rows outside the fit (`data.mask`) zeroed."""
+    return jnp.where(data.mask.reshape((-1,) + (1,) * (a.ndim - 1)) > 0, a, 0.0)
 
 
 def _staged_residuals(x: Array, args) -> Array:
@@ -230,8 +242,8 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
     their start (the geometric problem first: from a nominal centimetres off, the joint
     scale-and-geometry solve alone can stall far from the fit). Returns `(x, iterations,
     converged, cost, jacobian (N m, P), residuals (N m,), errors (N, m), error Jacobian (N,
-    m, P))`: the LM Jacobian and
-    residuals with the final robust weights' roots, the errors unweighted."""
+    m, P))`: the LM Jacobian and residuals with the final robust weights' roots, the errors
+    unweighted."""
     args = (data, model)
     lm = functools.partial(levenberg_marquardt, _staged_residuals, loss=loss, f_scale=f_scale,
                            max_iterations=max_iterations, solver="min-norm",
@@ -240,9 +252,8 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
 
     def evaluate(x):  # one forward-mode pass: the LM Jacobian and residuals, and the errors
         errors, error_jac = errors_and_jacobian(x, args)
-        used = data.mask[:, None] > 0
-        r = jnp.where(used, errors * data.weights, 0.0).ravel()
-        jac = jnp.where(used[..., None], error_jac * data.weights[:, None], 0.0)
+        r = _in_fit(errors * data.weights, data).ravel()
+        jac = _in_fit(error_jac * data.weights[:, None], data)
         root = jnp.sqrt(robust_weights(loss, r, f_scale))
         return root[:, None] * jac.reshape(r.shape[0], -1), root * r, errors, error_jac
 
@@ -661,9 +672,7 @@ def calibrate_output_error(
             f"unknowns ({model.parameters - g_dim} beyond the {g_dim}-dimensional frame gauge); "
             f"the output-error method needs at least {math.ceil(needed / m)} rows"
         )
-    length = rotation_length_m or float(
-        np.sqrt(np.mean(np.sum((nominal.plate - nominal.plate.mean(0)) ** 2, -1)))
-    )
+    length = rotation_length_m or plate_rms_radius(nominal)
     data = _Data(
         commands=commands[rows], start_rotation=start_r[rows], start_translation=start_t[rows],
         measured=measured[rows], mask=np.ones(len(rows)),
