@@ -2,6 +2,9 @@
 
     pip install -e ".[bench]"
     python -m benchmarks [--quick]
+    python -m benchmarks --compile [--baseline PINNED/.venv/bin/python]   # compile profile
+    python -m benchmarks --soak                                          # a long session
+    python -m benchmarks [--compile] --compare OLD.json                  # ratios to a run
 
 Every row times a baseline and the project on the same data, reports the project's compile
 time apart from its steady state (best of several runs, `block_until_ready`), and prints
@@ -487,14 +490,97 @@ def _target(r):
     return "", None
 
 
+def _commit() -> str:
+    """The checkout's commit (with "+dirty" for uncommitted changes), or "unknown"."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE.parent,
+                              capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=HERE.parent, capture_output=True, text=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def compare(new_path: Path, old_path: Path) -> str:
+    """Each row of `new_path` next to the same row of `old_path` (an earlier run's JSON):
+    the ratio of the project's times, new / old (below 1: faster)."""
+    new, old = (json.loads(Path(p).read_text()) for p in (new_path, old_path))
+    before = {r["row"]: r for r in old["rows"]}
+    lines = [f"{new['meta'].get('commit', '?')} ({new['meta']['date']}) against "
+             f"{old['meta'].get('commit', '?')} ({old['meta']['date']}): project time, new / old",
+             "", "| row | new | old | new / old |", "|---|---|---|---|"]  # fmt: skip
+    for r in new["rows"]:
+        o = before.get(r["row"])
+        if o is None:
+            lines.append(f"| {r['row']} | {_fmt(r['project_s'])} | — | — |")
+        else:
+            lines.append(f"| {r['row']} | {_fmt(r['project_s'])} | {_fmt(o['project_s'])} | "
+                         f"{r['project_s'] / o['project_s']:.3g}x |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _meta(q):
+    return {
+        "date": time.strftime("%Y-%m-%d"),
+        "commit": _commit(),
+        "jax": jax.__version__,
+        "device": str(jax.devices()[0].device_kind),
+        "cores": os.cpu_count(),
+        "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
+        "quick": q,
+    }
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--compile", action="store_true",
+                        help="the compile profile of each entry point (benchmarks/compile.py) "
+                        "and the ratio rows; writes compile_results.json and .md")
+    parser.add_argument("--baseline", metavar="PYTHON",
+                        help="with --compile: the interpreter of a venv with the pinned commit "
+                        "installed; every row is measured under it too, in the same run")
+    parser.add_argument("--only", nargs="+", metavar="NAME",
+                        help="with --compile: only the entry points whose name contains NAME")
+    parser.add_argument("--soak", action="store_true",
+                        help="the long-session row (benchmarks/soak.py) under both XLA:CPU "
+                        "scheduler settings; writes soak_results.json")
+    parser.add_argument("--compare", metavar="OLD.json",
+                        help="print each row's ratio to an earlier run's JSON and exit")
     parser.add_argument("--suite", action="store_true",
                         help="also time the README's test command (minutes)")
     parser.add_argument("--only-study", action="store_true",
                         help="run only the study processes row and update the saved tables")
     args = parser.parse_args(argv)
+    if args.compare:
+        latest = "compile_results.json" if args.compile else "results.json"
+        print(compare(HERE / latest, Path(args.compare)))
+        return
+    if args.compile:
+        from benchmarks.compile import compile_rows, ratio_rows, table
+
+        rows = compile_rows(args.baseline, args.only)
+        rows += ratio_rows(args.baseline)
+        meta = _meta(args.quick) | {"baseline": args.baseline}
+        (HERE / "compile_results.json").write_text(
+            json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+        text = (f"Measured {meta['date']} at {meta['commit']} on {meta['cores']} "
+                f"{meta['machine']} cores, jax {meta['jax']}; the pinned commit in the same "
+                "run.\n\n" + table(rows))  # fmt: skip
+        (HERE / "compile_results.md").write_text(text)
+        print(text)
+        return
+    if args.soak:
+        from benchmarks.compile import soak_rows
+
+        rows = soak_rows(2000 if not args.quick else 200, 40 if not args.quick else 8,
+                         20 if not args.quick else 4)  # fmt: skip
+        (HERE / "soak_results.json").write_text(
+            json.dumps({"meta": _meta(args.quick), "rows": rows}, indent=2) + "\n")
+        print(json.dumps(rows, indent=2))
+        return
     g = sj.zhuang_roth_1993()
     q = args.quick
     if args.only_study:  # one row, merged into the last full run's results
@@ -515,16 +601,7 @@ def main(argv=None):
     rows.append(study_processes_row(512 if q else 2048, 64))
     if args.suite:
         rows.append(suite_row())
-    meta = {
-        "date": time.strftime("%Y-%m-%d"),
-        "jax": jax.__version__,
-        "device": str(jax.devices()[0].device_kind),
-        "cores": os.cpu_count(),
-        "machine": platform.machine(),
-        "processor": platform.processor() or platform.machine(),
-        "quick": q,
-    }
-    _write(meta, rows, q)
+    _write(_meta(q), rows, q)
 
 
 def _write(meta, rows, q):

@@ -1,0 +1,317 @@
+"""The compile profile: what a user waits for in a fresh process, split into its parts.
+
+    python -m benchmarks --compile [--baseline PYTHON] [--only NAME ...]
+
+For each entry point, three fresh processes (`probe.py`):
+
+1. cold: the compilation cache off, the wall time and its parts — backend compilation,
+   tracing, lowering (`jax.monitoring` duration events) — and the programs compiled;
+2. filling an empty cache, with XLA's HLO dump on: the number of programs and the size of
+   each after optimisation (lines of HLO text), the largest three by name;
+3. warm: the same cache, now full (what every later run of the command costs).
+
+`--baseline PYTHON` (the interpreter of a venv with the pinned commit installed, e.g. from a
+`git worktree`) runs the same entry points on the same data under it, in the same run, and
+each row gets the ratio.
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).parent
+PROBE = HERE / "probe.py"
+
+
+def _readme_quickstart() -> str:
+    text = (HERE.parent / "README.md").read_text()
+    start = text.index("## Python quick-start")
+    return text[start:].split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def entry_points(data: Path) -> dict[str, list[str]]:
+    """name -> probe arguments (after the result path), on the data prepared in `data`."""
+    ex = ["--nominal", f"{data}/ex/nominal.json", "--measurements", f"{data}/ex/measurements.csv"]
+    oe = ["--nominal", f"{data}/oe/nominal.json", "--measurements", f"{data}/oe/measurements.csv",
+          "--targets", f"{data}/one.json", "--method", "output-error"]  # fmt: skip
+    return {
+        "calibrate (joint)": ["cli", "calibrate", *ex, "--output", "out.json"],
+        "calibrate --method per-leg": ["cli", "calibrate", *ex, "--method", "per-leg",
+                                       "--output", "out.json"],  # fmt: skip
+        "calibrate --leg-scale --loss huber": ["cli", "calibrate", *ex, "--leg-scale",
+                                               "--loss", "huber", "--output", "out.json"],
+        "calibrate output-error, 1 target, 120 rows": ["cli", "calibrate", *oe,
+                                                       "--output", "out.json"],  # fmt: skip
+        "design --configurations 18": ["cli", "design", "--configurations", "18",
+                                       "--output", "plan.csv"],  # fmt: skip
+        "reproduce --quick": ["cli", "reproduce", "--quick", "--output-dir", "rep"],
+        "study (64 trials, m = 18, noise V)": ["cli", "study", "--noise", "V",
+                                               "--configurations", "18", "--trials", "64",
+                                               "--output-dir", "study"],  # fmt: skip
+        "README Python quick-start": ["python", f"{data}/quick.py"],
+    }
+
+
+def prepare(data: Path, python: str) -> None:
+    """The entry points' inputs: the shipped example, a 120-row one-target campaign (free
+    poses, the paper's geometry) and the README block."""
+    env = dict(os.environ, STEWART_JAX_NO_CACHE="1")
+    cli = [python, "-m", "stewart_jax"]
+    subprocess.run([*cli, "example", "--output-dir", str(data / "ex")], env=env, check=True,
+                   capture_output=True)  # fmt: skip
+    (data / "one.json").write_text(json.dumps({"targets": [[0.1, 0.05, 0.02]], "units": "m"}))
+    subprocess.run([*cli, "simulate", "--output-dir", str(data / "oe"), "--free", "120",
+                    "--targets", str(data / "one.json"), "--tracker-noise", "1e-5", "--seed", "3"],
+                   env=env, check=True, capture_output=True)  # fmt: skip
+    (data / "quick.py").write_text(_readme_quickstart())
+
+
+def _probe(python: str, args: list[str], env: dict, cwd: Path) -> dict:
+    result = cwd / "probe.json"
+    t0 = time.perf_counter()
+    run = subprocess.run([python, str(PROBE), str(result), *args], cwd=cwd, env=env,
+                         capture_output=True, text=True)  # fmt: skip
+    wall = time.perf_counter() - t0
+    if run.returncode:
+        raise RuntimeError(f"{' '.join(args)}: {run.stderr[-2000:]}")
+    out = json.loads(result.read_text())
+    result.unlink()
+    return out | {"process_wall_s": wall}
+
+
+def _hlo_sizes(dump: Path) -> dict[str, int]:
+    sizes = {}
+    for f in sorted(dump.glob("*after_optimizations.txt")):
+        name = f.name.split(".", 1)[1].rsplit(".cpu_after", 1)[0]
+        with f.open() as fh:
+            sizes[name] = sizes.get(name, 0) + sum(1 for _ in fh)
+    return sizes
+
+
+def profile(python: str, args: list[str], workdir: Path) -> dict:
+    """The three runs of one entry point under `python`."""
+    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "STEWART_JAX_NO_CACHE")}
+    cache, dump = workdir / "cache", workdir / "dump"
+    for d in (cache, dump):
+        shutil.rmtree(d, ignore_errors=True)
+    cold = _probe(python, args, dict(base, STEWART_JAX_NO_CACHE="1"), workdir)
+    env = dict(base, STEWART_JAX_CACHE_DIR=str(cache))
+    _clean(workdir)
+    fill = _probe(python, args, dict(env, XLA_FLAGS=f"--xla_dump_to={dump} "
+                                     "--xla_dump_hlo_as_text"), workdir)  # fmt: skip
+    sizes = _hlo_sizes(dump)
+    _clean(workdir)
+    warm = _probe(python, args, env, workdir)
+    _clean(workdir)
+    top = sorted(sizes.items(), key=lambda kv: -kv[1])[:3]
+    return {
+        "cold": cold,
+        "warm": warm,
+        "programs": fill["programs"],
+        "hlo_lines": sum(sizes.values()),
+        "largest": dict(top),
+    }
+
+
+def _clean(workdir: Path) -> None:
+    for name in ("out.json", "plan.csv", "rep", "study"):
+        p = workdir / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+def compile_rows(baseline: str | None = None, only: list[str] | None = None) -> list[dict]:
+    """One row per entry point; with `baseline`, the pinned interpreter's profile and the
+    ratios next to it."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        data, work = tmp / "data", tmp / "work"
+        data.mkdir()
+        work.mkdir()
+        prepare(data, sys.executable)
+        for name, args in entry_points(data).items():
+            if only and not any(o in name for o in only):
+                continue
+            ours = profile(sys.executable, args, work)
+            row = {"row": f"compile profile: {name}", "profile": ours,
+                   "project_s": ours["cold"]["process_wall_s"],
+                   "project_per_s": 1 / ours["cold"]["process_wall_s"], "compile_s":
+                   ours["cold"]["backend_compile_s"], "baselines": {}}  # fmt: skip
+            if baseline:
+                theirs = profile(baseline, args, work)
+                row["baseline_profile"] = theirs
+                row["baselines"]["pinned commit, cold"] = theirs["cold"]["process_wall_s"]
+            rows.append(row)
+            print(_line(row), flush=True)
+    return rows
+
+
+def _line(row: dict) -> str:
+    p = row["profile"]
+    c, w = p["cold"], p["warm"]
+    text = (f"{row['row']}: cold {c['process_wall_s']:.2f} s (compile "
+            f"{c['backend_compile_s']:.2f}, trace {c['tracing_s']:.2f}, lower "
+            f"{c['lowering_s']:.2f}; {c['programs']} programs), warm {w['process_wall_s']:.2f} s,"
+            f" {p['hlo_lines']} HLO lines")  # fmt: skip
+    if "baseline_profile" in row:
+        b = row["baseline_profile"]["cold"]["process_wall_s"]
+        text += f"; pinned {b:.2f} s -> {c['process_wall_s'] / b:.2f}x"
+    return text
+
+
+def table(rows: list[dict]) -> str:
+    """Markdown table of the compile-profile rows."""
+    head = ("| entry point | cold wall | backend compile | tracing + lowering | programs | "
+            "HLO lines (largest) | warm wall | pinned cold | ratio |\n"
+            "|---|---|---|---|---|---|---|---|---|")  # fmt: skip
+    lines = [head]
+    for r in (r for r in rows if "profile" in r):
+        p = r["profile"]
+        c, w = p["cold"], p["warm"]
+        big = ", ".join(f"{k} {v}" for k, v in p["largest"].items())
+        pinned = r.get("baseline_profile")
+        pin = f"{pinned['cold']['process_wall_s']:.2f} s" if pinned else "—"
+        ratio = f"{c['process_wall_s'] / pinned['cold']['process_wall_s']:.2f}x" if pinned else "—"
+        lines.append(
+            f"| {r['row'].removeprefix('compile profile: ')} | {c['process_wall_s']:.2f} s | "
+            f"{c['backend_compile_s']:.2f} s | {c['tracing_s'] + c['lowering_s']:.2f} s | "
+            f"{p['programs']} | {p['hlo_lines']} ({big}) | {w['process_wall_s']:.2f} s | "
+            f"{pin} | {ratio} |"
+        )
+    lines += ["", "| row | stewart_jax | pinned commit | ratio |", "|---|---|---|---|"]
+    for r in (r for r in rows if "profile" not in r):
+        pinned = r["baselines"].get("pinned commit")
+        if "target_speedup" in r:
+            ours, theirs = f"{r['project_per_s']:.4g}/s", pinned and f"{1 / pinned:.4g}/s"
+            ratio = pinned and f"{r['project_per_s'] * pinned:.3g}x faster"
+        else:
+            ours, theirs = f"{r['project_s']:.1f} s", pinned and f"{pinned:.1f} s"
+            ratio = pinned and f"{r['project_s'] / pinned:.2f}x"
+        lines.append(f"| {r['row']} | {ours} | {theirs or '—'} | {ratio or '—'} |")
+    return "\n".join(lines) + "\n"
+
+
+# --- the issue-25 ratio rows: kernels and the full reproduce, under both interpreters ----
+
+_BATCH = """
+import json, sys, time, jax, numpy as np
+import stewart_jax as sj
+g = sj.zhuang_roth_1993()
+sets = []
+for k in range(8):
+    t = sj.perturb_geometry(jax.random.PRNGKey(10 + 2 * k), g, 0.03, 0.01)
+    sets.append(sj.simulate_measurements(jax.random.PRNGKey(11 + 2 * k), t, configurations=18,
+                                         noise="V").measurements)
+B = 200
+st = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *[sets[k % 8] for k in range(B)])
+t0 = time.perf_counter(); sj.calibrate_batch(g, st); first = time.perf_counter() - t0
+times = []
+for _ in range(5):
+    t0 = time.perf_counter()
+    jax.block_until_ready(sj.calibrate_batch(g, st).covariance)
+    times.append(time.perf_counter() - t0)
+print(json.dumps({"per_s": B / min(times), "first_s": first}))
+"""
+
+_TRIAL = """
+import json, time, jax
+import stewart_jax as sj
+from stewart_jax.studies import StudyPoint, StudySettings, run_trials
+g = sj.zhuang_roth_1993()
+keys = jax.random.split(jax.random.PRNGKey(5), 64)
+point, settings = [StudyPoint.of(18, "V")], StudySettings(capacity=18)
+t0 = time.perf_counter(); jax.block_until_ready(run_trials(keys, g, point, settings=settings))
+first = time.perf_counter() - t0
+times = []
+for _ in range(3):
+    t0 = time.perf_counter()
+    jax.block_until_ready(run_trials(keys, g, point, settings=settings))
+    times.append(time.perf_counter() - t0)
+print(json.dumps({"per_s": 64 / min(times), "first_s": first}))
+"""
+
+
+def _rate(python: str, script: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    run = subprocess.run([python, "-c", script], env=dict(env, STEWART_JAX_NO_CACHE="1"),
+                         capture_output=True, text=True, cwd=tempfile.gettempdir())  # fmt: skip
+    if run.returncode:
+        raise RuntimeError(run.stderr[-2000:])
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def ratio_rows(baseline: str | None) -> list[dict]:
+    """`calibrate_batch` (joint, m = 18, batch 200) and one Monte Carlo trial (the default
+    run's row, 64 a batch) in calibrations or trials a second, and `reproduce` (full) cold,
+    under this interpreter and, with `baseline`, the pinned one."""
+    rows = []
+    for name, script, target in (
+        ("sj.calibrate_batch, joint, m = 18, batch 200 (fresh process)", _BATCH, 20.0),
+        ("Monte Carlo trial, m = 18, noise V, batch 64 (fresh process)", _TRIAL, 3.0),
+    ):
+        ours = _rate(sys.executable, script)
+        row = {"row": name, "project_s": 1 / ours["per_s"], "project_per_s": ours["per_s"],
+               "compile_s": ours["first_s"], "baselines": {}, "target_speedup": target}
+        if baseline:
+            theirs = _rate(baseline, script)
+            row["baselines"]["pinned commit"] = 1 / theirs["per_s"]
+            row["speedup"] = ours["per_s"] / theirs["per_s"]
+        rows.append(row)
+        print(row, flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        env["STEWART_JAX_NO_CACHE"] = "1"
+        walls = {}
+        for who, python in (("project", sys.executable), ("pinned", baseline)):
+            if python is None:
+                continue
+            out = Path(tmp) / who
+            t0 = time.perf_counter()
+            subprocess.run([python, "-m", "stewart_jax", "reproduce", "--output-dir", str(out)],
+                           env=env, check=True, capture_output=True, cwd=tmp)  # fmt: skip
+            walls[who] = time.perf_counter() - t0
+    row = {"row": "stewart-jax reproduce (full), cold", "project_s": walls["project"],
+           "project_per_s": 1 / walls["project"], "compile_s": 0.0, "baselines": {},
+           "target_ratio_of_pinned": 0.6}  # fmt: skip
+    if "pinned" in walls:
+        row["baselines"]["pinned commit"] = walls["pinned"]
+    rows.append(row)
+    print(row, flush=True)
+    return rows
+
+
+def soak_rows(calibrations: int, row_counts: int, designs: int, timeout_s: int = 3600):
+    """`soak.py` in a fresh process under each XLA:CPU scheduler setting (the package's
+    default turns the concurrency-optimised one off): its samples, or the stage it stalled
+    after (the parent's timeout)."""
+    rows = []
+    for setting in ("false", "true"):
+        flags = f"--xla_cpu_enable_concurrency_optimized_scheduler={setting}"
+        env = dict({k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}, XLA_FLAGS=flags,
+                   STEWART_JAX_NO_CACHE="1")  # fmt: skip
+        with tempfile.TemporaryDirectory() as tmp:
+            result = Path(tmp) / "soak.json"
+            cmd = [sys.executable, str(HERE / "soak.py"), str(result), str(calibrations),
+                   str(row_counts), str(designs)]  # fmt: skip
+            try:
+                run = subprocess.run(cmd, env=env, capture_output=True, text=True,
+                                     timeout=timeout_s)  # fmt: skip
+                samples = json.loads(result.read_text()) if result.exists() else None
+                status = "finished" if run.returncode == 0 else f"exit {run.returncode}"
+                last = run.stdout.strip().splitlines()[-1:] or [""]
+            except subprocess.TimeoutExpired as e:
+                samples, status = None, f"stalled (no result in {timeout_s} s)"
+                last = (e.stdout or b"").decode().strip().splitlines()[-1:] or [""]
+        rows.append({"row": f"soak: {calibrations} calibrations over {row_counts} row counts, "
+                     f"{designs} designs, concurrency-optimised scheduler {setting}",
+                     "status": status, "samples": samples, "last_stage": last[0]})  # fmt: skip
+        print(rows[-1], flush=True)
+    return rows

@@ -1,0 +1,90 @@
+"""A long session in one process: many calibrations over many row counts, every method and
+model, and small designs, with the programs compiled, the memory mappings and the resident
+memory recorded at the start, the middle and the end (a child of `python -m benchmarks
+--soak`, run once per XLA:CPU scheduler setting).
+
+    python soak.py RESULT.json CALIBRATIONS ROW_COUNTS DESIGNS
+
+A stall shows as the parent's timeout: the last stage the child printed is the program
+that never returned.
+"""
+
+import json
+import sys
+import time
+
+from jax import monitoring
+
+compiled = [0]
+
+
+def _count(event, seconds, **_):
+    if event == "/jax/core/compile/backend_compile_duration":
+        compiled[0] += 1
+
+
+monitoring.register_event_duration_secs_listener(_count)
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+import stewart_jax as sj  # noqa: E402
+
+
+def _mappings() -> int:
+    with open("/proc/self/maps") as f:
+        return sum(1 for _ in f)
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main():
+    result, calibrations, row_counts, designs = sys.argv[1], *map(int, sys.argv[2:5])
+    nominal = sj.zhuang_roth_1993()
+    truth = sj.perturb_geometry(jax.random.PRNGKey(0), nominal, 0.02, 0.005)
+    free = sj.simulate_free_poses(jax.random.PRNGKey(1), truth, 400, noise="V")
+    fixed = sj.simulate_measurements(jax.random.PRNGKey(2), truth, configurations=30,
+                                     noise="V").measurements  # fmt: skip
+    counts = np.unique(np.linspace(40, 180, row_counts).astype(int))
+    models = [dict(method="joint"), dict(method="joint", leg_scale=True),
+              dict(method="joint", loss="huber"), dict(method="per-leg"),
+              dict(method="output-error")]  # fmt: skip
+    samples, t0 = [], time.perf_counter()
+
+    def sample(stage):
+        samples.append({"stage": stage, "done": len(samples), "programs": compiled[0],
+                        "mappings": _mappings(), "rss_mb": _rss_mb(),
+                        "seconds": time.perf_counter() - t0})  # fmt: skip
+        print(json.dumps(samples[-1]), flush=True)
+
+    sample("start")
+    rng = np.random.default_rng(3)
+    for k in range(calibrations):
+        model = models[k % len(models)]
+        n = int(counts[k % len(counts)])
+        if model["method"] == "per-leg":  # fixed-leg groups: 7..30 rows a leg
+            m = 7 + n % 24
+            rows = np.flatnonzero(np.asarray(fixed.fixed_leg) > 0).reshape(6, 30)[:, :m].ravel()
+            data = jax.tree.map(lambda a, rows=rows: np.asarray(a)[rows], fixed)
+        else:
+            rows = rng.choice(400, n, replace=False)
+            data = jax.tree.map(lambda a, rows=rows: np.asarray(a)[rows], free.measurements)
+        sj.calibrate(nominal, data, **model)
+        if k == calibrations // 2:
+            sample("middle of the calibrations")
+    sample("calibrations done")
+    for k in range(designs):
+        sj.design(jax.random.PRNGKey(k), nominal, 7 + k % 3, restarts=2, steps=10)
+    sample("end")
+    with open(result, "w") as f:
+        json.dump(samples, f)
+
+
+if __name__ == "__main__":
+    main()
