@@ -77,6 +77,8 @@ class LMResult:
         cost: `0.5 * ||r(value)||^2`, or for a robust loss `0.5 Σ f^2 ρ((r / f)^2)`.
         history: `(max_iterations + 1, n)` parameters after each iteration (row 0 is `x0`;
             rows past `iterations` repeat the final value), or `None` unless requested.
+        aux: what a `linearisation` computed besides the residuals and Jacobian, at `value`
+            (None without one).
 
     Conventions:
         - Frame: The parameters' own (per-leg: {B} and {P} joint coordinates).
@@ -91,13 +93,14 @@ class LMResult:
     converged: Array
     cost: Array
     history: Array | None = None
+    aux: object = None
 
 
 @functools.partial(
     jax.jit,
     static_argnames=(
-        "fn", "jacobian", "loss", "max_iterations", "xtol", "ftol", "gtol", "record_history",
-        "solver", "rank_rtol",
+        "fn", "jacobian", "linearisation", "loss", "max_iterations", "xtol", "ftol", "gtol",
+        "record_history", "solver", "rank_rtol",
     ),
     inline=True,
 )  # fmt: skip
@@ -107,6 +110,7 @@ def levenberg_marquardt(
     args: object = None,
     *,
     jacobian: Callable[[Array, object], Array] | None = None,
+    linearisation: Callable[[Array, object], tuple[Array, Array, object]] | None = None,
     loss: str = "linear",
     f_scale: Array | float = 1.0,
     max_iterations: int = 50,
@@ -147,6 +151,10 @@ def levenberg_marquardt(
             function) since it is a static argument.
         jacobian: optional `jacobian(x, args) -> (m, n)`, the Jacobian of `fn` (hashable, as
             `fn`); a fast path for when an analytic form beats `jax.jacfwd(fn)`.
+        linearisation: optional `linearisation(x, args) -> (r (m,), jac (m, n), aux)`, the
+            residuals and their Jacobian from one evaluation (hashable, as `fn`), plus any
+            pytree `aux` computed on the way; the result's `aux` is the one at `value`.
+            When given, `fn` only names the problem (it is not called).
         x0: `(n,)` start.
         args: pytree of data passed to `fn`.
         max_iterations: iteration limit; fixed shapes make the loop vmap-friendly.
@@ -175,27 +183,36 @@ def levenberg_marquardt(
     """
     if solver not in ("cholesky", "min-norm"):
         raise ValueError(f"unknown solver {solver!r}; expected 'cholesky' or 'min-norm'")
-    jac_fn = jax.jacfwd(fn) if jacobian is None else jacobian
     n = x0.shape[0]
 
     def linearise(x):
-        r = fn(x, args)
-        jac = jac_fn(x, args)
+        aux = ()
+        if linearisation is not None:
+            r, jac, aux = linearisation(x, args)
+        elif jacobian is None:  # residuals and Jacobian from one forward-mode pass
+            jac, r = jax.jacfwd(lambda v: (fn(v, args),) * 2, has_aux=True)(x)
+        else:
+            r, jac = fn(x, args), jacobian(x, args)
         if loss == "linear":
-            return r, jac, 0.5 * jnp.dot(r, r), jnp.ones_like(r)
+            return r, jac, 0.5 * jnp.dot(r, r), jnp.ones_like(r), aux
         rho, weight = robust_loss(loss, (r / f_scale) ** 2)
-        return r, jac, 0.5 * jnp.sum(f_scale**2 * rho), weight
+        return r, jac, 0.5 * jnp.sum(f_scale**2 * rho), weight, aux
 
-    r0, j0, c0, w0 = linearise(x0)
+    # The residuals are evaluated in one place only, inside the loop: its first trip (`first`,
+    # not an iteration) linearises at x0, so `fn` and its Jacobian are compiled once, not
+    # twice (a program half the size; the arithmetic is the same).
+    r0, _, _, _, aux0 = jax.eval_shape(linearise, x0)
     history0 = (
         jnp.broadcast_to(x0, (max_iterations + 1, n)) if record_history else jnp.zeros((0, n))
     )
     state0 = dict(
+        first=jnp.asarray(True),
         x=x0,
-        r=r0,
-        jac=j0,
-        cost=c0,
-        weight=w0,
+        r=jnp.zeros(r0.shape, x0.dtype),
+        jac=jnp.zeros(r0.shape + (n,), x0.dtype),
+        cost=jnp.asarray(jnp.inf, x0.dtype),
+        weight=jnp.ones(r0.shape, x0.dtype),
+        aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), aux0),
         lam=jnp.asarray(initial_damping, x0.dtype),
         nu=jnp.asarray(2.0, x0.dtype),
         it=jnp.asarray(0),
@@ -205,7 +222,7 @@ def levenberg_marquardt(
     )
 
     def cond(s):
-        return (s["it"] < max_iterations) & ~s["done"]
+        return s["first"] | ((s["it"] < max_iterations) & ~s["done"])
 
     def body(s):
         x, r, jac, cost, lam, nu = s["x"], s["r"], s["jac"], s["cost"], s["lam"], s["nu"]
@@ -220,8 +237,9 @@ def levenberg_marquardt(
         else:
             a, g = wjac.T @ jac, wjac.T @ r
             step = _min_norm_step(jac, r, s["weight"], lam, rank_rtol)
-        x_new = x + step
-        r_new, jac_new, cost_new, weight_new = linearise(x_new)
+        first = s["first"]
+        x_new = jnp.where(first, x, x + step)
+        r_new, jac_new, cost_new, weight_new, aux_new = linearise(x_new)
         predicted = -(jnp.sum(step * g) + 0.5 * jnp.sum(step * jnp.sum(a * step, axis=1)))
         rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
         small_step = jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(x) + xtol)
@@ -256,12 +274,14 @@ def levenberg_marquardt(
         if record_history:
             rows = jnp.arange(max_iterations + 1)[:, None]
             history = jnp.where(rows >= it, x_out, history)
-        return dict(
+        new = dict(
+            first=jnp.asarray(False),
             x=x_out,
             r=pick(r_new, r),
             jac=pick(jac_new, jac),
             cost=pick(cost_new, cost),
             weight=pick(weight_new, s["weight"]),
+            aux=jax.tree.map(pick, aux_new, s["aux"]),
             lam=lam_new,
             nu=nu_new,
             it=it,
@@ -269,6 +289,9 @@ def levenberg_marquardt(
             converged=conv,
             history=history,
         )
+        start = s | dict(first=jnp.asarray(False), r=r_new, jac=jac_new, cost=cost_new,
+                         weight=weight_new, aux=aux_new)  # fmt: skip
+        return jax.tree.map(lambda a, b: jnp.where(first, a, b), start, new)
 
     s = jax.lax.while_loop(cond, body, state0)
     return LMResult(
@@ -277,4 +300,5 @@ def levenberg_marquardt(
         converged=s["converged"],
         cost=s["cost"],
         history=s["history"] if record_history else None,
+        aux=s["aux"] if linearisation is not None else None,
     )

@@ -214,6 +214,16 @@ def _staged_residuals(x: Array, args) -> Array:
     return output_residuals(jnp.where(free, x, start), (data, model))
 
 
+def _staged_linearisation(x: Array, args):
+    """`_staged_residuals`, its Jacobian and, as the LM's aux, the unweighted errors `(N, m)`
+    and their Jacobian `(N, m, P)` at the staged point: one forward-mode pass through FK."""
+    data, model, start, free = args
+    errors, error_jac = errors_and_jacobian(jnp.where(free, x, start), (data, model))
+    r = _in_fit(errors * data.weights, data).ravel()
+    jac = _in_fit(error_jac * data.weights[:, None], data).reshape(r.shape[0], -1)
+    return r, jac * free, (errors, error_jac)
+
+
 def _scale_mask(model: Model) -> np.ndarray:
     """`(P,)` True at the reading scales' unknowns."""
     mask = np.zeros(model.parameters, bool)
@@ -245,13 +255,13 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
     m, P))`: the LM Jacobian and residuals with the final robust weights' roots, the errors
     unweighted."""
     args = (data, model)
-    lm = functools.partial(levenberg_marquardt, _staged_residuals, loss=loss, f_scale=f_scale,
+    lm = functools.partial(levenberg_marquardt, _staged_residuals,
+                           linearisation=_staged_linearisation, loss=loss, f_scale=f_scale,
                            max_iterations=max_iterations, solver="min-norm",
                            rank_rtol=RANK_RTOL)  # fmt: skip
     scales = jnp.asarray(_scale_mask(model))
 
-    def evaluate(x):  # one forward-mode pass: the LM Jacobian and residuals, and the errors
-        errors, error_jac = errors_and_jacobian(x, args)
+    def carried(errors, error_jac):  # the LM Jacobian (every column) and residuals, weighted
         r = _in_fit(errors * data.weights, data).ravel()
         jac = _in_fit(error_jac * data.weights[:, None], data)
         root = jnp.sqrt(robust_weights(loss, r, f_scale))
@@ -263,7 +273,9 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
         # second order off the fit, the projection must still have FK solutions everywhere
         x = jnp.where((k > 0) & jnp.all(jnp.isfinite(output_residuals(moved, args))), moved, x)
         s = lm(x0=x, args=(data, model, x, (k > 0) | ~scales))
-        return s.value, iterations + s.iterations, s.converged, s.cost, evaluate(s.value)
+        # the LM's own last evaluation: the errors and their Jacobian at s.value (the held
+        # unknowns did not move, so the staged point is s.value)
+        return s.value, iterations + s.iterations, s.converged, s.cost, carried(*s.aux)
 
     zero = jnp.zeros((), jnp.int32)
     n, m = data.measured.shape[0], model.components
