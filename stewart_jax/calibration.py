@@ -1036,7 +1036,11 @@ def calibrate_batch(
     For Monte Carlo studies, design checks and fleets of machines. Least squares on every
     row: no robust loss, outlier naming, cross-validation or predicted pose error (use
     `calibrate` on a data set that needs them). A data set whose legs failed is named by
-    `CalibrationBatch.problems()`; the starts follow each data set's own data.
+    `CalibrationBatch.problems()`; the starts follow each data set's own data. With a
+    nominal, the closed-form starts (lifts) run only for the data sets whose solve from the
+    nominal did not converge on every leg (a second call on those; `calibrate` always
+    tries both and keeps the better, which is the same minimum whenever the nominal's
+    converges to it).
 
     Conventions:
         - Frame: As `calibrate`: {B} (the measurements' frame) and {P}.
@@ -1066,10 +1070,29 @@ def calibrate_batch(
     per_leg, lifts, names = _stages(method, nominal is not None, low, fixed.shape[1])
     nominal_x = None if nominal is None else np.asarray(joint_parameters(nominal))
     noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
-    out = jax.device_get(_fit_batch(
-        nominal_x, groups, rows, noise, None, method=method, leg_scale=leg_scale,
-        loss="linear", max_iterations=max_iterations, per_leg=per_leg, lifts=lifts,
-    ))  # fmt: skip
+    fit_batch = functools.partial(
+        _fit_batch, nominal_x, noise=noise, f_scale_m=None, method=method,
+        leg_scale=leg_scale, loss="linear", max_iterations=max_iterations, per_leg=per_leg,
+    )  # fmt: skip
+    if nominal_x is None or not any(lifts):
+        out = jax.device_get(fit_batch(groups, rows, lifts=lifts))
+    else:  # the lifts only for the data sets whose nominal start did not converge
+        out = jax.device_get(fit_batch(groups, rows, lifts=(False, False)))
+        settled = np.all([np.all(stage["diagnostics"].converged, axis=-1)
+                          & np.all(np.isfinite(stage["diagnostics"].cost), axis=-1)
+                          for stage in out.values()], axis=0)  # fmt: skip
+        redo = np.flatnonzero(~settled)
+        if redo.size:  # padded to a power of two: few distinct compiled sizes
+            take = np.resize(redo, 1 << int(np.ceil(np.log2(redo.size))))
+            again = jax.device_get(fit_batch(*jax.tree.map(lambda a: a[take], (groups, rows)),
+                                             lifts=lifts))  # fmt: skip
+
+            def merge(first, second):
+                first = np.array(first)
+                first[redo] = second[: redo.size]
+                return first
+
+            out = jax.tree.map(merge, out, again)
     fit = out["joint" if method == "joint" else "per_leg"]
     no_start = np.any([stage["no_start"] for stage in out.values()], axis=0)
     if no_start.any():
