@@ -65,6 +65,7 @@ def _run_bad(capsys, tmp_path, nominal, measurements, *needles, output=None, ext
     return lines[0]
 
 
+@pytest.mark.slow
 def test_simulate_then_calibrate(data, tmp_path, capsys):
     out = tmp_path / "cal.json"
     rc = main(
@@ -96,6 +97,7 @@ def test_simulate_then_calibrate(data, tmp_path, capsys):
     assert rms(cal) < 0.5 * rms(nominal)  # 9 noisy configurations a leg: a real improvement
 
 
+@pytest.mark.slow
 def test_noise_free_cli_recovers_truth(tmp_path, capsys):
     assert main(["simulate", "--output-dir", str(tmp_path), "--seed", "9"]) == 0
     out = tmp_path / "cal.json"
@@ -286,6 +288,7 @@ def test_argument_errors_are_one_line(capsys):
     assert e.value.code == 2 and len(err) == 1 and "required" in err[0]
 
 
+@pytest.mark.slow
 def test_console_script_in_a_fresh_process(data, tmp_path):
     """The installed entry point: success, and a bad input with no traceback."""
     exe = Path(sys.executable).with_name("stewart-jax")
@@ -304,6 +307,7 @@ def test_console_script_in_a_fresh_process(data, tmp_path):
     assert not (tmp_path / "d.json").exists()
 
 
+@pytest.mark.slow
 def test_joint_without_nominal_with_pose_noise(data, tmp_path, capsys):
     out = tmp_path / "cal.json"
     rc = main(["calibrate", "--measurements", str(data / "measurements.csv"), "--output",

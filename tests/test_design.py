@@ -27,6 +27,7 @@ def small_design(nominal):
     return D.design(jax.random.PRNGKey(3), nominal, 7, **kw), kw
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", D.DESIGN_METHODS)
 def test_every_objective_has_a_finite_gradient(nominal, method):
     plan = D.random_plan(jax.random.PRNGKey(2), nominal, 7, method)
@@ -43,6 +44,7 @@ def test_every_objective_has_a_finite_gradient(nominal, method):
         assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0), name
 
 
+@pytest.mark.slow
 def test_d_optimality_is_log_det_of_the_paper_jacobian(nominal):
     """The objective against an independent numpy computation from eq. (13)."""
     plan = D.random_plan(jax.random.PRNGKey(4), nominal, 8)
@@ -62,6 +64,7 @@ def test_d_optimality_is_log_det_of_the_paper_jacobian(nominal):
     np.testing.assert_allclose(float(v["o3"]), -np.mean(np.log(smin)), rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_predicted_parameter_error_matches_monte_carlo(nominal):
     """a-opt's first-order covariance against the spread of actual per-leg identifications
     of noisy measurements of one plan (noise V, 400 draws)."""
@@ -78,6 +81,7 @@ def test_predicted_parameter_error_matches_monte_carlo(nominal):
     assert 0.85 < measured / float(v["a-opt"]) < 1.15
 
 
+@pytest.mark.slow
 def test_random_plans_are_feasible_structured_and_deterministic(nominal):
     a = D.random_plans(jax.random.PRNGKey(7), nominal, 7, "per-leg", CONSTRAINTS, count=3)
     b = D.random_plans(jax.random.PRNGKey(7), nominal, 7, "per-leg", CONSTRAINTS, count=3)
@@ -90,6 +94,7 @@ def test_random_plans_are_feasible_structured_and_deterministic(nominal):
             assert np.all(held == held[0])
 
 
+@pytest.mark.slow
 def test_feasibility_agrees_with_a_direct_check(nominal):
     """`feasible` against numpy: angles and tilt from the FK pose, stroke box, condition
     number, and reachability within the (untightened) limits on the perturbed platforms."""
@@ -126,6 +131,7 @@ def test_feasibility_agrees_with_a_direct_check(nominal):
     np.testing.assert_array_equal(ok, expect)
 
 
+@pytest.mark.slow
 def test_design_returns_a_feasible_plan_better_than_its_start(nominal, small_design):
     result, _ = small_design
     plan = result.plan
@@ -142,6 +148,7 @@ def test_design_returns_a_feasible_plan_better_than_its_start(nominal, small_des
     np.testing.assert_allclose(np.exp(result.trace[-1, result.restart]), result.objective)
 
 
+@pytest.mark.slow
 def test_design_is_deterministic_for_a_key(nominal, small_design):
     result, kw = small_design
     again = D.design(jax.random.PRNGKey(3), nominal, 7, **kw)
@@ -149,6 +156,7 @@ def test_design_is_deterministic_for_a_key(nominal, small_design):
     np.testing.assert_array_equal(again.trace, result.trace)
 
 
+@pytest.mark.slow
 def test_joint_design_improves_and_stays_feasible(nominal):
     result = D.design(
         jax.random.PRNGKey(4), nominal, 2, method="joint", objective="d-opt", restarts=2,
@@ -159,6 +167,7 @@ def test_joint_design_improves_and_stays_feasible(nominal):
     assert result.objective < result.start_objective
 
 
+@pytest.mark.slow
 def test_designed_plan_beats_random_plans_in_monte_carlo(nominal, small_design):
     """The point of the design: identified parameters closer to the truth (a small Monte
     Carlo here; benchmarks/design.py runs 1000 trials)."""
@@ -193,6 +202,7 @@ def test_plan_csv_round_trip_and_errors(tmp_path, nominal):
         load_plan(bad)
 
 
+@pytest.mark.slow
 def test_cli_design_then_simulate_the_plan(tmp_path, capsys):
     plan = tmp_path / "plan.csv"
     args = ["design", "--configurations", "7", "--restarts", "2", "--steps", "30",
@@ -230,6 +240,7 @@ def test_cli_design_bad_arguments_exit_2_with_one_line(tmp_path, capsys, extra, 
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_margin_holds_on_a_thousand_random_platforms(nominal, small_design):
     """Issue 11: every planned row stays valid (converged, in the working mode, FK condition
     within its limit) on random true platforms whose joints and offsets are anywhere within
@@ -246,6 +257,7 @@ def test_margin_holds_on_a_thousand_random_platforms(nominal, small_design):
     assert np.mean(v["home"]) >= 0.995 and np.mean(v["continued"]) >= 0.995
 
 
+@pytest.mark.slow
 def test_robust_slacks_bound_the_slacks_of_perturbed_platforms(nominal):
     """The first-order worst case over the margin box is below every slack seen on random
     platforms inside it (up to second order: 1 cm moves a slack by ~1e-4 beyond first order),

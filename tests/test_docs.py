@@ -46,6 +46,7 @@ def site(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_strict_build_has_every_page_and_public_name(site):
     for page in ["index.html", "getting-started/index.html", "cli/index.html",
                  "file-formats/index.html", "benchmarks/index.html", "decisions/index.html",

@@ -173,6 +173,7 @@ def _cell(machines, cell, tmp_path, capsys):
     return worst
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("instrument", INSTRUMENTS)
 def test_calibrate_then_verify_across_the_frame_matrix(machines, instrument, model, tmp_path,
@@ -194,6 +195,7 @@ def test_calibrate_then_verify_across_the_frame_matrix(machines, instrument, mod
         print(f"\n  ({time.perf_counter() - start:.1f} s)")
 
 
+@pytest.mark.slow
 def test_verify_refuses_an_ambiguous_frame(machines, tmp_path, capsys):
     """`verify --measurement-frame world` with a geometry calibrated in {B} and no transform,
     and `--measurement-frame base` with a transform, are refused with one line."""
@@ -213,6 +215,7 @@ def test_verify_refuses_an_ambiguous_frame(machines, tmp_path, capsys):
         assert len(err.splitlines()) == 1 and needle in err, err
 
 
+@pytest.mark.slow
 def test_output_error_on_poses_keeps_the_users_frame(machines, tmp_path, capsys):
     """The issue's situation: full poses in {B} with Table II noise V, a nominal up to 5 cm
     off, reading scales, no frame flag. Output-error estimates no frame (the poses define

@@ -45,6 +45,7 @@ def test_closed_form_centred_jacobian_equals_autodiff_with_padding():
     )
 
 
+@pytest.mark.slow
 def test_lm_with_closed_form_jacobian_matches_autodiff_lm():
     truth = sj.perturb_geometry(jax.random.PRNGKey(4), sj.zhuang_roth_1993(), 0.03, 0.01)
     m = _campaign(truth, 14, noise="V", seed=4).measurements
@@ -85,6 +86,7 @@ def _param_error(a, b):
     )
 
 
+@pytest.mark.slow
 def test_table1_leg1_noise_free_converges_fast(paper):
     t1 = sj.table1_leg1()["actual"]
     truth = sj.Geometry(
@@ -99,6 +101,7 @@ def test_table1_leg1_noise_free_converges_fast(paper):
     assert bool(cal.diagnostics.converged[0])
 
 
+@pytest.mark.slow
 def test_noise_free_recovery_on_unseen_geometry(unseen, unseen_campaigns):
     nominal, truth, _, _ = unseen
     cal = sj.calibrate(nominal, unseen_campaigns["none"].measurements, method="per-leg")
@@ -130,6 +133,7 @@ def test_noisy_matches_independent_scipy_per_leg(unseen, unseen_campaigns):
     assert 1e-5 < _param_error(cal.geometry, truth) < 0.02  # noise really acted
 
 
+@pytest.mark.slow
 def test_unequal_group_sizes_equal_separate_solves(unseen, unseen_campaigns):
     nominal, _, _, _ = unseen
     m = unseen_campaigns["V"].measurements
@@ -147,6 +151,7 @@ def test_unequal_group_sizes_equal_separate_solves(unseen, unseen_campaigns):
     )
 
 
+@pytest.mark.slow
 def test_vmapped_six_legs_equal_loop_of_single_legs(unseen, unseen_campaigns):
     nominal, _, _, _ = unseen
     rot, trans, mask, fixed = group_by_leg(unseen_campaigns["V"].measurements)
@@ -180,6 +185,7 @@ def test_pure_translations_are_rank_deficient(paper):
     assert len(problems) == 6 and "leg 1" in problems[0] and "rank-deficient" in problems[0]
 
 
+@pytest.mark.slow
 def test_fewer_than_seven_configurations_is_an_error(paper):
     c = _campaign(paper, 6)
     with pytest.raises(ValueError, match="leg 1: 6 configurations.*Lemma 1"):

@@ -14,6 +14,7 @@ def campaign(paper):
     return sj.simulate_measurements(jax.random.PRNGKey(2), truth, configurations=8, noise="V")
 
 
+@pytest.mark.slow
 def test_measurements_round_trip_exactly(tmp_path, campaign):
     m = campaign.measurements
     sj.save_measurements(m, tmp_path / "m.csv")

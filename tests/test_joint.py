@@ -30,6 +30,7 @@ def _joint_scipy(x0, m):
     return np.array(out)
 
 
+@pytest.mark.slow
 def test_joint_matches_independent_scipy_on_noisy_data(unseen, unseen_campaigns):
     nominal, truth, _, _ = unseen
     m = unseen_campaigns["V"].measurements
@@ -42,6 +43,7 @@ def test_joint_matches_independent_scipy_on_noisy_data(unseen, unseen_campaigns)
     )
 
 
+@pytest.mark.slow
 def test_closed_form_starts_alone_recover_noise_free_truth(unseen, unseen_campaigns):
     _, truth, _, _ = unseen
     m = unseen_campaigns["none"].measurements
@@ -55,6 +57,7 @@ def test_closed_form_starts_alone_recover_noise_free_truth(unseen, unseen_campai
     np.testing.assert_allclose(x, _x(truth)[:, :6], atol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["joint", "per-leg"])
 def test_noise_free_with_no_nominal_and_one_metre_off(unseen, unseen_campaigns, method):
     nominal, truth, _, _ = unseen
@@ -109,6 +112,7 @@ def monte_carlo(unseen, unseen_campaigns):
     )
 
 
+@pytest.mark.slow
 def test_covariance_matches_monte_carlo_spread(monte_carlo):
     x, truth, known, _, _, _ = monte_carlo
     empirical = x.std(axis=0)  # (6, 7)
@@ -126,6 +130,7 @@ def test_confidence_intervals_cover_the_truth(monte_carlo):
         assert 0.90 <= coverage <= 0.99, (name, coverage)
 
 
+@pytest.mark.slow
 def test_chi_square_tells_whether_the_noise_is_right(monte_carlo, unseen, unseen_campaigns):
     _, _, _, _, cost, n = monte_carlo
     assert 0.95 < np.mean(cost) / (n - 7) < 1.05  # right noise: chi2 / dof ~ 1 (per leg)
@@ -159,6 +164,7 @@ def test_observability_indices_match_numpy(unseen, unseen_campaigns):
         np.testing.assert_allclose(obs["O4"][i], s[-1] ** 2 / s[0], rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_predicted_pose_error_is_the_right_size(unseen, unseen_campaigns):
     """The covariance-predicted verification error agrees with the actual error of the
     calibration within a factor of three (one data set: a sanity check, not a coverage)."""
@@ -182,6 +188,7 @@ def test_observability_of_both_problems_in_a_joint_calibration(unseen, unseen_ca
         cal.observability("design")
 
 
+@pytest.mark.slow
 def test_free_configurations_count_in_the_joint_method(unseen, unseen_campaigns, tmp_path):
     """Rows with fixed_leg 0 (no leg held) constrain every leg in the joint method; the CSV
     round trip keeps them; the per-leg method ignores them."""
@@ -208,6 +215,7 @@ def test_free_configurations_count_in_the_joint_method(unseen, unseen_campaigns,
     np.testing.assert_array_equal(per_leg.diagnostics.configurations, 18)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["joint", "per-leg"])
 def test_calibrate_batch_equals_one_calibration_at_a_time(unseen, unseen_campaigns, method):
     nominal, truth, span, fixed = unseen

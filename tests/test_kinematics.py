@@ -35,6 +35,7 @@ def test_ik_matches_numpy_reference(unseen):
     np.testing.assert_allclose(got, want, atol=1e-15)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("batch", [(), (4,), (2, 3)])
 def test_ik_accepts_leading_batch_dims(paper, batch):
     R = np.broadcast_to(np.eye(3), batch + (3, 3))
@@ -69,6 +70,7 @@ def test_ik_of_fk_is_the_lengths(lengths):
         assert np.all(np.isnan(fk.translation))
 
 
+@pytest.mark.slow
 def test_fk_with_offsets_matches_scipy(unseen):
     _, truth, span, _ = unseen
     rng = np.random.default_rng(5)
@@ -82,6 +84,7 @@ def test_fk_with_offsets_matches_scipy(unseen):
         np.testing.assert_allclose(fk.rotation[i], R, atol=1e-11)
 
 
+@pytest.mark.slow
 def test_fk_vmap_equals_python_loop(paper):
     rng = np.random.default_rng(2)
     lengths = rng.uniform(1.1, 1.3, (8, 6))
@@ -92,6 +95,7 @@ def test_fk_vmap_equals_python_loop(paper):
         np.testing.assert_allclose(one.translation, batched.translation[i], rtol=0, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_unreachable_lengths_are_flagged(paper):
     fk = sj.forward_kinematics(paper, np.array([[0.5, 2.0, 0.5, 2.0, 0.5, 2.0], [0.1] * 6]))
     assert not np.any(fk.converged) and not np.any(fk.valid)
@@ -99,6 +103,7 @@ def test_unreachable_lengths_are_flagged(paper):
     assert np.all(fk.residual > 1e-3)
 
 
+@pytest.mark.slow
 def test_mirrored_assembly_mode_is_not_valid(paper):
     lengths = np.full(6, 1.2)
     below = sj.forward_kinematics(paper, lengths, initial=(jnp.eye(3), jnp.array([0, 0, -1.1])))
@@ -141,6 +146,7 @@ def test_second_call_does_not_recompile(paper):
     assert before == after
 
 
+@pytest.mark.slow
 def test_fast_newton_equals_the_readable_matrix_form(paper):
     """The scalar-form solver behind forward_kinematics computes the same solutions as the
     readable matrix-form Newton iteration."""
@@ -173,6 +179,7 @@ def _poses_near_home(n, seed):
     return ref.random_rotations(rng, n, 0.15), rng.uniform(-0.08, 0.08, (n, 3)) + [0, 0, 1.05]
 
 
+@pytest.mark.slow
 def test_implicit_fk_derivative_equals_finite_differences(paper):
     r0, t0 = _poses_near_home(1, 0)
     lengths = jnp.asarray(sj.inverse_kinematics(paper, r0[0], t0[0]))
@@ -202,6 +209,7 @@ def test_implicit_fk_derivative_equals_finite_differences(paper):
     )
 
 
+@pytest.mark.slow
 def test_implicit_fk_primal_is_the_fk_solution_and_continues_from_a_start(paper):
     r0, t0 = _poses_near_home(5, 1)
     lengths = sj.inverse_kinematics(paper, r0, t0)

@@ -11,6 +11,7 @@ def truth(paper):
     return sj.perturb_geometry(jax.random.PRNGKey(0), paper, 0.03, 0.01)
 
 
+@pytest.mark.slow
 def test_campaign_follows_the_fixed_leg_procedure(truth):
     c = sj.simulate_measurements(jax.random.PRNGKey(1), truth, configurations=9)
     m = c.measurements
@@ -29,6 +30,7 @@ def test_campaign_follows_the_fixed_leg_procedure(truth):
     )
 
 
+@pytest.mark.slow
 def test_campaign_is_deterministic_for_a_key(truth):
     a = sj.simulate_measurements(jax.random.PRNGKey(7), truth, configurations=8, noise="V")
     b = sj.simulate_measurements(jax.random.PRNGKey(7), truth, configurations=8, noise="V")
@@ -36,6 +38,7 @@ def test_campaign_is_deterministic_for_a_key(truth):
         np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("noise", ["I", "II", "III", "IV", "V"])
 def test_table2_noise_bounds(truth, noise):
     rot_w, pos_w = sj.NOISE_TYPES[noise]
@@ -55,6 +58,7 @@ def test_unknown_noise_type_is_an_error(truth):
         sj.simulate_measurements(jax.random.PRNGKey(0), truth, noise="VI")
 
 
+@pytest.mark.slow
 def test_unreachable_campaign_is_flagged(truth):
     c = sj.simulate_measurements(
         jax.random.PRNGKey(0), truth, configurations=7, fixed_lengths=0.2, max_draws=64
@@ -62,6 +66,7 @@ def test_unreachable_campaign_is_flagged(truth):
     assert not np.any(c.complete) and np.all(np.asarray(c.reachable) == 0)
 
 
+@pytest.mark.slow
 def test_sample_commands_are_reachable(truth):
     cmds, R, t, reachable = sj.sample_commands(jax.random.PRNGKey(3), truth, 30)
     assert int(reachable) >= 30 and np.isfinite(t).all()
@@ -76,6 +81,7 @@ def _items(truth, n_items, need):
     return keys, geos, index, fixed_leg, np.full(n_items, 1.0), np.full(n_items, need)
 
 
+@pytest.mark.slow
 def test_sampler_keeps_the_first_valid_draws_of_each_stream(truth):
     keys, geos, index, fixed_leg, fixed_length, need = _items(truth, 3, 4)
     d = sj.sample_reachable(keys, geos, index, fixed_leg, fixed_length, need, capacity=4,
@@ -95,6 +101,7 @@ def test_sampler_keeps_the_first_valid_draws_of_each_stream(truth):
         assert int(d.found[g]) == 4 and int(d.drawn[g]) >= j
 
 
+@pytest.mark.slow
 def test_sampler_result_does_not_depend_on_batching(truth):
     keys, geos, index, fixed_leg, fixed_length, need = _items(truth, 8, 5)
     kw = dict(capacity=5, span=(1.075, 1.325), max_draws=500, mode=sj.WorkingMode())

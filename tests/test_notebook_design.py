@@ -1,6 +1,10 @@
 """The configuration design notebook runs top to bottom (see test_notebooks.py)."""
 
+import pytest
+
 from tests.notebooks import NOTEBOOKS, run_notebook
+
+pytestmark = pytest.mark.slow  # the full suite only (python -m pytest)
 
 
 def test_notebook_runs(monkeypatch):

@@ -6,6 +6,8 @@ import pytest
 
 from tests.notebooks import NOTEBOOKS, run_notebook
 
+pytestmark = pytest.mark.slow  # the full suite only (python -m pytest)
+
 HEAVY = ("03_configuration_design.ipynb", "04_partial_measurements.ipynb")
 
 

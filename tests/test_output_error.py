@@ -57,6 +57,7 @@ def one_target(platform):
     return oe.calibrate_output_error(nominal, data, targets=TARGET + 0.003, estimate=True)
 
 
+@pytest.mark.slow
 def test_output_error_jacobian_equals_central_differences(platform, one_target):
     """The Jacobian through the implicit FK (forward mode) against central differences of
     the residual, at a point off the solution."""
@@ -69,6 +70,7 @@ def test_output_error_jacobian_equals_central_differences(platform, one_target):
     np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_one_target_noise_free_predicts_new_points(platform, one_target):
     nominal, truth, _, new = platform
     cal = one_target
@@ -79,6 +81,7 @@ def test_one_target_noise_free_predicts_new_points(platform, one_target):
     np.testing.assert_allclose(values, _points(new, TARGET).reshape(len(values), 3), atol=1e-8)
 
 
+@pytest.mark.slow
 def test_gauge_step_leaves_the_predictions_unchanged(platform, one_target):
     """Re-solving against a reference moved along the plate-frame gauge (1 mm, 1 mrad)
     moves the parameters with it and leaves every prediction as it was."""
@@ -99,6 +102,7 @@ def test_gauge_step_leaves_the_predictions_unchanged(platform, one_target):
     np.testing.assert_allclose(after, before, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_full_poses_output_error_equals_the_leg_residual_method(platform):
     """Noise-free full poses in {B}, with the reading-scale model (the truth's scale is 0):
     both methods recover the truth; no gauge, full rank."""
@@ -113,6 +117,7 @@ def test_full_poses_output_error_equals_the_leg_residual_method(platform):
                                    atol=1e-9)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_distances_from_one_pivot_calibrate_what_they_observe(platform):
     """A ball bar from one pivot: the predicted distances at new readings are recovered;
     the frame gauge (rotations about the pivot and the tool point) and whatever else the
@@ -134,6 +139,7 @@ def test_distances_from_one_pivot_calibrate_what_they_observe(platform):
     assert len(cal.dependent_parameters) == len(cal.x) - cal.rank
 
 
+@pytest.mark.slow
 def test_single_target_error_bound_covers_the_truth(platform):
     """200 single-target calibrations with 0.01 mm point noise: the predicted 95 % error
     ellipsoid of the target position at a new reading holds the true position in about
@@ -207,6 +213,7 @@ def _target_error(cal_json, new_csv, world):
     return np.linalg.norm(pred - truth_points, axis=-1)
 
 
+@pytest.mark.slow
 def test_cli_single_target_tracker_campaign(tracker_campaign, tmp_path, capsys):
     d, f = tracker_campaign
     errors = {}
@@ -249,6 +256,7 @@ def test_cli_single_target_tracker_campaign(tracker_campaign, tmp_path, capsys):
     assert rms["noisy"] <= 2.0 * rms_four, (rms, rms_four)
 
 
+@pytest.mark.slow
 def test_cli_distances_round_trip(tmp_path, capsys):
     setup = _write(tmp_path / "bar.json", {"pivot": [300.0, 200.0, 400.0],
                                            "tool": [20.0, 10.0, 50.0], "units": "mm"})  # fmt: skip
@@ -286,6 +294,7 @@ def _one_line_error(capsys, args, *needles):
     return err
 
 
+@pytest.mark.slow
 def test_cli_bad_partial_inputs(tracker_campaign, tmp_path, capsys):
     d, f = tracker_campaign
     meas = str(f["clean"] / "measurements.csv")
@@ -323,6 +332,7 @@ def test_save_geometry_extra_keys_load_back(tmp_path, paper):
     np.testing.assert_array_equal(load_geometry(path).base, paper.base)
 
 
+@pytest.mark.slow
 def test_a_wrong_row_is_named_and_rejected(platform):
     """One target point 5 mm off in row 17 of 120 (tracker frame estimated, noise 0.01 mm):
     named, and the refit without it predicts as the clean fit does. (With 40 rows for 39
@@ -348,6 +358,7 @@ def test_a_wrong_row_is_named_and_rejected(platform):
     assert err["fixed"] <= 1.2 * err["good"] < err["named"], err
 
 
+@pytest.mark.slow
 def test_a_constant_reading_leaves_offset_and_scale_undetermined(platform):
     """Built to lose a parameter beyond the gauge: only the rows that hold leg 3 fixed, with
     the reading-scale model, so leg 3's scale and offset are one number. The report names
@@ -366,6 +377,7 @@ def test_a_constant_reading_leaves_offset_and_scale_undetermined(platform):
     assert cal.rms_residual < 1e-11
 
 
+@pytest.mark.slow
 def test_pivoted_qr_equals_scipy():
     import scipy.linalg
 

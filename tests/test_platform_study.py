@@ -44,6 +44,7 @@ CASES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_trial_is_calibrate_on_its_campaign(paper, case):
     """Each trial's identified geometry is `calibrate`'s on the trial's own campaign (the
@@ -68,6 +69,7 @@ def test_trial_is_calibrate_on_its_campaign(paper, case):
                 assert float(r.scale_err_max[i, p]) == pytest.approx(err, rel=1e-6)
 
 
+@pytest.mark.slow
 def test_campaign_is_measured_on_the_true_platform(paper):
     """Noise-free, every row's readings are the true platform's leg lengths (numpy); the
     fixed leg holds the fixed length; the moving legs are in the span; the first m rows of
@@ -88,6 +90,7 @@ def test_campaign_is_measured_on_the_true_platform(paper):
     assert np.array_equal(np.asarray(m12.commands)[first], cmds)
 
 
+@pytest.mark.slow
 def test_campaign_defaults_follow_the_nominal(paper, tmp_path, capsys):
     d = ps.campaign_defaults(paper)
     assert d["fixed_length_m"] == pytest.approx(1.0, abs=1e-12)

@@ -37,6 +37,7 @@ def scaled(unseen):
     return nominal, truth, span, out
 
 
+@pytest.mark.slow
 def test_free_poses_are_valid_under_the_truth_and_deterministic(scaled):
     nominal, truth, span, campaigns = scaled
     c = campaigns["none"]
@@ -56,6 +57,7 @@ def test_free_poses_are_valid_under_the_truth_and_deterministic(scaled):
     np.testing.assert_array_equal(again.measurements.commands, cmds)
 
 
+@pytest.mark.slow
 def test_scale_model_is_exact_on_noise_free_data(scaled):
     nominal, truth, _, campaigns = scaled
     cal = sj.calibrate(nominal, campaigns["none"].measurements, leg_scale=True, predict=False)
@@ -78,6 +80,7 @@ def test_scale_model_matches_an_independent_scipy_fit(scaled):
     np.testing.assert_allclose(joint_parameters(cal.geometry, True), expected, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_scale_is_within_three_sigma_of_zero_without_scale_errors(unseen, unseen_campaigns):
     nominal, *_ = unseen
     cal = sj.calibrate(nominal, unseen_campaigns["V"].measurements, leg_scale=True,
@@ -105,6 +108,7 @@ def test_eight_parameter_jacobian_equals_the_closed_form(scaled):
                                atol=1e-12)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_cross_validation_supports_the_model_the_data_have(scaled, unseen, unseen_campaigns):
     nominal, _, _, campaigns = scaled
     with_scale = sj.compare_models(nominal, campaigns["V"].measurements, predict=False)
@@ -113,6 +117,7 @@ def test_cross_validation_supports_the_model_the_data_have(scaled, unseen, unsee
     assert without["supported"] == "geometric", without["verdict"]
 
 
+@pytest.mark.slow
 def test_a_leg_whose_readings_do_not_vary_cannot_identify_its_scale(unseen, unseen_campaigns):
     nominal, *_ = unseen
     m = unseen_campaigns["none"].measurements
@@ -135,6 +140,7 @@ def test_robust_weights_match_numpy(loss):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("loss", ["huber", "soft-l1", "cauchy"])
 def test_robust_lm_matches_scipy(scaled, loss):
     nominal, _, _, campaigns = scaled
@@ -159,6 +165,7 @@ def _outlier_campaign(seed, rows=(40,), shift=(0.005, 0.0, 0.0)):
     return nominal, truth, m, sj.Measurements(m.fixed_leg, m.commands, m.rotation, t)
 
 
+@pytest.mark.slow
 def test_one_bad_row_is_named_and_huber_keeps_the_clean_accuracy():
     """One row 5 mm off in a 108-row noise-V campaign. Huber's influence is bounded, not
     zero, and varies with the draw (measured 0.95-1.5x over 8 seeds), so the bar is on the
@@ -216,6 +223,7 @@ def bad_row_files(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_cli_names_the_bad_row_without_being_asked(capsys, bad_row_files):
     d = bad_row_files
     rc, out, _ = _cli(capsys, "calibrate", "--nominal", d / "nominal.json", "--measurements",
@@ -259,6 +267,7 @@ def test_cli_bad_robust_and_scale_options_exit_2_with_one_line(
     assert "Traceback" not in err and not out.exists()
 
 
+@pytest.mark.slow
 def test_cli_free_scale_campaign_round_trip(capsys, tmp_path):
     d = tmp_path / "free"
     rc, out, err = _cli(capsys, "simulate", "--output-dir", d, "--free", 60,
@@ -311,6 +320,7 @@ def test_scale_enters_ik_fk_and_residuals(unseen):
     np.testing.assert_allclose(leg_residuals_m(g, m), 0.0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_robust_std_equals_numpy_on_numpy_and_jax_arrays():
     """The sort-based NaN median behind the robust scale, against numpy's nanmedian (rows
     of 1-7, NaN entries, an all-NaN column), on numpy and on jax arrays."""

@@ -12,9 +12,12 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import stewart_jax as sj
 from tests.conftest import child_xla_flags
+
+pytestmark = pytest.mark.slow  # the full suite only (python -m pytest)
 
 ROOT = Path(__file__).resolve().parents[1]
 

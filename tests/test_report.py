@@ -132,6 +132,7 @@ def reports(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_calibrate_report_parses_and_equals_its_json(reports):
     data, page = check_report(reports / "cal-report")
     assert sorted(p.name for p in (reports / "cal-report").iterdir()) == sorted(
@@ -180,6 +181,7 @@ def test_calibrate_report_parses_and_equals_its_json(reports):
     assert set(data["timings_s"]) >= {"read the measurements", "calibrate", "report figures"}
 
 
+@pytest.mark.slow
 def test_verify_report_shows_calibrated_beside_nominal(reports):
     data, page = check_report(reports / "verify-report")
     written = json.loads((reports / "verify.json").read_text())
@@ -195,6 +197,7 @@ def test_verify_report_shows_calibrated_beside_nominal(reports):
     assert any("reduces the mean plate position error" in t for _, t in page.verdicts)
 
 
+@pytest.mark.slow
 def test_python_report_returns_figures_and_names_poorly_determined_legs(tmp_path):
     nominal = sj.zhuang_roth_1993()
     truth = sj.perturb_geometry(jax.random.PRNGKey(1), nominal, 0.01, 0.01)
@@ -221,6 +224,7 @@ def test_python_report_returns_figures_and_names_poorly_determined_legs(tmp_path
         sj.report(cal)
 
 
+@pytest.mark.slow
 def test_pose_error_rms_equals_finite_differences_through_fk():
     """The map's first-order pose error against an independent sensitivity: central
     differences of FK (the iterative solver) in the parameters, propagated in numpy."""

@@ -27,6 +27,7 @@ def batch(paper):
     return keys, jax.tree.map(np.asarray, run_trials(keys, paper, POINTS))
 
 
+@pytest.mark.slow
 def test_trial_is_deterministic_for_a_key(paper, batch):
     keys, _ = batch
     a = trial(keys[0], paper, POINTS)
@@ -37,6 +38,7 @@ def test_trial_is_deterministic_for_a_key(paper, batch):
     assert not np.allclose(a.parameters_m, c.parameters_m)
 
 
+@pytest.mark.slow
 def test_batch_equals_loop_of_trials(paper, batch):
     keys, out = batch
     for i in range(3):
@@ -79,6 +81,7 @@ def test_invalid_trials_are_counted(paper, batch):
     assert ok["pos_err_mean_m_p5"] <= ok["pos_err_mean_m_median"] <= ok["pos_err_mean_m_p95"]
 
 
+@pytest.mark.slow
 def test_unreachable_campaigns_are_counted(paper):
     settings = StudySettings(fixed_length_m=0.2, draws_per_configuration=2, capacity=8)
     out = run_trials(jax.random.split(jax.random.PRNGKey(1), 2), paper,
@@ -87,6 +90,7 @@ def test_unreachable_campaigns_are_counted(paper):
     assert s["invalid"] == 2 and s["invalid_causes"]["campaign_unreachable"] == 2
 
 
+@pytest.mark.slow
 def test_study_chunks_do_not_change_results(paper, batch):
     # 9 trials in chunks of 8 (the last, of 1 trial, padded to 8) and of 1: the shapes that
     # `batch` and `trial` compiled, so no new compile
@@ -120,6 +124,7 @@ SHARDING_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sharded_study_equals_single_device():
     flags = child_xla_flags("--xla_force_host_platform_device_count=4")
     env = dict(os.environ, XLA_FLAGS=flags)
@@ -129,6 +134,7 @@ def test_sharded_study_equals_single_device():
     assert "SHARDED_OK" in run.stdout
 
 
+@pytest.mark.slow
 def test_reproduce_quick_writes_every_file(tmp_path, capsys):
     out = tmp_path / "rep"
     assert main(["reproduce", "--quick", "--output-dir", str(out)]) == 0

@@ -19,6 +19,8 @@ from stewart_jax.cli import main
 from stewart_jax.distributed import BlockStore
 from stewart_jax.studies import StudyPoint
 
+pytestmark = pytest.mark.slow  # the full suite only (python -m pytest)
+
 ARGS = ["study", "--noise", "V", "--configurations", "8", "10", "--noise-scale", "1", "3",
         "--trials", "40", "--chunk", "8", "--verification-poses", "10", "--seed", "4"]  # fmt: skip
 BLOCKS = 5

@@ -99,6 +99,7 @@ def tracker_campaign(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_tracker_campaign_calibrates_and_verifies_end_to_end(tracker_campaign, capsys):
     d = tracker_campaign
     frame = ["--targets", str(d / "targets.json"), "--units", "mm",
@@ -130,6 +131,7 @@ def test_tracker_campaign_calibrates_and_verifies_end_to_end(tracker_campaign, c
     assert json.loads((d / "v0.json").read_text())["position_m"]["mean"] > 1e-2
 
 
+@pytest.mark.slow
 def test_world_frame_data_calibrate_to_base_points_in_the_world_frame(tracker_campaign):
     """Without a transform the data stay in {W}; the result is the {B} result moved by
     {W}->{B}^-1, to rounding (the model holds in any frame; the lift start needs no nominal
@@ -147,6 +149,7 @@ def test_world_frame_data_calibrate_to_base_points_in_the_world_frame(tracker_ca
     np.testing.assert_allclose(in_w.offsets, in_b.offsets, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_millimetre_input_gives_the_metre_calibration(tmp_path, campaign_files):
     m_csv, nominal = campaign_files
     mm_csv = tmp_path / "mm.csv"
@@ -180,6 +183,7 @@ def campaign_files(tmp_path_factory):
     return d / "measurements.csv", d / "nominal.json"
 
 
+@pytest.mark.slow
 def test_rows_with_a_bad_pose_fit_are_rejected_by_number(tracker_campaign, tmp_path, capsys):
     d = tracker_campaign
     lines = (d / "cal" / "measurements.csv").read_text().splitlines()
@@ -321,6 +325,7 @@ LOADERS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", list(LOADERS))
 def test_loaders_never_fail_uncleanly(kind, campaign_files, tracker_campaign, tmp_path_factory):
     """Property: on any damaged input a loader either returns finite data or raises
