@@ -31,3 +31,11 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return where
+
+
+# Compiler options of the programs a command compiles once and runs a few times on small
+# data (one calibration's fit, cross-validation, predicted error, the output-error solve):
+# LLVM's optimisation passes are most of XLA:CPU's compile time, and at level 0 these
+# compile in about 0.6x the time and run in milliseconds still. Batched and long-running
+# programs (calibrate_batch, studies, design) keep XLA's default.
+ONE_SHOT = {"xla_backend_optimization_level": 0}

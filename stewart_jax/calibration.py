@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .cache import ONE_SHOT
 from .frames import estimate_world_to_base, frame_report, to_base
 from .geometry import (
     PARAMETER_NAMES,
@@ -413,6 +414,7 @@ def _joint_stage(start, rows, noise, lift, leg_scale, loss, f_scale_m, max_itera
 @functools.partial(
     jax.jit,
     static_argnames=("method", "leg_scale", "loss", "max_iterations", "per_leg", "lifts"),
+    compiler_options=ONE_SHOT,
 )
 def _fit_kernel(nominal_x, groups, rows, noise, f_scale_m, *, method, leg_scale, loss,
                 max_iterations, per_leg, lifts):  # fmt: skip
@@ -681,7 +683,8 @@ def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, l
     )
 
 
-@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"),
+                   compiler_options=ONE_SHOT)  # fmt: skip
 def _per_leg_solves(starts, masks, rot, trans, fixed, f_scale, loss, max_iterations):
     """The per-leg solve from each start `(k, 6, 6)` with each row mask `(k, 6, M)` (the
     folds of a cross-validation)."""
@@ -693,7 +696,8 @@ def _per_leg_solves(starts, masks, rot, trans, fixed, f_scale, loss, max_iterati
     return jax.vmap(solve)(starts, masks)
 
 
-@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"),
+                   compiler_options=ONE_SHOT)  # fmt: skip
 def _joint_solves(starts, masks, rot, trans, cmds, noise, f_scale, loss, max_iterations):
     """The joint solve from each start `(k, 6, n)` with each row mask `(k, N)` (the folds of
     a cross-validation)."""

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .cache import ONE_SHOT
 from .frames import frame_report
 from .geometry import (
     PARAMETER_NAMES,
@@ -245,7 +246,8 @@ def _null_projector(jac, rtol):
     return v.T @ v
 
 
-@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"))
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"),
+                   compiler_options=ONE_SHOT)  # fmt: skip
 def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
     """Minimum-norm LM from `x0`, then `GAUGE_ROUNDS` times: project the unobservable part of
     `x - x_ref` out and re-solve. With the reading scales, the first solve holds them at
@@ -502,7 +504,7 @@ def gauge_basis(x: np.ndarray, model: Model, data: _Data) -> np.ndarray:
 
 
 _errors_and_jacobian = jax.jit(errors_and_jacobian)
-_fk = jax.jit(forward_kinematics)
+_fk = jax.jit(forward_kinematics, compiler_options=ONE_SHOT)
 
 
 def _gauge_count(model: Model, targets) -> int:

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .cache import ONE_SHOT
 from .geometry import Geometry, from_joint_parameters, joint_parameters
 from .kinematics import WorkingMode, forward_kinematics, inverse_kinematics
 from .rotations import so3_exp
@@ -106,7 +107,7 @@ def _pose_error_draws(geometry, covariances, commands, key, samples, mode):
                      key, samples)  # fmt: skip
 
 
-@functools.partial(jax.jit, static_argnames=("samples",))
+@functools.partial(jax.jit, static_argnames=("samples",), compiler_options=ONE_SHOT)
 def _pose_error_draws_at(geometry, covariances, commands, rotation, translation, key, samples):
     valid = jnp.all(jnp.isfinite(translation), axis=-1)
     return _draws_at(geometry, covariances, commands, rotation, translation, valid, key,
