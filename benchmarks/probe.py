@@ -30,11 +30,14 @@ EVENTS = {
 }
 totals = dict.fromkeys(EVENTS.values(), 0.0) | {"programs": 0, "cache_hits": 0}
 compiled = {}  # program name -> backend compile seconds, summed over its compilations
+traced = {}  # function name -> tracing seconds
 
 
 def _duration(event, seconds, fun_name=None, **_):
     if event in EVENTS:
         totals[EVENTS[event]] += seconds
+        if event == "/jax/core/compile/jaxpr_trace_duration":
+            traced[fun_name] = traced.get(fun_name, 0.0) + seconds
         if event == "/jax/core/compile/backend_compile_duration":
             totals["programs"] += 1
             compiled[fun_name] = compiled.get(fun_name, 0.0) + seconds
@@ -68,6 +71,7 @@ def main():
     except OSError:
         totals["mappings"] = None
     totals["compiled"] = dict(sorted(compiled.items(), key=lambda kv: -kv[1]))
+    totals["traced"] = dict(sorted(traced.items(), key=lambda kv: -kv[1])[:10])
     with open(result, "w") as f:
         json.dump(totals, f)
 

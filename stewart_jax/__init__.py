@@ -25,7 +25,7 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-__version__ = "0.2.0"
+__version__ = "0.2.1"
 
 from .cache import use_compilation_cache  # noqa: E402
 from .calibration import (  # noqa: E402

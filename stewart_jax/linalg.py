@@ -41,25 +41,31 @@ def spd_solve(matrix: Array, rhs: Array) -> Array:
 
 def symmetric_eigh_jacobi(a: Array, sweeps: int = 8) -> tuple[Array, Array]:
     """Eigenvalues `(n,)` (ascending) and eigenvectors `(n, n)` (columns) of one small
-    symmetric matrix by cyclic Jacobi rotations: pure elementwise arithmetic, so a vmapped
-    batch runs without a LAPACK call per instance (and never hands LAPACK a NaN). One sweep
-    is unrolled (each rotation updates two rows and columns), the sweeps are a loop.
-    Converges quadratically; `sweeps` = 8 reaches float64 rounding for n = 6."""
+    symmetric matrix by cyclic Jacobi rotations: pure elementwise arithmetic on the
+    matrix's entries held as scalars (no gather or scatter), so a vmapped batch runs as long
+    vectorised loops, without a LAPACK call per instance (and never hands LAPACK a NaN).
+    One sweep is unrolled (each rotation updates two rows and columns), the sweeps are a
+    loop. Converges quadratically; `sweeps` = 8 reaches float64 rounding for n = 6."""
     n = a.shape[0]
 
     def rotate(p, q, a, v):
-        apq = a[p, q]
-        tau = (a[q, q] - a[p, p]) / (2.0 * jnp.where(apq == 0, 1.0, apq))
+        apq = a[p][q]
+        tau = (a[q][q] - a[p][p]) / (2.0 * jnp.where(apq == 0, 1.0, apq))
         t = jnp.sign(tau + (tau == 0)) / (jnp.abs(tau) + jnp.sqrt(1.0 + tau * tau))
         t = jnp.where(apq == 0, 0.0, t)
         c = 1.0 / jnp.sqrt(1.0 + t * t)
         s = t * c
-        cp, cq = a[:, p], a[:, q]  # A <- A R: columns p, q
-        a = a.at[:, p].set(c * cp - s * cq).at[:, q].set(s * cp + c * cq)
-        rp, rq = a[p, :], a[q, :]  # A <- Rᵀ A: rows p, q
-        a = a.at[p, :].set(c * rp - s * rq).at[q, :].set(s * rp + c * rq)
-        vp, vq = v[:, p], v[:, q]
-        v = v.at[:, p].set(c * vp - s * vq).at[:, q].set(s * vp + c * vq)
+        a = [list(row) for row in a]
+        for i in range(n):  # A <- A R: columns p, q
+            cp, cq = a[i][p], a[i][q]
+            a[i][p], a[i][q] = c * cp - s * cq, s * cp + c * cq
+        for j in range(n):  # A <- Rᵀ A: rows p, q
+            rp, rq = a[p][j], a[q][j]
+            a[p][j], a[q][j] = c * rp - s * rq, s * rp + c * rq
+        v = [list(row) for row in v]
+        for i in range(n):
+            vp, vq = v[i][p], v[i][q]
+            v[i][p], v[i][q] = c * vp - s * vq, s * vp + c * vq
         return a, v
 
     def sweep(_, state):
@@ -69,7 +75,10 @@ def symmetric_eigh_jacobi(a: Array, sweeps: int = 8) -> tuple[Array, Array]:
                 a, v = rotate(p, q, a, v)
         return a, v
 
-    a, v = jax.lax.fori_loop(0, sweeps, sweep, (a, jnp.eye(n, dtype=a.dtype)))
-    w = jnp.diagonal(a)
+    entries = [[a[i, j] for j in range(n)] for i in range(n)]
+    eye = [[jnp.asarray(float(i == j), a.dtype) for j in range(n)] for i in range(n)]
+    entries, v = jax.lax.fori_loop(0, sweeps, sweep, (entries, eye))
+    w = jnp.stack([entries[i][i] for i in range(n)])
+    v = jnp.stack([jnp.stack(row) for row in v])
     order = jnp.argsort(w)
     return w[order], v[:, order]
