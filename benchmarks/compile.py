@@ -93,13 +93,21 @@ def _hlo_sizes(dump: Path) -> dict[str, int]:
     return sizes
 
 
-def profile(python: str, args: list[str], workdir: Path) -> dict:
-    """The three runs of one entry point under `python`."""
+# minutes a run: the cold run only (its programs counted by the compile events)
+COLD_ONLY = ("design --configurations 18",)
+
+
+def profile(python: str, args: list[str], workdir: Path, cold_only: bool = False) -> dict:
+    """The three runs of one entry point under `python` (the first only, `cold_only`)."""
     base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "STEWART_JAX_NO_CACHE")}
     cache, dump = workdir / "cache", workdir / "dump"
     for d in (cache, dump):
         shutil.rmtree(d, ignore_errors=True)
     cold = _probe(python, args, dict(base, STEWART_JAX_NO_CACHE="1"), workdir)
+    if cold_only:
+        _clean(workdir)
+        return {"cold": cold, "warm": None, "programs": cold["programs"], "hlo_lines": None,
+                "largest": {}}  # fmt: skip
     env = dict(base, STEWART_JAX_CACHE_DIR=str(cache))
     _clean(workdir)
     fill = _probe(python, args, dict(env, XLA_FLAGS=f"--xla_dump_to={dump} "
@@ -140,13 +148,14 @@ def compile_rows(baseline: str | None = None, only: list[str] | None = None) -> 
         for name, args in entry_points(data).items():
             if only and not any(o in name for o in only):
                 continue
-            ours = profile(sys.executable, args, work)
+            cold_only = name in COLD_ONLY
+            ours = profile(sys.executable, args, work, cold_only)
             row = {"row": f"compile profile: {name}", "profile": ours,
                    "project_s": ours["cold"]["process_wall_s"],
                    "project_per_s": 1 / ours["cold"]["process_wall_s"], "compile_s":
                    ours["cold"]["backend_compile_s"], "baselines": {}}  # fmt: skip
             if baseline:
-                theirs = profile(baseline, args, work)
+                theirs = profile(baseline, args, work, cold_only)
                 row["baseline_profile"] = theirs
                 row["baselines"]["pinned commit, cold"] = theirs["cold"]["process_wall_s"]
             rows.append(row)
@@ -157,9 +166,10 @@ def compile_rows(baseline: str | None = None, only: list[str] | None = None) -> 
 def _line(row: dict) -> str:
     p = row["profile"]
     c, w = p["cold"], p["warm"]
+    warm = f"{w['process_wall_s']:.2f} s" if w else "not run"
     text = (f"{row['row']}: cold {c['process_wall_s']:.2f} s (compile "
             f"{c['backend_compile_s']:.2f}, trace {c['tracing_s']:.2f}, lower "
-            f"{c['lowering_s']:.2f}; {c['programs']} programs), warm {w['process_wall_s']:.2f} s,"
+            f"{c['lowering_s']:.2f}; {c['programs']} programs), warm {warm},"
             f" {p['hlo_lines']} HLO lines")  # fmt: skip
     if "baseline_profile" in row:
         b = row["baseline_profile"]["cold"]["process_wall_s"]
@@ -177,13 +187,15 @@ def table(rows: list[dict]) -> str:
         p = r["profile"]
         c, w = p["cold"], p["warm"]
         big = ", ".join(f"{k} {v}" for k, v in p["largest"].items())
+        hlo = f"{p['hlo_lines']} ({big})" if p["hlo_lines"] is not None else "not dumped"
+        warm = f"{w['process_wall_s']:.2f} s" if w else "not run"
         pinned = r.get("baseline_profile")
         pin = f"{pinned['cold']['process_wall_s']:.2f} s" if pinned else "—"
         ratio = f"{c['process_wall_s'] / pinned['cold']['process_wall_s']:.2f}x" if pinned else "—"
         lines.append(
             f"| {r['row'].removeprefix('compile profile: ')} | {c['process_wall_s']:.2f} s | "
             f"{c['backend_compile_s']:.2f} s | {c['tracing_s'] + c['lowering_s']:.2f} s | "
-            f"{p['programs']} | {p['hlo_lines']} ({big}) | {w['process_wall_s']:.2f} s | "
+            f"{p['programs']} | {hlo} | {warm} | "
             f"{pin} | {ratio} |"
         )
     lines += ["", "| row | stewart_jax | pinned commit | ratio |", "|---|---|---|---|"]

@@ -411,11 +411,10 @@ def _joint_stage(start, rows, noise, lift, leg_scale, loss, f_scale_m, max_itera
     return result
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=("method", "leg_scale", "loss", "max_iterations", "per_leg", "lifts"),
-    compiler_options=ONE_SHOT,
-)
+_KERNEL_STATIC = ("method", "leg_scale", "loss", "max_iterations", "per_leg", "lifts")
+
+
+@functools.partial(jax.jit, static_argnames=_KERNEL_STATIC)
 def _fit_kernel(nominal_x, groups, rows, noise, f_scale_m, *, method, leg_scale, loss,
                 max_iterations, per_leg, lifts):  # fmt: skip
     """One compiled computation for a calibration's whole fit: the per-leg stage (when
@@ -437,6 +436,13 @@ def _fit_kernel(nominal_x, groups, rows, noise, f_scale_m, *, method, leg_scale,
         out["joint"] = _joint_stage(start, rows, noise, lifts[1], leg_scale, loss, f_scale_m,
                                     max_iterations)  # fmt: skip
     return out
+
+
+# the same fit as one top-level program of its own (`calibrate`), compiled for a few runs
+# (`cache.ONE_SHOT`); `_fit_kernel` is the form that nests in other programs (a nested jit
+# takes no compiler options)
+_fit_once = jax.jit(_fit_kernel.__wrapped__, static_argnames=_KERNEL_STATIC,
+                    compiler_options=ONE_SHOT)  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -655,7 +661,7 @@ def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, l
     nominal_x = None if nominal is None else np.asarray(joint_parameters(nominal))
     noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
     f = None if f_scale_m is None else np.float64(f_scale_m)
-    out = jax.device_get(_fit_kernel(
+    out = jax.device_get(_fit_once(
         nominal_x, groups, rows, noise, f, method=method, leg_scale=leg_scale, loss=loss,
         max_iterations=max_iterations, per_leg=per_leg, lifts=lifts,
     ))  # fmt: skip
