@@ -24,14 +24,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks.run import _readme_quickstart
+
 HERE = Path(__file__).parent
 PROBE = HERE / "probe.py"
-
-
-def _readme_quickstart() -> str:
-    text = (HERE.parent / "README.md").read_text()
-    start = text.index("## Python quick-start")
-    return text[start:].split("```python\n", 1)[1].split("```", 1)[0]
 
 
 def entry_points(data: Path) -> dict[str, list[str]]:

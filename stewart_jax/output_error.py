@@ -220,9 +220,16 @@ def _staged_linearisation(x: Array, args):
     and their Jacobian `(N, m, P)` at the staged point: one forward-mode pass through FK."""
     data, model, start, free = args
     errors, error_jac = errors_and_jacobian(jnp.where(free, x, start), (data, model))
+    r, jac = _weighted(errors, error_jac, data)
+    return r, jac * free, (errors, error_jac)
+
+
+def _weighted(errors: Array, error_jac: Array, data: _Data) -> tuple[Array, Array]:
+    """The LM residual `(N m,)` (`output_residuals`) and its Jacobian `(N m, P)` from the
+    unweighted errors `(N, m)` and their Jacobian `(N, m, P)`."""
     r = _in_fit(errors * data.weights, data).ravel()
     jac = _in_fit(error_jac * data.weights[:, None], data).reshape(r.shape[0], -1)
-    return r, jac * free, (errors, error_jac)
+    return r, jac
 
 
 def _scale_mask(model: Model) -> np.ndarray:
@@ -264,10 +271,9 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
     scales = jnp.asarray(_scale_mask(model))
 
     def carried(errors, error_jac):  # the LM Jacobian (every column) and residuals, weighted
-        r = _in_fit(errors * data.weights, data).ravel()
-        jac = _in_fit(error_jac * data.weights[:, None], data)
+        r, jac = _weighted(errors, error_jac, data)
         root = jnp.sqrt(robust_weights(loss, r, f_scale))
-        return root[:, None] * jac.reshape(r.shape[0], -1), root * r, errors, error_jac
+        return root[:, None] * jac, root * r, errors, error_jac
 
     def round_(k, carry):  # round 0: the solve; then gauge projection and re-solve
         x, iterations, _, _, (jac, *_) = carry  # jac: at x (unused in round 0)
