@@ -1,6 +1,7 @@
 """The compile profile: what a user waits for in a fresh process, split into its parts.
 
     python -m benchmarks --compile [--baseline PYTHON] [--only NAME ...]
+    python -m benchmarks --compile --suite [--baseline PYTHON]   # the test-suite rows
 
 For each entry point, three fresh processes (`probe.py`):
 
@@ -293,6 +294,51 @@ def ratio_rows(baseline: str | None) -> list[dict]:
         row["baselines"]["pinned commit"] = walls["pinned"]
     rows.append(row)
     print(row, flush=True)
+    return rows
+
+
+def _tree_of(python: str) -> Path:
+    """The source tree an interpreter's stewart_jax was installed from (editable or a
+    worktree's copy: its tests lie beside the package)."""
+    out = subprocess.run([python, "-c", "import pathlib, stewart_jax; "
+                          "print(pathlib.Path(stewart_jax.__file__).resolve().parents[1])"],
+                         check=True, capture_output=True, text=True)  # fmt: skip
+    tree = Path(out.stdout.strip())
+    if not (tree / "tests").is_dir():
+        raise SystemExit(f"{python}: its stewart_jax ({tree}) has no tests/ beside it")
+    return tree
+
+
+def suite_rows(baseline: str | None) -> list[dict]:
+    """The README's test command (its pytest part: the full suite) in this tree and, with
+    `baseline`, in the pinned commit's tree under its interpreter, one after the other in
+    the same run; then the fast tier (`-m "not slow"`, which the pinned commit does not
+    have) against the pinned full suite."""
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "PYTEST_ADDOPTS")}
+
+    def wall(python, tree, *extra):
+        t0 = time.perf_counter()
+        run = subprocess.run([python, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra],
+                             cwd=tree, env=env, capture_output=True, text=True)  # fmt: skip
+        seconds = time.perf_counter() - t0
+        tail = run.stdout.strip().splitlines()[-1:] or [""]
+        print(f"{tree}: {' '.join(extra) or 'full suite'}: {seconds:.0f} s, {tail[0]}",
+              flush=True)  # fmt: skip
+        return seconds, tail[0], run.returncode
+
+    pinned = wall(baseline, _tree_of(baseline)) if baseline else None
+    rows = []
+    for name, extra, target in (("README test command (full suite)", (), 0.5),
+                                ('fast tier (-m "not slow") against the full suite',
+                                 ("-m", "not slow"), 0.1)):  # fmt: skip
+        seconds, summary, rc = wall(sys.executable, HERE.parent, *extra)
+        row = {"row": name, "project_s": seconds, "project_per_s": 1 / seconds,
+               "compile_s": 0.0, "baselines": {}, "target_ratio_of_pinned": target,
+               "pytest": summary, "returncode": rc}  # fmt: skip
+        if pinned:
+            row["baselines"]["pinned commit"] = pinned[0]
+            row["pinned_pytest"] = pinned[1]
+        rows.append(row)
     return rows
 
 

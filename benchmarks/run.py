@@ -550,7 +550,9 @@ def main(argv=None):
     parser.add_argument("--compare", metavar="OLD.json",
                         help="print each row's ratio to an earlier run's JSON and exit")
     parser.add_argument("--suite", action="store_true",
-                        help="also time the README's test command (minutes)")
+                        help="also time the README's test command (minutes); with --compile, "
+                        "only the suite rows (the full suite, the fast tier, and the pinned "
+                        "commit's suite under --baseline), merged into compile_results")
     parser.add_argument("--only-study", action="store_true",
                         help="run only the study processes row and update the saved tables")
     args = parser.parse_args(argv)
@@ -559,16 +561,26 @@ def main(argv=None):
         print(compare(HERE / latest, Path(args.compare)))
         return
     if args.compile:
-        from benchmarks.compile import compile_rows, ratio_rows, table
+        from benchmarks.compile import compile_rows, ratio_rows, suite_rows, table
 
-        rows = compile_rows(args.baseline, args.only)
-        rows += ratio_rows(args.baseline)
-        meta = _meta(args.quick) | {"baseline": args.baseline}
+        if args.suite:  # the suite rows alone, merged into the last profile's results
+            saved = json.loads((HERE / "compile_results.json").read_text())
+            rows = [r for r in saved["rows"]
+                    if not r["row"].startswith(("README test", "fast tier"))]
+            rows += suite_rows(args.baseline)
+            meta = saved["meta"] | {"suite": _meta(args.quick) | {"baseline": args.baseline}}
+        else:
+            rows = compile_rows(args.baseline, args.only)
+            rows += ratio_rows(args.baseline)
+            meta = _meta(args.quick) | {"baseline": args.baseline}
         (HERE / "compile_results.json").write_text(
             json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+        suite = meta.get("suite")
         text = (f"Measured {meta['date']} at {meta['commit']} on {meta['cores']} "
                 f"{meta['machine']} cores, jax {meta['jax']}; the pinned commit in the same "
-                "run.\n\n" + table(rows))  # fmt: skip
+                "run" + (f" (the test-suite rows {suite['date']} at {suite['commit']}, the "
+                         "pinned suite in their run)" if suite else "") + ".\n\n"
+                + table(rows))  # fmt: skip
         (HERE / "compile_results.md").write_text(text)
         print(text)
         return
