@@ -302,7 +302,7 @@ def _tree_of(python: str) -> Path:
     worktree's copy: its tests lie beside the package)."""
     out = subprocess.run([python, "-c", "import pathlib, stewart_jax; "
                           "print(pathlib.Path(stewart_jax.__file__).resolve().parents[1])"],
-                         check=True, capture_output=True, text=True)  # fmt: skip
+                         check=True, capture_output=True, text=True, cwd="/")  # fmt: skip
     tree = Path(out.stdout.strip())
     if not (tree / "tests").is_dir():
         raise SystemExit(f"{python}: its stewart_jax ({tree}) has no tests/ beside it")
@@ -322,6 +322,8 @@ def suite_rows(baseline: str | None) -> list[dict]:
                              cwd=tree, env=env, capture_output=True, text=True)  # fmt: skip
         seconds = time.perf_counter() - t0
         tail = run.stdout.strip().splitlines()[-1:] or [""]
+        if run.returncode not in (0, 1):  # 1: some test failed (said in the row)
+            raise SystemExit(f"{tree}: pytest exited {run.returncode}: {run.stderr[-2000:]}")
         print(f"{tree}: {' '.join(extra) or 'full suite'}: {seconds:.0f} s, {tail[0]}",
               flush=True)  # fmt: skip
         return seconds, tail[0], run.returncode
