@@ -298,14 +298,15 @@ def ratio_rows(baseline: str | None) -> list[dict]:
 
 
 def _tree_of(python: str) -> Path:
-    """The source tree an interpreter's stewart_jax was installed from (editable or a
-    worktree's copy: its tests lie beside the package)."""
-    out = subprocess.run([python, "-c", "import pathlib, stewart_jax; "
-                          "print(pathlib.Path(stewart_jax.__file__).resolve().parents[1])"],
-                         check=True, capture_output=True, text=True, cwd="/")  # fmt: skip
-    tree = Path(out.stdout.strip())
+    """The source tree an interpreter's stewart_jax was installed from (pip's record of a
+    local install, editable or not: the pinned commit's worktree, its tests beside it)."""
+    code = ("import json, importlib.metadata as m; "
+            "print(json.loads(m.distribution('stewart-jax').read_text('direct_url.json'))['url'])")
+    out = subprocess.run([python, "-c", code], check=True, capture_output=True, text=True,
+                         cwd="/")  # fmt: skip
+    tree = Path(out.stdout.strip().removeprefix("file://"))
     if not (tree / "tests").is_dir():
-        raise SystemExit(f"{python}: its stewart_jax ({tree}) has no tests/ beside it")
+        raise SystemExit(f"{python}: its stewart_jax was installed from {tree}, no tests/ there")
     return tree
 
 
