@@ -75,14 +75,12 @@ nav:
   - CLI reference: cli.md
   - API reference:
       - Overview: api/index.md
-      - Geometry: api/geometry.md
-      - Kinematics: api/kinematics.md
-      - Measurement: api/measurement.md
-      - Identification: api/identification.md
+      - Numerics: api/numerics.md
+      - Model: api/model.md
+      - Campaign: api/campaign.md
       - Calibration: api/calibration.md
-      - Uncertainty and verification: api/verification.md
-      - Configuration design: api/design.md
-      - Files, reports, cache: api/io.md
+      - Planning: api/planning.md
+      - Reports: api/reports.md
   - Benchmarks: benchmarks.md
   - Decisions: decisions.md
   - Changelog: changelog.md

@@ -19,7 +19,8 @@ from pathlib import Path
 import jax
 
 import stewart_jax as sj
-from stewart_jax.planning import DesignConstraints, compare_with_random
+from stewart_jax.planning.constraints import DesignConstraints
+from stewart_jax.planning.monte_carlo import compare_with_random
 
 HERE = Path(__file__).parent
 CASES = [  # (method, configurations, objective, margin m or None: platforms within +-2 mm)

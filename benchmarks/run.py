@@ -31,8 +31,8 @@ from scipy.optimize import fsolve, least_squares
 from scipy.spatial.transform import Rotation
 
 import stewart_jax as sj
-from stewart_jax.identification import group_by_leg, leg_residuals
-from stewart_jax.studies import StudyPoint, StudySettings, run_trials
+from stewart_jax.calibration.per_leg import group_by_leg, leg_residuals
+from stewart_jax.studies.paper_trials import StudyPoint, StudySettings, run_trials
 
 HERE = Path(__file__).parent
 
@@ -158,7 +158,7 @@ def identification_rows(geometry, batches, scipy_sets):
     truth = sj.perturb_geometry(jax.random.PRNGKey(1), geometry, 0.03, 0.01)
     m = sj.simulate_measurements(jax.random.PRNGKey(2), truth, configurations=18).measurements
     rot0, trans0, mask, fixed = group_by_leg(m)
-    x0 = jnp.asarray(sj.geometry.leg_parameters(geometry))
+    x0 = jnp.asarray(sj.model.geometry.leg_parameters(geometry))
     big = max(batches)
     keys = jax.random.split(jax.random.PRNGKey(3), big)
     rows_per_set = rot0.shape[0] * rot0.shape[1]
@@ -245,7 +245,7 @@ def _numpy_trial(rng, nominal):
                 got += 1
                 if got == 18:
                     break
-    x = _scipy_per_leg(np.asarray(sj.geometry.leg_parameters(nominal)), rots, trans,
+    x = _scipy_per_leg(np.asarray(sj.model.geometry.leg_parameters(nominal)), rots, trans,
                        np.ones((6, 18)), True)  # fmt: skip
     errs = []
     while len(errs) < 30:
@@ -337,10 +337,10 @@ def _spread_row(row, times, baselines, compile_s, count=1, **extra):
 def public_api_rows(geometry, repeats):
     """`sj.calibrate` as a user calls it (108 rows, after compilation), next to the same
     fit by scipy, and its compiled kernel alone."""
-    from stewart_jax.calibration import _fit_kernel, _kernel_inputs
+    from stewart_jax.calibration.kernel import _fit_kernel, _kernel_inputs
 
     m = _campaign(geometry)
-    x_nom = np.asarray(sj.geometry.joint_parameters(geometry))
+    x_nom = np.asarray(sj.model.geometry.joint_parameters(geometry))
     scipy_joint = _loop_time(lambda _: _scipy_joint(x_nom, m), range(repeats))
     rot, trans, mask, fixed = group_by_leg(m)
     scipy_per_leg = _loop_time(
@@ -363,7 +363,7 @@ def public_api_rows(geometry, repeats):
         extra = {}
         if ref is not None:
             extra["max_difference_from_scipy_m"] = float(
-                np.abs(np.asarray(sj.geometry.joint_parameters(ours.geometry)) - ref).max())
+                np.abs(np.asarray(sj.model.geometry.joint_parameters(ours.geometry)) - ref).max())
         rows.append(_spread_row(
             f"sj.calibrate(g0, m{'' if method == 'joint' else ', method=per-leg'}), 108 rows",
             times, {name: base}, compile_s, kernel_s=min(kt), target_ratio=20, **extra))
@@ -373,7 +373,7 @@ def public_api_rows(geometry, repeats):
 def batch_row(geometry, batch, scipy_sets):
     """`sj.calibrate_batch` over `batch` campaigns of 108 rows (joint, m = 18)."""
     sets = [_campaign(geometry, seed=10 + 2 * k) for k in range(8)]
-    x_nom = np.asarray(sj.geometry.joint_parameters(geometry))
+    x_nom = np.asarray(sj.model.geometry.joint_parameters(geometry))
     scipy_joint = _loop_time(lambda k: _scipy_joint(x_nom, sets[k % 8]), range(scipy_sets))
     stacked = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]),
                            *[sets[k % 8] for k in range(batch)])  # fmt: skip

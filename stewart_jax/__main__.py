@@ -1,5 +1,5 @@
 """`python -m stewart_jax`: the `stewart-jax` command line."""
 
-from .cli import main
+from .cli.parser import main
 
 raise SystemExit(main())

@@ -16,7 +16,14 @@ import pytest
 import yaml
 
 import stewart_jax as sj
-from stewart_jax import io
+from stewart_jax.campaign.io.csv_files import load_measurements, read_partial
+from stewart_jax.campaign.io.json_files import (
+    load_distance_setup,
+    load_geometry,
+    load_targets,
+    load_transform,
+)
+from stewart_jax.campaign.io.plans import load_plan
 from stewart_jax.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,38 +147,38 @@ def test_file_format_examples_load(tmp_path):
         (tmp_path / name).write_text(text + "\n")
     f = {name: tmp_path / name for name in examples}
 
-    g = io.load_geometry(f["geometry.json"])
+    g = load_geometry(f["geometry.json"])
     np.testing.assert_allclose(g.base, sj.zhuang_roth_1993().base, atol=1e-4)
     np.testing.assert_allclose(g.plate, sj.zhuang_roth_1993().plate, atol=1e-4)
-    m = io.load_measurements(f["measurements.csv"], require_groups=False)
+    m = load_measurements(f["measurements.csv"], require_groups=False)
     assert list(np.asarray(m.fixed_leg)[:3]) == [1, 1, 0] and m.commands.shape == (12, 6)
-    targets = io.load_targets(f["targets.json"])
+    targets = load_targets(f["targets.json"])
     np.testing.assert_allclose(targets[1], [-0.2, 0.34641, 0.02])
-    points = io.read_partial(f["points.csv"], units="mm", targets=len(targets))
+    points = read_partial(f["points.csv"], units="mm", targets=len(targets))
     assert np.asarray(points.measurements.points).shape == (8, 3, 3)
-    distances = io.read_partial(f["distances.csv"], units="mm")
+    distances = read_partial(f["distances.csv"], units="mm")
     np.testing.assert_allclose(np.asarray(distances.measurements.distances)[0], 1.2816946)
-    setup = io.load_distance_setup(f["distance_setup.json"])
+    setup = load_distance_setup(f["distance_setup.json"])
     np.testing.assert_allclose(np.asarray(setup.pivot), [0, 0, -0.15])
-    r1, t1 = io.load_transform(f["world_to_base.json"])
-    r2, t2 = io.load_transform(f["world_to_base_matrix.json"])
+    r1, t1 = load_transform(f["world_to_base.json"])
+    r2, t2 = load_transform(f["world_to_base_matrix.json"])
     for r, t in ((r1, t1), (r2, t2)):
         np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
         np.testing.assert_allclose(t, [1.5, -2.3, 0.8])
-    fixed_leg, commands = io.load_plan(f["plan.csv"])
+    fixed_leg, commands = load_plan(f["plan.csv"])
     assert set(fixed_leg) == {1} and commands.shape == (8, 6)
-    calibrated = io.load_geometry(f["calibrated.json"])  # the diagnostics are ignored
-    shipped = io.load_geometry(ROOT / "stewart_jax/data/example/nominal.json")
+    calibrated = load_geometry(f["calibrated.json"])  # the diagnostics are ignored
+    shipped = load_geometry(ROOT / "stewart_jax/data/example/nominal.json")
     assert np.abs(np.asarray(calibrated.base) - np.asarray(shipped.base)).max() < 0.05
     assert json.loads(examples["calibrated.json"])["diagnostics"]["rows_used"] == 108
 
 
 def test_version_from_one_place(capsys):
-    """pyproject reads the version from stewart_jax/__init__.py; the changelog's newest entry
+    """pyproject reads the version from stewart_jax/_version.py; the changelog's newest entry
     names it."""
     pyproject = (ROOT / "pyproject.toml").read_text()
     assert 'dynamic = ["version"]' in pyproject
-    assert 'path = "stewart_jax/__init__.py"' in pyproject
+    assert 'path = "stewart_jax/_version.py"' in pyproject
     newest = re.search(r"^## \[([^\]]+)\]", (ROOT / "CHANGELOG.md").read_text(), re.M)
     assert newest and newest.group(1) == sj.__version__
     with pytest.raises(SystemExit):

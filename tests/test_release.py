@@ -99,7 +99,8 @@ def test_wheel_installs_and_runs_in_a_fresh_venv(tmp_path):
 
 
 def test_example_writes_the_shipped_files_and_never_overwrites(tmp_path, capsys):
-    from stewart_jax.cli import EXAMPLE_FILES, main
+    from stewart_jax.cli import main
+    from stewart_jax.cli.example import EXAMPLE_FILES
 
     out = tmp_path / "ex"
     assert main(["example", "--output-dir", str(out)]) == 0

@@ -10,17 +10,18 @@ import math
 import jax
 import numpy as np
 
-from .. import __version__
-from ..calibration import LIFT_CONDITION_LIMIT, POORLY_DETERMINED_STD, Calibration
-from ..geometry import PARAMETER_NAMES, Geometry, actual_lengths, joint_parameters
-from ..joint import residual_std
-from ..kinematics import forward_kinematics, inverse_kinematics
-from ..measurement import Measurements
-from ..outliers import robust_std
-from ..output_error import OutputErrorCalibration
-from ..tracker import nearest_rotation
-from ..uncertainty import pose_error_rms
-from ..verification import Verification
+from .._version import __version__
+from ..calibration.joint import residual_std
+from ..calibration.kernel import LIFT_CONDITION_LIMIT, POORLY_DETERMINED_STD
+from ..calibration.outliers import robust_std
+from ..calibration.output_error.front import OutputErrorCalibration
+from ..calibration.results import Calibration
+from ..calibration.uncertainty import pose_error_rms
+from ..calibration.verification import Verification
+from ..campaign.measurement import Measurements
+from ..campaign.tracker import nearest_rotation
+from ..model.geometry import PARAMETER_NAMES, Geometry, actual_lengths, joint_parameters
+from ..model.kinematics import forward_kinematics, inverse_kinematics
 
 CORRELATION_LIMIT = 0.9  # parameter pairs above this |ρ| are listed
 # a parameter whose std is above this fraction of its scale is flagged; the scale of a

@@ -1,0 +1,200 @@
+"""`stewart-jax calibrate --method output-error`: point, distance or pose data, its summary
+and JSON."""
+
+
+import numpy as np
+
+from .._version import __version__
+from ..calibration.front import calibrate
+from ..campaign.frames import frame_line, to_base
+from ..campaign.io.csv_files import (
+    measurement_kind,
+    read_campaign,
+    read_partial,
+)
+from ..campaign.io.json_files import (
+    load_distance_setup,
+    load_targets,
+    save_geometry,
+)
+from ..campaign.io.parsing import InputError
+from .common import KIND_TEXT, _calibration_frame, _frame_extra, _given_transform, _write_report
+
+
+def _read_partial_data(args, transform):
+    """`(measurements, rows, keyword arguments of calibrate)` for the output-error method."""
+    kind = measurement_kind(args.measurements)
+    if kind == "distances":
+        if not args.distance_setup:
+            raise InputError(f"{args.measurements}: a distance file (column d) needs "
+                             "--distance-setup (the pivot in {B} and the tool point in {P})")
+        if args.targets:
+            raise InputError(f"--targets: {args.measurements} holds distances, not points")
+        setup = load_distance_setup(args.distance_setup, args.units, transform)
+        campaign = read_partial(args.measurements, units=args.units)
+        return campaign.measurements, campaign.rows, dict(distance_setup=setup)
+    if args.distance_setup:
+        raise InputError(f"--distance-setup: {args.measurements} holds {KIND_TEXT[kind]}, "
+                         "not distances (column d)")  # fmt: skip
+    if kind == "points":
+        if not args.targets:
+            raise InputError(f"{args.measurements}: target-point columns (t1_x, ...) need a "
+                             "targets file (--targets)")  # fmt: skip
+        targets = load_targets(args.targets, args.units, for_poses=False)
+        campaign = read_partial(args.measurements, units=args.units, targets=len(targets),
+                                world_to_base=transform)  # fmt: skip
+        return campaign.measurements, campaign.rows, dict(targets=targets)
+    if args.estimate_targets:
+        raise InputError(f"--estimate-targets: {args.measurements} holds full poses; there "
+                         "are no targets to estimate")  # fmt: skip
+    campaign = read_campaign(args.measurements, require_groups=False, units=args.units,
+                             targets=None, world_to_base=transform)  # fmt: skip
+    return campaign.measurements, campaign.rows, {}
+
+
+def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
+    if nominal is None:
+        raise InputError("--method output-error needs --nominal: the nominal's forward "
+                         "kinematics starts every prediction")  # fmt: skip
+    kind = measurement_kind(args.measurements)
+    transform, estimate = _calibration_frame(args, kind)
+    measurements, rows, kw = _read_partial_data(
+        args, _given_transform(args) if kind == "distances" else None)
+    clock.lap("read the measurements")
+    try:
+        cal = calibrate(
+            nominal, measurements, method="output-error", leg_scale=args.leg_scale,
+            pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
+            loss=args.loss, f_scale_m=args.f_scale, outlier_threshold=args.outlier_threshold,
+            reject_outliers=args.reject_outliers, max_iterations=args.max_iterations,
+            estimate_targets=args.estimate_targets, world_to_base=transform,
+            world_frame=estimate, **kw,
+        )  # fmt: skip
+    except ValueError as e:
+        raise InputError(f"{args.measurements}: {e}") from None
+    measurements = to_base(measurements, cal.world_to_base)  # for the report: in {B}
+    clock.lap("calibrate")
+    if cal.problems():
+        raise InputError(f"{args.measurements}: " + "; ".join(cal.problems()))
+    extra = {}
+    if cal.targets is not None:
+        extra["targets"] = np.asarray(cal.targets).tolist()
+    if cal.pivot is not None:
+        extra["pivot"], extra["tool"] = cal.pivot.tolist(), cal.tool.tolist()
+    extra.update(_frame_extra(cal))
+    save_geometry(cal.geometry, out, diagnostics=_output_error_dict(cal, rows),
+                  leg_scale=cal.leg_scale, extra=extra)  # fmt: skip
+    clock.lap("write the geometry")
+    print(_output_error_summary(cal, rows))
+    print(f"wrote {out}")
+    if report_dir is not None:
+        _write_report(args, cal, report_dir, clock.stages, measurements=measurements,
+                      nominal=nominal, rows=rows,
+                      notes=[frame_line(cal.frame, cal.kind == "distances")])  # fmt: skip
+    return 0
+
+
+def _output_error_warnings(cal, rows) -> list[str]:
+    lines = [w for w in cal.warnings() if "suspected outlier rows" not in w]
+    if cal.outliers:
+        names = ", ".join(str(rows[i]) for i in cal.outliers[:20])
+        lines.append(
+            f"rows {names}{' ...' if len(cal.outliers) > 20 else ''}: suspected outliers (an "
+            f"error beyond {cal.outlier_threshold:g} robust standard deviations); they are in "
+            "the fit (--reject-outliers refits without them, --loss huber bounds them)"
+        )
+    if cal.unusable:
+        names = ", ".join(str(rows[i]) for i in cal.unusable[:20])
+        lines.append(f"rows {names}{' ...' if len(cal.unusable) > 20 else ''}: not used (the "
+                     "nominal's forward kinematics has no solution at their readings)")  # fmt: skip
+    return lines
+
+
+def _output_error_dict(cal, rows) -> dict:
+    std = cal.std
+    used = len(rows) - len(cal.rejected) - len(cal.unusable)
+    return {
+        "method": "output-error",
+        "measurement": cal.kind,
+        "units": "m",
+        "stewart_jax_version": __version__,
+        "model": "leg scale" if cal.leg_scale else "geometric",
+        "loss": cal.loss,
+        "f_scale_m": None if cal.f_scale_m is None else cal.f_scale_m.tolist(),
+        "rows_used": int(used),
+        "unusable_rows": [int(rows[i]) for i in cal.unusable],
+        "outlier_threshold": cal.outlier_threshold,
+        "outlier_rows": [int(rows[i]) for i in cal.outliers],
+        "rejected_rows": [int(rows[i]) for i in cal.rejected],
+        "iterations": cal.iterations,
+        "converged": cal.converged,
+        "cost": cal.cost,
+        "rms_error": cal.rms_residual,
+        "robust_error_std": cal.robust_std_m.tolist(),
+        "sigma": cal.sigma,
+        "identifiability": {
+            "parameters": len(cal.parameter_names),
+            "rank": cal.rank,
+            "gauge": list(cal.gauge),
+            "gauge_dimension": cal.gauge_dimension,
+            "dependent_parameters": list(cal.dependent_parameters),
+            "undetermined": [dict(u) for u in cal.undetermined],
+            "poorly_determined": [dict(u) for u in cal.poorly_determined],
+        },
+        "parameter_names": list(cal.parameter_names),
+        "std": std.tolist(),
+        "covariance": cal.covariance.tolist(),
+        "predicted_error_at_measured_readings": dict(cal.predicted),
+        "problems": cal.problems(),
+        "warnings": _output_error_warnings(cal, rows),
+        "frame": cal.frame,
+    }
+
+
+def _output_error_summary(cal, rows) -> str:
+    used = len(rows) - len(cal.rejected) - len(cal.unusable)
+    per_row = {"points": f", {len(cal.targets)} a row" if cal.targets is not None else "",
+               "poses": "", "distances": ""}[cal.kind]  # fmt: skip
+    model = "leg-scale model (8 parameters a leg)" if cal.leg_scale else "geometric model"
+    loss = "" if cal.loss == "linear" else f", {cal.loss} loss"
+    p = len(cal.parameter_names)
+    lines = [
+        f"method output-error ({KIND_TEXT[cal.kind]}{per_row}), {model}{loss}, {used} of "
+        f"{len(rows)} rows used",
+        f"converged in {cal.iterations} iterations; RMS error {cal.rms_residual:.3e}"
+        + (" (m, rad)" if cal.kind == "poses" else " m"),
+        f"identifiability: rank {cal.rank} of {p} unknowns; {cal.gauge_dimension} directions "
+        "are the frame gauge (fixed: the solution closest to the nominal)",
+    ]
+    lines += [f"  gauge {g}" for g in cal.gauge]
+    if cal.undetermined:
+        lines.append(f"{len(cal.undetermined)} more directions the data cannot determine "
+                     "(kept at the nominal):")  # fmt: skip
+        lines += ["  " + " ".join(f"{c:+.2f} {n}" for n, c in zip(u["parameters"],
+                                                                 u["coefficients"]))
+                  for u in cal.undetermined]  # fmt: skip
+    else:
+        lines.append("every parameter combination beyond the gauge is determined")
+    if cal.dependent_parameters:
+        dep = ", ".join(cal.dependent_parameters[:12])
+        more = " ..." if len(cal.dependent_parameters) > 12 else ""
+        lines.append(f"dependent parameters (QR with column pivoting): {dep}{more}")
+    std = cal.std
+    names = list(cal.parameter_names)
+    if cal.targets is not None:
+        for k, t in enumerate(np.asarray(cal.targets)):
+            i = names.index(f"target {k + 1} x") if f"target {k + 1} x" in names else None
+            sd = "" if i is None else f" (std {std[i:i + 3].max():.1e})"
+            lines.append(f"target {k + 1} in {{P}}: {np.round(t, 6).tolist()} m{sd}")
+    if cal.pivot is not None:
+        lines.append(f"pivot in {{B}}: {np.round(cal.pivot, 6).tolist()} m, tool in {{P}}: "
+                     f"{np.round(cal.tool, 6).tolist()} m")  # fmt: skip
+    lines.append(frame_line(cal.frame, cal.kind == "distances"))
+    pr = cal.predicted
+    lines.append(f"predicted {pr['unit'].split(',')[0]} error at the {pr['rows']} measured "
+                 f"readings used: mean {pr['mean']:.2e} m (95 %: {pr['p95']:.2e} m)")  # fmt: skip
+    if not cal.outliers:
+        lines.append(f"no suspected outlier rows (threshold {cal.outlier_threshold:g} robust "
+                     "standard deviations)")  # fmt: skip
+    lines += [f"WARNING: {w}" for w in _output_error_warnings(cal, rows)]
+    return "\n".join(lines)

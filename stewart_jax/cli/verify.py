@@ -1,0 +1,158 @@
+"""`stewart-jax verify`: a calibration checked on held-back measurements."""
+
+import json
+
+import numpy as np
+
+from ..calibration.verification import Verification, verify
+from ..campaign.io.csv_files import (
+    measurement_kind,
+    read_partial,
+)
+from ..campaign.io.json_files import (
+    load_distance_setup,
+    load_geometry,
+    load_instrument,
+)
+from ..campaign.io.parsing import InputError
+from ..campaign.io.writing import atomic_write_text
+from ..campaign.measurement import (
+    DistanceSetup,
+)
+from .common import (
+    KIND_TEXT,
+    _Clock,
+    _data_inputs,
+    _finite,
+    _fit_dict,
+    _given_transform,
+    _output_file,
+    _read_data,
+    _report_dir,
+    _verification_frame,
+    _write_report,
+)
+
+
+def cmd_verify(args) -> int:
+    clock = _Clock()
+    inputs = [args.geometry] + _data_inputs(args) + [
+        p for p in (args.distance_setup, args.nominal) if p]  # fmt: skip
+    out = _output_file(args.output, inputs) if args.output else None
+    report_dir = _report_dir(args, "verification", inputs)
+    geometry = load_geometry(args.geometry, args.units)
+    nominal = load_geometry(args.nominal, args.units) if args.nominal else None
+    instrument = load_instrument(args.geometry, args.units)
+    kind = measurement_kind(args.measurements)
+    transform, frame_text = _verification_frame(args, instrument, kind)
+    print(frame_text)
+    if kind == "distances" or (kind == "points" and "targets" in instrument):
+        m, rows, kw = _partial_verification_data(args, instrument, kind, transform)
+        fixed = None
+    else:
+        if args.distance_setup:
+            raise InputError(f"--distance-setup: {args.measurements} holds {KIND_TEXT[kind]}, "
+                             "not distances (column d)")  # fmt: skip
+        campaign = _read_data(args, require_groups=False, transform=transform)
+        m, rows, kw = campaign.measurements, campaign.rows, {}
+        fixed = np.asarray(m.fixed_leg)
+    clock.lap("read the measurements")
+    ver = verify(geometry, m, nominal=nominal, **kw)
+    clock.lap("verify" + (" (calibrated and nominal)" if nominal is not None else ""))
+    _check_reached(args, ver.valid)
+    report = _verification_dict(ver, rows, fixed)
+    report["frame"] = frame_text
+    if fixed is not None and campaign.fit_rms_m is not None:
+        report["pose_fit"] = _fit_dict(campaign)
+    print(f"verified {args.geometry} on {ver.valid.sum()} of {len(rows)} configurations of "
+          f"{args.measurements}")  # fmt: skip
+    _print_verification(ver, rows, "  ")
+    if nominal is not None:
+        print(f"nominal {args.nominal} on {ver.nominal.valid.sum()} of {len(rows)} "
+              "configurations:")  # fmt: skip
+        _print_verification(ver.nominal, rows, "  ")
+    if not ver.valid.all():
+        print(f"  {int((~ver.valid).sum())} rows the geometry cannot reach: rows "
+              + ", ".join(str(r) for r in rows[~ver.valid][:20]))  # fmt: skip
+    if out is not None:
+        atomic_write_text(out, json.dumps(report, indent=2, allow_nan=False) + "\n")
+        print(f"wrote {out}")
+    clock.lap("write the results")
+    if report_dir is not None:
+        _write_report(args, ver, report_dir, clock.stages, rows=rows, notes=[frame_text])
+    return 0
+
+
+def _partial_verification_data(args, instrument, kind, transform):
+    """Held-back target points or distances and the instrument to score them with: the
+    calibration's own (targets, pivot and tool point) where its JSON has it, else the files'
+    (`--targets`, `--distance-setup`); points in {W} are scored there through `transform`."""
+    if kind == "distances":
+        if "pivot" in instrument:
+            setup = DistanceSetup(instrument["pivot"], instrument["tool"])
+        elif args.distance_setup:
+            setup = load_distance_setup(args.distance_setup, args.units, _given_transform(args))
+        else:
+            raise InputError(f"{args.measurements}: a distance file needs --distance-setup "
+                             f"(or a geometry JSON with a pivot and tool: {args.geometry} has "
+                             "none)")  # fmt: skip
+        campaign = read_partial(args.measurements, units=args.units)
+        return campaign.measurements, campaign.rows, {"distance_setup": setup}
+    targets = instrument["targets"]
+    # the points stay in their frame; predictions are mapped into it
+    campaign = read_partial(args.measurements, units=args.units, targets=len(targets))
+    return campaign.measurements, campaign.rows, {"targets": targets, "world_to_base": transform}
+
+
+def _verification_dict(ver: Verification, rows: np.ndarray, fixed) -> dict:
+    """The `verify --output` JSON."""
+    stats = ver.stats()
+    if ver.kind == "poses":
+        report = {
+            "units": "m, rad", "rows": int(len(rows)),
+            "unreachable_rows": [int(r) for r in rows[~ver.valid]],
+            "position_m": stats["error_m"], "rotation_rad": stats["rotation_rad"],
+            "per_row": [{"row": int(r), "fixed_leg": int(f), "position_m": _finite(p),
+                         "rotation_rad": _finite(q)}
+                        for r, f, p, q in zip(rows, fixed, ver.error_m, ver.rotation_rad)],
+        }  # fmt: skip
+    else:
+        report = {
+            "units": "m", "measurement": ver.kind, "rows": int(len(rows)),
+            "unreachable_rows": [int(r) for r in rows[~ver.valid]], "error_m": stats["error_m"],
+            "per_row": [{"row": int(r), "error_m": _finite(v)} for r, v in zip(rows, ver.error_m)],
+        }  # fmt: skip
+    if ver.nominal is not None:  # the same keys as the calibrated geometry's
+        n = ver.nominal.stats()
+        report["nominal"] = {"unreachable_rows": [int(r) for r in rows[~ver.nominal.valid]]}
+        if ver.kind == "poses":
+            report["nominal"].update(position_m=n["error_m"], rotation_rad=n["rotation_rad"])
+        else:
+            report["nominal"]["error_m"] = n["error_m"]
+    return report
+
+
+def _print_verification(ver: Verification, rows: np.ndarray, indent: str) -> None:
+    stats = ver.stats()
+    p = stats["error_m"]
+    if p["mean"] is None:
+        print(f"{indent}no row reached")
+        return
+    label = "position error:   " if ver.kind == "poses" else f"{ver.quantity}:"
+    print(f"{indent}{label} mean {p['mean']:.3g} m, RMS {p['rms']:.3g} m, "
+          f"95 % {p['p95']:.3g} m, max {p['max']:.3g} m")  # fmt: skip
+    if ver.rotation_rad is not None:
+        q = stats["rotation_rad"]
+        print(f"{indent}orientation error: mean {q['mean']:.3g} rad, RMS {q['rms']:.3g} rad, "
+              f"95 % {q['p95']:.3g} rad, max {q['max']:.3g} rad")  # fmt: skip
+    worst = np.argsort(np.where(ver.valid, ver.error_m, -np.inf))[::-1][:5]
+    print(f"{indent}worst rows ({'position' if ver.kind == 'poses' else 'error'}): "
+          + ", ".join(f"row {rows[i]} {ver.error_m[i]:.3g} m" for i in worst if ver.valid[i]))
+
+
+def _check_reached(args, ok: np.ndarray) -> None:
+    if not ok.any():
+        raise InputError(
+            f"{args.measurements}: the geometry {args.geometry} reaches none of the measured "
+            "configurations (wrong frame or units?)"
+        )

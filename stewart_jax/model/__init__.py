@@ -1,0 +1,19 @@
+"""The platform model (eqs. 1-2) and its kinematics: above `numerics`.
+
+- `geometry`: the joint centres, leg offsets and reading scales; the paper's platform.
+- `rotations`: SO(3) helpers.
+- `kinematics`: inverse kinematics, forward kinematics (problem 1, Newton), the implicit FK
+  for gradients, and accuracy compensation (problems 2 and 4).
+"""
+
+from .geometry import Geometry as Geometry
+from .geometry import perturb_geometry as perturb_geometry
+from .geometry import table1_leg1 as table1_leg1
+from .geometry import zhuang_roth_1993 as zhuang_roth_1993
+from .kinematics import ANY_MODE as ANY_MODE
+from .kinematics import ForwardKinematics as ForwardKinematics
+from .kinematics import WorkingMode as WorkingMode
+from .kinematics import compensate as compensate
+from .kinematics import forward_kinematics as forward_kinematics
+from .kinematics import implicit_forward_kinematics as implicit_forward_kinematics
+from .kinematics import inverse_kinematics as inverse_kinematics

@@ -1,0 +1,463 @@
+"""Inverse and forward kinematics (problems 1, 2 and 4 of Zhuang & Roth 1993).
+
+Conventions: `R` maps plate-frame vectors into the base frame, so a plate joint is at
+`R p_i + t` in {B}; the leg vector is `v_i = b_i - R p_i - t` and the actual leg length is
+`||v_i|| = (1 + s_i) l_i0 + Δl_i` (eqs. 1-2, with the reading scale `s_i` of `Geometry`,
+zero in the paper's model), where `l_i0` is the transducer reading ("length" or "command"
+below). Metres and radians throughout.
+
+Every public function is a single-instance function batched over leading dimensions with
+`jax.vmap`, and jit-compiled.
+"""
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..numerics.batching import vmap_leading
+from ..numerics.linalg import cholesky_solve_unrolled
+from .geometry import Geometry, actual_lengths, as_float64, readings_of
+from .rotations import matrix_to_quaternion, skew, so3_exp
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class WorkingMode:
+    """The assembly mode a forward-kinematics solution must be in to count as valid.
+
+    A Stewart platform has up to 40 assembly modes for one set of leg lengths; only the one
+    the machine works in is physical. A pose is in the working mode when the plate origin is
+    at least `min_height_m` above the base plane, the plate normal is tilted at most
+    `max_tilt_rad` from the base normal, and every leg makes at most `max_joint_angle_rad`
+    with the base normal at its base joint and with the plate normal at its plate joint.
+
+    The defaults describe the mode itself, not a particular machine's hardware: plate above
+    the base, tilt at most 45 degrees, and every leg on the inner side of both the base and
+    the plate plane (joint angle below 90 degrees). They reject the mirrored and flipped
+    modes and accept the paper's whole campaign (whose plate joints reach 80 degrees). Set
+    the ball joints' real cone limits and the machine's tilt limit here.
+
+    Conventions:
+        - Frame: Heights and tilts against the base plane and normal of {B}; joint angles against
+          the base normal at `b_i` and the plate normal of {P} at `p_i`.
+        - Units: Metres (`min_height_m`), radians (`max_tilt_rad`, `max_joint_angle_rad`).
+        - Shape: Scalars (static fields).
+        - Paper: Problem 1's assembly modes; not in the paper's equations.
+    """
+
+    min_height_m: float = dataclasses.field(default=0.0, metadata=dict(static=True))
+    max_tilt_rad: float = dataclasses.field(default=math.radians(45.0), metadata=dict(static=True))
+    max_joint_angle_rad: float = dataclasses.field(
+        default=math.radians(90.0), metadata=dict(static=True)
+    )
+
+
+# No working-mode test at all: for FK continued from a known (measured) pose, in any frame
+# (e.g. a tracker frame whose z-axis is not the base normal).
+ANY_MODE = WorkingMode(min_height_m=-math.inf, max_tilt_rad=math.pi, max_joint_angle_rad=math.pi)
+"""A `WorkingMode` that accepts every solution.
+
+Conventions:
+    - Frame: None: no working-mode test at all, for FK continued from a known pose in any frame (a
+      tracker frame whose z-axis is not the base normal).
+    - Units: Metres and radians (its limits are -inf m, pi rad, pi rad).
+    - Shape: Scalar limits (a `WorkingMode`).
+    - Paper: Not in the paper.
+"""
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ForwardKinematics:
+    """Result of `forward_kinematics`, each field with the leg sets' batch shape `...`.
+
+    Attributes:
+        rotation: `(..., 3, 3)` plate orientation R ({P} -> {B}); NaN where not `valid`.
+        translation: `(..., 3)` plate origin t in {B}, metres; NaN where not `valid`.
+        converged: `(...,)` the Newton solve met the tolerance.
+        valid: `(...,)` converged and in the working mode (see `WorkingMode`).
+        residual: `(...,)` max over legs of | ||v_i|| - ((1 + s_i) l_i0 + Δl_i) |, metres.
+        iterations: `(...,)` Newton iterations used.
+
+    Conventions:
+        - Frame: R maps {P} to {B}; t is the plate origin in {B}.
+        - Units: Metres (translation, residual), radians implied by R.
+        - Shape: `rotation (..., 3, 3)`, `translation (..., 3)`, flags and counts `(...,)`.
+        - Paper: Problem 1, solving eq. (2).
+    """
+
+    rotation: Array
+    translation: Array
+    converged: Array
+    valid: Array
+    residual: Array
+    iterations: Array
+
+
+def _leg_vectors(geometry: Geometry, rotation: Array, translation: Array) -> Array:
+    """`(6, 3)` leg vectors `v_i = b_i - R p_i - t` in {B} (eq. 1)."""
+    return geometry.base - geometry.plate @ rotation.T - translation
+
+
+def _inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) -> Array:
+    lengths = jnp.linalg.norm(_leg_vectors(geometry, rotation, translation), axis=-1)
+    return readings_of(geometry, lengths)
+
+
+@functools.partial(jax.jit, inline=True)
+def inverse_kinematics(geometry: Geometry, rotation: Array, translation: Array) -> Array:
+    """Transducer readings `l_i0` that put the plate at pose (R, t) (problems 2 and 4).
+
+    Closed form from eq. (2): `l_i0 = (||b_i - R p_i - t|| - Δl_i) / (1 + s_i)`. With an identified
+    geometry this is the accuracy compensation of problem 4.
+
+    Args:
+        geometry: platform parameters.
+        rotation: `(..., 3, 3)` R, {P} -> {B}.
+        translation: `(..., 3)` t in {B}, metres.
+    Returns:
+        `(..., 6)` leg commands, metres.
+
+    Conventions:
+        - Frame: R maps {P} to {B}; t in {B}.
+        - Units: Metres.
+        - Shape: `rotation (..., 3, 3)`, `translation (..., 3)` -> `(..., 6)`.
+        - Paper: Problems 2 and 4, eq. (2) in closed form.
+    """
+    geometry = as_float64(geometry)
+    return vmap_leading(_inverse_kinematics, (2, 1))(geometry, rotation, translation)
+
+
+def compensate(geometry: Geometry, rotation: Array, translation: Array) -> Array:
+    """Accuracy compensation (problem 4): leg commands that reach the desired pose (R, t)
+    under the identified `geometry`. Identical to `inverse_kinematics` (as the paper notes).
+
+    Conventions:
+        - Frame: R maps {P} to {B}, t in {B}.
+        - Units: Metres.
+        - Shape: `rotation (..., 3, 3)`, `translation (..., 3)` -> `(..., 6)`.
+        - Paper: Problem 4 (closed form from eq. (2)).
+    """
+    return inverse_kinematics(geometry, rotation, translation)
+
+
+def home_pose(geometry: Geometry, lengths: Array) -> tuple[Array, Array]:
+    """A starting pose for FK: R = I, plate origin on the base z-axis, at the height whose
+    mean squared leg length matches the actual lengths `(1 + scale) lengths + offsets` (6,)."""
+    actual = actual_lengths(geometry, lengths)
+    d = geometry.base - geometry.plate
+    horizontal = jnp.mean(jnp.sum(d[:, :2] ** 2, axis=-1))
+    height = jnp.mean(d[:, 2]) + jnp.sqrt(jnp.maximum(jnp.mean(actual**2) - horizontal, 1e-6))
+    return jnp.eye(3), jnp.array([0.0, 0.0, 1.0]) * height
+
+
+def _fk_residual_and_jacobian(geometry, rotation, translation, actual):
+    """Residual `||v_i|| - L_i` (6,) and its Jacobian (6, 6) with respect to a local
+    rotation-vector increment δ (R <- exp(δ) R) and a translation increment."""
+    a = geometry.plate @ rotation.T  # R p_i in {B}
+    v = geometry.base - a - translation
+    norm = jnp.linalg.norm(v, axis=-1)
+    u = v / norm[:, None]
+    jac = -jnp.concatenate([jnp.cross(a, u), u], axis=-1)
+    return norm - actual, jac
+
+
+def fk_jacobian(geometry: Geometry, rotation: Array, translation: Array) -> Array:
+    """`(6, 6)` Jacobian of the leg lengths `||v_i||` at pose (R, t) with respect to a local
+    rotation-vector increment δ (`R <- exp(δ) R`, rad) and a translation increment (m) in {B}:
+    row i is `-[R p_i × u_i, u_i]`, `u_i` the unit leg vector. Singular where the platform is."""
+    return _fk_residual_and_jacobian(geometry, rotation, translation, jnp.zeros(6))[1]
+
+
+def in_working_mode(geometry: Geometry, rotation: Array, translation: Array, mode: WorkingMode):
+    """Whether pose (R, t) is in the working mode `mode` (single instance)."""
+    z_plate = rotation[:, 2]
+    tilt_ok = z_plate[2] >= math.cos(mode.max_tilt_rad)
+    v = _leg_vectors(geometry, rotation, translation)
+    leg_dir = -v / jnp.linalg.norm(v, axis=-1, keepdims=True)  # base joint -> plate joint
+    cos_limit = math.cos(mode.max_joint_angle_rad)
+    base_ok = jnp.all(leg_dir[:, 2] >= cos_limit)
+    plate_ok = jnp.all(leg_dir @ z_plate >= cos_limit)
+    height_ok = translation[2] >= mode.min_height_m
+    return tilt_ok & base_ok & plate_ok & height_ok
+
+
+FK_CHUNK = 4096  # forward_kinematics solves larger (N, 6) batches in chunks of this size
+MAX_ROTATION_STEP_RAD = 0.3  # Newton step caps: damping far from the solution
+MAX_TRANSLATION_STEP_M = 0.3
+
+
+def _capped(step):
+    """Scale a (δ_rotation, δ_translation) step so neither part exceeds its cap."""
+    return jnp.minimum(
+        1.0,
+        jnp.minimum(
+            MAX_ROTATION_STEP_RAD / (jnp.linalg.norm(step[:3]) + 1e-300),
+            MAX_TRANSLATION_STEP_M / (jnp.linalg.norm(step[3:]) + 1e-300),
+        ),
+    )
+
+
+def _newton_matrix_form(geometry, actual, rotation0, translation0, max_iterations, tolerance_m):
+    """The readable Newton solver: `δ = -J⁻¹ r`, `R <- exp(δ_rot) R`, `t <- t + δ_t`.
+
+    The reference for `_newton_scalar_form`, which computes the same iterates (tested equal).
+    Returns `(rotation, translation, iterations, residual, finite)`.
+    """
+
+    def cond(state):
+        _, _, it, res, bad = state
+        return (it < max_iterations) & (res > tolerance_m) & ~bad
+
+    def body(state):
+        rotation, translation, it, _, _ = state
+        r, jac = _fk_residual_and_jacobian(geometry, rotation, translation, actual)
+        step = -jnp.linalg.solve(jac, r)
+        step = step * _capped(step)
+        bad = ~jnp.all(jnp.isfinite(step))
+        step = jnp.where(bad, 0.0, step)
+        rotation = so3_exp(step[:3]) @ rotation
+        translation = translation + step[3:]
+        r, _ = _fk_residual_and_jacobian(geometry, rotation, translation, actual)
+        return rotation, translation, it + 1, jnp.max(jnp.abs(r)), bad
+
+    r0, _ = _fk_residual_and_jacobian(geometry, rotation0, translation0, actual)
+    init = (rotation0, translation0, jnp.asarray(0), jnp.max(jnp.abs(r0)), jnp.asarray(False))
+    rotation, translation, it, res, bad = jax.lax.while_loop(cond, body, init)
+    return rotation, translation, it, res, ~bad
+
+
+def _quaternion_matrix(q):
+    w, x, y, z = q
+    return (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+
+
+def _scalar_residual_jacobian(base, plate, actual, q, t):
+    """`_fk_residual_and_jacobian` in scalar form: lists of 6 residuals and 6 rows."""
+    rot = _quaternion_matrix(q)
+    residual, rows = [], []
+    for i in range(6):
+        a = [sum(rot[k][c] * plate[i][c] for c in range(3)) for k in range(3)]
+        v = [base[i][k] - a[k] - t[k] for k in range(3)]
+        norm = jnp.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        u = [vk / norm for vk in v]
+        cross = [a[1] * u[2] - a[2] * u[1], a[2] * u[0] - a[0] * u[2], a[0] * u[1] - a[1] * u[0]]
+        rows.append([-c for c in cross] + [-uk for uk in u])
+        residual.append(norm - actual[i])
+    return residual, rows
+
+
+def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iterations, tolerance_m):
+    """The fast Newton solver: the same iterates as `_newton_matrix_form`, written on scalars.
+
+    The square Newton step `J⁻¹ r` is computed as `(JᵀJ)⁻¹ Jᵀ r` by an unrolled Cholesky
+    (equal for a non-singular J; the FK Jacobian's condition number is about 10 in the working
+    mode, so squaring it costs nothing in float64), and the rotation is carried as a unit
+    quaternion updated by the exact exponential of the step. Every operation is scalar, so
+    `vmap` turns the solve into long elementwise loops that XLA vectorises (about 10x the
+    matrix form on a CPU).
+    """
+    base = [[geometry.base[i, k] for k in range(3)] for i in range(6)]
+    plate = [[geometry.plate[i, k] for k in range(3)] for i in range(6)]
+    actual = [actual[i] for i in range(6)]
+    q0 = matrix_to_quaternion(rotation0)
+
+    def cond(state):
+        return (state[2] < max_iterations) & ~state[4]
+
+    def body(state):
+        q, t, it, bad, _ = state
+        r, jac = _scalar_residual_jacobian(base, plate, actual, q, t)
+        res = jnp.max(jnp.abs(jnp.stack(r)))
+        # done: converged (or a non-finite step); a done solve takes no step, and under vmap
+        # the loop ends when every solve of the batch (the chunk) is done. No "hopeless"
+        # exit: unreachable leg sets run all max_iterations (measured: stopping when the
+        # residual stops halving after 8-12 steps also stopped 0.04-0.2 % of the reachable
+        # sets, whose Newton residual rises before it converges)
+        done = bad | (res <= tolerance_m)
+        a = {(i, j): sum(row[i] * row[j] for row in jac) for i in range(6) for j in range(i + 1)}
+        g = [-sum(row[i] * ri for row, ri in zip(jac, r)) for i in range(6)]
+        step = jnp.stack(cholesky_solve_unrolled(a, g))
+        step = step * _capped(step)
+        bad = bad | ~jnp.all(jnp.isfinite(step))
+        step = jnp.where(bad | done, 0.0, step)
+        theta2 = step[0] ** 2 + step[1] ** 2 + step[2] ** 2
+        small = theta2 < 1e-12
+        theta = jnp.sqrt(jnp.where(small, 1.0, theta2))
+        c = jnp.where(small, 1.0 - theta2 / 8.0, jnp.cos(0.5 * theta))
+        sn = jnp.where(small, 0.5 - theta2 / 48.0, jnp.sin(0.5 * theta) / theta)
+        hx, hy, hz = sn * step[0], sn * step[1], sn * step[2]
+        w, x, y, z = q
+        q = (  # exp(step) on the left: (c, h) ⊗ q
+            c * w - hx * x - hy * y - hz * z,
+            c * x + hx * w + hy * z - hz * y,
+            c * y - hx * z + hy * w + hz * x,
+            c * z + hx * y - hy * x + hz * w,
+        )
+        inv = 1.0 / jnp.sqrt(sum(qk * qk for qk in q))
+        q = tuple(qk * inv for qk in q)
+        t = tuple(t[k] + step[3 + k] for k in range(3))
+        # iterations: the steps taken before the residual first met the tolerance
+        return q, t, it + jnp.where(done, 0, 1), bad, done
+
+    init = (
+        tuple(q0[k] for k in range(4)),
+        tuple(translation0[k] for k in range(3)),
+        jnp.asarray(0),
+        jnp.asarray(False),
+        jnp.asarray(False),
+    )
+    q, t, it, bad, _ = jax.lax.while_loop(cond, body, init)
+    r, _ = _scalar_residual_jacobian(base, plate, actual, q, t)
+    rotation = jnp.stack([jnp.stack(row) for row in _quaternion_matrix(q)])
+    return rotation, jnp.stack(t), it, jnp.max(jnp.abs(jnp.stack(r))), ~bad
+
+
+def _forward_kinematics(
+    geometry, lengths, rotation0, translation0, mode, max_iterations, tolerance_m
+):
+    actual = actual_lengths(geometry, lengths)
+    rotation, translation, it, res, finite = _newton_scalar_form(
+        geometry, actual, rotation0, translation0, max_iterations, tolerance_m
+    )
+    converged = (res <= tolerance_m) & finite & jnp.all(jnp.isfinite(rotation))
+    valid = converged & in_working_mode(geometry, rotation, translation, mode)
+    nan = jnp.nan
+    return ForwardKinematics(
+        rotation=jnp.where(valid, rotation, nan),
+        translation=jnp.where(valid, translation, nan),
+        converged=converged,
+        valid=valid,
+        residual=res,
+        iterations=it,
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("mode", "max_iterations", "tolerance_m"), inline=True)
+def forward_kinematics(
+    geometry: Geometry,
+    lengths: Array,
+    initial: tuple[Array, Array] | None = None,
+    *,
+    mode: WorkingMode = WorkingMode(),
+    max_iterations: int = 20,
+    tolerance_m: float = 1e-13,
+) -> ForwardKinematics:
+    """Plate pose from transducer readings (problem 1), by damped Newton iteration.
+
+    Solves the six equations `||b_i - R p_i - t|| = (1 + s_i) l_i0 + Δl_i` (eq. 2) for
+    (R, t). The
+    rotation is updated multiplicatively, `R <- exp(δ) R` with a rotation vector δ: the
+    unknown is minimal (6 equations, 6 unknowns, a square Newton system), has no gimbal-lock
+    singularity, and R stays exactly orthogonal. Steps are capped at 0.3 rad / 0.3 m.
+
+    Args:
+        geometry: platform parameters.
+        lengths: `(..., 6)` transducer readings `l_i0`, metres.
+        initial: optional `(rotation (..., 3, 3), translation (..., 3))` start; continuation
+            from a nearby known pose keeps the solve on its assembly branch. Default: the
+            home pose of `home_pose` (R = I, plate above the base).
+        mode: the working mode a solution must be in to be `valid`.
+        max_iterations: Newton iteration limit.
+        tolerance_m: convergence when every leg-length residual is at most this.
+    Returns:
+        `ForwardKinematics`; poses are NaN where a leg set has no valid solution.
+
+    Conventions:
+        - Frame: R maps {P} to {B}; t in {B}.
+        - Units: Metres.
+        - Shape: `lengths (..., 6)` -> `rotation (..., 3, 3)`, `translation (..., 3)`.
+        - Paper: Problem 1, eq. (2).
+    """
+    geometry = as_float64(geometry)
+    lengths = jnp.asarray(lengths, jnp.float64)
+    if lengths.shape[-1:] != (6,):
+        raise ValueError(f"lengths must have shape (..., 6), got {lengths.shape}")
+    if initial is None:
+        rotation0, translation0 = vmap_leading(home_pose, (1,))(geometry, lengths)
+    else:
+        rotation0, translation0 = initial
+    solve = functools.partial(
+        _forward_kinematics, mode=mode, max_iterations=max_iterations, tolerance_m=tolerance_m
+    )
+    if lengths.ndim == 2 and lengths.shape[0] > FK_CHUNK:
+        # chunks of FK_CHUNK solves: a chunk's working set stays in cache, and a chunk's
+        # loop ends when its own solves are done
+        return jax.lax.map(lambda a: solve(geometry, *a), (lengths, rotation0, translation0),
+                           batch_size=FK_CHUNK)  # fmt: skip
+    return vmap_leading(solve, (1, 2, 1))(geometry, lengths, rotation0, translation0)
+
+
+# --- differentiable forward kinematics ----------------------------------------------------
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(7,))
+def _implicit_pose(base, plate, offsets, scale, lengths, rotation0, translation0, mode):
+    geometry = Geometry(base, plate, offsets, scale)
+    fk = _forward_kinematics(geometry, lengths, rotation0, translation0, mode, 20, 1e-13)
+    return fk.rotation, fk.translation
+
+
+@_implicit_pose.defjvp
+def _implicit_pose_jvp(mode, primals, tangents):
+    rotation, translation = _implicit_pose(*primals, mode)
+    theta, theta_dot = primals[:5], tangents[:5]  # the start pose has no first-order effect
+
+    def residual(dpose, base, plate, offsets, scale, lengths):  # eq. (2), zero at the solution
+        r = so3_exp(dpose[:3]) @ rotation
+        g = Geometry(base, plate, offsets, scale)
+        return _inverse_kinematics(g, r, translation + dpose[3:]) - lengths
+
+    zero = jnp.zeros(6)
+    f_pose = jax.jacfwd(residual)(zero, *theta)
+    _, f_dot = jax.jvp(lambda *th: residual(zero, *th), theta, theta_dot)
+    d = -jnp.linalg.solve(f_pose, f_dot)  # implicit function theorem
+    return (rotation, translation), (skew(d[:3]) @ rotation, d[3:])
+
+
+@functools.partial(jax.jit, static_argnames=("mode",), inline=True)
+def implicit_forward_kinematics(
+    geometry: Geometry,
+    lengths: Array,
+    initial: tuple[Array, Array] | None = None,
+    *,
+    mode: WorkingMode = WorkingMode(),
+) -> tuple[Array, Array]:
+    """Differentiable forward kinematics: the plate pose `(rotation (3, 3), translation (3,))`
+    in {B} for one set of readings `lengths (6,)` (metres), as `forward_kinematics` solves it
+    (from `initial`, default the home pose; `mode` as there), with derivatives (forward and
+    reverse mode) with respect to `lengths` and every geometry field by the implicit function
+    theorem: `dpose = -(∂F/∂pose)⁻¹ ∂F/∂θ dθ` for the leg equations `F = IK(pose) - lengths`
+    (eq. 2; the rotation tangent is `[ω]× R`). The Newton loop itself is never
+    differentiated, and the start pose has no derivative. NaN where the FK has no valid
+    solution (then its derivatives are NaN too).
+
+    Continuation: pass the pose of a nearby solution (for example, the nominal's FK at the
+    same readings) as `initial` and `mode=ANY_MODE` to stay on its assembly branch in any
+    frame.
+
+    Conventions:
+        - Frame: R maps {P} to {B}; t in {B}.
+        - Units: Metres; derivatives in the units of pose over parameter.
+        - Shape: `lengths (6,)` -> `rotation (3, 3)`, `translation (3,)`; vmap for batches.
+        - Paper: Problem 1 (eq. (2)), differentiated by the implicit function theorem (beyond the
+          paper).
+    """
+    geometry = as_float64(geometry)
+    lengths = jnp.asarray(lengths, jnp.float64)
+    if initial is None:
+        rotation0, translation0 = home_pose(geometry, lengths)
+    else:
+        rotation0, translation0 = (jnp.asarray(a, jnp.float64) for a in initial)
+    return _implicit_pose(
+        geometry.base, geometry.plate, geometry.offsets, geometry.scale, lengths,
+        rotation0, translation0, mode,
+    )  # fmt: skip

@@ -1,0 +1,279 @@
+"""Design constraints and feasibility (beyond the paper): leg stroke, ball-joint cone angles
+at base and plate, plate tilt and FK solvability, each tightened by a margin, and checked on
+the nominal and on perturbed platforms (`robust_slacks`, `feasible`, `plan_validity`)."""
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from ..model.geometry import Geometry, as_float64, perturb_geometry
+from ..model.kinematics import (
+    WorkingMode,
+    fk_jacobian,
+    forward_kinematics,
+    home_pose,
+)
+from ..model.rotations import so3_exp
+from ..numerics.linalg import spd_solve, symmetric_eigh_jacobi
+
+# --- constraints ----------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class DesignConstraints:
+    """What a real hexapod allows (hashable: a static argument).
+
+    Attributes:
+        stroke: `(min, max)` transducer readings, metres (default: the span of the paper's
+            campaign, its fixed leg at 1 m and free legs up to 1.325 m).
+        joint_angle_rad: ball-joint cone limit: the largest angle between a leg and the base
+            normal at its base joint and the plate normal at its plate joint.
+        max_tilt_rad: largest angle between plate and base normals.
+        max_fk_condition: largest condition number of the 6x6 FK Jacobian (solvability:
+            distance from singular configurations and from the workspace boundary).
+        stroke_margin_m, angle_margin_rad: how far inside the stroke and angle limits every
+            planned configuration stays.
+        robust_m, robust_platforms: the margin M: every planned configuration must stay
+            valid (inside the tightened cone and tilt limits and the FK condition limit) on
+            every platform whose joints and offsets are anywhere within `± robust_m` of the
+            nominal, to first order (`robust_slacks`: worst-case slack losses through the
+            implicit FK derivative), and FK from the home pose must converge inside the
+            limits on `robust_platforms` fixed platforms at that distance (a nonlinear
+            check); `plan_validity` checks it by Monte Carlo.
+
+    Conventions:
+        - Frame: Angles against the base normal (z of {B}) at the base joints and the plate normal
+          (z of {P}) at the plate joints.
+        - Units: Metres (`stroke`, `stroke_margin_m`, `robust_m`), radians (angles), unitless
+          (`max_fk_condition`, `robust_platforms`).
+        - Shape: Scalars; `stroke (2,)` = `(min, max)`.
+        - Paper: Section 3.1's procedure with ≥ 7 configurations a leg (Lemma 1); the limits are
+          beyond the paper (section 3.2 expects roll-pitch angles of at most about ±15 degrees).
+    """
+
+    stroke: tuple[float, float] = (1.0, 1.325)
+    joint_angle_rad: float = math.radians(80.0)
+    max_tilt_rad: float = math.radians(45.0)
+    max_fk_condition: float = 30.0
+    stroke_margin_m: float = 0.002
+    angle_margin_rad: float = math.radians(1.0)
+    robust_m: float = 0.003
+    robust_platforms: int = 4
+
+    def __post_init__(self):
+        lo, hi = self.stroke
+        if not lo + 2 * self.stroke_margin_m < hi:
+            raise ValueError(f"stroke: min {lo} must be below max {hi} (with margins)")
+        for name in ("joint_angle_rad", "max_tilt_rad"):
+            value = getattr(self, name)
+            if not self.angle_margin_rad < value <= math.pi / 2:
+                raise ValueError(f"{name}: {value} must be in (margin, pi/2]")
+        if not self.max_fk_condition > 1:
+            raise ValueError(f"max_fk_condition: {self.max_fk_condition} must exceed 1")
+
+    @property
+    def box(self) -> tuple[float, float]:
+        return self.stroke[0] + self.stroke_margin_m, self.stroke[1] - self.stroke_margin_m
+
+    def mode(self, tightened: bool = True) -> WorkingMode:
+        m = self.angle_margin_rad if tightened else 0.0
+        return WorkingMode(max_tilt_rad=self.max_tilt_rad - m,
+                           max_joint_angle_rad=self.joint_angle_rad - m)  # fmt: skip
+
+
+def _angle_slacks(geometry, rotation, translation, constraints):
+    """`(13,)` cosines of the joint (base, plate) and tilt angles above their tightened
+    limits, each positive inside."""
+    mode = constraints.mode()
+    v = geometry.base - geometry.plate @ rotation.T - translation
+    d = -v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+    z = rotation[:, 2]
+    cos_joint = math.cos(mode.max_joint_angle_rad)
+    return jnp.concatenate([d[:, 2] - cos_joint, d @ z - cos_joint,
+                            jnp.array([z[2] - math.cos(mode.max_tilt_rad)])])  # fmt: skip
+
+
+def _condition_slack(singular_values, constraints):
+    return singular_values[-1] / singular_values[0] - 1.0 / constraints.max_fk_condition
+
+
+def _slacks(geometry, rotation, translation, constraints):
+    """`(14,)` constraint slacks of one pose, each positive inside the tightened limits:
+    cosines of the joint and tilt angles above their tightened limits, and the FK
+    Jacobian's inverse condition number above its limit's inverse."""
+    jac = fk_jacobian(geometry, rotation, translation)
+    finite = jnp.all(jnp.isfinite(jac))  # LAPACK's SVD may not return on NaN input
+    s = jnp.linalg.svd(jnp.where(finite, jac, jnp.eye(6)), compute_uv=False)
+    s = jnp.where(finite, s, jnp.nan)
+    return jnp.concatenate([_angle_slacks(geometry, rotation, translation, constraints),
+                            _condition_slack(s, constraints)[None]])  # fmt: skip
+
+
+def robust_slacks(geometry, rotation, translation, constraints):
+    """`(14,)` the slacks of `_slacks` that hold, to first order, on every platform whose
+    joints and offsets are anywhere within `± robust_m` of `geometry` (the leg readings
+    fixed, the pose moving with the platform by the implicit function theorem, `dpose/dθ =
+    -(∂F/∂pose)⁻¹ ∂F/∂θ` for the leg equations F):
+
+    - angle slacks minus their worst-case loss `robust_m Σ_θ |ds/dθ|` over the 42
+      `[b_i, p_i, Δl_i]` (the tilt also with its angle grown by the worst-case plate
+      rotation `robust_m Σ_θ |dω/dθ|`, since its cosine is flat at zero tilt);
+    - the inverse condition number from the extreme singular values moved by their
+      worst-case first-order change, `robust_m Σ_θ |u_iᵀ (dJ/dθ) v_i|` (u_i, v_i the
+      singular vectors of the FK Jacobian J).
+    """
+    theta0 = jnp.concatenate([geometry.base, geometry.plate, geometry.offsets[:, None]], -1)
+
+    def at(theta, dpose):
+        g = Geometry(theta[:, :3], theta[:, 3:6], theta[:, 6], geometry.scale)
+        return g, so3_exp(dpose[:3]) @ rotation, translation + dpose[3:]
+
+    def legs(theta, dpose):  # leg length minus offset: (1 + s) l, fixed by the readings
+        g, r, t = at(theta, dpose)
+        return jnp.linalg.norm(g.base - g.plate @ r.T - t, axis=-1) - g.offsets
+
+    def total(fn):  # d fn / d theta along the platform's FK solution, (..., 42)
+        f_theta = jax.jacfwd(fn, argnums=0)(theta0, zero)
+        f_pose = jax.jacfwd(fn, argnums=1)(theta0, zero)
+        return f_theta.reshape(f_theta.shape[:-2] + (42,)) + f_pose @ dpose
+
+    zero = jnp.zeros(6)
+    f_pose = jax.jacfwd(legs, argnums=1)(theta0, zero)
+    f_theta = jax.jacfwd(legs, argnums=0)(theta0, zero).reshape(6, 42)
+    # No LAPACK here (a batched LAPACK call in this graph stalled on some batches): the
+    # implicit-function solve by unrolled Cholesky of the normal equations, the singular
+    # values and vectors by unrolled Jacobi rotations of JᵀJ.
+    normal = f_pose.T @ f_pose
+    dpose = -jax.vmap(lambda col: spd_solve(normal, col), in_axes=1, out_axes=1)(
+        f_pose.T @ f_theta
+    )  # (6, 42)
+    m = constraints.robust_m
+    angles = _angle_slacks(geometry, rotation, translation, constraints)
+    d_angles = total(lambda th, dp: _angle_slacks(*at(th, dp), constraints))
+    jac = fk_jacobian(geometry, rotation, translation)
+    d_jac = total(lambda th, dp: fk_jacobian(*at(th, dp)))  # (6, 6, 42)
+    eigenvalues, v = symmetric_eigh_jacobi(jax.lax.stop_gradient(jac.T @ jac))
+    s = jnp.sqrt(jnp.maximum(eigenvalues[jnp.array([-1, 0])], 0.0))  # largest, smallest
+    v = v[:, jnp.array([-1, 0])]
+    u = (jac @ v) / jnp.where(s > 0, s, 1.0)
+    ds = jnp.einsum("ik,ijp,jk->kp", u, d_jac, v)  # (2, 42): dσ = uᵀ dJ v
+    delta = m * jnp.sum(jnp.abs(ds), axis=-1)
+    moved = jnp.stack([s[0] + delta[0], s[1] - delta[1]])
+    robust_angles = angles - m * jnp.sum(jnp.abs(d_angles), axis=-1)
+    # the tilt's cosine has no first-order change at zero tilt: bound the tilt angle by the
+    # worst-case plate rotation instead, tilt + M Σ_θ |dω/dθ|
+    tilt = jnp.arccos(jnp.clip(rotation[2, 2], -1.0, 1.0))
+    turn = m * jnp.sum(jnp.linalg.norm(dpose[:3], axis=0))
+    cos_limit = math.cos(constraints.mode().max_tilt_rad)
+    tilt_slack = jnp.cos(jnp.minimum(tilt + turn, jnp.pi)) - cos_limit
+    robust_angles = robust_angles.at[12].set(jnp.minimum(robust_angles[12], tilt_slack))
+    return jnp.concatenate([robust_angles, _condition_slack(moved, constraints)[None]])
+
+
+def _row_feasible(geometry, commands, rotation, translation, valid, constraints):
+    lo, hi = constraints.box
+    in_box = jnp.all((commands >= lo - 1e-12) & (commands <= hi + 1e-12))
+    # an unreachable row's (NaN) pose is replaced by the home pose: no NaN reaches LAPACK
+    home_r, home_t = home_pose(geometry, commands)
+    rotation = jnp.where(valid, rotation, home_r)
+    translation = jnp.where(valid, translation, home_t)
+    if constraints.robust_m > 0:  # inside the tightened limits on every platform of the margin
+        slack = robust_slacks(geometry, rotation, translation, constraints)
+    else:
+        slack = _slacks(geometry, rotation, translation, constraints)
+    return valid & in_box & jnp.all(slack > 0)
+
+
+def _robust_platforms(geometry, constraints):
+    """The nominal and `robust_platforms` fixed perturbed copies, stacked (a batched pytree)."""
+    copies = [geometry] + [
+        perturb_geometry(
+            jax.random.PRNGKey(i), geometry, constraints.robust_m, constraints.robust_m
+        )  # fmt: skip
+        for i in range(constraints.robust_platforms)
+    ]
+    return jax.tree.map(lambda *a: jnp.stack(a), *copies)
+
+
+@functools.partial(jax.jit, static_argnames=("constraints",))
+def feasible(geometry: Geometry, commands: Array, constraints: DesignConstraints) -> Array:
+    """`(n,)` whether each leg-command set `(n, 6)` satisfies every constraint under
+    `geometry`: the tightened stroke box; a valid FK solution whose joint angles, tilt and
+    FK condition number are inside the tightened limits; and a valid FK solution inside the
+    untightened cone and tilt limits on each of the `robust_platforms` perturbed copies of
+    `geometry`."""
+    geometry = as_float64(geometry)
+    platforms = _robust_platforms(geometry, constraints)
+    fk = jax.vmap(lambda g: forward_kinematics(g, commands, mode=constraints.mode(False)))(
+        platforms
+    )  # one FK solve over every platform
+    ok = jax.vmap(lambda c, r, t, v: _row_feasible(geometry, c, r, t, v, constraints))(
+        commands, fk.rotation[0], fk.translation[0], fk.valid[0]
+    )
+    return ok & jnp.all(fk.valid[1:], axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=("constraints", "platforms"))
+def plan_validity(
+    key: Array,
+    nominal: Geometry,
+    commands: Array,
+    constraints: DesignConstraints,
+    platforms: int = 1000,
+) -> dict[str, Array]:
+    """Monte Carlo check of a plan's margin: on `platforms` random true platforms whose
+    joints and offsets are uniform within `± constraints.robust_m` of `nominal`, whether each
+    planned configuration `(n, 6)` is valid: FK converges, in the working mode of the
+    untightened cone and tilt limits, with the FK Jacobian's condition number within its
+    limit. Checked twice: FK from the home pose, and continued from the nominal's FK pose.
+
+    Returns `{"home": (platforms, n), "continued": (platforms, n)}` bool arrays."""
+    nominal = as_float64(nominal)
+    margin = constraints.robust_m
+    truths = jax.vmap(lambda k: perturb_geometry(k, nominal, margin, margin))(
+        jax.random.split(key, platforms)
+    )
+    start = forward_kinematics(nominal, commands, mode=constraints.mode(False))
+    r0 = jnp.where(start.valid[:, None, None], start.rotation, jnp.eye(3))
+    t0 = jnp.where(start.valid[:, None], start.translation, 0.0)
+    mode = constraints.mode(False)
+
+    def valid(g, fk):
+        def condition_ok(r, t):
+            jac = fk_jacobian(g, r, t)
+            s = jnp.linalg.svd(jac, compute_uv=False)
+            return s[0] <= constraints.max_fk_condition * s[-1]
+
+        safe_r = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
+        safe_t = jnp.where(fk.valid[:, None], fk.translation, 0.0)
+        return fk.valid & jax.vmap(condition_ok)(safe_r, safe_t)
+
+    def one(g):
+        home = forward_kinematics(g, commands, mode=mode)
+        continued = forward_kinematics(g, commands, (r0, t0), mode=mode)
+        return valid(g, home), valid(g, continued) & start.valid
+
+    home, continued = jax.vmap(one)(truths)
+    return {"home": home, "continued": continued}
+
+
+# --- random feasible plans ----------------------------------------------------------------
+
+
+FEASIBILITY_CHUNK = 8192  # rows per feasibility call when sampling (one compiled shape)
+
+
+def _feasible_rows(nominal, rows, constraints):
+    """`feasible` over any number of rows `(K, 6)`, in fixed-size padded chunks."""
+    out = []
+    for start in range(0, len(rows), FEASIBILITY_CHUNK):
+        part = rows[start : start + FEASIBILITY_CHUNK]
+        pad = np.broadcast_to(part[:1], (FEASIBILITY_CHUNK - len(part), 6))
+        ok = feasible(nominal, jnp.asarray(np.concatenate([part, pad])), constraints)
+        out.append(np.asarray(ok)[: len(part)])
+    return np.concatenate(out) if out else np.zeros(0, bool)

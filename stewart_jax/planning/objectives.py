@@ -1,0 +1,174 @@
+"""Plans and what a design optimises: the plan layout of each method, Table II's noise model,
+the information of a plan (the identification's Jacobian), and the observability and
+predicted-error objectives (`objective_values`)."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from ..calibration.joint import joint_residuals, residual_std
+from ..calibration.per_leg import leg_jacobian
+from ..model.geometry import Geometry, as_float64, leg_parameters
+from ..model.kinematics import (
+    implicit_forward_kinematics,
+    inverse_kinematics,
+)
+
+OBJECTIVES = ("d-opt", "o3", "o4", "a-opt", "pose")
+DESIGN_METHODS = ("per-leg", "joint")
+
+
+# --- plans and objectives -------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """Planned leg commands: `commands (n, 6)` metres and `fixed_leg (n,)` (1-6 for a
+    fixed-leg group row, 0 for a free configuration), in the measurements CSV's order.
+
+    Conventions:
+        - Frame: None: leg commands are transducer readings.
+        - Units: Metres.
+        - Shape: `commands (n, 6)`, `fixed_leg (n,)`.
+        - Paper: The configurations of section 3.1's procedure (Fig. 2).
+    """
+
+    commands: np.ndarray
+    fixed_leg: np.ndarray
+
+
+def plan_layout(method: str, configurations: int) -> np.ndarray:
+    """`fixed_leg (n,)` of a plan: six groups of `configurations` rows for the per-leg
+    method, `6 * configurations` free rows (0) for the joint method."""
+    if method not in DESIGN_METHODS:
+        raise ValueError(f"method: {method!r} is not one of {', '.join(DESIGN_METHODS)}")
+    if method == "per-leg":
+        return np.repeat(np.arange(1, 7), configurations)
+    return np.zeros(6 * configurations, np.int64)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class NoiseModel:
+    """Device pose noise as standard deviations per axis: `rotation_rad`, `position_m`."""
+
+    rotation_rad: Array
+    position_m: Array
+
+
+def noise_v() -> NoiseModel:
+    """Table II type V as standard deviations (half-width / sqrt 3)."""
+    return NoiseModel(jnp.asarray(2e-4 / math.sqrt(3)), jnp.asarray(2e-5 / math.sqrt(3)))
+
+
+def _leg_covariances_per_leg(x, rotation, translation, noise):
+    """`(7, 7)` first-order covariance of one leg's `[b, p, Δl]` from the per-leg method on a
+    group's poses `(M, 3, 3)`, `(M, 3)`: sandwich `A⁻¹ Jᵀ Σ_f J A⁻¹` of the (unweighted)
+    centred least squares with `Σ_f` the squared-length noise; `Δl` by eq. (9)."""
+    m = rotation.shape[0]
+    ones = jnp.ones(m)
+    jac = leg_jacobian(x, (rotation, translation, ones))
+    a_inv = jnp.linalg.inv(jac.T @ jac)
+    pn = jnp.stack([noise.rotation_rad, noise.position_m])
+    std_l = residual_std(jnp.concatenate([x, jnp.zeros(1)]), rotation, translation, pn)
+    v = x[:3] - jnp.sum(rotation * x[3:], axis=-1) - translation
+    lengths = jnp.linalg.norm(v, axis=-1)
+    std_f = 2.0 * lengths * std_l
+    c6 = a_inv @ (jac.T * std_f**2) @ jac @ a_inv
+    u = v / lengths[:, None]
+    g = jnp.concatenate([jnp.mean(u, 0), -jnp.mean(jnp.sum(rotation * u[:, :, None], -2), 0)])
+    cov = jnp.zeros((7, 7)).at[:6, :6].set(c6)
+    cov = cov.at[:6, 6].set(c6 @ g).at[6, :6].set(c6 @ g)
+    return cov.at[6, 6].set(g @ c6 @ g + jnp.mean(std_l**2) / m)
+
+
+def _joint_jacobian(x7, rotation, translation, noise):
+    """Weighted joint Jacobian `(N, 7)` of one leg: the Jacobian of the joint method's own
+    residual (`joint_residuals`) with each row divided by its noise std."""
+    pn = jnp.stack([noise.rotation_rad, noise.position_m])
+    weights = 1.0 / residual_std(x7, rotation, translation, pn)
+    commands = jnp.zeros(rotation.shape[0])  # the readings do not enter the Jacobian
+    return jax.jacfwd(joint_residuals)(x7, (rotation, translation, commands, weights))
+
+
+def _information(nominal, rotation, translation, fixed_leg, method, noise):
+    """Per leg: the identification Jacobian's Gram matrix `(6, k, k)` (the paper's centred J
+    for per-leg, k = 6; the weighted joint J, k = 7) and the `(6, 7, 7)` covariances."""
+    x = leg_parameters(nominal)  # (6, 6)
+    if method == "per-leg":
+        m = rotation.shape[0] // 6
+        rot_g = rotation.reshape(6, m, 3, 3)
+        trans_g = translation.reshape(6, m, 3)
+        jac = jax.vmap(lambda x, r, t: leg_jacobian(x, (r, t, jnp.ones(m))))(x, rot_g, trans_g)
+        cov = jax.vmap(lambda x, r, t: _leg_covariances_per_leg(x, r, t, noise))(x, rot_g, trans_g)
+    else:
+        x7 = jnp.concatenate([x, nominal.offsets[:, None]], axis=-1)
+        jac = jax.vmap(lambda x: _joint_jacobian(x, rotation, translation, noise))(x7)
+        cov = jnp.linalg.inv(jnp.einsum("lni,lnj->lij", jac, jac))
+    return jnp.einsum("lni,lnj->lij", jac, jac), cov
+
+
+def verification_sensitivity(nominal: Geometry, poses: tuple[Array, Array]) -> Array:
+    """`(k, 3, 6, 7)` sensitivity of the plate position at `k` verification poses to each
+    leg's `[b_i, p_i, Δl_i]`, by the implicit FK derivative at the nominal (constant during
+    a design, so computed once)."""
+    nominal = as_float64(nominal)
+    lengths = inverse_kinematics(nominal, *poses)
+    theta = jnp.concatenate([nominal.base, nominal.plate, nominal.offsets[:, None]], -1)
+
+    def position(theta, c):
+        g = Geometry(theta[:, :3], theta[:, 3:6], theta[:, 6])
+        return implicit_forward_kinematics(g, c)[1]
+
+    return jax.vmap(lambda c: jax.jacfwd(position)(theta, c))(lengths)
+
+
+def _objectives(nominal, rotation, translation, fixed_leg, method, noise, sensitivity):
+    gram, cov = _information(nominal, rotation, translation, fixed_leg, method, noise)
+    eig = jnp.linalg.eigvalsh(gram)  # ascending
+    k = gram.shape[-1]
+    # predicted position error at the verification poses (legs independent)
+    var = jnp.einsum("kali,lij,kalj->k", sensitivity, cov, sensitivity)
+    return {
+        "d-opt": -jnp.mean(jnp.sum(jnp.log(eig), -1)) / k,
+        "o3": -jnp.mean(0.5 * jnp.log(eig[:, 0])),
+        "o4": -jnp.mean(jnp.log(eig[:, 0]) - 0.5 * jnp.log(eig[:, -1])),
+        "a-opt": jnp.sqrt(jnp.mean(jnp.trace(cov, axis1=-2, axis2=-1) / 7.0)),
+        "pose": jnp.sqrt(jnp.mean(var)),
+    }
+
+
+def objective_values(
+    nominal: Geometry,
+    commands: Array,
+    fixed_leg: np.ndarray,
+    method: str,
+    noise: NoiseModel,
+    sensitivity: Array,
+) -> dict[str, Array]:
+    """Every design objective of a plan `commands (n, 6)` (all to be minimised):
+
+    - `d-opt`: `-mean_legs log det(JᵀJ) / k`, D-optimality per parameter;
+    - `o3`: `-mean_legs log O3` (minimum singular value of J);
+    - `o4`: `-mean_legs log O4` (noise amplification index `s_min^2 / s_max`);
+    - `a-opt`: the predicted RMS identified-parameter error (m) over all 42 `[b, p, Δl]`;
+    - `pose`: the predicted RMS post-calibration position error (m) at the verification
+      poses whose `verification_sensitivity` is `sensitivity`.
+
+    J is the identification Jacobian of `method` (per-leg: the paper's centred J; joint: the
+    noise-weighted J) at the nominal; the errors come from the first-order covariance under
+    `noise`. Differentiable in `commands` through the implicit FK.
+    """
+    nominal = as_float64(nominal)
+    rotation, translation = jax.vmap(lambda c: implicit_forward_kinematics(nominal, c))(commands)
+    return _objectives(nominal, rotation, translation, fixed_leg, method, noise, sensitivity)
+
+
+def _scaled(name, value):
+    """The optimised form of objective `name`: the error objectives on a log scale, so that
+    every objective's gradient is scale free."""
+    return jnp.log(value) if name in ("a-opt", "pose") else value

@@ -1,0 +1,314 @@
+"""Gradient-based design of the measurement configurations (beyond the paper).
+
+The paper leaves "the selection of optimal configurations" open. Here the design variables
+are the commanded leg lengths of every calibration configuration; poses follow by forward
+kinematics under the nominal geometry, with the gradient through the FK solve given by the
+implicit function theorem (`implicit_forward_kinematics`: the Newton loop is never
+differentiated). The objective is an observability index or the predicted post-calibration
+error of the identification the plan will feed, and optax's Adam runs several vmapped random
+restarts at once.
+
+Plans:
+- per-leg method: six fixed-leg groups of M configurations; group i holds leg i at one
+  length (a design variable) and moves the other five.
+- joint method: `6 M` free configurations (`fixed_leg` 0), six lengths each.
+
+Constraints (all checked exactly on every iterate and at the end, see `feasible`): leg
+stroke (a box, by projection), ball-joint cone angles at base and plate and the plate tilt
+(via the working mode of the FK), and FK solvability (condition number of the FK Jacobian).
+Each is tightened by a margin, so that a real platform, which differs from its nominal by
+millimetres, still reaches every planned configuration. A log barrier keeps the iterates off
+the tightened boundary, and an update that would leave the feasible set is refused row by
+row, so every iterate is feasible."""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax import Array
+from tqdm import tqdm
+
+from ..model.geometry import Geometry, as_float64
+from ..model.kinematics import (
+    implicit_forward_kinematics,
+)
+from .constraints import DesignConstraints, _feasible_rows, _slacks, feasible
+from .objectives import (
+    OBJECTIVES,
+    NoiseModel,
+    Plan,
+    _objectives,
+    _scaled,
+    noise_v,
+    objective_values,
+    plan_layout,
+    verification_sensitivity,
+)
+from .sampling import random_plan, verification_poses
+
+
+def _tie(commands, fixed_leg):
+    """Project onto the fixed-leg structure: within group i, column i is the group mean."""
+    onehot = (fixed_leg[:, None] == jnp.arange(1, 7)).astype(commands.dtype)  # (n, 6)
+    counts = jnp.maximum(jnp.sum(onehot, axis=0), 1.0)
+    means = jnp.sum(onehot * commands, axis=0) / counts  # (6,) group i's column i
+    return jnp.where(onehot > 0, means, commands)
+
+
+# --- the optimiser ----------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class DesignResult:
+    """Outcome of `design`.
+
+    Attributes:
+        plan: the best restart's plan (every row feasible, checked exactly).
+        objective: its objective value (unscaled, see `objective_values`).
+        start_objective: the objective of that restart's random start.
+        values: every objective of the designed plan; `start_values` of its start.
+        trace: `(steps + 1, restarts)` each restart's objective before each step and at
+            the end (log scale for the error objectives), the convergence trace.
+        restart: index of the restart kept.
+        feasible_share: `(restarts,)` mean share of rows that moved in a step (a move that
+            would leave the feasible set is cut back, or refused).
+
+    Conventions:
+        - Frame: The plan's leg commands are transducer readings (no frame); the objectives are
+          errors of the plate pose in {B}.
+        - Units: Plan in metres; objectives as `objective_values` reports them (m, rad, or unitless
+          for condition numbers).
+        - Shape: `trace (steps + 1, restarts)`, `feasible_share (restarts,)`, scalars otherwise.
+        - Paper: Not in the paper (section 3.2 calls the selection of configurations an open
+          problem).
+    """
+
+    plan: Plan
+    objective: float
+    start_objective: float
+    values: dict
+    start_values: dict
+    trace: np.ndarray
+    restart: int
+    feasible_share: np.ndarray
+
+
+BARRIER_WEIGHT = 1e-3
+
+
+def _penalised(commands, nominal, layout, method, objective, noise, sensitivity, constraints):
+    """Scaled objective plus the log barrier on the tightened constraints' slacks;
+    returns `(penalised, scaled objective)`."""
+    rotation, translation = jax.vmap(lambda c: implicit_forward_kinematics(nominal, c))(commands)
+    values = _objectives(nominal, rotation, translation, layout, method, noise, sensitivity)
+    slack = jax.vmap(lambda r, t: _slacks(nominal, r, t, constraints))(rotation, translation)
+    barrier = -jnp.mean(jnp.sum(jnp.log(jnp.maximum(slack, 1e-300)), axis=-1))
+    scaled = _scaled(objective, values[objective])
+    return scaled + BARRIER_WEIGHT * barrier, scaled
+
+
+BACKTRACK = (1.0, 0.5, 0.25, 0.125)
+
+
+def _backtrack(nominal, commands, deltas, blocks, constraints):
+    """For each move `k` (`deltas[k] (n, 6)`, rows grouped by `blocks[k] (n,)`, block
+    indices below n): move each block by the largest `α deltas[k]`, α in `BACKTRACK`, that
+    keeps all its rows feasible, or not at all. `commands` is feasible, so every result is.
+    All candidates go through one feasibility call. Returns `[(new commands, (n,) whether
+    the block moved)]` per move."""
+    n = commands.shape[0]
+    alphas = jnp.asarray(BACKTRACK)
+    cands = commands + alphas[None, :, None, None] * jnp.stack(deltas)[:, None]  # (k, a, n, 6)
+    ok = feasible(nominal, cands.reshape(-1, 6), constraints).reshape(cands.shape[:3])
+    out = []
+    for k, block in enumerate(blocks):
+        segment = functools.partial(jax.ops.segment_min, segment_ids=block, num_segments=n)
+        block_ok = jax.vmap(segment)(ok[k].astype(jnp.int32)) > 0  # (a, n blocks)
+        first = jnp.argmax(block_ok, axis=0)  # largest feasible α per block
+        moved = jnp.any(block_ok, axis=0)
+        row_alpha = jnp.where(moved[block], alphas[first[block]], 0.0)
+        out.append((commands + row_alpha[:, None] * deltas[k], moved))
+    return out
+
+
+def _optimizer(learning_rate, steps):
+    return optax.adam(optax.cosine_decay_schedule(learning_rate, steps, alpha=0.01))
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("layout_key", "method", "objective", "constraints", "learning_rate",
+                     "total_steps", "chunk"),
+)  # fmt: skip
+def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout_key, method, objective,
+               constraints, learning_rate, total_steps, chunk, steps):  # fmt: skip
+    """`steps` (traced, at most `chunk`) projected Adam steps of one restart; every iterate
+    stays feasible. The scan has the static length `chunk` and leaves the state unchanged
+    after `steps`, so a last, shorter chunk does not compile a second program."""
+    layout = np.asarray(layout_key)
+    optimizer = _optimizer(learning_rate, total_steps)
+    lo, hi = constraints.box
+    value_and_grad = jax.value_and_grad(_penalised, has_aux=True)
+    onehot = layout[:, None] == np.arange(1, 7)
+
+    def step(carry, active):
+        commands, opt_state, moved = carry
+        (_, scaled), grad = value_and_grad(commands, nominal, layout, method, objective,
+                                           noise, sensitivity, constraints)  # fmt: skip
+        grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
+        updates, opt_state = optimizer.update(grad, opt_state, commands)
+        proposal = jnp.clip(_tie(commands + updates, layout), lo, hi)
+        delta = proposal - commands
+        rows = np.arange(len(layout))
+        if method == "per-leg":
+            # a group's shared length moves only as far as every row of the group stays
+            # feasible; a group that cannot move its shared length moves its rows' five
+            # free legs, each row on its own
+            (by_group, taken), (by_row, _) = _backtrack(
+                nominal, commands, [delta, jnp.where(onehot, 0.0, delta)], [layout - 1, rows],
+                constraints,
+            )  # fmt: skip
+            new = jnp.where(taken[layout - 1][:, None], by_group, by_row)
+        else:
+            ((new, _),) = _backtrack(nominal, commands, [delta], [rows], constraints)
+        new_moved = moved + jnp.mean(jnp.any(new != commands, axis=-1))
+        out = (new, opt_state, new_moved)
+        return jax.tree.map(lambda a, b: jnp.where(active, a, b), out, carry), scaled
+
+    (commands, opt_state, moved), trace = jax.lax.scan(
+        step, (commands, opt_state, jnp.zeros(())), jnp.arange(chunk) < steps
+    )
+    return commands, opt_state, trace, moved
+
+
+def design(
+    key: Array,
+    nominal: Geometry,
+    configurations: int,
+    *,
+    method: str = "per-leg",
+    objective: str = "a-opt",
+    constraints: DesignConstraints = DesignConstraints(),
+    noise: NoiseModel | None = None,
+    restarts: int = 8,
+    steps: int = 300,
+    learning_rate: float = 0.01,
+    progress: bool = False,
+) -> DesignResult:
+    """Design a calibration plan by gradient descent (Adam, cosine-decayed step) from
+    `restarts` random feasible starts, vmapped; the best feasible result is kept.
+
+    Args:
+        key: PRNG key (the result is deterministic for a given key).
+        nominal: the nominal geometry the plan is designed on.
+        configurations: M, configurations per leg group (per-leg) or `6 M` free ones (joint).
+        method: `"per-leg"` (the paper's) or `"joint"`, the identification the plan feeds.
+        objective: one of `OBJECTIVES` (see `objective_values`).
+        constraints: stroke, cone, tilt and FK-condition limits with margins.
+        noise: device pose noise (standard deviations) for the error objectives and the
+            joint weighting; default Table II type V.
+        restarts: random feasible starts, optimised at once (vmapped); the best is kept.
+        steps: Adam steps a restart.
+        learning_rate: Adam's first step, metres of leg length (cosine-decayed).
+        progress: show a progress bar.
+
+    Conventions:
+        - Frame: The nominal's: `b_i` in {B}, `p_i` in {P}; commands are readings.
+        - Units: Metres (plan, steps), radians (limits).
+        - Shape: A `Plan` of `commands (n, 6)`, n = 6 M rows.
+        - Paper: Lemma 1's minimum of 7 configurations a leg; configuration selection is beyond the
+          paper (section 3.2 calls it open).
+    """
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective: {objective!r} is not one of {', '.join(OBJECTIVES)}")
+    minimum = 7 if method == "per-leg" else 2
+    if configurations < minimum:
+        raise ValueError(
+            f"configurations: {configurations} is too few for the {method} method "
+            f"(at least {minimum})"
+        )
+    if restarts < 1 or steps < 1:
+        raise ValueError("restarts and steps must be at least 1")
+    nominal = as_float64(nominal)
+    noise = noise or noise_v()
+    layout = plan_layout(method, configurations)
+    layout_key = tuple(int(i) for i in layout)
+    k_verify, k_starts = jax.random.split(key)
+    sensitivity = verification_sensitivity(
+        nominal, verification_poses(k_verify, nominal, constraints)
+    )
+    starts = np.stack([
+        random_plan(k, nominal, configurations, method, constraints).commands
+        for k in jax.random.split(k_starts, restarts)
+    ])  # fmt: skip
+    commands = jnp.asarray(starts)
+    opt_state = jax.vmap(_optimizer(learning_rate, steps).init)(commands)
+    chunk = min(steps, 25)
+
+    def run(commands, opt_state, n):
+        return jax.vmap(
+            lambda c, o: _run_chunk(
+                c,
+                o,
+                nominal,
+                noise,
+                sensitivity,
+                layout_key,
+                method,
+                objective,
+                constraints,
+                learning_rate,
+                steps,
+                chunk,
+                n,
+            )  # fmt: skip
+        )(commands, opt_state)
+
+    trace, moved, done = [], np.zeros(restarts), 0
+    with tqdm(total=steps, desc="design", unit="step", disable=not progress) as bar:
+        while done < steps:
+            n = min(chunk, steps - done)
+            commands, opt_state, values, m = run(commands, opt_state, n)
+            trace.append(np.asarray(values).T[:n])
+            moved += np.asarray(m)
+            done += n
+            bar.update(n)
+    # the final objective of each restart through the one compiled `_values_jit` (also used
+    # for the reported values), not a second, vmapped program
+    final = np.array([float(_scaled(objective, _values_dict(
+        nominal, c, layout_key, method, noise, sensitivity)[objective])) for c in commands])
+    trace = np.concatenate(trace + [final[None]], axis=0)
+    # the random starts' compiled feasibility shape: no second compile
+    rows_ok = _feasible_rows(nominal, np.asarray(commands).reshape(-1, 6), constraints)
+    rows_ok = rows_ok.reshape(restarts, -1)
+    score = np.where(rows_ok.all(axis=1) & np.isfinite(final), final, np.inf)
+    if not np.isfinite(score).any():
+        raise RuntimeError("no restart ended feasible (a bug: every iterate stays feasible)")
+    best = int(np.argmin(score))
+    plan = Plan(commands=np.asarray(commands[best]), fixed_leg=layout)
+    values = _values_dict(nominal, plan.commands, layout_key, method, noise, sensitivity)
+    start_values = _values_dict(nominal, starts[best], layout_key, method, noise, sensitivity)
+    return DesignResult(
+        plan=plan,
+        objective=values[objective],
+        start_objective=start_values[objective],
+        values=values,
+        start_values=start_values,
+        trace=trace,
+        restart=best,
+        feasible_share=moved / steps,
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("layout_key", "method"))
+def _values_jit(commands, nominal, layout_key, method, noise, sensitivity):
+    return objective_values(nominal, commands, np.asarray(layout_key), method, noise,
+                            sensitivity)  # fmt: skip
+
+
+def _values_dict(nominal, commands, layout_key, method, noise, sensitivity):
+    v = _values_jit(jnp.asarray(commands), nominal, layout_key, method, noise, sensitivity)
+    return {k: float(x) for k, x in v.items()}

@@ -1,0 +1,299 @@
+"""Configuration design: implicit FK derivative, objectives, feasibility, the optimiser."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import stewart_jax as sj
+from stewart_jax.campaign.io.plans import load_plan, save_plan
+from stewart_jax.cli import main
+from stewart_jax.planning.constraints import (
+    DesignConstraints,
+    _slacks,
+    feasible,
+    plan_validity,
+    robust_slacks,
+)
+from stewart_jax.planning.monte_carlo import plan_parameter_errors
+from stewart_jax.planning.objectives import (
+    DESIGN_METHODS,
+    OBJECTIVES,
+    noise_v,
+    objective_values,
+    plan_layout,
+    verification_sensitivity,
+)
+from stewart_jax.planning.optimiser import design
+from stewart_jax.planning.sampling import random_plan, random_plans, verification_poses
+from tests import reference as ref
+
+CONSTRAINTS = DesignConstraints()
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return sj.zhuang_roth_1993()
+
+
+@pytest.fixture(scope="module")
+def small_design(nominal):
+    kw = dict(objective="a-opt", restarts=2, steps=30)
+    return design(jax.random.PRNGKey(3), nominal, 7, **kw), kw
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", DESIGN_METHODS)
+def test_every_objective_has_a_finite_gradient(nominal, method):
+    plan = random_plan(jax.random.PRNGKey(2), nominal, 7, method)
+    poses = verification_poses(jax.random.PRNGKey(0), nominal, CONSTRAINTS, count=8)
+    sens = verification_sensitivity(nominal, poses)
+    for name in OBJECTIVES:
+
+        def f(c, name=name):
+            v = objective_values(nominal, c, plan.fixed_leg, method, noise_v(), sens)
+            return v[name]
+
+        value, grad = jax.value_and_grad(f)(jnp.asarray(plan.commands))
+        assert np.isfinite(float(value)), name
+        assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0), name
+
+
+@pytest.mark.slow
+def test_d_optimality_is_log_det_of_the_paper_jacobian(nominal):
+    """The objective against an independent numpy computation from eq. (13)."""
+    plan = random_plan(jax.random.PRNGKey(4), nominal, 8)
+    fk = sj.forward_kinematics(nominal, plan.commands)
+    sens = jnp.zeros((1, 3, 6, 7))
+    v = objective_values(nominal, plan.commands, plan.fixed_leg, "per-leg", noise_v(), sens)
+    x = np.asarray(sj.model.geometry.leg_parameters(nominal))
+    logdets, smin = [], []
+    for leg in range(6):
+        rows = slice(8 * leg, 8 * leg + 8)
+        jac = ref.eq13(x[leg], np.asarray(fk.rotation[rows]), np.asarray(fk.translation[rows]))
+        # the centred residual's Gram matrix is the pairwise one divided by m
+        gram = jac.T @ jac / 8
+        logdets.append(np.linalg.slogdet(gram)[1])
+        smin.append(np.sqrt(np.linalg.eigvalsh(gram)[0]))
+    np.testing.assert_allclose(float(v["d-opt"]), -np.mean(logdets) / 6, rtol=1e-9)
+    np.testing.assert_allclose(float(v["o3"]), -np.mean(np.log(smin)), rtol=1e-9)
+
+
+@pytest.mark.slow
+def test_predicted_parameter_error_matches_monte_carlo(nominal):
+    """a-opt's first-order covariance against the spread of actual per-leg identifications
+    of noisy measurements of one plan (noise V, 400 draws)."""
+    plan = random_plan(jax.random.PRNGKey(5), nominal, 10)
+    sens = jnp.zeros((1, 3, 6, 7))
+    v = objective_values(nominal, plan.commands, plan.fixed_leg, "per-leg", noise_v(), sens)
+    trials = 400
+    commands = np.broadcast_to(plan.commands, (trials,) + plan.commands.shape)
+    errors, reached = plan_parameter_errors(
+        jax.random.PRNGKey(6), nominal, commands, "per-leg", perturbation=(0.0, 0.0)
+    )
+    assert reached.min() == 1.0
+    measured = np.sqrt(np.mean(errors**2))
+    assert 0.85 < measured / float(v["a-opt"]) < 1.15
+
+
+@pytest.mark.slow
+def test_random_plans_are_feasible_structured_and_deterministic(nominal):
+    a = random_plans(jax.random.PRNGKey(7), nominal, 7, "per-leg", CONSTRAINTS, count=3)
+    b = random_plans(jax.random.PRNGKey(7), nominal, 7, "per-leg", CONSTRAINTS, count=3)
+    np.testing.assert_array_equal(a, b)
+    layout = plan_layout("per-leg", 7)
+    for plan in a:
+        assert np.asarray(feasible(nominal, plan, CONSTRAINTS)).all()
+        for leg in range(1, 7):
+            held = plan[layout == leg, leg - 1]
+            assert np.all(held == held[0])
+
+
+@pytest.mark.slow
+def test_feasibility_agrees_with_a_direct_check(nominal):
+    """`feasible` against numpy: angles and tilt from the FK pose, stroke box, condition
+    number, and reachability within the (untightened) limits on the perturbed platforms."""
+    # robust_m = 0: the plain constraints (the margin's robust slacks are checked against
+    # perturbed platforms in test_robust_slacks_bound_the_slacks_of_perturbed_platforms)
+    c = DesignConstraints(joint_angle_rad=math.radians(70), max_tilt_rad=math.radians(20),
+                            robust_m=0.0)  # fmt: skip
+    lo, hi = 0.99, 1.335  # some rows outside the tightened box
+    rows = np.asarray(jax.random.uniform(jax.random.PRNGKey(8), (3000, 6), minval=lo, maxval=hi))
+    ok = np.asarray(feasible(nominal, rows, c))
+    fk = sj.forward_kinematics(nominal, rows)
+    R, t, valid = np.asarray(fk.rotation), np.asarray(fk.translation), np.asarray(fk.valid)
+    base, plate = np.asarray(nominal.base), np.asarray(nominal.plate)
+    expect = valid & np.all((rows >= c.box[0]) & (rows <= c.box[1]), axis=1)
+    margin = c.angle_margin_rad
+    for k in np.flatnonzero(expect):
+        leg = (R[k] @ plate.T).T + t[k] - base  # base joint -> plate joint
+        d = leg / np.linalg.norm(leg, axis=1, keepdims=True)
+        z = R[k][:, 2]
+        angles = np.concatenate([np.arccos(d[:, 2]), np.arccos(d @ z)])
+        tilt = np.arccos(z[2])
+        u = -d
+        jac = -np.concatenate([np.cross((R[k] @ plate.T).T, u), u], axis=1)
+        expect[k] = (
+            angles.max() < c.joint_angle_rad - margin
+            and tilt < c.max_tilt_rad - margin
+            and np.linalg.cond(jac) < c.max_fk_condition
+        )
+    for i in range(c.robust_platforms):
+        other = sj.perturb_geometry(jax.random.PRNGKey(i), nominal, c.robust_m, c.robust_m)
+        limits = sj.WorkingMode(max_tilt_rad=c.max_tilt_rad, max_joint_angle_rad=c.joint_angle_rad)
+        expect &= np.asarray(sj.forward_kinematics(other, rows, mode=limits).valid)
+    assert 0.05 < expect.mean() < 0.95  # the check is not trivially all or nothing
+    np.testing.assert_array_equal(ok, expect)
+
+
+@pytest.mark.slow
+def test_design_returns_a_feasible_plan_better_than_its_start(nominal, small_design):
+    result, _ = small_design
+    plan = result.plan
+    assert plan.commands.shape == (42, 6)
+    assert np.asarray(feasible(nominal, plan.commands, CONSTRAINTS)).all()
+    lo, hi = CONSTRAINTS.box
+    assert plan.commands.min() >= lo and plan.commands.max() <= hi
+    for leg in range(1, 7):
+        held = plan.commands[plan.fixed_leg == leg, leg - 1]
+        assert np.all(held == held[0])
+    assert result.objective < 0.7 * result.start_objective
+    assert result.trace.shape == (31, 2) and np.all(np.isfinite(result.trace))
+    # the kept restart's trace ends at the reported objective (log scale for a-opt)
+    np.testing.assert_allclose(np.exp(result.trace[-1, result.restart]), result.objective)
+
+
+@pytest.mark.slow
+def test_design_is_deterministic_for_a_key(nominal, small_design):
+    result, kw = small_design
+    again = design(jax.random.PRNGKey(3), nominal, 7, **kw)
+    np.testing.assert_array_equal(again.plan.commands, result.plan.commands)
+    np.testing.assert_array_equal(again.trace, result.trace)
+
+
+@pytest.mark.slow
+def test_joint_design_improves_and_stays_feasible(nominal):
+    result = design(
+        jax.random.PRNGKey(4), nominal, 2, method="joint", objective="d-opt", restarts=2,
+        steps=20,
+    )  # fmt: skip
+    assert (result.plan.fixed_leg == 0).all() and result.plan.commands.shape == (12, 6)
+    assert np.asarray(feasible(nominal, result.plan.commands, CONSTRAINTS)).all()
+    assert result.objective < result.start_objective
+
+
+@pytest.mark.slow
+def test_designed_plan_beats_random_plans_in_monte_carlo(nominal, small_design):
+    """The point of the design: identified parameters closer to the truth (a small Monte
+    Carlo here; benchmarks/design.py runs 1000 trials)."""
+    result, _ = small_design
+    trials = 200
+    designed = np.broadcast_to(result.plan.commands, (trials,) + result.plan.commands.shape)
+    random = random_plans(jax.random.PRNGKey(9), nominal, 7, "per-leg", CONSTRAINTS, trials)
+    e_d, r_d = plan_parameter_errors(jax.random.PRNGKey(10), nominal, designed, "per-leg",
+                                       perturbation=(0.002, 0.002))  # fmt: skip
+    e_r, _ = plan_parameter_errors(jax.random.PRNGKey(10), nominal, random, "per-leg",
+                                     perturbation=(0.002, 0.002))  # fmt: skip
+    assert r_d.mean() > 0.99
+    ok_d, ok_r = np.isfinite(e_d), np.isfinite(e_r)
+    assert ok_d.mean() > 0.95
+    assert np.sqrt(np.mean(e_d[ok_d] ** 2)) * 3 < np.sqrt(np.mean(e_r[ok_r] ** 2))
+
+
+def test_plan_csv_round_trip_and_errors(tmp_path, nominal):
+    plan = random_plan(jax.random.PRNGKey(11), nominal, 7)
+    path = tmp_path / "plan.csv"
+    save_plan(plan.fixed_leg, plan.commands, path)
+    fixed, commands = load_plan(path)
+    np.testing.assert_array_equal(fixed, plan.fixed_leg)
+    np.testing.assert_array_equal(commands, plan.commands)
+    lines = path.read_text().splitlines()
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join([lines[0], lines[1].replace(lines[1].split(",")[3], "-1")]) + "\n")
+    with pytest.raises(sj.InputError, match=r"bad.csv: row 2, column l3: .* not positive"):
+        load_plan(bad)
+    bad.write_text("\n".join([lines[0], lines[1], "1" + lines[2][1:].replace(",1.", ",0.9", 1)]))
+    with pytest.raises(sj.InputError, match=r"leg 1: the fixed leg's reading l1 varies"):
+        load_plan(bad)
+
+
+@pytest.mark.slow
+def test_cli_design_then_simulate_the_plan(tmp_path, capsys):
+    plan = tmp_path / "plan.csv"
+    args = ["design", "--configurations", "7", "--restarts", "2", "--steps", "30",
+            "--seed", "3", "--output", str(plan)]  # fmt: skip
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "predicted RMS parameter error" in out
+    fixed, commands = load_plan(plan)
+    assert len(fixed) == 42 and np.asarray(feasible(sj.zhuang_roth_1993(), commands,
+                                                      CONSTRAINTS)).all()  # fmt: skip
+    sim = tmp_path / "sim"
+    assert main(["simulate", "--plan", str(plan), "--noise", "V", "--perturbation", "0.002",
+                 "--offset-perturbation", "0.002", "--output-dir", str(sim)]) == 0  # fmt: skip
+    m = sj.load_measurements(sim / "measurements.csv")
+    np.testing.assert_array_equal(m.commands, commands)
+    assert main(["calibrate", "--method", "per-leg", "--nominal", str(sim / "nominal.json"),
+                 "--measurements", str(sim / "measurements.csv"),
+                 "--output", str(tmp_path / "cal.json")]) == 0  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--configurations", "5"], "too few for the per-leg method"),
+        (["--configurations", "7", "--stroke", "1.3", "1.0"], "stroke: min 1.3 must be below"),
+        (["--configurations", "7", "--joint-angle", "100"], "joint_angle_rad"),
+        (["--configurations", "7", "--steps", "0"], "--steps: must be at least 1"),
+    ],
+)
+def test_cli_design_bad_arguments_exit_2_with_one_line(tmp_path, capsys, extra, message):
+    out = tmp_path / "plan.csv"
+    assert main(["design", "--output", str(out), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_margin_holds_on_a_thousand_random_platforms(nominal, small_design):
+    """Issue 11: every planned row stays valid (converged, in the working mode, FK condition
+    within its limit) on random true platforms whose joints and offsets are anywhere within
+    the margin: >= 99.5 % of rows on 1000 platforms, for a design (default 3 mm margin) and
+    for a random plan at a 1 cm margin."""
+    result, _ = small_design
+    v = plan_validity(jax.random.PRNGKey(11), nominal, jnp.asarray(result.plan.commands),
+                        CONSTRAINTS)  # fmt: skip
+    assert np.mean(v["home"]) >= 0.995 and np.mean(v["continued"]) >= 0.995
+    wide = DesignConstraints(stroke=(1.075, 1.325), robust_m=0.01)
+    plan = random_plan(jax.random.PRNGKey(4), nominal, 8, "per-leg", wide)
+    v = plan_validity(jax.random.PRNGKey(12), nominal, jnp.asarray(plan.commands), wide)
+    assert v["home"].shape == (1000, 48)
+    assert np.mean(v["home"]) >= 0.995 and np.mean(v["continued"]) >= 0.995
+
+
+@pytest.mark.slow
+def test_robust_slacks_bound_the_slacks_of_perturbed_platforms(nominal):
+    """The first-order worst case over the margin box is below every slack seen on random
+    platforms inside it (up to second order: 1 cm moves a slack by ~1e-4 beyond first order),
+    and strictly below the nominal slack."""
+    wide = DesignConstraints(stroke=(1.075, 1.325), robust_m=0.01)
+    plan = random_plan(jax.random.PRNGKey(5), nominal, 4, "joint", wide)
+    fk = sj.forward_kinematics(nominal, plan.commands)
+    robust = jax.vmap(lambda r, t: robust_slacks(nominal, r, t, wide))(fk.rotation,
+                                                                        fk.translation)
+    plain = jax.vmap(lambda r, t: _slacks(nominal, r, t, wide))(fk.rotation, fk.translation)
+    assert np.all(np.asarray(robust) <= np.asarray(plain))  # tilt: zero first order at R = I
+    assert np.all(np.asarray(robust)[:, :12] < np.asarray(plain)[:, :12])
+    truths = jax.vmap(lambda k: sj.perturb_geometry(k, nominal, 0.01, 0.01))(
+        jax.random.split(jax.random.PRNGKey(6), 200)
+    )
+
+    def slacks_on(g):
+        f = sj.forward_kinematics(g, plan.commands, (fk.rotation, fk.translation))
+        return jax.vmap(lambda r, t: _slacks(g, r, t, wide))(f.rotation, f.translation)
+
+    seen = np.asarray(jax.vmap(slacks_on)(truths))  # (200, rows, 14)
+    assert np.all(seen.min(axis=0) >= np.asarray(robust) - 1e-3)

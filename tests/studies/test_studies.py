@@ -1,0 +1,173 @@
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+from conftest import child_xla_flags
+
+from stewart_jax.cli import main
+from stewart_jax.studies.paper_trials import (
+    StudyPoint,
+    StudySettings,
+    run_study,
+    run_trials,
+    summarize,
+    trial,
+)
+
+POINTS = (
+    StudyPoint.of(18, "none", "clean"),
+    StudyPoint.of(18, (2e-5, 2e-6), "V/10"),
+    StudyPoint.of(18, "V", "V"),
+    StudyPoint.of(6, "none", "m6"),
+)
+TRIALS = 8
+
+
+@pytest.fixture(scope="module")
+def batch(paper):
+    keys = jax.random.split(jax.random.PRNGKey(0), TRIALS)
+    return keys, jax.tree.map(np.asarray, run_trials(keys, paper, POINTS))
+
+
+@pytest.mark.slow
+def test_trial_is_deterministic_for_a_key(paper, batch):
+    keys, _ = batch
+    a = trial(keys[0], paper, POINTS)
+    b = trial(keys[0], paper, POINTS)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    c = trial(keys[1], paper, POINTS)
+    assert not np.allclose(a.parameters_m, c.parameters_m)
+
+
+@pytest.mark.slow
+def test_batch_equals_loop_of_trials(paper, batch):
+    keys, out = batch
+    for i in range(3):
+        one = trial(keys[i], paper, POINTS)
+        np.testing.assert_array_equal(one.valid, out.valid[i])
+        ok = out.valid[i]  # rank-deficient (m = 6) solutions are not unique: not compared
+        assert ok[:3].all()
+        for name in ("parameters_m", "offsets_m", "pos_err_mean_m", "rot_err_mean_rad"):
+            np.testing.assert_allclose(getattr(one, name)[ok], getattr(out, name)[i][ok],
+                                       rtol=0, atol=1e-12, err_msg=name)  # fmt: skip
+        np.testing.assert_allclose(one.nominal_pos_err_mean_m, out.nominal_pos_err_mean_m[i],
+                                   rtol=0, atol=1e-12)  # fmt: skip
+
+
+def test_noise_free_trials_recover_the_truth(batch):
+    _, out = batch
+    assert out.valid[:, 0].all()
+    assert out.param_err_max_m[:, 0].max() <= 1e-9
+    assert out.offset_err_max_m[:, 0].max() <= 1e-9
+    assert out.pos_err_max_m[:, 0].max() <= 1e-9
+    # ...while the uncalibrated nominal is centimetres off
+    assert np.nanmean(out.nominal_pos_err_mean_m) > 1e-2
+
+
+def test_error_scales_linearly_with_noise_amplitude(batch):
+    _, out = batch
+    for name in ("pos_err_mean_m", "rot_err_mean_rad", "param_err_rms_m"):
+        ratio = np.mean(getattr(out, name)[:, 2]) / np.mean(getattr(out, name)[:, 1])
+        assert 7 < ratio < 13, (name, ratio)
+
+
+def test_invalid_trials_are_counted(paper, batch):
+    _, out = batch
+    s = summarize(out, 3)  # m = 6 < 7: Lemma 1
+    assert s["trials"] == TRIALS and s["invalid"] == TRIALS
+    assert s["invalid_causes"]["rank_deficient"] == TRIALS
+    assert s["pos_err_mean_m"] is None  # no valid trial: no statistic, not a fake one
+    ok = summarize(out, 2)
+    assert ok["invalid"] == 0 and ok["pos_err_mean_m"] > 0
+    assert ok["pos_err_mean_m_p5"] <= ok["pos_err_mean_m_median"] <= ok["pos_err_mean_m_p95"]
+
+
+@pytest.mark.slow
+def test_unreachable_campaigns_are_counted(paper):
+    settings = StudySettings(fixed_length_m=0.2, draws_per_configuration=2, capacity=8)
+    out = run_trials(jax.random.split(jax.random.PRNGKey(1), 2), paper,
+                     [StudyPoint.of(8, "V")], settings=settings)  # fmt: skip
+    s = summarize(out, 0)
+    assert s["invalid"] == 2 and s["invalid_causes"]["campaign_unreachable"] == 2
+
+
+@pytest.mark.slow
+def test_study_chunks_do_not_change_results(paper, batch):
+    # 9 trials in chunks of 8 (the last, of 1 trial, padded to 8) and of 1: the shapes that
+    # `batch` and `trial` compiled, so no new compile
+    a = run_study(jax.random.PRNGKey(5), paper, POINTS, TRIALS + 1, chunk=TRIALS)
+    b = run_study(jax.random.PRNGKey(5), paper, POINTS, TRIALS + 1, chunk=1)
+    assert a.valid.shape == (TRIALS + 1, len(POINTS))
+    np.testing.assert_array_equal(a.valid, b.valid)
+    ok = a.valid  # rank-deficient (m = 6) solutions are not unique: not compared
+    assert ok[:, :3].all()
+    for name in ("parameters_m", "pos_err_mean_m", "rot_err_mean_rad"):
+        np.testing.assert_allclose(getattr(a, name)[ok], getattr(b, name)[ok], rtol=0,
+                                   atol=1e-12, err_msg=name)  # fmt: skip
+
+
+SHARDING_SCRIPT = textwrap.dedent(
+    """
+    import jax, numpy as np
+    import stewart_jax as sj
+    from stewart_jax.studies import StudyPoint, local_mesh, run_study
+    assert len(jax.devices()) == 4, jax.devices()
+    points = [StudyPoint.of(12, "V")]
+    g = sj.zhuang_roth_1993()
+    mesh = local_mesh()
+    sharded = run_study(jax.random.PRNGKey(3), g, points, 8, chunk=8, mesh=mesh)
+    single = run_study(jax.random.PRNGKey(3), g, points, 8, chunk=8)
+    for name in ("parameters_m", "pos_err_mean_m", "rot_err_mean_rad", "valid"):
+        np.testing.assert_allclose(getattr(sharded, name), getattr(single, name), rtol=0,
+                                   atol=1e-12, err_msg=name)
+    print("SHARDED_OK")
+    """
+)
+
+
+@pytest.mark.slow
+def test_sharded_study_equals_single_device():
+    flags = child_xla_flags("--xla_force_host_platform_device_count=4")
+    env = dict(os.environ, XLA_FLAGS=flags)
+    run = subprocess.run([sys.executable, "-c", SHARDING_SCRIPT], env=env, capture_output=True,
+                         text=True, timeout=600)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "SHARDED_OK" in run.stdout
+
+
+@pytest.mark.slow
+def test_reproduce_quick_writes_every_file(tmp_path, capsys):
+    out = tmp_path / "rep"
+    assert main(["reproduce", "--quick", "--output-dir", str(out)]) == 0
+    names = {"table1.md", "fig4_convergence.png", "fig5_noise.png", "fig6_configurations.png",
+             "report.json", "report.md"}  # fmt: skip
+    assert names <= {p.name for p in out.iterdir()}
+    for png in out.glob("*.png"):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    report = json.loads((out / "report.json").read_text())
+    assert len(report["fig4"]["iterations"]) == len(report["fig4"]["rms_param_error_m"])
+    keys = {"pos_err_mean_m", "rot_err_mean_rad", "param_err_rms_m", "trials", "invalid"}
+    assert set(report["noise_study"]) == {"I", "II", "III", "IV", "V"}
+    for entry in report["noise_study"].values():
+        assert keys <= set(entry)
+    assert set(report["configuration_study"]) == {"7", "8", "10", "12", "14", "18", "24", "36"}
+    for entry in report["configuration_study"].values():
+        assert keys <= set(entry) and entry["trials"] == 32
+    assert len(report["claims"]) >= 4 and all("holds" in c for c in report["claims"])
+    table = (out / "table1.md").read_text()
+    assert "0.317100" in table and "identified" in table
+    assert "trials per point" in (out / "report.md").read_text()
+    capsys.readouterr()
+
+
+def test_reproduce_refuses_a_file_as_output_dir(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["reproduce", "--quick", "--output-dir", str(f)]) == 2
+    assert "not a directory" in capsys.readouterr().err
