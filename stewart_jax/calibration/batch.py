@@ -6,16 +6,8 @@ import functools
 import jax
 import numpy as np
 
-from ..campaign.measurement import (
-    MIN_CONFIGURATIONS,
-    Measurements,
-)
-from ..model.geometry import (
-    Geometry,
-    as_float64,
-    from_joint_parameters,
-    joint_parameters,
-)
+from ..campaign.measurement import MIN_CONFIGURATIONS, Measurements
+from ..model.geometry import Geometry, as_float64, from_joint_parameters, joint_parameters
 from .kernel import _check_counts, _fit_kernel, _kernel_inputs, _stages
 from .results import CalibrationBatch
 

@@ -4,12 +4,8 @@ and cross-validated; the scale model must lower the held-out leg residual by
 
 
 
-from ..campaign.measurement import (
-    Measurements,
-)
-from ..model.geometry import (
-    Geometry,
-)
+from ..campaign.measurement import Measurements
+from ..model.geometry import Geometry
 from .front import calibrate
 
 SCALE_SUPPORT_GAIN = 0.05  # the scale model must lower the CV residual by 5 % to be preferred

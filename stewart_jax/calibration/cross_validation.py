@@ -12,20 +12,11 @@ from ..campaign.measurement import (
     MIN_SCALE_CONFIGURATIONS,
     Measurements,
 )
-from ..model.geometry import (
-    Geometry,
-    from_joint_parameters,
-    joint_parameters,
-    leg_parameters,
-)
+from ..model.geometry import Geometry, from_joint_parameters, joint_parameters, leg_parameters
 from ..numerics.cache import ONE_SHOT
 from .joint import identify_joint
 from .kernel import leg_residuals_m
-from .per_leg import (
-    group_by_leg,
-    group_rows,
-    identify_legs,
-)
+from .per_leg import group_by_leg, group_rows, identify_legs
 
 
 @functools.partial(jax.jit, static_argnames=("loss", "max_iterations"),

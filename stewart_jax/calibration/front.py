@@ -26,15 +26,8 @@ import jax
 import numpy as np
 
 from ..campaign.frames import estimate_world_to_base, frame_report, to_base
-from ..campaign.measurement import (
-    DistanceMeasurements,
-    DistanceSetup,
-    Measurements,
-)
-from ..model.geometry import (
-    Geometry,
-    as_float64,
-)
+from ..campaign.measurement import DistanceMeasurements, DistanceSetup, Measurements
+from ..model.geometry import Geometry, as_float64
 from ..numerics.lm import LOSSES
 from .cross_validation import cross_validate
 from .kernel import _check_counts, _fit, _method_residuals

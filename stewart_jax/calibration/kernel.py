@@ -21,24 +21,13 @@ from ..campaign.measurement import (
     MIN_SCALE_CONFIGURATIONS,
     Measurements,
 )
-from ..model.geometry import (
-    PARAMETER_NAMES,
-    Geometry,
-    from_joint_parameters,
-    joint_parameters,
-)
+from ..model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters, joint_parameters
 from ..numerics.cache import ONE_SHOT
 from ..numerics.lm import robust_weights
 from .joint import identify_joint
 from .lift import MIN_JOINT_LIFT, MIN_PER_LEG_LIFT, joint_lift, per_leg_lift
 from .outliers import default_f_scale
-from .per_leg import (
-    LegDiagnostics,
-    identify_legs,
-    leg_jacobian,
-    leg_residuals,
-    squared_leg_lengths,
-)
+from .per_leg import LegDiagnostics, identify_legs, leg_jacobian, leg_residuals, squared_leg_lengths
 from .uncertainty import covariance
 
 LIFT_CONDITION_LIMIT = 1e8  # a lift worse conditioned than this is not used as a start

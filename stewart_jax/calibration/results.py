@@ -7,13 +7,8 @@ import jax
 import numpy as np
 
 from ..campaign.frames import frame_report
-from ..model.geometry import (
-    PARAMETER_NAMES,
-    Geometry,
-)
-from .per_leg import (
-    LegDiagnostics,
-)
+from ..model.geometry import PARAMETER_NAMES, Geometry
+from .per_leg import LegDiagnostics
 from .uncertainty import observability, predicted_pose_error
 
 

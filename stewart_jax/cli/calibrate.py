@@ -10,13 +10,8 @@ from ..calibration.front import calibrate
 from ..calibration.kernel import LIFT_CONDITION_LIMIT
 from ..calibration.results import Calibration
 from ..campaign.frames import frame_line, to_base
-from ..campaign.io.csv_files import (
-    measurement_kind,
-)
-from ..campaign.io.json_files import (
-    load_geometry,
-    save_geometry,
-)
+from ..campaign.io.csv_files import measurement_kind
+from ..campaign.io.json_files import load_geometry, save_geometry
 from ..campaign.io.parsing import InputError
 from .common import (
     _calibration_frame,

@@ -6,20 +6,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..campaign.io.csv_files import (
-    read_campaign,
-)
-from ..campaign.io.json_files import (
-    load_instrument,
-    load_targets,
-    load_transform,
-)
+from ..campaign.io.csv_files import read_campaign
+from ..campaign.io.json_files import load_instrument, load_targets, load_transform
 from ..campaign.io.parsing import InputError
 from ..campaign.io.writing import check_output_directory
-from ..campaign.measurement import (
-    PAPER_FIXED_LENGTH_M,
-    PAPER_SPAN_M,
-)
+from ..campaign.measurement import PAPER_FIXED_LENGTH_M, PAPER_SPAN_M
 from ..reports.build import report, report_files
 
 

@@ -4,9 +4,7 @@ import math
 
 import jax
 
-from ..campaign.io.json_files import (
-    load_geometry,
-)
+from ..campaign.io.json_files import load_geometry
 from ..campaign.io.parsing import InputError
 from ..campaign.io.plans import save_plan
 from ..model.geometry import zhuang_roth_1993

@@ -7,16 +7,8 @@ import numpy as np
 from .._version import __version__
 from ..calibration.front import calibrate
 from ..campaign.frames import frame_line, to_base
-from ..campaign.io.csv_files import (
-    measurement_kind,
-    read_campaign,
-    read_partial,
-)
-from ..campaign.io.json_files import (
-    load_distance_setup,
-    load_targets,
-    save_geometry,
-)
+from ..campaign.io.csv_files import measurement_kind, read_campaign, read_partial
+from ..campaign.io.json_files import load_distance_setup, load_targets, save_geometry
 from ..campaign.io.parsing import InputError
 from .common import KIND_TEXT, _calibration_frame, _frame_extra, _given_transform, _write_report
 

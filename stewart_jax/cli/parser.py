@@ -12,12 +12,8 @@ from ..calibration.front import METHODS
 from ..calibration.outliers import MAX_REJECT_FRACTION
 from ..campaign.frames import FRAMES
 from ..campaign.io.parsing import UNITS, InputError
-from ..campaign.measurement import (
-    NOISE_TYPES,
-)
-from ..campaign.simulation import (
-    DEFAULT_WORKSPACE,
-)
+from ..campaign.measurement import NOISE_TYPES
+from ..campaign.simulation import DEFAULT_WORKSPACE
 from ..numerics.cache import use_compilation_cache
 from ..numerics.lm import LOSSES
 from ..planning.constraints import DesignConstraints

@@ -12,19 +12,10 @@ from ..campaign.io.csv_files import (
     save_measurements,
     save_point_measurements,
 )
-from ..campaign.io.json_files import (
-    load_distance_setup,
-    load_geometry,
-    load_targets,
-    save_geometry,
-)
+from ..campaign.io.json_files import load_distance_setup, load_geometry, load_targets, save_geometry
 from ..campaign.io.parsing import InputError
 from ..campaign.io.plans import load_plan
-from ..campaign.measurement import (
-    Measurements,
-    measured_distances,
-    noise_half_widths,
-)
+from ..campaign.measurement import Measurements, measured_distances, noise_half_widths
 from ..campaign.simulation import (
     DEFAULT_WORKSPACE,
     measure_commands,

@@ -13,19 +13,12 @@ import jax
 import numpy as np
 
 from .._version import __version__
-from ..campaign.io.json_files import (
-    geometry_to_dict,
-    load_geometry,
-)
+from ..campaign.io.json_files import geometry_to_dict, load_geometry
 from ..campaign.io.parsing import InputError
 from ..campaign.io.plans import load_plan
 from ..campaign.io.writing import atomic_write_text
-from ..campaign.measurement import (
-    noise_half_widths,
-)
-from ..campaign.simulation import (
-    DEFAULT_WORKSPACE,
-)
+from ..campaign.measurement import noise_half_widths
+from ..campaign.simulation import DEFAULT_WORKSPACE
 from ..model.geometry import zhuang_roth_1993
 from .common import _campaign_ranges, _output_dir
 

@@ -5,20 +5,11 @@ import json
 import numpy as np
 
 from ..calibration.verification import Verification, verify
-from ..campaign.io.csv_files import (
-    measurement_kind,
-    read_partial,
-)
-from ..campaign.io.json_files import (
-    load_distance_setup,
-    load_geometry,
-    load_instrument,
-)
+from ..campaign.io.csv_files import measurement_kind, read_partial
+from ..campaign.io.json_files import load_distance_setup, load_geometry, load_instrument
 from ..campaign.io.parsing import InputError
 from ..campaign.io.writing import atomic_write_text
-from ..campaign.measurement import (
-    DistanceSetup,
-)
+from ..campaign.measurement import DistanceSetup
 from .common import (
     KIND_TEXT,
     _Clock,

@@ -12,12 +12,7 @@ import numpy as np
 from jax import Array
 
 from ..model.geometry import Geometry, as_float64, perturb_geometry
-from ..model.kinematics import (
-    WorkingMode,
-    fk_jacobian,
-    forward_kinematics,
-    home_pose,
-)
+from ..model.kinematics import WorkingMode, fk_jacobian, forward_kinematics, home_pose
 from ..model.rotations import so3_exp
 from ..numerics.linalg import spd_solve, symmetric_eigh_jacobi
 

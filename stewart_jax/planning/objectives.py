@@ -13,10 +13,7 @@ from jax import Array
 from ..calibration.joint import joint_residuals, residual_std
 from ..calibration.per_leg import leg_jacobian
 from ..model.geometry import Geometry, as_float64, leg_parameters
-from ..model.kinematics import (
-    implicit_forward_kinematics,
-    inverse_kinematics,
-)
+from ..model.kinematics import implicit_forward_kinematics, inverse_kinematics
 
 OBJECTIVES = ("d-opt", "o3", "o4", "a-opt", "pose")
 DESIGN_METHODS = ("per-leg", "joint")

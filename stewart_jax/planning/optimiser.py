@@ -32,9 +32,7 @@ from jax import Array
 from tqdm import tqdm
 
 from ..model.geometry import Geometry, as_float64
-from ..model.kinematics import (
-    implicit_forward_kinematics,
-)
+from ..model.kinematics import implicit_forward_kinematics
 from .constraints import DesignConstraints, _feasible_rows, _slacks, feasible
 from .objectives import (
     OBJECTIVES,

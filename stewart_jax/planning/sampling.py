@@ -8,9 +8,7 @@ import numpy as np
 from jax import Array
 
 from ..model.geometry import Geometry, as_float64
-from ..model.kinematics import (
-    forward_kinematics,
-)
+from ..model.kinematics import forward_kinematics
 from .constraints import DesignConstraints, _feasible_rows
 from .objectives import Plan, plan_layout
 

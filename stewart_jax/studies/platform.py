@@ -8,9 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from ..model.geometry import (
-    Geometry,
-)
+from ..model.geometry import Geometry
 from .distributed import BlockStore, run_blocks
 from .paper_trials import StudyPoint, stats
 from .platform_trials import RESULT_FIELDS, CalibrationStudy, _check, _trials_call, trial_keys

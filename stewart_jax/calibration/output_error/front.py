@@ -40,12 +40,7 @@ from ...campaign.measurement import (
     Measurements,
     PointMeasurements,
 )
-from ...model.geometry import (
-    Geometry,
-    as_float64,
-    joint_parameters,
-    plate_rms_radius,
-)
+from ...model.geometry import Geometry, as_float64, joint_parameters, plate_rms_radius
 from ...numerics.lm import LOSSES
 from ..outliers import MAX_REJECT_FRACTION, default_f_scale, find_outliers, robust_std, row_scores
 from .gauge import _gauge_count, identifiability

@@ -11,11 +11,7 @@ import numpy as np
 from jax import Array
 
 from ...campaign.tracker import target_layout_problem
-from ...model.geometry import (
-    PARAMETER_NAMES,
-    Geometry,
-    from_joint_parameters,
-)
+from ...model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters
 from ...model.kinematics import ANY_MODE, forward_kinematics, implicit_forward_kinematics
 from ...numerics.cache import ONE_SHOT
 from ...numerics.lm import levenberg_marquardt, robust_weights

@@ -9,9 +9,7 @@ import numpy as np
 
 from ...model.geometry import Geometry
 from ...model.rotations import quaternion_to_matrix
-from ..measurement import (
-    DistanceSetup,
-)
+from ..measurement import DistanceSetup
 from ..tracker import target_layout_problem
 from .parsing import (
     QUATERNION_NORM_TOLERANCE,
