@@ -96,7 +96,7 @@ def test_api_check_names_what_is_missing(tmp_path):
     # a page without one entry
     docs = tmp_path / "docs"
     shutil.copytree(DOCS / "api", docs / "api")
-    page = docs / "api" / "kinematics.md"
+    page = docs / "api" / "model.md"
     page.write_text(page.read_text().replace("::: stewart_jax.compensate\n", ""))
     assert hooks.check_api(docs) == [
         "stewart_jax.compensate: 0 API entries (no page), need 1"]
@@ -104,7 +104,7 @@ def test_api_check_names_what_is_missing(tmp_path):
     pkg = tmp_path / "src"
     shutil.copytree(ROOT / "stewart_jax", pkg / "stewart_jax",
                     ignore=shutil.ignore_patterns("__pycache__", "data"))  # fmt: skip
-    source = pkg / "stewart_jax" / "kinematics.py"
+    source = pkg / "stewart_jax" / "model" / "kinematics.py"
     text = source.read_text()
     text = text.replace("        - Units: Metres.\n        - Shape: `rotation (..., 3, 3)`, "
                         "`translation (..., 3)` -> `(..., 6)`.\n        - Paper: Problem 4",
