@@ -11,7 +11,9 @@ from .._version import __version__
 from ..calibration.front import METHODS
 from ..calibration.outliers import MAX_REJECT_FRACTION
 from ..campaign.frames import FRAMES
+from ..campaign.io.controllers import EXPORT_FORMATS
 from ..campaign.io.parsing import UNITS, InputError
+from ..campaign.io.poses import LENGTH_UNITS, POSE_FORMATS
 from ..campaign.measurement import NOISE_TYPES
 from ..campaign.simulation import DEFAULT_WORKSPACE
 from ..numerics.cache import use_compilation_cache
@@ -19,8 +21,10 @@ from ..numerics.lm import LOSSES
 from ..planning.constraints import DesignConstraints
 from ..planning.objectives import DESIGN_METHODS, OBJECTIVES
 from .calibrate import cmd_calibrate
+from .compensate import cmd_compensate
 from .design import cmd_design
 from .example import cmd_example
+from .export import cmd_export
 from .reproduce import cmd_reproduce
 from .simulate import cmd_simulate
 from .study import cmd_study
@@ -120,6 +124,41 @@ def build_parser() -> argparse.ArgumentParser:
                    "report.json) of the verification")  # fmt: skip
     _data_arguments(p)
     p.set_defaults(run=cmd_verify)
+
+    p = sub.add_parser("compensate", help="leg commands for desired poses under a calibration "
+                       "(problem 4), checked")  # fmt: skip
+    p.add_argument("--geometry", required=True, help="calibrated geometry JSON")
+    p.add_argument("--poses", required=True,
+                   help="desired poses CSV: x,y,z,qw,qx,qy,qz (the measurement CSV's pose "
+                   "columns) or X,Y,Z,A,B,C (a controller's, degrees)")  # fmt: skip
+    p.add_argument("--pose-format", default="auto", choices=list(POSE_FORMATS),
+                   help="the poses' columns (auto: from the header)")
+    p.add_argument("--units", default="m", choices=list(LENGTH_UNITS),
+                   help="lengths in the poses, the stroke and the commands")
+    p.add_argument("--world-to-base", help="transform JSON {W} -> {B}: the poses are in {W}")
+    p.add_argument("--stroke", type=float, nargs=2, metavar=("MIN", "MAX"),
+                   help="the legs' reading range, in --units: commands outside are flagged")
+    p.add_argument("--joint-angle", type=float, default=90.0,
+                   help="ball-joint cone limit of the working mode, deg")
+    p.add_argument("--max-tilt", type=float, default=45.0,
+                   help="plate tilt limit of the working mode, deg")
+    p.add_argument("--output", required=True, help="commands CSV to write")
+    p.set_defaults(run=cmd_compensate)
+
+    p = sub.add_parser("export", help="write a calibration in a controller's files "
+                       "(LinuxCNC genhexkins, or JSON / CSV joint coordinates)")  # fmt: skip
+    p.add_argument("--geometry", required=True, help="calibrated geometry JSON")
+    p.add_argument("--format", default="linuxcnc", choices=list(EXPORT_FORMATS),
+                   help="linuxcnc: kinematics.hal, calibration.ini, APPLY.txt; json or csv: "
+                   "the joint coordinates, offsets and scales")  # fmt: skip
+    p.add_argument("--ini", metavar="INI",
+                   help="the LinuxCNC machine's INI (its units, home pose, joint settings and "
+                   "kinematics HAL file): the export updates copies of them")  # fmt: skip
+    p.add_argument("--units", choices=list(LENGTH_UNITS),
+                   help="lengths in the files (default: the INI's, else mm for linuxcnc and m "
+                   "otherwise)")  # fmt: skip
+    p.add_argument("--output-dir", required=True, help="directory to write the files into")
+    p.set_defaults(run=cmd_export)
 
     p = sub.add_parser("simulate", help="simulate a fixed-leg measurement campaign")
     p.add_argument("--output-dir", required=True, help="directory for the three files")

@@ -90,7 +90,40 @@ def matrix_to_quaternion(rotation: Array) -> Array:
     return jnp.where(q[0] < 0, -q, q)
 
 
+def abc_to_matrix(abc_deg: Array) -> Array:
+    """Rotation matrices `(..., 3, 3)` of a controller's angles `(..., 3)` = `(A, B, C)` in
+    degrees: roll A about x, then pitch B about y, then yaw C about z, all about the fixed
+    base axes, `R = Rz(C) Ry(B) Rx(A)` (LinuxCNC's posemath `pmRpyMatConvert`, which
+    genhexkins uses for the X Y Z A B C pose; checked against LinuxCNC in the test suite).
+    Numpy in, numpy out; else JAX."""
+    xp = np if isinstance(abc_deg, np.ndarray) else jnp
+    a, b, c = (xp.radians(abc_deg[..., k]) for k in range(3))
+    ca, sa, cb, sb, cc, sc = xp.cos(a), xp.sin(a), xp.cos(b), xp.sin(b), xp.cos(c), xp.sin(c)
+    rows = [
+        [cb * cc, sa * sb * cc - ca * sc, ca * sb * cc + sa * sc],
+        [cb * sc, sa * sb * sc + ca * cc, ca * sb * sc - sa * cc],
+        [-sb, sa * cb, ca * cb],
+    ]
+    return xp.stack([xp.stack(row, axis=-1) for row in rows], axis=-2)
+
+
+def matrix_to_abc(rotation: Array) -> Array:
+    """The controller's angles `(..., 3)` = `(A, B, C)` in degrees of rotation matrices
+    `(..., 3, 3)` (the inverse of `abc_to_matrix`), with B in [-90, 90] degrees. At B = +-90
+    degrees (gimbal lock) only A - C (or A + C) is determined; A is then 0. Numpy in, numpy
+    out; else JAX."""
+    xp = np if isinstance(rotation, np.ndarray) else jnp
+    r = rotation
+    b = xp.arctan2(-r[..., 2, 0], xp.hypot(r[..., 0, 0], r[..., 1, 0]))
+    locked = xp.hypot(r[..., 0, 0], r[..., 1, 0]) < 1e-12
+    a = xp.where(locked, 0.0, xp.arctan2(r[..., 2, 1], r[..., 2, 2]))
+    c = xp.where(locked, xp.arctan2(-r[..., 0, 1], r[..., 1, 1]), xp.arctan2(r[..., 1, 0], r[..., 0, 0]))
+    return xp.degrees(xp.stack([a, b, c], axis=-1))
+
+
 __all__ = [
+    "abc_to_matrix",
+    "matrix_to_abc",
     "matrix_to_quaternion",
     "quaternion_to_matrix",
     "rotation_angle",

@@ -152,9 +152,9 @@ def _csv_rows(path: Path) -> list[tuple[int, list[str]]]:
 def _read_table(
     path: Path, columns: tuple[str, ...], numbered: list[tuple[int, list[str]]] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Parse a CSV (or its `_csv_rows`) whose header names exactly `columns` (any order; the
-    first is `fixed_leg`): `(row numbers (n,), values (n, len(columns)))` in `columns`
-    order, every value a finite number and every `fixed_leg` a leg number 0-6."""
+    """Parse a CSV (or its `_csv_rows`) whose header names exactly `columns` (any order):
+    `(row numbers (n,), values (n, len(columns)))` in `columns` order, every value a finite
+    number and, where the first column is `fixed_leg`, every `fixed_leg` a leg number 0-6."""
     numbered = _csv_rows(path) if numbered is None else numbered
     header_row, header = numbered[0]
     seen = set()
@@ -183,7 +183,7 @@ def _read_table(
         for c, name in enumerate(columns):
             values[r, c] = _parse_number(path, row, name, fields[col[name]])
         leg = values[r, 0]
-        if leg != int(leg) or not 0 <= leg <= 6:
+        if columns[0] == "fixed_leg" and (leg != int(leg) or not 0 <= leg <= 6):
             raise InputError(
                 f"{path}: row {row}, column fixed_leg: {fields[col['fixed_leg']][:40]!r} is "
                 "not a leg number 1-6 (or 0 for a free configuration)"

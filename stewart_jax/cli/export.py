@@ -1,0 +1,65 @@
+"""`stewart-jax export`: an identified geometry in a controller's files: LinuxCNC genhexkins
+(`kinematics.hal`, the joints' INI settings, how to apply and undo them), or the joint
+coordinates as JSON or CSV for other controllers."""
+
+from pathlib import Path
+
+from .._version import __version__
+from ..campaign.io.controllers import (
+    joint_settings,
+    joints_csv,
+    joints_json,
+    linuxcnc_apply_text,
+    linuxcnc_hal,
+    linuxcnc_ini_fragment,
+    linuxcnc_merged_ini,
+    read_linuxcnc_ini,
+)
+from ..campaign.io.json_files import load_geometry
+from ..campaign.io.parsing import InputError
+from ..campaign.io.writing import atomic_write_text
+from .common import _output_dir
+
+
+def _files(args, geometry, machine, units) -> dict[str, str]:
+    source = f"stewart-jax {__version__} export of {args.geometry}"
+    if args.format == "json":
+        return {"joints.json": joints_json(geometry, units, {"source": source})}
+    if args.format == "csv":
+        return {"joints.csv": joints_csv(geometry, units)}
+    header = f"# {source}, in {units}\n"
+    settings = joint_settings(geometry, units, machine)
+    template = machine["hal"].read_text() if machine and machine["hal"] else None
+    files = {"kinematics.hal": linuxcnc_hal(geometry, units, header, template),
+             "calibration.ini": linuxcnc_ini_fragment(
+                 settings, units, header, machine["path"].name if machine else None)}  # fmt: skip
+    if machine:
+        files[machine["path"].name] = linuxcnc_merged_ini(machine, settings, header)
+    files["APPLY.txt"] = linuxcnc_apply_text(list(files), machine, units)
+    return files
+
+
+def cmd_export(args) -> int:
+    if args.ini and args.format != "linuxcnc":
+        raise InputError("--ini: only with --format linuxcnc")
+    machine = read_linuxcnc_ini(args.ini) if args.ini else None
+    units = args.units or (machine["units"] if machine else "mm" if args.format == "linuxcnc"
+                           else "m")  # fmt: skip
+    if machine and units != machine["units"]:
+        raise InputError(f"--units {units}: {args.ini} says [TRAJ] LINEAR_UNITS "
+                         f"{machine['units']}")  # fmt: skip
+    inputs = [args.geometry] + ([args.ini] if args.ini else [])
+    if machine and machine["hal"]:
+        inputs.append(str(machine["hal"]))
+    geometry = load_geometry(args.geometry)
+    files = _files(args, geometry, machine, units)
+    out = _output_dir(args.output_dir, list(files), inputs)
+    out.mkdir(exist_ok=True)
+    for name, text in files.items():
+        atomic_write_text(out / name, text)
+    print(f"export ({args.format}, {units}) of {args.geometry}:")
+    for name in files:
+        print(f"  {Path(out) / name}")
+    if args.format == "linuxcnc":
+        print(f"apply: see {Path(out) / 'APPLY.txt'}")
+    return 0
