@@ -70,6 +70,7 @@ nav:
       - Configuration design: guides/design.md
       - Monte Carlo studies and multi-process runs: guides/studies.md
       - Reports: guides/reports.md
+      - From calibration to the controller: guides/controller.md
   - Notebooks: notebooks.md
   - File formats: file-formats.md
   - CLI reference: cli.md

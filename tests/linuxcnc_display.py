@@ -75,8 +75,8 @@ def main():
                 stat.poll()
                 delta = length - stat.joint_actual_position[j]
                 command.jog(linuxcnc.JOG_INCREMENT, True, j, job["jog_velocity"], delta)
-                wait(lambda j=j: stat.joint[j]["inpos"] and abs(
-                    stat.joint_actual_position[j] - target[j]) < 1e-3, f"joint {j}")
+                wait(lambda j=j, length=length: stat.joint[j]["inpos"] and abs(
+                    stat.joint_actual_position[j] - length) < 1e-3, f"joint {j}")
             time.sleep(0.2)
             stat.poll()
             result["joints"].append({"target": target,

@@ -23,6 +23,7 @@ from stewart_jax.campaign.io.json_files import (
     load_targets,
     load_transform,
 )
+from stewart_jax.campaign.io.poses import read_poses
 from stewart_jax.campaign.io.plans import load_plan
 from stewart_jax.cli import build_parser
 
@@ -167,6 +168,9 @@ def test_file_format_examples_load(tmp_path):
         np.testing.assert_allclose(t, [1.5, -2.3, 0.8])
     fixed_leg, commands = load_plan(f["plan.csv"])
     assert set(fixed_leg) == {1} and commands.shape == (8, 6)
+    poses = read_poses(f["poses.csv"], units="mm")
+    assert poses.pose_format == "xyzabc" and poses.rotation.shape == (12, 3, 3)
+    np.testing.assert_allclose(poses.translation[1], [0.02, -0.01, 1.03])
     calibrated = load_geometry(f["calibrated.json"])  # the diagnostics are ignored
     shipped = load_geometry(ROOT / "stewart_jax/data/example/nominal.json")
     assert np.abs(np.asarray(calibrated.base) - np.asarray(shipped.base)).max() < 0.05

@@ -18,6 +18,7 @@ import pwd
 import re
 import shutil
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -88,16 +89,24 @@ def _headless(config: Path) -> None:
 
 def _run_linuxcnc(config: Path, job: dict, timeout_s: float = 300) -> dict:
     (config / "job.json").write_text(json.dumps(job))
+    # rtapi_app's socket: a short path in a directory its fallback uid can write to
+    fifo = Path(tempfile.mkdtemp(prefix="sj-rtapi-"))
+    fifo.chmod(0o777)
     env = dict(os.environ, STEWART_JAX_LINUXCNC_JOB=str(config / "job.json"),
                STEWART_JAX_LINUXCNC_RESULT=str(config / "result.json"),
-               RTAPI_FIFO_PATH=str(config / "rtapi_fifo"))  # fmt: skip
+               RTAPI_FIFO_PATH=str(fifo / "fifo"))  # fmt: skip
     if os.getuid() == 0:  # LinuxCNC's rtapi_app runs as root only with a fallback uid
         env["RTAPI_UID"] = str(pwd.getpwnam("nobody").pw_uid)
     env.pop("PYTHONPATH", None)  # the display runs under the system's Python
     t0 = time.perf_counter()
-    run = subprocess.run(["linuxcnc", str(config / "hexapod.ini")], cwd=config, env=env,
-                         capture_output=True, text=True, timeout=timeout_s)  # fmt: skip
-    assert (config / "result.json").exists(), f"LinuxCNC wrote no result: {run.stdout[-3000:]}"
+    try:
+        run = subprocess.run(["linuxcnc", str(config / "hexapod.ini")], cwd=config, env=env,
+                             capture_output=True, text=True, timeout=timeout_s)  # fmt: skip
+    finally:
+        shutil.rmtree(fifo, ignore_errors=True)
+    logs = [Path.home() / "linuxcnc_print.txt", Path.home() / "linuxcnc_debug.txt"]
+    log = "".join(p.read_text(errors="replace")[-3000:] for p in logs if p.exists())
+    assert (config / "result.json").exists(), f"LinuxCNC wrote no result: {run.stdout}{log}"
     result = json.loads((config / "result.json").read_text())
     result["seconds"] = time.perf_counter() - t0
     assert result["errors"] == [], result["errors"]

@@ -9,6 +9,7 @@ from ..calibration.comparison import compare_models
 from ..calibration.front import calibrate
 from ..calibration.kernel import LIFT_CONDITION_LIMIT
 from ..calibration.results import Calibration
+from ..calibration.tolerance import assess, check_tolerance
 from ..campaign.frames import frame_line, to_base
 from ..campaign.io.csv_files import measurement_kind
 from ..campaign.io.json_files import load_geometry, save_geometry
@@ -33,7 +34,7 @@ def _row_list(indices, rows) -> list[int]:
     return [int(rows[i]) for i in indices]
 
 
-def _diagnostics_dict(cal: Calibration, rows: np.ndarray) -> dict:
+def _diagnostics_dict(cal: Calibration, rows: np.ndarray, fit: dict | None = None) -> dict:
     d = jax.tree.map(np.asarray, cal.diagnostics)
     obs = cal.observability()
     std = cal.std
@@ -81,7 +82,7 @@ def _diagnostics_dict(cal: Calibration, rows: np.ndarray) -> dict:
     out["rows_used"] = int(len(rows) - len(cal.rejected))
     out["undetermined"] = [dict(u) for u in cal.undetermined]
     out["problems"] = cal.problems()
-    out["warnings"] = _warnings(cal, rows)
+    out["warnings"] = _warnings(cal, rows, fit)
     if cal.cross_validation is not None:
         out["cross_validation"] = cal.cross_validation
     if cal.chi_square is not None:
@@ -93,6 +94,8 @@ def _diagnostics_dict(cal: Calibration, rows: np.ndarray) -> dict:
             **cal.predicted, "rows": out["rows_used"],
             "outliers_in_fit": bool(cal.outliers),
         }  # fmt: skip
+    if fit is not None:
+        out["fit_for_purpose"] = {k: v for k, v in fit.items() if k != "parameters_line"}
     if cal.method == "joint" and cal.per_leg_diagnostics is not None:
         per_leg = cal.observability("per-leg")
         out["per_leg_problem_observability"] = [
@@ -101,9 +104,14 @@ def _diagnostics_dict(cal: Calibration, rows: np.ndarray) -> dict:
     return out
 
 
-def _warnings(cal: Calibration, rows: np.ndarray) -> list[str]:
-    """`Calibration.warnings()` with the outlier rows named by spreadsheet row number."""
-    lines = [w for w in cal.warnings() if "suspected outlier rows" not in w]
+def _warnings(cal: Calibration, rows: np.ndarray, fit: dict | None = None) -> list[str]:
+    """`Calibration.warnings()` with the outlier rows named by spreadsheet row number; with a
+    tolerance's verdict `fit`, the poorly determined parameters judged by the tolerance, in
+    one line."""
+    lines = [w for w in cal.warnings() if "suspected outlier rows" not in w
+             and (fit is None or "poorly determined" not in w)]  # fmt: skip
+    if fit is not None and fit["parameters_line"]:
+        lines.insert(0, fit["parameters_line"])
     if cal.outliers:
         names = ", ".join(str(r) for r in _row_list(cal.outliers, rows)[:20])
         more = " ..." if len(cal.outliers) > 20 else ""
@@ -116,7 +124,7 @@ def _warnings(cal: Calibration, rows: np.ndarray) -> list[str]:
     return lines
 
 
-def _summary(cal: Calibration, rows: np.ndarray) -> str:
+def _summary(cal: Calibration, rows: np.ndarray, fit: dict | None = None) -> str:
     d = jax.tree.map(np.asarray, cal.diagnostics)
     off = np.asarray(cal.geometry.offsets)
     scale = np.asarray(cal.geometry.scale)
@@ -126,6 +134,7 @@ def _summary(cal: Calibration, rows: np.ndarray) -> str:
     lines = [
         f"method {cal.method}, {model}{loss}, {len(rows) - len(cal.rejected)} of {len(rows)} "
         "rows used",
+        *([fit["text"]] if fit else []),
         "leg  configs  iters  converged  rank  condition  start    max std b,p m  "
         "offset m (std)" + ("  scale (std)      " if cal.leg_scale else "")
         + ("  chi2/dof" if cal.chi_square is not None else ""),
@@ -186,7 +195,7 @@ def _summary(cal: Calibration, rows: np.ndarray) -> str:
             f"no suspected outlier rows (threshold {cal.outlier_threshold:g} robust standard "
             "deviations)"
         )
-    lines += [f"WARNING: {w}" for w in _warnings(cal, rows)]
+    lines += [f"WARNING: {w}" for w in _warnings(cal, rows, fit)]
     return "\n".join(lines)
 
 
@@ -202,6 +211,11 @@ def _check_calibrate_arguments(args) -> None:
         raise InputError(
             f"--outlier-threshold: must be a positive number, got {args.outlier_threshold}"
         )
+    if args.tolerance is not None:
+        try:
+            check_tolerance(args.tolerance)
+        except ValueError as e:
+            raise InputError(str(e)) from None
     if args.folds and args.folds < 2:
         raise InputError(f"--folds: must be 0 (none) or at least 2, got {args.folds}")
     if args.method != "output-error":
@@ -264,7 +278,12 @@ def cmd_calibrate(args) -> int:
     g = cal.geometry
     if not all(np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves(g)):
         raise InputError(f"{args.measurements}: identification produced non-finite values")
-    diagnostics = _diagnostics_dict(cal, campaign.rows)  # computes the predicted pose error
+    fit = None
+    if args.tolerance is not None:
+        strut = np.asarray(measurements.commands) * (1 + np.asarray(g.scale)) + np.asarray(
+            g.offsets)  # fmt: skip
+        fit = assess(cal, args.tolerance, float(np.mean(strut)))
+    diagnostics = _diagnostics_dict(cal, campaign.rows, fit)
     clock.lap("predicted pose error, diagnostics")
     if campaign.fit_rms_m is not None:
         diagnostics["pose_fit"] = _fit_dict(campaign)
@@ -280,7 +299,7 @@ def cmd_calibrate(args) -> int:
     save_geometry(cal.geometry, out, diagnostics=diagnostics, leg_scale=cal.leg_scale,
                   extra=_frame_extra(cal))  # fmt: skip
     clock.lap("write the geometry")
-    print(_summary(cal, campaign.rows))
+    print(_summary(cal, campaign.rows, fit))
     if comparison is not None:
         print(_comparison_text(comparison, args.leg_scale))
     print(f"wrote {out}")
@@ -295,7 +314,8 @@ def cmd_calibrate(args) -> int:
             level = "warning" if campaign.rejected_rows else "note"
             extra.append({"level": level, "text": _fit_line(args, campaign)})
         _write_report(args, cal, report_dir, timings, measurements=measurements,
-                      nominal=nominal, rows=campaign.rows, notes=extra)  # fmt: skip
+                      nominal=nominal, rows=campaign.rows, notes=extra,
+                      tolerance=args.tolerance)  # fmt: skip
     return 0
 
 

@@ -19,7 +19,8 @@ MAX_LISTED = 10  # rows named in the summary; all are in the CSV
 
 def _rows(rows) -> str:
     listed = ", ".join(str(int(r)) for r in rows[:MAX_LISTED])
-    return listed + (f" and {len(rows) - MAX_LISTED} more" if len(rows) > MAX_LISTED else "")
+    more = f" and {len(rows) - MAX_LISTED} more" if len(rows) > MAX_LISTED else ""
+    return ("row " if len(rows) == 1 else "rows ") + listed + more
 
 
 def cmd_compensate(args) -> int:
@@ -53,14 +54,14 @@ def cmd_compensate(args) -> int:
           "round trip" + ("" if stroke else " (no --stroke: readings not checked for travel)"))
     stroke_rows = rows[~np.asarray(commands.in_stroke).all(axis=-1)]
     if len(stroke_rows):
-        print(f"  out of stroke: rows {_rows(stroke_rows)} of {args.poses}")
+        print(f"  out of stroke: {_rows(stroke_rows)} of {args.poses}")
     mode_rows = rows[~np.asarray(commands.in_mode)]
     if len(mode_rows):
         print(f"  outside the working mode (tilt {args.max_tilt:g} deg, joint angle "
-              f"{args.joint_angle:g} deg): rows {_rows(mode_rows)}")  # fmt: skip
+              f"{args.joint_angle:g} deg): {_rows(mode_rows)}")  # fmt: skip
     trip = np.asarray(commands.round_trip_converged)
     if not trip.all():
-        print(f"  forward kinematics from home does not return the pose: rows {_rows(rows[~trip])}")
+        print(f"  forward kinematics from home does not return the pose: {_rows(rows[~trip])}")
     error = np.nanmax(np.where(trip, np.asarray(commands.round_trip_m), np.nan), initial=0.0)
     print(f"  round trip (FK of the commands from home): largest position error "
           f"{error / scale:.2g} {args.units}")  # fmt: skip

@@ -2,9 +2,11 @@
 (`kinematics.hal`, the joints' INI settings, how to apply and undo them), or the joint
 coordinates as JSON or CSV for other controllers."""
 
+import json
 from pathlib import Path
 
 from .._version import __version__
+from ..calibration.tolerance import check_tolerance, fit_for_purpose
 from ..campaign.io.controllers import (
     joint_settings,
     joints_csv,
@@ -16,7 +18,7 @@ from ..campaign.io.controllers import (
     read_linuxcnc_ini,
 )
 from ..campaign.io.json_files import load_geometry
-from ..campaign.io.parsing import InputError
+from ..campaign.io.parsing import InputError, _read_text
 from ..campaign.io.writing import atomic_write_text
 from .common import _output_dir
 
@@ -39,6 +41,20 @@ def _files(args, geometry, machine, units) -> dict[str, str]:
     return files
 
 
+def _fit(args) -> dict | None:
+    """The tolerance's verdict on the calibration's predicted pose error (its JSON's)."""
+    if args.tolerance is None:
+        return None
+    try:
+        check_tolerance(args.tolerance)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    doc = json.loads(_read_text(Path(args.geometry)))
+    p = (doc.get("diagnostics") or {}).get("predicted_pose_error_at_measured_commands") or {}
+    return fit_for_purpose(p.get("pos_err_p95_m"), p.get("rot_err_p95_rad"), args.tolerance,
+                           "predicted pose error over the measured workspace")  # fmt: skip
+
+
 def cmd_export(args) -> int:
     if args.ini and args.format != "linuxcnc":
         raise InputError("--ini: only with --format linuxcnc")
@@ -52,12 +68,17 @@ def cmd_export(args) -> int:
     if machine and machine["hal"]:
         inputs.append(str(machine["hal"]))
     geometry = load_geometry(args.geometry)
+    fit = _fit(args)
     files = _files(args, geometry, machine, units)
+    if fit is not None and "APPLY.txt" in files:
+        files["APPLY.txt"] = f"{fit['text']}\n\n" + files["APPLY.txt"]
     out = _output_dir(args.output_dir, list(files), inputs)
     out.mkdir(exist_ok=True)
     for name, text in files.items():
         atomic_write_text(out / name, text)
     print(f"export ({args.format}, {units}) of {args.geometry}:")
+    if fit is not None:
+        print(f"  {fit['text']}")
     for name in files:
         print(f"  {Path(out) / name}")
     if args.format == "linuxcnc":

@@ -6,6 +6,7 @@ import numpy as np
 
 from .._version import __version__
 from ..calibration.front import calibrate
+from ..calibration.tolerance import fit_for_purpose
 from ..campaign.frames import frame_line, to_base
 from ..campaign.io.csv_files import measurement_kind, read_campaign, read_partial
 from ..campaign.io.json_files import load_distance_setup, load_targets, save_geometry
@@ -74,15 +75,24 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
     if cal.pivot is not None:
         extra["pivot"], extra["tool"] = cal.pivot.tolist(), cal.tool.tolist()
     extra.update(_frame_extra(cal))
-    save_geometry(cal.geometry, out, diagnostics=_output_error_dict(cal, rows),
-                  leg_scale=cal.leg_scale, extra=extra)  # fmt: skip
+    diagnostics = _output_error_dict(cal, rows)
+    fit = None
+    if args.tolerance is not None:  # the predicted error is of positions only
+        fit = fit_for_purpose(cal.predicted.get("p95"), None, args.tolerance,
+                              "predicted position error over the measured workspace")
+        diagnostics["fit_for_purpose"] = fit
+    save_geometry(cal.geometry, out, diagnostics=diagnostics, leg_scale=cal.leg_scale,
+                  extra=extra)  # fmt: skip
     clock.lap("write the geometry")
+    if fit is not None:
+        print(fit["text"])
     print(_output_error_summary(cal, rows))
     print(f"wrote {out}")
     if report_dir is not None:
         _write_report(args, cal, report_dir, clock.stages, measurements=measurements,
                       nominal=nominal, rows=rows,
-                      notes=[frame_line(cal.frame, cal.kind == "distances")])  # fmt: skip
+                      notes=[frame_line(cal.frame, cal.kind == "distances")],
+                      tolerance=args.tolerance)  # fmt: skip
     return 0
 
 

@@ -106,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="DIR",
                    help="write an HTML report (DIR/index.html, its PNG figures and "
                    "report.json) of the calibration")  # fmt: skip
+    p.add_argument("--tolerance", type=float, nargs=2, metavar=("ROT_RAD", "POS_M"),
+                   help="the machine's pose tolerance (orientation, position): is the "
+                   "predicted pose error (95 %%) within it? The parameter warnings then follow "
+                   "it")  # fmt: skip
     _data_arguments(p)
     p.set_defaults(run=cmd_calibrate)
 
@@ -122,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="DIR",
                    help="write an HTML report (DIR/index.html, its PNG figures and "
                    "report.json) of the verification")  # fmt: skip
+    p.add_argument("--tolerance", type=float, nargs=2, metavar=("ROT_RAD", "POS_M"),
+                   help="the machine's pose tolerance (orientation, position): is the "
+                   "measured error (95 %%) within it?")  # fmt: skip
     _data_arguments(p)
     p.set_defaults(run=cmd_verify)
 
@@ -157,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--units", choices=list(LENGTH_UNITS),
                    help="lengths in the files (default: the INI's, else mm for linuxcnc and m "
                    "otherwise)")  # fmt: skip
+    p.add_argument("--tolerance", type=float, nargs=2, metavar=("ROT_RAD", "POS_M"),
+                   help="the machine's pose tolerance (orientation, position): is the "
+                   "calibration's predicted pose error (95 %%) within it?")  # fmt: skip
     p.add_argument("--output-dir", required=True, help="directory to write the files into")
     p.set_defaults(run=cmd_export)
 

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 
+from ..calibration.tolerance import check_tolerance, measured_fit
 from ..calibration.verification import Verification, verify
 from ..campaign.io.csv_files import measurement_kind, read_partial
 from ..campaign.io.json_files import load_distance_setup, load_geometry, load_instrument
@@ -27,6 +28,11 @@ from .common import (
 
 def cmd_verify(args) -> int:
     clock = _Clock()
+    if args.tolerance is not None:
+        try:
+            check_tolerance(args.tolerance)
+        except ValueError as e:
+            raise InputError(str(e)) from None
     inputs = [args.geometry] + _data_inputs(args) + [
         p for p in (args.distance_setup, args.nominal) if p]  # fmt: skip
     out = _output_file(args.output, inputs) if args.output else None
@@ -57,6 +63,10 @@ def cmd_verify(args) -> int:
         report["pose_fit"] = _fit_dict(campaign)
     print(f"verified {args.geometry} on {ver.valid.sum()} of {len(rows)} configurations of "
           f"{args.measurements}")  # fmt: skip
+    if args.tolerance is not None:
+        fit = measured_fit(ver, args.tolerance)
+        report["fit_for_purpose"] = fit
+        print(f"  {fit['text']}")
     _print_verification(ver, rows, "  ")
     if nominal is not None:
         print(f"nominal {args.nominal} on {ver.nominal.valid.sum()} of {len(rows)} "
@@ -70,7 +80,8 @@ def cmd_verify(args) -> int:
         print(f"wrote {out}")
     clock.lap("write the results")
     if report_dir is not None:
-        _write_report(args, ver, report_dir, clock.stages, rows=rows, notes=[frame_text])
+        _write_report(args, ver, report_dir, clock.stages, rows=rows, notes=[frame_text],
+                      tolerance=args.tolerance)  # fmt: skip
     return 0
 
 

@@ -4,8 +4,11 @@
 - `rotations`: SO(3) helpers.
 - `kinematics`: inverse kinematics, forward kinematics (problem 1, Newton), the implicit FK
   for gradients, and accuracy compensation (problems 2 and 4).
+- `compensation`: the leg commands for desired poses on a machine, checked (`leg_commands`).
 """
 
+from .compensation import LegCommands as LegCommands
+from .compensation import leg_commands as leg_commands
 from .geometry import Geometry as Geometry
 from .geometry import perturb_geometry as perturb_geometry
 from .geometry import table1_leg1 as table1_leg1

@@ -117,7 +117,8 @@ def matrix_to_abc(rotation: Array) -> Array:
     b = xp.arctan2(-r[..., 2, 0], xp.hypot(r[..., 0, 0], r[..., 1, 0]))
     locked = xp.hypot(r[..., 0, 0], r[..., 1, 0]) < 1e-12
     a = xp.where(locked, 0.0, xp.arctan2(r[..., 2, 1], r[..., 2, 2]))
-    c = xp.where(locked, xp.arctan2(-r[..., 0, 1], r[..., 1, 1]), xp.arctan2(r[..., 1, 0], r[..., 0, 0]))
+    c = xp.where(locked, xp.arctan2(-r[..., 0, 1], r[..., 1, 1]),
+                 xp.arctan2(r[..., 1, 0], r[..., 0, 0]))  # fmt: skip
     return xp.degrees(xp.stack([a, b, c], axis=-1))
 
 

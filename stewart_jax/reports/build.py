@@ -69,6 +69,7 @@ def report(
     notes: list | None = None,
     std_limits: dict | None = None,
     relative_std_limit: float = RELATIVE_STD_LIMIT,
+    tolerance: tuple[float, float] | None = None,
     progress: bool = False,
 ) -> Report:
     """A report of a calibration or a verification: summary and verdict lines, per-leg
@@ -97,6 +98,9 @@ def report(
         relative_std_limit: flag a parameter whose std is above this fraction of its scale
             (the base or plate radius for a joint coordinate, the mean leg length for an
             offset, 1 for a reading scale).
+        tolerance: `(rotation rad, position m)`: the verdict opens with whether the pose
+            error (a calibration's predicted, a verification's measured; 95 %) is within it,
+            and the parameter warnings follow it (`calibration.tolerance`), grouped below.
         progress: show a progress bar over the figures.
     Returns:
         `Report` with the data, the figures and the HTML.
@@ -114,7 +118,7 @@ def report(
     if directory is not None:
         directory = check_output_directory(directory)
     if isinstance(result, Verification):
-        data = verification_content(result, rows=rows)
+        data = verification_content(result, rows=rows, tolerance=tolerance)
         page = verification_page
         default_title = f"Verification report: {data['summary']['rows']} rows"
     elif isinstance(result, Calibration | OutputErrorCalibration):
@@ -122,7 +126,7 @@ def report(
             raise ValueError("report: a calibration report needs the measurements it was "
                              "fitted to (measurements=...)")  # fmt: skip
         data = calibration_content(result, measurements, nominal=nominal, rows=rows,
-                                   std_limits=std_limits,
+                                   std_limits=std_limits, tolerance=tolerance,
                                    relative_std_limit=relative_std_limit)  # fmt: skip
         page = calibration_page
         s = data["summary"]

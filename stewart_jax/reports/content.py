@@ -16,6 +16,7 @@ from ..calibration.kernel import LIFT_CONDITION_LIMIT, POORLY_DETERMINED_STD
 from ..calibration.outliers import robust_std
 from ..calibration.output_error.front import OutputErrorCalibration
 from ..calibration.results import Calibration
+from ..calibration.tolerance import assess, fit_for_purpose, measured_fit
 from ..calibration.uncertainty import pose_error_rms
 from ..calibration.verification import Verification
 from ..campaign.measurement import Measurements
@@ -321,8 +322,12 @@ def _outlier_lines(cal, rows, rows_used):
     return lines
 
 
-def _verdicts(cal, legs, rows, rows_used):
+def _verdicts(cal, legs, rows, rows_used, fit=None):
     out = [{"level": "problem", "text": p} for p in cal.problems()]
+    if fit is not None:  # the answer first; the parameter warnings, grouped, below it
+        out.append({"level": fit["level"], "text": fit["text"], "fit_for_purpose": fit["fit"]})
+        if fit["parameters_line"]:
+            out.append({"level": "warning", "text": fit["parameters_line"]})
     cond = (np.asarray(cal.diagnostics.condition_number) if isinstance(cal, Calibration)
             else None)  # fmt: skip
     covered = set()
@@ -331,6 +336,8 @@ def _verdicts(cal, legs, rows, rows_used):
         names = [leg_parameter_name(u["leg"], k) for k in u["parameters"]]
         covered |= set(names)
         c = f"; condition number {cond[u['leg'] - 1]:.2g}" if cond is not None else ""
+        if fit is not None and u["severity"] != "undetermined":
+            continue  # judged by the tolerance above
         if u["severity"] == "undetermined":
             out.append({"level": "problem", "leg": u["leg"],
                         "text": f"leg {u['leg']}: the data cannot determine: {', '.join(names)}"
@@ -346,7 +353,7 @@ def _verdicts(cal, legs, rows, rows_used):
         for u in cal.poorly_determined:
             out.append({"level": "warning", "text": "poorly determined (singular value ratio "
                         f"{u['ratio']:.2g}): " + ", ".join(u["parameters"])})  # fmt: skip
-    for leg in legs:
+    for leg in legs if fit is None else ():
         flagged = [p for p in leg["parameters"] if p["flagged"] and p["name"] not in covered]
         if flagged:
             out.append({"level": "warning", "leg": leg["leg"], "text": f"leg {leg['leg']}: "
@@ -380,17 +387,35 @@ def _verdicts(cal, legs, rows, rows_used):
     return out
 
 
+def _fit_verdict(cal, measurements, tolerance):
+    """The tolerance's verdict on a calibration (see `calibration.tolerance`), or None."""
+    if tolerance is None:
+        return None
+    if isinstance(cal, Calibration):
+        g = cal.geometry
+        strut = np.asarray(measurements.commands) * (1 + np.asarray(g.scale)) + np.asarray(
+            g.offsets)  # fmt: skip
+        return assess(cal, tolerance, float(np.mean(strut)))
+    return fit_for_purpose(cal.predicted.get("p95"), None, tolerance,
+                           "predicted position error over the measured workspace") | {
+        "parameters_line": None}  # fmt: skip
+
+
 def calibration_content(
     cal, measurements, *, nominal=None, rows=None, std_limits=None,
-    relative_std_limit=RELATIVE_STD_LIMIT, map_points=MAP_POINTS,
+    relative_std_limit=RELATIVE_STD_LIMIT, map_points=MAP_POINTS, tolerance=None,
 ) -> dict:  # fmt: skip
-    """The report data of a `Calibration` or `OutputErrorCalibration`."""
+    """The report data of a `Calibration` or `OutputErrorCalibration`; with `tolerance`, the
+    verdict opens with the fit-for-purpose line and the parameter limits follow it."""
     n_rows = len(np.asarray(measurements.commands))
     rows, row_label = _rows_of(rows, n_rows)
     if np.asarray(cal.residuals_m).shape[0] != n_rows:
         raise ValueError(f"report: {n_rows} measurements for a calibration of "
                          f"{np.asarray(cal.residuals_m).shape[0]} rows")  # fmt: skip
-    std_limits = dict(POORLY_DETERMINED_STD if std_limits is None else std_limits)
+    fit = _fit_verdict(cal, measurements, tolerance)
+    if std_limits is None:
+        std_limits = fit["std_limits"] if fit and "std_limits" in fit else POORLY_DETERMINED_STD
+    std_limits = dict(std_limits)
     std_limits["1"] = std_limits.pop("s")
     used = np.ones(n_rows, bool)
     used[list(cal.rejected)] = False
@@ -451,7 +476,7 @@ def calibration_content(
         "kind": "calibration",
         "stewart_jax_version": __version__,
         "summary": summary,
-        "verdicts": _verdicts(cal, legs, rows, used),
+        "verdicts": _verdicts(cal, legs, rows, used, fit),
         "legs": legs,
         "instrument_parameters": instrument,
         "correlation_limit": CORRELATION_LIMIT,
@@ -475,8 +500,9 @@ def calibration_content(
 # --- verification ---------------------------------------------------------------------------
 
 
-def verification_content(ver: Verification, *, rows=None) -> dict:
-    """The report data of a `Verification`."""
+def verification_content(ver: Verification, *, rows=None, tolerance=None) -> dict:
+    """The report data of a `Verification`; with `tolerance`, the verdict opens with whether
+    the measured error is within it."""
     n = len(ver.error_m)
     rows, row_label = _rows_of(rows, n)
     stats = ver.stats()
@@ -491,6 +517,10 @@ def verification_content(ver: Verification, *, rows=None) -> dict:
         "nominal": None,
     }
     verdicts = []
+    if tolerance is not None:
+        fit = measured_fit(ver, tolerance)
+        summary["fit_for_purpose"] = fit
+        verdicts.append({"level": fit["level"], "text": fit["text"], "fit_for_purpose": fit["fit"]})
     if ver.nominal is not None:
         nstats = ver.nominal.stats()
         summary["nominal"] = {"reached": int(ver.nominal.valid.sum()), **nstats}

@@ -39,7 +39,8 @@ _SETP = re.compile(r"^(\s*setp\s+genhexkins\.(base|platform)\.([0-5])\.([xyz])\s
 
 
 def _g(v) -> str:
-    return f"{float(v):.17g}"
+    """The shortest text that reads back as the same float64 (Python's repr)."""
+    return repr(float(v))
 
 
 def joint_values(geometry: Geometry, units: str) -> dict:
@@ -116,7 +117,8 @@ def read_linuxcnc_ini(path: str | Path) -> dict:
     for _, section, key, value in entries:
         candidate = path.parent / value
         if (section, key) == ("HAL", "HALFILE") and candidate.is_file():
-            if any(_SETP.match(line) for line in candidate.read_text(errors="replace").splitlines()):
+            lines = candidate.read_text(errors="replace").splitlines()
+            if any(_SETP.match(line) for line in lines):
                 hal = candidate
     return {"path": path, "text": text, "units": LINUXCNC_UNITS[units],
             "home_pose": home_pose, "joints": joints, "hal": hal}  # fmt: skip
@@ -201,7 +203,7 @@ def linuxcnc_ini_fragment(settings: list[dict], units: str, header: str, ini_nam
             lines += ["# a position scale (SCALE, INPUT_SCALE, ...) = its value before / "
                       f"(1 + s) = before / {_g(1 + s)}"]  # fmt: skip
         if "home" in entry:
-            lines += [f"# HOME = the strut length at [TRAJ] HOME under this geometry",
+            lines += ["# HOME = the strut length at [TRAJ] HOME under this geometry",
                       f"HOME = {_g(entry['home'])}"]  # fmt: skip
     return "\n".join(lines) + "\n"
 
@@ -224,6 +226,7 @@ def linuxcnc_apply_text(files: list[str], machine: dict | None, units: str) -> s
     config = machine["path"].parent if machine else "your LinuxCNC configuration directory"
     hal = machine["hal"].name if machine and machine["hal"] else "kinematics.hal"
     ini = machine["path"].name if machine else "your machine's INI"
+    merged = f" The export's copy of {ini} has them merged." if machine else ""
     return f"""A calibration for LinuxCNC's genhexkins, in {units} (files: {", ".join(files)}).
 
 Apply, with LinuxCNC stopped:
@@ -231,7 +234,7 @@ Apply, with LinuxCNC stopped:
 2. Copy kinematics.hal over {hal}: it sets genhexkins.base.N.x|y|z and
    genhexkins.platform.N.x|y|z (N = 0..5 for legs 1..6) to the identified joint centres.
 3. Merge calibration.ini into {ini}: each [JOINT_N]'s HOME_OFFSET, HOME and position scales,
-   the arithmetic beside each value.{" The export's copy of " + ini + " has them merged." if machine else ""}
+   the arithmetic beside each value.{merged}
 4. Start LinuxCNC, home, and check: verify the calibration on new poses (measure, then
    `stewart-jax verify --geometry calibrated.json --measurements new.csv`); a pose you command
    should be where the instrument measures it, to the calibration's predicted error.

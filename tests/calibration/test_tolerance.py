@@ -1,0 +1,75 @@
+"""Fit for the machine: the tolerance's verdict on `calibrate`, `verify` and the report, and
+parameter warnings that follow the tolerance, grouped below the answer."""
+
+import json
+
+import numpy as np
+import pytest
+
+import stewart_jax as sj
+from stewart_jax.calibration.tolerance import fit_for_purpose, tolerance_std_limits
+from stewart_jax.cli import main
+
+
+def test_fit_for_purpose_compares_both_parts():
+    ok = fit_for_purpose(1e-4, 2e-4, (3e-4, 2e-4), "predicted pose error")
+    assert ok["fit"] and ok["level"] == "ok" and ok["text"].startswith("FIT for purpose")
+    assert not fit_for_purpose(1e-4, 4e-4, (3e-4, 2e-4), "x")["fit"]  # orientation too large
+    assert not fit_for_purpose(3e-4, 1e-4, (3e-4, 2e-4), "x")["fit"]  # position too large
+    assert fit_for_purpose(1e-4, None, (3e-4, 2e-4), "x")["fit"]  # no orientation: position
+    assert fit_for_purpose(None, None, (3e-4, 2e-4), "x")["fit"] is None
+    assert tolerance_std_limits((1e-3, 2e-3), 1.0) == {"m": 1e-3, "s": 1e-3}
+    with pytest.raises(ValueError, match="--tolerance"):
+        fit_for_purpose(1e-4, 1e-4, (0.0, 1e-3), "x")
+
+
+@pytest.fixture(scope="module")
+def example(tmp_path_factory):
+    d = tmp_path_factory.mktemp("example")
+    assert main(["example", "--output-dir", str(d)]) == 0
+    return d
+
+
+def test_calibrate_and_verify_with_a_tolerance(example, tmp_path, capsys):
+    capsys.readouterr()
+    out = tmp_path / "cal.json"
+    assert main(["calibrate", "--nominal", str(example / "nominal.json"), "--measurements",
+                 str(example / "measurements.csv"), "--tolerance", "2e-4", "1e-4", "--output",
+                 str(out)]) == 0  # fmt: skip
+    text = capsys.readouterr().out.splitlines()
+    assert text[1].startswith("NOT fit for purpose: predicted pose error")  # right below the method
+    doc = json.loads(out.read_text())["diagnostics"]
+    fit = doc["fit_for_purpose"]
+    p = doc["predicted_pose_error_at_measured_commands"]
+    assert fit["fit"] is False and fit["position_p95_m"] == p["pos_err_p95_m"]
+    assert fit["std_limits"]["m"] == 5e-5 and fit["loose_parameters"]
+    grouped = [w for w in doc["warnings"] if "less well determined than the tolerance" in w]
+    assert len(grouped) == 1 and not any("poorly determined" in w for w in doc["warnings"])
+    assert main(["calibrate", "--nominal", str(example / "nominal.json"), "--measurements",
+                 str(example / "measurements.csv"), "--tolerance", "1e-2", "1e-2", "--output",
+                 str(tmp_path / "loose.json")]) == 0  # fmt: skip
+    doc = json.loads((tmp_path / "loose.json").read_text())["diagnostics"]
+    assert doc["fit_for_purpose"]["fit"] is True
+    assert doc["fit_for_purpose"]["loose_parameters"] == []
+    capsys.readouterr()
+    assert main(["verify", "--geometry", str(out), "--measurements",
+                 str(example / "holdout.csv"), "--tolerance", "1e-2", "1e-2", "--output",
+                 str(tmp_path / "ver.json")]) == 0  # fmt: skip
+    assert "FIT for purpose: measured plate position error" in capsys.readouterr().out
+    ver = json.loads((tmp_path / "ver.json").read_text())
+    assert ver["fit_for_purpose"]["fit"] is True
+    assert main(["verify", "--geometry", str(out), "--measurements",
+                 str(example / "holdout.csv"), "--tolerance", "-1", "1e-2"]) == 2
+
+
+def test_the_report_opens_with_the_answer(example):
+    nominal = sj.load_geometry(example / "nominal.json")
+    m = sj.load_measurements(example / "measurements.csv", require_groups=False)
+    cal = sj.calibrate(nominal, m)
+    plain = sj.report(cal, measurements=m).data["verdicts"]
+    judged = sj.report(cal, measurements=m, tolerance=(2e-4, 1e-4)).data["verdicts"]
+    assert "fit for purpose" in judged[0]["text"] and judged[0]["fit_for_purpose"] is False
+    assert "less well determined than the tolerance" in judged[1]["text"]
+    assert not any("poorly determined" in v["text"] for v in judged)
+    assert not any("fit for purpose" in v["text"] for v in plain)
+    assert np.isfinite(cal.predicted["pos_err_p95_m"])

@@ -1,0 +1,62 @@
+"""Problem 4 on a machine: `leg_commands` against an independent numpy computation, and the
+controller angle convention (X Y Z A B C) against scipy's extrinsic x-y-z Euler angles."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import stewart_jax as sj
+from stewart_jax.model.rotations import abc_to_matrix, matrix_to_abc
+
+
+def test_abc_is_extrinsic_xyz_and_round_trips():
+    rng = np.random.default_rng(0)
+    abc = rng.uniform([-170, -89, -170], [170, 89, 170], size=(50, 3))
+    ours = abc_to_matrix(abc)
+    # scipy's lowercase "xyz": about the fixed x, then y, then z axes: R = Rz(C) Ry(B) Rx(A)
+    np.testing.assert_allclose(ours, Rotation.from_euler("xyz", abc, degrees=True).as_matrix(),
+                               atol=1e-15)  # fmt: skip
+    np.testing.assert_allclose(matrix_to_abc(ours), abc, atol=1e-9)
+    np.testing.assert_allclose(abc_to_matrix(abc[3]), ours[3], atol=0)  # one pose, numpy
+    # gimbal lock: B = +-90 deg; the matrix still round-trips
+    for b in (90.0, -90.0):
+        locked = abc_to_matrix(np.array([20.0, b, -35.0]))
+        np.testing.assert_allclose(abc_to_matrix(matrix_to_abc(locked)), locked, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def machine():
+    g = sj.zhuang_roth_1993()
+    rng = np.random.default_rng(1)
+    return sj.Geometry(g.base + rng.uniform(-0.02, 0.02, (6, 3)),
+                       g.plate + rng.uniform(-0.02, 0.02, (6, 3)),
+                       rng.uniform(-0.01, 0.01, 6), rng.uniform(-2e-3, 2e-3, 6))  # fmt: skip
+
+
+def test_leg_commands_match_numpy(machine):
+    rng = np.random.default_rng(2)
+    abc = rng.uniform(-8, 8, size=(40, 3))
+    rotation = abc_to_matrix(abc)
+    translation = np.array([0.0, 0.0, 1.0]) + rng.uniform(-0.05, 0.05, size=(40, 3))
+    c = sj.leg_commands(machine, rotation, translation)
+    base, plate = np.asarray(machine.base), np.asarray(machine.plate)
+    struts = np.linalg.norm(base[None] - np.einsum("nij,kj->nki", rotation, plate)
+                            - translation[:, None], axis=-1)  # fmt: skip
+    readings = (struts - np.asarray(machine.offsets)) / (1 + np.asarray(machine.scale))
+    np.testing.assert_allclose(c.struts, struts, atol=1e-14)
+    np.testing.assert_allclose(c.readings, readings, atol=1e-14)
+    assert bool(np.all(c.ok)) and bool(np.all(c.in_stroke)) and bool(np.all(c.in_mode))
+    assert float(np.max(c.round_trip_m)) < 1e-12 and float(np.max(c.round_trip_rad)) < 1e-12
+    # the commands are those of problem 4 (compensate) exactly
+    np.testing.assert_array_equal(c.readings, sj.compensate(machine, rotation, translation))
+
+
+def test_leg_commands_flag_stroke_mode_and_round_trip(machine):
+    rotation = abc_to_matrix(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [60.0, 0.0, 0.0]]))
+    translation = np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    c = sj.leg_commands(machine, rotation, translation, (1.05, 1.2))
+    readings = np.asarray(c.readings)
+    np.testing.assert_array_equal(np.asarray(c.in_stroke), (readings >= 1.05) & (readings <= 1.2))
+    assert np.asarray(c.in_stroke)[0].all() and not np.asarray(c.in_stroke)[1].all()
+    assert list(np.asarray(c.in_mode)) == [True, True, False]  # 60 degrees of tilt: not the mode
+    assert list(np.asarray(c.ok)) == [True, False, False]
