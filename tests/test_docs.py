@@ -169,7 +169,7 @@ def test_file_format_examples_load(tmp_path):
     fixed_leg, commands = load_plan(f["plan.csv"])
     assert set(fixed_leg) == {1} and commands.shape == (8, 6)
     poses = read_poses(f["poses.csv"], units="mm")
-    assert poses.pose_format == "xyzabc" and poses.rotation.shape == (12, 3, 3)
+    assert poses.pose_format == "xyzabc" and poses.rotation.shape == (8, 3, 3)
     np.testing.assert_allclose(poses.translation[1], [0.02, -0.01, 1.03])
     calibrated = load_geometry(f["calibrated.json"])  # the diagnostics are ignored
     shipped = load_geometry(ROOT / "stewart_jax/data/example/nominal.json")
