@@ -23,8 +23,8 @@ from stewart_jax.campaign.io.json_files import (
     load_targets,
     load_transform,
 )
-from stewart_jax.campaign.io.poses import read_poses
 from stewart_jax.campaign.io.plans import load_plan
+from stewart_jax.campaign.io.poses import read_poses
 from stewart_jax.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -18,7 +18,7 @@ from ..measurement import (
     PointMeasurements,
 )
 from ..tracker import apply_transform, fit_poses
-from .parsing import QUATERNION_NORM_TOLERANCE, InputError, _csv_rows, _read_table, _units_scale
+from .parsing import InputError, _csv_rows, _read_table, _unit_quaternions, _units_scale
 from .writing import atomic_write_text
 
 MEASUREMENT_COLUMNS = (
@@ -112,15 +112,7 @@ def read_campaign(
     _check_groups(path, row_numbers, fixed, commands)
     fit_rms, rejected = None, ()
     if targets is None:
-        for r, row in enumerate(row_numbers):
-            norm = float(np.linalg.norm(values[r, 10:14]))
-            if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-                raise InputError(
-                    f"{path}: row {row}, columns qw,qx,qy,qz: quaternion norm {norm:.9g} is "
-                    f"not 1 (tolerance {QUATERNION_NORM_TOLERANCE:g})"
-                )
-        quats = values[:, 10:14] / np.linalg.norm(values[:, 10:14], axis=1, keepdims=True)
-        rotation = quaternion_to_matrix(quats)
+        rotation = quaternion_to_matrix(_unit_quaternions(path, row_numbers, values[:, 10:14]))
         translation = values[:, 7:10] * scale
     else:
         points = values[:, 7:].reshape(len(values), len(targets), 3) * scale

@@ -189,3 +189,16 @@ def _read_table(
                 "not a leg number 1-6 (or 0 for a free configuration)"
             )
     return np.array([n for n, _ in data]), values
+
+
+def _unit_quaternions(path, row_numbers, q: np.ndarray) -> np.ndarray:
+    """Quaternions `(n, 4)` of a CSV's rows (`qw,qx,qy,qz`), each checked to have norm 1
+    within `QUATERNION_NORM_TOLERANCE` (the row named otherwise), then normalised."""
+    norms = np.linalg.norm(q, axis=1)
+    for row, norm in zip(row_numbers, norms):
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise InputError(
+                f"{path}: row {row}, columns qw,qx,qy,qz: quaternion norm {norm:.9g} is "
+                f"not 1 (tolerance {QUATERNION_NORM_TOLERANCE:g})"
+            )
+    return q / norms[:, None]

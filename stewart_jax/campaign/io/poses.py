@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ...model.rotations import abc_to_matrix, quaternion_to_matrix
-from .parsing import QUATERNION_NORM_TOLERANCE, InputError, _csv_rows, _read_table
+from .parsing import InputError, _csv_rows, _read_table, _unit_quaternions
 from .writing import atomic_write_text
 
 POSE_FORMATS = ("auto", "quaternion", "xyzabc")
@@ -75,14 +75,7 @@ def read_poses(path: str | os.PathLike, *, units: str = "m", pose_format: str = 
     rows, values = _read_table(path, columns, numbered)
     translation = values[:, :3] * scale
     if pose_format == "quaternion":
-        for r, row in enumerate(rows):
-            norm = float(np.linalg.norm(values[r, 3:7]))
-            if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-                raise InputError(
-                    f"{path}: row {row}, columns qw,qx,qy,qz: quaternion norm {norm:.9g} is "
-                    f"not 1 (tolerance {QUATERNION_NORM_TOLERANCE:g})"
-                )
-        rotation = quaternion_to_matrix(values[:, 3:7])
+        rotation = quaternion_to_matrix(_unit_quaternions(path, rows, values[:, 3:7]))
     else:
         rotation = abc_to_matrix(values[:, 3:6])
     return DesiredPoses(rotation, translation, rows, pose_format)
