@@ -41,7 +41,8 @@ def test_wheel_installs_and_runs_in_a_fresh_venv(tmp_path):
         names = set(z.namelist())
         metadata = z.read(f"stewart_jax-{version}.dist-info/METADATA").decode()
         entry_points = z.read(f"stewart_jax-{version}.dist-info/entry_points.txt").decode()
-    for name in ("stewart_jax/cli.py", "stewart_jax/reports/page.py",
+    for name in ("stewart_jax/cli/parser.py", "stewart_jax/reports/page.py",
+                 "stewart_jax/calibration/output_error/front.py",
                  "stewart_jax/data/example/measurements.csv",
                  "stewart_jax/data/example/nominal.json", f"stewart_jax-{version}.dist-info/"
                  "licenses/LICENSE"):  # fmt: skip
