@@ -116,6 +116,8 @@ def _run_linuxcnc(config: Path, job: dict, timeout_s: float = 300) -> dict:
 @pytest.fixture(scope="module")
 def machine(tmp_path_factory):
     work = tmp_path_factory.mktemp("linuxcnc")
+    assert HEXAPOD_SIM.is_dir(), (f"{HEXAPOD_SIM}: LinuxCNC's example is missing; install "
+                                  "Debian's linuxcnc-uspace (the README's test command does)")
     nominal = _example_geometry()
     truth = sj.perturb_geometry(jax.random.PRNGKey(7), nominal, 0.4 * INCH, 0.2 * INCH)
     truth = sj.Geometry(truth.base, truth.plate, truth.offsets,

@@ -24,6 +24,8 @@ def _rows(path):
 @pytest.fixture(scope="module")
 def machine(tmp_path_factory):
     d = tmp_path_factory.mktemp("machine")
+    assert HEXAPOD_SIM.is_dir(), (f"{HEXAPOD_SIM}: LinuxCNC's example is missing; install "
+                                  "Debian's linuxcnc-uspace (the README's test command does)")
     g = sj.zhuang_roth_1993()
     rng = np.random.default_rng(3)
     geometry = sj.Geometry(g.base + rng.uniform(-0.01, 0.01, (6, 3)), g.plate,
