@@ -13,6 +13,9 @@ millimetre standard deviations, and the warnings come grouped, after the answer.
 
 import numpy as np
 
+from ..model.geometry import actual_lengths
+from .results import Calibration
+
 PARAMETER_SHARE = 0.5  # a parameter's std may use up this share of the position tolerance
 
 
@@ -79,13 +82,19 @@ def grouped_line(loose, limits) -> str:
             f"{limits['m']:.3g} m, scales {limits['s']:.3g}): {legs}")  # fmt: skip
 
 
-def assess(cal, tolerance, mean_leg_length_m: float) -> dict:
-    """A `Calibration` against `tolerance`: the verdict on its predicted pose error
-    (`cal.predicted`, over the measured commands used) and the parameters less well
-    determined than the tolerance asks, as one line (`"parameters_line"`, None if none)."""
+def assess(cal, tolerance, commands) -> dict:
+    """A calibration against `tolerance`: the verdict on its predicted pose error (over the
+    measured `commands (n, 6)`, readings in metres) and, for a `Calibration`, the parameters
+    less well determined than the tolerance asks, as one line (`"parameters_line"`, None if
+    none). An `OutputErrorCalibration`'s predicted error is of positions only."""
+    if not isinstance(cal, Calibration):
+        return fit_for_purpose(cal.predicted.get("p95"), None, tolerance,
+                               "predicted position error over the measured workspace") | {
+            "parameters_line": None}  # fmt: skip
     p = cal.predicted or {}
     verdict = fit_for_purpose(p.get("pos_err_p95_m"), p.get("rot_err_p95_rad"), tolerance,
                               "predicted pose error over the measured workspace")  # fmt: skip
+    mean_leg_length_m = float(np.mean(actual_lengths(cal.geometry, np.asarray(commands))))
     limits = tolerance_std_limits(tolerance, mean_leg_length_m)
     loose = loose_parameters(cal.parameter_names, cal.std, limits)
     return verdict | {

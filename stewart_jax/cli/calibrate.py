@@ -9,13 +9,14 @@ from ..calibration.comparison import compare_models
 from ..calibration.front import calibrate
 from ..calibration.kernel import LIFT_CONDITION_LIMIT
 from ..calibration.results import Calibration
-from ..calibration.tolerance import assess, check_tolerance
+from ..calibration.tolerance import assess
 from ..campaign.frames import frame_line, to_base
 from ..campaign.io.csv_files import measurement_kind
 from ..campaign.io.json_files import load_geometry, save_geometry
 from ..campaign.io.parsing import InputError
 from .common import (
     _calibration_frame,
+    _check_tolerance,
     _Clock,
     _data_inputs,
     _finite,
@@ -211,11 +212,7 @@ def _check_calibrate_arguments(args) -> None:
         raise InputError(
             f"--outlier-threshold: must be a positive number, got {args.outlier_threshold}"
         )
-    if args.tolerance is not None:
-        try:
-            check_tolerance(args.tolerance)
-        except ValueError as e:
-            raise InputError(str(e)) from None
+    _check_tolerance(args)
     if args.folds and args.folds < 2:
         raise InputError(f"--folds: must be 0 (none) or at least 2, got {args.folds}")
     if args.method != "output-error":
@@ -278,11 +275,7 @@ def cmd_calibrate(args) -> int:
     g = cal.geometry
     if not all(np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves(g)):
         raise InputError(f"{args.measurements}: identification produced non-finite values")
-    fit = None
-    if args.tolerance is not None:
-        strut = np.asarray(measurements.commands) * (1 + np.asarray(g.scale)) + np.asarray(
-            g.offsets)  # fmt: skip
-        fit = assess(cal, args.tolerance, float(np.mean(strut)))
+    fit = None if args.tolerance is None else assess(cal, args.tolerance, measurements.commands)
     diagnostics = _diagnostics_dict(cal, campaign.rows, fit)
     clock.lap("predicted pose error, diagnostics")
     if campaign.fit_rms_m is not None:

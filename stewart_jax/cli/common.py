@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..calibration.tolerance import check_tolerance
 from ..campaign.io.csv_files import read_campaign
 from ..campaign.io.json_files import load_instrument, load_targets, load_transform
 from ..campaign.io.parsing import InputError
@@ -33,6 +34,15 @@ def _output_dir(path: str, files: list[str], inputs: list[str]) -> Path:
             if Path(src).resolve() == (out / name).resolve():
                 raise InputError(f"{out / name}: output would overwrite the input {src}")
     return out
+
+
+def _check_tolerance(args) -> None:
+    """`--tolerance`, where the verb has it, two positive finite numbers (else InputError)."""
+    if getattr(args, "tolerance", None) is not None:
+        try:
+            check_tolerance(args.tolerance)
+        except ValueError as e:
+            raise InputError(str(e)) from None
 
 
 def _report_dir(args, kind: str, inputs: list[str]) -> Path | None:

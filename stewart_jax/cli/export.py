@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from .._version import __version__
-from ..calibration.tolerance import check_tolerance, fit_for_purpose
+from ..calibration.tolerance import fit_for_purpose
 from ..campaign.io.controllers import (
     joint_settings,
     joints_csv,
@@ -20,7 +20,7 @@ from ..campaign.io.controllers import (
 from ..campaign.io.json_files import load_geometry
 from ..campaign.io.parsing import InputError, _read_text
 from ..campaign.io.writing import atomic_write_text
-from .common import _output_dir
+from .common import _check_tolerance, _output_dir
 
 
 def _files(args, geometry, machine, units) -> dict[str, str]:
@@ -45,10 +45,7 @@ def _fit(args) -> dict | None:
     """The tolerance's verdict on the calibration's predicted pose error (its JSON's)."""
     if args.tolerance is None:
         return None
-    try:
-        check_tolerance(args.tolerance)
-    except ValueError as e:
-        raise InputError(str(e)) from None
+    _check_tolerance(args)
     doc = json.loads(_read_text(Path(args.geometry)))
     p = (doc.get("diagnostics") or {}).get("predicted_pose_error_at_measured_commands") or {}
     return fit_for_purpose(p.get("pos_err_p95_m"), p.get("rot_err_p95_rad"), args.tolerance,

@@ -6,7 +6,7 @@ import numpy as np
 
 from .._version import __version__
 from ..calibration.front import calibrate
-from ..calibration.tolerance import fit_for_purpose
+from ..calibration.tolerance import assess
 from ..campaign.frames import frame_line, to_base
 from ..campaign.io.csv_files import measurement_kind, read_campaign, read_partial
 from ..campaign.io.json_files import load_distance_setup, load_targets, save_geometry
@@ -78,9 +78,8 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
     diagnostics = _output_error_dict(cal, rows)
     fit = None
     if args.tolerance is not None:  # the predicted error is of positions only
-        fit = fit_for_purpose(cal.predicted.get("p95"), None, args.tolerance,
-                              "predicted position error over the measured workspace")
-        diagnostics["fit_for_purpose"] = fit
+        fit = assess(cal, args.tolerance, measurements.commands)
+        diagnostics["fit_for_purpose"] = {k: v for k, v in fit.items() if k != "parameters_line"}
     save_geometry(cal.geometry, out, diagnostics=diagnostics, leg_scale=cal.leg_scale,
                   extra=extra)  # fmt: skip
     clock.lap("write the geometry")

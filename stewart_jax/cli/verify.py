@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from ..calibration.tolerance import check_tolerance, measured_fit
+from ..calibration.tolerance import measured_fit
 from ..calibration.verification import Verification, verify
 from ..campaign.io.csv_files import measurement_kind, read_partial
 from ..campaign.io.json_files import load_distance_setup, load_geometry, load_instrument
@@ -13,6 +13,7 @@ from ..campaign.io.writing import atomic_write_text
 from ..campaign.measurement import DistanceSetup
 from .common import (
     KIND_TEXT,
+    _check_tolerance,
     _Clock,
     _data_inputs,
     _finite,
@@ -28,11 +29,7 @@ from .common import (
 
 def cmd_verify(args) -> int:
     clock = _Clock()
-    if args.tolerance is not None:
-        try:
-            check_tolerance(args.tolerance)
-        except ValueError as e:
-            raise InputError(str(e)) from None
+    _check_tolerance(args)
     inputs = [args.geometry] + _data_inputs(args) + [
         p for p in (args.distance_setup, args.nominal) if p]  # fmt: skip
     out = _output_file(args.output, inputs) if args.output else None

@@ -18,14 +18,8 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..numerics.batching import vmap_leading
-from .geometry import Geometry, as_float64
-from .kinematics import (
-    WorkingMode,
-    _leg_vectors,
-    forward_kinematics,
-    in_working_mode,
-    inverse_kinematics,
-)
+from .geometry import Geometry, as_float64, readings_of
+from .kinematics import WorkingMode, _leg_vectors, forward_kinematics, in_working_mode
 from .rotations import rotation_angle
 
 
@@ -69,12 +63,15 @@ class LegCommands:
 ROUND_TRIP_TOLERANCE = 1e-9  # metres and radians: FK of the commands returns the pose
 
 
-def _checks(geometry, rotation, translation, readings, fk_rotation, fk_translation, mode):
-    struts = jnp.linalg.norm(_leg_vectors(geometry, rotation, translation), axis=-1)
+def _struts(geometry, rotation, translation):
+    return jnp.linalg.norm(_leg_vectors(geometry, rotation, translation), axis=-1)
+
+
+def _checks(geometry, rotation, translation, fk_rotation, fk_translation, mode):
     in_mode = in_working_mode(geometry, rotation, translation, mode)
     error_m = jnp.linalg.norm(fk_translation - translation)
     error_rad = rotation_angle(fk_rotation @ rotation.T)
-    return struts, in_mode, error_m, error_rad
+    return in_mode, error_m, error_rad
 
 
 @functools.partial(jax.jit, static_argnames=("mode",))
@@ -108,11 +105,12 @@ def leg_commands(
     geometry = as_float64(geometry)
     rotation = jnp.asarray(rotation, jnp.float64)
     translation = jnp.asarray(translation, jnp.float64)
-    readings = inverse_kinematics(geometry, rotation, translation)
+    struts = vmap_leading(_struts, (2, 1))(geometry, rotation, translation)
+    readings = readings_of(geometry, struts)  # inverse_kinematics, from the struts
     fk = forward_kinematics(geometry, readings, mode=mode)
     checks = functools.partial(_checks, mode=mode)
-    struts, in_mode, error_m, error_rad = vmap_leading(checks, (2, 1, 1, 2, 1))(
-        geometry, rotation, translation, readings, fk.rotation, fk.translation
+    in_mode, error_m, error_rad = vmap_leading(checks, (2, 1, 2, 1))(
+        geometry, rotation, translation, fk.rotation, fk.translation
     )
     if stroke is None:
         in_stroke = jnp.ones(readings.shape, bool)

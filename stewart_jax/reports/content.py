@@ -16,7 +16,7 @@ from ..calibration.kernel import LIFT_CONDITION_LIMIT, POORLY_DETERMINED_STD
 from ..calibration.outliers import robust_std
 from ..calibration.output_error.front import OutputErrorCalibration
 from ..calibration.results import Calibration
-from ..calibration.tolerance import assess, fit_for_purpose, measured_fit
+from ..calibration.tolerance import assess, measured_fit
 from ..calibration.uncertainty import pose_error_rms
 from ..calibration.verification import Verification
 from ..campaign.measurement import Measurements
@@ -389,16 +389,7 @@ def _verdicts(cal, legs, rows, rows_used, fit=None):
 
 def _fit_verdict(cal, measurements, tolerance):
     """The tolerance's verdict on a calibration (see `calibration.tolerance`), or None."""
-    if tolerance is None:
-        return None
-    if isinstance(cal, Calibration):
-        g = cal.geometry
-        strut = np.asarray(measurements.commands) * (1 + np.asarray(g.scale)) + np.asarray(
-            g.offsets)  # fmt: skip
-        return assess(cal, tolerance, float(np.mean(strut)))
-    return fit_for_purpose(cal.predicted.get("p95"), None, tolerance,
-                           "predicted position error over the measured workspace") | {
-        "parameters_line": None}  # fmt: skip
+    return None if tolerance is None else assess(cal, tolerance, measurements.commands)
 
 
 def calibration_content(

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ...model.geometry import Geometry
+from ...model.kinematics import _leg_vectors
 from ...model.rotations import abc_to_matrix
 from .parsing import InputError, _read_text
 from .poses import LENGTH_UNITS
@@ -59,9 +60,8 @@ def strut_lengths(geometry: Geometry, pose: np.ndarray, units: str) -> np.ndarra
     """Strut lengths `(6,)` in `units` at a controller pose X Y Z A B C (`units`, degrees)."""
     per_unit = LENGTH_UNITS[units]
     rotation = abc_to_matrix(np.asarray(pose[3:], np.float64))
-    plate = np.asarray(geometry.plate, np.float64) @ rotation.T
-    v = np.asarray(geometry.base, np.float64) - plate - np.asarray(pose[:3]) * per_unit
-    return np.linalg.norm(v, axis=-1) / per_unit
+    v = _leg_vectors(geometry, rotation, np.asarray(pose[:3], np.float64) * per_unit)
+    return np.linalg.norm(np.asarray(v), axis=-1) / per_unit
 
 
 # --- a LinuxCNC machine's configuration -----------------------------------------------------

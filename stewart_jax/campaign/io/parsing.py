@@ -83,10 +83,13 @@ def _finite_constant(token: str):
     raise ValueError(token)
 
 
-def _units_scale(where, units) -> float:
-    if units not in UNITS:
-        raise InputError(f"{where}: unknown units {str(units)[:20]!r} (expected m or mm)")
-    return UNITS[units]
+def _units_scale(where, units, table=UNITS) -> float:
+    """Metres per unit of `units` in `table` (default the input files' m and mm)."""
+    if units not in table:
+        *first, last = table
+        expected = f"{', '.join(first)} or {last}"
+        raise InputError(f"{where}: unknown units {str(units)[:20]!r} (expected {expected})")
+    return table[units]
 
 
 def _load_json_object(path: Path, keys: tuple[str, ...], required: tuple[str, ...], units: str):

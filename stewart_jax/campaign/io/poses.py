@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ...model.rotations import abc_to_matrix, quaternion_to_matrix
-from .parsing import InputError, _csv_rows, _read_table, _unit_quaternions
+from .parsing import InputError, _csv_rows, _read_table, _unit_quaternions, _units_scale
 from .writing import atomic_write_text
 
 POSE_FORMATS = ("auto", "quaternion", "xyzabc")
@@ -46,9 +46,8 @@ class DesiredPoses:
 
 
 def length_scale(units: str) -> float:
-    if units not in LENGTH_UNITS:
-        raise InputError(f"--units: unknown units {str(units)[:20]!r} (expected m, mm or inch)")
-    return LENGTH_UNITS[units]
+    """Metres per unit of `units`: m, mm or inch."""
+    return _units_scale("--units", units, LENGTH_UNITS)
 
 
 def read_poses(path: str | os.PathLike, *, units: str = "m", pose_format: str = "auto"):
