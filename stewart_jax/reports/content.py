@@ -382,8 +382,9 @@ def _verdicts(cal, legs, rows, rows_used, fit=None):
         what = ("every leg converged and is well determined" if isinstance(cal, Calibration)
                 else "the fit converged and every parameter combination beyond the frame "
                 "gauge is determined")  # fmt: skip
-        out.insert(0, {"level": "ok", "text": f"{what}; no suspected outlier rows (threshold "
-                       f"{cal.outlier_threshold:g} robust std)"})  # fmt: skip
+        ok = {"level": "ok", "text": f"{what}; no suspected outlier rows (threshold "
+                      f"{cal.outlier_threshold:g} robust std)"}  # fmt: skip
+        out.insert(0 if fit is None else 1, ok)  # a tolerance's answer stays first
     return out
 
 

@@ -72,4 +72,6 @@ def test_the_report_opens_with_the_answer(example):
     assert "less well determined than the tolerance" in judged[1]["text"]
     assert not any("poorly determined" in v["text"] for v in judged)
     assert not any("fit for purpose" in v["text"] for v in plain)
+    fit = sj.report(cal, measurements=m, tolerance=(1e-2, 1e-2)).data["verdicts"]
+    assert fit[0]["text"].startswith("FIT for purpose") and fit[1]["level"] == "ok"
     assert np.isfinite(cal.predicted["pos_err_p95_m"])
