@@ -172,3 +172,19 @@ def test_export_bad_input(machine, tmp_path, capsys):
     _bad(capsys, ["export", "--geometry", g, "--tolerance", "0", "1", "--output-dir",
                   str(tmp_path / "o")], "--tolerance")  # fmt: skip
     assert not (tmp_path / "o").exists()
+
+
+def test_export_tolerance_reads_the_calibrations_predicted_error(machine, tmp_path, capsys):
+    """`export --tolerance` judges the prediction the calibration's JSON holds: the pose error
+    of the joint and per-leg methods, the position error of the output-error method."""
+    _, geometry = machine
+    cases = (("predicted_pose_error_at_measured_commands",
+              {"pos_err_p95_m": 2e-4, "rot_err_p95_rad": 9e-4}, "NOT fit for purpose"),
+             ("predicted_error_at_measured_readings", {"p95": 2e-4}, "FIT for purpose: "
+              "predicted position error"))  # fmt: skip
+    for k, (key, prediction, expected) in enumerate(cases):
+        g = tmp_path / f"cal{k}.json"
+        sj.save_geometry(geometry, g, diagnostics={key: prediction})
+        assert main(["export", "--geometry", str(g), "--format", "csv", "--tolerance", "5e-4",
+                     "1e-3", "--output-dir", str(tmp_path / f"o{k}")]) == 0  # fmt: skip
+        assert expected in capsys.readouterr().out
