@@ -145,3 +145,15 @@ def central_difference(f, x, eps=1e-6):
         d.flat[i] = eps
         cols.append((np.asarray(f(x + d)) - np.asarray(f(x - d))) / (2 * eps))
     return np.stack(cols, axis=-1)
+
+
+def in_working_mode(base, plate, R, t, max_tilt_deg=45.0, max_joint_deg=90.0):
+    """The working mode as the package defines it, in numpy: plate origin above the base
+    plane, plate normal tilted at most `max_tilt_deg`, every leg within `max_joint_deg` of
+    the base normal at its base joint and of the plate normal at its plate joint."""
+    z_plate = R[:, 2]
+    legs = (R @ plate.T).T + t - base  # base joint -> plate joint
+    legs /= np.linalg.norm(legs, axis=1, keepdims=True)
+    cos_joint = np.cos(np.radians(max_joint_deg))
+    return bool(t[2] >= 0 and z_plate[2] >= np.cos(np.radians(max_tilt_deg))
+                and np.all(legs[:, 2] >= cos_joint) and np.all(legs @ z_plate >= cos_joint))

@@ -25,7 +25,7 @@ from stewart_jax.campaign.io.json_files import (
 )
 from stewart_jax.campaign.io.plans import load_plan
 from stewart_jax.campaign.io.poses import read_poses
-from stewart_jax.cli import build_parser
+from stewart_jax.cli import build_parser, main
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -138,25 +138,35 @@ def _examples():
     return dict(re.findall(r'```\w+ title="([^"]+)"\n(.*?)\n```', text, re.S))
 
 
-def test_file_format_examples_load(tmp_path):
-    """Every example on the file-formats page is read by the loader that reads such files."""
+def test_file_format_examples_load(tmp_path, capsys):
+    """Every example on the file-formats page is read, as shown, by the loader that reads
+    such files; `verify` scores the 3-row poses, 2-row points and 2-row distances."""
     examples = _examples()
     for name, text in examples.items():
-        if name.endswith(".csv"):  # the page shows 2-3 rows; a data set needs 8 or more
-            header, *rows = text.split("\n")
-            text = "\n".join([header] + rows * 4)
         (tmp_path / name).write_text(text + "\n")
     f = {name: tmp_path / name for name in examples}
+    geometry = str(f["geometry.json"])
+    for data, extra in (
+        ("measurements.csv", []),
+        ("points.csv", ["--targets", str(f["targets.json"]), "--world-to-base",
+                        str(f["world_to_base.json"]), "--units", "mm"]),
+        ("distances.csv", ["--distance-setup", str(f["distance_setup.json"]), "--units", "mm"]),
+    ):  # fmt: skip
+        rc = main(["verify", "--geometry", geometry, "--measurements", str(f[data]), *extra])
+        text = capsys.readouterr()
+        assert rc == 0, text.err
+        rows = {"measurements.csv": 3, "points.csv": 2, "distances.csv": 2}[data]
+        assert re.search(rf"on \d+ of {rows} configurations", text.out), text.out
 
     g = load_geometry(f["geometry.json"])
     np.testing.assert_allclose(g.base, sj.zhuang_roth_1993().base, atol=1e-4)
     np.testing.assert_allclose(g.plate, sj.zhuang_roth_1993().plate, atol=1e-4)
-    m = load_measurements(f["measurements.csv"], require_groups=False)
-    assert list(np.asarray(m.fixed_leg)[:3]) == [1, 1, 0] and m.commands.shape == (12, 6)
+    m = load_measurements(f["measurements.csv"])
+    assert list(np.asarray(m.fixed_leg)) == [1, 1, 0] and m.commands.shape == (3, 6)
     targets = load_targets(f["targets.json"])
     np.testing.assert_allclose(targets[1], [-0.2, 0.34641, 0.02])
     points = read_partial(f["points.csv"], units="mm", targets=len(targets))
-    assert np.asarray(points.measurements.points).shape == (8, 3, 3)
+    assert np.asarray(points.measurements.points).shape == (2, 3, 3)
     distances = read_partial(f["distances.csv"], units="mm")
     np.testing.assert_allclose(np.asarray(distances.measurements.distances)[0], 1.2816946)
     setup = load_distance_setup(f["distance_setup.json"])
@@ -167,9 +177,9 @@ def test_file_format_examples_load(tmp_path):
         np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
         np.testing.assert_allclose(t, [1.5, -2.3, 0.8])
     fixed_leg, commands = load_plan(f["plan.csv"])
-    assert set(fixed_leg) == {1} and commands.shape == (8, 6)
+    assert set(fixed_leg) == {1} and commands.shape == (len(examples["plan.csv"].split("\n")) - 1, 6)
     poses = read_poses(f["poses.csv"], units="mm")
-    assert poses.pose_format == "xyzabc" and poses.rotation.shape == (8, 3, 3)
+    assert poses.pose_format == "xyzabc" and poses.rotation.shape[1:] == (3, 3)
     np.testing.assert_allclose(poses.translation[1], [0.02, -0.01, 1.03])
     calibrated = load_geometry(f["calibrated.json"])  # the diagnostics are ignored
     shipped = load_geometry(ROOT / "stewart_jax/data/example/nominal.json")

@@ -238,7 +238,7 @@ def _check_calibrate_arguments(args) -> None:
 def cmd_calibrate(args) -> int:
     clock = _Clock()
     inputs = _data_inputs(args) + [p for p in (args.nominal, args.distance_setup) if p]
-    out = _output_file(args.output, inputs)
+    out = _output_file(args.output, inputs, args.overwrite)
     report_dir = _report_dir(args, "calibration", inputs)
     _check_calibrate_arguments(args)
     nominal = load_geometry(args.nominal, args.units) if args.nominal else None
@@ -248,7 +248,7 @@ def cmd_calibrate(args) -> int:
         raise InputError(f"{args.measurements}: distance measurements (column d) need "
                          "--method output-error and --distance-setup")  # fmt: skip
     transform, estimate = _calibration_frame(args, "poses")
-    campaign = _read_data(args, require_groups=args.method == "per-leg")
+    campaign = _read_data(args, method=args.method)
     measurements = campaign.measurements
     clock.lap("read the measurements")
     settings = dict(

@@ -15,7 +15,12 @@ from ..campaign.measurement import PAPER_FIXED_LENGTH_M, PAPER_SPAN_M
 from ..reports.build import report, report_files
 
 
-def _output_file(path: str, inputs: list[str]) -> Path:
+OVERWRITE_HINT = "pass --overwrite to replace it"
+
+
+def _output_file(path: str, inputs: list[str], overwrite: bool = False) -> Path:
+    """The output file `path`, checked before any work: in an existing directory, not an
+    input, and new unless `overwrite` (the one rule for every verb's outputs)."""
     out = Path(path)
     if not out.parent.is_dir():
         raise InputError(f"{out}: output directory {out.parent} does not exist")
@@ -24,16 +29,33 @@ def _output_file(path: str, inputs: list[str]) -> Path:
     for src in inputs:
         if Path(src).resolve() == out.resolve():
             raise InputError(f"{out}: output path is the same as the input {src}")
+    if out.exists() and not overwrite:
+        raise InputError(f"{out}: exists; {OVERWRITE_HINT}")
     return out
 
 
-def _output_dir(path: str, files: list[str], inputs: list[str]) -> Path:
+def _output_dir(path: str, files: list[str], inputs: list[str],
+                overwrite: bool = False) -> Path:  # fmt: skip
+    """The output directory `path` (existing, or new in an existing parent) for `files`,
+    checked before any work: none of them an input, and none there already unless
+    `overwrite`."""
     out = check_output_directory(path)
     for name in files:
         for src in inputs:
             if Path(src).resolve() == (out / name).resolve():
                 raise InputError(f"{out / name}: output would overwrite the input {src}")
+    _refuse_existing(out, files, overwrite)
     return out
+
+
+def _refuse_existing(directory: Path, files, overwrite: bool, flag: str = "") -> None:
+    """An `InputError` naming the first of `files` already in `directory`, unless
+    `overwrite`."""
+    there = [name for name in files if (directory / name).exists()]
+    if there and not overwrite:
+        more = f" (and {len(there) - 1} more of its files)" if len(there) > 1 else ""
+        raise InputError(f"{flag}{directory / there[0]}: exists{more}, from an earlier run; "
+                         f"pass --overwrite to replace them")  # fmt: skip
 
 
 def _check_tolerance(args) -> None:
@@ -59,6 +81,7 @@ def _report_dir(args, kind: str, inputs: list[str]) -> Path | None:
         for src in inputs + outputs:
             if Path(src).resolve() == (d / name).resolve():
                 raise InputError(f"--report {d / name}: would overwrite {src}")
+    _refuse_existing(d, report_files(kind), args.overwrite, "--report ")
     return d
 
 
@@ -159,14 +182,14 @@ def _verification_frame(args, instrument: dict, kind: str) -> tuple:
                     "in {B})")  # fmt: skip
 
 
-def _read_data(args, require_groups: bool, transform=None):
+def _read_data(args, method: str | None, transform=None):
     """The measurements of `--measurements` (poses, or target points with `--targets`), in
     metres, mapped into {B} with `transform`; prints the rows a pose fit rejected."""
     if args.max_fit_residual is not None and not args.max_fit_residual > 0:
         raise InputError(f"--max-fit-residual: must be positive, got {args.max_fit_residual}")
     targets = load_targets(args.targets, args.units) if args.targets else None
     campaign = read_campaign(
-        args.measurements, require_groups=require_groups, units=args.units, targets=targets,
+        args.measurements, method=method, units=args.units, targets=targets,
         max_fit_residual_m=args.max_fit_residual, world_to_base=transform,
     )  # fmt: skip
     if campaign.fit_rms_m is not None:

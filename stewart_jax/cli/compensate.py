@@ -25,7 +25,7 @@ def _rows(rows) -> str:
 
 def cmd_compensate(args) -> int:
     inputs = [args.geometry, args.poses] + ([args.world_to_base] if args.world_to_base else [])
-    out = _output_file(args.output, inputs)
+    out = _output_file(args.output, inputs, args.overwrite)
     scale = length_scale(args.units)
     geometry = load_geometry(args.geometry)
     poses = read_poses(args.poses, units=args.units, pose_format=args.pose_format)

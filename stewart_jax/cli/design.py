@@ -15,7 +15,7 @@ from .common import _output_file
 
 def cmd_design(args) -> int:
     inputs = [args.nominal] if args.nominal else []
-    out = _output_file(args.output, inputs)
+    out = _output_file(args.output, inputs, args.overwrite)
     nominal = load_geometry(args.nominal) if args.nominal else zhuang_roth_1993()
     for name in ("restarts", "steps"):
         if getattr(args, name) < 1:

@@ -2,8 +2,8 @@
 
 import importlib.resources
 
-from ..campaign.io.parsing import InputError
-from ..campaign.io.writing import atomic_write_bytes, check_output_directory
+from ..campaign.io.writing import atomic_write_bytes
+from .common import _output_dir
 
 EXAMPLE_FILES = {
     "nominal.json": "the paper's nominal geometry (section 4.2)",
@@ -15,10 +15,7 @@ EXAMPLE_FILES = {
 
 
 def cmd_example(args) -> int:
-    out = check_output_directory(args.output_dir)
-    for name in EXAMPLE_FILES:
-        if (out / name).exists():
-            raise InputError(f"{out / name}: exists (the example never overwrites a file)")
+    out = _output_dir(args.output_dir, list(EXAMPLE_FILES), [], args.overwrite)
     out.mkdir(exist_ok=True)
     source = importlib.resources.files("stewart_jax") / "data" / "example"
     for name in EXAMPLE_FILES:

@@ -73,7 +73,7 @@ def cmd_export(args) -> int:
     files = _files(args, geometry, machine, units)
     if fit is not None and "APPLY.txt" in files:
         files["APPLY.txt"] = f"{fit['text']}\n\n" + files["APPLY.txt"]
-    out = _output_dir(args.output_dir, list(files), inputs)
+    out = _output_dir(args.output_dir, list(files), inputs, args.overwrite)
     out.mkdir(exist_ok=True)
     for name, text in files.items():
         atomic_write_text(out / name, text)

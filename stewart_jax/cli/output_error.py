@@ -40,7 +40,7 @@ def _read_partial_data(args, transform):
     if args.estimate_targets:
         raise InputError(f"--estimate-targets: {args.measurements} holds full poses; there "
                          "are no targets to estimate")  # fmt: skip
-    campaign = read_campaign(args.measurements, require_groups=False, units=args.units,
+    campaign = read_campaign(args.measurements, units=args.units,
                              targets=None, world_to_base=transform)  # fmt: skip
     return campaign.measurements, campaign.rows, {}
 

@@ -50,6 +50,12 @@ def _data_arguments(p) -> None:
                    help="reject rows whose pose-fit RMS residual exceeds this, m")  # fmt: skip
 
 
+def _overwrite_argument(p) -> None:
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace outputs an earlier run left (without it, an existing output "
+                   "is refused; inputs are never overwritten)")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="stewart-jax",
@@ -111,6 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "predicted pose error (95 %%) within it? The parameter warnings then follow "
                    "it")  # fmt: skip
     _data_arguments(p)
+    _overwrite_argument(p)
     p.set_defaults(run=cmd_calibrate)
 
     p = sub.add_parser("verify", help="score a calibration on held-back measured configurations")
@@ -130,6 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the machine's pose tolerance (orientation, position): is the "
                    "measured error (95 %%) within it?")  # fmt: skip
     _data_arguments(p)
+    _overwrite_argument(p)
     p.set_defaults(run=cmd_verify)
 
     p = sub.add_parser("compensate", help="leg commands for desired poses under a calibration "
@@ -150,6 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-tilt", type=float, default=45.0,
                    help="plate tilt limit of the working mode, deg")
     p.add_argument("--output", required=True, help="commands CSV to write")
+    _overwrite_argument(p)
     p.set_defaults(run=cmd_compensate)
 
     p = sub.add_parser("export", help="write a calibration in a controller's files "
@@ -168,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the machine's pose tolerance (orientation, position): is the "
                    "calibration's predicted pose error (95 %%) within it?")  # fmt: skip
     p.add_argument("--output-dir", required=True, help="directory to write the files into")
+    _overwrite_argument(p)
     p.set_defaults(run=cmd_export)
 
     p = sub.add_parser("simulate", help="simulate a fixed-leg measurement campaign")
@@ -206,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--world-to-base", help="transform JSON {W} -> {B}: where the tracker is "
                    "(points, poses and a distance pivot are written in {W})")
     p.add_argument("--units", default="m", choices=list(UNITS), help="lengths in the files")
+    _overwrite_argument(p)
     p.set_defaults(run=cmd_simulate)
 
     p = sub.add_parser("design", help="design the calibration configurations (a plan CSV)")
@@ -236,6 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0,
                    help="random seed of the starts")
     p.add_argument("--output", required=True, help="plan CSV to write")
+    _overwrite_argument(p)
     p.set_defaults(run=cmd_design)
 
     p = sub.add_parser("study", help="Monte Carlo study of calibrating your platform "
@@ -290,11 +302,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a small, fast run (for tests)")
     p.add_argument("--seed", type=int, default=1993,
                    help="random seed of the study")
+    _overwrite_argument(p)
     p.set_defaults(run=cmd_reproduce)
 
     p = sub.add_parser("example", help="write the shipped example data set (a first calibration)")
     p.add_argument("--output-dir", default="stewart_jax_example",
                    help="directory to write into (created if its parent exists)")  # fmt: skip
+    _overwrite_argument(p)
     p.set_defaults(run=cmd_example)
     return parser
 

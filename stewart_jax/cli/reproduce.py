@@ -23,7 +23,7 @@ def cmd_reproduce(args) -> int:
     from ..studies import figures as plots
     from ..studies.paper import report_markdown, reproduce, table1_markdown
 
-    out = _output_dir(args.output_dir, REPRODUCE_FILES, [])
+    out = _output_dir(args.output_dir, REPRODUCE_FILES, [], args.overwrite)
     if args.trials is not None and args.trials < 1:
         raise InputError(f"--trials: must be at least 1, got {args.trials}")
     trials = args.trials or (32 if args.quick else 1000)

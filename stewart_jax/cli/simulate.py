@@ -31,7 +31,7 @@ def cmd_simulate(args) -> int:
     files = ["nominal.json", "truth.json", "measurements.csv"]
     inputs = [p for p in (args.nominal, args.plan, args.targets, args.world_to_base,
                           args.truth, args.distance_setup) if p]  # fmt: skip
-    out = _output_dir(args.output_dir, files, inputs)
+    out = _output_dir(args.output_dir, files, inputs, args.overwrite)
     nominal = load_geometry(args.nominal, args.units) if args.nominal else zhuang_roth_1993()
     if args.configurations < 1:
         raise InputError(f"--configurations: must be at least 1, got {args.configurations}")

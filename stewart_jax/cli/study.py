@@ -33,7 +33,8 @@ def _study_setup(args) -> dict:
     from ..studies.platform_trials import CalibrationStudy
 
     inputs = [p for p in (args.nominal, args.plan) if p]
-    out = _output_dir(args.output_dir, STUDY_FILES, inputs)
+    # a study's directory is its state: the same study resumes there, another is refused
+    out = _output_dir(args.output_dir, STUDY_FILES, inputs, overwrite=True)
     nominal = load_geometry(args.nominal) if args.nominal else zhuang_roth_1993()
     chosen = (("--plan", args.plan), ("--free", args.free),
               ("--configurations", args.configurations))  # fmt: skip

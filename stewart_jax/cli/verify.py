@@ -32,7 +32,7 @@ def cmd_verify(args) -> int:
     _check_tolerance(args)
     inputs = [args.geometry] + _data_inputs(args) + [
         p for p in (args.distance_setup, args.nominal) if p]  # fmt: skip
-    out = _output_file(args.output, inputs) if args.output else None
+    out = _output_file(args.output, inputs, args.overwrite) if args.output else None
     report_dir = _report_dir(args, "verification", inputs)
     geometry = load_geometry(args.geometry, args.units)
     nominal = load_geometry(args.nominal, args.units) if args.nominal else None
@@ -47,7 +47,7 @@ def cmd_verify(args) -> int:
         if args.distance_setup:
             raise InputError(f"--distance-setup: {args.measurements} holds {KIND_TEXT[kind]}, "
                              "not distances (column d)")  # fmt: skip
-        campaign = _read_data(args, require_groups=False, transform=transform)
+        campaign = _read_data(args, method=None, transform=transform)
         m, rows, kw = campaign.measurements, campaign.rows, {}
         fixed = np.asarray(m.fixed_leg)
     clock.lap("read the measurements")

@@ -203,7 +203,7 @@ def test_free_configurations_count_in_the_joint_method(unseen, unseen_campaigns,
         translation=np.r_[np.asarray(m.translation), np.asarray(trans)],
     )
     sj.save_measurements(both, tmp_path / "m.csv")
-    loaded = sj.load_measurements(tmp_path / "m.csv", require_groups=False)
+    loaded = sj.load_measurements(tmp_path / "m.csv")
     assert int((np.asarray(loaded.fixed_leg) == 0).sum()) == 20
     joint = sj.calibrate(None, loaded, predict=False)
     assert np.all(np.asarray(joint.diagnostics.configurations) == len(both.fixed_leg))
@@ -227,8 +227,9 @@ def test_calibrate_batch_equals_one_calibration_at_a_time(unseen, unseen_campaig
     assert len(out) == 3 and out.problems() == [] and not out.failed.any()
     for k, m in enumerate(sets):
         one = sj.calibrate(nominal, m, method=method, predict=False)
-        np.testing.assert_allclose(out.geometry.base[k], one.geometry.base, atol=1e-12)
-        np.testing.assert_allclose(out.geometry.offsets[k], one.geometry.offsets, atol=1e-12)
+        for name in ("base", "plate", "offsets", "scale"):
+            np.testing.assert_allclose(getattr(out.geometry, name)[k],
+                                       getattr(one.geometry, name), atol=1e-12, err_msg=name)
         np.testing.assert_allclose(out.covariance[k], one.covariance, rtol=1e-6, atol=1e-20)
         if k:  # noise-free, several starts reach the same minimum: either may be kept
             assert tuple(out.start[k]) == one.start

@@ -15,7 +15,7 @@ import stewart_jax as sj
 from stewart_jax.calibration.output_error.front import calibrate_output_error, predict
 from stewart_jax.calibration.output_error.gauge import gauge_basis, pivoted_qr
 from stewart_jax.calibration.output_error.model import output_residuals, solve
-from stewart_jax.campaign.io.json_files import load_geometry, save_geometry
+from stewart_jax.campaign.io.json_files import load_geometry, load_instrument, save_geometry
 from stewart_jax.campaign.measurement import (
     DistanceMeasurements,
     DistanceSetup,
@@ -203,7 +203,7 @@ def _target_error(cal_json, new_csv, world):
     from the true one."""
     doc = json.loads(Path(cal_json).read_text())
     geometry = load_geometry(cal_json)
-    new = sj.load_measurements(new_csv, require_groups=False)
+    new = sj.load_measurements(new_csv)
     truth_points = _points(new, TARGET, WORLD)[:, 0]
     fk = sj.forward_kinematics(geometry, new.commands)
     target = np.asarray(doc.get("targets", TARGET))
@@ -329,9 +329,18 @@ def test_cli_bad_partial_inputs(tracker_campaign, tmp_path, capsys):
 
 def test_save_geometry_extra_keys_load_back(tmp_path, paper):
     path = tmp_path / "g.json"
-    save_geometry(paper, path, extra={"targets": TARGET.tolist(), "pivot": [0, 0, 0],
-                                      "tool": [0, 0, 0.1]})  # fmt: skip
-    np.testing.assert_array_equal(load_geometry(path).base, paper.base)
+    targets = np.array([[0.05, -0.03, 0.02], [-0.1, 0.2, 0.03]])
+    pivot, tool = np.array([0.01, -0.02, -0.15]), np.array([0.003, 0.004, 0.1])
+    save_geometry(paper, path, extra={"targets": targets.tolist(), "pivot": pivot.tolist(),
+                                      "tool": tool.tolist()})  # fmt: skip
+    back = load_geometry(path)
+    for name in ("base", "plate", "offsets", "scale"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(paper, name))
+    instrument = load_instrument(path)  # the extra keys, read back exactly
+    assert set(instrument) == {"targets", "pivot", "tool"}
+    np.testing.assert_array_equal(instrument["targets"], targets)
+    np.testing.assert_array_equal(instrument["pivot"], pivot)
+    np.testing.assert_array_equal(instrument["tool"], tool)
 
 
 @pytest.mark.slow

@@ -64,7 +64,7 @@ def test_calibrate_and_verify_with_a_tolerance(example, tmp_path, capsys):
 
 def test_the_report_opens_with_the_answer(example):
     nominal = sj.load_geometry(example / "nominal.json")
-    m = sj.load_measurements(example / "measurements.csv", require_groups=False)
+    m = sj.load_measurements(example / "measurements.csv")
     cal = sj.calibrate(nominal, m)
     plain = sj.report(cal, measurements=m).data["verdicts"]
     judged = sj.report(cal, measurements=m, tolerance=(2e-4, 1e-4)).data["verdicts"]

@@ -34,7 +34,9 @@ def test_csv_tolerates_bom_crlf_blank_lines_and_column_order(tmp_path, campaign)
     text = "\ufeff" + "\r\n".join(shuffled[:5] + ["", "  "] + shuffled[5:]) + "\r\n\r\n"
     (tmp_path / "odd.csv").write_bytes(text.encode())
     back = sj.load_measurements(tmp_path / "odd.csv")
-    np.testing.assert_array_equal(back.commands, campaign.measurements.commands)
+    exact = sj.load_measurements(tmp_path / "m.csv")  # the same rows, as written
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(exact), strict=True):
+        np.testing.assert_array_equal(a, b)  # every column, not only the commands
 
 
 def test_geometry_round_trip(tmp_path, paper):

@@ -202,7 +202,7 @@ def test_rows_with_a_bad_pose_fit_are_rejected_by_number(tracker_campaign, tmp_p
     assert "rejected 1 rows with a pose-fit residual above 0.0001 m: rows 6" in (
         capsys.readouterr().out
     )
-    assert main([*args, "--max-fit-residual", "1e-9"]) == 2  # every row: a clear error
+    assert main([*args, "--max-fit-residual", "1e-9", "--overwrite"]) == 2  # every row
     assert "every row's pose-fit residual exceeds" in capsys.readouterr().err
 
 
@@ -320,7 +320,7 @@ def _mutations(text: str):
 LOADERS = {
     "measurements": lambda p, ctx: read_campaign(p),
     "points": lambda p, ctx: read_campaign(
-        p, targets=ctx["targets"], units="mm", require_groups=False
+        p, targets=ctx["targets"], units="mm"
     ),  # fmt: skip
     "geometry": lambda p, ctx: load_geometry(p),
     "targets": lambda p, ctx: load_targets(p),
@@ -360,11 +360,8 @@ def test_loaders_never_fail_uncleanly(kind, campaign_files, tracker_campaign, tm
                 assert np.isfinite(arr).all()
 
     check()
-    assert len(seen) >= FUZZ_EXAMPLES * 0.9
-
-
-def test_fuzzing_covers_ten_thousand_cases():
-    assert FUZZ_EXAMPLES * len(LOADERS) >= 10_000
+    # the cases this loader really ran: over 10^4 over the six loaders
+    assert len(LOADERS) == 6 and len(seen) * len(LOADERS) >= 10_000
 
 
 def test_outputs_never_contain_nan(tmp_path):

@@ -94,7 +94,7 @@ def test_simulate_then_calibrate(data, tmp_path, capsys):
         d = np.r_[np.asarray(g.base) - truth.base, np.asarray(g.plate) - truth.plate]
         return np.sqrt(np.mean(d**2))
 
-    assert rms(cal) < 0.5 * rms(nominal)  # 9 noisy configurations a leg: a real improvement
+    assert rms(cal) * 80 < rms(nominal)  # 9 noisy configurations a leg: 106x better here
 
 
 @pytest.mark.slow
@@ -313,10 +313,11 @@ def test_joint_without_nominal_with_pose_noise(data, tmp_path, capsys):
     rc = main(["calibrate", "--measurements", str(data / "measurements.csv"), "--output",
                str(out), "--pose-noise", "1.15e-4", "1.15e-5"])  # fmt: skip
     text = capsys.readouterr().out
-    assert rc == 0 and "consistent with the given pose noise" in text
+    # the data carry noise V, whose standard deviations these are: the verdict is "are"
+    assert rc == 0 and "residuals are consistent with the given pose noise" in text
     assert "predicted pose error" in text
     d = json.loads(out.read_text())["diagnostics"]
-    assert d["method"] == "joint" and d["noise_consistent"] in (True, False)
+    assert d["method"] == "joint" and d["noise_consistent"] is True
     leg = d["legs"][0]
     assert len(leg["std_base_m"]) == 3 and leg["std_offset_m"] > 0
     assert set(leg["observability"]) == {"O1", "O2", "O3", "O4"}

@@ -59,14 +59,26 @@ def test_fk_of_ik_is_the_pose(pose):
 
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.floats(1.075, 1.325), min_size=6, max_size=6))
-def test_ik_of_fk_is_the_lengths(lengths):
+def test_fk_finds_a_pose_exactly_where_the_reference_does(lengths):
+    """Every example is judged against scipy's FK from the same start: a valid solution is
+    the reference's pose, in the working mode, and its IK gives back the lengths; no valid
+    solution means the reference has none there either, or none in the working mode."""
     g = sj.zhuang_roth_1993()
-    fk = sj.forward_kinematics(g, np.array(lengths))
-    if bool(fk.valid):
+    lengths = np.array(lengths)
+    fk = sj.forward_kinematics(g, lengths)
+    base, plate, offsets = (np.asarray(a) for a in (g.base, g.plate, g.offsets))
+    home = sj.forward_kinematics(g, np.full(6, 1.2))
+    R, t, worst = ref.fk_scipy(base, plate, offsets, lengths,
+                               np.r_[0.0, 0.0, 0.0, np.asarray(home.translation)])  # fmt: skip
+    found = worst < 1e-9 and ref.in_working_mode(base, plate, R, t)
+    assert bool(fk.valid) == found, (worst, t)
+    if found:
+        np.testing.assert_allclose(fk.rotation, R, atol=1e-9)
+        np.testing.assert_allclose(fk.translation, t, atol=1e-9)
         np.testing.assert_allclose(
             sj.inverse_kinematics(g, fk.rotation, fk.translation), lengths, atol=1e-13
         )
-    else:  # never a pose without a solution
+    else:
         assert np.all(np.isnan(fk.translation))
 
 

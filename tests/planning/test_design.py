@@ -1,5 +1,6 @@
 """Configuration design: implicit FK derivative, objectives, feasibility, the optimiser."""
 
+import json
 import math
 
 import jax
@@ -238,6 +239,18 @@ def test_cli_design_then_simulate_the_plan(tmp_path, capsys):
     assert main(["calibrate", "--method", "per-leg", "--nominal", str(sim / "nominal.json"),
                  "--measurements", str(sim / "measurements.csv"),
                  "--output", str(tmp_path / "cal.json")]) == 0  # fmt: skip
+    # the plan's campaign calibrates the platform: every leg converged at full rank, and
+    # the identified joints are nearer the truth than the nominal's
+    legs = json.loads((tmp_path / "cal.json").read_text())["diagnostics"]["legs"]
+    assert all(leg["converged"] and leg["rank"] == 7 for leg in legs)
+    cal, truth, nom = (sj.load_geometry(p) for p in (tmp_path / "cal.json", sim / "truth.json",
+                                                     sim / "nominal.json"))  # fmt: skip
+
+    def error(g):
+        return np.abs(np.r_[np.asarray(g.base) - truth.base, np.asarray(g.plate) - truth.plate])
+
+    print("plan calibration: max joint error", error(cal).max(), "nominal", error(nom).max())
+    assert error(cal).max() < 0.5 * error(nom).max()
 
 
 @pytest.mark.parametrize(

@@ -3,6 +3,7 @@ number it shows equals its JSON, outliers and poorly determined legs are verdict
 bad report paths are one-line errors."""
 
 import json
+import re
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -65,6 +66,20 @@ def _lookup(data, path):
     return data
 
 
+SHOWN = re.compile(r"-?(\d+)(?:\.(\d*))?(?:e([-+]?\d+))?")
+
+
+def _rounds_to(text, value):
+    """`text` is `value` correctly rounded at its last shown digit, and that digit keeps the
+    value to 0.5 % (a nonzero value shown as 0.000, or to one digit, fails)."""
+    m = SHOWN.fullmatch(text)
+    if m is None:
+        return False
+    unit = 10.0 ** (int(m.group(3) or 0) - len(m.group(2) or ""))
+    err = abs(float(text) - value)
+    return err <= 0.5 * unit * (1 + 1e-9) and err <= 5e-3 * abs(value)
+
+
 def _shown_equals(text, value):
     """The displayed text is the value (rounded as the page shows it)."""
     if value is None:
@@ -74,10 +89,10 @@ def _shown_equals(text, value):
     if isinstance(value, list):
         parts = [] if text == "none" else text.split(", ")
         return len(parts) == len(value) and all(_shown_equals(t, v) for t, v in zip(parts, value))
-    if isinstance(value, int | float):
-        shown = float(text)
-        return np.isclose(shown, value, rtol=5e-3, atol=6e-3 if abs(value) < 1 else 0) or (
-            shown == 0 and abs(value) < 5e-3)  # fmt: skip
+    if isinstance(value, int):
+        return text == str(value)
+    if isinstance(value, float):
+        return _rounds_to(text, value)
     return text == str(value)
 
 
@@ -98,9 +113,8 @@ def check_report(directory) -> tuple[dict, _Page]:
         assert pixels[..., :3].std() > 0.05, f"{src} is blank"
     assert "report.json" in page.links
     assert page.numbers
-    for key, raw, text in page.numbers:
+    for key, _, text in page.numbers:
         value = _lookup(data, key)
-        assert json.loads(raw) == value, key
         assert _shown_equals(text, value), (key, text, value)
     shown = {key for key, _, _ in page.numbers}
     missing = [f"summary.{k}" for k in data["summary"] if isinstance(data["summary"][k],

@@ -159,9 +159,22 @@ def test_reproduce_quick_writes_every_file(tmp_path, capsys):
     assert set(report["configuration_study"]) == {"7", "8", "10", "12", "14", "18", "24", "36"}
     for entry in report["configuration_study"].values():
         assert keys <= set(entry) and entry["trials"] == 32
-    assert len(report["claims"]) >= 4 and all("holds" in c for c in report["claims"])
-    table = (out / "table1.md").read_text()
-    assert "0.317100" in table and "identified" in table
+    # every claim of the paper holds on this (seeded) run, as printed and written
+    assert len(report["claims"]) == 5
+    for c in report["claims"]:
+        assert c["holds"] is True, c
+    # Table I: the identified leg-1 parameters are an identification's, equal to the actual
+    # platform's (noise-free) to 1e-9 m, and the table shows those identified numbers
+    t = report["table1"]
+    identified, actual = np.asarray(t["identified"]), np.asarray(t["actual"])
+    np.testing.assert_allclose(actual, [0.3171, 0.9451, -0.0154, 0.2925, 0.5392, 0.0163])
+    err = np.abs(identified - actual).max()
+    assert 0 < err < 1e-9 and np.isclose(err, t["max_abs_error_m"], rtol=1e-6)
+    rows = {line.split("|")[1].strip(): [float(v) for v in line.split("|")[2:-1]]
+            for line in (out / "table1.md").read_text().splitlines()
+            if line.startswith("| ") and "parameter" not in line}  # fmt: skip
+    np.testing.assert_array_equal(rows["identified"], np.round(identified, 6))
+    np.testing.assert_array_equal(rows["nominal"], np.round(t["nominal"], 6))
     assert "trials per point" in (out / "report.md").read_text()
     capsys.readouterr()
 

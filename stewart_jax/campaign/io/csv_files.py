@@ -73,7 +73,7 @@ class Campaign:
 def read_campaign(
     path: str | os.PathLike,
     *,
-    require_groups: bool = True,
+    method: str | None = None,
     units: str = "m",
     targets: np.ndarray | None = None,
     max_fit_residual_m: float | None = None,
@@ -89,10 +89,12 @@ def read_campaign(
 
     Lengths in the file are in `units` ("m" or "mm"); `fixed_leg` is 1-6 for a fixed-leg
     group, 0 for a free configuration. Checks every value, every quaternion's norm (within
-    1e-6 of 1; then normalised) and every leg group (the fixed reading constant). With
-    `require_groups` (the per-leg method), every leg needs a group of at least 7 rows
-    (Lemma 1); otherwise (the joint method) at least 8 rows in all. `world_to_base` `(R, t)`
-    maps the poses into {B}."""
+    1e-6 of 1; then normalised) and every leg group (the fixed reading constant). Any number
+    of rows is read; `method`, the identification the rows are for, adds its minimum, so
+    the error names the file: "per-leg", every leg a group of at least 7 rows (Lemma 1);
+    "joint", at least 8 rows in all. `world_to_base` `(R, t)` maps the poses into {B}."""
+    if method not in (None, "per-leg", "joint"):
+        raise ValueError(f"method: expected None, 'per-leg' or 'joint', got {method!r}")
     path = Path(path)
     scale = _units_scale("--units", units)
     numbered = _csv_rows(path)  # the file is read once
@@ -129,12 +131,12 @@ def read_campaign(
                 )
     if world_to_base is not None:
         rotation, translation = apply_transform(world_to_base, rotation, translation)
-    if not require_groups and len(row_numbers) < MIN_JOINT_CONFIGURATIONS:
+    if method == "joint" and len(row_numbers) < MIN_JOINT_CONFIGURATIONS:
         raise InputError(
             f"{path}: {len(row_numbers)} configurations; the joint method needs at least "
             f"{MIN_JOINT_CONFIGURATIONS} (7 parameters a leg)"
         )
-    if require_groups:
+    if method == "per-leg":
         for leg in range(1, 7):
             count = int(np.sum(fixed == leg))
             if count < MIN_CONFIGURATIONS:
@@ -149,11 +151,13 @@ def read_campaign(
 
 
 def load_measurements(
-    path: str | os.PathLike, *, require_groups: bool = True, units: str = "m"
+    path: str | os.PathLike, *, method: str | None = None, units: str = "m"
 ) -> Measurements:
     """Read a pose measurements CSV (see `read_campaign`): header
     `fixed_leg,l1..l6,x,y,z,qw,qx,qy,qz`, one configuration a row, readings and position in
-    `units`, unit quaternion scalar first. Returns metres.
+    `units`, unit quaternion scalar first; fixed-leg groups and free poses (fixed_leg 0)
+    alike. Returns metres. `method` ("per-leg" or "joint") also checks that the rows are
+    enough for that identification (else an `InputError` naming the file).
 
     Conventions:
         - Frame: Pose of {P} in {B} (or in the tracker frame the poses were measured in).
@@ -161,7 +165,7 @@ def load_measurements(
         - Shape: A `Measurements` of N rows (`commands (N, 6)`, ...).
         - Paper: Section 3.1's measurement procedure, one row per configuration.
     """
-    return read_campaign(path, require_groups=require_groups, units=units).measurements
+    return read_campaign(path, method=method, units=units).measurements
 
 
 def target_columns(count: int) -> tuple[str, ...]:
