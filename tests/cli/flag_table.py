@@ -9,6 +9,10 @@ when the parser has a flag that no case names."""
 import csv
 import dataclasses
 import json
+import os
+import shutil
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -25,6 +29,7 @@ from stewart_jax.campaign.io.csv_files import (
 from stewart_jax.campaign.io.json_files import save_geometry
 from stewart_jax.campaign.simulation import simulate_free_poses
 from stewart_jax.cli import main
+from conftest import child_xla_flags
 
 ROWS = 48  # every campaign's row count: 8 configurations a leg, or 48 free poses
 OUTLIER_ROW = 12  # CSV row (header = row 1) of the fixed-leg campaign whose x is 1 cm off
@@ -56,6 +61,7 @@ class Case:
     argv: Callable[[dict, Path], list[str]]
     check: Callable[[dict, Run], None]
     rc: int = 0  # 2 where the flag's effect is a refusal (named, nothing written)
+    env: dict | None = None  # run in a process of its own with this environment added
 
 
 def run_case(case: Case, world: dict, directory: Path, capsys) -> Run:
@@ -64,8 +70,16 @@ def run_case(case: Case, world: dict, directory: Path, capsys) -> Run:
     assert argv[0] == case.verb
     for flag in case.flags:
         assert flag in argv, f"{case.name}: names {flag} but does not pass it"
-    rc = main(argv)
-    captured = capsys.readouterr()
+    if case.env is None:
+        rc = main(argv)
+        captured = capsys.readouterr()
+    else:
+        env = dict(os.environ, **case.env)
+        env["XLA_FLAGS"] = child_xla_flags()
+        captured = subprocess.run([sys.executable, "-m", "stewart_jax", *argv], env=env,
+                                  capture_output=True, text=True, timeout=300)  # fmt: skip
+        rc = captured.returncode
+        captured.out, captured.err = captured.stdout, captured.stderr
     run = Run(rc, captured.out, captured.err, directory)
     assert rc == case.rc, captured.err
     if rc == 2:
@@ -363,3 +377,525 @@ CALIBRATE = [
     Case("calibrate output-error, targets estimated", "calibrate", ("--estimate-targets",),
          _calibrate_estimate, _check_estimate),
 ]  # fmt: skip
+
+
+# --- verify ---------------------------------------------------------------------------
+
+
+def _verify_poses(w, d):
+    return ["verify", "--geometry", _f(w, "cal.json"), "--measurements", _f(w, "held.csv"),
+            "--nominal", _f(w, "nominal.json"), "--output", placeholder(d / "v.json"),
+            "--overwrite", "--tolerance", "0.05", "0.01", "--report", str(d / "report")]
+
+
+def _check_verify_poses(w, r):
+    assert replaced(r.dir / "v.json")
+    doc = load_json(r.dir / "v.json")
+    ours = sj.verify(w["cal"], w["held"])  # the Python API on the same rows
+    np.testing.assert_allclose([x["position_m"] for x in doc["per_row"]], ours.error_m,
+                               rtol=0, atol=1e-14)  # fmt: skip
+    assert doc["nominal"]["position_m"]["mean"] > 5 * doc["position_m"]["mean"]  # --nominal
+    assert doc["fit_for_purpose"]["fit"] is True and "FIT for purpose" in r.out
+    report = load_json(r.dir / "report" / "report.json")
+    assert report["summary"]["error_m"] == doc["position_m"]
+
+
+def _verify_points(w, d):
+    return ["verify", "--geometry", _f(w, "cal.json"), "--measurements", _f(w, "points.csv"),
+            "--targets", _f(w, "targets.json"), "--units", "mm", "--world-to-base",
+            _f(w, "w2b.json"), "--max-fit-residual", "1e-4", "--output", str(d / "v.json")]
+
+
+def _check_verify_points(w, r):
+    doc = load_json(r.dir / "v.json")
+    assert doc["pose_fit"]["rejected_rows"] == [BAD_FIT_ROW] and doc["rows"] == ROWS - 1
+    assert BAD_FIT_ROW not in [x["row"] for x in doc["per_row"]]
+    assert doc["position_m"]["max"] < 2e-3  # mm read as mm, the frame mapped: near
+
+
+def _verify_frame(w, d):
+    return ["verify", "--geometry", _f(w, "cal_world.json"), "--measurements",
+            _f(w, "held.csv"), "--measurement-frame", "base", "--output", str(d / "v.json")]
+
+
+def _check_verify_frame(w, r):
+    """The geometry stores a {W} -> {B} transform; `--measurement-frame base` says the
+    held-back poses are in {B} already: not mapped, so the errors are those of {B}."""
+    doc = load_json(r.dir / "v.json")
+    assert "in {B}" in doc["frame"] or "base" in doc["frame"], doc["frame"]
+    ours = sj.verify(w["cal"], w["held"])
+    np.testing.assert_allclose([x["position_m"] for x in doc["per_row"]], ours.error_m,
+                               rtol=0, atol=1e-14)  # fmt: skip
+
+
+def _verify_distances(w, d):
+    return ["verify", "--geometry", _f(w, "truth.json"), "--measurements",
+            _f(w, "distances.csv"), "--distance-setup", _f(w, "setup.json"), "--output",
+            str(d / "v.json")]  # fmt: skip
+
+
+def _check_verify_distances(w, r):
+    doc = load_json(r.dir / "v.json")  # the truth, noise-free distances: exact
+    assert doc["measurement"] == "distances" and doc["error_m"]["max"] < 1e-9
+
+
+# --- compensate and export ----------------------------------------------------------
+
+
+def _poses_abc(w, d):
+    """Desired poses X,Y,Z (mm) A,B,C (deg) in {W}; row 4 beyond the stroke, row 5 tilted
+    20 degrees."""
+    abc = np.array([[0, 0, 0], [2, -3, 5], [0, 0, 0], [0, 0, 0], [20, 0, 0.0]])
+    xyz_b = np.array([[0, 0, 1.0], [0.02, -0.01, 1.03], [0.01, 0, 0.99], [0, 0, 1.3],
+                      [0, 0, 1.0]])  # fmt: skip
+    r_b = sj.model.rotations.abc_to_matrix(abc)
+    r_w = np.einsum("ji,njk->nik", W2B[0], r_b)  # {B} -> {W}
+    xyz_w = (xyz_b - W2B[1]) @ W2B[0]
+    abc_w = np.asarray(sj.model.rotations.matrix_to_abc(r_w))
+    lines = ["X,Y,Z,A,B,C"] + [",".join(f"{v:.17g}" for v in (*p * 1e3, *a))
+                               for p, a in zip(xyz_w, abc_w)]  # fmt: skip
+    (d / "poses.csv").write_text("\n".join(lines) + "\n")
+    return r_b, xyz_b
+
+
+def _compensate(w, d):
+    w["poses_b"] = _poses_abc(w, d)
+    return ["compensate", "--geometry", _f(w, "cal.json"), "--poses", str(d / "poses.csv"),
+            "--pose-format", "xyzabc", "--units", "mm", "--world-to-base", _f(w, "w2b.json"),
+            "--stroke", "1050", "1300", "--max-tilt", "10", "--output",
+            placeholder(d / "commands.csv"), "--overwrite"]  # fmt: skip
+
+
+def _check_compensate(w, r):
+    assert replaced(r.dir / "commands.csv")
+    rows = csv_rows(r.dir / "commands.csv")
+    readings = np.array([[float(x[f"l{i}"]) for i in range(1, 7)] for x in rows]) * 1e-3
+    np.testing.assert_allclose(readings, sj.compensate(w["cal"], *w["poses_b"]), atol=1e-12)
+    assert [x["pose_row"] for x in rows if x["ok"] == "0"] == ["5", "6"]
+    assert rows[3]["out_of_stroke"] and not rows[0]["out_of_stroke"]  # --stroke, in mm
+    assert rows[4]["in_mode"] == "0" and rows[0]["in_mode"] == "1"  # --max-tilt 10 deg
+    assert "out of stroke: rows 5, 6 of" in r.out and "working mode (tilt 10 deg" in r.out
+
+
+def _compensate_cone(w, d):
+    r_b, xyz_b = np.eye(3)[None], np.array([[0.0, 0.0, 1.0]])
+    q = np.asarray(sj.model.rotations.matrix_to_quaternion(r_b[0]))
+    (d / "poses.csv").write_text("x,y,z,qw,qx,qy,qz\n0,0,1," + ",".join(map(str, q)) + "\n")
+    return ["compensate", "--geometry", _f(w, "cal.json"), "--poses", str(d / "poses.csv"),
+            "--pose-format", "quaternion", "--joint-angle", "20", "--output",
+            str(d / "commands.csv")]  # fmt: skip
+
+
+def _check_compensate_cone(w, r):
+    """At home the legs lean about 35 degrees from the base normal: a 20 degree ball-joint
+    cone puts the pose outside the working mode; the default (90) does not."""
+    rows = csv_rows(r.dir / "commands.csv")
+    assert rows[0]["in_mode"] == "0" and "joint angle 20 deg" in r.out
+
+
+def _export_json(w, d):
+    return ["export", "--geometry", _f(w, "cal.json"), "--format", "json", "--units", "mm",
+            "--tolerance", "0.05", "0.01", "--output-dir", str(d / "j")]  # fmt: skip
+
+
+def _check_export_json(w, r):
+    doc = load_json(r.dir / "j" / "joints.json")
+    assert doc["units"] == "mm"
+    np.testing.assert_allclose([leg["base"] for leg in doc["legs"]],
+                               np.asarray(w["cal"].base) * 1e3, rtol=1e-15)  # fmt: skip
+    assert "fit for purpose: unknown" in r.out  # cal.json holds no prediction
+
+
+def _export_linuxcnc(w, d):
+    config = d / "config"
+    shutil.copytree(HEXAPOD_SIM, config)
+    (d / "out").mkdir()
+    placeholder(d / "out" / "kinematics.hal")
+    return ["export", "--geometry", _f(w, "cal.json"), "--format", "linuxcnc", "--ini",
+            str(config / "hexapod.ini"), "--output-dir", str(d / "out"), "--overwrite"]
+
+
+def _check_export_linuxcnc(w, r):
+    hal = (r.dir / "out" / "kinematics.hal").read_text()
+    values = {s.split()[1]: float(s.split()[2]) for s in hal.splitlines()
+              if s.startswith("setp genhexkins.")}  # fmt: skip
+    inch = 0.0254  # the machine's INI is in inches
+    assert np.isclose(values["genhexkins.base.2.y"] * inch, np.asarray(w["cal"].base)[2, 1])
+    assert (r.dir / "out" / "hexapod.ini").exists() and "export (linuxcnc, inch)" in r.out
+
+
+def _export_csv(w, d):
+    return ["export", "--geometry", _f(w, "cal.json"), "--format", "csv", "--output-dir",
+            str(d / "c")]  # fmt: skip
+
+
+def _check_export_csv(w, r):
+    rows = csv_rows(r.dir / "c" / "joints.csv")  # metres by default
+    np.testing.assert_allclose([float(x["offset"]) for x in rows], w["cal"].offsets, rtol=0)
+
+
+def _example(w, d):
+    (d / "ex").mkdir()
+    placeholder(d / "ex" / "truth.json")
+    return ["example", "--output-dir", str(d / "ex"), "--overwrite"]
+
+
+def _check_example(w, r):
+    assert replaced(r.dir / "ex" / "truth.json")
+    assert sorted(p.name for p in (r.dir / "ex").iterdir()) == [
+        "holdout.csv", "measurements.csv", "nominal.json", "truth.json"]
+    assert len(sj.load_measurements(r.dir / "ex" / "holdout.csv").fixed_leg) == 40
+
+
+OTHERS = [
+    Case("verify poses beside the nominal", "verify",
+         ("--geometry", "--measurements", "--nominal", "--output", "--overwrite", "--tolerance",
+          "--report"), _verify_poses, _check_verify_poses),
+    Case("verify tracker points", "verify",
+         ("--targets", "--units", "--world-to-base", "--max-fit-residual"), _verify_points,
+         _check_verify_points),
+    Case("verify, the frame said", "verify", ("--measurement-frame",), _verify_frame,
+         _check_verify_frame),
+    Case("verify distances", "verify", ("--distance-setup",), _verify_distances,
+         _check_verify_distances),
+    Case("compensate X Y Z A B C in mm in {W}", "compensate",
+         ("--geometry", "--poses", "--pose-format", "--units", "--world-to-base", "--stroke",
+          "--max-tilt", "--output", "--overwrite"), _compensate, _check_compensate),
+    Case("compensate, a ball-joint cone", "compensate", ("--pose-format", "--joint-angle"),
+         _compensate_cone, _check_compensate_cone),
+    Case("export json in mm", "export",
+         ("--geometry", "--format", "--units", "--tolerance", "--output-dir"), _export_json,
+         _check_export_json),
+    Case("export linuxcnc into the machine's INI", "export", ("--ini", "--overwrite"),
+         _export_linuxcnc, _check_export_linuxcnc),
+    Case("export csv", "export", ("--format",), _export_csv, _check_export_csv),
+    Case("example", "example", ("--output-dir", "--overwrite"), _example, _check_example),
+]  # fmt: skip
+
+
+# --- simulate -------------------------------------------------------------------------
+
+
+def _simulate_fixed(w, d):
+    placeholder(d / "sim" / "measurements.csv")
+    return ["simulate", "--output-dir", str(d / "sim"), "--overwrite", "--nominal",
+            _f(w, "nominal.json"), "--noise", "none", "--configurations", "7", "--seed", "3",
+            "--perturbation", "0.01", "--offset-perturbation", "0.005",
+            "--scale-perturbation", "0.002", "--fixed-length", "1.02", "--span", "1.1",
+            "1.3"]  # fmt: skip
+
+
+def _check_simulate_fixed(w, r):
+    d = r.dir / "sim"
+    assert replaced(d / "measurements.csv")
+    m = sj.load_measurements(d / "measurements.csv")
+    nominal, truth = _geometry(d / "nominal.json"), _geometry(d / "truth.json")
+    fixed, c = np.asarray(m.fixed_leg), np.asarray(m.commands)
+    assert len(fixed) == 42 and sorted(set(fixed)) == [1, 2, 3, 4, 5, 6]  # 7 a leg
+    for leg in range(1, 7):  # --fixed-length: the held leg; --span: the others
+        rows = fixed == leg
+        np.testing.assert_array_equal(c[rows, leg - 1], 1.02)
+        moving = np.delete(c[rows], leg - 1, axis=1)
+        assert moving.min() >= 1.1 and moving.max() <= 1.3 and moving.max() - moving.min() > 0.1
+    for name, h in (("base", 0.01), ("plate", 0.01), ("offsets", 0.005), ("scale", 0.002)):
+        diff = np.abs(np.asarray(getattr(truth, name)) - np.asarray(getattr(nominal, name)))
+        assert 0.3 * h < diff.max() <= h, name  # drawn in +-h
+    # --noise none: the poses are exact, the truth's lengths at them are the readings
+    readings = np.asarray(sj.inverse_kinematics(truth, m.rotation, m.translation))
+    np.testing.assert_allclose(readings, c, atol=1e-9)
+    # --seed: the same seed gives the same files, another seed another platform
+    again = [a if a != str(d) else str(r.dir / "again") for a in _simulate_fixed(w, r.dir)]
+    assert main(again) == 0
+    assert (r.dir / "again" / "truth.json").read_text() == (d / "truth.json").read_text()
+    other = [a if a != "3" else "4" for a in again] + ["--overwrite"]
+    assert main(other) == 0
+    assert (r.dir / "again" / "truth.json").read_text() != (d / "truth.json").read_text()
+
+
+def _simulate_free(w, d):
+    return ["simulate", "--output-dir", str(d / "sim"), "--nominal", _f(w, "nominal.json"),
+            "--free", "20", "--workspace", "0.01", "0.02", "0.005", "2", "--home-height",
+            "1.05", "--perturbation", "0.0005", "--offset-perturbation", "0.0005"]
+
+
+def _check_simulate_free(w, r):
+    """Free poses commanded around the home pose at `--home-height`, inside the workspace
+    (up to the 0.5 mm platform errors)."""
+    m = sj.load_measurements(r.dir / "sim" / "measurements.csv")
+    t = np.asarray(m.translation)
+    assert len(t) == 20 and set(np.asarray(m.fixed_leg)) == {0}
+    assert np.abs(t[:, 0]).max() <= 0.013 and np.abs(t[:, 1]).max() <= 0.023
+    assert np.abs(t[:, 1]).max() > 0.012  # --workspace: y spans twice x
+    assert np.abs(t[:, 2] - 1.05).max() <= 0.008
+    tilt = np.degrees(np.arccos(np.asarray(m.rotation)[:, 2, 2]))
+    assert tilt.max() <= 2.2
+    assert "height 1.05 m, given" in r.out
+
+
+def _simulate_plan(w, d):
+    plan = np.asarray(w["clean"].commands)[:12]
+    lines = ["fixed_leg,l1,l2,l3,l4,l5,l6"] + ["0," + ",".join(f"{v:.17g}" for v in c)
+                                               for c in plan]  # fmt: skip
+    (d / "plan.csv").write_text("\n".join(lines) + "\n")
+    return ["simulate", "--output-dir", str(d / "sim"), "--plan", str(d / "plan.csv"),
+            "--truth", _f(w, "truth.json"), "--noise", "V"]  # fmt: skip
+
+
+def _check_simulate_plan(w, r):
+    m = sj.load_measurements(r.dir / "sim" / "measurements.csv")
+    np.testing.assert_array_equal(m.commands, np.asarray(w["clean"].commands)[:12])
+    assert (r.dir / "sim" / "truth.json").read_text() == (w["dir"] / "truth.json").read_text()
+    fk = sj.forward_kinematics(w["truth"], m.commands)  # the given truth was measured
+    assert np.abs(np.asarray(fk.translation) - np.asarray(m.translation)).max() < 5e-5
+
+
+def _simulate_tracker(w, d):
+    return ["simulate", "--output-dir", str(d / "sim"), "--configurations", "7",
+            "--targets", _f(w, "targets.json"), "--tracker-noise", "1e-5", "--world-to-base",
+            _f(w, "w2b.json"), "--units", "mm"]  # fmt: skip
+
+
+def _check_simulate_tracker(w, r):
+    """Points in mm, in the tracker's frame {W}: mapped into {B} they are the targets on
+    the plate, rigid to the noise."""
+    rows = np.loadtxt(r.dir / "sim" / "measurements.csv", delimiter=",", skiprows=1)
+    points = rows[:, 7:].reshape(-1, 3, 3) * 1e-3 @ W2B[0].T + W2B[1]
+    assert 0.3 < points[:, :, 2].min() and points[:, :, 2].max() < 1.5  # the plate, in {B}
+    spread = np.linalg.norm(points[:, 0] - points[:, 1], axis=1)
+    truth = np.linalg.norm(TARGETS[0] - TARGETS[1])
+    assert np.abs(spread - truth).max() < 1e-4 and np.abs(spread - truth).max() > 1e-7
+
+
+def _simulate_distances(w, d):
+    return ["simulate", "--output-dir", str(d / "sim"), "--configurations", "7",
+            "--distance-setup", _f(w, "setup.json")]  # fmt: skip
+
+
+def _check_simulate_distances(w, r):
+    rows = np.loadtxt(r.dir / "sim" / "measurements.csv", delimiter=",", skiprows=1)
+    truth = _geometry(r.dir / "sim" / "truth.json")
+    fk = sj.forward_kinematics(truth, rows[:, 1:7])
+    expected = np.linalg.norm(PIVOT - (np.asarray(fk.rotation) @ TOOL
+                                       + np.asarray(fk.translation)), axis=1)  # fmt: skip
+    np.testing.assert_allclose(rows[:, 7], expected, atol=1e-9)  # no --tracker-noise: exact
+
+
+# --- design, study, reproduce ---------------------------------------------------------
+
+
+def _design(w, d):
+    return ["design", "--nominal", _f(w, "nominal.json"), "--configurations", "2",
+            "--method", "joint", "--objective", "d-opt", "--stroke", "1.05", "1.3",
+            "--joint-angle", "70", "--max-tilt", "20", "--max-condition", "25", "--margin",
+            "0.004", "--restarts", "2", "--steps", "5", "--seed", "1", "--output",
+            placeholder(d / "plan.csv"), "--overwrite"]  # fmt: skip
+
+
+def _angles_deg(g, commands):
+    """Plate tilt and the largest base and plate joint angles (deg) of FK poses, in numpy."""
+    fk = sj.forward_kinematics(g, commands)
+    R, t = np.asarray(fk.rotation), np.asarray(fk.translation)
+    plate = np.einsum("nij,kj->nki", R, np.asarray(g.plate)) + t[:, None]
+    legs = plate - np.asarray(g.base)[None]
+    legs /= np.linalg.norm(legs, axis=-1, keepdims=True)
+    tilt = np.degrees(np.arccos(R[:, 2, 2]))
+    base = np.degrees(np.arccos(legs[..., 2])).max(axis=1)
+    top = np.degrees(np.arccos(np.einsum("nkj,nj->nk", legs, R[:, :, 2]))).max(axis=1)
+    return np.asarray(fk.valid), tilt, base, top
+
+
+def _check_design(w, r):
+    from stewart_jax.campaign.io.plans import load_plan
+
+    assert replaced(r.dir / "plan.csv")
+    fixed, commands = load_plan(r.dir / "plan.csv")
+    assert len(fixed) == 12 and set(fixed) == {0}  # --method joint: 6 M free rows
+    assert commands.min() >= 1.05 and commands.max() <= 1.3  # --stroke
+    valid, tilt, base, top = _angles_deg(w["nominal"], commands)
+    assert valid.all() and tilt.max() <= 20 and max(base.max(), top.max()) <= 70
+    # --margin: valid on platforms anywhere within +-4 mm of the nominal (the corners of
+    # the box of each joint's errors, a few drawn), within the untightened limits
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        g = w["nominal"]
+        g = sj.Geometry(np.asarray(g.base) + 0.004 * rng.choice([-1, 1], (6, 3)),
+                        np.asarray(g.plate) + 0.004 * rng.choice([-1, 1], (6, 3)),
+                        0.004 * rng.choice([-1, 1], 6))  # fmt: skip
+        valid, tilt, base, top = _angles_deg(g, commands)
+        assert valid.all() and tilt.max() <= 20 and max(base.max(), top.max()) <= 70
+    line = next(s for s in r.out.splitlines() if s.startswith("designed"))
+    assert "objective d-opt" in line  # --objective, minimised from the start
+    start, designed = (float(v) for v in line.split("): ")[1].split(";")[0].split(" at the "
+                       "random start -> "))  # fmt: skip
+    assert designed < start
+    # --max-condition: the package's own check of every limit, the condition included
+    from stewart_jax.planning.constraints import DesignConstraints, feasible
+
+    limits = DesignConstraints(stroke=(1.05, 1.3), joint_angle_rad=np.radians(70),
+                               max_tilt_rad=np.radians(20), max_fk_condition=25,
+                               robust_m=0.004)  # fmt: skip
+    assert np.asarray(feasible(w["nominal"], commands, limits)).all()
+
+
+def _study_fixed(w, d):
+    return ["study", "--noise", "V", "--configurations", "8", "--noise-scale", "1", "4",
+            "--trials", "4", "--chunk", "2", "--verification-poses", "6", "--seed", "2",
+            "--method", "per-leg", "--perturbation", "0.002", "--offset-perturbation",
+            "0.001", "--fixed-length", "1.02", "--span", "1.1", "1.3", "--output-dir",
+            str(d / "study")]  # fmt: skip
+
+
+def _check_study_fixed(w, r):
+    s = load_json(r.dir / "study" / "summary.json")
+    assert s["method"] == "per-leg" and s["trials"] == 4 and s["seed"] == 2
+    assert s["campaign"]["fixed_length_m"] == 1.02 and s["campaign"]["span_m"] == [1.1, 1.3]
+    assert load_json(r.dir / "study" / "study.json")["block"] == 2  # --chunk
+    a, b = s["points"]  # --noise-scale 1 4: the errors grow about 4x
+    assert [a["noise_scale"], b["noise_scale"]] == [1.0, 4.0]
+    assert 2 < b["pos_err_mean_m"]["median"] / a["pos_err_mean_m"]["median"] < 8
+    assert a["verification_scored_median"] == 6  # --verification-poses
+    # --perturbation 2 mm, --offset-perturbation 1 mm: the nominal is about 1 cm off at the
+    # plate (about 10 cm with the defaults, 3 cm and 1 cm)
+    assert a["nominal_pos_err_mean_m"]["p95"] < 0.03
+    assert a["trials"] == 4 and a["valid"] == 4
+
+
+def _study_free(w, d):
+    hexapod = {"units": "mm", "base": [[256.5, 704.8, 0], [-256.5, 704.8, 0],
+               [-738.6, -130.2, 0], [-482.1, -574.5, 0], [482.1, -574.5, 0], [738.6, -130.2, 0]],
+               "plate": [[225, 389.7, 0], [-225, 389.7, 0], [-450, 0, 0], [-225, -389.7, 0],
+                         [225, -389.7, 0], [450, 0, 0]]}  # fmt: skip
+    (d / "hexapod.json").write_text(json.dumps(hexapod))
+    return ["study", "--nominal", str(d / "hexapod.json"), "--noise", "V", "--free", "24",
+            "--workspace", "0.04", "0.04", "0.03", "5", "--home-height", "0.6",
+            "--leg-scale", "--scale-perturbation", "0.002", "--pose-noise", "1.15e-4",
+            "1.15e-5", "--trials", "2", "--output-dir", str(d / "study")]  # fmt: skip
+
+
+def _check_study_free(w, r):
+    s = load_json(r.dir / "study" / "summary.json")
+    assert s["campaign"]["kind"] == "free" and s["campaign"]["workspace"] == [0.04, 0.04,
+                                                                               0.03, 5.0]
+    assert s["leg_scale"] is True and s["truth"]["scale_perturbation"] == 0.002
+    assert s["pose_noise_weighting"] == [1.15e-4, 1.15e-5]
+    p = s["points"][0]
+    assert p["rows_used_median"] == 24 and p["scale_err_max"]["median"] > 0  # scales drawn
+    assert "height 0.6 m, given" in s["campaign"]["source"]
+    assert s["nominal"]["name"].endswith("hexapod.json")
+
+
+def _study_plan(w, d):
+    plan = np.asarray(w["clean"].commands)
+    lines = ["fixed_leg,l1,l2,l3,l4,l5,l6"] + [
+        f"{leg}," + ",".join(f"{v:.17g}" for v in c)
+        for leg, c in zip(np.asarray(w["clean"].fixed_leg), plan)]  # fmt: skip
+    (d / "plan.csv").write_text("\n".join(lines) + "\n")
+    return ["study", "--plan", str(d / "plan.csv"), "--noise", "V", "--trials", "2",
+            "--output-dir", str(d / "study")]  # fmt: skip
+
+
+def _check_study_plan(w, r):
+    s = load_json(r.dir / "study" / "summary.json")
+    assert s["campaign"]["kind"] == "plan" and s["campaign"]["plan"].endswith("plan.csv")
+    assert 0 < s["points"][0]["rows_used_median"] <= ROWS
+
+
+def _study_cluster(w, d):
+    return ["study", "--cluster", "--noise", "V", "--configurations", "8", "--trials", "2",
+            "--output-dir", str(d / "study")]  # fmt: skip
+
+
+def _check_study_cluster(w, r):
+    """A one-task SLURM job: the process joins JAX's distributed runtime as the launcher's
+    environment says (without --cluster it would not)."""
+    run = load_json(r.dir / "study" / "summary.json")["run"]
+    assert run["distributed"] is True and run["processes"] == 1
+
+
+SLURM_ONE_TASK = {"SLURM_JOB_ID": "4242", "SLURM_NTASKS": "1", "SLURM_PROCID": "0",
+                  "SLURM_LOCALID": "0", "SLURM_STEP_NODELIST": "localhost",
+                  "SLURM_NODELIST": "localhost"}  # fmt: skip
+
+
+def _reproduce(w, d):
+    placeholder(d / "rep" / "table1.md")
+    return ["reproduce", "--quick", "--trials", "2", "--seed", "7", "--output-dir",
+            str(d / "rep"), "--overwrite"]  # fmt: skip
+
+
+def _check_reproduce(w, r):
+    assert replaced(r.dir / "rep" / "table1.md")
+    report = load_json(r.dir / "rep" / "report.json")
+    assert report["settings"]["trials_per_point"] == 2 and report["settings"]["seed"] == 7
+    assert {e["trials"] for e in report["configuration_study"].values()} == {2}
+    assert {e["trials"] for e in report["noise_study"].values()} == {2}
+
+
+SLOW = [
+    Case("simulate fixed-leg: ranges, perturbations, seed", "simulate",
+         ("--output-dir", "--overwrite", "--nominal", "--noise", "--configurations", "--seed",
+          "--perturbation", "--offset-perturbation", "--scale-perturbation", "--fixed-length",
+          "--span"), _simulate_fixed, _check_simulate_fixed),
+    Case("simulate free poses", "simulate", ("--free", "--workspace", "--home-height"),
+         _simulate_free, _check_simulate_free),
+    Case("simulate a plan on a given truth", "simulate", ("--plan", "--truth"),
+         _simulate_plan, _check_simulate_plan),
+    Case("simulate a tracker in mm in {W}", "simulate",
+         ("--targets", "--tracker-noise", "--world-to-base", "--units"), _simulate_tracker,
+         _check_simulate_tracker),
+    Case("simulate distances", "simulate", ("--distance-setup",), _simulate_distances,
+         _check_simulate_distances),
+    Case("design with every limit", "design",
+         ("--nominal", "--configurations", "--method", "--objective", "--stroke",
+          "--joint-angle", "--max-tilt", "--max-condition", "--margin", "--restarts",
+          "--steps", "--seed", "--output", "--overwrite"), _design, _check_design),
+    Case("study fixed-leg, per-leg", "study",
+         ("--noise", "--configurations", "--noise-scale", "--trials", "--chunk",
+          "--verification-poses", "--seed", "--method", "--perturbation",
+          "--offset-perturbation", "--fixed-length", "--span", "--output-dir"), _study_fixed,
+         _check_study_fixed),
+    Case("study free poses, leg scale, your nominal", "study",
+         ("--nominal", "--free", "--workspace", "--home-height", "--leg-scale",
+          "--scale-perturbation", "--pose-noise"), _study_free, _check_study_free),
+    Case("study a plan", "study", ("--plan",), _study_plan, _check_study_plan),
+    Case("study in a cluster job", "study", ("--cluster",), _study_cluster,
+         _check_study_cluster, env=SLURM_ONE_TASK),
+    Case("reproduce", "reproduce", ("--quick", "--trials", "--seed", "--output-dir",
+                                    "--overwrite"), _reproduce, _check_reproduce),
+]  # fmt: skip
+
+
+# Flags whose success path needs processes of their own, run by the named test (which
+# passes the flag and asserts its effect): `--processes 2` spawns a local cluster; the
+# top-level `--version` exits.
+ELSEWHERE = {
+    ("study", "--processes"): "tests/studies/test_study_cli.py::"
+    "test_study_is_the_same_in_processes_devices_and_after_an_interruption",
+    ("", "--version"): "tests/test_docs.py::test_version_from_one_place",
+}
+
+ALL_CASES = CALIBRATE + OTHERS + SLOW
+
+
+def parser_flags(parser) -> set[tuple[str, str]]:
+    """Every `(verb, --flag)` of the `stewart-jax` parser (`""` for the top level)."""
+    import argparse
+
+    flags = set()
+
+    def walk(p, verb):
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(sub, name)
+            elif not isinstance(action, argparse._HelpAction):
+                flags.update((verb, s) for s in action.option_strings if s.startswith("--"))
+
+    walk(parser, "")
+    return flags
+
+
+def missing_flags(parser, cases=ALL_CASES, elsewhere=ELSEWHERE) -> list[str]:
+    covered = {(c.verb, f) for c in cases for f in c.flags} | set(elsewhere)
+    return sorted(f"{verb or 'stewart-jax'} {flag}" for verb, flag in parser_flags(parser)
+                  - covered)  # fmt: skip

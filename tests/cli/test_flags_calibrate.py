@@ -1,4 +1,4 @@
-"""The flag table's `calibrate` cases (see `flag_table.py`)."""
+"""The flag table's `calibrate` cases (`flag_table.py`)."""
 
 import pytest
 
