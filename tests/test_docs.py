@@ -177,7 +177,8 @@ def test_file_format_examples_load(tmp_path, capsys):
         np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
         np.testing.assert_allclose(t, [1.5, -2.3, 0.8])
     fixed_leg, commands = load_plan(f["plan.csv"])
-    assert set(fixed_leg) == {1} and commands.shape == (len(examples["plan.csv"].split("\n")) - 1, 6)
+    rows = len(examples["plan.csv"].split("\n")) - 1
+    assert set(fixed_leg) == {1} and commands.shape == (rows, 6)
     poses = read_poses(f["poses.csv"], units="mm")
     assert poses.pose_format == "xyzabc" and poses.rotation.shape[1:] == (3, 3)
     np.testing.assert_allclose(poses.translation[1], [0.02, -0.01, 1.03])

@@ -194,8 +194,9 @@ def test_the_examples_are_found_and_named_small():
     assert small_run("stewart-jax study --trials 100 --seed 1  # small run: --trials 8 --quick"
                      "\n", "bash") == ("stewart-jax study --trials 8 --seed 1 --quick  # small "
                                        "run: --trials 8 --quick\n")  # fmt: skip
-    assert without_install("python3 -m venv .venv && . .venv/bin/activate && pip install . "
-                           "&& stewart-jax reproduce --quick\n") == "stewart-jax reproduce --quick\n"
+    installed = without_install("python3 -m venv .venv && . .venv/bin/activate && pip install "
+                                ". && stewart-jax reproduce --quick\n")  # fmt: skip
+    assert installed == "stewart-jax reproduce --quick\n"
 
 
 @pytest.mark.slow

@@ -114,8 +114,8 @@ def test_example_writes_the_shipped_files_and_never_overwrites(tmp_path, capsys)
     (out / "holdout.csv").write_text("mine\n")
     assert main(["example", "--output-dir", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err == f"stewart-jax: error: {out}/nominal.json: exists (the example never " \
-        "overwrites a file)"
+    assert err == (f"stewart-jax: error: {out}/nominal.json: exists (and 3 more of its "
+                   "files), from an earlier run; pass --overwrite to replace them")
     assert (out / "holdout.csv").read_text() == "mine\n"
     assert main(["example", "--output-dir", str(tmp_path / "no" / "such")]) == 2
     assert "parent directory" in capsys.readouterr().err

@@ -14,7 +14,6 @@ from ..campaign.io.writing import check_output_directory
 from ..campaign.measurement import PAPER_FIXED_LENGTH_M, PAPER_SPAN_M
 from ..reports.build import report, report_files
 
-
 OVERWRITE_HINT = "pass --overwrite to replace it"
 
 

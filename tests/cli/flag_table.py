@@ -18,6 +18,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from conftest import child_xla_flags
 from scipy.spatial.transform import Rotation
 
 import stewart_jax as sj
@@ -29,7 +30,6 @@ from stewart_jax.campaign.io.csv_files import (
 from stewart_jax.campaign.io.json_files import save_geometry
 from stewart_jax.campaign.simulation import simulate_free_poses
 from stewart_jax.cli import main
-from conftest import child_xla_flags
 
 ROWS = 48  # every campaign's row count: 8 configurations a leg, or 48 free poses
 OUTLIER_ROW = 12  # CSV row (header = row 1) of the fixed-leg campaign whose x is 1 cm off
@@ -137,7 +137,8 @@ def build_world(d: Path) -> dict:
     w["exact"] = exact
     # one target a row in {B} (its position known to 3 mm), and one distance a row
     save_point_measurements(exact.fixed_leg, exact.commands, points[:, :1], d / "point1.csv")
-    (d / "guess.json").write_text(json.dumps({"targets": [(TARGETS[0] + [3e-3, -2e-3, 0]).tolist()]}))
+    guess = TARGETS[0] + [3e-3, -2e-3, 0]
+    (d / "guess.json").write_text(json.dumps({"targets": [guess.tolist()]}))
     dist = np.linalg.norm(PIVOT - (r @ TOOL + tt), axis=1)
     save_distance_measurements(exact.fixed_leg, exact.commands, dist, d / "distances.csv")
     (d / "setup.json").write_text(json.dumps({"pivot": PIVOT.tolist(), "tool": TOOL.tolist()}))
@@ -478,8 +479,7 @@ def _check_compensate(w, r):
 
 
 def _compensate_cone(w, d):
-    r_b, xyz_b = np.eye(3)[None], np.array([[0.0, 0.0, 1.0]])
-    q = np.asarray(sj.model.rotations.matrix_to_quaternion(r_b[0]))
+    q = np.asarray(sj.model.rotations.matrix_to_quaternion(np.eye(3)))
     (d / "poses.csv").write_text("x,y,z,qw,qx,qy,qz\n0,0,1," + ",".join(map(str, q)) + "\n")
     return ["compensate", "--geometry", _f(w, "cal.json"), "--poses", str(d / "poses.csv"),
             "--pose-format", "quaternion", "--joint-angle", "20", "--output",
@@ -735,6 +735,20 @@ def _check_design(w, r):
                                max_tilt_rad=np.radians(20), max_fk_condition=25,
                                robust_m=0.004)  # fmt: skip
     assert np.asarray(feasible(w["nominal"], commands, limits)).all()
+    # the plan measured on a platform built to millimetres, then calibrated from it: every
+    # leg converged at full rank, nearer the truth than the nominal
+    sim = r.dir / "sim"
+    assert main(["simulate", "--plan", str(r.dir / "plan.csv"), "--noise", "V", "--seed", "5",
+                 "--perturbation", "0.002", "--offset-perturbation", "0.002", "--output-dir",
+                 str(sim)]) == 0  # fmt: skip
+    np.testing.assert_array_equal(sj.load_measurements(sim / "measurements.csv").commands,
+                                  commands)  # fmt: skip
+    assert main(["calibrate", "--nominal", str(sim / "nominal.json"), "--measurements",
+                 str(sim / "measurements.csv"), "--output", str(r.dir / "cal.json")]) == 0
+    legs = load_json(r.dir / "cal.json")["diagnostics"]["legs"]
+    assert all(leg["converged"] and leg["rank"] == 7 for leg in legs)
+    truth = _geometry(sim / "truth.json")
+    assert joint_error(_geometry(r.dir / "cal.json"), truth) < joint_error(w["nominal"], truth)
 
 
 def _study_fixed(w, d):
@@ -819,16 +833,45 @@ SLURM_ONE_TASK = {"SLURM_JOB_ID": "4242", "SLURM_NTASKS": "1", "SLURM_PROCID": "
 
 def _reproduce(w, d):
     placeholder(d / "rep" / "table1.md")
-    return ["reproduce", "--quick", "--trials", "2", "--seed", "7", "--output-dir",
+    return ["reproduce", "--quick", "--trials", "24", "--seed", "7", "--output-dir",
             str(d / "rep"), "--overwrite"]  # fmt: skip
 
 
 def _check_reproduce(w, r):
-    assert replaced(r.dir / "rep" / "table1.md")
-    report = load_json(r.dir / "rep" / "report.json")
-    assert report["settings"]["trials_per_point"] == 2 and report["settings"]["seed"] == 7
-    assert {e["trials"] for e in report["configuration_study"].values()} == {2}
-    assert {e["trials"] for e in report["noise_study"].values()} == {2}
+    """Every file, 24 trials a point (--trials; --quick alone: 32), the seed recorded, and
+    on this seeded run the paper's claims hold and Table I is an identification's."""
+    out = r.dir / "rep"
+    assert replaced(out / "table1.md")
+    names = {"table1.md", "fig4_convergence.png", "fig5_noise.png", "fig6_configurations.png",
+             "report.json", "report.md"}  # fmt: skip
+    assert names <= {p.name for p in out.iterdir()}
+    for png in out.glob("*.png"):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    report = load_json(out / "report.json")
+    assert report["settings"]["trials_per_point"] == 24 and report["settings"]["seed"] == 7
+    assert len(report["fig4"]["iterations"]) == len(report["fig4"]["rms_param_error_m"])
+    keys = {"pos_err_mean_m", "rot_err_mean_rad", "param_err_rms_m", "trials", "invalid"}
+    assert set(report["noise_study"]) == {"I", "II", "III", "IV", "V"}
+    assert set(report["configuration_study"]) == {"7", "8", "10", "12", "14", "18", "24", "36"}
+    for entry in [*report["noise_study"].values(), *report["configuration_study"].values()]:
+        assert keys <= set(entry) and entry["trials"] == 24
+    assert len(report["claims"]) == 5
+    for c in report["claims"]:
+        assert c["holds"] is True, c
+        assert f"[holds] {c['claim']}" in r.out
+    # Table I: the identified leg-1 parameters are an identification's, equal to the actual
+    # platform's (noise-free) to 1e-9 m, and the table shows those identified numbers
+    t = report["table1"]
+    identified, actual = np.asarray(t["identified"]), np.asarray(t["actual"])
+    np.testing.assert_allclose(actual, [0.3171, 0.9451, -0.0154, 0.2925, 0.5392, 0.0163])
+    err = np.abs(identified - actual).max()
+    assert 0 < err < 1e-9 and np.isclose(err, t["max_abs_error_m"], rtol=1e-6)
+    rows = {line.split("|")[1].strip(): [float(v) for v in line.split("|")[2:-1]]
+            for line in (out / "table1.md").read_text().splitlines()
+            if line.startswith("| ") and "parameter" not in line}  # fmt: skip
+    np.testing.assert_array_equal(rows["identified"], np.round(identified, 6))
+    np.testing.assert_array_equal(rows["nominal"], np.round(t["nominal"], 6))
+    assert "trials per point" in (out / "report.md").read_text()
 
 
 SLOW = [

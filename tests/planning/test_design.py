@@ -1,6 +1,5 @@
 """Configuration design: implicit FK derivative, objectives, feasibility, the optimiser."""
 
-import json
 import math
 
 import jax
@@ -218,39 +217,6 @@ def test_plan_csv_round_trip_and_errors(tmp_path, nominal):
     bad.write_text("\n".join([lines[0], lines[1], "1" + lines[2][1:].replace(",1.", ",0.9", 1)]))
     with pytest.raises(sj.InputError, match=r"leg 1: the fixed leg's reading l1 varies"):
         load_plan(bad)
-
-
-@pytest.mark.slow
-def test_cli_design_then_simulate_the_plan(tmp_path, capsys):
-    plan = tmp_path / "plan.csv"
-    args = ["design", "--configurations", "7", "--restarts", "2", "--steps", "30",
-            "--seed", "3", "--output", str(plan)]  # fmt: skip
-    assert main(args) == 0
-    out = capsys.readouterr().out
-    assert "predicted RMS parameter error" in out
-    fixed, commands = load_plan(plan)
-    assert len(fixed) == 42 and np.asarray(feasible(sj.zhuang_roth_1993(), commands,
-                                                      CONSTRAINTS)).all()  # fmt: skip
-    sim = tmp_path / "sim"
-    assert main(["simulate", "--plan", str(plan), "--noise", "V", "--perturbation", "0.002",
-                 "--offset-perturbation", "0.002", "--output-dir", str(sim)]) == 0  # fmt: skip
-    m = sj.load_measurements(sim / "measurements.csv")
-    np.testing.assert_array_equal(m.commands, commands)
-    assert main(["calibrate", "--method", "per-leg", "--nominal", str(sim / "nominal.json"),
-                 "--measurements", str(sim / "measurements.csv"),
-                 "--output", str(tmp_path / "cal.json")]) == 0  # fmt: skip
-    # the plan's campaign calibrates the platform: every leg converged at full rank, and
-    # the identified joints are nearer the truth than the nominal's
-    legs = json.loads((tmp_path / "cal.json").read_text())["diagnostics"]["legs"]
-    assert all(leg["converged"] and leg["rank"] == 7 for leg in legs)
-    cal, truth, nom = (sj.load_geometry(p) for p in (tmp_path / "cal.json", sim / "truth.json",
-                                                     sim / "nominal.json"))  # fmt: skip
-
-    def error(g):
-        return np.abs(np.r_[np.asarray(g.base) - truth.base, np.asarray(g.plate) - truth.plate])
-
-    print("plan calibration: max joint error", error(cal).max(), "nominal", error(nom).max())
-    assert error(cal).max() < 0.5 * error(nom).max()
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,3 @@
-import json
 import os
 import subprocess
 import sys
@@ -139,44 +138,6 @@ def test_sharded_study_equals_single_device():
                          text=True, timeout=600)  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
     assert "SHARDED_OK" in run.stdout
-
-
-@pytest.mark.slow
-def test_reproduce_quick_writes_every_file(tmp_path, capsys):
-    out = tmp_path / "rep"
-    assert main(["reproduce", "--quick", "--output-dir", str(out)]) == 0
-    names = {"table1.md", "fig4_convergence.png", "fig5_noise.png", "fig6_configurations.png",
-             "report.json", "report.md"}  # fmt: skip
-    assert names <= {p.name for p in out.iterdir()}
-    for png in out.glob("*.png"):
-        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
-    report = json.loads((out / "report.json").read_text())
-    assert len(report["fig4"]["iterations"]) == len(report["fig4"]["rms_param_error_m"])
-    keys = {"pos_err_mean_m", "rot_err_mean_rad", "param_err_rms_m", "trials", "invalid"}
-    assert set(report["noise_study"]) == {"I", "II", "III", "IV", "V"}
-    for entry in report["noise_study"].values():
-        assert keys <= set(entry)
-    assert set(report["configuration_study"]) == {"7", "8", "10", "12", "14", "18", "24", "36"}
-    for entry in report["configuration_study"].values():
-        assert keys <= set(entry) and entry["trials"] == 32
-    # every claim of the paper holds on this (seeded) run, as printed and written
-    assert len(report["claims"]) == 5
-    for c in report["claims"]:
-        assert c["holds"] is True, c
-    # Table I: the identified leg-1 parameters are an identification's, equal to the actual
-    # platform's (noise-free) to 1e-9 m, and the table shows those identified numbers
-    t = report["table1"]
-    identified, actual = np.asarray(t["identified"]), np.asarray(t["actual"])
-    np.testing.assert_allclose(actual, [0.3171, 0.9451, -0.0154, 0.2925, 0.5392, 0.0163])
-    err = np.abs(identified - actual).max()
-    assert 0 < err < 1e-9 and np.isclose(err, t["max_abs_error_m"], rtol=1e-6)
-    rows = {line.split("|")[1].strip(): [float(v) for v in line.split("|")[2:-1]]
-            for line in (out / "table1.md").read_text().splitlines()
-            if line.startswith("| ") and "parameter" not in line}  # fmt: skip
-    np.testing.assert_array_equal(rows["identified"], np.round(identified, 6))
-    np.testing.assert_array_equal(rows["nominal"], np.round(t["nominal"], 6))
-    assert "trials per point" in (out / "report.md").read_text()
-    capsys.readouterr()
 
 
 def test_reproduce_refuses_a_file_as_output_dir(tmp_path, capsys):
