@@ -106,7 +106,7 @@ def _summary_rows(data, keys) -> list:
 
 
 def _timings(data) -> str:
-    rows = [[html.escape(k), num(data, f"timings_s.{k}", ".2f")] for k in data["timings_s"]]
+    rows = [[html.escape(k), num(data, f"timings_s.{k}", ".3g")] for k in data["timings_s"]]
     if not rows:
         return ""
     return ("<h2>Stage timings</h2>" + _table(["stage", "wall-clock s"], rows)

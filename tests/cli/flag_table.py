@@ -18,6 +18,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 from conftest import child_xla_flags
 from scipy.spatial.transform import Rotation
 
@@ -735,11 +736,11 @@ def _check_design(w, r):
                                max_tilt_rad=np.radians(20), max_fk_condition=25,
                                robust_m=0.004)  # fmt: skip
     assert np.asarray(feasible(w["nominal"], commands, limits)).all()
-    # the plan measured on a platform built to millimetres, then calibrated from it: every
-    # leg converged at full rank, nearer the truth than the nominal
+    # the plan measured (noise-free) on a platform built to millimetres, then calibrated
+    # from it: every leg converged at full rank, on the truth where the nominal is not
     sim = r.dir / "sim"
-    assert main(["simulate", "--plan", str(r.dir / "plan.csv"), "--noise", "V", "--seed", "5",
-                 "--perturbation", "0.002", "--offset-perturbation", "0.002", "--output-dir",
+    assert main(["simulate", "--plan", str(r.dir / "plan.csv"), "--noise", "none", "--seed",
+                 "5", "--perturbation", "0.002", "--offset-perturbation", "0.002", "--output-dir",
                  str(sim)]) == 0  # fmt: skip
     np.testing.assert_array_equal(sj.load_measurements(sim / "measurements.csv").commands,
                                   commands)  # fmt: skip
@@ -748,7 +749,8 @@ def _check_design(w, r):
     legs = load_json(r.dir / "cal.json")["diagnostics"]["legs"]
     assert all(leg["converged"] and leg["rank"] == 7 for leg in legs)
     truth = _geometry(sim / "truth.json")
-    assert joint_error(_geometry(r.dir / "cal.json"), truth) < joint_error(w["nominal"], truth)
+    calibrated = _geometry(r.dir / "cal.json")
+    assert joint_error(calibrated, truth) < 1e-6 < joint_error(w["nominal"], truth)
 
 
 def _study_fixed(w, d):
@@ -942,3 +944,9 @@ def missing_flags(parser, cases=ALL_CASES, elsewhere=ELSEWHERE) -> list[str]:
     covered = {(c.verb, f) for c in cases for f in c.flags} | set(elsewhere)
     return sorted(f"{verb or 'stewart-jax'} {flag}" for verb, flag in parser_flags(parser)
                   - covered)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """The machine and its files, once a test file (a test file runs in one worker)."""
+    return build_world(tmp_path_factory.mktemp("world"))

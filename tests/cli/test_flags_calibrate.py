@@ -2,12 +2,10 @@
 
 import pytest
 
-from tests.cli.flag_table import CALIBRATE, build_world, run_case
+from tests.cli import flag_table
+from tests.cli.flag_table import CALIBRATE, run_case
 
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    return build_world(tmp_path_factory.mktemp("world"))
+world = flag_table.world  # the fixture: the machine, built once for this file
 
 
 @pytest.mark.slow

@@ -3,14 +3,12 @@
 
 import pytest
 
-from tests.cli.flag_table import OTHERS, SLOW, build_world, run_case
+from tests.cli import flag_table
+from tests.cli.flag_table import OTHERS, SLOW, run_case
+
+world = flag_table.world  # the fixture: the machine, built once for this file
 
 CASES = OTHERS + [c for c in SLOW if c.verb == "simulate"]
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    return build_world(tmp_path_factory.mktemp("world"))
 
 
 @pytest.mark.slow

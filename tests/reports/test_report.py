@@ -66,18 +66,19 @@ def _lookup(data, path):
     return data
 
 
-SHOWN = re.compile(r"-?(\d+)(?:\.(\d*))?(?:e([-+]?\d+))?")
+SHOWN = re.compile(r"[-+]?(\d+)(?:\.(\d*))?(?:e([-+]?\d+))?")
 
 
 def _rounds_to(text, value):
     """`text` is `value` correctly rounded at its last shown digit, and that digit keeps the
-    value to 0.5 % (a nonzero value shown as 0.000, or to one digit, fails)."""
+    value to 0.5 % (a nonzero value shown as 0.000, or to one digit, fails) unless it is a
+    length shown to the micrometre or finer (a joint coordinate of 7e-17 m is 0.000000)."""
     m = SHOWN.fullmatch(text)
     if m is None:
         return False
     unit = 10.0 ** (int(m.group(3) or 0) - len(m.group(2) or ""))
     err = abs(float(text) - value)
-    return err <= 0.5 * unit * (1 + 1e-9) and err <= 5e-3 * abs(value)
+    return err <= 0.5 * unit * (1 + 1e-9) and (err <= 5e-3 * abs(value) or unit <= 1e-6)
 
 
 def _shown_equals(text, value):
