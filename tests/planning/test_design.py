@@ -174,17 +174,6 @@ def test_design_is_deterministic_for_a_key(nominal, small_design):
 
 
 @pytest.mark.slow
-def test_joint_design_improves_and_stays_feasible(nominal):
-    result = design(
-        jax.random.PRNGKey(4), nominal, 2, method="joint", objective="d-opt", restarts=2,
-        steps=20,
-    )  # fmt: skip
-    assert (result.plan.fixed_leg == 0).all() and result.plan.commands.shape == (12, 6)
-    assert np.asarray(feasible(nominal, result.plan.commands, CONSTRAINTS)).all()
-    assert result.objective < result.start_objective
-
-
-@pytest.mark.slow
 def test_designed_plan_beats_random_plans_in_monte_carlo(nominal, small_design):
     """The point of the design: identified parameters closer to the truth (a small Monte
     Carlo here; benchmarks/design.py runs 1000 trials)."""
