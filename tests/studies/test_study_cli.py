@@ -2,9 +2,11 @@
 (JAX distributed on 127.0.0.1) of 2 devices each, and after an interruption; the files it
 writes; the numbers are `calibrate`'s."""
 
+import contextlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 
@@ -31,6 +33,7 @@ def _spawn(out, *extra, env=None):
     return subprocess.Popen(
         [sys.executable, "-m", "stewart_jax", *ARGS, "--output-dir", str(out), *extra],
         env=dict(os.environ, **(env or {})), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        start_new_session=True,  # its own process group: a hung run is killed whole
     )  # fmt: skip
 
 
@@ -93,8 +96,10 @@ def test_study_is_the_same_in_processes_devices_and_after_an_interruption(
         assert f"resumed: 2 of {BLOCKS} chunks were on disk" in capsys.readouterr().out
         procs_out, procs_err = procs.communicate(timeout=TIMEOUT_S)
     finally:
-        if procs.poll() is None:
-            procs.kill()
+        # the launcher and the processes it started (a killed launcher would leave them
+        # holding the pipes, and this test waiting on them for ever)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(procs.pid, signal.SIGKILL)
         procs.communicate()
     assert procs.returncode == 0, procs_err.decode()[-2000:]
     results, run = _results(a)
