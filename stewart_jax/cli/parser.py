@@ -20,6 +20,7 @@ from ..numerics.cache import use_compilation_cache
 from ..numerics.lm import LOSSES
 from ..planning.constraints import DesignConstraints
 from ..planning.objectives import DESIGN_METHODS, OBJECTIVES
+from ..studies.distributed import START_TIMEOUT_S
 from .calibrate import cmd_calibrate
 from .compensate import cmd_compensate
 from .design import cmd_design
@@ -293,6 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local processes, joined on 127.0.0.1 (JAX distributed)")
     p.add_argument("--cluster", action="store_true",
                    help="join the processes a cluster launcher (srun) started")
+    p.add_argument("--start-timeout", type=float, default=START_TIMEOUT_S, metavar="S",
+                   help="seconds a process may take to join the others (--processes, "
+                   f"--cluster) before the study stops with one line saying where it waited "
+                   f"(default {START_TIMEOUT_S:g})")  # fmt: skip
     p.set_defaults(run=cmd_study)
 
     p = sub.add_parser("reproduce", help="the paper's simulation study on its geometry")

@@ -5,6 +5,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -168,12 +169,45 @@ def _steady_rate(info, chunk) -> float | None:
 
 
 def cmd_study(args) -> int:
-    from ..studies.distributed import ENV_COORDINATOR, BlockStore, initialize, launch_local
+    from ..studies.distributed import ENV_COORDINATOR, launch_local
 
     child = os.environ.get(ENV_COORDINATOR) is not None
-    joined = initialize(cluster=args.cluster)  # before any JAX computation
+    if not (np.isfinite(args.start_timeout) and args.start_timeout > 0):
+        raise InputError(f"--start-timeout: expected seconds > 0, got {args.start_timeout}")
     if args.processes > 1 and args.cluster:
         raise InputError("--processes and --cluster: the cluster launcher starts the processes")
+    if not (child or args.cluster):
+        setup, store = _checked_study(args)
+        if args.processes > 1:
+            return launch_local(args.argv, args.processes, start_timeout_s=args.start_timeout)
+        return _run_study(args, setup, store, False)
+    # one of several processes: a failure here ends this process at once, with one line,
+    # rather than waiting in JAX's exit barrier for processes that wait for it
+    try:
+        joined = _join(args)  # before any JAX computation
+        setup, store = _checked_study(args)
+        status = _run_study(args, setup, store, joined)
+    except InputError as e:
+        _exit_now(f"stewart-jax: error: {e}", 2)
+    except BaseException:
+        import traceback
+
+        _exit_now(traceback.format_exc().rstrip(), 1)
+    return status
+
+
+def _join(args) -> bool:
+    from ..studies.distributed import StartFailed, initialize
+
+    try:
+        return initialize(cluster=args.cluster, start_timeout_s=args.start_timeout)
+    except StartFailed as e:
+        raise InputError(str(e)) from None
+
+
+def _checked_study(args):
+    from ..studies.distributed import BlockStore
+
     setup = _study_setup(args)
     out = setup["out"]
     store = BlockStore(out, setup["identity"], args.chunk)
@@ -181,9 +215,13 @@ def cmd_study(args) -> int:
     if problem:
         raise InputError(f"{out}: holds a different study ({problem}); rerun with its "
                          "arguments to resume, or use another --output-dir")  # fmt: skip
-    if args.processes > 1 and not child:
-        return launch_local(args.argv, args.processes)
-    return _run_study(args, setup, store, joined)
+    return setup, store
+
+
+def _exit_now(line: str, status: int):
+    sys.stdout.flush()
+    print(line, file=sys.stderr, flush=True)
+    os._exit(status)
 
 
 def _run_study(args, setup, store, joined) -> int:

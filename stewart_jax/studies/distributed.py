@@ -13,9 +13,13 @@ Processes join through JAX's distributed runtime (`jax.distributed.initialize`):
 launcher (`srun`), whose environment `jax.distributed.initialize()` detects.
 """
 
+import contextlib
 import io as _io
 import json
+import math
 import os
+import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -26,40 +30,126 @@ from collections.abc import Callable
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, PartitionSpec
 
 from ..campaign.io.writing import atomic_write_bytes, atomic_write_text
 
-# A spawned process finds its coordinator, count and rank here (see `launch_local`).
+# A spawned process finds its coordinator, count and rank here (see `launch_local`), and
+# the file it reports its start's stages to.
 ENV_COORDINATOR = "STEWART_JAX_COORDINATOR"
 ENV_PROCESSES = "STEWART_JAX_NUM_PROCESSES"
 ENV_PROCESS_ID = "STEWART_JAX_PROCESS_ID"
-INITIALIZATION_TIMEOUT_S = 120
+ENV_START_STATUS = "STEWART_JAX_START_STATUS"
+START_TIMEOUT_S = 60.0  # a process that has not joined the others by then exits 2
+JOINED = "joined"
 
 
-def initialize(cluster: bool = False) -> bool:
+class StartFailed(Exception):
+    """A process could not join the others: `str()` is the one line that says which
+    process, at which stage, waiting for what."""
+
+
+class _Start:
+    """The stages of one process's start, each recorded (for a launcher's status file) and
+    watched: a process still inside its start after `deadline_s` prints one line naming
+    itself, the stage and what it waits for, and exits 2 (from a watchdog thread, since
+    the main thread is blocked inside JAX's runtime)."""
+
+    def __init__(self, who: str, deadline_s: float, status_file: str | None):
+        self.who, self.deadline_s, self.status_file = who, deadline_s, status_file
+        self.stage = "starting"
+        self.t0 = time.monotonic()
+        self._joined = threading.Event()
+        threading.Thread(target=self._watch, daemon=True, name="stewart-jax start").start()
+
+    def enter(self, stage: str) -> None:
+        self.stage = stage
+        if self.status_file:
+            atomic_write_text(Path(self.status_file), stage + "\n")
+
+    def message(self) -> str:
+        return (f"{self.who} could not join the study's other processes in "
+                f"{self.deadline_s:g} s: {self.stage} (a slow cluster: raise --start-timeout)")
+
+    def joined(self) -> None:
+        self._joined.set()
+        self.enter(JOINED)
+
+    def _watch(self) -> None:
+        if not self._joined.wait(self.deadline_s):
+            sys.stderr.write(f"stewart-jax: error: {self.message()}\n")
+            sys.stderr.flush()
+            os._exit(2)
+
+
+def initialize(cluster: bool = False, start_timeout_s: float = START_TIMEOUT_S) -> bool:
     """Join the distributed runtime when this process was spawned by `launch_local` (its
     environment says so) or, with `cluster`, as the cluster launcher's environment says
     (SLURM, Open MPI, ...; `jax.distributed.initialize()`). Returns whether it joined. Must
-    run before JAX's backends start."""
+    run before JAX's backends start.
+
+    Joining is three stages, each waiting for the other processes: the coordinator's
+    connect, the CPU backend's start (the processes exchange their devices), and a first
+    collective over every device (the gloo rendezvous). A process that has not passed all
+    three within `start_timeout_s` exits 2 with one line on stderr naming the process, the
+    stage and what it waited for; an error JAX raises in a stage becomes `StartFailed`,
+    worded the same way."""
     coordinator = os.environ.get(ENV_COORDINATOR)
     if coordinator is None and not cluster:
         return False
+    if coordinator is None:
+        who, count = "this process", "the other processes"
+        where = "the coordinator the cluster launcher's environment names"
+    else:
+        rank, n = int(os.environ[ENV_PROCESS_ID]), int(os.environ[ENV_PROCESSES])
+        who, count = f"process {rank} of {n}", f"the other {n - 1} process(es)"
+        where = (f"process 0's coordinator on {coordinator}" if rank else
+                 f"{count} to connect to this coordinator on {coordinator}")  # fmt: skip
+    start = _Start(who, start_timeout_s, os.environ.get(ENV_START_STATUS))
     # CPU processes exchange results through gloo (JAX's CPU collectives)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # JAX's own connect timeout is ours: its connect may hold the GIL (the watchdog then
+    # cannot speak), and its error becomes the same one line
+    timeout = max(1, math.ceil(start_timeout_s))
+    stages = (
+        (f"waiting for {where} (jax.distributed.initialize)", lambda: _connect(coordinator,
+                                                                               timeout)),
+        (f"waiting for {count} to start their CPU backends (the device exchange)",
+         jax.devices),
+        (f"waiting for {count} at the first collective over every device (the gloo "
+         "rendezvous)", _first_collective),
+    )  # fmt: skip
+    for stage, run in stages:
+        start.enter(stage)
+        try:
+            run()
+        except Exception as e:  # JAX's runtime errors: one line, then exit 2 at the CLI
+            start.stage = f"{stage}: {type(e).__name__}: {str(e).splitlines()[0][:200]}"
+            raise StartFailed(start.message()) from None
+    start.joined()
+    return True
+
+
+def _connect(coordinator: str | None, timeout: int) -> None:
     if coordinator is None:
-        jax.distributed.initialize(initialization_timeout=INITIALIZATION_TIMEOUT_S)
+        jax.distributed.initialize(initialization_timeout=timeout)
     else:
         jax.distributed.initialize(
             coordinator_address=coordinator,
             num_processes=int(os.environ[ENV_PROCESSES]),
             process_id=int(os.environ[ENV_PROCESS_ID]),
             coordinator_bind_address=coordinator,  # loopback only
-            initialization_timeout=INITIALIZATION_TIMEOUT_S,
+            initialization_timeout=timeout,
         )
-    return True
+
+
+def _first_collective() -> None:
+    counts = np.asarray(multihost_utils.process_allgather(np.array([jax.local_device_count()])))
+    if np.any(counts != jax.local_device_count()):
+        raise ValueError(f"every process needs the same local device count, got {counts.ravel()}")
 
 
 def _free_port() -> int:
@@ -68,67 +158,141 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _relay(stream, out) -> None:
-    """Copy a child's output lines, less the collectives' connection chatter."""
-    for line in iter(stream.readline, b""):
-        if not line.startswith(b"[Gloo]"):
-            out.buffer.write(line)
-            out.flush()
+_HELD = (b"[Gloo]", b"stewart-jax: error:")
 
 
-def launch_local(argv: list[str], processes: int, timeout_s: float | None = None) -> int:
+def _relay(stream, out, keep: list) -> None:
+    """Copy a child's stderr to `out` as it comes (a progress bar's updates have no
+    newline), less the collectives' connection chatter; its error lines are kept in
+    `keep` instead, for the launcher's one line."""
+    pending = b""
+    for chunk in iter(lambda: stream.read1(65536), b""):
+        pending += chunk
+        *lines, pending = pending.split(b"\n")
+        for line in lines:
+            _relay_line(line + b"\n", out, keep)
+        held = any(pending[: len(m)] == m[: len(pending)] for m in _HELD)
+        if pending and not held:  # not (the start of) a line that is filtered or kept
+            if out is not None:
+                out.buffer.write(pending)
+                out.flush()
+            pending = b""
+    if pending:
+        _relay_line(pending, out, keep)
+
+
+def _relay_line(line: bytes, out, keep: list) -> None:
+    if line.startswith(b"[Gloo]"):
+        return
+    text = line.decode(errors="replace").rstrip("\n")
+    if text.startswith("stewart-jax: error:") or out is None:
+        keep.append(text)
+    else:
+        out.buffer.write(line)
+        out.flush()
+
+
+def _start_stage(status_dir: Path, rank: int) -> str:
+    try:
+        return (status_dir / f"process-{rank}").read_text().strip() or "starting"
+    except OSError:
+        return "starting (importing Python and JAX)"
+
+
+def launch_local(argv: list[str], processes: int, timeout_s: float | None = None,
+                 start_timeout_s: float = START_TIMEOUT_S) -> int:  # fmt: skip
     """Run `stewart-jax argv` in `processes` processes on this machine, joined on
-    127.0.0.1; process 0's output is this one's, the others' errors are shown if they
-    fail. Returns the exit status (the first failure's). All are stopped if one fails, on
-    timeout or on Ctrl-C."""
+    127.0.0.1, all in one new process group; process 0's output is this one's. Returns the
+    exit status: 0, or the first failure's, after every process is ended (the whole group,
+    so nothing is left behind): on one's failure, when one has not joined within
+    `start_timeout_s` (plus a grace for its own watchdog to speak first), after
+    `timeout_s`, and on Ctrl-C. A failure is one line on stderr, the failing process's
+    own (`process 1 of 2 could not join ...: waiting for ...`) or the launcher's."""
     env = dict(os.environ, **{ENV_COORDINATOR: f"127.0.0.1:{_free_port()}",
                               ENV_PROCESSES: str(processes)})  # fmt: skip
     command = [sys.executable, "-m", "stewart_jax", *argv]
-    children, logs, relays = [], [], []
+    children, relays, errors = [], [], [[] for _ in range(processes)]
+    status_dir = Path(tempfile.mkdtemp(prefix="stewart-jax-start-"))
+    group = None
     try:
         for rank in range(processes):
-            log = tempfile.TemporaryFile()
-            logs.append(log)
             child = subprocess.Popen(
-                command, env=dict(env, **{ENV_PROCESS_ID: str(rank)}),
+                command, stdin=subprocess.DEVNULL,
+                env=dict(env, **{ENV_PROCESS_ID: str(rank),
+                                 ENV_START_STATUS: str(status_dir / f"process-{rank}")}),
                 stdout=subprocess.PIPE if rank == 0 else subprocess.DEVNULL,
-                stderr=None if rank == 0 else log,
+                stderr=subprocess.PIPE, process_group=0 if group is None else group,
             )  # fmt: skip
+            group = child.pid if group is None else group
             children.append(child)
+            streams = [(child.stderr, sys.stderr if rank == 0 else None, errors[rank])]
             if rank == 0:
-                t = threading.Thread(target=_relay, args=(child.stdout, sys.stdout), daemon=True)
+                streams.append((child.stdout, sys.stdout, []))
+            for args in streams:
+                t = threading.Thread(target=_relay, args=args, daemon=True)
                 t.start()
                 relays.append(t)
-        status = _wait_all(children, timeout_s)
+        status, line = _wait_all(children, timeout_s, start_timeout_s, status_dir, errors)
+        if status:
+            _end_group(group, children)
         for t in relays:
             t.join(timeout=10)
-        for rank, (child, log) in enumerate(zip(children, logs)):
-            if rank and child.returncode:
-                log.seek(0)
-                tail = log.read().decode(errors="replace").strip().splitlines()[-5:]
-                print(f"process {rank} failed (exit {child.returncode}): " + " / ".join(tail),
-                      file=sys.stderr)  # fmt: skip
+        if status:
+            rank = next((r for r, c in enumerate(children) if c.returncode == status), None)
+            if line is None and rank is not None:
+                mine = errors[rank]
+                line = mine[-1] if mine else f"stewart-jax: error: process {rank} of " \
+                    f"{processes} failed (exit {status})"
+            if line:
+                print(line, file=sys.stderr)
         return status
+    except KeyboardInterrupt:
+        _end_group(group, children)
+        raise
     finally:
-        for child in children:
-            if child.poll() is None:
-                child.kill()
-                child.wait()
-        for log in logs:
-            log.close()
+        _end_group(group, children)
+        shutil.rmtree(status_dir, ignore_errors=True)
 
 
-def _wait_all(children, timeout_s) -> int:
-    """Wait for every child; the first non-zero status stops the others."""
-    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+def _end_group(group, children) -> None:
+    """SIGKILL the launched process group (the children and anything they started) and
+    reap the children."""
+    if group is not None:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(group, signal.SIGKILL)
+    for child in children:
+        if child.poll() is None:
+            child.kill()
+        child.wait()
+
+
+GRACE_S = 15.0  # the launcher's start deadline: the children's own, plus this
+
+
+def _wait_all(children, timeout_s, start_timeout_s, status_dir, errors):
+    """Wait for every child. Returns `(status, line)`: 0, or the first non-zero exit
+    (`line` None: the child's own error line is reported), 2 when a child has not joined
+    by `start_timeout_s + GRACE_S` (its watchdog should have spoken: it is wedged), or 124
+    after `timeout_s`, with the launcher's line."""
+    t0 = time.monotonic()
     while True:
         codes = [c.poll() for c in children]
         failed = [c for c in codes if c not in (None, 0)]
-        if failed or all(c == 0 for c in codes):
-            return failed[0] if failed else 0
-        if deadline is not None and time.monotonic() > deadline:
-            print(f"stopped after {timeout_s:g} s", file=sys.stderr)
-            return 124
+        if failed:
+            return failed[0], None
+        if all(c == 0 for c in codes):
+            return 0, None
+        elapsed = time.monotonic() - t0
+        if elapsed > start_timeout_s + GRACE_S:
+            stages = [_start_stage(status_dir, r) for r in range(len(children))]
+            late = [r for r, s in enumerate(stages) if s != JOINED and codes[r] is None]
+            if late:
+                r = late[0]
+                return 2, (f"stewart-jax: error: process {r} of {len(children)} did not join "
+                           f"the others in {start_timeout_s:g} s and did not answer: "
+                           f"{stages[r]} (a slow cluster: raise --start-timeout)")  # fmt: skip
+        if timeout_s is not None and elapsed > timeout_s:
+            return 124, f"stewart-jax: error: the study's processes stopped after {timeout_s:g} s"
         time.sleep(0.05)
 
 
@@ -211,9 +375,11 @@ def block_function(fn: Callable, devices: int) -> Callable:
     """`fn(keys (block, 2), *args) -> pytree (block, ...)` jitted for `devices` local
     devices at once: keys `(devices block, 2)`, each device computing its own block
     (`shard_map`, no communication; the other arguments replicated); plain `jit` on one
-    device."""
+    device. CPU devices compute their blocks one after another (`one_device_at_a_time`)."""
     if devices == 1:
         return jax.jit(fn)
+    if jax.local_devices()[0].platform == "cpu":
+        return one_device_at_a_time(jax.jit(fn), devices)
     mesh = Mesh(np.array(jax.local_devices()[:devices]), ("blocks",))
 
     def sharded(keys, *args):
@@ -223,6 +389,31 @@ def block_function(fn: Callable, devices: int) -> Callable:
                              check_vma=False)(keys, *args)  # fmt: skip
 
     return jax.jit(sharded)
+
+
+def one_device_at_a_time(jitted: Callable, devices: int) -> Callable:
+    """`jitted(keys, *args)` over `devices` equal slices of `keys`, one slice after the
+    other, outputs concatenated: what `shard_map` over `devices` CPU devices computes,
+    bitwise (the same program on each slice), without running them at once.
+
+    Why: jaxlib's CPU LAPACK kernels (SVD, eigh, solves) split a batched call over XLA's
+    intra-op thread pool (`ParallelBatchMap`) and block the calling pool thread until the
+    parts are done. That pool has one thread a core; when every thread runs a device's
+    program and each reaches a batched LAPACK call at once, each waits for parts queued
+    behind the others, for ever. Seen here as a two-process study of two CPU devices each,
+    on 2 cores, hung in its first round: both device threads of one process inside
+    `lapack_dgesdd_ffi` -> `ParallelBatchMap` -> `BlockingCounter::Wait`, the other process
+    in the round's allgather waiting for it. CPU devices of one process share that pool
+    (they are slices of one machine, `--xla_force_host_platform_device_count`), so in turn
+    they lose only the overlap of their programs' serial parts."""
+
+    def run(keys, *args):
+        outs = []
+        for part in jnp.split(keys, devices):
+            outs.append(jax.block_until_ready(jitted(part, *args)))
+        return jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
+
+    return run
 
 
 def run_blocks(
@@ -249,9 +440,6 @@ def run_blocks(
             done = store.done(n_blocks, fields)
     if processes > 1:
         done = np.asarray(multihost_utils.broadcast_one_to_all(done))
-        locals_ = np.asarray(multihost_utils.process_allgather(np.array([local])))
-        if np.any(locals_ != local):
-            raise ValueError(f"every process needs the same local device count, got {locals_}")
     todo = [int(b) for b in np.flatnonzero(~done)]
     width = local * processes
     rounds = -(-len(todo) // width)

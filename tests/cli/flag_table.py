@@ -912,11 +912,14 @@ SLOW = [
 
 # Flags whose success path needs processes of their own, run by the named test (which
 # passes the flag and asserts its effect): `--processes 2` spawns a local cluster; the
-# top-level `--version` exits.
+# top-level `--version` exits; `--start-timeout` needs a process that cannot join.
 ELSEWHERE = {
     ("study", "--processes"): "tests/studies/test_study_cli.py::"
     "test_study_is_the_same_in_processes_devices_and_after_an_interruption",
     ("", "--version"): "tests/test_docs.py::test_version_from_one_place",
+    # a start that cannot join: its processes must be started (or stopped) from outside
+    ("study", "--start-timeout"): "tests/studies/test_study_start.py::"
+    "test_a_process_whose_peer_never_comes_fails_in_one_line",
 }
 
 ALL_CASES = CALIBRATE + OTHERS + SLOW
