@@ -345,30 +345,37 @@ def suite_rows(baseline: str | None) -> list[dict]:
     return rows
 
 
-def soak_rows(calibrations: int, row_counts: int, designs: int, timeout_s: int = 3600):
+def soak_rows(calibrations: int, row_counts: int, designs: int, timeout_s: int = 3600,
+              settings=("false", "true"), python: str | None = None, label: str = ""):  # fmt: skip
     """`soak.py` in a fresh process under each XLA:CPU scheduler setting (the package's
-    default turns the concurrency-optimised one off): its samples, or the stage it stalled
-    after (the parent's timeout)."""
+    default turns the concurrency-optimised one off), by `python` (default this one; a
+    pinned commit's venv for its figures): its samples, or those it printed before it
+    stalled (the parent's timeout) or crashed."""
     rows = []
-    for setting in ("false", "true"):
+    for setting in settings:
         flags = f"--xla_cpu_enable_concurrency_optimized_scheduler={setting}"
         env = dict({k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}, XLA_FLAGS=flags,
                    STEWART_JAX_NO_CACHE="1")  # fmt: skip
         with tempfile.TemporaryDirectory() as tmp:
             result = Path(tmp) / "soak.json"
-            cmd = [sys.executable, str(HERE / "soak.py"), str(result), str(calibrations),
-                   str(row_counts), str(designs)]  # fmt: skip
+            cmd = [python or sys.executable, str(HERE / "soak.py"), str(result),
+                   str(calibrations), str(row_counts), str(designs)]  # fmt: skip
             try:
                 run = subprocess.run(cmd, env=env, capture_output=True, text=True,
                                      timeout=timeout_s)  # fmt: skip
-                samples = json.loads(result.read_text()) if result.exists() else None
                 status = "finished" if run.returncode == 0 else f"exit {run.returncode}"
-                last = run.stdout.strip().splitlines()[-1:] or [""]
+                printed = run.stdout
             except subprocess.TimeoutExpired as e:
-                samples, status = None, f"stalled (no result in {timeout_s} s)"
-                last = (e.stdout or b"").decode().strip().splitlines()[-1:] or [""]
-        rows.append({"row": f"soak: {calibrations} calibrations over {row_counts} row counts, "
-                     f"{designs} designs, concurrency-optimised scheduler {setting}",
+                status = f"stalled or cut (no result in {timeout_s} s)"
+                printed = e.stdout.decode() if isinstance(e.stdout, bytes) else e.stdout or ""
+            if result.exists():
+                samples = json.loads(result.read_text())
+            else:  # the samples it printed, one JSON line each
+                samples = [json.loads(line) for line in printed.splitlines()
+                           if line.startswith("{")]  # fmt: skip
+            last = printed.strip().splitlines()[-1:] or [""]
+        rows.append({"row": f"soak{label}: {calibrations} calibrations over {row_counts} row "
+                     f"counts, {designs} designs, concurrency-optimised scheduler {setting}",
                      "status": status, "samples": samples, "last_stage": last[0]})  # fmt: skip
         print(rows[-1], flush=True)
     return rows

@@ -1,8 +1,8 @@
 """The launch soak: `stewart-jax study --processes 2` (two processes of two CPU devices each,
-on 127.0.0.1, the multi-process test's study) started again and again, each beside a
-concurrent one-process study, as in the test that hung. Per start: the exit status, the
-wall time, the start time (until both processes had joined), the one-line reason of a
-failure, and the processes left behind after the launcher returned.
+on 127.0.0.1, one round of the study) started again and again, each beside a concurrent
+one-process study (the multi-process test's), as in the test that hung. Per start: the
+exit status, the wall time, the start time (until both processes had joined), the one-line
+reason of a failure, and the processes left behind after the launcher returned.
 
     python -m benchmarks --launch-soak [--quick]     # 50 starts (--quick: 5)
 """
@@ -19,9 +19,14 @@ from pathlib import Path
 
 import psutil
 
-STUDY = ["study", "--noise", "V", "--configurations", "8", "10", "--noise-scale", "1", "3",
-         "--trials", "40", "--chunk", "8", "--verification-poses", "10", "--seed", "4"]  # fmt: skip
+# one round: a chunk of 8 trials on each of the 4 devices (2 processes x 2 devices)
+STUDY = ["study", "--noise", "V", "--configurations", "8", "--trials", "32", "--chunk", "8",
+         "--verification-poses", "10", "--seed", "4"]  # fmt: skip
+# beside it, the multi-process test's own one-process study, again and again
+BESIDE = ["study", "--noise", "V", "--configurations", "8", "10", "--noise-scale", "1", "3",
+          "--trials", "40", "--chunk", "8", "--verification-poses", "10"]  # fmt: skip
 TIMEOUT_S = 300  # a start that takes longer is a hang
+FAST_COMPILE = "--xla_backend_optimization_level=0"  # as the test suite compiles
 
 
 def _joined_at(tmp: Path, t0: float, seen: dict) -> None:
@@ -60,14 +65,17 @@ def launch_soak(starts: int = 50) -> dict:
             if beside is None or beside.poll() is not None:  # the concurrent study, again
                 side = root / f"beside-{i}"
                 beside = subprocess.Popen(
-                    [sys.executable, "-m", "stewart_jax", *STUDY, "--seed", str(100 + i),
+                    [sys.executable, "-m", "stewart_jax", *BESIDE, "--seed", str(100 + i),
                      "--output-dir", str(side)],
-                    env=dict(os.environ, STEWART_JAX_NO_CACHE="1"), stdout=subprocess.DEVNULL,
+                    env=dict(os.environ, STEWART_JAX_NO_CACHE="1",
+                             XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}"),
+                    stdout=subprocess.DEVNULL,
                     stderr=subprocess.DEVNULL, start_new_session=True,
                 )  # fmt: skip
             out, tmp = root / f"start-{i}", root / f"tmp-{i}"
             tmp.mkdir()
-            flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+            flags = (f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE} "
+                     "--xla_force_host_platform_device_count=2")
             env = dict(env_base, TMPDIR=str(tmp), XLA_FLAGS=flags.strip())
             t0, seen = time.monotonic(), {}
             launcher = subprocess.Popen(

@@ -4,6 +4,8 @@
     python -m benchmarks [--quick]
     python -m benchmarks --compile [--baseline PINNED/.venv/bin/python]   # compile profile
     python -m benchmarks --soak                                          # a long session
+    python -m benchmarks --soak-designs [--baseline PINNED/.venv/bin/python]  # designs alone
+    python -m benchmarks --launch-soak                                   # 50 2-process starts
     python -m benchmarks [--compile] --compare OLD.json                  # ratios to a run
 
 Every row times a baseline and the project on the same data, reports the project's compile
@@ -547,6 +549,13 @@ def main(argv=None):
     parser.add_argument("--soak", action="store_true",
                         help="the long-session row (benchmarks/soak.py) under both XLA:CPU "
                         "scheduler settings; writes soak_results.json")
+    parser.add_argument("--launch-soak", action="store_true",
+                        help="start study --processes 2 50 times beside a one-process study "
+                        "(benchmarks/launch.py); writes launch_results.json")
+    parser.add_argument("--soak-designs", action="store_true",
+                        help="the designs' long session alone (200 designs over configurations "
+                        "7..48, both methods, two objectives); with --baseline, the pinned "
+                        "commit's too; merged into soak_results.json")
     parser.add_argument("--compare", metavar="OLD.json",
                         help="print each row's ratio to an earlier run's JSON and exit")
     parser.add_argument("--suite", action="store_true",
@@ -584,11 +593,38 @@ def main(argv=None):
         (HERE / "compile_results.md").write_text(text)
         print(text)
         return
+    if args.launch_soak:
+        from benchmarks.launch import launch_soak
+
+        row = launch_soak(5 if args.quick else 50)
+        (HERE / "launch_results.json").write_text(
+            json.dumps({"meta": _meta(args.quick), "rows": [row]}, indent=2) + "\n")
+        print(json.dumps({k: v for k, v in row.items() if k != "runs"}, indent=2))
+        return
+    if args.soak_designs:
+        from benchmarks.compile import soak_rows
+
+        # designs alone, under the package's scheduler setting; the pinned commit too, cut
+        # at the same wall time as ours took twice (its designs compile one by one)
+        rows = soak_rows(0, 1, 200 if not args.quick else 12, settings=("false",))
+        seconds = rows[0]["samples"][-1]["seconds"] if rows[0]["samples"] else 3600
+        if args.baseline:
+            rows += soak_rows(0, 1, 200 if not args.quick else 12, settings=("false",),
+                              python=args.baseline, label=" (pinned commit)",
+                              timeout_s=int(2 * seconds) + 60)  # fmt: skip
+        saved = json.loads((HERE / "soak_results.json").read_text())
+        keep = [r for r in saved["rows"] if not r["row"].startswith("soak") or
+                not r["row"].split(": ")[1].startswith("0 calibrations")]  # fmt: skip
+        (HERE / "soak_results.json").write_text(json.dumps(
+            {"meta": saved["meta"] | {"designs": _meta(args.quick)}, "rows": keep + rows},
+            indent=2) + "\n")  # fmt: skip
+        print(json.dumps(rows, indent=2))
+        return
     if args.soak:
         from benchmarks.compile import soak_rows
 
         rows = soak_rows(2000 if not args.quick else 200, 40 if not args.quick else 8,
-                         20 if not args.quick else 4)  # fmt: skip
+                         200 if not args.quick else 12)  # fmt: skip
         (HERE / "soak_results.json").write_text(
             json.dumps({"meta": _meta(args.quick), "rows": rows}, indent=2) + "\n")
         print(json.dumps(rows, indent=2))

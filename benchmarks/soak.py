@@ -1,7 +1,9 @@
 """A long session in one process: many calibrations over many row counts, every method and
-model, and small designs, with the programs compiled, the memory mappings and the resident
-memory recorded at the start, the middle and the end (a child of `python -m benchmarks
---soak`, run once per XLA:CPU scheduler setting).
+model, then designs over every configuration count 7..48, both methods and two objectives,
+with the programs compiled, the memory mappings and the resident memory recorded at the
+start, the middle of the calibrations, every 25 designs and the end (a child of
+`python -m benchmarks --soak`, run once per XLA:CPU scheduler setting, and of
+`--soak-designs`, without calibrations).
 
     python soak.py RESULT.json CALIBRATIONS ROW_COUNTS DESIGNS
 
@@ -44,6 +46,17 @@ def _rss_mb() -> float:
     return float("nan")
 
 
+def design_sequence(designs: int):
+    """`(method, configurations, objective)` of each design: every count 7..48 with the
+    per-leg method and the a-opt objective, then the joint method, then the pose objective
+    with each method, and round again."""
+    combos = [(method, objective) for objective in ("a-opt", "pose")
+              for method in ("per-leg", "joint")]  # fmt: skip
+    for k in range(designs):
+        method, objective = combos[(k // 42) % len(combos)]
+        yield method, 7 + k % 42, objective
+
+
 def main():
     result, calibrations, row_counts, designs = sys.argv[1], *map(int, sys.argv[2:5])
     nominal = sj.zhuang_roth_1993()
@@ -79,8 +92,11 @@ def main():
         if k == calibrations // 2:
             sample("middle of the calibrations")
     sample("calibrations done")
-    for k in range(designs):
-        sj.design(jax.random.PRNGKey(k), nominal, 7 + k % 3, restarts=2, steps=10)
+    for k, (method, m, objective) in enumerate(design_sequence(designs)):
+        sj.design(jax.random.PRNGKey(k), nominal, m, method=method, objective=objective,
+                  restarts=2, steps=10)  # fmt: skip
+        if (k + 1) % 25 == 0 and k + 1 < designs:
+            sample(f"{k + 1} designs")
     sample("end")
     with open(result, "w") as f:
         json.dump(samples, f)

@@ -10,7 +10,9 @@
 from .constraints import DesignConstraints as DesignConstraints
 from .monte_carlo import compare_with_random as compare_with_random
 from .objectives import Plan as Plan
+from .objectives import bucket_configurations as bucket_configurations
 from .objectives import objective_values as objective_values
+from .objectives import padded_layout as padded_layout
 from .optimiser import DesignResult as DesignResult
 from .optimiser import design as design
 from .sampling import random_plans as random_plans

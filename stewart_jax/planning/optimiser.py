@@ -42,15 +42,17 @@ from .objectives import (
     _scaled,
     noise_v,
     objective_values,
+    padded_layout,
     plan_layout,
     verification_sensitivity,
 )
 from .sampling import random_plan, verification_poses
 
 
-def _tie(commands, fixed_leg):
-    """Project onto the fixed-leg structure: within group i, column i is the group mean."""
-    onehot = (fixed_leg[:, None] == jnp.arange(1, 7)).astype(commands.dtype)  # (n, 6)
+def _tie(commands, fixed_leg, mask):
+    """Project onto the fixed-leg structure: within group i, column i is the group mean
+    (over the plan's rows; padding rows, `mask` 0, are left as they are)."""
+    onehot = (fixed_leg[:, None] == jnp.arange(1, 7)) * mask[:, None]  # (n, 6)
     counts = jnp.maximum(jnp.sum(onehot, axis=0), 1.0)
     means = jnp.sum(onehot * commands, axis=0) / counts  # (6,) group i's column i
     return jnp.where(onehot > 0, means, commands)
@@ -97,14 +99,18 @@ class DesignResult:
 BARRIER_WEIGHT = 1e-3
 
 
-def _penalised(commands, nominal, layout, method, objective, noise, sensitivity, constraints):
-    """Scaled objective plus the log barrier on the tightened constraints' slacks;
-    returns `(penalised, scaled objective)`."""
+def _penalised(commands, nominal, mask, method, objective, noise, sensitivity, constraints):
+    """Scaled objective plus the log barrier on the tightened constraints' slacks (over
+    the plan's rows; padding rows, `mask` 0, count for nothing); returns `(penalised,
+    scaled objective)`."""
     rotation, translation = jax.vmap(lambda c: implicit_forward_kinematics(nominal, c))(commands)
-    values = _objectives(nominal, rotation, translation, layout, method, noise, sensitivity)
+    values = _objectives(nominal, rotation, translation, method, noise, sensitivity, mask)
     slack = jax.vmap(lambda r, t: _slacks(nominal, r, t, constraints))(rotation, translation)
-    barrier = -jnp.mean(jnp.sum(jnp.log(jnp.maximum(slack, 1e-300)), axis=-1))
-    scaled = _scaled(objective, values[objective])
+    logs = jnp.sum(jnp.log(jnp.maximum(slack, 1e-300)), axis=-1)
+    barrier = -jnp.sum(mask * logs) / jnp.sum(mask)
+    # the objective is traced (an index into OBJECTIVES): one program for all of them
+    pick = [functools.partial(lambda name, v: _scaled(name, v[name]), n) for n in OBJECTIVES]
+    scaled = jax.lax.switch(objective, pick, values)
     return scaled + BARRIER_WEIGHT * barrier, scaled
 
 
@@ -133,34 +139,40 @@ def _backtrack(nominal, commands, deltas, blocks, constraints):
 
 
 def _optimizer(learning_rate, steps):
-    return optax.adam(optax.cosine_decay_schedule(learning_rate, steps, alpha=0.01))
+    """Adam with a cosine-decayed step (optax's `cosine_decay_schedule`, alpha 0.01, written
+    out so that the first step and the step count may be traced: one compiled program for
+    every `learning_rate` and `steps`)."""
+
+    def schedule(count):
+        count = jnp.minimum(count, steps)
+        cosine_decay = 0.5 * (1 + jnp.cos(jnp.pi * count / steps))
+        return learning_rate * ((1 - 0.01) * cosine_decay**1.0 + 0.01)
+
+    return optax.adam(schedule)
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=("layout_key", "method", "objective", "constraints", "learning_rate",
-                     "total_steps", "chunk"),
-)  # fmt: skip
-def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout_key, method, objective,
-               constraints, learning_rate, total_steps, chunk, steps):  # fmt: skip
+@functools.partial(jax.jit, static_argnames=("method", "constraints", "chunk"))
+def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout, mask, objective,
+               method, constraints, learning_rate, total_steps, chunk, steps):  # fmt: skip
     """`steps` (traced, at most `chunk`) projected Adam steps of one restart; every iterate
     stays feasible. The scan has the static length `chunk` and leaves the state unchanged
-    after `steps`, so a last, shorter chunk does not compile a second program."""
-    layout = np.asarray(layout_key)
+    after `steps`, so a last, shorter chunk does not compile a second program. The plan is
+    padded to its bucket's size (`layout`, `mask`: see `padded_layout`): padding rows never
+    move and count for nothing, so plans of nearby sizes share this program."""
     optimizer = _optimizer(learning_rate, total_steps)
     lo, hi = constraints.box
     value_and_grad = jax.value_and_grad(_penalised, has_aux=True)
-    onehot = layout[:, None] == np.arange(1, 7)
+    onehot = layout[:, None] == jnp.arange(1, 7)
+    rows = jnp.arange(layout.shape[0])
 
     def step(carry, active):
         commands, opt_state, moved = carry
-        (_, scaled), grad = value_and_grad(commands, nominal, layout, method, objective,
+        (_, scaled), grad = value_and_grad(commands, nominal, mask, method, objective,
                                            noise, sensitivity, constraints)  # fmt: skip
         grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
         updates, opt_state = optimizer.update(grad, opt_state, commands)
-        proposal = jnp.clip(_tie(commands + updates, layout), lo, hi)
-        delta = proposal - commands
-        rows = np.arange(len(layout))
+        proposal = jnp.clip(_tie(commands + updates, layout, mask), lo, hi)
+        delta = (proposal - commands) * mask[:, None]
         if method == "per-leg":
             # a group's shared length moves only as far as every row of the group stays
             # feasible; a group that cannot move its shared length moves its rows' five
@@ -172,7 +184,8 @@ def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout_key, met
             new = jnp.where(taken[layout - 1][:, None], by_group, by_row)
         else:
             ((new, _),) = _backtrack(nominal, commands, [delta], [rows], constraints)
-        new_moved = moved + jnp.mean(jnp.any(new != commands, axis=-1))
+        changed = jnp.any(new != commands, axis=-1)
+        new_moved = moved + jnp.sum(mask * changed) / jnp.sum(mask)
         out = (new, opt_state, new_moved)
         return jax.tree.map(lambda a, b: jnp.where(active, a, b), out, carry), scaled
 
@@ -233,7 +246,9 @@ def design(
     nominal = as_float64(nominal)
     noise = noise or noise_v()
     layout = plan_layout(method, configurations)
-    layout_key = tuple(int(i) for i in layout)
+    # compiled at the bucket's size: designs of nearby sizes share their programs
+    padded, mask, fill = padded_layout(method, configurations)
+    rows = np.flatnonzero(mask)
     k_verify, k_starts = jax.random.split(key)
     sensitivity = verification_sensitivity(
         nominal, verification_poses(k_verify, nominal, constraints)
@@ -242,53 +257,47 @@ def design(
         random_plan(k, nominal, configurations, method, constraints).commands
         for k in jax.random.split(k_starts, restarts)
     ])  # fmt: skip
-    commands = jnp.asarray(starts)
+    commands = jnp.asarray(starts[:, fill])
     opt_state = jax.vmap(_optimizer(learning_rate, steps).init)(commands)
-    chunk = min(steps, 25)
+    chunk = min(1 << (steps - 1).bit_length(), 25)  # steps a program runs: 1, 2, 4, 8, 16, 25
+    statics = dict(method=method, constraints=constraints, chunk=chunk)
+    traced = (nominal, noise, sensitivity, jnp.asarray(padded), jnp.asarray(mask),
+              jnp.asarray(OBJECTIVES.index(objective)))
+    schedule = (jnp.asarray(learning_rate, jnp.float64), jnp.asarray(steps, jnp.float64))
 
     def run(commands, opt_state, n):
         return jax.vmap(
-            lambda c, o: _run_chunk(
-                c,
-                o,
-                nominal,
-                noise,
-                sensitivity,
-                layout_key,
-                method,
-                objective,
-                constraints,
-                learning_rate,
-                steps,
-                chunk,
-                n,
-            )  # fmt: skip
-        )(commands, opt_state)
+            lambda c, o: _run_chunk(c, o, *traced, learning_rate=schedule[0],
+                                    total_steps=schedule[1], steps=n, **statics)
+        )(commands, opt_state)  # fmt: skip
+
+    def values_of(padded_commands):
+        return _values_dict(nominal, padded_commands, padded, mask, method, noise, sensitivity)
 
     trace, moved, done = [], np.zeros(restarts), 0
     with tqdm(total=steps, desc="design", unit="step", disable=not progress) as bar:
         while done < steps:
             n = min(chunk, steps - done)
-            commands, opt_state, values, m = run(commands, opt_state, n)
+            commands, opt_state, values, m = run(commands, opt_state, jnp.asarray(n))
             trace.append(np.asarray(values).T[:n])
             moved += np.asarray(m)
             done += n
             bar.update(n)
     # the final objective of each restart through the one compiled `_values_jit` (also used
     # for the reported values), not a second, vmapped program
-    final = np.array([float(_scaled(objective, _values_dict(
-        nominal, c, layout_key, method, noise, sensitivity)[objective])) for c in commands])
+    final = np.array([float(_scaled(objective, values_of(c)[objective])) for c in commands])
     trace = np.concatenate(trace + [final[None]], axis=0)
     # the random starts' compiled feasibility shape: no second compile
-    rows_ok = _feasible_rows(nominal, np.asarray(commands).reshape(-1, 6), constraints)
+    plans = np.asarray(commands)[:, rows]
+    rows_ok = _feasible_rows(nominal, plans.reshape(-1, 6), constraints)
     rows_ok = rows_ok.reshape(restarts, -1)
     score = np.where(rows_ok.all(axis=1) & np.isfinite(final), final, np.inf)
     if not np.isfinite(score).any():
         raise RuntimeError("no restart ended feasible (a bug: every iterate stays feasible)")
     best = int(np.argmin(score))
-    plan = Plan(commands=np.asarray(commands[best]), fixed_leg=layout)
-    values = _values_dict(nominal, plan.commands, layout_key, method, noise, sensitivity)
-    start_values = _values_dict(nominal, starts[best], layout_key, method, noise, sensitivity)
+    plan = Plan(commands=plans[best], fixed_leg=layout)
+    values = values_of(commands[best])
+    start_values = values_of(starts[best][fill])
     return DesignResult(
         plan=plan,
         objective=values[objective],
@@ -301,12 +310,12 @@ def design(
     )
 
 
-@functools.partial(jax.jit, static_argnames=("layout_key", "method"))
-def _values_jit(commands, nominal, layout_key, method, noise, sensitivity):
-    return objective_values(nominal, commands, np.asarray(layout_key), method, noise,
-                            sensitivity)  # fmt: skip
+@functools.partial(jax.jit, static_argnames=("method",))
+def _values_jit(commands, nominal, fixed_leg, mask, method, noise, sensitivity):
+    return objective_values(nominal, commands, fixed_leg, method, noise, sensitivity, mask)
 
 
-def _values_dict(nominal, commands, layout_key, method, noise, sensitivity):
-    v = _values_jit(jnp.asarray(commands), nominal, layout_key, method, noise, sensitivity)
+def _values_dict(nominal, commands, fixed_leg, mask, method, noise, sensitivity):
+    v = _values_jit(jnp.asarray(commands), nominal, jnp.asarray(fixed_leg), jnp.asarray(mask),
+                    method, noise, sensitivity)  # fmt: skip
     return {k: float(x) for k, x in v.items()}

@@ -2,6 +2,8 @@
 restarts (`random_plans`, `random_plan`, `verification_poses`)."""
 
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,7 +43,7 @@ def random_plans(
     lo, hi = constraints.box
     n = len(layout)
     k_fixed, k_rows = jax.random.split(key)
-    fixed_len = np.asarray(jax.random.uniform(k_fixed, (count, 6), minval=lo, maxval=hi))
+    fixed_len = _uniform(k_fixed, (count, 6), lo, hi)
     onehot = layout[:, None] == np.arange(1, 7)  # (n, 6) the row's fixed leg
     held = np.where(onehot[None], fixed_len[:, None, :], np.nan)  # (count, n, 6)
     plans = np.full((count, n, 6), np.nan)
@@ -50,9 +52,8 @@ def random_plans(
         if have.all():
             break
         todo = np.argwhere(~have)
-        draws = jax.random.uniform(jax.random.fold_in(k_rows, round_), (count, n, candidates, 6),
-                                   minval=lo, maxval=hi)  # fmt: skip
-        cand = np.asarray(draws)[todo[:, 0], todo[:, 1]]  # (k, C, 6)
+        draws = _uniform(jax.random.fold_in(k_rows, round_), (count, n, candidates, 6), lo, hi)
+        cand = draws[todo[:, 0], todo[:, 1]]  # (k, C, 6)
         fixed = held[todo[:, 0], todo[:, 1]][:, None, :]
         cand = np.where(np.isnan(fixed), cand, fixed)
         ok = _feasible_rows(nominal, cand.reshape(-1, 6), constraints).reshape(cand.shape[:2])
@@ -72,6 +73,15 @@ def random_plans(
             "random draws: widen the stroke or the joint-angle limit"
         )
     return plans
+
+
+def _uniform(key, shape, lo, hi) -> np.ndarray:
+    """`jax.random.uniform(key, shape, minval=lo, maxval=hi)`, the same numbers, drawn as
+    the prefix of a flat draw whose length is a power of two: plans of every size share a
+    few compiled programs (a flat draw's element i is the shaped draw's i-th in C order)."""
+    size = math.prod(shape)
+    flat = jax.random.uniform(key, (1 << max(size - 1, 1).bit_length(),), minval=lo, maxval=hi)
+    return np.asarray(flat)[:size].reshape(shape)
 
 
 def random_plan(

@@ -21,8 +21,10 @@ from stewart_jax.planning.monte_carlo import plan_parameter_errors
 from stewart_jax.planning.objectives import (
     DESIGN_METHODS,
     OBJECTIVES,
+    bucket_configurations,
     noise_v,
     objective_values,
+    padded_layout,
     plan_layout,
     verification_sensitivity,
 )
@@ -265,3 +267,75 @@ def test_robust_slacks_bound_the_slacks_of_perturbed_platforms(nominal):
 
     seen = np.asarray(jax.vmap(slacks_on)(truths))  # (200, rows, 14)
     assert np.all(seen.min(axis=0) >= np.asarray(robust) - 1e-3)
+
+
+def test_configuration_buckets():
+    assert [bucket_configurations(m) for m in (2, 7, 8, 9, 12, 13, 17, 25, 33, 48, 49, 97)] \
+        == [2, 7, 8, 12, 12, 16, 24, 32, 48, 48, 64, 128]  # fmt: skip
+    fixed_leg, mask, fill = padded_layout("per-leg", 9)
+    assert fixed_leg.shape == (72,) and mask.sum() == 54
+    groups = mask.reshape(6, 12)
+    assert np.all(groups[:, :9] == 1) and np.all(groups[:, 9:] == 0)
+    plan = plan_layout("per-leg", 9)
+    np.testing.assert_array_equal(plan[fill], fixed_leg)  # padding is of its own group
+    np.testing.assert_array_equal(fill[mask > 0], np.arange(54))
+    fixed_leg, mask, fill = padded_layout("joint", 9)
+    assert np.all(fixed_leg == 0) and mask[:54].all() and not mask[54:].any()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", DESIGN_METHODS)
+def test_a_padded_plan_scores_as_its_own_rows(nominal, method):
+    """Every objective and its gradient of a plan padded to its bucket (as `design` runs
+    it) equal those of the plan itself; the padding rows get no gradient."""
+    plan = random_plan(jax.random.PRNGKey(8), nominal, 9, method)
+    poses = verification_poses(jax.random.PRNGKey(0), nominal, CONSTRAINTS, count=8)
+    sens = verification_sensitivity(nominal, poses)
+    fixed_leg, mask, fill = padded_layout(method, 9)
+
+    def own(c):
+        return objective_values(nominal, c, plan.fixed_leg, method, noise_v(), sens)
+
+    def padded(c):
+        return objective_values(nominal, c, fixed_leg, method, noise_v(), sens, mask)
+
+    c = jnp.asarray(plan.commands)
+    a, b = own(c), padded(c[fill])
+    for name in OBJECTIVES:
+        np.testing.assert_allclose(float(b[name]), float(a[name]), rtol=1e-12, err_msg=name)
+        ga = jax.grad(lambda c, name=name: own(c)[name])(c)
+        gb = jax.grad(lambda c, name=name: padded(c)[name])(c[fill])
+        np.testing.assert_allclose(np.asarray(gb)[mask > 0], np.asarray(ga), rtol=1e-9,
+                                   atol=1e-12 * float(jnp.abs(ga).max()), err_msg=name)
+        assert np.all(np.asarray(gb)[mask == 0] == 0), name
+
+
+COMPILED = [0]
+
+
+def _count_compile(event, seconds, **_):
+    if event == "/jax/core/compile/backend_compile_duration":
+        COMPILED[0] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_count_compile)
+
+
+@pytest.mark.slow
+def test_designs_share_their_programs(nominal, small_design):
+    """A design of another objective, step size and step count, and one of another count
+    in the same bucket, compile nothing new: a session may design without limit."""
+    result, _ = small_design  # 7 a leg, a-opt, 30 steps: its programs are compiled
+    before = COMPILED[0]
+    again = design(jax.random.PRNGKey(4), nominal, 7, objective="pose", restarts=2, steps=20,
+                   learning_rate=0.02)  # fmt: skip
+    assert COMPILED[0] == before
+    assert again.plan.commands.shape == (42, 6) and again.trace.shape == (21, 2)
+    assert np.asarray(feasible(nominal, again.plan.commands, CONSTRAINTS)).all()
+    design(jax.random.PRNGKey(5), nominal, 10, method="joint", restarts=1, steps=3)
+    before = COMPILED[0]
+    other = design(jax.random.PRNGKey(6), nominal, 11, method="joint", objective="d-opt",
+                   restarts=1, steps=4)  # fmt: skip
+    assert COMPILED[0] == before  # 10 and 11 a leg: both in the bucket of 12
+    assert other.plan.commands.shape == (66, 6)
+    assert np.asarray(feasible(nominal, other.plan.commands, CONSTRAINTS)).all()
