@@ -214,6 +214,9 @@ def launch_local(argv: list[str], processes: int, timeout_s: float | None = None
     children, relays, errors = [], [], [[] for _ in range(processes)]
     status_dir = Path(tempfile.mkdtemp(prefix="stewart-jax-start-"))
     group = None
+    # a launcher stopped by SIGTERM or SIGHUP (`timeout`, `kill`, a closed terminal) ends
+    # its processes too: the signal exits through the `finally` below
+    previous = {sig: signal.signal(sig, _exit_on_signal) for sig in (signal.SIGTERM, signal.SIGHUP)}
     try:
         for rank in range(processes):
             child = subprocess.Popen(
@@ -252,6 +255,12 @@ def launch_local(argv: list[str], processes: int, timeout_s: float | None = None
     finally:
         _end_group(group, children)
         shutil.rmtree(status_dir, ignore_errors=True)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _exit_on_signal(signum, frame):
+    raise SystemExit(128 + signum)
 
 
 def _end_group(group, children) -> None:

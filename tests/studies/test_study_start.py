@@ -123,3 +123,23 @@ def test_the_launcher_ends_every_process_when_one_cannot_join(tmp_path, stopped)
     with pytest.raises(ProcessLookupError):
         os.killpg(children[0].pid, 0)  # the children's process group is empty
     assert not out.exists() and b"wrote" not in stdout
+
+
+@pytest.mark.slow
+def test_a_launcher_stopped_by_sigterm_ends_its_processes(tmp_path):
+    """`timeout`, `kill` or a closed terminal stop the launcher: its processes go with it."""
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "stewart_jax", *ARGS, "--output-dir", str(tmp_path / "study"),
+         "--processes", "2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+    )  # fmt: skip
+    try:
+        children = _children(launcher, 2)
+        launcher.send_signal(signal.SIGTERM)
+        launcher.communicate(timeout=60)
+    finally:
+        if launcher.poll() is None:
+            os.killpg(launcher.pid, signal.SIGKILL)
+    assert launcher.returncode == 128 + signal.SIGTERM
+    for child in children.values():
+        assert not psutil.pid_exists(child.pid) or child.status() == psutil.STATUS_ZOMBIE
