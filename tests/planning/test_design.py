@@ -287,7 +287,7 @@ def test_configuration_buckets():
 @pytest.mark.parametrize("method", DESIGN_METHODS)
 def test_a_padded_plan_scores_as_its_own_rows(nominal, method):
     """Every objective and its gradient of a plan padded to its bucket (as `design` runs
-    it) equal those of the plan itself; the padding rows get no gradient."""
+    it) equal those of the plan itself (to 1e-10); the padding rows get no gradient."""
     plan = random_plan(jax.random.PRNGKey(8), nominal, 9, method)
     poses = verification_poses(jax.random.PRNGKey(0), nominal, CONSTRAINTS, count=8)
     sens = verification_sensitivity(nominal, poses)
@@ -302,11 +302,13 @@ def test_a_padded_plan_scores_as_its_own_rows(nominal, method):
     c = jnp.asarray(plan.commands)
     a, b = own(c), padded(c[fill])
     for name in OBJECTIVES:
-        np.testing.assert_allclose(float(b[name]), float(a[name]), rtol=1e-12, err_msg=name)
+        # equal but for the order of the sums (inverses of Gram matrices of condition
+        # about 1e4 amplify that to 1e-12)
+        np.testing.assert_allclose(float(b[name]), float(a[name]), rtol=1e-10, err_msg=name)
         ga = jax.grad(lambda c, name=name: own(c)[name])(c)
         gb = jax.grad(lambda c, name=name: padded(c)[name])(c[fill])
-        np.testing.assert_allclose(np.asarray(gb)[mask > 0], np.asarray(ga), rtol=1e-9,
-                                   atol=1e-12 * float(jnp.abs(ga).max()), err_msg=name)
+        np.testing.assert_allclose(np.asarray(gb)[mask > 0], np.asarray(ga), rtol=1e-8,
+                                   atol=1e-10 * float(jnp.abs(ga).max()), err_msg=name)
         assert np.all(np.asarray(gb)[mask == 0] == 0), name
 
 
