@@ -535,6 +535,9 @@ def _meta(q):
     }
 
 
+PINNED_DESIGNS = 60  # --soak-designs --baseline: the pinned commit's designs
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true")
@@ -604,14 +607,14 @@ def main(argv=None):
     if args.soak_designs:
         from benchmarks.compile import soak_rows
 
-        # designs alone, under the package's scheduler setting; the pinned commit too, cut
-        # at the same wall time as ours took twice (its designs compile one by one)
-        rows = soak_rows(0, 1, 200 if not args.quick else 12, settings=("false",))
-        seconds = rows[0]["samples"][-1]["seconds"] if rows[0]["samples"] else 3600
+        # designs alone, under the package's scheduler setting; the pinned commit's first
+        # PINNED_DESIGNS too: its designs compile one by one, its growth is linear, and 200
+        # would pass vm.max_map_count (65530) there
+        designs = 200 if not args.quick else 12
+        rows = soak_rows(0, 1, designs, settings=("false",), timeout_s=7200)
         if args.baseline:
-            rows += soak_rows(0, 1, 200 if not args.quick else 12, settings=("false",),
-                              python=args.baseline, label=" (pinned commit)",
-                              timeout_s=int(2 * seconds) + 60)  # fmt: skip
+            rows += soak_rows(0, 1, min(designs, PINNED_DESIGNS), settings=("false",),
+                              python=args.baseline, label=" (pinned commit)", timeout_s=7200)
         saved = json.loads((HERE / "soak_results.json").read_text())
         keep = [r for r in saved["rows"] if not r["row"].startswith("soak") or
                 not r["row"].split(": ")[1].startswith("0 calibrations")]  # fmt: skip

@@ -249,10 +249,7 @@ def launch_local(argv: list[str], processes: int, timeout_s: float | None = None
             if line:
                 print(line, file=sys.stderr)
         return status
-    except KeyboardInterrupt:
-        _end_group(group, children)
-        raise
-    finally:
+    finally:  # also on Ctrl-C and on SIGTERM / SIGHUP
         _end_group(group, children)
         shutil.rmtree(status_dir, ignore_errors=True)
         for sig, handler in previous.items():
@@ -383,18 +380,26 @@ class BlockStore:
 def block_function(fn: Callable, devices: int) -> Callable:
     """`fn(keys (block, 2), *args) -> pytree (block, ...)` jitted for `devices` local
     devices at once: keys `(devices block, 2)`, each device computing its own block
-    (`shard_map`, no communication; the other arguments replicated); plain `jit` on one
-    device. CPU devices compute their blocks one after another (`one_device_at_a_time`)."""
+    (`over_devices`); plain `jit` on one device."""
     if devices == 1:
         return jax.jit(fn)
-    if jax.local_devices()[0].platform == "cpu":
-        return one_device_at_a_time(jax.jit(fn), devices)
-    mesh = Mesh(np.array(jax.local_devices()[:devices]), ("blocks",))
+    return over_devices(fn, Mesh(np.array(jax.local_devices()[:devices]), ("blocks",)))
+
+
+def over_devices(fn: Callable, mesh: Mesh) -> Callable:
+    """`fn(keys, *args)` jitted over the devices of `mesh` (one axis): the leading axis of
+    `keys` and of every output split over them, the other arguments replicated, no
+    communication (`shard_map`). When every device is a CPU device of this process, they
+    compute their slices one after another instead (`one_device_at_a_time`)."""
+    here = jax.process_index()
+    if all(d.platform == "cpu" and d.process_index == here for d in mesh.devices.flat):
+        return one_device_at_a_time(jax.jit(fn), mesh.devices.size)
+    axis = PartitionSpec(mesh.axis_names[0])
 
     def sharded(keys, *args):
-        specs = (PartitionSpec("blocks"),) + (PartitionSpec(),) * len(args)
+        specs = (axis,) + (PartitionSpec(),) * len(args)
         # check_vma=False: the solvers start loops from constants (not device-varying)
-        return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("blocks"),
+        return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=axis,
                              check_vma=False)(keys, *args)  # fmt: skip
 
     return jax.jit(sharded)

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import Mesh
 
 from ..calibration.per_leg import identify_legs
 from ..calibration.verification import pose_errors_from
@@ -30,7 +30,7 @@ from ..campaign.measurement import PAPER_FIXED_LENGTH_M, PAPER_SPAN_M, noise_hal
 from ..campaign.simulation import SLOTS, campaign_items, sample_reachable, scaled_pose_noise
 from ..model.geometry import Geometry, as_float64, leg_parameters, perturb_geometry
 from ..model.kinematics import WorkingMode
-from .distributed import one_device_at_a_time
+from .distributed import over_devices
 
 
 @dataclasses.dataclass(frozen=True)
@@ -324,15 +324,8 @@ def run_study(
     def fn(k):
         return run_trials(k, nominal, points, settings=settings, record_history=record_history)
 
-    local_cpu = devices > 1 and all(
-        d.platform == "cpu" and d.process_index == jax.process_index() for d in mesh.devices.flat
-    )
-    if local_cpu:  # CPU devices of this process: one after another (see the function)
-        fn = one_device_at_a_time(jax.jit(fn), devices)
-    elif devices > 1:
-        spec = PartitionSpec("trials")
-        # check_vma=False: the solvers start loops from constants (not device-varying)
-        fn = jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+    if devices > 1:  # each device its slice of the chunk (CPU devices in turn)
+        fn = over_devices(fn, mesh)
     outs = []
     for start in range(0, trials, chunk):
         part = keys[start : start + chunk]

@@ -18,10 +18,6 @@ ARGS = ["study", "--noise", "V", "--configurations", "8", "--trials", "8", "--ch
 DEADLINE_S = 6
 
 
-def _free_port():
-    return distributed._free_port()
-
-
 def _one_line(stderr: bytes) -> str:
     lines = [ln for ln in stderr.decode().splitlines() if ln.strip()]
     assert len(lines) == 1, lines
@@ -32,7 +28,7 @@ def _one_line(stderr: bytes) -> str:
 def test_a_process_whose_peer_never_comes_fails_in_one_line(tmp_path, rank):
     """One of two processes started (as the launcher starts them), the other never comes."""
     env = dict(os.environ, **{
-        distributed.ENV_COORDINATOR: f"127.0.0.1:{_free_port()}",
+        distributed.ENV_COORDINATOR: f"127.0.0.1:{distributed._free_port()}",
         distributed.ENV_PROCESSES: "2", distributed.ENV_PROCESS_ID: str(rank),
     })  # fmt: skip
     out = tmp_path / "study"
