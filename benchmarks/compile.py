@@ -346,7 +346,8 @@ def suite_rows(baseline: str | None) -> list[dict]:
 
 
 def soak_rows(calibrations: int, row_counts: int, designs: int, timeout_s: int = 3600,
-              settings=("false", "true"), python: str | None = None, label: str = ""):  # fmt: skip
+              settings=("false", "true"), python: str | None = None, label: str = "",
+              budget_s: float | None = None):  # fmt: skip
     """`soak.py` in a fresh process under each XLA:CPU scheduler setting (the package's
     default turns the concurrency-optimised one off), by `python` (default this one; a
     pinned commit's venv for its figures): its samples, or those it printed before it
@@ -360,6 +361,8 @@ def soak_rows(calibrations: int, row_counts: int, designs: int, timeout_s: int =
             result = Path(tmp) / "soak.json"
             cmd = [python or sys.executable, str(HERE / "soak.py"), str(result),
                    str(calibrations), str(row_counts), str(designs)]  # fmt: skip
+            if budget_s is not None:
+                cmd.append(str(budget_s))
             try:
                 run = subprocess.run(cmd, env=env, capture_output=True, text=True,
                                      timeout=timeout_s)  # fmt: skip

@@ -559,6 +559,8 @@ def main(argv=None):
                         help="the designs' long session alone (200 designs over configurations "
                         "7..48, both methods, two objectives); with --baseline, the pinned "
                         "commit's too; merged into soak_results.json")
+    parser.add_argument("--budget", type=float, default=7200, metavar="SECONDS",
+                        help="with --soak-designs: stop our designs after this long (sampled)")
     parser.add_argument("--compare", metavar="OLD.json",
                         help="print each row's ratio to an earlier run's JSON and exit")
     parser.add_argument("--suite", action="store_true",
@@ -611,7 +613,8 @@ def main(argv=None):
         # PINNED_DESIGNS too: its designs compile one by one, its growth is linear, and 200
         # would pass vm.max_map_count (65530) there
         designs = 200 if not args.quick else 12
-        rows = soak_rows(0, 1, designs, settings=("false",), timeout_s=7200)
+        rows = soak_rows(0, 1, designs, settings=("false",), timeout_s=int(args.budget) + 600,
+                         budget_s=args.budget)  # fmt: skip
         if args.baseline:
             rows += soak_rows(0, 1, min(designs, PINNED_DESIGNS), settings=("false",),
                               python=args.baseline, label=" (pinned commit)", timeout_s=7200)

@@ -5,7 +5,10 @@ start, the middle of the calibrations, every 25 designs and the end (a child of
 `python -m benchmarks --soak`, run once per XLA:CPU scheduler setting, and of
 `--soak-designs`, without calibrations).
 
-    python soak.py RESULT.json CALIBRATIONS ROW_COUNTS DESIGNS
+    python soak.py RESULT.json CALIBRATIONS ROW_COUNTS DESIGNS [BUDGET_S]
+
+With BUDGET_S the designs stop (sampled, "budget reached") once that many seconds have
+passed; RESULT.json is rewritten after every sample, so a cut run keeps what it measured.
 
 A stall shows as the parent's timeout: the last stage the child printed is the program
 that never returned.
@@ -59,6 +62,7 @@ def design_sequence(designs: int):
 
 def main():
     result, calibrations, row_counts, designs = sys.argv[1], *map(int, sys.argv[2:5])
+    budget_s = float(sys.argv[5]) if len(sys.argv) > 5 else float("inf")
     nominal = sj.zhuang_roth_1993()
     truth = sj.perturb_geometry(jax.random.PRNGKey(0), nominal, 0.02, 0.005)
     free = sj.simulate_free_poses(jax.random.PRNGKey(1), truth, 400, noise="V")
@@ -75,6 +79,8 @@ def main():
                         "mappings": _mappings(), "rss_mb": _rss_mb(),
                         "seconds": time.perf_counter() - t0})  # fmt: skip
         print(json.dumps(samples[-1]), flush=True)
+        with open(result, "w") as f:
+            json.dump(samples, f)
 
     sample("start")
     rng = np.random.default_rng(3)
@@ -95,11 +101,12 @@ def main():
     for k, (method, m, objective) in enumerate(design_sequence(designs)):
         sj.design(jax.random.PRNGKey(k), nominal, m, method=method, objective=objective,
                   restarts=2, steps=10)  # fmt: skip
-        if (k + 1) % 25 == 0 and k + 1 < designs:
+        if (k + 1) % 10 == 0 and k + 1 < designs:
             sample(f"{k + 1} designs")
+        if time.perf_counter() - t0 > budget_s:
+            sample(f"budget reached after {k + 1} designs")
+            return
     sample("end")
-    with open(result, "w") as f:
-        json.dump(samples, f)
 
 
 if __name__ == "__main__":

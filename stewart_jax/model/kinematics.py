@@ -186,7 +186,7 @@ def in_working_mode(geometry: Geometry, rotation: Array, translation: Array, mod
     return tilt_ok & base_ok & plate_ok & height_ok
 
 
-FK_CHUNK = 4096  # forward_kinematics solves larger (N, 6) batches in chunks of this size
+FK_POOL = 1024  # forward_kinematics solves larger (N, 6) batches in a pool of this many slots
 MAX_ROTATION_STEP_RAD = 0.3  # Newton step caps: damping far from the solution
 MAX_TRANSLATION_STEP_M = 0.3
 
@@ -255,6 +255,50 @@ def _scalar_residual_jacobian(base, plate, actual, q, t):
     return residual, rows
 
 
+def _newton_step(base, plate, actual, q, t, it, bad, tolerance_m):
+    """One iteration of `_newton_scalar_form` on scalars: `(q, t, it, bad, done)` after it.
+    `done`: the residual at the incoming pose met the tolerance (or the solve had a
+    non-finite step): no step is taken and `it` does not count."""
+    r, jac = _scalar_residual_jacobian(base, plate, actual, q, t)
+    res = jnp.max(jnp.abs(jnp.stack(r)))
+    # done: converged (or a non-finite step); a done solve takes no step. No "hopeless"
+    # exit: unreachable leg sets run all max_iterations (measured: stopping when the
+    # residual stops halving after 8-12 steps also stopped 0.04-0.2 % of the reachable
+    # sets, whose Newton residual rises before it converges; their iterates approach a
+    # 2-cycle, never reaching one exactly: benchmarks/hot_loop.md)
+    done = bad | (res <= tolerance_m)
+    a = {(i, j): sum(row[i] * row[j] for row in jac) for i in range(6) for j in range(i + 1)}
+    g = [-sum(row[i] * ri for row, ri in zip(jac, r)) for i in range(6)]
+    step = jnp.stack(cholesky_solve_unrolled(a, g))
+    step = step * _capped(step)
+    bad = bad | ~jnp.all(jnp.isfinite(step))
+    step = jnp.where(bad | done, 0.0, step)
+    theta2 = step[0] ** 2 + step[1] ** 2 + step[2] ** 2
+    small = theta2 < 1e-12
+    theta = jnp.sqrt(jnp.where(small, 1.0, theta2))
+    c = jnp.where(small, 1.0 - theta2 / 8.0, jnp.cos(0.5 * theta))
+    sn = jnp.where(small, 0.5 - theta2 / 48.0, jnp.sin(0.5 * theta) / theta)
+    hx, hy, hz = sn * step[0], sn * step[1], sn * step[2]
+    w, x, y, z = q
+    q = (  # exp(step) on the left: (c, h) ⊗ q
+        c * w - hx * x - hy * y - hz * z,
+        c * x + hx * w + hy * z - hz * y,
+        c * y - hx * z + hy * w + hz * x,
+        c * z + hx * y - hy * x + hz * w,
+    )
+    inv = 1.0 / jnp.sqrt(sum(qk * qk for qk in q))
+    q = tuple(qk * inv for qk in q)
+    t = tuple(t[k] + step[3 + k] for k in range(3))
+    # iterations: the steps taken before the residual first met the tolerance
+    return q, t, it + jnp.where(done, 0, 1), bad, done
+
+
+def _scalars(geometry):
+    base = [[geometry.base[i, k] for k in range(3)] for i in range(6)]
+    plate = [[geometry.plate[i, k] for k in range(3)] for i in range(6)]
+    return base, plate
+
+
 def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iterations, tolerance_m):
     """The fast Newton solver: the same iterates as `_newton_matrix_form`, written on scalars.
 
@@ -263,10 +307,10 @@ def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iteration
     mode, so squaring it costs nothing in float64), and the rotation is carried as a unit
     quaternion updated by the exact exponential of the step. Every operation is scalar, so
     `vmap` turns the solve into long elementwise loops that XLA vectorises (about 10x the
-    matrix form on a CPU).
+    matrix form on a CPU). Under `vmap` the loop ends when every solve of the batch is done;
+    `_newton_pool` ends each solve's own.
     """
-    base = [[geometry.base[i, k] for k in range(3)] for i in range(6)]
-    plate = [[geometry.plate[i, k] for k in range(3)] for i in range(6)]
+    base, plate = _scalars(geometry)
     actual = [actual[i] for i in range(6)]
     q0 = matrix_to_quaternion(rotation0)
 
@@ -274,39 +318,7 @@ def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iteration
         return (state[2] < max_iterations) & ~state[4]
 
     def body(state):
-        q, t, it, bad, _ = state
-        r, jac = _scalar_residual_jacobian(base, plate, actual, q, t)
-        res = jnp.max(jnp.abs(jnp.stack(r)))
-        # done: converged (or a non-finite step); a done solve takes no step, and under vmap
-        # the loop ends when every solve of the batch (the chunk) is done. No "hopeless"
-        # exit: unreachable leg sets run all max_iterations (measured: stopping when the
-        # residual stops halving after 8-12 steps also stopped 0.04-0.2 % of the reachable
-        # sets, whose Newton residual rises before it converges)
-        done = bad | (res <= tolerance_m)
-        a = {(i, j): sum(row[i] * row[j] for row in jac) for i in range(6) for j in range(i + 1)}
-        g = [-sum(row[i] * ri for row, ri in zip(jac, r)) for i in range(6)]
-        step = jnp.stack(cholesky_solve_unrolled(a, g))
-        step = step * _capped(step)
-        bad = bad | ~jnp.all(jnp.isfinite(step))
-        step = jnp.where(bad | done, 0.0, step)
-        theta2 = step[0] ** 2 + step[1] ** 2 + step[2] ** 2
-        small = theta2 < 1e-12
-        theta = jnp.sqrt(jnp.where(small, 1.0, theta2))
-        c = jnp.where(small, 1.0 - theta2 / 8.0, jnp.cos(0.5 * theta))
-        sn = jnp.where(small, 0.5 - theta2 / 48.0, jnp.sin(0.5 * theta) / theta)
-        hx, hy, hz = sn * step[0], sn * step[1], sn * step[2]
-        w, x, y, z = q
-        q = (  # exp(step) on the left: (c, h) ⊗ q
-            c * w - hx * x - hy * y - hz * z,
-            c * x + hx * w + hy * z - hz * y,
-            c * y - hx * z + hy * w + hz * x,
-            c * z + hx * y - hy * x + hz * w,
-        )
-        inv = 1.0 / jnp.sqrt(sum(qk * qk for qk in q))
-        q = tuple(qk * inv for qk in q)
-        t = tuple(t[k] + step[3 + k] for k in range(3))
-        # iterations: the steps taken before the residual first met the tolerance
-        return q, t, it + jnp.where(done, 0, 1), bad, done
+        return _newton_step(base, plate, actual, *state[:4], tolerance_m)
 
     init = (
         tuple(q0[k] for k in range(4)),
@@ -316,18 +328,79 @@ def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iteration
         jnp.asarray(False),
     )
     q, t, it, bad, _ = jax.lax.while_loop(cond, body, init)
+    return _finish(base, plate, actual, q, t, it, bad)
+
+
+def _finish(base, plate, actual, q, t, it, bad):
     r, _ = _scalar_residual_jacobian(base, plate, actual, q, t)
     rotation = jnp.stack([jnp.stack(row) for row in _quaternion_matrix(q)])
     return rotation, jnp.stack(t), it, jnp.max(jnp.abs(jnp.stack(r))), ~bad
+
+
+def _newton_pool(geometry, actual, rotation0, translation0, max_iterations, tolerance_m, pool):
+    """`_newton_scalar_form` for `(n, 6)` actual lengths (one geometry), each solve ending
+    at its own end: `pool` slots iterate at once, and a slot whose solve is done (converged,
+    non-finite, or out of iterations) takes the next unsolved one, so a batch costs its
+    solves' own iterations rather than its slowest solve's for every solve. The same
+    iterates per solve as `_newton_scalar_form` (the same step, elementwise). Returns
+    `_newton_scalar_form`'s outputs with a leading `(n,)`."""
+    n = actual.shape[0]
+    slots = min(pool, n)
+    base, plate = _scalars(geometry)
+    q0 = jax.vmap(matrix_to_quaternion)(rotation0)
+
+    def step(a, q, t, it, bad):
+        out = _newton_step(base, plate, list(a), tuple(q), tuple(t), it, bad, tolerance_m)
+        q, t, it, bad, done = out
+        return jnp.stack(q), jnp.stack(t), it, bad, done
+
+    def body(state):
+        idx, nxt, q, t, it, bad, out_q, out_t, out_it, out_bad = state
+        active = idx < n
+        a = actual[jnp.minimum(idx, n - 1)]
+        q, t, it, bad, done = jax.vmap(step)(a, q, t, it, bad)
+        end = active & (done | bad | (it >= max_iterations))
+        at = jnp.where(end, idx, n)  # out of range: dropped
+        out_q = out_q.at[at].set(q, mode="drop")
+        out_t = out_t.at[at].set(t, mode="drop")
+        out_it = out_it.at[at].set(it, mode="drop")
+        out_bad = out_bad.at[at].set(bad, mode="drop")
+        # refill the ended slots with the next solves, in slot order
+        new = nxt + jnp.cumsum(end) - 1
+        idx = jnp.where(end, jnp.where(new < n, new, n), idx)
+        nxt = nxt + jnp.sum(end)
+        take = jnp.minimum(idx, n - 1)
+        q = jnp.where(end[:, None], q0[take], q)
+        t = jnp.where(end[:, None], translation0[take], t)
+        it = jnp.where(end, 0, it)
+        bad = jnp.where(end, False, bad)
+        return idx, nxt, q, t, it, bad, out_q, out_t, out_it, out_bad
+
+    def cond(state):
+        return jnp.any(state[0] < n)
+
+    idx = jnp.arange(slots)
+    init = (
+        idx, jnp.asarray(slots), q0[:slots], translation0[:slots], jnp.zeros(slots, int),
+        jnp.zeros(slots, bool), jnp.zeros((n, 4)), jnp.zeros((n, 3)), jnp.zeros(n, int),
+        jnp.zeros(n, bool),
+    )  # fmt: skip
+    *_, q, t, it, bad = jax.lax.while_loop(cond, body, init)
+    finish = jax.vmap(lambda a, q, t, it, bad: _finish(base, plate, list(a), tuple(q),
+                                                        tuple(t), it, bad))  # fmt: skip
+    return finish(actual, q, t, it, bad)
 
 
 def _forward_kinematics(
     geometry, lengths, rotation0, translation0, mode, max_iterations, tolerance_m
 ):
     actual = actual_lengths(geometry, lengths)
-    rotation, translation, it, res, finite = _newton_scalar_form(
-        geometry, actual, rotation0, translation0, max_iterations, tolerance_m
-    )
+    solved = _newton_scalar_form(geometry, actual, rotation0, translation0, max_iterations,
+                                 tolerance_m)  # fmt: skip
+    return _result(geometry, *solved, mode, tolerance_m)
+
+
+def _result(geometry, rotation, translation, it, res, finite, mode, tolerance_m):
     converged = (res <= tolerance_m) & finite & jnp.all(jnp.isfinite(rotation))
     valid = converged & in_working_mode(geometry, rotation, translation, mode)
     nan = jnp.nan
@@ -339,6 +412,15 @@ def _forward_kinematics(
         residual=res,
         iterations=it,
     )
+
+
+def _pooled_forward_kinematics(geometry, lengths, rotation0, translation0, mode,
+                               max_iterations, tolerance_m, pool):  # fmt: skip
+    """`_forward_kinematics` of `(n, 6)` lengths by `_newton_pool`."""
+    actual = jax.vmap(lambda x: actual_lengths(geometry, x))(lengths)
+    solved = _newton_pool(geometry, actual, rotation0, translation0, max_iterations,
+                          tolerance_m, pool)  # fmt: skip
+    return jax.vmap(lambda *a: _result(geometry, *a, mode, tolerance_m))(*solved)
 
 
 @functools.partial(jax.jit, static_argnames=("mode", "max_iterations", "tolerance_m"), inline=True)
@@ -388,11 +470,10 @@ def forward_kinematics(
     solve = functools.partial(
         _forward_kinematics, mode=mode, max_iterations=max_iterations, tolerance_m=tolerance_m
     )
-    if lengths.ndim == 2 and lengths.shape[0] > FK_CHUNK:
-        # chunks of FK_CHUNK solves: a chunk's working set stays in cache, and a chunk's
-        # loop ends when its own solves are done
-        return jax.lax.map(lambda a: solve(geometry, *a), (lengths, rotation0, translation0),
-                           batch_size=FK_CHUNK)  # fmt: skip
+    if lengths.ndim == 2 and lengths.shape[0] > FK_POOL:
+        # a pool of FK_POOL solves: each slot takes the next solve when its own is done
+        return _pooled_forward_kinematics(geometry, lengths, rotation0, translation0, mode,
+                                          max_iterations, tolerance_m, FK_POOL)  # fmt: skip
     return vmap_leading(solve, (1, 2, 1))(geometry, lengths, rotation0, translation0)
 
 

@@ -260,15 +260,68 @@ def plan_validity(
 # --- random feasible plans ----------------------------------------------------------------
 
 
-FEASIBILITY_CHUNK = 8192  # rows per feasibility call when sampling (one compiled shape)
+FEASIBILITY_CHUNK = 8192  # most rows per FK call when sampling (padded to a power of two
+SMALLEST_CHUNK = 1024  # from this: four compiled shapes, each a few seconds to compile)
+LIMITS_CHUNK = 512  # rows per slack call: one shape (its derivatives take long to compile)
+
+
+@functools.partial(jax.jit, static_argnames=("constraints",))
+def _reached_everywhere(geometry, commands, constraints):
+    """The cheap part of `feasible`: `(ok (n,), rotation, translation)`, `ok` where a row is
+    in the tightened box with a valid FK solution on the nominal and on every robust
+    platform; the nominal's poses."""
+    geometry = as_float64(geometry)
+    platforms = _robust_platforms(geometry, constraints)
+    fk = jax.vmap(lambda g: forward_kinematics(g, commands, mode=constraints.mode(False)))(
+        platforms
+    )
+    lo, hi = constraints.box
+    in_box = jnp.all((commands >= lo - 1e-12) & (commands <= hi + 1e-12), axis=-1)
+    return in_box & jnp.all(fk.valid, axis=0), fk.rotation[0], fk.translation[0]
+
+
+@functools.partial(jax.jit, static_argnames=("constraints",))
+def _within_limits(geometry, commands, rotation, translation, constraints):
+    """The costly part of `feasible`, for rows that passed `_reached_everywhere`: the
+    (robust) joint, tilt and condition slacks inside their tightened limits."""
+    geometry = as_float64(geometry)
+    return jax.vmap(lambda c, r, t: _row_feasible(geometry, c, r, t, True, constraints))(
+        commands, rotation, translation
+    )
+
+
+def _padded_calls(fn, smallest, largest, rows, *more):
+    """`fn(rows, *more)` over `(K, ...)` arrays in calls of at most `largest` rows, each
+    padded to a power of two from `smallest` (padding repeats the first row), outputs
+    concatenated and cut to K."""
+    outs = []
+    for start in range(0, len(rows), largest):
+        parts = [np.asarray(a[start : start + largest]) for a in (rows, *more)]
+        k = len(parts[0])
+        size = max(smallest, 1 << (k - 1).bit_length())
+        padded = [np.concatenate([p, np.broadcast_to(p[:1], (size - k,) + p.shape[1:])])
+                  for p in parts]  # fmt: skip
+        out = fn(*map(jnp.asarray, padded))
+        outs.append(jax.tree.map(lambda a, k=k: np.asarray(a)[:k], out))
+    return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
 
 def _feasible_rows(nominal, rows, constraints):
-    """`feasible` over any number of rows `(K, 6)`, in fixed-size padded chunks."""
-    out = []
-    for start in range(0, len(rows), FEASIBILITY_CHUNK):
-        part = rows[start : start + FEASIBILITY_CHUNK]
-        pad = np.broadcast_to(part[:1], (FEASIBILITY_CHUNK - len(part), 6))
-        ok = feasible(nominal, jnp.asarray(np.concatenate([part, pad])), constraints)
-        out.append(np.asarray(ok)[: len(part)])
-    return np.concatenate(out) if out else np.zeros(0, bool)
+    """`feasible` over any number of rows `(K, 6)`, the same answers in two passes: the
+    FK on every platform for all rows, then the limits' slacks (the robust ones through
+    their derivatives, most of the cost) only for the rows every platform reached."""
+    rows = np.asarray(rows, np.float64)
+    if len(rows) == 0:
+        return np.zeros(0, bool)
+    ok, rotation, translation = _padded_calls(
+        lambda c: _reached_everywhere(nominal, c, constraints), SMALLEST_CHUNK,
+        FEASIBILITY_CHUNK, rows,
+    )  # fmt: skip
+    reached = np.flatnonzero(ok)
+    if len(reached):
+        within = _padded_calls(
+            lambda c, r, t: _within_limits(nominal, c, r, t, constraints), LIMITS_CHUNK,
+            LIMITS_CHUNK, rows[reached], rotation[reached], translation[reached],
+        )  # fmt: skip
+        ok[reached] = within
+    return ok

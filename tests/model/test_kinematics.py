@@ -197,6 +197,31 @@ def test_fast_newton_equals_the_readable_matrix_form(paper):
     np.testing.assert_allclose(np.asarray(rs)[both], np.asarray(rm)[both], atol=1e-12)
 
 
+def test_pooled_newton_equals_one_loop_per_solve(paper):
+    """A batch above FK_POOL goes through the pool (each slot takes the next solve when
+    its own ends): the same validity flags, poses to 1e-12 and iteration counts within one
+    (rounding at the tolerance) as every solve in its own loop."""
+    import jax
+
+    from stewart_jax.model import kinematics
+
+    rng = np.random.default_rng(11)
+    lengths = rng.uniform(1.075, 1.325, (kinematics.FK_POOL * 3 + 17, 6))
+    lengths[::2, 0] = 1.0  # half the sets unreachable: slots end at different times
+    pooled = sj.forward_kinematics(paper, lengths)
+    alone = jax.jit(jax.vmap(lambda lg: sj.forward_kinematics(paper, lg)))(lengths)
+    valid = np.asarray(alone.valid)
+    assert 0.1 < valid.mean() < 0.9
+    np.testing.assert_array_equal(np.asarray(pooled.valid), valid)
+    np.testing.assert_array_equal(np.asarray(pooled.converged), np.asarray(alone.converged))
+    np.testing.assert_allclose(np.asarray(pooled.translation)[valid],
+                               np.asarray(alone.translation)[valid], atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(pooled.rotation)[valid],
+                               np.asarray(alone.rotation)[valid], atol=1e-12)  # fmt: skip
+    it_p, it_a = np.asarray(pooled.iterations), np.asarray(alone.iterations)
+    assert np.abs(it_p - it_a).max() <= 1 and (it_p == it_a).mean() > 0.99
+
+
 def _poses_near_home(n, seed):
     rng = np.random.default_rng(seed)
     return ref.random_rotations(rng, n, 0.15), rng.uniform(-0.08, 0.08, (n, 3)) + [0, 0, 1.05]

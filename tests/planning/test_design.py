@@ -151,6 +151,21 @@ def test_feasibility_agrees_with_a_direct_check(nominal):
 
 
 @pytest.mark.slow
+def test_two_pass_feasibility_answers_as_feasible(nominal):
+    """The samplers' two passes (FK on every platform for all rows, then the margin's
+    robust slacks only for the rows every platform reached) give `feasible`'s answer, row
+    for row, over a batch that spans several padded calls of each pass."""
+    from stewart_jax.planning.constraints import LIMITS_CHUNK, _feasible_rows
+
+    c = DesignConstraints()
+    rows = np.asarray(jax.random.uniform(jax.random.PRNGKey(9), (3000, 6), minval=c.box[0],
+                                         maxval=c.box[1]))  # fmt: skip
+    ok = _feasible_rows(nominal, rows, c)
+    assert ok.sum() > LIMITS_CHUNK  # the second pass takes more than one call
+    assert 0.05 < ok.mean() < 0.95
+    np.testing.assert_array_equal(ok, np.asarray(feasible(nominal, rows, c)))
+
+
 def test_design_returns_a_feasible_plan_better_than_its_start(nominal, small_design):
     result, _ = small_design
     plan = result.plan
