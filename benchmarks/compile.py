@@ -377,6 +377,8 @@ def soak_rows(calibrations: int, row_counts: int, designs: int, timeout_s: int =
                 samples = [json.loads(line) for line in printed.splitlines()
                            if line.startswith("{")]  # fmt: skip
             last = printed.strip().splitlines()[-1:] or [""]
+            if samples and samples[-1]["stage"].startswith("budget"):
+                status = f"stopped at its budget: {samples[-1]['stage']}"
         rows.append({"row": f"soak{label}: {calibrations} calibrations over {row_counts} row "
                      f"counts, {designs} designs, concurrency-optimised scheduler {setting}",
                      "status": status, "samples": samples, "last_stage": last[0]})  # fmt: skip

@@ -260,8 +260,7 @@ def plan_validity(
 # --- random feasible plans ----------------------------------------------------------------
 
 
-FEASIBILITY_CHUNK = 8192  # most rows per FK call when sampling (padded to a power of two
-SMALLEST_CHUNK = 1024  # from this: four compiled shapes, each a few seconds to compile)
+FEASIBILITY_CHUNK = 4096  # rows per FK call when sampling: one shape for every plan size
 LIMITS_CHUNK = 512  # rows per slack call: one shape (its derivatives take long to compile)
 
 
@@ -314,7 +313,7 @@ def _feasible_rows(nominal, rows, constraints):
     if len(rows) == 0:
         return np.zeros(0, bool)
     ok, rotation, translation = _padded_calls(
-        lambda c: _reached_everywhere(nominal, c, constraints), SMALLEST_CHUNK,
+        lambda c: _reached_everywhere(nominal, c, constraints), FEASIBILITY_CHUNK,
         FEASIBILITY_CHUNK, rows,
     )  # fmt: skip
     reached = np.flatnonzero(ok)
