@@ -1,7 +1,7 @@
 """A long session in one process: many calibrations over many row counts, every method and
 model, then designs over every configuration count 7..48, both methods and two objectives,
 with the programs compiled, the memory mappings and the resident memory recorded at the
-start, the middle of the calibrations, every 25 designs and the end (a child of
+start, the middle of the calibrations, every 10 designs and the end (a child of
 `python -m benchmarks --soak`, run once per XLA:CPU scheduler setting, and of
 `--soak-designs`, without calibrations).
 

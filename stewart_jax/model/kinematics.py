@@ -264,8 +264,8 @@ def _newton_step(base, plate, actual, q, t, it, bad, tolerance_m):
     # done: converged (or a non-finite step); a done solve takes no step. No "hopeless"
     # exit: unreachable leg sets run all max_iterations (measured: stopping when the
     # residual stops halving after 8-12 steps also stopped 0.04-0.2 % of the reachable
-    # sets, whose Newton residual rises before it converges; their iterates approach a
-    # 2-cycle, never reaching one exactly: benchmarks/hot_loop.md)
+    # sets, whose Newton residual rises before it converges; measured too: the iterates of
+    # the sets that never converge approach a 2-cycle but reach none exactly in 20 steps)
     done = bad | (res <= tolerance_m)
     a = {(i, j): sum(row[i] * row[j] for row in jac) for i in range(6) for j in range(i + 1)}
     g = [-sum(row[i] * ri for row, ri in zip(jac, r)) for i in range(6)]

@@ -203,14 +203,29 @@ def feasible(geometry: Geometry, commands: Array, constraints: DesignConstraints
     untightened cone and tilt limits on each of the `robust_platforms` perturbed copies of
     `geometry`."""
     geometry = as_float64(geometry)
+    reached, rotation, translation, valid = _reach(geometry, commands, constraints)
+    return reached & _limits(geometry, commands, rotation, translation, valid, constraints)
+
+
+def _reach(geometry, commands, constraints):
+    """`(reached (n,), rotation, translation, valid)`: `reached` where a row is in the
+    tightened box with a valid FK solution on the nominal and on every robust platform
+    (one FK solve over all of them); the nominal's poses and validity."""
     platforms = _robust_platforms(geometry, constraints)
     fk = jax.vmap(lambda g: forward_kinematics(g, commands, mode=constraints.mode(False)))(
         platforms
-    )  # one FK solve over every platform
-    ok = jax.vmap(lambda c, r, t, v: _row_feasible(geometry, c, r, t, v, constraints))(
-        commands, fk.rotation[0], fk.translation[0], fk.valid[0]
     )
-    return ok & jnp.all(fk.valid[1:], axis=0)
+    lo, hi = constraints.box
+    in_box = jnp.all((commands >= lo - 1e-12) & (commands <= hi + 1e-12), axis=-1)
+    return in_box & jnp.all(fk.valid, axis=0), fk.rotation[0], fk.translation[0], fk.valid[0]
+
+
+def _limits(geometry, commands, rotation, translation, valid, constraints):
+    """`(n,)` the rows' (robust) joint, tilt and condition slacks inside their tightened
+    limits, at the nominal's poses (`valid` False: not)."""
+    return jax.vmap(lambda c, r, t, v: _row_feasible(geometry, c, r, t, v, constraints))(
+        commands, rotation, translation, valid
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("constraints", "platforms"))
@@ -266,38 +281,24 @@ LIMITS_CHUNK = 512  # rows per slack call: one shape (its derivatives take long 
 
 @functools.partial(jax.jit, static_argnames=("constraints",))
 def _reached_everywhere(geometry, commands, constraints):
-    """The cheap part of `feasible`: `(ok (n,), rotation, translation)`, `ok` where a row is
-    in the tightened box with a valid FK solution on the nominal and on every robust
-    platform; the nominal's poses."""
-    geometry = as_float64(geometry)
-    platforms = _robust_platforms(geometry, constraints)
-    fk = jax.vmap(lambda g: forward_kinematics(g, commands, mode=constraints.mode(False)))(
-        platforms
-    )
-    lo, hi = constraints.box
-    in_box = jnp.all((commands >= lo - 1e-12) & (commands <= hi + 1e-12), axis=-1)
-    return in_box & jnp.all(fk.valid, axis=0), fk.rotation[0], fk.translation[0]
+    """`feasible`'s cheap part, `_reach` (its validity dropped: `reached` implies it)."""
+    return _reach(as_float64(geometry), commands, constraints)[:3]
 
 
 @functools.partial(jax.jit, static_argnames=("constraints",))
 def _within_limits(geometry, commands, rotation, translation, constraints):
-    """The costly part of `feasible`, for rows that passed `_reached_everywhere`: the
-    (robust) joint, tilt and condition slacks inside their tightened limits."""
-    geometry = as_float64(geometry)
-    return jax.vmap(lambda c, r, t: _row_feasible(geometry, c, r, t, True, constraints))(
-        commands, rotation, translation
-    )
+    """`feasible`'s costly part, `_limits`, for rows that passed `_reached_everywhere`."""
+    valid = jnp.ones(commands.shape[0], bool)
+    return _limits(as_float64(geometry), commands, rotation, translation, valid, constraints)
 
 
-def _padded_calls(fn, smallest, largest, rows, *more):
-    """`fn(rows, *more)` over `(K, ...)` arrays in calls of at most `largest` rows, each
-    padded to a power of two from `smallest` (padding repeats the first row), outputs
-    concatenated and cut to K."""
+def _padded_calls(fn, size, rows, *more):
+    """`fn(rows, *more)` over `(K, ...)` arrays in calls of `size` rows (the last padded by
+    repeating its first row: one compiled shape), outputs concatenated and cut to K."""
     outs = []
-    for start in range(0, len(rows), largest):
-        parts = [np.asarray(a[start : start + largest]) for a in (rows, *more)]
+    for start in range(0, len(rows), size):
+        parts = [np.asarray(a[start : start + size]) for a in (rows, *more)]
         k = len(parts[0])
-        size = max(smallest, 1 << (k - 1).bit_length())
         padded = [np.concatenate([p, np.broadcast_to(p[:1], (size - k,) + p.shape[1:])])
                   for p in parts]  # fmt: skip
         out = fn(*map(jnp.asarray, padded))
@@ -313,14 +314,13 @@ def _feasible_rows(nominal, rows, constraints):
     if len(rows) == 0:
         return np.zeros(0, bool)
     ok, rotation, translation = _padded_calls(
-        lambda c: _reached_everywhere(nominal, c, constraints), FEASIBILITY_CHUNK,
-        FEASIBILITY_CHUNK, rows,
+        lambda c: _reached_everywhere(nominal, c, constraints), FEASIBILITY_CHUNK, rows,
     )  # fmt: skip
     reached = np.flatnonzero(ok)
     if len(reached):
         within = _padded_calls(
             lambda c, r, t: _within_limits(nominal, c, r, t, constraints), LIMITS_CHUNK,
-            LIMITS_CHUNK, rows[reached], rotation[reached], translation[reached],
+            rows[reached], rotation[reached], translation[reached],
         )  # fmt: skip
         ok[reached] = within
     return ok
