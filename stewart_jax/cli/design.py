@@ -44,5 +44,10 @@ def cmd_design(args) -> int:
         f"{v['a-opt']:.3g} m, RMS position error {v0['pose']:.3g} -> {v['pose']:.3g} m "
         "(Table II noise V)"
     )
+    back = int(result.reverted[result.restart])
+    if back:  # moves the nominal allowed that a robust platform's FK refused
+        unit = "groups" if args.method == "per-leg" else "rows"
+        print(f"{back} {unit} of the kept restart went back to an earlier checked plan "
+              "(a robust platform's FK refused their moves)")  # fmt: skip
     print(f"wrote {out}")
     return 0

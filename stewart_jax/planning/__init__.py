@@ -3,7 +3,7 @@
 - `constraints`: stroke, joint cones, tilt and FK solvability with margins; feasibility.
 - `objectives`: plans, the noise model, information and the objectives.
 - `sampling`: random feasible plans (the baseline, and the optimiser's restarts).
-- `optimiser`: `design` (optax Adam over vmapped restarts, every iterate feasible).
+- `optimiser`: `design` (optax Adam over vmapped restarts, each chunk of steps checked exactly).
 - `monte_carlo`: a designed plan against random ones, by simulated calibration.
 """
 

@@ -13,13 +13,16 @@ Plans:
   length (a design variable) and moves the other five.
 - joint method: `6 M` free configurations (`fixed_leg` 0), six lengths each.
 
-Constraints (all checked exactly on every iterate and at the end, see `feasible`): leg
-stroke (a box, by projection), ball-joint cone angles at base and plate and the plate tilt
-(via the working mode of the FK), and FK solvability (condition number of the FK Jacobian).
-Each is tightened by a margin, so that a real platform, which differs from its nominal by
-millimetres, still reaches every planned configuration. A log barrier keeps the iterates off
-the tightened boundary, and an update that would leave the feasible set is refused row by
-row, so every iterate is feasible."""
+Constraints (see `feasible`): leg stroke (a box, by projection), ball-joint cone angles at
+base and plate and the plate tilt (via the working mode of the FK), and FK solvability
+(condition number of the FK Jacobian). Each is tightened by a margin, so that a real
+platform, which differs from its nominal by millimetres, still reaches every planned
+configuration. A log barrier keeps the iterates off the tightened boundary; within a chunk
+of steps an update is cut back, block by block, to what stays feasible on the nominal
+(`_candidates_ok`: FK continued from the row's pose, the robust slacks); at each chunk's end
+every row is checked as `feasible` checks it (also FK from home on the robust platforms),
+and a block with a failing row goes back to its last checked state. Every plan a chunk hands on, and
+so the result, is feasible."""
 
 import dataclasses
 import functools
@@ -32,8 +35,8 @@ from jax import Array
 from tqdm import tqdm
 
 from ..model.geometry import Geometry, as_float64
-from ..model.kinematics import implicit_forward_kinematics
-from .constraints import DesignConstraints, _feasible_rows, _slacks, feasible
+from ..model.kinematics import forward_kinematics, implicit_forward_kinematics
+from .constraints import DesignConstraints, _feasible_rows, _limits, _slacks
 from .objectives import (
     OBJECTIVES,
     NoiseModel,
@@ -74,7 +77,10 @@ class DesignResult:
             the end (log scale for the error objectives), the convergence trace.
         restart: index of the restart kept.
         feasible_share: `(restarts,)` mean share of rows that moved in a step (a move that
-            would leave the feasible set is cut back, or refused).
+            would leave the feasible set, to first order, is cut back, or refused).
+        reverted: `(restarts,)` blocks (per-leg groups, joint rows) that an exact check at
+            a chunk's end (every `chunk` steps, and the last step) sent back to where the
+            check before left them.
 
     Conventions:
         - Frame: The plan's leg commands are transducer readings (no frame); the objectives are
@@ -94,6 +100,7 @@ class DesignResult:
     trace: np.ndarray
     restart: int
     feasible_share: np.ndarray
+    reverted: np.ndarray
 
 
 BARRIER_WEIGHT = 1e-3
@@ -102,7 +109,7 @@ BARRIER_WEIGHT = 1e-3
 def _penalised(commands, nominal, mask, method, objective, noise, sensitivity, constraints):
     """Scaled objective plus the log barrier on the tightened constraints' slacks (over
     the plan's rows; padding rows, `mask` 0, count for nothing); returns `(penalised,
-    scaled objective)`."""
+    (scaled objective, the rows' nominal poses))`."""
     rotation, translation = jax.vmap(lambda c: implicit_forward_kinematics(nominal, c))(commands)
     values = _objectives(nominal, rotation, translation, method, noise, sensitivity, mask)
     slack = jax.vmap(lambda r, t: _slacks(nominal, r, t, constraints))(rotation, translation)
@@ -111,22 +118,37 @@ def _penalised(commands, nominal, mask, method, objective, noise, sensitivity, c
     # the objective is traced (an index into OBJECTIVES): one program for all of them
     pick = [functools.partial(lambda name, v: _scaled(name, v[name]), n) for n in OBJECTIVES]
     scaled = jax.lax.switch(objective, pick, values)
-    return scaled + BARRIER_WEIGHT * barrier, scaled
+    poses = jax.lax.stop_gradient((rotation, translation))
+    return scaled + BARRIER_WEIGHT * barrier, (scaled, poses)
 
 
 BACKTRACK = (1.0, 0.5, 0.25, 0.125)
 
 
-def _backtrack(nominal, commands, deltas, blocks, constraints):
-    """For each move `k` (`deltas[k] (n, 6)`, rows grouped by `blocks[k] (n,)`, block
-    indices below n): move each block by the largest `α deltas[k]`, α in `BACKTRACK`, that
-    keeps all its rows feasible, or not at all. `commands` is feasible, so every result is.
-    All candidates go through one feasibility call. Returns `[(new commands, (n,) whether
-    the block moved)]` per move."""
-    n = commands.shape[0]
+def _candidates_ok(nominal, commands, rotation, translation, deltas, mask, constraints):
+    """`(k, a, n)` whether row n moved by `α deltas[k]` (α in `BACKTRACK`) is feasible on
+    the nominal: in the tightened box, with a valid FK solution (continued from the row's
+    pose `rotation, translation`, a few Newton steps) whose robust slacks are inside their
+    limits, exactly as `feasible` asks on the nominal. The robust platforms' FK is left to
+    `design`'s exact check at the chunk's end. Padding rows (`mask` 0) never block."""
     alphas = jnp.asarray(BACKTRACK)
     cands = commands + alphas[None, :, None, None] * jnp.stack(deltas)[:, None]  # (k, a, n, 6)
-    ok = feasible(nominal, cands.reshape(-1, 6), constraints).reshape(cands.shape[:3])
+    shape = cands.shape[:3]
+    start = (jnp.broadcast_to(rotation, shape + (3, 3)).reshape(-1, 3, 3),
+             jnp.broadcast_to(translation, shape + (3,)).reshape(-1, 3))  # fmt: skip
+    flat = cands.reshape(-1, 6)
+    fk = forward_kinematics(nominal, flat, start, mode=constraints.mode(False))
+    ok = _limits(nominal, flat, fk.rotation, fk.translation, fk.valid, constraints)
+    return ok.reshape(shape) | (mask == 0)
+
+
+def _backtrack(commands, deltas, blocks, ok):
+    """For each move `k` (`deltas[k] (n, 6)`, rows grouped by `blocks[k] (n,)`, block
+    indices below n): move each block by the largest `α deltas[k]`, α in `BACKTRACK`, for
+    which `ok[k, α] (n,)` holds on all its rows, or not at all. Returns `[(new commands,
+    (n,) whether the block moved)]` per move."""
+    n = commands.shape[0]
+    alphas = jnp.asarray(BACKTRACK)
     out = []
     for k, block in enumerate(blocks):
         segment = functools.partial(jax.ops.segment_min, segment_ids=block, num_segments=n)
@@ -154,11 +176,13 @@ def _optimizer(learning_rate, steps):
 @functools.partial(jax.jit, static_argnames=("method", "constraints", "chunk"))
 def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout, mask, objective,
                method, constraints, learning_rate, total_steps, chunk, steps):  # fmt: skip
-    """`steps` (traced, at most `chunk`) projected Adam steps of one restart; every iterate
-    stays feasible. The scan has the static length `chunk` and leaves the state unchanged
-    after `steps`, so a last, shorter chunk does not compile a second program. The plan is
-    padded to its bucket's size (`layout`, `mask`: see `padded_layout`): padding rows never
-    move and count for nothing, so plans of nearby sizes share this program."""
+    """`steps` (traced, at most `chunk`) projected Adam steps of one restart, each move cut
+    back to what stays feasible on the nominal (`_candidates_ok`); `design` checks the
+    result on every platform. The
+    scan has the static length `chunk` and leaves the state unchanged after `steps`, so a
+    last, shorter chunk does not compile a second program. The plan is padded to its
+    bucket's size (`layout`, `mask`: see `padded_layout`): padding rows never move and
+    count for nothing, so plans of nearby sizes share this program."""
     optimizer = _optimizer(learning_rate, total_steps)
     lo, hi = constraints.box
     value_and_grad = jax.value_and_grad(_penalised, has_aux=True)
@@ -167,8 +191,9 @@ def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout, mask, o
 
     def step(carry, active):
         commands, opt_state, moved = carry
-        (_, scaled), grad = value_and_grad(commands, nominal, mask, method, objective,
-                                           noise, sensitivity, constraints)  # fmt: skip
+        (_, (scaled, (rotation, translation))), grad = value_and_grad(
+            commands, nominal, mask, method, objective, noise, sensitivity, constraints
+        )
         grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
         updates, opt_state = optimizer.update(grad, opt_state, commands)
         proposal = jnp.clip(_tie(commands + updates, layout, mask), lo, hi)
@@ -177,13 +202,15 @@ def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout, mask, o
             # a group's shared length moves only as far as every row of the group stays
             # feasible; a group that cannot move its shared length moves its rows' five
             # free legs, each row on its own
-            (by_group, taken), (by_row, _) = _backtrack(
-                nominal, commands, [delta, jnp.where(onehot, 0.0, delta)], [layout - 1, rows],
-                constraints,
-            )  # fmt: skip
+            deltas = [delta, jnp.where(onehot, 0.0, delta)]
+            ok = _candidates_ok(nominal, commands, rotation, translation, deltas, mask,
+                                constraints)  # fmt: skip
+            (by_group, taken), (by_row, _) = _backtrack(commands, deltas, [layout - 1, rows], ok)
             new = jnp.where(taken[layout - 1][:, None], by_group, by_row)
         else:
-            ((new, _),) = _backtrack(nominal, commands, [delta], [rows], constraints)
+            ok = _candidates_ok(nominal, commands, rotation, translation, [delta], mask,
+                                constraints)  # fmt: skip
+            ((new, _),) = _backtrack(commands, [delta], [rows], ok)
         changed = jnp.any(new != commands, axis=-1)
         new_moved = moved + jnp.sum(mask * changed) / jnp.sum(mask)
         out = (new, opt_state, new_moved)
@@ -271,14 +298,34 @@ def design(
                                     total_steps=schedule[1], steps=n, **statics)
         )(commands, opt_state)  # fmt: skip
 
+    block = padded - 1 if method == "per-leg" else np.arange(len(padded))
+
+    def check(padded_commands):
+        """The exact check of every restart's plan rows (`feasible`, in its two passes):
+        `(restarts, N)` the padded slots whose block must go back (it has a row that
+        failed)."""
+        real = np.asarray(padded_commands)[:, rows].reshape(-1, 6)
+        failed = np.zeros(padded_commands.shape[:2], bool)
+        failed[:, rows] = ~_feasible_rows(nominal, real, constraints).reshape(restarts, -1)
+        return np.stack([np.isin(block, block[f]) for f in failed])
+
     def values_of(padded_commands):
         return _values_dict(nominal, padded_commands, padded, mask, method, noise, sensitivity)
 
-    trace, moved, done = [], np.zeros(restarts), 0
+    # each chunk's steps stay feasible on the nominal; its end is checked on every platform
+    # (FK on the nominal and robust platforms, the robust slacks), and a block (a per-leg
+    # group, a joint row) with a row that failed goes back to where the last check left it
+    # (the random starts passed the same check)
+    checked = np.asarray(commands)
+    trace, moved, reverted, done = [], np.zeros(restarts), np.zeros(restarts, int), 0
     with tqdm(total=steps, desc="design", unit="step", disable=not progress) as bar:
         while done < steps:
             n = min(chunk, steps - done)
             commands, opt_state, values, m = run(commands, opt_state, jnp.asarray(n))
+            back = check(commands)
+            checked = np.where(back[..., None], checked, np.asarray(commands))
+            commands = jnp.asarray(checked)
+            reverted += [len(np.unique(block[b])) for b in back]
             trace.append(np.asarray(values).T[:n])
             moved += np.asarray(m)
             done += n
@@ -287,13 +334,11 @@ def design(
     # for the reported values), not a second, vmapped program
     final = np.array([float(_scaled(objective, values_of(c)[objective])) for c in commands])
     trace = np.concatenate(trace + [final[None]], axis=0)
-    # the random starts' compiled feasibility shape: no second compile
-    plans = np.asarray(commands)[:, rows]
-    rows_ok = _feasible_rows(nominal, plans.reshape(-1, 6), constraints)
-    rows_ok = rows_ok.reshape(restarts, -1)
-    score = np.where(rows_ok.all(axis=1) & np.isfinite(final), final, np.inf)
+    # every restart's plan passed (or went back to) the last exact check
+    plans = checked[:, rows]
+    score = np.where(np.isfinite(final), final, np.inf)
     if not np.isfinite(score).any():
-        raise RuntimeError("no restart ended feasible (a bug: every iterate stays feasible)")
+        raise RuntimeError("no restart ended with a finite objective")
     best = int(np.argmin(score))
     plan = Plan(commands=plans[best], fixed_leg=layout)
     values = values_of(commands[best])
@@ -307,6 +352,7 @@ def design(
         trace=trace,
         restart=best,
         feasible_share=moved / steps,
+        reverted=reverted,
     )
 
 

@@ -356,3 +356,31 @@ def test_designs_share_their_programs(nominal, small_design):
     assert COMPILED[0] == before  # 10 and 11 a leg: both in the bucket of 12
     assert other.plan.commands.shape == (66, 6)
     assert np.asarray(feasible(nominal, other.plan.commands, CONSTRAINTS)).all()
+
+
+def test_a_block_that_fails_the_exact_check_goes_back(nominal, small_design, monkeypatch):
+    """The steps check candidates on the nominal only; each chunk's end checks every
+    platform, and a group with a failing row returns to its last checked state (here: group
+    3 made to fail every check, so it ends where its random start put it)."""
+    from stewart_jax.planning import optimiser
+    from stewart_jax.planning.sampling import random_plan
+
+    result, kw = small_design
+    real = optimiser._feasible_rows
+
+    def group_3_fails(geometry, rows, constraints):
+        ok = real(geometry, rows, constraints).reshape(kw["restarts"], 42)
+        ok[:, 14:21] = False  # group 3's rows of each restart
+        return ok.ravel()
+
+    monkeypatch.setattr(optimiser, "_feasible_rows", group_3_fails)
+    held = design(jax.random.PRNGKey(3), nominal, 7, **kw)
+    np.testing.assert_array_equal(held.reverted, [2, 2])  # 2 chunks (25 + 5 steps) a restart
+    _, k_starts = jax.random.split(jax.random.PRNGKey(3))
+    start = random_plan(jax.random.split(k_starts, kw["restarts"])[held.restart], nominal, 7,
+                        "per-leg", CONSTRAINTS).commands  # fmt: skip
+    group = held.plan.fixed_leg == 3
+    np.testing.assert_array_equal(held.plan.commands[group], start[group])
+    assert np.abs(held.plan.commands[~group] - start[~group]).max() > 1e-3  # the rest moved
+    assert not np.array_equal(held.plan.commands, result.plan.commands)
+    assert np.asarray(feasible(nominal, held.plan.commands, CONSTRAINTS)).all()
