@@ -6,6 +6,7 @@
     python -m benchmarks --soak                                          # a long session
     python -m benchmarks --soak-designs [--baseline PINNED/.venv/bin/python]  # designs alone
     python -m benchmarks --launch-soak                                   # 50 2-process starts
+    python -m benchmarks --stages                                        # the stage profile
     python -m benchmarks [--compile] --compare OLD.json                  # ratios to a run
 
 Every row times a baseline and the project on the same data, reports the project's compile
@@ -555,6 +556,9 @@ def main(argv=None):
     parser.add_argument("--launch-soak", action="store_true",
                         help="start study --processes 2 50 times beside a one-process study "
                         "(benchmarks/launch.py); writes launch_results.json")
+    parser.add_argument("--stages", action="store_true",
+                        help="the stage profile (benchmarks/stages.py): FK per solve, a Monte "
+                        "Carlo trial's and a design step's stages; writes stage_results.json")
     parser.add_argument("--soak-designs", action="store_true",
                         help="the designs' long session alone (200 designs over configurations "
                         "7..48, both methods, two objectives); with --baseline, the pinned "
@@ -605,6 +609,14 @@ def main(argv=None):
         (HERE / "launch_results.json").write_text(
             json.dumps({"meta": _meta(args.quick), "rows": [row]}, indent=2) + "\n")
         print(json.dumps({k: v for k, v in row.items() if k != "runs"}, indent=2))
+        return
+    if args.stages:
+        from benchmarks.stages import stage_rows
+
+        rows = stage_rows(args.quick)
+        (HERE / "stage_results.json").write_text(
+            json.dumps({"meta": _meta(args.quick), "rows": rows}, indent=2) + "\n")
+        print(json.dumps(rows, indent=2))
         return
     if args.soak_designs:
         from benchmarks.compile import soak_rows

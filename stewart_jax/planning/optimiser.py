@@ -222,6 +222,19 @@ def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout, mask, o
     return commands, opt_state, trace, moved
 
 
+@functools.partial(jax.jit, static_argnames=("method", "constraints", "chunk"))
+def _run_restarts(commands, opt_state, nominal, noise, sensitivity, layout, mask, objective,
+                  learning_rate, total_steps, steps, method, constraints, chunk):  # fmt: skip
+    """`_run_chunk` vmapped over the restarts, as one top-level program: its compiled form is
+    found by this function's own cache on every call (an eager `vmap` of the jitted chunk
+    rebuilt its batched program through JAX's bounded caches, and a long session that had
+    pushed it out compiled it again)."""
+    return jax.vmap(
+        lambda c, o: _run_chunk(c, o, nominal, noise, sensitivity, layout, mask, objective,
+                                method, constraints, learning_rate, total_steps, chunk, steps)
+    )(commands, opt_state)  # fmt: skip
+
+
 def design(
     key: Array,
     nominal: Geometry,
@@ -293,10 +306,7 @@ def design(
     schedule = (jnp.asarray(learning_rate, jnp.float64), jnp.asarray(steps, jnp.float64))
 
     def run(commands, opt_state, n):
-        return jax.vmap(
-            lambda c, o: _run_chunk(c, o, *traced, learning_rate=schedule[0],
-                                    total_steps=schedule[1], steps=n, **statics)
-        )(commands, opt_state)  # fmt: skip
+        return _run_restarts(commands, opt_state, *traced, *schedule, n, **statics)
 
     block = padded - 1 if method == "per-leg" else np.arange(len(padded))
 
