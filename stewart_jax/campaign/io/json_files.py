@@ -145,7 +145,7 @@ def _transform_from(path, prefix, doc, scale):
                          '"quaternion" and "translation"')  # fmt: skip
     unknown = sorted(set(doc) - set(TRANSFORM_KEYS))
     if unknown:
-        raise InputError(f'{path}: unknown key "{prefix}{unknown[0][:40]}"')
+        raise InputError(f"{path}: unknown key {json.dumps(prefix + unknown[0][:40])}")
     if "matrix" in doc:
         if "quaternion" in doc or "translation" in doc:
             raise InputError(f'{path}: give "{prefix}matrix" or "{prefix}quaternion" and '

@@ -110,7 +110,8 @@ def _load_json_object(path: Path, keys: tuple[str, ...], required: tuple[str, ..
         raise InputError(f"{path}: expected a JSON object with {', '.join(required)}")
     unknown = sorted(set(doc) - set(keys))
     if unknown:
-        raise InputError(f'{path}: unknown key "{unknown[0][:40]}" (expected {", ".join(keys)})')
+        shown = json.dumps(unknown[0][:40])  # escaped: a key may hold a newline
+        raise InputError(f'{path}: unknown key {shown} (expected {", ".join(keys)})')
     for key in required:
         if key not in doc:
             raise InputError(f'{path}: missing key "{key}"')
