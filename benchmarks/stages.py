@@ -9,19 +9,19 @@ Rows (each stage compiled on its own, timed warm, best of a few runs, blocked on
 - A Monte Carlo trial (m = 18, noise V, the benchmark's batch): sampling (the campaign and
   the verification commands, one sampler call), identification and verification, per
   trial; the sampler's draws split the same way, with the Newton iterations each kind
-  cost, and the pooled FK time of those draws' own solves, the floor a sampler could reach.
+  cost, and those iterations at the FK row's cost of one: the floor a sampler could reach.
 - A design step (m = 18 per-leg, the default 8 restarts): the objective and its gradient
   against the feasibility check of the step's candidates, and the exact check at a chunk's
   end spread over the chunk's steps.
 """
 
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import stewart_jax as sj
+from benchmarks.run import _time
 from stewart_jax.campaign.simulation import PAPER_SPAN_M
 from stewart_jax.model.geometry import leg_parameters
 from stewart_jax.model.kinematics import forward_kinematics
@@ -31,19 +31,6 @@ from stewart_jax.planning.objectives import noise_v, padded_layout, verification
 from stewart_jax.planning.sampling import random_plan, verification_poses
 from stewart_jax.studies import paper_trials
 from stewart_jax.studies.paper_trials import StudyPoint, StudySettings
-
-
-def _best(fn, repeats=3):
-    """(first call seconds, best of `repeats` warm calls), results blocked on."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return first, min(times)
 
 
 def _outcomes(fk, max_iterations=20):
@@ -64,12 +51,12 @@ def fk_row(geometry, n):
     lengths = jax.random.uniform(jax.random.PRNGKey(0), (n, 6), minval=PAPER_SPAN_M[0],
                                  maxval=PAPER_SPAN_M[1])  # fmt: skip
     solve = jax.jit(lambda x: forward_kinematics(geometry, x))
-    first, best = _best(lambda: solve(lengths))
-    iterations = int(np.asarray(solve(lengths).iterations).sum())
+    compile_s, best = _time(lambda: solve(lengths))
+    fk = solve(lengths)
+    iterations = int(np.asarray(fk.iterations).sum())
     return {"row": f"stage: FK from home, N = {n:.0e} random leg sets in the paper's span",
             "solves_per_s": n / best, "us_per_iteration": 1e6 * best / iterations,
-            "us_per_solve": 1e6 * best / n, "compile_s": first - best,
-            **_outcomes(solve(lengths))}  # fmt: skip
+            "us_per_solve": 1e6 * best / n, "compile_s": compile_s, **_outcomes(fk)}
 
 
 def trial_row(geometry, trials, seconds_per_iteration):
@@ -83,7 +70,7 @@ def trial_row(geometry, trials, seconds_per_iteration):
     noises = jnp.array([p.noise for p in point], jnp.float64)
 
     sample = jax.jit(lambda kc, kv, tr: paper_trials._sample(kc, kv, tr, settings))
-    _, sample_s = _best(lambda: sample(k_campaign, k_verify, truths))
+    _, sample_s = _time(lambda: sample(k_campaign, k_verify, truths))
     draws, ver = sample(k_campaign, k_verify, truths)
 
     @jax.jit
@@ -104,12 +91,12 @@ def trial_row(geometry, trials, seconds_per_iteration):
         x, offsets, _ = jax.vmap(per_trial)(rot, trans, found, unit)
         return sj.Geometry(x[..., :3], x[..., 3:], offsets, jnp.zeros_like(offsets))
 
-    _, identify_s = _best(lambda: identify(draws))
+    _, identify_s = _time(lambda: identify(draws))
     identified = identify(draws)
     verify = jax.jit(lambda v, g: paper_trials.verification_errors(v, g, geometry, settings.mode))
-    _, verify_s = _best(lambda: verify(ver, identified))
+    _, verify_s = _time(lambda: verify(ver, identified))
     whole = jax.jit(lambda k: paper_trials.run_trials(k, geometry, point, settings=settings))
-    _, whole_s = _best(lambda: whole(keys))
+    _, whole_s = _time(lambda: whole(keys))
 
     # the sampler's draws again, one by one, to see what each cost: item g's draws are
     # U(span)^6 from fold_in(keys[g], j), j < drawn[g], its fixed leg held (as the sampler)
@@ -177,16 +164,16 @@ def design_row(geometry, configurations, restarts):
     vg = jax.value_and_grad(optimiser._penalised, has_aux=True)
     grad = jax.jit(jax.vmap(lambda x: vg(x, geometry, msk, "per-leg", objective, noise,
                                          sensitivity, c)))  # fmt: skip
-    _, grad_s = _best(lambda: grad(commands))
+    _, grad_s = _time(lambda: grad(commands))
     (_, (_, (rot, trans))), g = grad(commands)
     delta = -0.005 * jnp.sign(g) * msk[None, :, None]
     onehot = lay[:, None] == jnp.arange(1, 7)
     check = jax.jit(jax.vmap(lambda x, r, t, d: optimiser._candidates_ok(
         geometry, x, r, t, [d, jnp.where(onehot, 0.0, d)], msk, c)))
-    _, check_s = _best(lambda: check(commands, rot, trans, delta))
+    _, check_s = _time(lambda: check(commands, rot, trans, delta))
     real = starts[:, rows].reshape(-1, 6)
-    _, exact_s = _best(lambda: _feasible_rows(geometry, real, c))
-    chunk = 25
+    _, exact_s = _time(lambda: _feasible_rows(geometry, real, c))
+    chunk = optimiser.CHUNK_STEPS
     return {
         "row": f"stage: design step (per-leg, m = {configurations}, {restarts} restarts)",
         "s_per_step": {"objective and gradient": grad_s,

@@ -19,10 +19,10 @@ base and plate and the plate tilt (via the working mode of the FK), and FK solva
 platform, which differs from its nominal by millimetres, still reaches every planned
 configuration. A log barrier keeps the iterates off the tightened boundary; within a chunk
 of steps an update is cut back, block by block, to what stays feasible on the nominal
-(`_candidates_ok`: FK continued from the row's pose, the robust slacks); at each chunk's end
-every row is checked as `feasible` checks it (also FK from home on the robust platforms),
-and a block with a failing row goes back to its last checked state. Every plan a chunk hands on, and
-so the result, is feasible."""
+(`_candidates_ok`: FK continued from the row's pose, the robust slacks); at each chunk's
+end every row is checked as `feasible` checks it (also FK from home on the robust
+platforms), and a block with a failing row goes back to its last checked state. Every plan
+a chunk hands on, and so the result, is feasible."""
 
 import dataclasses
 import functools
@@ -77,7 +77,7 @@ class DesignResult:
             the end (log scale for the error objectives), the convergence trace.
         restart: index of the restart kept.
         feasible_share: `(restarts,)` mean share of rows that moved in a step (a move that
-            would leave the feasible set, to first order, is cut back, or refused).
+            would leave the feasible set on the nominal is cut back, or refused).
         reverted: `(restarts,)` blocks (per-leg groups, joint rows) that an exact check at
             a chunk's end (every `chunk` steps, and the last step) sent back to where the
             check before left them.
@@ -123,13 +123,14 @@ def _penalised(commands, nominal, mask, method, objective, noise, sensitivity, c
 
 
 BACKTRACK = (1.0, 0.5, 0.25, 0.125)
+CHUNK_STEPS = 25  # Adam steps a compiled chunk runs at most; each chunk's end is checked exactly
 
 
 def _candidates_ok(nominal, commands, rotation, translation, deltas, mask, constraints):
     """`(k, a, n)` whether row n moved by `α deltas[k]` (α in `BACKTRACK`) is feasible on
     the nominal: in the tightened box, with a valid FK solution (continued from the row's
-    pose `rotation, translation`, a few Newton steps) whose robust slacks are inside their
-    limits, exactly as `feasible` asks on the nominal. The robust platforms' FK is left to
+    pose `rotation, translation`, a few Newton steps, where `feasible` starts from home)
+    whose robust slacks are inside their limits. The robust platforms' FK is left to
     `design`'s exact check at the chunk's end. Padding rows (`mask` 0) never block."""
     alphas = jnp.asarray(BACKTRACK)
     cands = commands + alphas[None, :, None, None] * jnp.stack(deltas)[:, None]  # (k, a, n, 6)
@@ -178,11 +179,10 @@ def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout, mask, o
                method, constraints, learning_rate, total_steps, chunk, steps):  # fmt: skip
     """`steps` (traced, at most `chunk`) projected Adam steps of one restart, each move cut
     back to what stays feasible on the nominal (`_candidates_ok`); `design` checks the
-    result on every platform. The
-    scan has the static length `chunk` and leaves the state unchanged after `steps`, so a
-    last, shorter chunk does not compile a second program. The plan is padded to its
-    bucket's size (`layout`, `mask`: see `padded_layout`): padding rows never move and
-    count for nothing, so plans of nearby sizes share this program."""
+    result on every platform. The scan has the static length `chunk` and leaves the state
+    unchanged after `steps`, so a last, shorter chunk does not compile a second program. The
+    plan is padded to its bucket's size (`layout`, `mask`: see `padded_layout`): padding
+    rows never move and count for nothing, so plans of nearby sizes share this program."""
     optimizer = _optimizer(learning_rate, total_steps)
     lo, hi = constraints.box
     value_and_grad = jax.value_and_grad(_penalised, has_aux=True)
@@ -299,7 +299,8 @@ def design(
     ])  # fmt: skip
     commands = jnp.asarray(starts[:, fill])
     opt_state = jax.vmap(_optimizer(learning_rate, steps).init)(commands)
-    chunk = min(1 << (steps - 1).bit_length(), 25)  # steps a program runs: 1, 2, 4, 8, 16, 25
+    # steps a program runs (and between exact checks): 1, 2, 4, 8, 16, CHUNK_STEPS
+    chunk = min(1 << (steps - 1).bit_length(), CHUNK_STEPS)
     statics = dict(method=method, constraints=constraints, chunk=chunk)
     traced = (nominal, noise, sensitivity, jnp.asarray(padded), jnp.asarray(mask),
               jnp.asarray(OBJECTIVES.index(objective)))
