@@ -1,5 +1,6 @@
 """A long session in one process: many calibrations over many row counts, every method and
-model, then designs over every configuration count 7..48, both methods and two objectives,
+model, then designs over every configuration count 7..48, both methods and two objectives
+(every shape bucket compiled in the first 28 designs, then revisited),
 with the programs compiled, the memory mappings and the resident memory recorded at the
 start, the middle of the calibrations, every 10 designs and the end (a child of
 `python -m benchmarks --soak`, run once per XLA:CPU scheduler setting, and of
@@ -50,14 +51,21 @@ def _rss_mb() -> float:
 
 
 def design_sequence(designs: int):
-    """`(method, configurations, objective)` of each design: every count 7..48 with the
-    per-leg method and the a-opt objective, then the joint method, then the pose objective
-    with each method, and round again."""
+    """`(method, configurations, objective)` of each design: the four method-objective pairs
+    in turn, each over the counts 7..48 in an order that opens with one count of every
+    shape bucket (7, 8, 12, 16, 24, 32, 48), so the first 28 designs compile every program
+    a design can need (the warm-up) and the rest revisit them all, interleaved, with every
+    count 7..48 used by every pair."""
+    from stewart_jax.planning import bucket_configurations
+
+    counts = list(range(7, 49))
+    firsts = sorted({bucket_configurations(m) for m in counts})
+    order = firsts + [m for m in counts if m not in firsts]
     combos = [(method, objective) for objective in ("a-opt", "pose")
               for method in ("per-leg", "joint")]  # fmt: skip
     for k in range(designs):
-        method, objective = combos[(k // 42) % len(combos)]
-        yield method, 7 + k % 42, objective
+        method, objective = combos[k % len(combos)]
+        yield method, order[(k // len(combos)) % len(order)], objective
 
 
 def main():
