@@ -233,7 +233,7 @@ print(json.dumps({"per_s": B / min(times), "first_s": first}))
 _TRIAL = """
 import json, time, jax
 import stewart_jax as sj
-from stewart_jax.studies import StudyPoint, StudySettings, run_trials
+from stewart_jax.studies.paper_trials import StudyPoint, StudySettings, run_trials
 g = sj.zhuang_roth_1993()
 keys = jax.random.split(jax.random.PRNGKey(5), 64)
 point, settings = [StudyPoint.of(18, "V")], StudySettings(capacity=18)

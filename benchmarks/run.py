@@ -556,6 +556,9 @@ def main(argv=None):
     parser.add_argument("--launch-soak", action="store_true",
                         help="start study --processes 2 50 times beside a one-process study "
                         "(benchmarks/launch.py); writes launch_results.json")
+    parser.add_argument("--targets", action="store_true",
+                        help="the hot-loop targets (benchmarks/targets.py), with --baseline "
+                        "the pinned commit's figures from the same run")
     parser.add_argument("--stages", action="store_true",
                         help="the stage profile (benchmarks/stages.py): FK per solve, a Monte "
                         "Carlo trial's and a design step's stages; writes stage_results.json")
@@ -609,6 +612,21 @@ def main(argv=None):
         (HERE / "launch_results.json").write_text(
             json.dumps({"meta": _meta(args.quick), "rows": [row]}, indent=2) + "\n")
         print(json.dumps({k: v for k, v in row.items() if k != "runs"}, indent=2))
+        return
+    if args.targets:
+        from benchmarks.targets import table as targets_table
+        from benchmarks.targets import target_rows
+
+        rows = target_rows(args.baseline, args.quick)
+        meta = _meta(args.quick) | {"baseline": args.baseline}
+        (HERE / "targets_results.json").write_text(
+            json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+        text = (f"Measured {meta['date']} on {meta['cores']} {meta['machine']} cores"
+                f"{' (--quick)' if args.quick else ''}: this commit and the pinned one "
+                "in the same run, one after the other, fresh processes, cache off.\n\n"
+                + targets_table(rows))  # fmt: skip
+        (HERE / "targets_results.md").write_text(text)
+        print(text)
         return
     if args.stages:
         from benchmarks.stages import stage_rows

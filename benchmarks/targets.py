@@ -1,0 +1,183 @@
+"""The hot-loop targets (issue 35), this commit against a pinned one in the same run.
+
+    python -m benchmarks --targets [--baseline PINNED/.venv/bin/python] [--quick]
+
+Each row runs one child script under each interpreter, fresh, the compilation cache off, one
+after the other on the same machine: forward kinematics from home (N = 1e5), a batch of 64
+Monte Carlo trials (m = 18, noise V, capacity 36), `calibrate_batch` (joint, m = 18, 200
+sets), `stewart-jax design --configurations 18 --restarts 2 --steps 100` and `stewart-jax
+reproduce` (both cold, wall time). The kernel rows also save their outputs, and the row
+says how far the two commits' results are apart (the targets ask for the same poses,
+trials and calibrations to 1e-9 m) and whether their flags agree.
+
+Writes `benchmarks/targets_results.json` and `benchmarks/targets_results.md`.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.compile import _BATCH as _COMPILE_BATCH
+
+HERE = Path(__file__).parent
+
+_FK = """
+import json, sys, time, jax, numpy as np
+import stewart_jax as sj
+g = sj.zhuang_roth_1993()
+n = int(sys.argv[2])
+lengths = jax.random.uniform(jax.random.PRNGKey(0), (n, 6), minval=1.075, maxval=1.325)
+solve = jax.jit(lambda x: sj.forward_kinematics(g, x))
+t0 = time.perf_counter()
+fk = jax.block_until_ready(solve(lengths))
+first = time.perf_counter() - t0
+times = []
+for _ in range(3):
+    t0 = time.perf_counter()
+    jax.block_until_ready(solve(lengths))
+    times.append(time.perf_counter() - t0)
+np.savez(sys.argv[1], translation=np.asarray(fk.translation), valid=np.asarray(fk.valid),
+         rotation=np.asarray(fk.rotation))
+print(json.dumps({"per_s": n / min(times), "first_s": first}))
+"""
+
+_TRIAL = """
+import json, sys, time, jax, numpy as np
+import stewart_jax as sj
+from stewart_jax.studies.paper_trials import StudyPoint, StudySettings, run_trials
+g = sj.zhuang_roth_1993()
+keys = jax.random.split(jax.random.PRNGKey(5), 64)
+point, settings = [StudyPoint.of(18, "V")], StudySettings(capacity=36)
+t0 = time.perf_counter()
+out = jax.block_until_ready(run_trials(keys, g, point, settings=settings))
+first = time.perf_counter() - t0
+times = []
+for _ in range(int(sys.argv[2])):
+    t0 = time.perf_counter()
+    jax.block_until_ready(run_trials(keys, g, point, settings=settings))
+    times.append(time.perf_counter() - t0)
+leaves = {f"leaf{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(out))}
+np.savez(sys.argv[1], **leaves)
+print(json.dumps({"per_s": 64 / min(times), "first_s": first}))
+"""
+
+# compile.py's batch script (the issue-25 row) with its batch size from argv and its
+# results saved for the comparison
+_BATCH = _COMPILE_BATCH.replace("B = 200", "B = int(sys.argv[2])") + """
+np.savez(sys.argv[1], covariance=np.asarray(sj.calibrate_batch(g, st).covariance),
+         **{f"geometry{i}": np.asarray(x)
+            for i, x in enumerate(jax.tree.leaves(sj.calibrate_batch(g, st).geometry))})
+"""
+
+
+def _env():
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    return dict(env, STEWART_JAX_NO_CACHE="1")
+
+
+def _kernel(python: str, script: str, arg: int, out: Path) -> dict:
+    run = subprocess.run([python, "-c", script, str(out), str(arg)], env=_env(),
+                         capture_output=True, text=True, cwd=tempfile.gettempdir())  # fmt: skip
+    if run.returncode:
+        raise RuntimeError(run.stderr[-2000:])
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def _agreement(ours: Path, theirs: Path) -> dict:
+    """The largest difference of the float outputs (NaN where both are NaN counts as equal)
+    and whether every boolean output is identical."""
+    a, b = np.load(ours), np.load(theirs)
+    worst, flags = 0.0, True
+    for k in a.files:
+        x, y = a[k], b[k]
+        if x.shape != y.shape:
+            return {"max_abs_diff": float("inf"), "flags_identical": False,
+                    "note": f"{k}: shapes {x.shape} and {y.shape}"}  # fmt: skip
+        if x.dtype == bool or not np.issubdtype(x.dtype, np.floating):
+            flags &= bool(np.array_equal(x, y))
+            continue
+        both = np.isnan(x) & np.isnan(y)
+        if np.any(np.isnan(x) != np.isnan(y)):
+            flags = False
+        d = np.abs(np.where(both, 0.0, x - y))
+        worst = max(worst, float(np.nanmax(d)) if d.size else 0.0)
+    return {"max_abs_diff": worst, "flags_identical": flags}
+
+
+def _wall(python: str, args: list[str], tmp: Path) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([python, "-m", "stewart_jax", *args], env=_env(), check=True,
+                   capture_output=True, cwd=tmp)  # fmt: skip
+    return time.perf_counter() - t0
+
+
+def target_rows(baseline: str | None, quick: bool = False) -> list[dict]:
+    pythons = {"project": sys.executable} | ({"pinned": baseline} if baseline else {})
+    kernels = (
+        ("FK, N = 1e5, from home", _FK, 10_000 if quick else 100_000, "solves", 5.0),
+        ("Monte Carlo trial, m = 18, noise V, batch 64, capacity 36", _TRIAL, 1 if quick else 3,
+         "trials", 5.0),
+        ("sj.calibrate_batch, joint, m = 18, 200 sets", _BATCH, 50 if quick else 200,
+         "calibrations", 5.0),
+    )  # fmt: skip
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name, script, arg, unit, target in kernels:
+            row = {"row": name, "unit": unit, "target": f">= {target}x {unit}/s", "runs": {}}
+            for who, python in pythons.items():
+                row["runs"][who] = _kernel(python, script, arg, tmp / f"{who}.npz")
+            if baseline:
+                row["ratio"] = row["runs"]["project"]["per_s"] / row["runs"]["pinned"]["per_s"]
+                row["met"] = row["ratio"] >= target
+                row["agreement"] = _agreement(tmp / "project.npz", tmp / "pinned.npz")
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+        walls = (
+            ("stewart-jax design --configurations 18 --restarts 2 --steps 100, cold",
+             ["design", "--configurations", "7" if quick else "18", "--restarts", "2",
+              "--steps", "10" if quick else "100", "--output", "plan.csv"], 0.2),
+            ("stewart-jax reproduce (full), cold",
+             ["reproduce", "--output-dir", "out"] + (["--quick"] if quick else []), 0.3),
+        )  # fmt: skip
+        for name, args, target in walls:
+            row = {"row": name, "target": f"<= {target}x wall", "runs": {}}
+            for who, python in pythons.items():
+                work = tmp / f"{who}-{args[0]}"
+                work.mkdir()
+                row["runs"][who] = {"wall_s": _wall(python, args, work)}
+            if baseline:
+                row["ratio"] = row["runs"]["project"]["wall_s"] / row["runs"]["pinned"]["wall_s"]
+                row["met"] = row["ratio"] <= target
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["| target row | this commit | pinned commit | ratio | target | met | results apart |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        ours, theirs = r["runs"]["project"], r["runs"].get("pinned")
+        unit = r.get("unit")
+
+        def fmt(x, unit=unit):
+            return f"{x['per_s']:.4g} {unit}/s" if unit else f"{x['wall_s']:.1f} s"
+
+        if theirs:
+            ratio = f"{r['ratio']:.2f}x faster" if unit else f"{r['ratio']:.2f}x the wall"
+        else:
+            ratio = "—"
+        agree = r.get("agreement")
+        apart = (f"{agree['max_abs_diff']:.1e}, flags "
+                 f"{'identical' if agree['flags_identical'] else 'DIFFER'}") if agree else "—"
+        met = ("yes" if r["met"] else "no") if "met" in r else "—"
+        lines.append(f"| {r['row']} | {fmt(ours)} | {fmt(theirs) if theirs else '—'} | "
+                     f"{ratio} | {r['target']} | {met} | {apart} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
