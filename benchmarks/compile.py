@@ -210,6 +210,9 @@ def table(rows: list[dict]) -> str:
 
 # --- the issue-25 ratio rows: kernels and the full reproduce, under both interpreters ----
 
+# The kernel scripts, `python -c SCRIPT [OUT.npz [SIZE]]`: they print their rate as JSON;
+# with OUT they save their first call's outputs there (targets.py compares two commits'),
+# SIZE the batch (`_BATCH`, default 200) or the capacity (`_TRIAL`, default 18).
 _BATCH = """
 import json, sys, time, jax, numpy as np
 import stewart_jax as sj
@@ -219,39 +222,53 @@ for k in range(8):
     t = sj.perturb_geometry(jax.random.PRNGKey(10 + 2 * k), g, 0.03, 0.01)
     sets.append(sj.simulate_measurements(jax.random.PRNGKey(11 + 2 * k), t, configurations=18,
                                          noise="V").measurements)
-B = 200
+B = int(sys.argv[2]) if len(sys.argv) > 2 else 200
 st = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *[sets[k % 8] for k in range(B)])
-t0 = time.perf_counter(); sj.calibrate_batch(g, st); first = time.perf_counter() - t0
+t0 = time.perf_counter(); res = sj.calibrate_batch(g, st); first = time.perf_counter() - t0
 times = []
 for _ in range(5):
     t0 = time.perf_counter()
     jax.block_until_ready(sj.calibrate_batch(g, st).covariance)
     times.append(time.perf_counter() - t0)
+if len(sys.argv) > 1:
+    np.savez(sys.argv[1], covariance=np.asarray(res.covariance),
+             **{f"geometry{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(res.geometry))})
 print(json.dumps({"per_s": B / min(times), "first_s": first}))
 """
 
 _TRIAL = """
-import json, time, jax
+import json, sys, time, jax, numpy as np
 import stewart_jax as sj
 from stewart_jax.studies.paper_trials import StudyPoint, StudySettings, run_trials
 g = sj.zhuang_roth_1993()
 keys = jax.random.split(jax.random.PRNGKey(5), 64)
-point, settings = [StudyPoint.of(18, "V")], StudySettings(capacity=18)
-t0 = time.perf_counter(); jax.block_until_ready(run_trials(keys, g, point, settings=settings))
+capacity = int(sys.argv[2]) if len(sys.argv) > 2 else 18
+point, settings = [StudyPoint.of(18, "V")], StudySettings(capacity=capacity)
+t0 = time.perf_counter()
+out = jax.block_until_ready(run_trials(keys, g, point, settings=settings))
 first = time.perf_counter() - t0
 times = []
 for _ in range(3):
     t0 = time.perf_counter()
     jax.block_until_ready(run_trials(keys, g, point, settings=settings))
     times.append(time.perf_counter() - t0)
+if len(sys.argv) > 1:
+    np.savez(sys.argv[1], **{f"leaf{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(out))})
 print(json.dumps({"per_s": 64 / min(times), "first_s": first}))
 """
 
 
-def _rate(python: str, script: str) -> dict:
+def _child_env() -> dict:
+    """A child's environment for a timed run: the package's own XLA flags (none inherited),
+    the compilation cache off."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    run = subprocess.run([python, "-c", script], env=dict(env, STEWART_JAX_NO_CACHE="1"),
-                         capture_output=True, text=True, cwd=tempfile.gettempdir())  # fmt: skip
+    return dict(env, STEWART_JAX_NO_CACHE="1")
+
+
+def _rate(python: str, script: str, *args: str) -> dict:
+    """`python -c script *args` in a fresh process: the JSON of its last line."""
+    run = subprocess.run([python, "-c", script, *args], env=_child_env(), capture_output=True,
+                         text=True, cwd=tempfile.gettempdir())  # fmt: skip
     if run.returncode:
         raise RuntimeError(run.stderr[-2000:])
     return json.loads(run.stdout.strip().splitlines()[-1])
@@ -276,8 +293,7 @@ def ratio_rows(baseline: str | None) -> list[dict]:
         rows.append(row)
         print(row, flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-        env["STEWART_JAX_NO_CACHE"] = "1"
+        env = _child_env()
         walls = {}
         for who, python in (("project", sys.executable), ("pinned", baseline)):
             if python is None:

@@ -35,6 +35,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import stewart_jax as sj  # noqa: E402
+from stewart_jax.planning import bucket_configurations  # noqa: E402
 
 
 def _mappings() -> int:
@@ -56,8 +57,6 @@ def design_sequence(designs: int):
     shape bucket (7, 8, 12, 16, 24, 32, 48), so the first 28 designs compile every program
     a design can need (the warm-up) and the rest revisit them all, interleaved, with every
     count 7..48 used by every pair."""
-    from stewart_jax.planning import bucket_configurations
-
     counts = list(range(7, 49))
     firsts = sorted({bucket_configurations(m) for m in counts})
     order = firsts + [m for m in counts if m not in firsts]

@@ -2,7 +2,8 @@
 
     python -m benchmarks --targets [--baseline PINNED/.venv/bin/python] [--quick]
 
-Each row runs one child script under each interpreter, fresh, the compilation cache off, one
+Each row runs one child script under each interpreter (the FK one here, the trial and
+batch ones of `compile.py` with their outputs saved), fresh, the compilation cache off, one
 after the other on the same machine: forward kinematics from home (N = 1e5), a batch of 64
 Monte Carlo trials (m = 18, noise V, capacity 36), `calibrate_batch` (joint, m = 18, 200
 sets), `stewart-jax design --configurations 18 --restarts 2 --steps 100` and `stewart-jax
@@ -14,7 +15,6 @@ Writes `benchmarks/targets_results.json` and `benchmarks/targets_results.md`.
 """
 
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -23,9 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.compile import _BATCH as _COMPILE_BATCH
-
-HERE = Path(__file__).parent
+from benchmarks.compile import _BATCH, _TRIAL, _child_env, _rate
 
 _FK = """
 import json, sys, time, jax, numpy as np
@@ -46,48 +44,6 @@ np.savez(sys.argv[1], translation=np.asarray(fk.translation), valid=np.asarray(f
          rotation=np.asarray(fk.rotation))
 print(json.dumps({"per_s": n / min(times), "first_s": first}))
 """
-
-_TRIAL = """
-import json, sys, time, jax, numpy as np
-import stewart_jax as sj
-from stewart_jax.studies.paper_trials import StudyPoint, StudySettings, run_trials
-g = sj.zhuang_roth_1993()
-keys = jax.random.split(jax.random.PRNGKey(5), 64)
-point, settings = [StudyPoint.of(18, "V")], StudySettings(capacity=36)
-t0 = time.perf_counter()
-out = jax.block_until_ready(run_trials(keys, g, point, settings=settings))
-first = time.perf_counter() - t0
-times = []
-for _ in range(int(sys.argv[2])):
-    t0 = time.perf_counter()
-    jax.block_until_ready(run_trials(keys, g, point, settings=settings))
-    times.append(time.perf_counter() - t0)
-leaves = {f"leaf{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(out))}
-np.savez(sys.argv[1], **leaves)
-print(json.dumps({"per_s": 64 / min(times), "first_s": first}))
-"""
-
-# compile.py's batch script (the issue-25 row) with its batch size from argv and its
-# results saved for the comparison
-_BATCH = _COMPILE_BATCH.replace("B = 200", "B = int(sys.argv[2])") + """
-np.savez(sys.argv[1], covariance=np.asarray(sj.calibrate_batch(g, st).covariance),
-         **{f"geometry{i}": np.asarray(x)
-            for i, x in enumerate(jax.tree.leaves(sj.calibrate_batch(g, st).geometry))})
-"""
-
-
-def _env():
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    return dict(env, STEWART_JAX_NO_CACHE="1")
-
-
-def _kernel(python: str, script: str, arg: int, out: Path) -> dict:
-    run = subprocess.run([python, "-c", script, str(out), str(arg)], env=_env(),
-                         capture_output=True, text=True, cwd=tempfile.gettempdir())  # fmt: skip
-    if run.returncode:
-        raise RuntimeError(run.stderr[-2000:])
-    return json.loads(run.stdout.strip().splitlines()[-1])
-
 
 def _agreement(ours: Path, theirs: Path) -> dict:
     """The largest difference of the float outputs (NaN where both are NaN counts as equal)
@@ -112,7 +68,7 @@ def _agreement(ours: Path, theirs: Path) -> dict:
 
 def _wall(python: str, args: list[str], tmp: Path) -> float:
     t0 = time.perf_counter()
-    subprocess.run([python, "-m", "stewart_jax", *args], env=_env(), check=True,
+    subprocess.run([python, "-m", "stewart_jax", *args], env=_child_env(), check=True,
                    capture_output=True, cwd=tmp)  # fmt: skip
     return time.perf_counter() - t0
 
@@ -121,8 +77,8 @@ def target_rows(baseline: str | None, quick: bool = False) -> list[dict]:
     pythons = {"project": sys.executable} | ({"pinned": baseline} if baseline else {})
     kernels = (
         ("FK, N = 1e5, from home", _FK, 10_000 if quick else 100_000, "solves", 5.0),
-        ("Monte Carlo trial, m = 18, noise V, batch 64, capacity 36", _TRIAL, 1 if quick else 3,
-         "trials", 5.0),
+        ("Monte Carlo trial, m = 18, noise V, batch 64, capacity 36", _TRIAL, 36, "trials",
+         5.0),
         ("sj.calibrate_batch, joint, m = 18, 200 sets", _BATCH, 50 if quick else 200,
          "calibrations", 5.0),
     )  # fmt: skip
@@ -132,7 +88,7 @@ def target_rows(baseline: str | None, quick: bool = False) -> list[dict]:
         for name, script, arg, unit, target in kernels:
             row = {"row": name, "unit": unit, "target": f">= {target}x {unit}/s", "runs": {}}
             for who, python in pythons.items():
-                row["runs"][who] = _kernel(python, script, arg, tmp / f"{who}.npz")
+                row["runs"][who] = _rate(python, script, str(tmp / f"{who}.npz"), str(arg))
             if baseline:
                 row["ratio"] = row["runs"]["project"]["per_s"] / row["runs"]["pinned"]["per_s"]
                 row["met"] = row["ratio"] >= target
