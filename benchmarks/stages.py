@@ -26,7 +26,7 @@ from stewart_jax.campaign.simulation import PAPER_SPAN_M
 from stewart_jax.model.geometry import leg_parameters
 from stewart_jax.model.kinematics import forward_kinematics
 from stewart_jax.planning import optimiser
-from stewart_jax.planning.constraints import DesignConstraints, _feasible_rows
+from stewart_jax.planning.constraints import DesignConstraints, _checked_rows
 from stewart_jax.planning.objectives import noise_v, padded_layout, verification_sensitivity
 from stewart_jax.planning.sampling import random_plan, verification_poses
 from stewart_jax.studies import paper_trials
@@ -168,16 +168,19 @@ def design_row(geometry, configurations, restarts):
     (_, (_, (rot, trans))), g = grad(commands)
     delta = -0.005 * jnp.sign(g) * msk[None, :, None]
     onehot = lay[:, None] == jnp.arange(1, 7)
-    check = jax.jit(jax.vmap(lambda x, r, t, d: optimiser._candidates_ok(
-        geometry, x, r, t, [d, jnp.where(onehot, 0.0, d)], msk, c)))
-    _, check_s = _time(lambda: check(commands, rot, trans, delta))
     real = starts[:, rows].reshape(-1, 6)
-    _, exact_s = _time(lambda: _feasible_rows(geometry, real, c))
+    _, exact_s = _time(lambda: _checked_rows(geometry, real, c))
+    loss = np.zeros(starts.shape[:2] + (14,))
+    loss[:, rows] = _checked_rows(geometry, real, c)[1].reshape(restarts, len(rows), 14)
+    check = jax.jit(jax.vmap(lambda x, r, t, d, m: optimiser._candidates_ok(
+        geometry, x, r, t, [d, jnp.where(onehot, 0.0, d)], msk, m, c)))
+    _, check_s = _time(lambda: check(commands, rot, trans, delta, jnp.asarray(loss)))
     chunk = optimiser.CHUNK_STEPS
     return {
         "row": f"stage: design step (per-leg, m = {configurations}, {restarts} restarts)",
         "s_per_step": {"objective and gradient": grad_s,
-                       "candidates' feasibility (nominal, 8 candidates a row)": check_s,
+                       "candidates' feasibility (nominal, 8 candidates a row, margin to first "
+                       "order)": check_s,
                        f"exact check at a chunk's end, per step (/{chunk})": exact_s / chunk},
         "exact_check_s": exact_s,
     }

@@ -110,18 +110,26 @@ def _slacks(geometry, rotation, translation, constraints):
 
 
 def robust_slacks(geometry, rotation, translation, constraints):
-    """`(14,)` the slacks of `_slacks` that hold, to first order, on every platform whose
-    joints and offsets are anywhere within `± robust_m` of `geometry` (the leg readings
-    fixed, the pose moving with the platform by the implicit function theorem, `dpose/dθ =
-    -(∂F/∂pose)⁻¹ ∂F/∂θ` for the leg equations F):
+    """`(14,)` the slacks of `_slacks` that hold, to first order, on every platform of the
+    margin (`_robust_and_plain_slacks`)."""
+    return _robust_and_plain_slacks(geometry, rotation, translation, constraints)[0]
+
+
+def _robust_and_plain_slacks(geometry, rotation, translation, constraints):
+    """`((14,) robust, (14,) plain)`: the slacks of `_slacks` that hold, to first order, on
+    every platform whose joints and offsets are anywhere within `± robust_m` of `geometry`
+    (the leg readings fixed, the pose moving with the platform by the implicit function
+    theorem, `dpose/dθ = -(∂F/∂pose)⁻¹ ∂F/∂θ` for the leg equations F):
 
     - angle slacks minus their worst-case loss `robust_m Σ_θ |ds/dθ|` over the 42
       `[b_i, p_i, Δl_i]` (the tilt also with its angle grown by the worst-case plate
       rotation `robust_m Σ_θ |dω/dθ|`, since its cosine is flat at zero tilt);
     - the inverse condition number from the extreme singular values moved by their
       worst-case first-order change, `robust_m Σ_θ |u_iᵀ (dJ/dθ) v_i|` (u_i, v_i the
-      singular vectors of the FK Jacobian J).
-    """
+      singular vectors of the FK Jacobian J);
+
+    and `_slacks` of the nominal itself (its condition slack from the same Jacobi
+    singular values)."""
     theta0 = jnp.concatenate([geometry.base, geometry.plate, geometry.offsets[:, None]], -1)
 
     def at(theta, dpose):
@@ -167,10 +175,15 @@ def robust_slacks(geometry, rotation, translation, constraints):
     cos_limit = math.cos(constraints.mode().max_tilt_rad)
     tilt_slack = jnp.cos(jnp.minimum(tilt + turn, jnp.pi)) - cos_limit
     robust_angles = robust_angles.at[12].set(jnp.minimum(robust_angles[12], tilt_slack))
-    return jnp.concatenate([robust_angles, _condition_slack(moved, constraints)[None]])
+    robust = jnp.concatenate([robust_angles, _condition_slack(moved, constraints)[None]])
+    plain = jnp.concatenate([angles, _condition_slack(s, constraints)[None]])
+    return robust, plain
 
 
 def _row_feasible(geometry, commands, rotation, translation, valid, constraints):
+    """`(feasible, (14,) margin loss)`: whether the row passes, and its robust slacks less
+    its plain ones (zero without a margin), the first-order loss the design's steps carry
+    to nearby candidates (`optimiser._candidates_ok`)."""
     lo, hi = constraints.box
     in_box = jnp.all((commands >= lo - 1e-12) & (commands <= hi + 1e-12))
     # an unreachable row's (NaN) pose is replaced by the home pose: no NaN reaches LAPACK
@@ -178,10 +191,12 @@ def _row_feasible(geometry, commands, rotation, translation, valid, constraints)
     rotation = jnp.where(valid, rotation, home_r)
     translation = jnp.where(valid, translation, home_t)
     if constraints.robust_m > 0:  # inside the tightened limits on every platform of the margin
-        slack = robust_slacks(geometry, rotation, translation, constraints)
+        slack, plain = _robust_and_plain_slacks(geometry, rotation, translation, constraints)
+        loss = slack - plain
     else:
         slack = _slacks(geometry, rotation, translation, constraints)
-    return valid & in_box & jnp.all(slack > 0)
+        loss = jnp.zeros_like(slack)
+    return valid & in_box & jnp.all(slack > 0), loss
 
 
 def _robust_platforms(geometry, constraints):
@@ -204,7 +219,7 @@ def feasible(geometry: Geometry, commands: Array, constraints: DesignConstraints
     `geometry`."""
     geometry = as_float64(geometry)
     reached, rotation, translation, valid = _reach(geometry, commands, constraints)
-    return reached & _limits(geometry, commands, rotation, translation, valid, constraints)
+    return reached & _limits(geometry, commands, rotation, translation, valid, constraints)[0]
 
 
 def _reach(geometry, commands, constraints):
@@ -221,8 +236,9 @@ def _reach(geometry, commands, constraints):
 
 
 def _limits(geometry, commands, rotation, translation, valid, constraints):
-    """`(n,)` the rows' (robust) joint, tilt and condition slacks inside their tightened
-    limits, at the nominal's poses (`valid` False: not)."""
+    """`((n,), (n, 14))` the rows' (robust) joint, tilt and condition slacks inside their
+    tightened limits, at the nominal's poses (`valid` False: not), and the rows' margin
+    losses (`_row_feasible`)."""
     return jax.vmap(lambda c, r, t, v: _row_feasible(geometry, c, r, t, v, constraints))(
         commands, rotation, translation, valid
     )
@@ -287,7 +303,8 @@ def _reached_everywhere(geometry, commands, constraints):
 
 @functools.partial(jax.jit, static_argnames=("constraints",))
 def _within_limits(geometry, commands, rotation, translation, constraints):
-    """`feasible`'s costly part, `_limits`, for rows that passed `_reached_everywhere`."""
+    """`feasible`'s costly part, `_limits` (with the rows' margin losses), for rows that
+    passed `_reached_everywhere`."""
     valid = jnp.ones(commands.shape[0], bool)
     return _limits(as_float64(geometry), commands, rotation, translation, valid, constraints)
 
@@ -310,17 +327,24 @@ def _feasible_rows(nominal, rows, constraints):
     """`feasible` over any number of rows `(K, 6)`, the same answers in two passes: the
     FK on every platform for all rows, then the limits' slacks (the robust ones through
     their derivatives, most of the cost) only for the rows every platform reached."""
+    return _checked_rows(nominal, rows, constraints)[0]
+
+
+def _checked_rows(nominal, rows, constraints):
+    """`(ok (K,), loss (K, 14))`: `_feasible_rows`'s answers, and each row's margin loss
+    (`_row_feasible`; NaN for rows that some platform did not reach)."""
     rows = np.asarray(rows, np.float64)
+    loss = np.full((len(rows), 14), np.nan)
     if len(rows) == 0:
-        return np.zeros(0, bool)
+        return np.zeros(0, bool), loss
     ok, rotation, translation = _padded_calls(
         lambda c: _reached_everywhere(nominal, c, constraints), FEASIBILITY_CHUNK, rows,
     )  # fmt: skip
     reached = np.flatnonzero(ok)
     if len(reached):
-        within = _padded_calls(
+        within, loss[reached] = _padded_calls(
             lambda c, r, t: _within_limits(nominal, c, r, t, constraints), LIMITS_CHUNK,
             rows[reached], rotation[reached], translation[reached],
         )  # fmt: skip
         ok[reached] = within
-    return ok
+    return ok, loss

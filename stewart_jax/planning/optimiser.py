@@ -18,11 +18,13 @@ base and plate and the plate tilt (via the working mode of the FK), and FK solva
 (condition number of the FK Jacobian). Each is tightened by a margin, so that a real
 platform, which differs from its nominal by millimetres, still reaches every planned
 configuration. A log barrier keeps the iterates off the tightened boundary; within a chunk
-of steps an update is cut back, block by block, to what stays feasible on the nominal
-(`_candidates_ok`: FK continued from the row's pose, the robust slacks); at each chunk's
-end every row is checked as `feasible` checks it (also FK from home on the robust
-platforms), and a block with a failing row goes back to its last checked state. Every plan
-a chunk hands on, and so the result, is feasible."""
+of steps an update is cut back, block by block, to what stays feasible on the nominal to
+first order in the margin (`_candidates_ok`: FK continued from the row's pose, its slacks
+less the margin loss the row had where it is), and the move taken is checked with its own
+robust slacks (`_verified`: a block with a row outside them stays put); at each chunk's end
+every row is checked as `feasible` checks it (FK from home on the robust platforms too),
+and a block with a failing row goes back to its last checked state. Every plan a chunk
+hands on, and so the result, is feasible."""
 
 import dataclasses
 import functools
@@ -36,7 +38,8 @@ from tqdm import tqdm
 
 from ..model.geometry import Geometry, as_float64
 from ..model.kinematics import forward_kinematics, implicit_forward_kinematics
-from .constraints import DesignConstraints, _feasible_rows, _limits, _slacks
+from ..numerics.cache import ONE_SHOT
+from .constraints import DesignConstraints, _checked_rows, _robust_and_plain_slacks, _slacks
 from .objectives import (
     OBJECTIVES,
     NoiseModel,
@@ -49,7 +52,7 @@ from .objectives import (
     plan_layout,
     verification_sensitivity,
 )
-from .sampling import random_plan, verification_poses
+from .sampling import _random_plans_of_keys, verification_poses
 
 
 def _tie(commands, fixed_leg, mask):
@@ -126,12 +129,15 @@ BACKTRACK = (1.0, 0.5, 0.25, 0.125)
 CHUNK_STEPS = 25  # Adam steps a compiled chunk runs at most; each chunk's end is checked exactly
 
 
-def _candidates_ok(nominal, commands, rotation, translation, deltas, mask, constraints):
+def _candidates_ok(nominal, commands, rotation, translation, deltas, mask, loss, constraints):
     """`(k, a, n)` whether row n moved by `α deltas[k]` (α in `BACKTRACK`) is feasible on
-    the nominal: in the tightened box, with a valid FK solution (continued from the row's
-    pose `rotation, translation`, a few Newton steps, where `feasible` starts from home)
-    whose robust slacks are inside their limits. The robust platforms' FK is left to
-    `design`'s exact check at the chunk's end. Padding rows (`mask` 0) never block."""
+    the nominal, to first order in the margin: in the tightened box, with a valid FK
+    solution (continued from the row's pose `rotation, translation`, a few Newton steps,
+    where `feasible` starts from home) whose slacks, plus the row's margin loss `loss (n,
+    14)` (its robust slacks less its slacks where it is, at most zero), are positive. The
+    robust slacks themselves, through their 42 derivatives, are computed once a row for
+    the move taken (`_verified`), and the robust platforms' FK is left to `design`'s exact
+    check at the chunk's end. Padding rows (`mask` 0) never block."""
     alphas = jnp.asarray(BACKTRACK)
     cands = commands + alphas[None, :, None, None] * jnp.stack(deltas)[:, None]  # (k, a, n, 6)
     shape = cands.shape[:3]
@@ -139,8 +145,35 @@ def _candidates_ok(nominal, commands, rotation, translation, deltas, mask, const
              jnp.broadcast_to(translation, shape + (3,)).reshape(-1, 3))  # fmt: skip
     flat = cands.reshape(-1, 6)
     fk = forward_kinematics(nominal, flat, start, mode=constraints.mode(False))
-    ok = _limits(nominal, flat, fk.rotation, fk.translation, fk.valid, constraints)
+    lo, hi = constraints.box
+    in_box = jnp.all((flat >= lo - 1e-12) & (flat <= hi + 1e-12), axis=-1)
+    safe_r = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
+    safe_t = jnp.where(fk.valid[:, None], fk.translation, 0.0)
+    slack = jax.vmap(lambda r, t: _slacks(nominal, r, t, constraints))(safe_r, safe_t)
+    margin = jnp.broadcast_to(loss, shape + (loss.shape[-1],)).reshape(slack.shape)
+    ok = fk.valid & in_box & jnp.all(slack + margin > 0, axis=-1)
     return ok.reshape(shape) | (mask == 0)
+
+
+def _verified(nominal, commands, new, rotation, translation, block, mask, loss, constraints):
+    """`(commands, loss)` after the move `commands -> new (n, 6)`, checked on the nominal
+    with each moved row's robust slacks (FK continued from its pose `rotation,
+    translation`): a block (rows grouped by `block (n,)`, indices below n) with a moved row
+    that fails stays where it was; the rows that moved get their new margin losses (robust
+    slacks less slacks), the others keep `loss (n, 14)`."""
+    n = commands.shape[0]
+    fk = forward_kinematics(nominal, new, (rotation, translation), mode=constraints.mode(False))
+    safe_r = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
+    safe_t = jnp.where(fk.valid[:, None], fk.translation, 0.0)
+    robust, plain = jax.vmap(lambda r, t: _robust_and_plain_slacks(nominal, r, t, constraints))(
+        safe_r, safe_t
+    )
+    changed = jnp.any(new != commands, axis=-1) & (mask > 0)
+    row_ok = (fk.valid & jnp.all(robust > 0, axis=-1)) | ~changed
+    block_ok = jax.ops.segment_min(row_ok.astype(jnp.int32), block, num_segments=n) > 0
+    keep = block_ok[block] & changed
+    return (jnp.where(keep[:, None], new, commands),
+            jnp.where(keep[:, None], robust - plain, loss))  # fmt: skip
 
 
 def _backtrack(commands, deltas, blocks, ok):
@@ -175,12 +208,14 @@ def _optimizer(learning_rate, steps):
 
 
 @functools.partial(jax.jit, static_argnames=("method", "constraints", "chunk"))
-def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout, mask, objective,
+def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, mask, objective,
                method, constraints, learning_rate, total_steps, chunk, steps):  # fmt: skip
     """`steps` (traced, at most `chunk`) projected Adam steps of one restart, each move cut
-    back to what stays feasible on the nominal (`_candidates_ok`); `design` checks the
-    result on every platform. The scan has the static length `chunk` and leaves the state
-    unchanged after `steps`, so a last, shorter chunk does not compile a second program. The
+    back to what stays feasible on the nominal to first order in the margin, from the rows'
+    margin losses `loss (N, 14)` (`_candidates_ok`, those of the last exact check at first,
+    then each verified move's, `_verified`); `design` checks the result on every platform.
+    The scan has the static length `chunk` and leaves the state unchanged after `steps`, so
+    a last, shorter chunk does not compile a second program. The
     plan is padded to its bucket's size (`layout`, `mask`: see `padded_layout`): padding
     rows never move and count for nothing, so plans of nearby sizes share this program."""
     optimizer = _optimizer(learning_rate, total_steps)
@@ -190,7 +225,7 @@ def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout, mask, o
     rows = jnp.arange(layout.shape[0])
 
     def step(carry, active):
-        commands, opt_state, moved = carry
+        commands, opt_state, moved, loss = carry
         (_, (scaled, (rotation, translation))), grad = value_and_grad(
             commands, nominal, mask, method, objective, noise, sensitivity, constraints
         )
@@ -203,36 +238,45 @@ def _run_chunk(commands, opt_state, nominal, noise, sensitivity, layout, mask, o
             # feasible; a group that cannot move its shared length moves its rows' five
             # free legs, each row on its own
             deltas = [delta, jnp.where(onehot, 0.0, delta)]
-            ok = _candidates_ok(nominal, commands, rotation, translation, deltas, mask,
+            ok = _candidates_ok(nominal, commands, rotation, translation, deltas, mask, loss,
                                 constraints)  # fmt: skip
             (by_group, taken), (by_row, _) = _backtrack(commands, deltas, [layout - 1, rows], ok)
-            new = jnp.where(taken[layout - 1][:, None], by_group, by_row)
+            by_group_row = taken[layout - 1]
+            new = jnp.where(by_group_row[:, None], by_group, by_row)
+            block = jnp.where(by_group_row, layout - 1, rows)  # a moved group, or a row
         else:
-            ok = _candidates_ok(nominal, commands, rotation, translation, [delta], mask,
+            ok = _candidates_ok(nominal, commands, rotation, translation, [delta], mask, loss,
                                 constraints)  # fmt: skip
             ((new, _),) = _backtrack(commands, [delta], [rows], ok)
+            block = rows
+        # the move taken, checked with its own robust slacks (one set a row, where the
+        # candidates had first-order ones): a block with a row outside them stays put
+        new, loss = _verified(nominal, commands, new, rotation, translation, block, mask, loss,
+                              constraints)  # fmt: skip
         changed = jnp.any(new != commands, axis=-1)
         new_moved = moved + jnp.sum(mask * changed) / jnp.sum(mask)
-        out = (new, opt_state, new_moved)
+        out = (new, opt_state, new_moved, loss)
         return jax.tree.map(lambda a, b: jnp.where(active, a, b), out, carry), scaled
 
-    (commands, opt_state, moved), trace = jax.lax.scan(
-        step, (commands, opt_state, jnp.zeros(())), jnp.arange(chunk) < steps
+    (commands, opt_state, moved, _), trace = jax.lax.scan(
+        step, (commands, opt_state, jnp.zeros(()), loss), jnp.arange(chunk) < steps
     )
     return commands, opt_state, trace, moved
 
 
 @functools.partial(jax.jit, static_argnames=("method", "constraints", "chunk"))
-def _run_restarts(commands, opt_state, nominal, noise, sensitivity, layout, mask, objective,
-                  learning_rate, total_steps, steps, method, constraints, chunk):  # fmt: skip
+def _run_restarts(commands, opt_state, loss, nominal, noise, sensitivity, layout, mask,
+                  objective, learning_rate, total_steps, steps, method, constraints,
+                  chunk):  # fmt: skip
     """`_run_chunk` vmapped over the restarts, as one top-level program: its compiled form is
     found by this function's own cache on every call (an eager `vmap` of the jitted chunk
     rebuilt its batched program through JAX's bounded caches, and a long session that had
     pushed it out compiled it again)."""
     return jax.vmap(
-        lambda c, o: _run_chunk(c, o, nominal, noise, sensitivity, layout, mask, objective,
-                                method, constraints, learning_rate, total_steps, chunk, steps)
-    )(commands, opt_state)  # fmt: skip
+        lambda c, o, m: _run_chunk(c, o, m, nominal, noise, sensitivity, layout, mask,
+                                   objective, method, constraints, learning_rate, total_steps,
+                                   chunk, steps)
+    )(commands, opt_state, loss)  # fmt: skip
 
 
 def design(
@@ -293,10 +337,10 @@ def design(
     sensitivity = verification_sensitivity(
         nominal, verification_poses(k_verify, nominal, constraints)
     )
-    starts = np.stack([
-        random_plan(k, nominal, configurations, method, constraints).commands
-        for k in jax.random.split(k_starts, restarts)
-    ])  # fmt: skip
+    # each restart's start is `random_plan` of its key, the restarts sampled side by side
+    starts = np.concatenate(_random_plans_of_keys(
+        jax.random.split(k_starts, restarts), nominal, configurations, method, constraints
+    ))  # fmt: skip
     commands = jnp.asarray(starts[:, fill])
     opt_state = jax.vmap(_optimizer(learning_rate, steps).init)(commands)
     # steps a program runs (and between exact checks): 1, 2, 4, 8, 16, CHUNK_STEPS
@@ -306,19 +350,22 @@ def design(
               jnp.asarray(OBJECTIVES.index(objective)))
     schedule = (jnp.asarray(learning_rate, jnp.float64), jnp.asarray(steps, jnp.float64))
 
-    def run(commands, opt_state, n):
-        return _run_restarts(commands, opt_state, *traced, *schedule, n, **statics)
+    def run(commands, opt_state, loss, n):
+        return _run_restarts(commands, opt_state, loss, *traced, *schedule, n, **statics)
 
     block = padded - 1 if method == "per-leg" else np.arange(len(padded))
 
     def check(padded_commands):
         """The exact check of every restart's plan rows (`feasible`, in its two passes):
         `(restarts, N)` the padded slots whose block must go back (it has a row that
-        failed)."""
+        failed), and `(restarts, N, 14)` the rows' margin losses (zero on padding)."""
         real = np.asarray(padded_commands)[:, rows].reshape(-1, 6)
+        ok, row_loss = _checked_rows(nominal, real, constraints)
         failed = np.zeros(padded_commands.shape[:2], bool)
-        failed[:, rows] = ~_feasible_rows(nominal, real, constraints).reshape(restarts, -1)
-        return np.stack([np.isin(block, block[f]) for f in failed])
+        failed[:, rows] = ~ok.reshape(restarts, -1)
+        loss = np.zeros(padded_commands.shape[:2] + (14,))
+        loss[:, rows] = row_loss.reshape(restarts, len(rows), 14)
+        return np.stack([np.isin(block, block[f]) for f in failed]), loss
 
     def values_of(padded_commands):
         return _values_dict(nominal, padded_commands, padded, mask, method, noise, sensitivity)
@@ -327,14 +374,19 @@ def design(
     # (FK on the nominal and robust platforms, the robust slacks), and a block (a per-leg
     # group, a joint row) with a row that failed goes back to where the last check left it
     # (the random starts passed the same check)
+    # (the random starts passed the same check; it also gives their rows' margin losses,
+    # which the steps in between carry to their candidates, to first order)
     checked = np.asarray(commands)
+    loss = check(checked)[1]
     trace, moved, reverted, done = [], np.zeros(restarts), np.zeros(restarts, int), 0
     with tqdm(total=steps, desc="design", unit="step", disable=not progress) as bar:
         while done < steps:
             n = min(chunk, steps - done)
-            commands, opt_state, values, m = run(commands, opt_state, jnp.asarray(n))
-            back = check(commands)
+            commands, opt_state, values, m = run(commands, opt_state, jnp.asarray(loss),
+                                                 jnp.asarray(n))  # fmt: skip
+            back, new_loss = check(commands)
             checked = np.where(back[..., None], checked, np.asarray(commands))
+            loss = np.where(back[..., None], loss, new_loss)
             commands = jnp.asarray(checked)
             reverted += [len(np.unique(block[b])) for b in back]
             trace.append(np.asarray(values).T[:n])
@@ -367,7 +419,7 @@ def design(
     )
 
 
-@functools.partial(jax.jit, static_argnames=("method",))
+@functools.partial(jax.jit, static_argnames=("method",), compiler_options=ONE_SHOT)
 def _values_jit(commands, nominal, fixed_leg, mask, method, noise, sensitivity):
     return objective_values(nominal, commands, fixed_leg, method, noise, sensitivity, mask)
 

@@ -2,6 +2,7 @@
 restarts (`random_plans`, `random_plan`, `verification_poses`)."""
 
 
+import functools
 import math
 
 import jax
@@ -11,6 +12,7 @@ from jax import Array
 
 from ..model.geometry import Geometry, as_float64
 from ..model.kinematics import forward_kinematics
+from ..numerics.cache import ONE_SHOT
 from .constraints import DesignConstraints, _feasible_rows
 from .objectives import Plan, plan_layout
 
@@ -38,41 +40,66 @@ def random_plans(
         - Shape: `(count, n, 6)`.
         - Paper: Section 4.2's random configurations, constrained.
     """
+    return _random_plans_of_keys([key], nominal, configurations, method, constraints, count,
+                                 candidates, max_rounds)[0]  # fmt: skip
+
+
+def _random_plans_of_keys(keys, nominal, configurations, method, constraints, count=1,
+                          candidates=16, max_rounds=40):  # fmt: skip
+    """`random_plans` of each key in `keys`, `[(count, n, 6)]`, each the same as on its
+    own: the keys' rounds run side by side, their candidates checked in one
+    `_feasible_rows` call a round (a design's restarts sample their starts at once)."""
     layout = plan_layout(method, configurations)
     nominal = as_float64(nominal)
     lo, hi = constraints.box
     n = len(layout)
-    k_fixed, k_rows = jax.random.split(key)
-    fixed_len = _uniform(k_fixed, (count, 6), lo, hi)
     onehot = layout[:, None] == np.arange(1, 7)  # (n, 6) the row's fixed leg
-    held = np.where(onehot[None], fixed_len[:, None, :], np.nan)  # (count, n, 6)
-    plans = np.full((count, n, 6), np.nan)
-    have = np.zeros((count, n), bool)
+    states = []
+    for key in keys:
+        k_fixed, k_rows = jax.random.split(key)
+        fixed_len = _uniform(k_fixed, (count, 6), lo, hi)
+        held = np.where(onehot[None], fixed_len[:, None, :], np.nan)  # (count, n, 6)
+        states.append(dict(k_rows=k_rows, fixed_len=fixed_len, held=held,
+                           plans=np.full((count, n, 6), np.nan),
+                           have=np.zeros((count, n), bool)))  # fmt: skip
     for round_ in range(max_rounds):
-        if have.all():
+        todo_of, cands = [], []
+        for st in states:
+            todo = np.argwhere(~st["have"])
+            todo_of.append(todo)
+            if len(todo) == 0:
+                cands.append(np.zeros((0, candidates, 6)))
+                continue
+            draws = _uniform(jax.random.fold_in(st["k_rows"], round_),
+                             (count, n, candidates, 6), lo, hi)  # fmt: skip
+            cand = draws[todo[:, 0], todo[:, 1]]  # (k, C, 6)
+            fixed = st["held"][todo[:, 0], todo[:, 1]][:, None, :]
+            cands.append(np.where(np.isnan(fixed), cand, fixed))
+        sizes = [len(c) for c in cands]
+        if sum(sizes) == 0:
             break
-        todo = np.argwhere(~have)
-        draws = _uniform(jax.random.fold_in(k_rows, round_), (count, n, candidates, 6), lo, hi)
-        cand = draws[todo[:, 0], todo[:, 1]]  # (k, C, 6)
-        fixed = held[todo[:, 0], todo[:, 1]][:, None, :]
-        cand = np.where(np.isnan(fixed), cand, fixed)
-        ok = _feasible_rows(nominal, cand.reshape(-1, 6), constraints).reshape(cand.shape[:2])
-        hit = ok.any(axis=1)
-        first = np.argmax(ok, axis=1)
-        sel = todo[hit]
-        plans[sel[:, 0], sel[:, 1]] = cand[hit, first[hit]]
-        have[sel[:, 0], sel[:, 1]] = True
-    if not have.all():
-        plan, row = np.argwhere(~have)[0]
-        leg = layout[row]
-        where = (
-            f"leg {leg}'s group (held at {fixed_len[plan, leg - 1]:.4f} m)" if leg else "a free row"
+        every = np.concatenate(cands)
+        ok_all = _feasible_rows(nominal, every.reshape(-1, 6), constraints).reshape(
+            every.shape[:2]
         )
-        raise ValueError(
-            f"no feasible configuration found for {where} in {max_rounds * candidates} "
-            "random draws: widen the stroke or the joint-angle limit"
-        )
-    return plans
+        for st, todo, cand, ok in zip(states, todo_of, cands,
+                                      np.split(ok_all, np.cumsum(sizes)[:-1])):  # fmt: skip
+            hit = ok.any(axis=1)
+            first = np.argmax(ok, axis=1)
+            sel = todo[hit]
+            st["plans"][sel[:, 0], sel[:, 1]] = cand[hit, first[hit]]
+            st["have"][sel[:, 0], sel[:, 1]] = True
+    for st in states:
+        if not st["have"].all():
+            plan, row = np.argwhere(~st["have"])[0]
+            leg = layout[row]
+            where = (f"leg {leg}'s group (held at {st['fixed_len'][plan, leg - 1]:.4f} m)"
+                     if leg else "a free row")  # fmt: skip
+            raise ValueError(
+                f"no feasible configuration found for {where} in {max_rounds * candidates} "
+                "random draws: widen the stroke or the joint-angle limit"
+            )
+    return [st["plans"] for st in states]
 
 
 def _uniform(key, shape, lo, hi) -> np.ndarray:
@@ -102,5 +129,10 @@ def verification_poses(
     """`count` random feasible poses (rotation, translation) under `nominal`: the workspace
     sample over which the `pose` objective averages the predicted error."""
     plan = random_plan(key, nominal, count, "joint", constraints)
-    fk = forward_kinematics(as_float64(nominal), jnp.asarray(plan.commands[:count]))
+    return _poses(as_float64(nominal), jnp.asarray(plan.commands[:count]))
+
+
+@functools.partial(jax.jit, compiler_options=ONE_SHOT)  # once a design
+def _poses(nominal, commands):
+    fk = forward_kinematics(nominal, commands)
     return fk.rotation, fk.translation

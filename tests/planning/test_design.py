@@ -366,14 +366,15 @@ def test_a_block_that_fails_the_exact_check_goes_back(nominal, small_design, mon
     from stewart_jax.planning.sampling import random_plan
 
     result, kw = small_design
-    real = optimiser._feasible_rows
+    real = optimiser._checked_rows
 
     def group_3_fails(geometry, rows, constraints):
-        ok = real(geometry, rows, constraints).reshape(kw["restarts"], 42)
+        ok, loss = real(geometry, rows, constraints)
+        ok = ok.reshape(kw["restarts"], 42)
         ok[:, 14:21] = False  # group 3's rows of each restart
-        return ok.ravel()
+        return ok.ravel(), loss
 
-    monkeypatch.setattr(optimiser, "_feasible_rows", group_3_fails)
+    monkeypatch.setattr(optimiser, "_checked_rows", group_3_fails)
     held = design(jax.random.PRNGKey(3), nominal, 7, **kw)
     np.testing.assert_array_equal(held.reverted, [2, 2])  # 2 chunks (25 + 5 steps) a restart
     _, k_starts = jax.random.split(jax.random.PRNGKey(3))
