@@ -11,8 +11,9 @@ Rows (each stage compiled on its own, timed warm, best of a few runs, blocked on
   trial; the sampler's draws split the same way, with the Newton iterations each kind
   cost, and those iterations at the FK row's cost of one: the floor a sampler could reach.
 - A design step (m = 18 per-leg, the default 8 restarts): the objective and its gradient
-  against the feasibility check of the step's candidates, and the exact check at a chunk's
-  end spread over the chunk's steps.
+  against the feasibility check of the step's candidates (first order in the margin), the
+  robust slacks of the move taken, and the exact check at a chunk's end spread over the
+  chunk's steps.
 """
 
 
@@ -28,7 +29,7 @@ from stewart_jax.model.kinematics import forward_kinematics
 from stewart_jax.planning import optimiser
 from stewart_jax.planning.constraints import DesignConstraints, _checked_rows
 from stewart_jax.planning.objectives import noise_v, padded_layout, verification_sensitivity
-from stewart_jax.planning.sampling import random_plan, verification_poses
+from stewart_jax.planning.sampling import _random_plans_of_keys, verification_poses
 from stewart_jax.studies import paper_trials
 from stewart_jax.studies.paper_trials import StudyPoint, StudySettings
 
@@ -156,8 +157,9 @@ def design_row(geometry, configurations, restarts):
     k_verify, k_starts = jax.random.split(jax.random.PRNGKey(0))
     noise = noise_v()
     sensitivity = verification_sensitivity(geometry, verification_poses(k_verify, geometry, c))
-    starts = np.stack([random_plan(k, geometry, configurations, "per-leg", c).commands
-                       for k in jax.random.split(k_starts, restarts)])[:, fill]  # fmt: skip
+    starts = np.concatenate(_random_plans_of_keys(
+        jax.random.split(k_starts, restarts), geometry, configurations, "per-leg", c
+    ))[:, fill]  # fmt: skip
     commands = jnp.asarray(starts)
     lay, msk = jnp.asarray(layout), jnp.asarray(mask)
     objective = jnp.asarray(0)
@@ -175,12 +177,17 @@ def design_row(geometry, configurations, restarts):
     check = jax.jit(jax.vmap(lambda x, r, t, d, m: optimiser._candidates_ok(
         geometry, x, r, t, [d, jnp.where(onehot, 0.0, d)], msk, m, c)))
     _, check_s = _time(lambda: check(commands, rot, trans, delta, jnp.asarray(loss)))
+    block = lay - 1  # every row moved with its group
+    verify = jax.jit(jax.vmap(lambda x, r, t, d, m: optimiser._verified(
+        geometry, x, x + d, r, t, block, msk, m, c)))
+    _, verify_s = _time(lambda: verify(commands, rot, trans, delta, jnp.asarray(loss)))
     chunk = optimiser.CHUNK_STEPS
     return {
         "row": f"stage: design step (per-leg, m = {configurations}, {restarts} restarts)",
         "s_per_step": {"objective and gradient": grad_s,
                        "candidates' feasibility (nominal, 8 candidates a row, margin to first "
                        "order)": check_s,
+                       "the move taken, its robust slacks (one set a row)": verify_s,
                        f"exact check at a chunk's end, per step (/{chunk})": exact_s / chunk},
         "exact_check_s": exact_s,
     }
