@@ -199,6 +199,14 @@ def _row_feasible(geometry, commands, rotation, translation, valid, constraints)
     return valid & in_box & jnp.all(slack > 0), loss
 
 
+def _valid_poses(fk):
+    """An FK result's `(rotation, translation)` with its invalid (maybe NaN) poses replaced
+    by the identity at the origin: finite input for the slacks' SVD and derivatives (the
+    rows' validity is checked beside them)."""
+    rotation = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
+    return rotation, jnp.where(fk.valid[:, None], fk.translation, 0.0)
+
+
 def _robust_platforms(geometry, constraints):
     """The nominal and `robust_platforms` fixed perturbed copies, stacked (a batched pytree)."""
     copies = [geometry] + [
@@ -275,8 +283,7 @@ def plan_validity(
             s = jnp.linalg.svd(jac, compute_uv=False)
             return s[0] <= constraints.max_fk_condition * s[-1]
 
-        safe_r = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
-        safe_t = jnp.where(fk.valid[:, None], fk.translation, 0.0)
+        safe_r, safe_t = _valid_poses(fk)
         return fk.valid & jax.vmap(condition_ok)(safe_r, safe_t)
 
     def one(g):

@@ -39,7 +39,13 @@ from tqdm import tqdm
 from ..model.geometry import Geometry, as_float64
 from ..model.kinematics import forward_kinematics, implicit_forward_kinematics
 from ..numerics.cache import ONE_SHOT
-from .constraints import DesignConstraints, _checked_rows, _robust_and_plain_slacks, _slacks
+from .constraints import (
+    DesignConstraints,
+    _checked_rows,
+    _robust_and_plain_slacks,
+    _slacks,
+    _valid_poses,
+)
 from .objectives import (
     OBJECTIVES,
     NoiseModel,
@@ -147,8 +153,7 @@ def _candidates_ok(nominal, commands, rotation, translation, deltas, mask, loss,
     fk = forward_kinematics(nominal, flat, start, mode=constraints.mode(False))
     lo, hi = constraints.box
     in_box = jnp.all((flat >= lo - 1e-12) & (flat <= hi + 1e-12), axis=-1)
-    safe_r = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
-    safe_t = jnp.where(fk.valid[:, None], fk.translation, 0.0)
+    safe_r, safe_t = _valid_poses(fk)
     slack = jax.vmap(lambda r, t: _slacks(nominal, r, t, constraints))(safe_r, safe_t)
     margin = jnp.broadcast_to(loss, shape + (loss.shape[-1],)).reshape(slack.shape)
     ok = fk.valid & in_box & jnp.all(slack + margin > 0, axis=-1)
@@ -163,8 +168,7 @@ def _verified(nominal, commands, new, rotation, translation, block, mask, loss, 
     slacks less slacks), the others keep `loss (n, 14)`."""
     n = commands.shape[0]
     fk = forward_kinematics(nominal, new, (rotation, translation), mode=constraints.mode(False))
-    safe_r = jnp.where(fk.valid[:, None, None], fk.rotation, jnp.eye(3))
-    safe_t = jnp.where(fk.valid[:, None], fk.translation, 0.0)
+    safe_r, safe_t = _valid_poses(fk)
     robust, plain = jax.vmap(lambda r, t: _robust_and_plain_slacks(nominal, r, t, constraints))(
         safe_r, safe_t
     )
@@ -373,7 +377,6 @@ def design(
     # each chunk's steps stay feasible on the nominal; its end is checked on every platform
     # (FK on the nominal and robust platforms, the robust slacks), and a block (a per-leg
     # group, a joint row) with a row that failed goes back to where the last check left it
-    # (the random starts passed the same check)
     # (the random starts passed the same check; it also gives their rows' margin losses,
     # which the steps in between carry to their candidates, to first order)
     checked = np.asarray(commands)
