@@ -1,4 +1,6 @@
 import os
+import shutil
+import tempfile
 
 # The suite compiles far more than it computes (most programs run a few times on small
 # data), and LLVM's optimisation passes are most of XLA:CPU's compile time: at level 0 a
@@ -24,12 +26,31 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import stewart_jax as sj  # noqa: E402
+from stewart_jax.numerics.cache import CACHE_MAX_BYTES  # noqa: E402
 
-# In-process `main()` calls would turn JAX's persistent compilation cache on for the whole
-# test session; writing every test's executables there is slow, and twice a local run
-# segfaulted inside JAX's cache read/write. Tests compile in memory; the CLI's own default
-# (cache on) is unchanged for users.
-os.environ.setdefault("STEWART_JAX_NO_CACHE", "1")
+# One persistent compilation cache for the whole run: the controller makes a fresh
+# directory, and its xdist workers and every subprocess a test starts (CLI runs, notebooks,
+# the documented examples) inherit it through the environment, so a program compiled by one
+# test is loaded by the next test, module or process that builds it. The cache is the CLI's
+# own (`use_compilation_cache`: bounded, and locked around each read and write, so two
+# workers never read an entry half written). A developer's own cache is not touched; the
+# directory goes when the run ends. Tests of the cache itself set their own.
+_SUITE_CACHE = "STEWART_JAX_SUITE_CACHE"
+_MADE_HERE = _SUITE_CACHE not in os.environ  # the controller (or a plain run): a fresh one
+if _MADE_HERE:
+    os.environ[_SUITE_CACHE] = tempfile.mkdtemp(prefix="stewart_jax_suite_cache_")
+os.environ["STEWART_JAX_CACHE_DIR"] = os.environ[_SUITE_CACHE]
+os.environ.pop("STEWART_JAX_NO_CACHE", None)
+sj.use_compilation_cache()
+# the same settings for children that never call it (Python blocks, notebook kernels)
+os.environ.update(JAX_COMPILATION_CACHE_DIR=os.environ[_SUITE_CACHE],
+                  JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                  JAX_COMPILATION_CACHE_MAX_SIZE=str(CACHE_MAX_BYTES))  # fmt: skip
+
+
+def pytest_sessionfinish(session):
+    if _MADE_HERE:  # the controller, once its workers are done
+        shutil.rmtree(os.environ[_SUITE_CACHE], ignore_errors=True)
 
 
 def ring(radius, degrees, z=0.0):

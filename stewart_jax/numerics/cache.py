@@ -6,13 +6,21 @@ from pathlib import Path
 
 import jax
 
+# The cache's bound on disk. Setting a bound also makes JAX lock the directory (a file lock,
+# `filelock`) around every read and write: without it an entry is written in place, and a
+# second process (a study's workers, the test suite's) can read an executable half
+# written. The least recently used entries go first when the bound is reached.
+CACHE_MAX_BYTES = 2 << 30
+
 
 def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     """Turn on JAX's persistent compilation cache (every compiled computation is kept, however
     fast it compiled) in `path`, default `STEWART_JAX_CACHE_DIR` or the user's cache
     directory (`$XDG_CACHE_HOME/stewart_jax`, `~/.cache/stewart_jax`). The command line does
-    this for every command. Returns the directory, or None when `STEWART_JAX_NO_CACHE=1`
-    turns the cache off or the directory cannot be created (then it runs without one).
+    this for every command. The directory is bounded (`CACHE_MAX_BYTES`, least recently
+    used entries evicted) and locked around each read and write, so processes may share
+    it. Returns the directory, or None when `STEWART_JAX_NO_CACHE=1` turns the cache off or
+    the directory cannot be created (then it runs without one).
 
     Conventions:
         - Frame: No frame.
@@ -30,6 +38,7 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
         return None
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     return where
 
 

@@ -1,5 +1,6 @@
 import hashlib
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +11,8 @@ import pytest
 
 import stewart_jax as sj
 from stewart_jax.cli import main
+from stewart_jax.numerics.cache import CACHE_MAX_BYTES
+from tests.conftest import child_xla_flags
 
 
 @pytest.fixture(scope="module")
@@ -349,6 +352,7 @@ def test_use_compilation_cache(tmp_path, monkeypatch):
     try:
         assert sj.use_compilation_cache(tmp_path / "c") == tmp_path / "c"
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
+        assert jax.config.jax_compilation_cache_max_size == CACHE_MAX_BYTES  # bounded, locked
         assert (tmp_path / "c").is_dir()
         blocked = tmp_path / "file"
         blocked.write_text("")
@@ -356,3 +360,33 @@ def test_use_compilation_cache(tmp_path, monkeypatch):
     finally:
         jax.config.update("jax_compilation_cache_dir", before[0])
         jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+        jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+
+
+_SHARED_CACHE_CHILD = """
+import sys, jax, jax.numpy as jnp, numpy as np, stewart_jax as sj
+hits = []
+jax.monitoring.register_event_listener(
+    lambda e, **_: hits.append(e) if e == "/jax/compilation_cache/cache_hits" else None)
+sj.use_compilation_cache(sys.argv[1])
+f = jax.jit(lambda x: jnp.cumsum(jnp.sin(x) ** 2) @ jnp.cos(x))
+print(repr(float(f(np.linspace(0.0, 1.0, 257)))), len(hits))
+"""
+
+
+def test_processes_share_one_compilation_cache(tmp_path):
+    """Two processes compiling one program into one fresh cache at once both finish with the
+    same result and leave one entry, written under the cache's lock; a third loads it."""
+    cache = tmp_path / "cache"
+    env = {**os.environ, "XLA_FLAGS": child_xla_flags()}
+    env.pop("STEWART_JAX_NO_CACHE", None)
+    cmd = [sys.executable, "-c", _SHARED_CACHE_CHILD, str(cache)]
+    both = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True) for _ in "ab"]
+    outs = [p.communicate(timeout=300)[0].split() for p in both]
+    assert [p.returncode for p in both] == [0, 0]
+    third = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert third.returncode == 0, third.stderr
+    value, hits = third.stdout.split()
+    assert value == outs[0][0] == outs[1][0] and hits == "1"  # loaded, not compiled
+    entries = [p.name for p in cache.iterdir() if p.name.endswith("-cache")]
+    assert len(entries) == 1 and (cache / ".lockfile").exists(), sorted(os.listdir(cache))

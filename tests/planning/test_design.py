@@ -42,8 +42,10 @@ def nominal():
 
 @pytest.fixture(scope="module")
 def small_design(nominal):
+    """8 a leg, 2 restarts, 30 steps (one chunk of 25 and one of 5): the size of the design
+    notebook's and the design guide's small runs, so the suite compiles their programs once."""
     kw = dict(objective="a-opt", restarts=2, steps=30)
-    return design(jax.random.PRNGKey(3), nominal, 7, **kw), kw
+    return design(jax.random.PRNGKey(3), nominal, 8, **kw), kw
 
 
 @pytest.mark.slow
@@ -52,15 +54,16 @@ def test_every_objective_has_a_finite_gradient(nominal, method):
     plan = random_plan(jax.random.PRNGKey(2), nominal, 7, method)
     poses = verification_poses(jax.random.PRNGKey(0), nominal, CONSTRAINTS, count=8)
     sens = verification_sensitivity(nominal, poses)
-    for name in OBJECTIVES:
 
-        def f(c, name=name):
-            v = objective_values(nominal, c, plan.fixed_leg, method, noise_v(), sens)
-            return v[name]
+    def values(c):  # every objective at once: one compiled gradient program, not five
+        v = objective_values(nominal, c, plan.fixed_leg, method, noise_v(), sens)
+        return jnp.stack([v[name] for name in OBJECTIVES])
 
-        value, grad = jax.value_and_grad(f)(jnp.asarray(plan.commands))
-        assert np.isfinite(float(value)), name
-        assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0), name
+    commands = jnp.asarray(plan.commands)
+    value, grads = jax.jit(lambda c: (values(c), jax.jacrev(values)(c)))(commands)
+    for name, v, grad in zip(OBJECTIVES, np.asarray(value), np.asarray(grads), strict=True):
+        assert np.isfinite(v), name
+        assert np.all(np.isfinite(grad)) and np.any(grad != 0), name
 
 
 @pytest.mark.slow
@@ -169,7 +172,7 @@ def test_two_pass_feasibility_answers_as_feasible(nominal):
 def test_design_returns_a_feasible_plan_better_than_its_start(nominal, small_design):
     result, _ = small_design
     plan = result.plan
-    assert plan.commands.shape == (42, 6)
+    assert plan.commands.shape == (48, 6)
     assert np.asarray(feasible(nominal, plan.commands, CONSTRAINTS)).all()
     lo, hi = CONSTRAINTS.box
     assert plan.commands.min() >= lo and plan.commands.max() <= hi
@@ -185,7 +188,7 @@ def test_design_returns_a_feasible_plan_better_than_its_start(nominal, small_des
 @pytest.mark.slow
 def test_design_is_deterministic_for_a_key(nominal, small_design):
     result, kw = small_design
-    again = design(jax.random.PRNGKey(3), nominal, 7, **kw)
+    again = design(jax.random.PRNGKey(3), nominal, 8, **kw)
     np.testing.assert_array_equal(again.plan.commands, result.plan.commands)
     np.testing.assert_array_equal(again.trace, result.trace)
 
@@ -197,7 +200,7 @@ def test_designed_plan_beats_random_plans_in_monte_carlo(nominal, small_design):
     result, _ = small_design
     trials = 200
     designed = np.broadcast_to(result.plan.commands, (trials,) + result.plan.commands.shape)
-    random = random_plans(jax.random.PRNGKey(9), nominal, 7, "per-leg", CONSTRAINTS, trials)
+    random = random_plans(jax.random.PRNGKey(9), nominal, 8, "per-leg", CONSTRAINTS, trials)
     e_d, r_d = plan_parameter_errors(jax.random.PRNGKey(10), nominal, designed, "per-leg",
                                        perturbation=(0.002, 0.002))  # fmt: skip
     e_r, _ = plan_parameter_errors(jax.random.PRNGKey(10), nominal, random, "per-leg",
@@ -342,12 +345,12 @@ jax.monitoring.register_event_duration_secs_listener(_count_compile)
 def test_designs_share_their_programs(nominal, small_design):
     """A design of another objective, step size and step count, and one of another count
     in the same bucket, compile nothing new: a session may design without limit."""
-    result, _ = small_design  # 7 a leg, a-opt, 30 steps: its programs are compiled
+    result, _ = small_design  # 8 a leg, a-opt, 30 steps: its programs are compiled
     before = COMPILED[0]
-    again = design(jax.random.PRNGKey(4), nominal, 7, objective="pose", restarts=2, steps=20,
+    again = design(jax.random.PRNGKey(4), nominal, 8, objective="pose", restarts=2, steps=20,
                    learning_rate=0.02)  # fmt: skip
     assert COMPILED[0] == before
-    assert again.plan.commands.shape == (42, 6) and again.trace.shape == (21, 2)
+    assert again.plan.commands.shape == (48, 6) and again.trace.shape == (21, 2)
     assert np.asarray(feasible(nominal, again.plan.commands, CONSTRAINTS)).all()
     design(jax.random.PRNGKey(5), nominal, 10, method="joint", restarts=1, steps=3)
     before = COMPILED[0]
@@ -370,15 +373,15 @@ def test_a_block_that_fails_the_exact_check_goes_back(nominal, small_design, mon
 
     def group_3_fails(geometry, rows, constraints):
         ok, loss = real(geometry, rows, constraints)
-        ok = ok.reshape(kw["restarts"], 42)
-        ok[:, 14:21] = False  # group 3's rows of each restart
+        ok = ok.reshape(kw["restarts"], 48)
+        ok[:, 16:24] = False  # group 3's rows of each restart
         return ok.ravel(), loss
 
     monkeypatch.setattr(optimiser, "_checked_rows", group_3_fails)
-    held = design(jax.random.PRNGKey(3), nominal, 7, **kw)
+    held = design(jax.random.PRNGKey(3), nominal, 8, **kw)
     np.testing.assert_array_equal(held.reverted, [2, 2])  # 2 chunks (25 + 5 steps) a restart
     _, k_starts = jax.random.split(jax.random.PRNGKey(3))
-    start = random_plan(jax.random.split(k_starts, kw["restarts"])[held.restart], nominal, 7,
+    start = random_plan(jax.random.split(k_starts, kw["restarts"])[held.restart], nominal, 8,
                         "per-leg", CONSTRAINTS).commands  # fmt: skip
     group = held.plan.fixed_leg == 3
     np.testing.assert_array_equal(held.plan.commands[group], start[group])
