@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.run import _readme_quickstart
+from benchmarks.timing import readme_quickstart
 
 HERE = Path(__file__).parent
 PROBE = HERE / "probe.py"
@@ -65,7 +65,7 @@ def prepare(data: Path, python: str) -> None:
     subprocess.run([*cli, "simulate", "--output-dir", str(data / "oe"), "--free", "120",
                     "--targets", str(data / "one.json"), "--tracker-noise", "1e-5", "--seed", "3"],
                    env=env, check=True, capture_output=True)  # fmt: skip
-    (data / "quick.py").write_text(_readme_quickstart())
+    (data / "quick.py").write_text(readme_quickstart())
 
 
 def _probe(python: str, args: list[str], env: dict, cwd: Path) -> dict:

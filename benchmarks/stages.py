@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import stewart_jax as sj
-from benchmarks.run import _time
+from benchmarks.timing import best_time
 from stewart_jax.campaign.simulation import PAPER_SPAN_M
 from stewart_jax.model.geometry import leg_parameters
 from stewart_jax.model.kinematics import forward_kinematics
@@ -52,7 +52,7 @@ def fk_row(geometry, n):
     lengths = jax.random.uniform(jax.random.PRNGKey(0), (n, 6), minval=PAPER_SPAN_M[0],
                                  maxval=PAPER_SPAN_M[1])  # fmt: skip
     solve = jax.jit(lambda x: forward_kinematics(geometry, x))
-    compile_s, best = _time(lambda: solve(lengths))
+    compile_s, best = best_time(lambda: solve(lengths))
     fk = solve(lengths)
     iterations = int(np.asarray(fk.iterations).sum())
     return {"row": f"stage: FK from home, N = {n:.0e} random leg sets in the paper's span",
@@ -71,7 +71,7 @@ def trial_row(geometry, trials, seconds_per_iteration):
     noises = jnp.array([p.noise for p in point], jnp.float64)
 
     sample = jax.jit(lambda kc, kv, tr: paper_trials._sample(kc, kv, tr, settings))
-    _, sample_s = _time(lambda: sample(k_campaign, k_verify, truths))
+    _, sample_s = best_time(lambda: sample(k_campaign, k_verify, truths))
     draws, ver = sample(k_campaign, k_verify, truths)
 
     @jax.jit
@@ -92,12 +92,12 @@ def trial_row(geometry, trials, seconds_per_iteration):
         x, offsets, _ = jax.vmap(per_trial)(rot, trans, found, unit)
         return sj.Geometry(x[..., :3], x[..., 3:], offsets, jnp.zeros_like(offsets))
 
-    _, identify_s = _time(lambda: identify(draws))
+    _, identify_s = best_time(lambda: identify(draws))
     identified = identify(draws)
     verify = jax.jit(lambda v, g: paper_trials.verification_errors(v, g, geometry, settings.mode))
-    _, verify_s = _time(lambda: verify(ver, identified))
+    _, verify_s = best_time(lambda: verify(ver, identified))
     whole = jax.jit(lambda k: paper_trials.run_trials(k, geometry, point, settings=settings))
-    _, whole_s = _time(lambda: whole(keys))
+    _, whole_s = best_time(lambda: whole(keys))
 
     # the sampler's draws again, one by one, to see what each cost: item g's draws are
     # U(span)^6 from fold_in(keys[g], j), j < drawn[g], its fixed leg held (as the sampler)
@@ -166,21 +166,21 @@ def design_row(geometry, configurations, restarts):
     vg = jax.value_and_grad(optimiser._penalised, has_aux=True)
     grad = jax.jit(jax.vmap(lambda x: vg(x, geometry, msk, "per-leg", objective, noise,
                                          sensitivity, c)))  # fmt: skip
-    _, grad_s = _time(lambda: grad(commands))
+    _, grad_s = best_time(lambda: grad(commands))
     (_, (_, (rot, trans))), g = grad(commands)
     delta = -0.005 * jnp.sign(g) * msk[None, :, None]
     onehot = lay[:, None] == jnp.arange(1, 7)
     real = starts[:, rows].reshape(-1, 6)
-    _, exact_s = _time(lambda: _checked_rows(geometry, real, c))
+    _, exact_s = best_time(lambda: _checked_rows(geometry, real, c))
     loss = np.zeros(starts.shape[:2] + (14,))
     loss[:, rows] = _checked_rows(geometry, real, c)[1].reshape(restarts, len(rows), 14)
     check = jax.jit(jax.vmap(lambda x, r, t, d, m: optimiser._candidates_ok(
         geometry, x, r, t, [d, jnp.where(onehot, 0.0, d)], msk, m, c)))
-    _, check_s = _time(lambda: check(commands, rot, trans, delta, jnp.asarray(loss)))
+    _, check_s = best_time(lambda: check(commands, rot, trans, delta, jnp.asarray(loss)))
     block = lay - 1  # every row moved with its group
     verify = jax.jit(jax.vmap(lambda x, r, t, d, m: optimiser._verified(
         geometry, x, x + d, r, t, block, msk, m, c)))
-    _, verify_s = _time(lambda: verify(commands, rot, trans, delta, jnp.asarray(loss)))
+    _, verify_s = best_time(lambda: verify(commands, rot, trans, delta, jnp.asarray(loss)))
     chunk = optimiser.CHUNK_STEPS
     return {
         "row": f"stage: design step (per-leg, m = {configurations}, {restarts} restarts)",

@@ -116,3 +116,47 @@ def test_no_module_over_600_lines():
              for p in PACKAGE.rglob("*.py")}  # fmt: skip
     assert {p: n for p, n in sizes.items() if n > MAX_LINES} == {}
     assert max(sizes.values()) > MAX_LINES / 2  # the count is of lines (not of files)
+
+
+BENCHMARKS = PACKAGE.parent / "benchmarks"
+
+
+def benchmark_import_cycles(root: Path) -> list[list[str]]:
+    """Every cycle of `benchmarks.*` modules importing one another (at the top or inside a
+    function), each as the list of modules around it."""
+    graph = {}
+    for path in sorted(root.glob("*.py")):
+        graph[path.stem] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([node.module] if isinstance(node, ast.ImportFrom) and node.module else
+                     [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            graph[path.stem] |= {n.split(".")[1] for n in names
+                                 if n.startswith("benchmarks.") and n.count(".") == 1}
+    cycles, done = [], set()
+
+    def walk(node, stack):
+        for nxt in sorted(graph.get(node, ())):
+            if nxt in stack:
+                cycles.append(stack[stack.index(nxt):] + [nxt])
+            elif nxt not in done:
+                walk(nxt, stack + [nxt])
+        done.add(node)
+
+    for start in sorted(graph):
+        if start not in done:
+            walk(start, [start])
+    return cycles
+
+
+def test_benchmarks_are_modules_of_at_most_600_lines_with_no_import_cycle(tmp_path):
+    """`python -m benchmarks` is one runner over row-group modules: none imports another
+    that imports it back, none is over 600 lines; a planted cycle is found."""
+    sizes = {p.name: len(p.read_text().splitlines()) for p in BENCHMARKS.glob("*.py")}
+    assert {p: n for p, n in sizes.items() if n > MAX_LINES} == {}
+    assert benchmark_import_cycles(BENCHMARKS) == []
+    copy = tmp_path / "benchmarks"
+    shutil.copytree(BENCHMARKS, copy, ignore=shutil.ignore_patterns("__pycache__", "*.json"))
+    timing = copy / "timing.py"
+    timing.write_text(timing.read_text() + "\n\ndef f():\n    from benchmarks.run import main\n")
+    cycles = benchmark_import_cycles(copy)
+    assert cycles and all(c[0] == c[-1] and {"run", "timing"} <= set(c) for c in cycles)
