@@ -14,12 +14,13 @@ from ..campaign.measurement import (
 )
 from ..model.geometry import Geometry, from_joint_parameters, joint_parameters, leg_parameters
 from ..numerics.cache import ONE_SHOT
+from ..numerics.store import stored_jit
 from .joint import identify_joint
 from .kernel import leg_residuals_m
 from .per_leg import group_by_leg, group_rows, identify_legs
 
 
-@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"),
+@functools.partial(stored_jit, static_argnames=("loss", "max_iterations"),
                    compiler_options=ONE_SHOT)  # fmt: skip
 def _per_leg_solves(starts, masks, rot, trans, fixed, f_scale, loss, max_iterations):
     """The per-leg solve from each start `(k, 6, 6)` with each row mask `(k, 6, M)` (the
@@ -32,7 +33,7 @@ def _per_leg_solves(starts, masks, rot, trans, fixed, f_scale, loss, max_iterati
     return jax.vmap(solve)(starts, masks)
 
 
-@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"),
+@functools.partial(stored_jit, static_argnames=("loss", "max_iterations"),
                    compiler_options=ONE_SHOT)  # fmt: skip
 def _joint_solves(starts, masks, rot, trans, cmds, noise, f_scale, loss, max_iterations):
     """The joint solve from each start `(k, 6, n)` with each row mask `(k, N)` (the folds of

@@ -24,6 +24,7 @@ from ..campaign.measurement import (
 from ..model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters, joint_parameters
 from ..numerics.cache import ONE_SHOT
 from ..numerics.lm import robust_weights
+from ..numerics.store import stored_jit
 from .joint import identify_joint
 from .lift import MIN_JOINT_LIFT, MIN_PER_LEG_LIFT, joint_lift, per_leg_lift
 from .outliers import default_f_scale
@@ -227,8 +228,8 @@ def _fit_kernel(nominal_x, groups, rows, noise, f_scale_m, *, method, leg_scale,
 # the same fit as one top-level program of its own (`calibrate`), compiled for a few runs
 # (`cache.ONE_SHOT`); `_fit_kernel` is the form that nests in other programs (a nested jit
 # takes no compiler options)
-_fit_once = jax.jit(_fit_kernel.__wrapped__, static_argnames=_KERNEL_STATIC,
-                    compiler_options=ONE_SHOT)  # fmt: skip
+_fit_once = stored_jit(_fit_kernel.__wrapped__, static_argnames=_KERNEL_STATIC,
+                      compiler_options=ONE_SHOT)  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)

@@ -22,6 +22,7 @@ from ..model.geometry import Geometry, from_joint_parameters, joint_parameters
 from ..model.kinematics import WorkingMode, forward_kinematics, inverse_kinematics
 from ..model.rotations import so3_exp
 from ..numerics.cache import ONE_SHOT
+from ..numerics.store import stored_jit
 
 
 def observability(singular_values: Array) -> dict[str, Array]:
@@ -100,14 +101,14 @@ def _draws_at(geometry, covariances, commands, rotation, translation, valid, key
     return valid, pos, rot
 
 
-@functools.partial(jax.jit, static_argnames=("samples", "mode"))
+@functools.partial(stored_jit, static_argnames=("samples", "mode"))
 def _pose_error_draws(geometry, covariances, commands, key, samples, mode):
     fk = forward_kinematics(geometry, commands, mode=mode)
     return _draws_at(geometry, covariances, commands, fk.rotation, fk.translation, fk.valid,
                      key, samples)  # fmt: skip
 
 
-@functools.partial(jax.jit, static_argnames=("samples",), compiler_options=ONE_SHOT)
+@functools.partial(stored_jit, static_argnames=("samples",), compiler_options=ONE_SHOT)
 def _pose_error_draws_at(geometry, covariances, commands, rotation, translation, key, samples):
     valid = jnp.all(jnp.isfinite(translation), axis=-1)
     return _draws_at(geometry, covariances, commands, rotation, translation, valid, key,
@@ -165,7 +166,7 @@ def predicted_pose_error(
     }
 
 
-@jax.jit
+@stored_jit
 def _pose_error_rms(geometry, big, rotation, translation):
     commands = inverse_kinematics(geometry, rotation, translation)
     valid = jnp.all(jnp.isfinite(commands), axis=-1)

@@ -26,6 +26,7 @@ from ..model.geometry import Geometry
 from ..model.kinematics import ANY_MODE, WorkingMode, forward_kinematics
 from ..model.rotations import rotation_angle
 from ..numerics.batching import vmap_leading
+from ..numerics.store import stored_jit
 
 
 @jax.tree_util.register_dataclass
@@ -58,7 +59,7 @@ def _pose_error(rotation, translation, valid, geometry, commands, mode):
     return jnp.where(ok, position, jnp.nan), jnp.where(ok, angle, jnp.nan), ok
 
 
-@functools.partial(jax.jit, static_argnames=("mode",))
+@functools.partial(stored_jit, static_argnames=("mode",))
 def pose_errors_from(
     rotation: Array,
     translation: Array,
@@ -83,7 +84,7 @@ def pose_errors_from(
     return PoseErrors(position_m=position, rotation_rad=angle, valid=ok)
 
 
-@functools.partial(jax.jit, static_argnames=("mode",))
+@functools.partial(stored_jit, static_argnames=("mode",))
 def pose_errors(
     reference: Geometry,
     geometry: Geometry,
@@ -105,7 +106,7 @@ def pose_errors(
     return pose_errors_from(a.rotation, a.translation, geometry, commands, mode=mode)
 
 
-@jax.jit
+@stored_jit
 def verification_residuals(
     geometry: Geometry, commands: Array, rotation: Array, translation: Array
 ) -> PoseErrors:

@@ -16,7 +16,12 @@ from ..campaign.io.parsing import UNITS, InputError
 from ..campaign.io.poses import LENGTH_UNITS, POSE_FORMATS
 from ..campaign.measurement import NOISE_TYPES
 from ..campaign.simulation import DEFAULT_WORKSPACE
-from ..numerics.cache import use_compilation_cache
+from ..numerics.cache import (
+    CompilationWatch,
+    describe_compilation,
+    report_never_hits_once,
+    use_compilation_cache,
+)
 from ..numerics.lm import LOSSES
 from ..planning.constraints import DesignConstraints
 from ..planning.objectives import DESIGN_METHODS, OBJECTIVES
@@ -315,21 +320,33 @@ def build_parser() -> argparse.ArgumentParser:
                    help="directory to write into (created if its parent exists)")  # fmt: skip
     _overwrite_argument(p)
     p.set_defaults(run=cmd_example)
+    for p in sub.choices.values():
+        p.add_argument("--verbose", action="store_true",
+                       help="say on stderr what the caches did: programs loaded from the "
+                       "exported-program store, executables from the compilation cache, "
+                       "programs compiled and functions traced, with their times")  # fmt: skip
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
-    use_compilation_cache()
+    watch = CompilationWatch.start(use_compilation_cache())
     try:
-        return args.run(args)
+        code = args.run(args)
     except InputError as e:
         print(f"stewart-jax: error: {e}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # e.g. `stewart-jax verify ... | head`: stop quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    summary = watch.summary()
+    note = report_never_hits_once(watch, summary)
+    if note:
+        print(f"stewart-jax: {note}", file=sys.stderr)
+    if args.verbose:
+        print(f"stewart-jax: {describe_compilation(summary)}", file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":

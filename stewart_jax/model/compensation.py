@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..numerics.batching import vmap_leading
+from ..numerics.store import stored_jit
 from .geometry import Geometry, as_float64, readings_of
 from .kinematics import WorkingMode, _leg_vectors, forward_kinematics, in_working_mode
 from .rotations import rotation_angle
@@ -74,7 +75,7 @@ def _checks(geometry, rotation, translation, fk_rotation, fk_translation, mode):
     return in_mode, error_m, error_rad
 
 
-@functools.partial(jax.jit, static_argnames=("mode",))
+@functools.partial(stored_jit, static_argnames=("mode",))
 def leg_commands(
     geometry: Geometry,
     rotation: Array,

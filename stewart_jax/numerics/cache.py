@@ -1,10 +1,14 @@
 """JAX's persistent compilation cache for the package's users: the second run of a script or
 command loads its compiled computations from disk instead of compiling them again."""
 
+import dataclasses
 import os
+import time
 from pathlib import Path
 
 import jax
+
+from . import store
 
 # The cache's bound on disk. Setting a bound also makes JAX lock the directory (a file lock,
 # `filelock`) around every read and write: without it an entry is written in place, and a
@@ -48,3 +52,138 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
 # compile in about 0.6x the time and run in milliseconds still. Batched and long-running
 # programs (calibrate_batch, studies, design) keep XLA's default.
 ONE_SHOT = {"xla_backend_optimization_level": 0}
+
+
+# --- what the caches did in a command (`--verbose`) -----------------------------------
+
+
+@dataclasses.dataclass
+class _Counts:
+    traced: int = 0
+    traced_s: float = 0.0
+    lowered_s: float = 0.0
+    compiled: int = 0
+    compiled_s: float = 0.0
+    loaded: int = 0  # executables from the persistent cache
+    loaded_s: float = 0.0
+    misses: int = 0
+    hit_pending: bool = False
+
+
+_COUNTS = _Counts()
+_LISTENING = []
+
+
+def _on_duration(event, seconds, **_):
+    c = _COUNTS
+    if event == "/jax/core/compile/jaxpr_trace_duration":
+        c.traced, c.traced_s = c.traced + 1, c.traced_s + seconds
+    elif event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+        c.lowered_s += seconds
+    elif event == "/jax/core/compile/backend_compile_duration":  # a compile or a cache load
+        if c.hit_pending:
+            c.loaded, c.loaded_s, c.hit_pending = c.loaded + 1, c.loaded_s + seconds, False
+        else:
+            c.compiled, c.compiled_s = c.compiled + 1, c.compiled_s + seconds
+
+
+def _on_event(event, **_):
+    if event == "/jax/compilation_cache/cache_hits":
+        _COUNTS.hit_pending = True
+    elif event == "/jax/compilation_cache/cache_misses":
+        _COUNTS.misses += 1
+
+
+def _entries(directory: Path | None) -> set[str]:
+    try:
+        return {p.name for p in directory.iterdir() if p.name.endswith("-cache")}
+    except (OSError, AttributeError):
+        return set()
+
+
+class CompilationWatch:
+    """What tracing, the exported-program store and the compilation cache did between
+    `start()` and `summary()`: programs loaded from the store, executables loaded from the
+    cache, programs compiled, functions traced, and the seconds each took.
+
+    A cache that is on but loads nothing, while entries for the programs it missed were
+    already on disk (JAX rejecting its own entries, e.g. jax#38445 on some CPUs), is found
+    here: every miss writes an entry unless one exists, so misses beyond the entries
+    written are rejections. `never_hits()` says so; the command line reports it once a
+    cache directory (a marker file in it)."""
+
+    def __init__(self, directory: Path | None):
+        if not _LISTENING:
+            jax.monitoring.register_event_duration_secs_listener(_on_duration)
+            jax.monitoring.register_event_listener(_on_event)
+            _LISTENING.append(True)
+        self.directory, self._store = directory, store.ACTIVITY
+        self._counts0 = dataclasses.replace(_COUNTS)
+        self._store0 = dataclasses.replace(store.ACTIVITY)
+        self._entries0 = _entries(directory)
+        self._t0 = time.perf_counter()
+
+    @classmethod
+    def start(cls, directory: Path | None) -> "CompilationWatch":
+        return cls(directory)
+
+    def summary(self) -> dict:
+        """Counts and seconds since `start()` (a JSON-ready dict)."""
+        c, c0, s, s0 = _COUNTS, self._counts0, self._store, self._store0
+        written = len(_entries(self.directory) - self._entries0)
+        return {
+            "cache_directory": None if self.directory is None else str(self.directory),
+            "programs_from_store": s.loaded - s0.loaded,
+            "programs_from_store_s": s.loaded_s - s0.loaded_s,
+            "programs_exported": s.exported - s0.exported,
+            "programs_exported_s": s.exported_s - s0.exported_s,
+            "store_fallbacks": s.fallbacks - s0.fallbacks,
+            "executables_from_cache": c.loaded - c0.loaded,
+            "executables_from_cache_s": c.loaded_s - c0.loaded_s,
+            "compiled": c.compiled - c0.compiled,
+            "compiled_s": c.compiled_s - c0.compiled_s,
+            "traced": c.traced - c0.traced,
+            "traced_s": c.traced_s - c0.traced_s,
+            "lowered_s": c.lowered_s - c0.lowered_s,
+            "cache_entries_written": written,
+            "cache_rejected": max(0, (c.misses - c0.misses) - written)
+            if self.directory is not None else 0,
+            "wall_s": time.perf_counter() - self._t0,
+        }
+
+    def never_hits(self, summary: dict | None = None) -> bool:
+        s = summary or self.summary()
+        return s["cache_rejected"] > 0 and s["executables_from_cache"] == 0
+
+
+def describe_compilation(s: dict) -> str:
+    """One line for `--verbose`."""
+    where = s["cache_directory"] or "off"
+    return (f"compilation: {s['programs_from_store']} programs from the store "
+            f"({s['programs_from_store_s']:.2f} s), {s['programs_exported']} exported "
+            f"({s['programs_exported_s']:.2f} s), {s['executables_from_cache']} executables "
+            f"from the cache ({s['executables_from_cache_s']:.2f} s), {s['compiled']} compiled "
+            f"({s['compiled_s']:.2f} s), {s['traced']} functions traced "
+            f"({s['traced_s']:.2f} s), lowering {s['lowered_s']:.2f} s; cache {where}")  # fmt: skip
+
+
+NEVER_HITS_MARKER = "stewart_jax_never_hits_reported"
+
+
+def report_never_hits_once(watch: CompilationWatch, summary: dict) -> str | None:
+    """The note on a cache that is on but loads nothing, the first time a cache directory
+    shows it (None otherwise, or once said)."""
+    if watch.directory is None or not watch.never_hits(summary):
+        return None
+    marker = watch.directory / NEVER_HITS_MARKER
+    if marker.exists():
+        return None
+    try:
+        marker.write_text("reported\n")
+    except OSError:
+        pass
+    return (f"note: the compilation cache in {watch.directory} is on but loaded nothing: "
+            f"{summary['cache_rejected']} programs compiled again though their entries "
+            "were already there (JAX rejecting its own entries on this machine, e.g. "
+            "jax#38445). Each command compiles in full; STEWART_JAX_NO_CACHE=1 stops writing "
+            "the cache. (Said once for this directory.)")  # fmt: skip

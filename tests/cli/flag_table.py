@@ -920,6 +920,12 @@ ELSEWHERE = {
     # a start that cannot join: its processes must be started (or stopped) from outside
     ("study", "--start-timeout"): "tests/studies/test_study_start.py::"
     "test_a_process_whose_peer_never_comes_fails_in_one_line",
+    # every verb's --verbose (one code path, in main): taken by each verb and its line
+    # checked on `example` in process, on calibrate's cold, warm and rejected runs in fresh
+    # processes
+    **{(verb, "--verbose"): "tests/cli/test_cli.py::test_every_verb_takes_verbose"
+       for verb in ("calibrate", "verify", "compensate", "export", "simulate", "design",
+                    "study", "reproduce", "example")},
 }
 
 ALL_CASES = CALIBRATE + OTHERS + SLOW

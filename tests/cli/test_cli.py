@@ -1,3 +1,4 @@
+import argparse
 import hashlib
 import json
 import os
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 import stewart_jax as sj
-from stewart_jax.cli import main
+from stewart_jax.cli import build_parser, main
 from stewart_jax.numerics.cache import CACHE_MAX_BYTES
 from tests.conftest import child_xla_flags
 
@@ -390,3 +391,61 @@ def test_processes_share_one_compilation_cache(tmp_path):
     assert value == outs[0][0] == outs[1][0] and hits == "1"  # loaded, not compiled
     entries = [p.name for p in cache.iterdir() if p.name.endswith("-cache")]
     assert len(entries) == 1 and (cache / ".lockfile").exists(), sorted(os.listdir(cache))
+
+
+def test_every_verb_takes_verbose(tmp_path, capsys):
+    """`--verbose` is a flag of every verb (said on stderr after the verb's own output);
+    without it nothing is said about compilation."""
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for verb, command in sub.choices.items():
+        assert "--verbose" in command._option_string_actions, verb
+    assert main(["example", "--output-dir", str(tmp_path / "a")]) == 0
+    assert "compilation:" not in capsys.readouterr().err
+    assert main(["example", "--output-dir", str(tmp_path / "b"), "--verbose"]) == 0
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("stewart-jax: compilation: ") and "functions traced" in line
+
+
+@pytest.mark.slow
+def test_verbose_says_what_the_caches_did_and_a_cache_that_never_hits_is_reported_once(
+        tmp_path):  # fmt: skip
+    """Fresh processes on one cache directory: the first run exports and compiles, the second
+    loads every program from the store and compiles nothing, with the same output; with the
+    cache's entries made unreadable (as when JAX rejects its own entries, jax#38445) the next
+    run says so once, the one after says nothing. Without --verbose nothing is said."""
+    exe = str(Path(sys.executable).with_name("stewart-jax"))
+    env = {**os.environ, "XLA_FLAGS": child_xla_flags(), "STEWART_JAX_CACHE_DIR":
+           str(tmp_path / "cache")}  # fmt: skip
+    env.pop("STEWART_JAX_NO_CACHE", None)
+    subprocess.run([exe, "example", "--output-dir", str(tmp_path / "ex")], env=env, check=True,
+                   capture_output=True)  # fmt: skip
+
+    def calibrate(n, *extra):
+        out = tmp_path / f"cal{n}.json"
+        run = subprocess.run([exe, "calibrate", "--nominal", str(tmp_path / "ex/nominal.json"),
+                              "--measurements", str(tmp_path / "ex/measurements.csv"),
+                              "--method", "per-leg", "--output", str(out), *extra],
+                             env=env, capture_output=True, text=True, timeout=600)  # fmt: skip
+        assert run.returncode == 0, run.stderr
+        lines = [s for s in run.stderr.splitlines() if s.startswith("stewart-jax: ")]
+        return out.read_text(), lines
+
+    first, said = calibrate(1, "--verbose")
+    (line,) = said
+    assert "compilation:" in line and " 0 programs from the store" in line
+    assert " 0 exported" not in line and " 0 compiled" not in line
+    warm, said = calibrate(2, "--verbose")
+    (line,) = said
+    assert " 0 exported" in line and " 0 compiled (" in line and " 0 programs from" not in line
+    assert warm == first
+    quiet, said = calibrate(3)
+    assert said == [] and quiet == first
+
+    for entry in (tmp_path / "cache").glob("*-cache"):
+        entry.write_bytes(b"not an executable")
+    rejected, said = calibrate(4)
+    assert len(said) == 1 and "is on but loaded nothing" in said[0] and "jax#38445" in said[0]
+    assert rejected == first
+    _, said = calibrate(5)
+    assert said == []  # once a directory

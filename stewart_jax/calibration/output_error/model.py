@@ -15,6 +15,7 @@ from ...model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters
 from ...model.kinematics import ANY_MODE, forward_kinematics, implicit_forward_kinematics
 from ...numerics.cache import ONE_SHOT
 from ...numerics.lm import levenberg_marquardt, robust_weights
+from ...numerics.store import stored_jit
 
 KINDS = ("points", "poses", "distances")
 RANK_RTOL = 1e-8  # relative singular value of an unobservable direction
@@ -208,7 +209,7 @@ def _null_projector(jac, rtol):
     return v.T @ v
 
 
-@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"),
+@functools.partial(stored_jit, static_argnames=("loss", "max_iterations"),
                    compiler_options=ONE_SHOT)  # fmt: skip
 def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
     """Minimum-norm LM from `x0`, then `GAUGE_ROUNDS` times: project the unobservable part of
@@ -251,5 +252,5 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
     return x, iterations, converged, cost, jac, res, errors, error_jac
 
 
-_errors_and_jacobian = jax.jit(errors_and_jacobian)
-_fk = jax.jit(forward_kinematics, compiler_options=ONE_SHOT)
+_errors_and_jacobian = stored_jit(errors_and_jacobian)
+_fk = stored_jit(forward_kinematics, compiler_options=ONE_SHOT)

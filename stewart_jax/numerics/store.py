@@ -1,0 +1,224 @@
+"""The exported-program store: a command's compiled programs without their tracing.
+
+JAX's persistent compilation cache skips XLA's compile in a later process, not the tracing
+and lowering in front of it (for a calibration about half of a warm run). A `stored_jit`
+program is traced once per key, exported (`jax.export`, StableHLO) and written beside the
+compilation cache (`<cache>/programs/`); a later process deserializes it and calls it, so
+nothing is traced and its compile is a cache hit.
+
+The key holds the package version and a hash of its source, the JAX and jaxlib versions,
+the backend, the x64 flag, the program's name, its static arguments and the structure,
+shapes and dtypes of its array arguments. An entry that does not match (another version,
+another source, a truncated or corrupt file) is not used: the program is traced as without
+the store and the entry written again. Writes are atomic (a temporary file renamed), so a
+concurrent writer leaves the old entry or the new one, never half of one. The store is on
+exactly when the compilation cache is (`use_compilation_cache`; `STEWART_JAX_NO_CACHE=1`
+turns both off). Inside another transformation (jit, vmap, grad: tracer arguments) a
+stored program is the plain `jax.jit` it wraps.
+"""
+
+import collections
+import dataclasses
+import functools
+import hashlib
+import inspect
+import os
+import pickle
+import tempfile
+import time
+import weakref
+from pathlib import Path
+
+import jax
+import jax.export
+import jaxlib
+import numpy as np
+
+from .._version import __version__
+
+FORMAT = 1
+MEMORY_ENTRIES = 256  # programs a process keeps deserialized (least recently used dropped)
+
+
+@dataclasses.dataclass
+class StoreActivity:
+    """What the store did in this process: programs `loaded` from disk, `exported` (traced
+    and written), `fallbacks` (an entry on disk not usable: traced again), `unstorable`
+    (programs that could not be exported: run as plain jit), with the seconds each took."""
+
+    loaded: int = 0
+    loaded_s: float = 0.0
+    exported: int = 0
+    exported_s: float = 0.0
+    fallbacks: int = 0
+    unstorable: int = 0
+
+
+ACTIVITY = StoreActivity()
+PROGRAMS = weakref.WeakSet()  # every stored program of the process (`forget_loaded`)
+
+
+def forget_loaded() -> None:
+    """Drop every program this process deserialized or exported (the next call reads the
+    store again, as a fresh process would)."""
+    for program in list(PROGRAMS):
+        program._memory.clear()
+
+
+@functools.cache
+def source_hash() -> str:
+    """sha256 of the package's Python source (every module's path and bytes)."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def store_directory() -> Path | None:
+    """`<compilation cache>/programs`, or None when the compilation cache is off."""
+    if os.environ.get("STEWART_JAX_NO_CACHE", "") not in ("", "0"):
+        return None
+    cache = jax.config.jax_compilation_cache_dir
+    return Path(cache) / "programs" if cache else None
+
+
+def _spec(leaf) -> jax.ShapeDtypeStruct:
+    dtype = getattr(leaf, "dtype", None)
+    return jax.ShapeDtypeStruct(np.shape(leaf), dtype if dtype is not None else
+                                jax.numpy.asarray(leaf).dtype)  # fmt: skip
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class StoredProgram:
+    """A `jax.jit` program whose top-level calls go through the store (`stored_jit`)."""
+
+    def __init__(self, fun, static_argnames=(), compiler_options=None, name=None):
+        self.fun = fun
+        self.static_argnames = tuple(static_argnames)
+        self.compiler_options = compiler_options
+        self.name = name or f"{fun.__module__}.{fun.__qualname__}"
+        self.jitted = jax.jit(fun, static_argnames=self.static_argnames,
+                              compiler_options=compiler_options)  # fmt: skip
+        self._memory = collections.OrderedDict()  # key -> (call, out_tree) or None
+        self._signature = inspect.signature(fun)
+        PROGRAMS.add(self)
+        functools.update_wrapper(self, fun)
+
+    def __getattr__(self, attr):  # lower, trace, eval_shape, clear_cache: the jit's own
+        return getattr(self.jitted, attr)
+
+    def key(self, statics: dict, in_tree, leaves) -> str:
+        specs = [(tuple(s.shape), str(s.dtype)) for s in map(_spec, leaves)]
+        text = repr((FORMAT, __version__, source_hash(), jax.__version__,
+                     jaxlib.__version__, jax.default_backend(),
+                     bool(jax.config.jax_enable_x64), self.name,
+                     sorted((k, repr(v)) for k, v in statics.items()), str(in_tree),
+                     specs))  # fmt: skip
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    def __call__(self, *args, **kwargs):
+        root = store_directory()
+        if root is None:
+            return self.jitted(*args, **kwargs)
+        bound = self._signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        arguments = dict(bound.arguments)  # by name, the static ones apart
+        statics = {k: arguments.pop(k) for k in self.static_argnames if k in arguments}
+        leaves, in_tree = jax.tree.flatten(arguments)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside a transformation
+            return self.jitted(*args, **kwargs)
+        key = self.key(statics, in_tree, leaves)
+        if key not in self._memory:
+            self._memory[key] = self._load(root, key) or self._export(root, key, statics,
+                                                                      in_tree, leaves)
+            while len(self._memory) > MEMORY_ENTRIES:
+                self._memory.popitem(last=False)
+        self._memory.move_to_end(key)
+        entry = self._memory[key]
+        if entry is None:  # could not be exported: the plain program
+            return self.jitted(*args, **kwargs)
+        call, out_tree = entry
+        return jax.tree.unflatten(out_tree, call(*leaves))
+
+    def _path(self, root: Path, key: str) -> Path:
+        return root / f"{self.name.rsplit('.', 1)[-1].strip('_')}-{key[:40]}.program"
+
+    def _callable(self, exported):
+        return jax.jit(exported.call, compiler_options=self.compiler_options)
+
+    def _load(self, root: Path, key: str):
+        path = self._path(root, key)
+        if not path.exists():
+            return None
+        t0 = time.perf_counter()
+        try:
+            entry = pickle.loads(path.read_bytes())
+            ok = (entry["format"] == FORMAT and entry["key"] == key
+                  and hashlib.sha256(entry["exported"]).hexdigest() == entry["sha256"])  # fmt: skip
+            if not ok:
+                raise ValueError("not this program's entry")
+            exported = jax.export.deserialize(bytearray(entry["exported"]))
+            out = (self._callable(exported), entry["out_tree"])
+        except Exception:  # truncated, corrupt, another format: trace it again
+            ACTIVITY.fallbacks += 1
+            return None
+        ACTIVITY.loaded += 1
+        ACTIVITY.loaded_s += time.perf_counter() - t0
+        return out
+
+    def _export(self, root: Path, key: str, statics: dict, in_tree, leaves):
+        t0 = time.perf_counter()
+        box = []
+
+        def flat(*flat_args):
+            arguments = jax.tree.unflatten(in_tree, flat_args)
+            out_leaves, out_tree = jax.tree.flatten(self.fun(**arguments, **statics))
+            box.append(out_tree)
+            return out_leaves
+
+        flat.__name__ = flat.__qualname__ = self.fun.__name__  # as the plain jit's tracing
+        try:
+            exported = jax.export.export(jax.jit(flat))(*map(_spec, leaves))
+            data = exported.serialize()
+        except Exception:  # host callbacks, effects: not exportable, run as plain jit
+            ACTIVITY.unstorable += 1
+            return None  # (tried again by the next process: the failure may be this one's)
+        body = bytes(data)
+        entry = {"format": FORMAT, "key": key, "name": self.name, "out_tree": box[-1],
+                 "exported": body, "sha256": hashlib.sha256(body).hexdigest()}  # fmt: skip
+        try:
+            _write_atomic(self._path(root, key), pickle.dumps(entry))
+        except OSError:  # a full or read-only disk: used in memory only
+            pass
+        ACTIVITY.exported += 1
+        ACTIVITY.exported_s += time.perf_counter() - t0
+        return self._callable(exported), box[-1]
+
+
+def stored_jit(fun=None, *, static_argnames=(), compiler_options=None):
+    """`jax.jit(fun, static_argnames=..., compiler_options=...)` whose top-level calls go
+    through the exported-program store (see the module). Usable as a decorator.
+
+    Conventions:
+        - Frame: No frame.
+        - Units: No units.
+        - Shape: As `fun`.
+        - Paper: No equation (a runtime mechanism).
+    """
+    if fun is None:
+        return functools.partial(stored_jit, static_argnames=static_argnames,
+                                 compiler_options=compiler_options)  # fmt: skip
+    return StoredProgram(fun, static_argnames, compiler_options)

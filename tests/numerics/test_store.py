@@ -1,0 +1,141 @@
+"""The exported-program store (`numerics/store.py`): a later process calls the stored
+programs without tracing them, anything that does not match is traced again, and the
+results are the same with the store on, off and after a fallback."""
+
+import collections
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import stewart_jax as sj
+from stewart_jax.numerics import store
+
+# the calibration's stored programs, by the name their tracing is recorded under
+CALIBRATE_PROGRAMS = {"_fit_kernel", "_joint_solves", "_pose_error_draws_at"}
+TRACED = collections.Counter()
+
+
+def _count(event, seconds, fun_name=None, **_):
+    if event == "/jax/core/compile/jaxpr_trace_duration":
+        TRACED[fun_name] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_count)
+
+
+@pytest.fixture(scope="module")
+def campaign():
+    nominal = sj.zhuang_roth_1993()
+    truth = sj.perturb_geometry(jax.random.PRNGKey(1), nominal, 0.01, 0.005)
+    m = sj.simulate_measurements(jax.random.PRNGKey(2), truth, configurations=8,
+                                 noise="V").measurements  # fmt: skip
+    return nominal, m
+
+
+@pytest.fixture
+def fresh_store(tmp_path, monkeypatch):
+    """A store of its own in `tmp_path/programs` (the process's compilation cache stays the
+    suite's), nothing loaded yet."""
+    monkeypatch.setattr(store, "store_directory", lambda: tmp_path / "programs")
+    store.forget_loaded()
+    yield tmp_path / "programs"
+    store.forget_loaded()
+
+
+def _as_fresh_process():
+    store.forget_loaded()
+    jax.clear_caches()
+    TRACED.clear()
+
+
+def _calibrate(nominal, m):
+    r = sj.calibrate(nominal, m, folds=3)
+    return (np.asarray(sj.model.geometry.joint_parameters(r.geometry)),
+            np.asarray(r.covariance), r.predicted, r.cross_validation)  # fmt: skip
+
+
+def _same(a, b):
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    assert a[2] == b[2] and a[3] == b[3]
+
+
+def test_a_later_process_calls_the_stored_programs_without_tracing_them(campaign,
+                                                                       fresh_store):  # fmt: skip
+    nominal, m = campaign
+    before = store.ACTIVITY.exported
+    TRACED.clear()
+    first = _calibrate(nominal, m)
+    assert store.ACTIVITY.exported - before == len(CALIBRATE_PROGRAMS)
+    assert CALIBRATE_PROGRAMS <= set(TRACED)  # traced once, to be exported
+    assert len(list(fresh_store.glob("*.program"))) == len(CALIBRATE_PROGRAMS)
+
+    _as_fresh_process()
+    loaded = store.ACTIVITY.loaded
+    warm = _calibrate(nominal, m)
+    assert store.ACTIVITY.loaded - loaded == len(CALIBRATE_PROGRAMS)
+    assert not CALIBRATE_PROGRAMS & set(TRACED), TRACED  # none of them traced
+    _same(warm, first)
+
+
+@pytest.mark.slow
+def test_results_are_identical_with_the_store_off(campaign, fresh_store, monkeypatch):
+    nominal, m = campaign
+    on = _calibrate(nominal, m)
+    monkeypatch.setattr(store, "store_directory", lambda: None)  # as STEWART_JAX_NO_CACHE=1
+    _as_fresh_process()
+    off = _calibrate(nominal, m)
+    assert CALIBRATE_PROGRAMS <= set(TRACED)  # the plain programs, traced
+    _same(off, on)
+
+
+@pytest.mark.slow
+def test_another_source_or_a_truncated_entry_is_traced_again(campaign, fresh_store,
+                                                             monkeypatch):  # fmt: skip
+    nominal, m = campaign
+    first = _calibrate(nominal, m)
+    entries = sorted(fresh_store.glob("*.program"))
+
+    # another source (an edited package): other keys, traced and stored beside the old ones
+    real = store.source_hash()
+    monkeypatch.setattr(store, "source_hash", lambda: "edited")
+    _as_fresh_process()
+    exported = store.ACTIVITY.exported
+    _same(_calibrate(nominal, m), first)
+    assert store.ACTIVITY.exported - exported == len(CALIBRATE_PROGRAMS)
+    assert CALIBRATE_PROGRAMS <= set(TRACED)
+    assert len(list(fresh_store.glob("*.program"))) == 2 * len(CALIBRATE_PROGRAMS)
+    monkeypatch.setattr(store, "source_hash", lambda: real)
+
+    # a truncated entry (a disk full mid-write elsewhere, a copy cut short): traced again
+    for path in entries:
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    _as_fresh_process()
+    fallbacks, exported = store.ACTIVITY.fallbacks, store.ACTIVITY.exported
+    _same(_calibrate(nominal, m), first)
+    assert store.ACTIVITY.fallbacks - fallbacks == len(CALIBRATE_PROGRAMS)
+    assert store.ACTIVITY.exported - exported == len(CALIBRATE_PROGRAMS)  # and written again
+    _as_fresh_process()
+    loaded = store.ACTIVITY.loaded
+    _same(_calibrate(nominal, m), first)
+    assert store.ACTIVITY.loaded - loaded == len(CALIBRATE_PROGRAMS)
+    assert not list(fresh_store.glob("*.tmp"))  # atomic writes leave no temporary files
+
+
+@store.stored_jit(static_argnames=("power",))
+def _toy(x, y=None, *, power):
+    return {"sum": jnp.sum(x**power) + (0.0 if y is None else y), "x": x}
+
+
+def test_a_stored_program_is_its_jit_inside_transformations_and_keys_its_statics(fresh_store):
+    x = jnp.arange(4.0)
+    out = _toy(x, power=2)
+    assert float(out["sum"]) == 14.0 and np.array_equal(out["x"], x)
+    assert float(_toy(x, 1.0, power=3)["sum"]) == 37.0  # another static, an optional array
+    assert len(list(fresh_store.glob("*.program"))) == 2
+    batched = jax.vmap(lambda v: _toy(v, power=2)["sum"])(jnp.stack([x, 2 * x]))
+    np.testing.assert_array_equal(batched, [14.0, 56.0])
+    np.testing.assert_array_equal(jax.grad(lambda v: _toy(v, power=2)["sum"])(x), 2 * x)
+    assert len(list(fresh_store.glob("*.program"))) == 2  # tracers: the plain jit
