@@ -51,6 +51,7 @@ def entry_points(data: Path) -> dict[str, list[str]]:
                                                "--configurations", "18", "--trials", "64",
                                                "--output-dir", "study"],  # fmt: skip
         "README Python quick-start": ["python", f"{data}/quick.py"],
+        "import stewart_jax": ["python", f"{data}/import.py"],  # what "beyond import" is
     }
 
 
@@ -66,6 +67,7 @@ def prepare(data: Path, python: str) -> None:
                     "--targets", str(data / "one.json"), "--tracker-noise", "1e-5", "--seed", "3"],
                    env=env, check=True, capture_output=True)  # fmt: skip
     (data / "quick.py").write_text(readme_quickstart())
+    (data / "import.py").write_text("import stewart_jax\n")
 
 
 def _probe(python: str, args: list[str], env: dict, cwd: Path) -> dict:
@@ -174,6 +176,30 @@ def _line(row: dict) -> str:
     return text
 
 
+def _beyond_import(rows: list[dict]) -> list[str]:
+    """Issue 36's rows: each entry point's warm and cold wall beyond `import stewart_jax`
+    (its own warm run under each interpreter), ours against the pinned commit's."""
+    imp = next((r for r in rows if r["row"].endswith(": import stewart_jax")
+                and "baseline_profile" in r), None)  # fmt: skip
+    if imp is None:
+        return []
+    ours0 = imp["profile"]["warm"]["process_wall_s"]
+    theirs0 = imp["baseline_profile"]["warm"]["process_wall_s"]
+    lines = ["", f"Beyond the import (`import stewart_jax`: {ours0:.2f} s here, "
+             f"{theirs0:.2f} s pinned, warm):", "",
+             "| entry point | warm beyond import | pinned | ratio | cold beyond import | "
+             "pinned | ratio |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        p, b = r.get("profile"), r.get("baseline_profile")
+        if not (p and b and p["warm"] and b["warm"]) or r is imp:
+            continue
+        w, wb = p["warm"]["process_wall_s"] - ours0, b["warm"]["process_wall_s"] - theirs0
+        c, cb = p["cold"]["process_wall_s"] - ours0, b["cold"]["process_wall_s"] - theirs0
+        lines.append(f"| {r['row'].removeprefix('compile profile: ')} | {w:.2f} s | "
+                     f"{wb:.2f} s | {w / wb:.2f}x | {c:.2f} s | {cb:.2f} s | {c / cb:.2f}x |")
+    return lines
+
+
 def table(rows: list[dict]) -> str:
     """Markdown table of the compile-profile rows."""
     head = ("| entry point | cold wall | backend compile | tracing + lowering | programs | "
@@ -195,6 +221,7 @@ def table(rows: list[dict]) -> str:
             f"{p['programs']} | {hlo} | {warm} | "
             f"{pin} | {ratio} |"
         )
+    lines += _beyond_import(rows)
     lines += ["", "| row | stewart_jax | pinned commit | ratio |", "|---|---|---|---|"]
     for r in (r for r in rows if "profile" not in r):
         pinned = r["baselines"].get("pinned commit")

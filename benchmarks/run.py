@@ -86,7 +86,8 @@ def main(argv=None):
                         help="with --compile: the interpreter of a venv with the pinned commit "
                         "installed; every row is measured under it too, in the same run")
     parser.add_argument("--only", nargs="+", metavar="NAME",
-                        help="with --compile: only the entry points whose name contains NAME")
+                        help="with --compile: only the entry points whose name contains NAME, "
+                        "merged into the last profile's rows (no ratio rows)")
     parser.add_argument("--soak", action="store_true",
                         help="the long-session row (benchmarks/soak.py) under both XLA:CPU "
                         "scheduler settings; writes soak_results.json")
@@ -127,17 +128,27 @@ def main(argv=None):
                     if not r["row"].startswith(("README test", "fast tier"))]
             rows += suite_rows(args.baseline)
             meta = saved["meta"] | {"suite": run_meta(args.quick) | {"baseline": args.baseline}}
+        elif args.only:  # these entry points again, merged into the last profile's rows
+            saved = json.loads((HERE / "compile_results.json").read_text())
+            new = compile_rows(args.baseline, args.only)
+            names = {r["row"] for r in new}
+            rows = [r for r in saved["rows"] if r["row"] not in names] + new
+            meta = saved["meta"] | {"only": run_meta(args.quick) | {
+                "baseline": args.baseline, "entry_points": sorted(names)}}  # fmt: skip
         else:
             rows = compile_rows(args.baseline, args.only)
             rows += ratio_rows(args.baseline)
             meta = run_meta(args.quick) | {"baseline": args.baseline}
         (HERE / "compile_results.json").write_text(
             json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
-        suite = meta.get("suite")
+        suite, only = meta.get("suite"), meta.get("only")
         text = (f"Measured {meta['date']} at {meta['commit']} on {meta['cores']} "
                 f"{meta['machine']} cores, jax {meta['jax']}; the pinned commit in the same "
                 "run" + (f" (the test-suite rows {suite['date']} at {suite['commit']}, the "
-                         "pinned suite in their run)" if suite else "") + ".\n\n"
+                         "pinned suite in their run)" if suite else "")
+                + (f" (the entry points {', '.join(only['entry_points'])} again "
+                   f"{only['date']} at {only['commit']}, the pinned commit in their run)"
+                   if only else "") + ".\n\n"
                 + table(rows))  # fmt: skip
         (HERE / "compile_results.md").write_text(text)
         print(text)
