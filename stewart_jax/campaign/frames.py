@@ -27,7 +27,7 @@ import dataclasses
 import numpy as np
 
 from ..model.geometry import Geometry, plate_rms_radius
-from ..model.kinematics import forward_kinematics
+from ..model.kinematics import forward_kinematics_once
 from ..model.rotations import rotation_angle
 from .measurement import DistanceMeasurements, PointMeasurements
 from .tracker import apply_transform, fit_poses, invert_transform, target_points
@@ -72,7 +72,7 @@ def initial_world_to_base(nominal: Geometry, measurements, targets=None) -> Tran
     """{W} -> {B} from the rigid fit of the nominal's predictions (FK at the rows' readings,
     from the home pose) to the measured poses or points (rows the nominal cannot reach are
     left out)."""
-    fk = forward_kinematics(nominal, np.asarray(measurements.commands, np.float64))
+    fk = forward_kinematics_once(nominal, np.asarray(measurements.commands, np.float64))
     ok = np.array(fk.valid, bool)
     if isinstance(measurements, PointMeasurements):
         measured = np.asarray(measurements.points, np.float64)

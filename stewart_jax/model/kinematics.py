@@ -19,7 +19,9 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..numerics.batching import vmap_leading
+from ..numerics.cache import ONE_SHOT
 from ..numerics.linalg import cholesky_solve_unrolled
+from ..numerics.store import stored_jit
 from .geometry import Geometry, actual_lengths, as_float64, readings_of
 from .rotations import matrix_to_quaternion, skew, so3_exp
 
@@ -475,6 +477,15 @@ def forward_kinematics(
         return _pooled_forward_kinematics(geometry, lengths, rotation0, translation0, mode,
                                           max_iterations, tolerance_m, FK_POOL)  # fmt: skip
     return vmap_leading(solve, (1, 2, 1))(geometry, lengths, rotation0, translation0)
+
+
+# `forward_kinematics` as a top-level program of its own, called outside any other (a
+# calibration's initial frame, the output-error fit's FK of every row): through the
+# exported-program store, compiled for a few runs (`cache.ONE_SHOT`)
+forward_kinematics_once = stored_jit(
+    forward_kinematics, static_argnames=("mode", "max_iterations", "tolerance_m"),
+    compiler_options=ONE_SHOT,
+)  # fmt: skip
 
 
 # --- differentiable forward kinematics ----------------------------------------------------

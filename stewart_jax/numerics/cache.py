@@ -138,6 +138,7 @@ class CompilationWatch:
             "programs_exported": s.exported - s0.exported,
             "programs_exported_s": s.exported_s - s0.exported_s,
             "store_fallbacks": s.fallbacks - s0.fallbacks,
+            "programs_not_storable": s.unstorable - s0.unstorable,
             "executables_from_cache": c.loaded - c0.loaded,
             "executables_from_cache_s": c.loaded_s - c0.loaded_s,
             "compiled": c.compiled - c0.compiled,
@@ -161,8 +162,10 @@ def describe_compilation(s: dict) -> str:
     where = s["cache_directory"] or "off"
     return (f"compilation: {s['programs_from_store']} programs from the store "
             f"({s['programs_from_store_s']:.2f} s), {s['programs_exported']} exported "
-            f"({s['programs_exported_s']:.2f} s), {s['executables_from_cache']} executables "
-            f"from the cache ({s['executables_from_cache_s']:.2f} s), {s['compiled']} compiled "
+            f"({s['programs_exported_s']:.2f} s), {s['store_fallbacks']} entries not usable, "
+            f"{s['programs_not_storable']} not exportable, "
+            f"{s['executables_from_cache']} executables from the cache "
+            f"({s['executables_from_cache_s']:.2f} s), {s['compiled']} compiled "
             f"({s['compiled_s']:.2f} s), {s['traced']} functions traced "
             f"({s['traced_s']:.2f} s), lowering {s['lowered_s']:.2f} s; cache {where}")  # fmt: skip
 

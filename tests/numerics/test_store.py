@@ -80,6 +80,21 @@ def test_a_later_process_calls_the_stored_programs_without_tracing_them(campaign
     _same(warm, first)
 
 
+def test_the_output_error_programs_are_stored(campaign, fresh_store):
+    """The output-error fit's programs (its start, the solve) are exported, none is left
+    to plain jit, and a later process traces none of them."""
+    nominal, m = campaign
+    unstorable = store.ACTIVITY.unstorable
+    first = sj.calibrate(nominal, m, method="output-error")
+    assert store.ACTIVITY.unstorable == unstorable
+    names = {p.name.split("-")[0] for p in fresh_store.glob("*.program")}
+    assert {"solve", "fit_kernel"} <= names, names
+    _as_fresh_process()
+    again = sj.calibrate(nominal, m, method="output-error")
+    assert not {"solve", "_fit_kernel", "forward_kinematics"} & set(TRACED), TRACED
+    np.testing.assert_array_equal(np.asarray(again.x), np.asarray(first.x))
+
+
 @pytest.mark.slow
 def test_results_are_identical_with_the_store_off(campaign, fresh_store, monkeypatch):
     nominal, m = campaign

@@ -12,7 +12,7 @@ from jax import Array
 
 from ...campaign.tracker import target_layout_problem
 from ...model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters
-from ...model.kinematics import ANY_MODE, forward_kinematics, implicit_forward_kinematics
+from ...model.kinematics import ANY_MODE, forward_kinematics_once, implicit_forward_kinematics
 from ...numerics.cache import ONE_SHOT
 from ...numerics.lm import levenberg_marquardt, robust_weights
 from ...numerics.store import stored_jit
@@ -253,4 +253,4 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
 
 
 _errors_and_jacobian = stored_jit(errors_and_jacobian)
-_fk = stored_jit(forward_kinematics, compiler_options=ONE_SHOT)
+_fk = forward_kinematics_once
