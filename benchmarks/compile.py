@@ -96,8 +96,10 @@ def _hlo_sizes(dump: Path) -> dict[str, int]:
 COLD_ONLY = ("design --configurations 18",)
 
 
-def profile(python: str, args: list[str], workdir: Path, cold_only: bool = False) -> dict:
-    """The three runs of one entry point under `python` (the first only, `cold_only`)."""
+def profile(python: str, args: list[str], workdir: Path, cold_only: bool = False,
+            warm_repeats: int = 1) -> dict:
+    """The runs of one entry point under `python`: cold (cache off), the run that fills the
+    cache, and the warm run (the fastest of `warm_repeats`); the first only, `cold_only`."""
     base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "STEWART_JAX_NO_CACHE")}
     cache, dump = workdir / "cache", workdir / "dump"
     for d in (cache, dump):
@@ -113,8 +115,11 @@ def profile(python: str, args: list[str], workdir: Path, cold_only: bool = False
                                      "--xla_dump_hlo_as_text"), workdir)  # fmt: skip
     sizes = _hlo_sizes(dump)
     _clean(workdir)
-    warm = _probe(python, args, env, workdir)
-    _clean(workdir)
+    warms = []
+    for _ in range(warm_repeats):
+        warms.append(_probe(python, args, env, workdir))
+        _clean(workdir)
+    warm = min(warms, key=lambda w: w["process_wall_s"])
     top = sorted(sizes.items(), key=lambda kv: -kv[1])[:3]
     return {
         "cold": cold,
@@ -144,17 +149,21 @@ def compile_rows(baseline: str | None = None, only: list[str] | None = None) -> 
         data.mkdir()
         work.mkdir()
         prepare(data, sys.executable)
+        run_id = time.strftime("%Y-%m-%dT%H:%M:%S")  # the rows measured together
         for name, args in entry_points(data).items():
             if only and not any(o in name for o in only):
                 continue
             cold_only = name in COLD_ONLY
-            ours = profile(sys.executable, args, work, cold_only)
+            # the short ones: the fastest of a few warm runs (a second's noise matters)
+            repeats = 3 if name.startswith(("calibrate", "import")) else 1
+            ours = profile(sys.executable, args, work, cold_only, repeats)
             row = {"row": f"compile profile: {name}", "profile": ours,
                    "project_s": ours["cold"]["process_wall_s"],
                    "project_per_s": 1 / ours["cold"]["process_wall_s"], "compile_s":
-                   ours["cold"]["backend_compile_s"], "baselines": {}}  # fmt: skip
+                   ours["cold"]["backend_compile_s"], "baselines": {},
+                   "run_id": run_id}  # fmt: skip
             if baseline:
-                theirs = profile(baseline, args, work, cold_only)
+                theirs = profile(baseline, args, work, cold_only, repeats)
                 row["baseline_profile"] = theirs
                 row["baselines"]["pinned commit, cold"] = theirs["cold"]["process_wall_s"]
             rows.append(row)
@@ -178,7 +187,8 @@ def _line(row: dict) -> str:
 
 def _beyond_import(rows: list[dict]) -> list[str]:
     """Issue 36's rows: each entry point's warm and cold wall beyond `import stewart_jax`
-    (its own warm run under each interpreter), ours against the pinned commit's."""
+    (its own fastest warm run under each interpreter), ours against the pinned commit's,
+    for the entry points measured in the same run as the import."""
     imp = next((r for r in rows if r["row"].endswith(": import stewart_jax")
                 and "baseline_profile" in r), None)  # fmt: skip
     if imp is None:
@@ -192,6 +202,8 @@ def _beyond_import(rows: list[dict]) -> list[str]:
     for r in rows:
         p, b = r.get("profile"), r.get("baseline_profile")
         if not (p and b and p["warm"] and b["warm"]) or r is imp:
+            continue
+        if r.get("run_id") != imp.get("run_id"):
             continue
         w, wb = p["warm"]["process_wall_s"] - ours0, b["warm"]["process_wall_s"] - theirs0
         c, cb = p["cold"]["process_wall_s"] - ours0, b["cold"]["process_wall_s"] - theirs0
