@@ -40,10 +40,25 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
         where.mkdir(parents=True, exist_ok=True)
     except OSError:  # an unwritable home: run without the cache
         return None
+    _adopt_unbounded_entries(where)
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     return where
+
+
+def _adopt_unbounded_entries(where: Path) -> None:
+    """Give each entry an unbounded cache wrote (stewart_jax before 0.8, or JAX without a
+    size) the last-access time a bounded one keeps beside it (`KEY-atime`, 8 bytes of
+    nanoseconds, little-endian; its file's modification time): JAX's eviction reads it
+    for every entry and, missing one, writes nothing more (a warning each compile)."""
+    try:
+        for entry in where.glob("*-cache"):
+            atime = entry.with_name(entry.name.removesuffix("-cache") + "-atime")
+            if not atime.exists():
+                atime.write_bytes(entry.stat().st_mtime_ns.to_bytes(8, "little"))
+    except OSError:  # unreadable or read-only: JAX then warns and compiles as usual
+        pass
 
 
 # Compiler options of the programs a command compiles once and runs a few times on small

@@ -351,7 +351,12 @@ def test_use_compilation_cache(tmp_path, monkeypatch):
     before = (jax.config.jax_compilation_cache_dir,
               jax.config.jax_persistent_cache_min_compile_time_secs)  # fmt: skip
     try:
+        (tmp_path / "c").mkdir()
+        (tmp_path / "c" / "jit_f-0123-cache").write_bytes(b"an entry of an unbounded cache")
         assert sj.use_compilation_cache(tmp_path / "c") == tmp_path / "c"
+        # adopted by the bounded cache: its last-access time beside it (JAX's eviction
+        # reads one for every entry and writes nothing while one is missing)
+        assert len((tmp_path / "c" / "jit_f-0123-atime").read_bytes()) == 8
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
         assert jax.config.jax_compilation_cache_max_size == CACHE_MAX_BYTES  # bounded, locked
         assert (tmp_path / "c").is_dir()
