@@ -331,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
-    watch = CompilationWatch.start(use_compilation_cache())
+    watch = CompilationWatch(use_compilation_cache())
     try:
         code = args.run(args)
     except InputError as e:

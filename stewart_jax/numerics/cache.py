@@ -15,6 +15,8 @@ from . import store
 # second process (a study's workers, the test suite's) can read an executable half
 # written. The least recently used entries go first when the bound is reached.
 CACHE_MAX_BYTES = 2 << 30
+# JAX's file names in the cache directory: an entry `KEY-cache`, its last access `KEY-atime`
+_ENTRY, _ATIME = "-cache", "-atime"
 
 
 def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
@@ -32,7 +34,7 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
         - Shape: No shape.
         - Paper: No equation (a runtime setting).
     """
-    if os.environ.get("STEWART_JAX_NO_CACHE", "") not in ("", "0"):
+    if store.cache_off():
         return None
     default = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "stewart_jax"
     where = Path(path if path is not None else os.environ.get("STEWART_JAX_CACHE_DIR", default))
@@ -53,8 +55,8 @@ def _adopt_unbounded_entries(where: Path) -> None:
     nanoseconds, little-endian; its file's modification time): JAX's eviction reads it
     for every entry and, missing one, writes nothing more (a warning each compile)."""
     try:
-        for entry in where.glob("*-cache"):
-            atime = entry.with_name(entry.name.removesuffix("-cache") + "-atime")
+        for entry in where.glob(f"*{_ENTRY}"):
+            atime = entry.with_name(entry.name.removesuffix(_ENTRY) + _ATIME)
             if not atime.exists():
                 atime.write_bytes(entry.stat().st_mtime_ns.to_bytes(8, "little"))
     except OSError:  # unreadable or read-only: JAX then warns and compiles as usual
@@ -110,15 +112,23 @@ def _on_event(event, **_):
 
 
 def _entries(directory: Path | None) -> set[str]:
+    if directory is None:
+        return set()
     try:
-        return {p.name for p in directory.iterdir() if p.name.endswith("-cache")}
-    except (OSError, AttributeError):
+        return {p.name for p in directory.glob(f"*{_ENTRY}")}
+    except OSError:
         return set()
 
 
+def _since(now, then) -> dict:
+    """Each field of the counters `now` less its value in the snapshot `then`."""
+    return {f.name: getattr(now, f.name) - getattr(then, f.name)
+            for f in dataclasses.fields(now) if f.name != "hit_pending"}  # fmt: skip
+
+
 class CompilationWatch:
-    """What tracing, the exported-program store and the compilation cache did between
-    `start()` and `summary()`: programs loaded from the store, executables loaded from the
+    """What tracing, the exported-program store and the compilation cache did between the
+    watch's creation and `summary()`: programs loaded from the store, executables loaded from the
     cache, programs compiled, functions traced, and the seconds each took.
 
     A cache that is on but loads nothing, while entries for the programs it missed were
@@ -132,44 +142,40 @@ class CompilationWatch:
             jax.monitoring.register_event_duration_secs_listener(_on_duration)
             jax.monitoring.register_event_listener(_on_event)
             _LISTENING.append(True)
-        self.directory, self._store = directory, store.ACTIVITY
+        self.directory = directory
         self._counts0 = dataclasses.replace(_COUNTS)
         self._store0 = dataclasses.replace(store.ACTIVITY)
         self._entries0 = _entries(directory)
         self._t0 = time.perf_counter()
 
-    @classmethod
-    def start(cls, directory: Path | None) -> "CompilationWatch":
-        return cls(directory)
-
     def summary(self) -> dict:
-        """Counts and seconds since `start()` (a JSON-ready dict)."""
-        c, c0, s, s0 = _COUNTS, self._counts0, self._store, self._store0
+        """Counts and seconds since the watch began (a JSON-ready dict)."""
+        c, s = _since(_COUNTS, self._counts0), _since(store.ACTIVITY, self._store0)
         written = len(_entries(self.directory) - self._entries0)
         return {
             "cache_directory": None if self.directory is None else str(self.directory),
-            "programs_from_store": s.loaded - s0.loaded,
-            "programs_from_store_s": s.loaded_s - s0.loaded_s,
-            "programs_exported": s.exported - s0.exported,
-            "programs_exported_s": s.exported_s - s0.exported_s,
-            "store_fallbacks": s.fallbacks - s0.fallbacks,
-            "programs_not_storable": s.unstorable - s0.unstorable,
-            "executables_from_cache": c.loaded - c0.loaded,
-            "executables_from_cache_s": c.loaded_s - c0.loaded_s,
-            "compiled": c.compiled - c0.compiled,
-            "compiled_s": c.compiled_s - c0.compiled_s,
-            "traced": c.traced - c0.traced,
-            "traced_s": c.traced_s - c0.traced_s,
-            "lowered_s": c.lowered_s - c0.lowered_s,
+            "programs_from_store": s["loaded"],
+            "programs_from_store_s": s["loaded_s"],
+            "programs_exported": s["exported"],
+            "programs_exported_s": s["exported_s"],
+            "store_fallbacks": s["fallbacks"],
+            "programs_not_storable": s["unstorable"],
+            "executables_from_cache": c["loaded"],
+            "executables_from_cache_s": c["loaded_s"],
+            "compiled": c["compiled"],
+            "compiled_s": c["compiled_s"],
+            "traced": c["traced"],
+            "traced_s": c["traced_s"],
+            "lowered_s": c["lowered_s"],
             "cache_entries_written": written,
-            "cache_rejected": max(0, (c.misses - c0.misses) - written)
-            if self.directory is not None else 0,
+            "cache_rejected": max(0, c["misses"] - written) if self.directory is not None else 0,
             "wall_s": time.perf_counter() - self._t0,
         }
 
-    def never_hits(self, summary: dict | None = None) -> bool:
-        s = summary or self.summary()
-        return s["cache_rejected"] > 0 and s["executables_from_cache"] == 0
+    @staticmethod
+    def never_hits(summary: dict) -> bool:
+        """Whether a summary shows a cache that rejected entries and loaded none."""
+        return summary["cache_rejected"] > 0 and summary["executables_from_cache"] == 0
 
 
 def describe_compilation(s: dict) -> str:
@@ -191,7 +197,7 @@ NEVER_HITS_MARKER = "stewart_jax_never_hits_reported"
 def report_never_hits_once(watch: CompilationWatch, summary: dict) -> str | None:
     """The note on a cache that is on but loads nothing, the first time a cache directory
     shows it (None otherwise, or once said)."""
-    if watch.directory is None or not watch.never_hits(summary):
+    if watch.directory is None or not CompilationWatch.never_hits(summary):
         return None
     marker = watch.directory / NEVER_HITS_MARKER
     if marker.exists():

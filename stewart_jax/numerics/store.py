@@ -76,9 +76,14 @@ def source_hash() -> str:
     return h.hexdigest()
 
 
+def cache_off() -> bool:
+    """`STEWART_JAX_NO_CACHE` set (not empty or 0): no compilation cache, no store."""
+    return os.environ.get("STEWART_JAX_NO_CACHE", "") not in ("", "0")
+
+
 def store_directory() -> Path | None:
     """`<compilation cache>/programs`, or None when the compilation cache is off."""
-    if os.environ.get("STEWART_JAX_NO_CACHE", "") not in ("", "0"):
+    if cache_off():
         return None
     cache = jax.config.jax_compilation_cache_dir
     return Path(cache) / "programs" if cache else None
