@@ -112,15 +112,24 @@ class StoredProgram:
 
     def __init__(self, fun, static_argnames=(), compiler_options=None, name=None):
         self.fun = fun
-        self.static_argnames = tuple(static_argnames)
+        # a partial's bound keywords are static arguments (keyed by their repr); its bound
+        # positional arguments would be in no key, so there must be none
+        bound = fun.keywords if isinstance(fun, functools.partial) else {}
+        if isinstance(fun, functools.partial) and fun.args:
+            raise TypeError("stored_jit of a partial takes bound keywords only")
+        self.static_argnames = tuple(static_argnames) + tuple(bound)
         self.compiler_options = compiler_options
-        self.name = name or f"{fun.__module__}.{fun.__qualname__}"
+        inner = fun.func if isinstance(fun, functools.partial) else fun
+        if getattr(inner, "__closure__", None):  # what it captured would be in no key
+            raise TypeError(f"stored_jit of a closure ({inner.__qualname__}): pass what it "
+                            "captures as (static) arguments or a partial's keywords")  # fmt: skip
+        self.name = name or f"{inner.__module__}.{inner.__qualname__}"
         self.jitted = jax.jit(fun, static_argnames=self.static_argnames,
                               compiler_options=compiler_options)  # fmt: skip
         self._memory = collections.OrderedDict()  # key -> (call, out_tree) or None
         self._signature = inspect.signature(fun)
         PROGRAMS.add(self)
-        functools.update_wrapper(self, fun)
+        functools.update_wrapper(self, inner)
 
     def __getattr__(self, attr):  # lower, trace, eval_shape, clear_cache: the jit's own
         return getattr(self.jitted, attr)
@@ -194,7 +203,7 @@ class StoredProgram:
             box.append(out_tree)
             return out_leaves
 
-        flat.__name__ = flat.__qualname__ = self.fun.__name__  # as the plain jit's tracing
+        flat.__name__ = flat.__qualname__ = self.__wrapped__.__name__  # as the plain jit's
         try:
             exported = jax.export.export(jax.jit(flat))(*map(_spec, leaves))
             data = exported.serialize()

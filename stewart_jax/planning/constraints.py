@@ -15,6 +15,7 @@ from ..model.geometry import Geometry, as_float64, perturb_geometry
 from ..model.kinematics import WorkingMode, fk_jacobian, forward_kinematics, home_pose
 from ..model.rotations import so3_exp
 from ..numerics.linalg import spd_solve, symmetric_eigh_jacobi
+from ..numerics.store import stored_jit
 
 # --- constraints ----------------------------------------------------------------------------
 
@@ -302,13 +303,13 @@ FEASIBILITY_CHUNK = 4096  # rows per FK call when sampling: one shape for every 
 LIMITS_CHUNK = 512  # rows per slack call: one shape (its derivatives take long to compile)
 
 
-@functools.partial(jax.jit, static_argnames=("constraints",))
+@stored_jit(static_argnames=("constraints",))
 def _reached_everywhere(geometry, commands, constraints):
     """`feasible`'s cheap part, `_reach` (its validity dropped: `reached` implies it)."""
     return _reach(as_float64(geometry), commands, constraints)[:3]
 
 
-@functools.partial(jax.jit, static_argnames=("constraints",))
+@stored_jit(static_argnames=("constraints",))
 def _within_limits(geometry, commands, rotation, translation, constraints):
     """`feasible`'s costly part, `_limits` (with the rows' margin losses), for rows that
     passed `_reached_everywhere`."""

@@ -3,7 +3,6 @@ the information of a plan (the identification's Jacobian), and the observability
 predicted-error objectives (`objective_values`)."""
 
 import dataclasses
-import functools
 import math
 
 import jax
@@ -16,6 +15,7 @@ from ..calibration.per_leg import leg_jacobian
 from ..model.geometry import Geometry, as_float64, leg_parameters
 from ..model.kinematics import implicit_forward_kinematics, inverse_kinematics
 from ..numerics.cache import ONE_SHOT
+from ..numerics.store import stored_jit
 
 OBJECTIVES = ("d-opt", "o3", "o4", "a-opt", "pose")
 DESIGN_METHODS = ("per-leg", "joint")
@@ -117,7 +117,7 @@ def _information(nominal, rotation, translation, method, noise, mask):
     return jnp.einsum("lni,lnj->lij", jac, jac), cov
 
 
-@functools.partial(jax.jit, compiler_options=ONE_SHOT)  # once a design
+@stored_jit(compiler_options=ONE_SHOT)  # once a design
 def verification_sensitivity(nominal: Geometry, poses: tuple[Array, Array]) -> Array:
     """`(k, 3, 6, 7)` sensitivity of the plate position at `k` verification poses to each
     leg's `[b_i, p_i, Δl_i]`, by the implicit FK derivative at the nominal (constant during

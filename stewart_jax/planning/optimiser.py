@@ -39,6 +39,7 @@ from tqdm import tqdm
 from ..model.geometry import Geometry, as_float64
 from ..model.kinematics import forward_kinematics, implicit_forward_kinematics
 from ..numerics.cache import ONE_SHOT
+from ..numerics.store import stored_jit
 from .constraints import (
     DesignConstraints,
     _checked_rows,
@@ -268,7 +269,7 @@ def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, m
     return commands, opt_state, trace, moved
 
 
-@functools.partial(jax.jit, static_argnames=("method", "constraints", "chunk"))
+@stored_jit(static_argnames=("method", "constraints", "chunk"))
 def _run_restarts(commands, opt_state, loss, nominal, noise, sensitivity, layout, mask,
                   objective, learning_rate, total_steps, steps, method, constraints,
                   chunk):  # fmt: skip
@@ -422,7 +423,7 @@ def design(
     )
 
 
-@functools.partial(jax.jit, static_argnames=("method",), compiler_options=ONE_SHOT)
+@stored_jit(static_argnames=("method",), compiler_options=ONE_SHOT)
 def _values_jit(commands, nominal, fixed_leg, mask, method, noise, sensitivity):
     return objective_values(nominal, commands, fixed_leg, method, noise, sensitivity, mask)
 

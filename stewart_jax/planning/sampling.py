@@ -2,7 +2,6 @@
 restarts (`random_plans`, `random_plan`, `verification_poses`)."""
 
 
-import functools
 import math
 
 import jax
@@ -13,6 +12,7 @@ from jax import Array
 from ..model.geometry import Geometry, as_float64
 from ..model.kinematics import forward_kinematics
 from ..numerics.cache import ONE_SHOT
+from ..numerics.store import stored_jit
 from .constraints import DesignConstraints, _feasible_rows
 from .objectives import Plan, plan_layout
 
@@ -132,7 +132,7 @@ def verification_poses(
     return _poses(as_float64(nominal), jnp.asarray(plan.commands[:count]))
 
 
-@functools.partial(jax.jit, compiler_options=ONE_SHOT)  # once a design
+@stored_jit(compiler_options=ONE_SHOT)  # once a design
 def _poses(nominal, commands):
     fk = forward_kinematics(nominal, commands)
     return fk.rotation, fk.translation

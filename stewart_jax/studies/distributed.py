@@ -36,6 +36,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, PartitionSpec
 
 from ..campaign.io.writing import atomic_write_bytes, atomic_write_text
+from ..numerics.store import stored_jit
 
 # A spawned process finds its coordinator, count and rank here (see `launch_local`), and
 # the file it reports its start's stages to.
@@ -380,20 +381,25 @@ class BlockStore:
 def block_function(fn: Callable, devices: int) -> Callable:
     """`fn(keys (block, 2), *args) -> pytree (block, ...)` jitted for `devices` local
     devices at once: keys `(devices block, 2)`, each device computing its own block
-    (`over_devices`); plain `jit` on one device."""
+    (`over_devices`). On one device, or CPU devices in turn, it is a stored program
+    (`stored_jit`: a later process loads it instead of tracing it), so `fn` is a
+    module-level function or a partial of one with keywords; sharded over several
+    accelerators it is traced (the shardings are not in the store's key)."""
     if devices == 1:
-        return jax.jit(fn)
-    return over_devices(fn, Mesh(np.array(jax.local_devices()[:devices]), ("blocks",)))
+        return stored_jit(fn)
+    return over_devices(fn, Mesh(np.array(jax.local_devices()[:devices]), ("blocks",)),
+                        stored=True)  # fmt: skip
 
 
-def over_devices(fn: Callable, mesh: Mesh) -> Callable:
+def over_devices(fn: Callable, mesh: Mesh, stored: bool = False) -> Callable:
     """`fn(keys, *args)` jitted over the devices of `mesh` (one axis): the leading axis of
     `keys` and of every output split over them, the other arguments replicated, no
     communication (`shard_map`). When every device is a CPU device of this process, they
-    compute their slices one after another instead (`one_device_at_a_time`)."""
+    compute their slices one after another instead (`one_device_at_a_time`), each slice
+    through the store when `stored` (`block_function`)."""
     here = jax.process_index()
     if all(d.platform == "cpu" and d.process_index == here for d in mesh.devices.flat):
-        return one_device_at_a_time(jax.jit(fn), mesh.devices.size)
+        return one_device_at_a_time((stored_jit if stored else jax.jit)(fn), mesh.devices.size)
     axis = PartitionSpec(mesh.axis_names[0])
 
     def sharded(keys, *args):

@@ -30,6 +30,7 @@ from ..campaign.measurement import PAPER_FIXED_LENGTH_M, PAPER_SPAN_M, noise_hal
 from ..campaign.simulation import SLOTS, campaign_items, sample_reachable, scaled_pose_noise
 from ..model.geometry import Geometry, as_float64, leg_parameters, perturb_geometry
 from ..model.kinematics import WorkingMode
+from ..numerics.store import stored_jit
 from .distributed import over_devices
 
 
@@ -154,7 +155,7 @@ def verification_errors(ver, identified: Geometry, nominal: Geometry, mode: Work
     return jax.tree.map(lambda a: a[:, :-1], err), jax.tree.map(lambda a: a[:, -1], err)
 
 
-@functools.partial(jax.jit, static_argnames=("settings", "record_history"))
+@stored_jit(static_argnames=("settings", "record_history"))
 def _run_trials(keys, nominal, truths, ms, noises, settings, record_history):
     n, cap = keys.shape[0], settings.capacity
     split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)

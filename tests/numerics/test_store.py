@@ -3,6 +3,7 @@ programs without tracing them, anything that does not match is traced again, and
 results are the same with the store on, off and after a fallback."""
 
 import collections
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -154,3 +155,60 @@ def test_a_stored_program_is_its_jit_inside_transformations_and_keys_its_statics
     np.testing.assert_array_equal(batched, [14.0, 56.0])
     np.testing.assert_array_equal(jax.grad(lambda v: _toy(v, power=2)["sum"])(x), 2 * x)
     assert len(list(fresh_store.glob("*.program"))) == 2  # tracers: the plain jit
+
+
+def _toy_partial_target(x, *, power):
+    return jnp.sum(x**power)
+
+
+def test_a_partial_is_keyed_by_its_keywords_and_a_closure_is_refused(fresh_store):
+    """A partial's bound keywords are static arguments (two powers: two entries, each
+    loaded by a later process without tracing); a closure (what it captures would be in
+    no key) is refused."""
+    x = jnp.arange(4.0)
+    square = store.stored_jit(functools.partial(_toy_partial_target, power=2))
+    cube = store.stored_jit(functools.partial(_toy_partial_target, power=3))
+    assert (float(square(x)), float(cube(x))) == (14.0, 36.0)
+    assert len(list(fresh_store.glob("toy_partial_target-*.program"))) == 2
+    _as_fresh_process()
+    loaded = store.ACTIVITY.loaded
+    assert (float(square(x)), float(cube(x))) == (14.0, 36.0)
+    assert store.ACTIVITY.loaded - loaded == 2
+    assert "_toy_partial_target" not in TRACED
+    k = 2.0
+    with pytest.raises(TypeError, match="closure"):
+        store.stored_jit(lambda v: v * k)
+    with pytest.raises(TypeError, match="keywords only"):
+        store.stored_jit(functools.partial(_toy_partial_target, x))
+
+
+@pytest.mark.slow
+def test_a_study_trial_batch_is_stored(fresh_store):
+    """A platform study's trial batch (`block_function`: a partial of the trials function
+    with the study and its point groups) and the paper study's are loaded by a later
+    process without tracing, with the same numbers."""
+    from stewart_jax.studies import platform_trials as ps
+    from stewart_jax.studies.paper_trials import StudyPoint, run_trials
+
+    paper = sj.zhuang_roth_1993()
+    # the shapes of tests/studies (test_platform_study's free-pose case, test_studies' batch)
+    study = ps.CalibrationStudy(campaign="free", free_poses=30, leg_scale=True,
+                                scale_perturbation=1e-3)  # fmt: skip
+    points = [StudyPoint.of(8, "V"), StudyPoint.of(12, (4e-4, 4e-5))]
+    keys = ps.trial_keys(jax.random.PRNGKey(5), 0, 2)
+    paper_points = (StudyPoint.of(18, "none", "clean"), StudyPoint.of(18, (2e-5, 2e-6), "V/10"),
+                    StudyPoint.of(18, "V", "V"), StudyPoint.of(6, "none", "m6"))  # fmt: skip
+    paper_keys = jax.random.split(jax.random.PRNGKey(0), 8)
+
+    def run():
+        return (jax.tree.map(np.asarray, ps.calibration_trials(keys, paper, points, study)),
+                jax.tree.map(np.asarray, run_trials(paper_keys, paper, paper_points)))  # fmt: skip
+
+    first = run()
+    names = {p.name.split("-")[0] for p in fresh_store.glob("*.program")}
+    assert {"calibration_trials", "run_trials"} <= names, names
+    _as_fresh_process()
+    again = run()
+    assert not {"_calibration_trials", "_run_trials"} & set(TRACED), TRACED
+    for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(again), strict=True):
+        np.testing.assert_array_equal(a, b)

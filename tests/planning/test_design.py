@@ -185,10 +185,29 @@ def test_design_returns_a_feasible_plan_better_than_its_start(nominal, small_des
     np.testing.assert_allclose(np.exp(result.trace[-1, result.restart]), result.objective)
 
 
+# design's programs, stored (`stored_jit`): a later process loads them, tracing none
+DESIGN_PROGRAMS = {"_run_restarts", "_reached_everywhere", "_within_limits", "_values_jit",
+                   "_poses", "verification_sensitivity"}  # fmt: skip
+
+
 @pytest.mark.slow
-def test_design_is_deterministic_for_a_key(nominal, small_design):
+def test_design_is_deterministic_for_a_key_and_a_later_process_traces_none_of_it(
+    nominal, small_design
+):
+    """The same key, the same plan and trace, in a later "process" (the store's memory
+    and JAX's caches dropped: the suite's store on disk) that traces none of design's
+    programs."""
+    from stewart_jax.numerics import store
+
+    assert store.store_directory() is not None  # the suite's cache is on (conftest)
     result, kw = small_design
+    store.forget_loaded()
+    jax.clear_caches()
+    TRACED.clear()
+    loaded = store.ACTIVITY.loaded
     again = design(jax.random.PRNGKey(3), nominal, 8, **kw)
+    assert not DESIGN_PROGRAMS & TRACED, TRACED
+    assert store.ACTIVITY.loaded - loaded == len(DESIGN_PROGRAMS)
     np.testing.assert_array_equal(again.plan.commands, result.plan.commands)
     np.testing.assert_array_equal(again.trace, result.trace)
 
@@ -331,11 +350,14 @@ def test_a_padded_plan_scores_as_its_own_rows(nominal, method):
 
 
 COMPILED = [0]
+TRACED = set()  # the functions traced (by name)
 
 
-def _count_compile(event, seconds, **_):
+def _count_compile(event, seconds, fun_name=None, **_):
     if event == "/jax/core/compile/backend_compile_duration":
         COMPILED[0] += 1
+    if event == "/jax/core/compile/jaxpr_trace_duration":
+        TRACED.add(fun_name)
 
 
 jax.monitoring.register_event_duration_secs_listener(_count_compile)
