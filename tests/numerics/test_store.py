@@ -81,6 +81,7 @@ def test_a_later_process_calls_the_stored_programs_without_tracing_them(campaign
     _same(warm, first)
 
 
+@pytest.mark.slow
 def test_the_output_error_programs_are_stored(campaign, fresh_store):
     """The output-error fit's programs (its start, the solve) are exported, none is left
     to plain jit, and a later process traces none of them."""

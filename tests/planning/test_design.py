@@ -169,6 +169,7 @@ def test_two_pass_feasibility_answers_as_feasible(nominal):
     np.testing.assert_array_equal(ok, np.asarray(feasible(nominal, rows, c)))
 
 
+@pytest.mark.slow  # the optimiser's first design compiles ~40 programs (~3 min)
 def test_design_returns_a_feasible_plan_better_than_its_start(nominal, small_design):
     result, _ = small_design
     plan = result.plan
@@ -383,6 +384,7 @@ def test_designs_share_their_programs(nominal, small_design):
     assert np.asarray(feasible(nominal, other.plan.commands, CONSTRAINTS)).all()
 
 
+@pytest.mark.slow  # the optimiser's first design compiles ~40 programs (~3 min)
 def test_a_block_that_fails_the_exact_check_goes_back(nominal, small_design, monkeypatch):
     """The steps check candidates on the nominal only; each chunk's end checks every
     platform, and a group with a failing row returns to its last checked state (here: group
