@@ -163,7 +163,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ball-joint cone limit of the working mode, deg")
     p.add_argument("--max-tilt", type=float, default=45.0,
                    help="plate tilt limit of the working mode, deg")
-    p.add_argument("--output", required=True, help="commands CSV to write")
+    p.add_argument("--output", help="leg commands CSV to write (readings and struts)")
+    p.add_argument("--controller-geometry",
+                   help="the geometry JSON a controller's own kinematics hold (e.g. the "
+                   "factory nominal): with --output-poses, the poses to command it")  # fmt: skip
+    p.add_argument("--output-poses",
+                   help="corrected poses CSV to write (the poses file's columns and units): "
+                   "commanded through the controller's own model, they give the legs the "
+                   "calibrated machine needs for the desired poses")  # fmt: skip
     _overwrite_argument(p)
     p.set_defaults(run=cmd_compensate)
 

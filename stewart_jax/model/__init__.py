@@ -4,10 +4,13 @@
 - `rotations`: SO(3) helpers.
 - `kinematics`: inverse kinematics, forward kinematics (problem 1, Newton), the implicit FK
   for gradients, and accuracy compensation (problems 2 and 4).
-- `compensation`: the leg commands for desired poses on a machine, checked (`leg_commands`).
+- `compensation`: the leg commands for desired poses on a machine, checked (`leg_commands`),
+  and the poses to command a controller that keeps its own model (`corrected_poses`).
 """
 
+from .compensation import CorrectedPoses as CorrectedPoses
 from .compensation import LegCommands as LegCommands
+from .compensation import corrected_poses as corrected_poses
 from .compensation import leg_commands as leg_commands
 from .geometry import Geometry as Geometry
 from .geometry import perturb_geometry as perturb_geometry

@@ -128,3 +128,102 @@ def leg_commands(
         round_trip_converged=converged,
         ok=jnp.all(in_stroke, axis=-1) & in_mode & converged,
     )
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class CorrectedPoses:
+    """Result of `corrected_poses`, each field with the poses' batch shape `...`.
+
+    Attributes:
+        rotation: `(..., 3, 3)` the pose to command, R ({P} -> {B}); NaN where not `ok`.
+        translation: `(..., 3)` the pose to command, t in {B}, metres; NaN where not `ok`.
+        needed: `LegCommands` of the desired poses under the calibrated geometry: the
+            readings the machine needs, their stroke, mode and round-trip checks.
+        controller_readings: `(..., 6)` the controller's own inverse kinematics (its
+            geometry's readings) of the commanded pose, metres: equal to `needed.readings`.
+        residual_m: `(...,)` largest `|controller_readings - needed.readings|`, metres.
+        correction_m: `(...,)` distance between the desired and the commanded plate origin.
+        correction_rad: `(...,)` angle between the desired and the commanded rotation.
+        solved: `(...,)` the controller geometry's FK of the needed readings, continued from
+            the desired pose, converged in the working mode with `residual_m` at most 1e-9.
+        ok: `(...,)` `needed.ok` (stroke, mode, round trip) and `solved`.
+
+    Conventions:
+        - Frame: {B}, as the desired poses (R maps {P} to {B}).
+        - Units: Metres and radians.
+        - Shape: Poses `(..., 3, 3)`, `(..., 3)`; readings `(..., 6)`; the flags `(...,)`.
+        - Paper: Problem 4 (accuracy compensation) for a controller with its own model.
+    """
+
+    rotation: Array
+    translation: Array
+    needed: LegCommands
+    controller_readings: Array
+    residual_m: Array
+    correction_m: Array
+    correction_rad: Array
+    solved: Array
+    ok: Array
+
+
+@functools.partial(stored_jit, static_argnames=("mode",))
+def corrected_poses(
+    calibrated: Geometry,
+    controller: Geometry,
+    rotation: Array,
+    translation: Array,
+    stroke: tuple[float, float] | None = None,
+    *,
+    mode: WorkingMode = WorkingMode(),
+) -> CorrectedPoses:
+    """The poses to command a controller that keeps its own geometry (`controller`, e.g. the
+    factory nominal) so that the calibrated machine reaches the desired poses: for each
+    desired pose, the readings the calibrated geometry needs (`leg_commands`: offsets and
+    scales applied), then the controller geometry's forward kinematics of those readings,
+    continued from the desired pose. Through the controller's own inverse kinematics, the
+    commanded pose gives exactly the needed readings.
+
+    Args:
+        calibrated: the identified platform (`calibrate`'s result).
+        controller: the geometry the controller's kinematics hold.
+        rotation: `(..., 3, 3)` desired R, {P} -> {B}.
+        translation: `(..., 3)` desired t in {B}, metres.
+        stroke: optional `(min, max)` of the readings, metres.
+        mode: the working mode the desired pose, the round trip and the commanded pose
+            must be in.
+    Returns:
+        `CorrectedPoses`.
+
+    Conventions:
+        - Frame: R maps {P} to {B}; t in {B}; one {B} for both geometries (the controller's).
+        - Units: Metres and radians.
+        - Shape: `rotation (..., 3, 3)`, `translation (..., 3)` -> fields `(..., 3, 3)`,
+          `(..., 3)`, `(..., 6)` or `(...,)`.
+        - Paper: Problem 4 (accuracy compensation) with the controller's model in the loop.
+    """
+    calibrated, controller = as_float64(calibrated), as_float64(controller)
+    rotation = jnp.asarray(rotation, jnp.float64)
+    translation = jnp.asarray(translation, jnp.float64)
+    needed = leg_commands.jitted(calibrated, rotation, translation, stroke, mode=mode)
+    fk = forward_kinematics(controller, needed.readings, (rotation, translation), mode=mode)
+    struts = vmap_leading(_struts, (2, 1))(controller, fk.rotation, fk.translation)
+    controller_readings = readings_of(controller, struts)
+    residual = jnp.max(jnp.abs(controller_readings - needed.readings), axis=-1)
+    correction_m = jnp.linalg.norm(fk.translation - translation, axis=-1)
+    correction_rad = vmap_leading(lambda _, a, b: rotation_angle(a @ b.T), (2, 2))(
+        controller, fk.rotation, rotation
+    )
+    solved = fk.valid & (residual <= ROUND_TRIP_TOLERANCE)
+    ok = needed.ok & solved
+    return CorrectedPoses(
+        rotation=jnp.where(ok[..., None, None], fk.rotation, jnp.nan),
+        translation=jnp.where(ok[..., None], fk.translation, jnp.nan),
+        needed=needed,
+        controller_readings=controller_readings,
+        residual_m=residual,
+        correction_m=correction_m,
+        correction_rad=correction_rad,
+        solved=solved,
+        ok=ok,
+    )

@@ -479,6 +479,34 @@ def _check_compensate(w, r):
     assert "out of stroke: rows 5, 6 of" in r.out and "working mode (tilt 10 deg" in r.out
 
 
+def _corrected(w, d):
+    w["poses_b"] = _poses_abc(w, d)
+    return ["compensate", "--geometry", _f(w, "cal.json"), "--controller-geometry",
+            _f(w, "nominal.json"), "--poses", str(d / "poses.csv"), "--units", "mm",
+            "--world-to-base", _f(w, "w2b.json"), "--stroke", "1050", "1300", "--max-tilt",
+            "10", "--output-poses", str(d / "corrected.csv")]  # fmt: skip
+
+
+def _check_corrected(w, r):
+    """Through the nominal's own inverse kinematics (struts: no offset, no scale), each
+    corrected pose gives the calibrated readings of its desired pose; the two rows that
+    fail have no pose."""
+    rows = csv_rows(r.dir / "corrected.csv")
+    need = np.asarray(sj.compensate(w["cal"], *w["poses_b"]))
+    assert [x["pose_row"] for x in rows if x["ok"] == "0"] == ["5", "6"]
+    assert rows[3]["X"] == "" and "out of stroke" in rows[3]["reason"]
+    assert "outside the working mode" in rows[4]["reason"]
+    g = w["nominal"]
+    for k in (0, 1, 2):
+        abc = np.array([float(rows[k][c]) for c in "ABC"])
+        r_b = W2B[0] @ sj.model.rotations.abc_to_matrix(abc)
+        x_b = W2B[0] @ (np.array([float(rows[k][c]) for c in "XYZ"]) * 1e-3) + W2B[1]
+        struts = np.linalg.norm(np.asarray(g.base) - np.asarray(g.plate) @ r_b.T - x_b, axis=-1)
+        readings = (struts - np.asarray(g.offsets)) / (1 + np.asarray(g.scale))
+        np.testing.assert_allclose(readings, need[k], atol=1e-11)
+    assert "3 of 5 ok" in r.out and "not corrected" in r.out
+
+
 def _compensate_cone(w, d):
     q = np.asarray(sj.model.rotations.matrix_to_quaternion(np.eye(3)))
     (d / "poses.csv").write_text("x,y,z,qw,qx,qy,qz\n0,0,1," + ",".join(map(str, q)) + "\n")
@@ -564,6 +592,8 @@ OTHERS = [
           "--max-tilt", "--output", "--overwrite"), _compensate, _check_compensate),
     Case("compensate, a ball-joint cone", "compensate", ("--pose-format", "--joint-angle"),
          _compensate_cone, _check_compensate_cone),
+    Case("compensate: corrected poses for a controller with the nominal", "compensate",
+         ("--controller-geometry", "--output-poses"), _corrected, _check_corrected),
     Case("export json in mm", "export",
          ("--geometry", "--format", "--units", "--tolerance", "--output-dir"), _export_json,
          _check_export_json),

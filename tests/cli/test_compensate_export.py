@@ -97,6 +97,71 @@ def test_compensate_bad_input(machine, tmp_path, capsys):
     _bad(capsys, ["compensate", "--geometry", g, "--poses", str(poses), "--output",
                   str(poses)], "poses.csv", "same as the input")  # fmt: skip
     assert not (tmp_path / "c.csv").exists()
+    # the corrected poses: both of --controller-geometry and --output-poses, another file
+    _bad(capsys, ["compensate", "--geometry", g, "--poses", str(poses)], "--output-poses")
+    _bad(capsys, ["compensate", "--geometry", g, "--poses", str(poses), "--output-poses",
+                  str(tmp_path / "p.csv")], "--output-poses: needs --controller-geometry")
+    _bad(capsys, ["compensate", "--geometry", g, "--poses", str(poses), "--controller-geometry",
+                  g, "--output", str(tmp_path / "c.csv")], "needs --output-poses")
+    _bad(capsys, ["compensate", "--geometry", g, "--poses", str(poses), "--controller-geometry",
+                  g, "--output", str(tmp_path / "c.csv"), "--output-poses",
+                  str(tmp_path / "c.csv")], "the same file")  # fmt: skip
+    _bad(capsys, ["compensate", "--geometry", g, "--poses", str(poses), "--controller-geometry",
+                  str(tmp_path / "none.json"), "--output-poses", str(tmp_path / "p.csv")],
+         "none.json")  # fmt: skip
+    assert not (tmp_path / "c.csv").exists() and not (tmp_path / "p.csv").exists()
+
+
+@pytest.mark.slow
+def test_compensate_writes_corrected_poses_in_the_poses_own_columns(machine, tmp_path, capsys):
+    """`--controller-geometry nominal --output-poses`: the poses file's own columns (its
+    order, its quaternion convention, mm, a world frame), `ok`, the correction; through the
+    nominal's own inverse kinematics each corrected pose gives the calibrated readings; a
+    pose out of stroke has empty pose cells, is named, and its reason is in the CSV."""
+    d, geometry = machine
+    nominal = sj.zhuang_roth_1993()
+    sj.save_geometry(nominal, tmp_path / "nominal.json")
+    abc = np.array([[0, 0, 0], [2, -3, 5], [0, 0, 0], [1, 1, 1.0]])
+    xyz_b = np.array([[0, 0, 1.0], [0.02, -0.01, 1.03], [0.4, 0, 1.0], [0, 0.01, 0.98]])
+    r_wb, t_wb = abc_to_matrix(np.array([0.0, 0.0, 30.0])), np.array([0.1, -0.2, 0.05])
+    rot_w = np.einsum("ji,njk->nik", r_wb, abc_to_matrix(abc))
+    xyz_w = (xyz_b - t_wb) @ r_wb
+    quat = np.stack([np.asarray(sj.model.rotations.matrix_to_quaternion(r)) for r in rot_w])
+    lines = ["qx,qy,qz,qw,x,y,z"] + [",".join(f"{v:.17g}" for v in (*q[1:], q[0], *p * 1e3))
+                                      for q, p in zip(quat, xyz_w)]  # fmt: skip
+    (tmp_path / "poses.csv").write_text("\n".join(lines) + "\n")
+    q_wb = np.asarray(sj.model.rotations.matrix_to_quaternion(r_wb))
+    (tmp_path / "w2b.json").write_text(json.dumps({"quaternion": q_wb.tolist(),
+                                                   "translation": (t_wb * 1e3).tolist(),
+                                                   "units": "mm"}))  # fmt: skip
+    out = tmp_path / "corrected.csv"
+    assert main(["compensate", "--geometry", str(d / "calibrated.json"), "--controller-geometry",
+                 str(tmp_path / "nominal.json"), "--poses", str(tmp_path / "poses.csv"),
+                 "--units", "mm", "--world-to-base", str(tmp_path / "w2b.json"), "--stroke",
+                 "1050", "1250", "--output-poses", str(out)]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    with open(out, newline="") as f:
+        header = next(csv.reader(f))
+    assert header == ["qx", "qy", "qz", "qw", "x", "y", "z", "pose_row", "ok", "correction",
+                      "correction_deg", "reason"]  # fmt: skip
+    rows = _rows(out)
+    assert [r["pose_row"] for r in rows] == ["2", "3", "4", "5"]
+    assert [r["ok"] for r in rows] == ["1", "1", "0", "1"]
+    assert all(rows[2][c] == "" for c in header[:7]) and "out of stroke: legs" in rows[2]["reason"]
+    assert "not corrected (empty pose cells, the reason in the CSV): row 4 of" in text
+    assert "3 of 4 ok" in text
+    calibrated = sj.load_geometry(d / "calibrated.json")
+    need = np.asarray(sj.compensate(calibrated, abc_to_matrix(abc), xyz_b))
+    for k in (0, 1, 3):
+        q = np.array([float(rows[k][c]) for c in ("qw", "qx", "qy", "qz")])
+        r_w = sj.model.rotations.quaternion_to_matrix(q)
+        x_w = np.array([float(rows[k][c]) for c in "xyz"]) * 1e-3
+        r_b, x_b = r_wb @ r_w, r_wb @ x_w + t_wb  # in {B}, where the controller's model is
+        struts = np.linalg.norm(np.asarray(nominal.base) - np.asarray(nominal.plate) @ r_b.T
+                                - x_b, axis=-1)  # fmt: skip
+        np.testing.assert_allclose(struts, need[k], atol=1e-12)  # nominal: no offset or scale
+        assert float(rows[k]["correction"]) == pytest.approx(
+            np.linalg.norm(x_w - xyz_w[k]) * 1e3, rel=1e-5)  # fmt: skip
 
 
 def test_export_json_and_csv(machine, tmp_path, capsys):

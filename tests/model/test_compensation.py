@@ -60,3 +60,46 @@ def test_leg_commands_flag_stroke_mode_and_round_trip(machine):
     assert np.asarray(c.in_stroke)[0].all() and not np.asarray(c.in_stroke)[1].all()
     assert list(np.asarray(c.in_mode)) == [True, True, False]  # 60 degrees of tilt: not the mode
     assert list(np.asarray(c.ok)) == [True, False, False]
+
+
+def test_corrected_poses_match_an_independent_solve_of_the_controller_model(machine):
+    """The pose to command a controller that keeps the nominal model: scipy's solve of the
+    nominal's leg equations for the readings the calibrated machine needs (numpy), from
+    the desired pose; through the nominal's inverse kinematics it gives those readings."""
+    from tests import reference as ref
+
+    nominal = sj.zhuang_roth_1993()
+    rng = np.random.default_rng(3)
+    rotation = abc_to_matrix(rng.uniform(-8, 8, size=(20, 3)))
+    translation = np.array([0.0, 0.0, 1.0]) + rng.uniform(-0.05, 0.05, size=(20, 3))
+    c = sj.corrected_poses(machine, nominal, rotation, translation)
+    assert bool(np.all(c.ok)) and float(np.max(c.residual_m)) < 1e-12
+    base, plate = np.asarray(machine.base), np.asarray(machine.plate)
+    nb, nplate = np.asarray(nominal.base), np.asarray(nominal.plate)
+    for k in range(20):
+        need = ((ref.ik(base, plate, np.zeros(6), rotation[k], translation[k])
+                 - np.asarray(machine.offsets)) / (1 + np.asarray(machine.scale)))  # fmt: skip
+        np.testing.assert_allclose(c.needed.readings[k], need, atol=1e-13)
+        x0 = np.concatenate([Rotation.from_matrix(rotation[k]).as_rotvec(), translation[k]])
+        r, t, residual = ref.fk_scipy(nb, nplate, np.asarray(nominal.offsets), need, x0)
+        assert residual < 1e-12
+        np.testing.assert_allclose(c.translation[k], t, atol=1e-9)
+        np.testing.assert_allclose(c.rotation[k], r, atol=1e-9)
+        # the controller's own IK of the commanded pose: the needed readings
+        np.testing.assert_allclose(ref.ik(nb, nplate, np.asarray(nominal.offsets),
+                                          np.asarray(c.rotation[k]), np.asarray(c.translation[k])),
+                                   need, atol=1e-12)  # fmt: skip
+        assert float(c.correction_m[k]) == pytest.approx(np.linalg.norm(t - translation[k]))
+    assert float(np.min(c.correction_m)) > 1e-3  # the machine is a few cm off the nominal
+
+
+def test_a_corrected_pose_that_fails_is_flagged_not_passed_through(machine):
+    nominal = sj.zhuang_roth_1993()
+    rotation = abc_to_matrix(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [60.0, 0.0, 0.0]]))
+    translation = np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    c = sj.corrected_poses(machine, nominal, rotation, translation, (1.05, 1.2))
+    assert list(np.asarray(c.ok)) == [True, False, False]  # out of stroke; outside the mode
+    assert np.isfinite(np.asarray(c.translation[0])).all()
+    assert np.isnan(np.asarray(c.translation[1:])).all()
+    assert np.isnan(np.asarray(c.rotation[1:])).all()
+    np.testing.assert_array_equal(np.asarray(c.needed.ok), [True, False, False])

@@ -12,15 +12,29 @@ readings to send), `strut1..strut6` (the strut lengths, a controller's joint coo
 `ok` (1: in stroke, in the working mode and the round trip exact), `out_of_stroke` (the legs
 whose reading is outside the stroke, e.g. `3;5`), `in_mode`, and the FK round trip's
 `round_trip_error` (file units) and `round_trip_error_deg`.
+
+The corrected-poses CSV (`compensate --output-poses`, for a controller that keeps its own
+model) has the poses file's own pose columns (in its order), convention and units, then
+`pose_row`, `ok` (1: the calibrated machine's readings are in stroke, the pose in the
+working mode, and the controller geometry's FK of them solved exactly), `correction` (file
+units: how far the commanded plate origin is from the desired one), `correction_deg` and
+`reason` (why a row is not ok). A row that is not ok has empty pose cells: a desired pose is
+never passed through as if it were corrected.
 """
 
 import dataclasses
 import os
 from pathlib import Path
 
+import jax
 import numpy as np
 
-from ...model.rotations import abc_to_matrix, quaternion_to_matrix
+from ...model.rotations import (
+    abc_to_matrix,
+    matrix_to_abc,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+)
 from .parsing import InputError, _csv_rows, _read_table, _unit_quaternions, _units_scale
 from .writing import atomic_write_text
 
@@ -37,12 +51,14 @@ COMMAND_COLUMNS = (
 @dataclasses.dataclass(frozen=True)
 class DesiredPoses:
     """A poses CSV read: `rotation (n, 3, 3)` ({P} -> {B} as in the file's frame),
-    `translation (n, 3)` metres, the file's row numbers and the convention it used."""
+    `translation (n, 3)` metres, the file's row numbers, the convention it used and its
+    pose columns in the file's order."""
 
     rotation: np.ndarray
     translation: np.ndarray
     row_numbers: np.ndarray
     pose_format: str
+    columns: tuple[str, ...] = ()
 
 
 def length_scale(units: str) -> float:
@@ -77,7 +93,8 @@ def read_poses(path: str | os.PathLike, *, units: str = "m", pose_format: str = 
         rotation = quaternion_to_matrix(_unit_quaternions(path, rows, values[:, 3:7]))
     else:
         rotation = abc_to_matrix(values[:, 3:6])
-    return DesiredPoses(rotation, translation, rows, pose_format)
+    order = tuple(c for c in header if c in columns)
+    return DesiredPoses(rotation, translation, rows, pose_format, order)
 
 
 def save_leg_commands(path: str | os.PathLike, commands, row_numbers, units: str = "m") -> None:
@@ -94,5 +111,36 @@ def save_leg_commands(path: str | os.PathLike, commands, row_numbers, units: str
             *(f"{v:.17g}" for v in struts[k]), str(int(commands.ok[k])), stroke,
             str(int(commands.in_mode[k])), f"{float(commands.round_trip_m[k]) / scale:.3g}",
             f"{np.degrees(float(commands.round_trip_rad[k])):.3g}",
+        ]))  # fmt: skip
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+CORRECTED_COLUMNS = ("pose_row", "ok", "correction", "correction_deg", "reason")
+
+
+def save_corrected_poses(path: str | os.PathLike, rotation, translation, ok, correction_m,
+                         correction_rad, reasons, row_numbers, pose_format: str,
+                         units: str = "m", columns: tuple[str, ...] = ()) -> None:  # fmt: skip
+    """Write a corrected-poses CSV (see the module) atomically, 17 significant digits:
+    `rotation (n, 3, 3)`, `translation (n, 3)` metres in the poses file's frame, in the
+    convention of `pose_format` ("quaternion" or "xyzabc"), its pose `columns` in that
+    order (default the convention's), and `units`; rows not `ok` get empty pose cells and
+    their `reasons` (comma-free)."""
+    scale = length_scale(units)
+    quaternion = pose_format == "quaternion"
+    canonical = QUATERNION_POSE_COLUMNS if quaternion else CONTROLLER_POSE_COLUMNS
+    pose_columns = tuple(columns) or canonical
+    order = [canonical.index(c) for c in pose_columns]
+    ok = np.asarray(ok, bool)
+    safe = np.where(ok[:, None, None], np.asarray(rotation), np.eye(3))
+    angles = np.asarray(jax.vmap(matrix_to_quaternion)(safe)) if quaternion else matrix_to_abc(safe)
+    values = np.concatenate([np.asarray(translation) / scale, angles], axis=-1)[:, order]
+    lines = [",".join(pose_columns + CORRECTED_COLUMNS)]
+    for k in range(len(row_numbers)):
+        pose = [f"{v:.17g}" for v in values[k]] if ok[k] else [""] * len(pose_columns)
+        lines.append(",".join([
+            *pose, str(int(row_numbers[k])), str(int(bool(ok[k]))),
+            f"{float(correction_m[k]) / scale:.6g}", f"{np.degrees(float(correction_rad[k])):.6g}",
+            reasons[k].replace(",", ";"),
         ]))  # fmt: skip
     atomic_write_text(path, "\n".join(lines) + "\n")
