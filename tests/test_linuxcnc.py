@@ -205,3 +205,48 @@ def test_the_export_changes_the_joint_settings_as_written(machine):
     home_struts = np.linalg.norm(np.asarray(g.base) - np.asarray(g.plate) @ r.T - t, axis=1)
     assert np.abs(np.array(homes) - home_struts / INCH).max() < 1e-12
     assert "HOME_OFFSET" in (machine["work"] / "export" / "calibration.ini").read_text()
+
+
+@pytest.fixture(scope="module")
+def nominal_controller(machine, tmp_path_factory):
+    """LinuxCNC with the example's own (nominal) geometry, as a controller that keeps its
+    factory model: driven by MDI to the corrected poses of `compensate --controller-geometry`
+    for the same 24 desired poses."""
+    work, d = machine["work"], tmp_path_factory.mktemp("linuxcnc-nominal")
+    config = d / "hexapod-sim"
+    shutil.copytree(HEXAPOD_SIM, config)
+    _headless(config)
+    assert main(["compensate", "--geometry", str(work / "calibrated.json"),
+                 "--controller-geometry", str(work / "nominal.json"), "--poses",
+                 str(work / "poses.csv"), "--units", "inch", "--output",
+                 str(d / "commands.csv"), "--output-poses", str(d / "corrected.csv")]) == 0
+    corrected = _columns(d / "corrected.csv")
+    poses = np.stack([corrected[c] for c in "XYZABC"], axis=-1)
+    result = _run_linuxcnc(config, {"poses": poses.tolist(), "joints": [], "jog_velocity": 5.0})
+    return {"corrected": corrected, "poses": poses, "commands": _columns(d / "commands.csv"),
+            "result": result}  # fmt: skip
+
+
+def test_a_controller_with_its_own_model_commanded_corrected_poses_drives_the_needed_legs(
+    machine, nominal_controller
+):
+    """LinuxCNC keeps the NOMINAL geometry; commanded the corrected poses, the leg readings
+    it commands (its joints: the nominal's struts, no offset or scale) are those the
+    calibrated machine needs for the desired poses (`compensate`'s l columns), within 1e-9
+    inch, over 24 poses that move every axis (the first six one axis at a time)."""
+    c, result = nominal_controller, nominal_controller["result"]
+    assert np.all(c["corrected"]["ok"] == 1) and len(c["poses"]) == 24
+    desired = machine["poses"]
+    moved = np.abs(desired[:6] - HOME) > 0
+    assert np.array_equal(moved, np.eye(6, dtype=bool))  # one axis at a time, all six
+    reached = np.array([p["position"] for p in result["poses"]])
+    assert np.abs(reached - c["poses"]).max() < 1e-9  # at the corrected pose asked
+    got = np.array([p["joints"] for p in result["poses"]])
+    need = np.stack([c["commands"][f"l{i}"] for i in range(1, 7)], axis=-1)
+    assert np.abs(got - need).max() < STRUT_TOLERANCE
+    # the correction matters: the desired poses commanded as they are would miss by far more
+    nominal = _example_geometry()
+    uncorrected = np.asarray(sj.inverse_kinematics(nominal, abc_to_matrix(desired[:, 3:]),
+                                                   desired[:, :3] * INCH)) / INCH  # fmt: skip
+    assert np.abs(uncorrected - need).max() > 1e-2
+    assert c["corrected"]["correction"].max() > 1e-2  # inch

@@ -151,7 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--geometry", required=True, help="calibrated geometry JSON")
     p.add_argument("--poses", required=True,
                    help="desired poses CSV: x,y,z,qw,qx,qy,qz (the measurement CSV's pose "
-                   "columns) or X,Y,Z,A,B,C (a controller's, degrees)")  # fmt: skip
+                   "columns), X,Y,Z,A,B,C (LinuxCNC's, degrees) or X,Y,Z,U,V,W (a PI "
+                   "hexapod's, degrees)")  # fmt: skip
     p.add_argument("--pose-format", default="auto", choices=list(POSE_FORMATS),
                    help="the poses' columns (auto: from the header)")
     p.add_argument("--units", default="m", choices=list(LENGTH_UNITS),

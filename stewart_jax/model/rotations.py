@@ -122,12 +122,30 @@ def matrix_to_abc(rotation: Array) -> Array:
     return xp.degrees(xp.stack([a, b, c], axis=-1))
 
 
+def uvw_to_matrix(uvw_deg: Array) -> Array:
+    """Rotation matrices `(..., 3, 3)` of PI hexapod angles `(..., 3)` = `(U, V, W)` in
+    degrees: U about x, then V about the rotated y, then W about the twice-rotated z (PI's
+    rotational axes move with the platform, "calculated from the individual rotations in
+    the order U -> V -> W": the H-820 and H-850 manuals, MS207E and MS202E version 2.3.0,
+    section 3.7.4), `R = Rx(U) Ry(V) Rz(W)`: the transpose of `abc_to_matrix(-uvw)`. Numpy
+    in, numpy out; else JAX."""
+    return abc_to_matrix(-uvw_deg).swapaxes(-1, -2)
+
+
+def matrix_to_uvw(rotation: Array) -> Array:
+    """PI's angles `(..., 3)` = `(U, V, W)` in degrees of rotation matrices `(..., 3, 3)`
+    (the inverse of `uvw_to_matrix`), V in [-90, 90] degrees."""
+    return -matrix_to_abc(rotation.swapaxes(-1, -2))
+
+
 __all__ = [
     "abc_to_matrix",
     "matrix_to_abc",
+    "matrix_to_uvw",
     "matrix_to_quaternion",
     "quaternion_to_matrix",
     "rotation_angle",
     "skew",
     "so3_exp",
+    "uvw_to_matrix",
 ]

@@ -1,6 +1,8 @@
 """Problem 4 on a machine: `leg_commands` against an independent numpy computation, and the
 controller angle convention (X Y Z A B C) against scipy's extrinsic x-y-z Euler angles."""
 
+import csv
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -22,6 +24,36 @@ def test_abc_is_extrinsic_xyz_and_round_trips():
     for b in (90.0, -90.0):
         locked = abc_to_matrix(np.array([20.0, b, -35.0]))
         np.testing.assert_allclose(abc_to_matrix(matrix_to_abc(locked)), locked, atol=1e-12)
+
+
+def test_pi_uvw_is_intrinsic_xyz_and_round_trips(tmp_path):
+    """PI's U -> V -> W about axes that move with the platform: scipy's intrinsic "XYZ";
+    a poses file in PI's columns reads as such and writes back to the same angles."""
+    from stewart_jax.campaign.io.poses import read_poses, save_corrected_poses
+    from stewart_jax.model.rotations import matrix_to_uvw, uvw_to_matrix
+
+    rng = np.random.default_rng(4)
+    uvw = rng.uniform([-170, -89, -170], [170, 89, 170], size=(30, 3))
+    want = Rotation.from_euler("XYZ", uvw, degrees=True).as_matrix()
+    np.testing.assert_allclose(uvw_to_matrix(uvw), want, atol=1e-15)
+    np.testing.assert_allclose(matrix_to_uvw(want), uvw, atol=1e-9)
+    xyz = rng.uniform(-5, 5, size=(30, 3))
+    lines = ["W,V,U,Z,Y,X"] + [",".join(f"{v:.17g}" for v in (*a[::-1], *p[::-1]))
+                               for a, p in zip(uvw, xyz)]  # fmt: skip
+    (tmp_path / "pi.csv").write_text("\n".join(lines) + "\n")
+    poses = read_poses(tmp_path / "pi.csv", units="mm")
+    assert poses.pose_format == "xyzuvw" and poses.columns == ("W", "V", "U", "Z", "Y", "X")
+    np.testing.assert_allclose(poses.rotation, want, atol=1e-15)
+    np.testing.assert_allclose(poses.translation, xyz * 1e-3, atol=1e-18)
+    n = len(xyz)
+    save_corrected_poses(tmp_path / "out.csv", poses.rotation, poses.translation,
+                         np.ones(n, bool), np.zeros(n), np.zeros(n), [""] * n,
+                         poses.row_numbers, "xyzuvw", "mm", poses.columns)  # fmt: skip
+    with open(tmp_path / "out.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0])[:6] == list(poses.columns)
+    np.testing.assert_allclose([[float(r[c]) for c in "UVW"] for r in rows], uvw, atol=1e-9)
+    np.testing.assert_allclose([[float(r[c]) for c in "XYZ"] for r in rows], xyz, atol=1e-12)
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,10 @@ A poses CSV holds one desired plate pose a row, in either convention (any column
 - `x,y,z,qw,qx,qy,qz`: the measurement CSV's pose columns, the plate origin in the file's
   units and the unit quaternion (scalar first) of R ({P} -> {B});
 - `X,Y,Z,A,B,C`: a controller's pose (LinuxCNC's), the plate origin in the file's units and
-  the angles in degrees, `R = Rz(C) Ry(B) Rx(A)` (`model.rotations.abc_to_matrix`).
+  the angles in degrees, `R = Rz(C) Ry(B) Rx(A)` (`model.rotations.abc_to_matrix`);
+- `X,Y,Z,U,V,W`: a PI hexapod's pose (GCS), the plate origin (PI's pivot point) in the
+  file's units and the angles in degrees, `R = Rx(U) Ry(V) Rz(W)` (axes that move with the
+  platform, U then V then W: `model.rotations.uvw_to_matrix`).
 
 The commands CSV has a row per pose: `pose_row` (its row in the poses CSV), `l1..l6` (the
 readings to send), `strut1..strut6` (the strut lengths, a controller's joint coordinates),
@@ -33,14 +36,19 @@ from ...model.rotations import (
     abc_to_matrix,
     matrix_to_abc,
     matrix_to_quaternion,
+    matrix_to_uvw,
     quaternion_to_matrix,
+    uvw_to_matrix,
 )
 from .parsing import InputError, _csv_rows, _read_table, _unit_quaternions, _units_scale
 from .writing import atomic_write_text
 
-POSE_FORMATS = ("auto", "quaternion", "xyzabc")
+POSE_FORMATS = ("auto", "quaternion", "xyzabc", "xyzuvw")
 QUATERNION_POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
 CONTROLLER_POSE_COLUMNS = ("X", "Y", "Z", "A", "B", "C")
+PI_POSE_COLUMNS = ("X", "Y", "Z", "U", "V", "W")
+POSE_COLUMNS = {"quaternion": QUATERNION_POSE_COLUMNS, "xyzabc": CONTROLLER_POSE_COLUMNS,
+                "xyzuvw": PI_POSE_COLUMNS}  # fmt: skip
 LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "inch": 0.0254}  # metres per unit (controllers' too)
 COMMAND_COLUMNS = (
     ("pose_row",) + tuple(f"l{i}" for i in range(1, 7)) + tuple(f"strut{i}" for i in range(1, 7))
@@ -79,18 +87,23 @@ def read_poses(path: str | os.PathLike, *, units: str = "m", pose_format: str = 
             pose_format = "quaternion"
         elif "A" in header:
             pose_format = "xyzabc"
+        elif "U" in header:
+            pose_format = "xyzuvw"
         else:
             raise InputError(
                 f"{path}: row {header_row}: no pose columns (expected "
-                f"{','.join(QUATERNION_POSE_COLUMNS)} or {','.join(CONTROLLER_POSE_COLUMNS)})"
+                f"{','.join(QUATERNION_POSE_COLUMNS)}, {','.join(CONTROLLER_POSE_COLUMNS)} or "
+                f"{','.join(PI_POSE_COLUMNS)})"
             )
     elif pose_format not in POSE_FORMATS:
         raise InputError(f"--pose-format: unknown {pose_format[:20]!r}")
-    columns = QUATERNION_POSE_COLUMNS if pose_format == "quaternion" else CONTROLLER_POSE_COLUMNS
+    columns = POSE_COLUMNS[pose_format]
     rows, values = _read_table(path, columns, numbered)
     translation = values[:, :3] * scale
     if pose_format == "quaternion":
         rotation = quaternion_to_matrix(_unit_quaternions(path, rows, values[:, 3:7]))
+    elif pose_format == "xyzuvw":
+        rotation = uvw_to_matrix(values[:, 3:6])
     else:
         rotation = abc_to_matrix(values[:, 3:6])
     order = tuple(c for c in header if c in columns)
@@ -123,17 +136,19 @@ def save_corrected_poses(path: str | os.PathLike, rotation, translation, ok, cor
                          units: str = "m", columns: tuple[str, ...] = ()) -> None:  # fmt: skip
     """Write a corrected-poses CSV (see the module) atomically, 17 significant digits:
     `rotation (n, 3, 3)`, `translation (n, 3)` metres in the poses file's frame, in the
-    convention of `pose_format` ("quaternion" or "xyzabc"), its pose `columns` in that
+    convention of `pose_format` ("quaternion", "xyzabc" or "xyzuvw"), its pose `columns` in that
     order (default the convention's), and `units`; rows not `ok` get empty pose cells and
     their `reasons` (comma-free)."""
     scale = length_scale(units)
-    quaternion = pose_format == "quaternion"
-    canonical = QUATERNION_POSE_COLUMNS if quaternion else CONTROLLER_POSE_COLUMNS
+    canonical = POSE_COLUMNS[pose_format]
     pose_columns = tuple(columns) or canonical
     order = [canonical.index(c) for c in pose_columns]
     ok = np.asarray(ok, bool)
     safe = np.where(ok[:, None, None], np.asarray(rotation), np.eye(3))
-    angles = np.asarray(jax.vmap(matrix_to_quaternion)(safe)) if quaternion else matrix_to_abc(safe)
+    if pose_format == "quaternion":
+        angles = np.asarray(jax.vmap(matrix_to_quaternion)(safe))
+    else:
+        angles = (matrix_to_uvw if pose_format == "xyzuvw" else matrix_to_abc)(safe)
     values = np.concatenate([np.asarray(translation) / scale, angles], axis=-1)[:, order]
     lines = [",".join(pose_columns + CORRECTED_COLUMNS)]
     for k in range(len(row_numbers)):
