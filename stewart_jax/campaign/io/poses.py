@@ -21,8 +21,8 @@ model) has the poses file's own pose columns (in its order), convention and unit
 `pose_row`, `ok` (1: the calibrated machine's readings are in stroke, the pose in the
 working mode, and the controller geometry's FK of them solved exactly), `correction` (file
 units: how far the commanded plate origin is from the desired one), `correction_deg` and
-`reason` (why a row is not ok). A row that is not ok has empty pose cells: a desired pose is
-never passed through as if it were corrected.
+`reason` (why a row is not ok). A row that is not ok has empty pose and correction cells: a
+desired pose is never passed through as if it were corrected.
 """
 
 import dataclasses
@@ -153,9 +153,8 @@ def save_corrected_poses(path: str | os.PathLike, rotation, translation, ok, cor
     lines = [",".join(pose_columns + CORRECTED_COLUMNS)]
     for k in range(len(row_numbers)):
         pose = [f"{v:.17g}" for v in values[k]] if ok[k] else [""] * len(pose_columns)
-        lines.append(",".join([
-            *pose, str(int(row_numbers[k])), str(int(bool(ok[k]))),
-            f"{float(correction_m[k]) / scale:.6g}", f"{np.degrees(float(correction_rad[k])):.6g}",
-            reasons[k].replace(",", ";"),
-        ]))  # fmt: skip
+        size = ([f"{float(correction_m[k]) / scale:.6g}",
+                 f"{np.degrees(float(correction_rad[k])):.6g}"] if ok[k] else ["", ""])  # fmt: skip
+        lines.append(",".join([*pose, str(int(row_numbers[k])), str(int(bool(ok[k]))), *size,
+                               reasons[k].replace(",", ";")]))  # fmt: skip
     atomic_write_text(path, "\n".join(lines) + "\n")
