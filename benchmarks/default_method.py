@@ -29,7 +29,11 @@ HERE = Path(__file__).parent
 WORLD = (Rotation.from_rotvec([0.2, -0.4, 1.1]).as_matrix(), np.array([1.4, -0.6, 0.3]))  # W -> B
 FRAMES = ("base", "given", "estimated")
 MODELS = ("geometric", "leg-scale")
-NOISES = {"V": "V"}  # Table II V: ±0.2 mrad, ±0.02 mm (a motion-capture room is ~50x that)
+# Table II V (±0.2 mrad, ±0.02 mm) on every cell; a motion-capture room's noise (uniform ±2
+# mrad, ±1.7 mm: about 1 mm RMS a position axis, the real campaign of issue 37) in {B}
+NOISES = {"V": "V", "motion capture": (2e-3, 1.7e-3)}
+CELLS = ([(f, m, "V") for f in FRAMES for m in MODELS]
+         + [("base", m, "motion capture") for m in MODELS])  # fmt: skip
 
 
 def _truth(key, nominal, scales):
@@ -77,21 +81,18 @@ def main(trials=6):
     nominal = sj.zhuang_roth_1993()
     rows = []
     t0 = time.perf_counter()
-    for frame in FRAMES:
-        for model in MODELS:
-            for noise_name, noise in NOISES.items():
-                per = [trial(k, nominal, frame, model, noise) for k in range(trials)]
-                row = {"frame": frame, "model": model, "noise": noise_name, "trials": trials}
-                for method in ("joint", "output-error"):
-                    row[method] = {
-                        "position_mean_m": float(np.mean([p[method][0] for p in per])),
-                        "position_max_m": float(np.mean([p[method][1] for p in per])),
-                        "rotation_mean_rad": float(np.mean([p[method][2] for p in per])),
-                    }
-                row["ratio"] = (row["output-error"]["position_mean_m"]
-                                / row["joint"]["position_mean_m"])  # fmt: skip
-                rows.append(row)
-                print(row, flush=True)
+    for frame, model, noise_name in CELLS:
+        per = [trial(k, nominal, frame, model, NOISES[noise_name]) for k in range(trials)]
+        row = {"frame": frame, "model": model, "noise": noise_name, "trials": trials}
+        for method in ("joint", "output-error"):
+            row[method] = {
+                "position_mean_m": float(np.mean([p[method][0] for p in per])),
+                "position_max_m": float(np.mean([p[method][1] for p in per])),
+                "rotation_mean_rad": float(np.mean([p[method][2] for p in per])),
+            }
+        row["ratio"] = row["output-error"]["position_mean_m"] / row["joint"]["position_mean_m"]
+        rows.append(row)
+        print(row, flush=True)
     meta = {"date": time.strftime("%Y-%m-%d"), "seconds": time.perf_counter() - t0,
             "jax": jax.__version__}  # fmt: skip
     (HERE / "default_method_results.json").write_text(json.dumps({"meta": meta, "rows": rows},

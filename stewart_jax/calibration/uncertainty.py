@@ -126,8 +126,8 @@ def predicted_pose_error(
     poses: tuple[Array, Array] | None = None,
 ) -> dict:
     """Predicted verification error of `geometry` at leg commands `(n, 6)` given per-leg
-    parameter covariances `(6, 7, 7)` (`[b, p, Δl]`) or `(6, 8, 8)` (`[b, p, Δl, s]`): mean
-    and 95 % bound of the position error (m) and of the orientation error (rad), by sampling
+    parameter covariances `(6, 7, 7)` (`[b, p, Δl]`) or `(6, 8, 8)` (`[b, p, Δl, s]`): mean,
+    RMS and 95 % bound of the position error (m) and of the orientation error (rad), by sampling
     the propagated pose covariance
     (`samples` Gaussian draws per command set, a fixed key by default).
 
@@ -161,8 +161,10 @@ def predicted_pose_error(
         "poses": int(ok.sum()),
         "pos_err_mean_m": float(pos.mean()),
         "pos_err_p95_m": float(np.percentile(pos, 95)),
+        "pos_err_rms_m": float(np.sqrt(np.mean(pos**2))),
         "rot_err_mean_rad": float(rot.mean()),
         "rot_err_p95_rad": float(np.percentile(rot, 95)),
+        "rot_err_rms_rad": float(np.sqrt(np.mean(rot**2))),
     }
 
 

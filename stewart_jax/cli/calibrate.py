@@ -6,6 +6,7 @@ import numpy as np
 
 from .._version import __version__
 from ..calibration.comparison import compare_models
+from ..calibration.consistency import instrument_block
 from ..calibration.front import calibrate
 from ..calibration.kernel import LIFT_CONDITION_LIMIT
 from ..calibration.results import Calibration
@@ -289,6 +290,12 @@ def cmd_calibrate(args) -> int:
             "verdict": comparison["verdict"],
         }  # fmt: skip
     diagnostics["frame"] = cal.frame
+    predicted = diagnostics.get("predicted_pose_error_at_measured_commands") or {}
+    used = np.setdiff1d(np.arange(len(measurements.commands)), np.asarray(cal.rejected, int))
+    diagnostics["instrument"] = instrument_block(
+        cal.geometry, measurements, used, 6 * cal.covariance.shape[-1], settings["pose_noise"],
+        predicted.get("pos_err_rms_m"), predicted.get("rot_err_rms_rad"),
+        fits_poses=False)  # fmt: skip
     save_geometry(cal.geometry, out, diagnostics=diagnostics, leg_scale=cal.leg_scale,
                   extra=_frame_extra(cal))  # fmt: skip
     clock.lap("write the geometry")

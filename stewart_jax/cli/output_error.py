@@ -5,6 +5,7 @@ and JSON."""
 import numpy as np
 
 from .._version import __version__
+from ..calibration.consistency import instrument_block
 from ..calibration.front import calibrate
 from ..calibration.tolerance import assess
 from ..campaign.frames import frame_line, to_base
@@ -76,6 +77,12 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
         extra["pivot"], extra["tool"] = cal.pivot.tolist(), cal.tool.tolist()
     extra.update(_frame_extra(cal))
     diagnostics = _output_error_dict(cal, rows)
+    if cal.kind == "poses":  # what verify needs to tell the instrument from the machine
+        used = np.setdiff1d(np.arange(len(rows)), np.asarray(cal.rejected + cal.unusable, int))
+        diagnostics["instrument"] = instrument_block(
+            cal.geometry, measurements, used, len(cal.parameter_names),
+            None if args.pose_noise is None else tuple(args.pose_noise),
+            (cal.predicted or {}).get("rms"), None, fits_poses=True)  # fmt: skip
     fit = None
     if args.tolerance is not None:  # the predicted error is of positions only
         fit = assess(cal, args.tolerance, measurements.commands)

@@ -1,9 +1,11 @@
 """`stewart-jax verify`: a calibration checked on held-back measurements."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 
+from ..calibration.consistency import held_back_check
 from ..calibration.tolerance import measured_fit
 from ..calibration.verification import Verification, verify
 from ..campaign.io.csv_files import measurement_kind, read_partial
@@ -56,6 +58,10 @@ def cmd_verify(args) -> int:
     _check_reached(args, ver.valid)
     report = _verification_dict(ver, rows, fixed)
     report["frame"] = frame_text
+    check = _held_back_check(args.geometry, ver)
+    if check is not None:
+        report["expected_error"] = check["expected"]
+        report["consistency"] = {k: v for k, v in check.items() if k != "expected"}
     if fixed is not None and campaign.fit_rms_m is not None:
         report["pose_fit"] = _fit_dict(campaign)
     print(f"verified {args.geometry} on {ver.valid.sum()} of {len(rows)} configurations of "
@@ -65,6 +71,8 @@ def cmd_verify(args) -> int:
         report["fit_for_purpose"] = fit
         print(f"  {fit['text']}")
     _print_verification(ver, rows, "  ")
+    if check is not None:
+        _print_check(check)
     if nominal is not None:
         print(f"nominal {args.nominal} on {ver.nominal.valid.sum()} of {len(rows)} "
               "configurations:")  # fmt: skip
@@ -77,9 +85,34 @@ def cmd_verify(args) -> int:
         print(f"wrote {out}")
     clock.lap("write the results")
     if report_dir is not None:
-        _write_report(args, ver, report_dir, clock.stages, rows=rows, notes=[frame_text],
+        notes = [frame_text] + ([check["text"]] if check is not None else [])
+        _write_report(args, ver, report_dir, clock.stages, rows=rows, notes=notes,
                       tolerance=args.tolerance)  # fmt: skip
     return 0
+
+
+def _held_back_check(geometry_path, ver: Verification) -> dict | None:
+    """The expected error and the consistency line for held-back full poses, from what the
+    calibration stored (its JSON's `diagnostics.instrument`); None for other measurements
+    or a geometry without it (written before 0.9.0, or by hand)."""
+    if ver.kind != "poses" or not ver.valid.any():
+        return None
+    doc = json.loads(Path(geometry_path).read_text())
+    instrument = (doc.get("diagnostics") or {}).get("instrument")
+    if not instrument:
+        return None
+    return held_back_check(instrument, ver.error_m[ver.valid], ver.rotation_rad[ver.valid])
+
+
+def _print_check(check: dict) -> None:
+    e = check["expected"]
+    source = e["noise_source"]
+    print(f"  expected on held-back rows: RMS {e['position_rms_m']:.3g} m, "
+          f"{e['rotation_rms_rad']:.3g} rad = the instrument's noise ({source}: "
+          f"{e['instrument_position_rms_m']:.3g} m, {e['instrument_rotation_rms_rad']:.3g} rad)"
+          f" and the predicted machine error ({e['machine_position_rms_m']:.3g} m, "
+          f"{e['machine_rotation_rms_rad']:.3g} rad) in quadrature")  # fmt: skip
+    print(f"  {check['text']}")
 
 
 def _partial_verification_data(args, instrument, kind, transform):

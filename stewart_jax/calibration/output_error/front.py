@@ -410,7 +410,7 @@ def _prediction_covariances(jac, cov) -> np.ndarray:
 
 
 def _predicted_error(jac, model, cov, samples=2000) -> dict:
-    """Mean and 95th percentile of the predicted error of the measured quantity (a target
+    """Mean, RMS and 95th percentile of the predicted error of the measured quantity (a target
     point's position, a distance, a pose's position) at the rows of the error Jacobian `jac
     (n, m, P)`, by sampling the propagated covariance (fixed seed)."""
     c = _prediction_covariances(jac, cov)
@@ -426,7 +426,8 @@ def _predicted_error(jac, model, cov, samples=2000) -> dict:
     unit = {"points": "target position, m", "poses": "plate position, m",
             "distances": "distance, m"}[model.kind]  # fmt: skip
     return {"rows": int(len(c)), "mean": float(norms.mean()),
-            "p95": float(np.percentile(norms, 95)), "unit": unit}  # fmt: skip
+            "rms": float(np.sqrt(np.mean(norms**2))), "p95": float(np.percentile(norms, 95)),
+            "unit": unit}  # fmt: skip
 
 
 def predict(cal: OutputErrorCalibration, commands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
