@@ -11,7 +11,8 @@ poses). The error expected on held-back rows is their sum in quadrature,
 and the measured RMS is consistent with it when it is within the sampling spread of `n`
 held-back rows (a chi-square bound at 99 %, three components a row); beyond it, the data
 carry an error the model lacks (a joint's compliance, a bent leg, a wrong frame), of about
-`sqrt(measured² - expected²)` RMS. Full poses: position and orientation apart.
+`sqrt(measured² - expected²)` RMS. Full poses: position and orientation apart; tracker
+points: a target's position; distances: the distance.
 
 The noise from the fit residuals holds whatever the model could not fit at the calibration's
 own rows, so an unmodelled error shows there only where the held-back rows differ from the
@@ -91,26 +92,40 @@ def noise_from_fit(geometry: Geometry, commands, rotation, translation, paramete
             "position_std_m": pos_std.tolist(), "rotation_std_rad": rot_std.tolist()}  # fmt: skip
 
 
-def noise_given(pose_noise: tuple[float, float]) -> dict:
+def noise_given(pose_noise: tuple[float, float], source: str = "given (--pose-noise)") -> dict:
     """The instrument's noise as given: `(σ_rot rad, σ_pos m)` per axis."""
-    return {"kind": "poses", "source": "given (--pose-noise)", "rows": None,
+    return {"kind": "poses", "source": source, "rows": None,
             "position_std_m": [float(pose_noise[1])] * 3,
             "rotation_std_rad": [float(pose_noise[0])] * 3}  # fmt: skip
 
 
-def expected_error(noise: dict, predicted: dict | None) -> dict:
-    """The RMS error expected on held-back rows (position m, orientation rad): the noise's
-    and the predicted machine error's in quadrature (`predicted`: the calibration's
-    `pos_err_rms_m`, `rot_err_rms_rad`; without it, the noise alone), with the parts."""
-    noise_pos = float(np.sqrt(np.sum(np.square(noise["position_std_m"]))))
-    noise_rot = float(np.sqrt(np.sum(np.square(noise["rotation_std_rad"]))))
-    machine_pos = float((predicted or {}).get("pos_err_rms_m") or 0.0)
-    machine_rot = float((predicted or {}).get("rot_err_rms_rad") or 0.0)
-    return {"position_rms_m": float(np.hypot(noise_pos, machine_pos)),
-            "rotation_rms_rad": float(np.hypot(noise_rot, machine_rot)),
-            "instrument_position_rms_m": noise_pos, "instrument_rotation_rms_rad": noise_rot,
-            "machine_position_rms_m": machine_pos, "machine_rotation_rms_rad": machine_rot,
-            "noise_source": noise["source"]}  # fmt: skip
+# per measurement kind: (quantity, noise key, predicted-machine key, components, unit)
+QUANTITIES = {
+    "poses": (("position", "position_std_m", "position_m", 3, "m"),
+              ("rotation", "rotation_std_rad", "rotation_rad", 3, "rad")),
+    "points": (("target position", "position_std_m", "position_m", 3, "m"),),
+    "distances": (("distance", "distance_std_m", "distance_m", 1, "m"),),
+}  # fmt: skip
+
+
+def expected_error(instrument: dict) -> dict:
+    """The RMS error expected on held-back rows, per quantity of the measurement kind (full
+    poses: position m and orientation rad; points: a target's position; distances: the
+    distance): the instrument's noise (per axis, summed) and the predicted machine error
+    (`instrument["predicted_machine_rms"]`; 0 where not predicted) in quadrature."""
+    noise = instrument["noise"]
+    machine = instrument.get("predicted_machine_rms") or {}
+    # the prediction is at the calibration's own rows; at new rows a fit's error is larger,
+    # by about n / (n - p) in variance for n residual components and p parameters
+    held_back = float(np.sqrt(instrument.get("held_back_factor", 1.0)))
+    out = {}
+    for name, noise_key, machine_key, components, unit in QUANTITIES[noise["kind"]]:
+        noise_rms = float(np.sqrt(np.sum(np.square(noise[noise_key]))))
+        machine_rms = float(machine.get(machine_key) or 0.0) * held_back
+        out[name] = {"expected_rms": float(np.hypot(noise_rms, machine_rms)),
+                     "instrument_rms": noise_rms, "machine_rms": machine_rms, "unit": unit,
+                     "components": components}  # fmt: skip
+    return {"kind": noise["kind"], "noise_source": noise["source"], "quantities": out}
 
 
 def _chi_square_bound(dof: int) -> float:
@@ -119,39 +134,38 @@ def _chi_square_bound(dof: int) -> float:
     return (1.0 - a + CONFIDENCE_Z * np.sqrt(a)) ** 3
 
 
-def consistency(position_m: np.ndarray, rotation_rad: np.ndarray, expected: dict) -> dict:
-    """Whether held-back errors (norms, `(n,)` each, NaN for rows not reached) are what the
-    instrument's noise and the predicted machine error explain: per quantity the measured
-    RMS, the expected RMS, the bound (99 %, 3 n components) and the unmodelled error
-    `sqrt(measured² - expected²)` where the bound is passed (else 0); and one line."""
+def consistency(errors: dict, expected: dict) -> dict:
+    """Whether held-back errors (`{quantity: norms (n,)}`, NaN for rows not reached) are
+    what the instrument's noise and the predicted machine error explain (`expected_error`):
+    per quantity the measured RMS, the expected RMS, the bound (99 %: the chi-square of the
+    n errors' components) and the unmodelled error `sqrt(measured² - expected²)` where the
+    bound is passed (else 0); and one line."""
     out = {}
-    for name, values, unit in (("position", position_m, "m"), ("rotation", rotation_rad, "rad")):
-        v = np.asarray(values, np.float64)
+    for name, e in expected["quantities"].items():
+        v = np.asarray(errors[name], np.float64)
         v = v[np.isfinite(v)]
         measured = float(np.sqrt(np.mean(v**2))) if len(v) else float("nan")
-        want = expected[f"{name}_rms_{unit}"]
-        bound = want * float(np.sqrt(_chi_square_bound(3 * max(len(v), 1))))
+        want = e["expected_rms"]
+        bound = want * float(np.sqrt(_chi_square_bound(e["components"] * max(len(v), 1))))
         beyond = bool(measured > bound)
         unmodelled = float(np.sqrt(measured**2 - want**2)) if beyond else 0.0
         out[name] = {"measured_rms": measured, "expected_rms": want, "bound_rms": bound,
-                     "consistent": not beyond, "unmodelled_rms": unmodelled}  # fmt: skip
-    ok = out["position"]["consistent"] and out["rotation"]["consistent"]
+                     "consistent": not beyond, "unmodelled_rms": unmodelled,
+                     "unit": e["unit"], "rows": int(len(v))}  # fmt: skip
+    ok = all(q["consistent"] for q in out.values())
+
+    def listed(key):
+        return ", ".join(f"{q[key]:.3g} {q['unit']} {name}" for name, q in out.items())
+
     if ok:
-        p, r = out["position"], out["rotation"]
-        text = (f"consistent: the measured error (RMS {p['measured_rms']:.3g} m, "
-                f"{r['measured_rms']:.3g} rad) is what the instrument's noise and the predicted "
-                f"machine error explain (expected {p['expected_rms']:.3g} m, "
-                f"{r['expected_rms']:.3g} rad)")  # fmt: skip
+        text = (f"consistent: the measured error (RMS {listed('measured_rms')}) is what the "
+                "instrument's noise and the predicted machine error explain (expected "
+                f"{listed('expected_rms')})")  # fmt: skip
     else:
-        text = (f"an unmodelled error of about {out['position']['unmodelled_rms']:.3g} m and "
-                f"{out['rotation']['unmodelled_rms']:.3g} rad RMS beyond the instrument's noise "
-                "and the predicted machine error (measured RMS "
-                f"{out['position']['measured_rms']:.3g} m, {out['rotation']['measured_rms']:.3g} "
-                f"rad; expected {out['position']['expected_rms']:.3g} m, "
-                f"{out['rotation']['expected_rms']:.3g} rad)")  # fmt: skip
-    return {"consistent": ok, **out, "text": text}
-
-
+        text = (f"an unmodelled error of about {listed('unmodelled_rms')} RMS beyond the "
+                "instrument's noise and the predicted machine error (measured "
+                f"{listed('measured_rms')}; expected {listed('expected_rms')})")  # fmt: skip
+    return {"consistent": ok, "quantities": out, "text": text}
 
 
 def instrument_block(geometry: Geometry, measurements, used, parameters: int,
@@ -170,14 +184,47 @@ def instrument_block(geometry: Geometry, measurements, used, parameters: int,
         noise = noise_from_fit(geometry, *(np.asarray(a, np.float64)[idx] for a in (
             measurements.commands, measurements.rotation, measurements.translation)),
             parameters, machine)  # fmt: skip
+    n = 6 * len(np.asarray(used))
     return {"noise": noise, "predicted_machine_rms": {"position_m": machine_position_rms_m,
-                                                      "rotation_rad": machine_rotation_rms_rad}}
+                                                      "rotation_rad": machine_rotation_rms_rad},
+            "held_back_factor": n / max(n - parameters, 1)}  # fmt: skip
 
 
-def held_back_check(instrument: dict, position_m, rotation_rad) -> dict:
-    """`verify`'s check of held-back full poses against a calibration's `instrument` block
-    (`instrument_block`): `{"expected": expected_error(...), **consistency(...)}`."""
-    machine = instrument.get("predicted_machine_rms") or {}
-    expected = expected_error(instrument["noise"], {"pos_err_rms_m": machine.get("position_m"),
-                                                    "rot_err_rms_rad": machine.get("rotation_rad")})
-    return {"expected": expected, **consistency(position_m, rotation_rad, expected)}
+def residual_noise(kind: str, residuals: np.ndarray, used, dof: int) -> dict:
+    """The instrument's noise from an output-error fit of points or distances: its residuals
+    `(N, m)` (targets' x, y, z in turn; or the distance) at the rows `used`, RMS per axis
+    scaled by `sqrt(n m / dof)` for what the fit took from them (the same ratio is the
+    instrument block's `held_back_factor`)."""
+    r = np.asarray(residuals, np.float64)[np.asarray(used, int)]
+    factor = np.sqrt(r.size / max(dof, 1))
+    if kind == "points":
+        std = np.sqrt(np.mean(r.reshape(len(r), -1, 3) ** 2, axis=(0, 1))) * factor
+        noise = {"position_std_m": std.tolist()}
+    else:
+        noise = {"distance_std_m": [float(np.sqrt(np.mean(r**2)) * factor)]}
+    return {"kind": kind, "source": "fit residuals", "rows": int(len(r)), **noise}
+
+
+def with_noise(instrument: dict, noise: dict) -> dict:
+    """`instrument` with the instrument's noise as given (`noise`, of the same kind); where
+    the calibration's predicted machine error scaled with the noise its fit estimated
+    (`machine_scales_with_noise`: a covariance of the fit residuals' sigma), it scales with
+    the given noise instead."""
+    out = {**instrument, "noise": noise}
+    if instrument.get("machine_scales_with_noise"):
+        machine = dict(instrument.get("predicted_machine_rms") or {})
+        for _, noise_key, machine_key, _, _ in QUANTITIES[noise["kind"]]:
+            was = float(np.sqrt(np.sum(np.square(instrument["noise"][noise_key]))))
+            now = float(np.sqrt(np.sum(np.square(noise[noise_key]))))
+            if machine.get(machine_key) is not None and was > 0:
+                machine[machine_key] = machine[machine_key] * now / was
+        out["predicted_machine_rms"] = machine
+    return out
+
+
+def held_back_check(instrument: dict, errors: dict) -> dict:
+    """`verify`'s check of held-back rows against a calibration's `instrument` block
+    (`instrument_block`, or `residual_noise` with the predicted machine RMS):
+    `{"expected": expected_error(...), **consistency(...)}`."""
+    expected = expected_error(instrument)
+    return {"expected": expected, **consistency(errors, expected)}

@@ -141,6 +141,8 @@ class Verification:
         valid: `(N,)` FK of the geometry reached the row.
         quantity: what `error_m` measures, in words.
         nominal: the same for a second geometry (the nominal, uncalibrated), or None.
+        target_errors_m: `(N, K)` points: each target's position error (NaN where not
+            reached); None for poses and distances.
 
     Conventions:
         - Frame: The measurements' frame ({B}, or {W} for tracker points with `world_to_base`).
@@ -155,6 +157,7 @@ class Verification:
     valid: np.ndarray
     quantity: str
     nominal: "Verification | None" = None
+    target_errors_m: np.ndarray | None = None
 
     def stats(self) -> dict:
         """Mean, RMS, 95th percentile and maximum over the reached rows of the position
@@ -225,6 +228,7 @@ def verify(
     else:
         kind = "poses"
     m = measurements
+    targets_err = None
     if kind == "poses":
         if world_to_base is not None:
             m = to_base(m, world_to_base)
@@ -242,11 +246,14 @@ def verify(
             pred = target_points(np.asarray(targets), r, t)
             if world_to_base is not None:  # {B} -> {W}: x_W = Rᵀ (x_B - t)
                 pred = (pred - world_to_base[1]) @ world_to_base[0]
-            err = np.linalg.norm(pred - np.asarray(m.points), axis=-1).max(axis=1)
+            per_target = np.linalg.norm(pred - np.asarray(m.points), axis=-1)
+            targets_err = np.where(ok[:, None], per_target, np.nan)
+            err = per_target.max(axis=1)
         err = np.where(ok, err, np.nan)
     base = None
     if nominal is not None:
         base = verify(geometry=nominal, measurements=measurements, targets=targets,
                       world_to_base=world_to_base, distance_setup=distance_setup)  # fmt: skip
     return Verification(kind=kind, error_m=err, rotation_rad=rot, valid=ok,
-                        quantity=QUANTITIES[kind], nominal=base)  # fmt: skip
+                        quantity=QUANTITIES[kind], nominal=base,
+                        target_errors_m=targets_err)  # fmt: skip

@@ -5,7 +5,7 @@ and JSON."""
 import numpy as np
 
 from .._version import __version__
-from ..calibration.consistency import instrument_block
+from ..calibration.consistency import instrument_block, residual_noise
 from ..calibration.front import calibrate
 from ..calibration.tolerance import assess
 from ..campaign.frames import frame_line, to_base
@@ -77,12 +77,24 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
         extra["pivot"], extra["tool"] = cal.pivot.tolist(), cal.tool.tolist()
     extra.update(_frame_extra(cal))
     diagnostics = _output_error_dict(cal, rows)
-    if cal.kind == "poses":  # what verify needs to tell the instrument from the machine
-        used = np.setdiff1d(np.arange(len(rows)), np.asarray(cal.rejected + cal.unusable, int))
+    # what verify needs to tell the instrument's noise from the machine's error
+    used = np.setdiff1d(np.arange(len(rows)), np.asarray(cal.rejected + cal.unusable, int))
+    machine = (cal.predicted or {}).get("rms")
+    if cal.kind == "poses":
         diagnostics["instrument"] = instrument_block(
             cal.geometry, measurements, used, len(cal.parameter_names),
-            None if args.pose_noise is None else tuple(args.pose_noise),
-            (cal.predicted or {}).get("rms"), None, fits_poses=True)  # fmt: skip
+            None if args.pose_noise is None else tuple(args.pose_noise), machine, None,
+            fits_poses=True)  # fmt: skip
+    else:
+        dof = len(used) * cal.residuals_m.shape[-1] - cal.rank
+        key = "position_m" if cal.kind == "points" else "distance_m"
+        components = len(used) * cal.residuals_m.shape[-1]
+        diagnostics["instrument"] = {
+            "noise": residual_noise(cal.kind, cal.residuals_m, used, dof),
+            "predicted_machine_rms": {key: machine},
+            "held_back_factor": components / max(dof, 1),
+            # the covariance is the fit residuals' sigma squared times (JᵀJ)⁻¹
+            "machine_scales_with_noise": True}  # fmt: skip
     fit = None
     if args.tolerance is not None:  # the predicted error is of positions only
         fit = assess(cal, args.tolerance, measurements.commands)

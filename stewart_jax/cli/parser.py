@@ -131,6 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--measurements", required=True,
                    help="measurements CSV (poses, points or distances)")
     p.add_argument("--output", help="JSON report to write (per row and summarised)")
+    p.add_argument("--instrument-noise", type=float, nargs="+", metavar="STD",
+                   help="the instrument's noise, standard deviation per axis, as its data "
+                   "sheet gives it: POS_M (points, distances) or ROT_RAD POS_M (poses); "
+                   "default: what the calibration estimated from its fit")  # fmt: skip
     p.add_argument("--distance-setup", metavar="JSON",
                    help="distance instrument setup, for a distance file (default: the "
                    "geometry JSON's pivot and tool)")  # fmt: skip

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..calibration.consistency import held_back_check
+from ..calibration.consistency import held_back_check, noise_given, with_noise
 from ..calibration.tolerance import measured_fit
 from ..calibration.verification import Verification, verify
 from ..campaign.io.csv_files import measurement_kind, read_partial
@@ -40,6 +40,7 @@ def cmd_verify(args) -> int:
     nominal = load_geometry(args.nominal, args.units) if args.nominal else None
     instrument = load_instrument(args.geometry, args.units)
     kind = measurement_kind(args.measurements)
+    noise = _given_noise(args, kind)  # checked before any work
     transform, frame_text = _verification_frame(args, instrument, kind)
     print(frame_text)
     if kind == "distances" or (kind == "points" and "targets" in instrument):
@@ -58,7 +59,7 @@ def cmd_verify(args) -> int:
     _check_reached(args, ver.valid)
     report = _verification_dict(ver, rows, fixed)
     report["frame"] = frame_text
-    check = _held_back_check(args.geometry, ver)
+    check = _held_back_check(args.geometry, ver, noise)
     if check is not None:
         report["expected_error"] = check["expected"]
         report["consistency"] = {k: v for k, v in check.items() if k != "expected"}
@@ -91,27 +92,50 @@ def cmd_verify(args) -> int:
     return 0
 
 
-def _held_back_check(geometry_path, ver: Verification) -> dict | None:
-    """The expected error and the consistency line for held-back full poses, from what the
-    calibration stored (its JSON's `diagnostics.instrument`); None for other measurements
-    or a geometry without it (written before 0.9.0, or by hand)."""
-    if ver.kind != "poses" or not ver.valid.any():
+def _held_back_check(geometry_path, ver: Verification, noise: dict | None) -> dict | None:
+    """The expected error and the consistency line for held-back rows, from what the
+    calibration stored (its JSON's `diagnostics.instrument`); None for a geometry without it
+    (written before 0.9.0, or by hand) or one calibrated on another kind of measurement.
+    `noise` (`--instrument-noise`) replaces the noise the calibration estimated."""
+    if not ver.valid.any():
         return None
     doc = json.loads(Path(geometry_path).read_text())
     instrument = (doc.get("diagnostics") or {}).get("instrument")
-    if not instrument:
+    if not instrument or instrument["noise"]["kind"] != ver.kind:
         return None
-    return held_back_check(instrument, ver.error_m[ver.valid], ver.rotation_rad[ver.valid])
+    if noise is not None and noise["kind"] == ver.kind:
+        instrument = with_noise(instrument, noise)
+    ok = ver.valid
+    errors = {"poses": lambda: {"position": ver.error_m[ok], "rotation": ver.rotation_rad[ok]},
+              "points": lambda: {"target position": ver.target_errors_m[ok].ravel()},
+              "distances": lambda: {"distance": ver.error_m[ok]}}[ver.kind]()  # fmt: skip
+    return held_back_check(instrument, errors)
+
+
+def _given_noise(args, kind: str) -> dict | None:
+    """`--instrument-noise` as a noise block of the measurement kind (None when not given)."""
+    given = args.instrument_noise
+    if given is None:
+        return None
+    want = 2 if kind == "poses" else 1
+    if len(given) != want or not all(np.isfinite(v) and v > 0 for v in given):
+        what = "ROT_RAD POS_M" if kind == "poses" else "POS_M"
+        raise InputError(f"--instrument-noise: {args.measurements} holds {KIND_TEXT[kind]}: "
+                         f"expected {what} (each > 0), got {' '.join(map(str, given))}")
+    if kind == "poses":
+        return noise_given(tuple(given), "given (--instrument-noise)")
+    key = "position_std_m" if kind == "points" else "distance_std_m"
+    return {"kind": kind, "source": "given (--instrument-noise)", "rows": None,
+            key: [float(given[0])] * (3 if kind == "points" else 1)}
 
 
 def _print_check(check: dict) -> None:
     e = check["expected"]
-    source = e["noise_source"]
-    print(f"  expected on held-back rows: RMS {e['position_rms_m']:.3g} m, "
-          f"{e['rotation_rms_rad']:.3g} rad = the instrument's noise ({source}: "
-          f"{e['instrument_position_rms_m']:.3g} m, {e['instrument_rotation_rms_rad']:.3g} rad)"
-          f" and the predicted machine error ({e['machine_position_rms_m']:.3g} m, "
-          f"{e['machine_rotation_rms_rad']:.3g} rad) in quadrature")  # fmt: skip
+    parts = "; ".join(
+        f"{name} {q['expected_rms']:.3g} {q['unit']} = noise {q['instrument_rms']:.3g} and "
+        f"machine {q['machine_rms']:.3g}" for name, q in e["quantities"].items())  # fmt: skip
+    print(f"  expected on held-back rows (RMS, the instrument's noise from "
+          f"{e['noise_source']} and the predicted machine error in quadrature): {parts}")
     print(f"  {check['text']}")
 
 

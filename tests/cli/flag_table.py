@@ -947,6 +947,9 @@ ELSEWHERE = {
     ("study", "--processes"): "tests/studies/test_study_cli.py::"
     "test_study_is_the_same_in_processes_devices_and_after_an_interruption",
     ("", "--version"): "tests/test_docs.py::test_version_from_one_place",
+    # the instrument's noise given to verify: checked on points and distances with a bent leg
+    ("verify", "--instrument-noise"): "tests/calibration/test_verify_consistency.py::"
+    "test_points_and_distances_tell_the_instrument_from_the_machine",
     # a start that cannot join: its processes must be started (or stopped) from outside
     ("study", "--start-timeout"): "tests/studies/test_study_start.py::"
     "test_a_process_whose_peer_never_comes_fails_in_one_line",
