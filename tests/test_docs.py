@@ -2,6 +2,7 @@
 reference generated from the parser, and the file-format examples read by the loaders."""
 
 import argparse
+import csv
 import importlib.util
 import json
 import os
@@ -24,7 +25,7 @@ from stewart_jax.campaign.io.json_files import (
     load_transform,
 )
 from stewart_jax.campaign.io.plans import load_plan
-from stewart_jax.campaign.io.poses import read_poses
+from stewart_jax.campaign.io.poses import CONTROLLER_POSE_COLUMNS, CORRECTED_COLUMNS, read_poses
 from stewart_jax.cli import build_parser, main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -181,6 +182,11 @@ def test_file_format_examples_load(tmp_path, capsys):
     assert set(fixed_leg) == {1} and commands.shape == (rows, 6)
     poses = read_poses(f["poses.csv"], units="mm")
     assert poses.pose_format == "xyzabc" and poses.rotation.shape[1:] == (3, 3)
+    with open(f["corrected.csv"], newline="") as fh:  # what compensate --output-poses writes
+        corrected = list(csv.DictReader(fh))
+    assert tuple(corrected[0]) == CONTROLLER_POSE_COLUMNS + CORRECTED_COLUMNS
+    assert corrected[0]["ok"] == "1" and float(corrected[0]["Z"]) > 0
+    assert corrected[1]["ok"] == "0" and corrected[1]["X"] == "" and corrected[1]["reason"]
     np.testing.assert_allclose(poses.translation[1], [0.02, -0.01, 1.03])
     calibrated = load_geometry(f["calibrated.json"])  # the diagnostics are ignored
     shipped = load_geometry(ROOT / "stewart_jax/data/example/nominal.json")

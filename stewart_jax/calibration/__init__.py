@@ -16,6 +16,8 @@
   solve), `gauge` (what the data cannot determine), `front` (`calibrate_output_error`,
   `predict`).
 - `verification`: pose errors of a calibration on held-back measurements (`verify`).
+- `consistency`: the error expected on held-back rows from the instrument's noise and the
+  predicted machine error, and whether the measured one is consistent with it.
 """
 
 from .batch import calibrate_batch as calibrate_batch
