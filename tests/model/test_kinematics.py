@@ -115,7 +115,9 @@ def test_fk_vmap_equals_python_loop(paper):
     for i in range(8):
         one = sj.forward_kinematics(paper, lengths[i])
         np.testing.assert_array_equal(one.valid, batched.valid[i])
-        np.testing.assert_allclose(one.translation, batched.translation[i], rtol=0, atol=1e-15)
+        # a few ulps: both solves stop within FK's 1e-13 m residual tolerance, and XLA may
+        # order the batched program's sums differently (seen: 1.1e-15 m)
+        np.testing.assert_allclose(one.translation, batched.translation[i], rtol=0, atol=1e-14)
 
 
 @pytest.mark.slow
