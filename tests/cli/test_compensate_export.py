@@ -42,8 +42,10 @@ def _bad(capsys, argv, *needles):
         assert n in err[0], err[0]
 
 
-def test_compensate_quaternion_poses_in_mm_from_a_world_frame(machine, tmp_path, capsys):
-    d, geometry = machine
+def _world_poses(tmp_path):
+    """Four desired poses written as `poses.csv` in a world frame {W}, quaternion columns in
+    a shuffled order, in mm, with `w2b.json` ({W} -> {B}, mm): `(abc, xyz_b, r_wb, t_wb,
+    xyz_w)`, the poses in {B} (deg, m), the transform and the positions in {W} (m)."""
     abc = np.array([[0, 0, 0], [2, -3, 5], [0, 0, 0], [1, 1, 1.0]])
     xyz_b = np.array([[0, 0, 1.0], [0.02, -0.01, 1.03], [0.4, 0, 1.0], [0, 0.01, 0.98]])
     # the poses given in a world frame {W}: x_W = R_bw^T (x_B - t) for {W} -> {B} = (R, t)
@@ -58,6 +60,12 @@ def test_compensate_quaternion_poses_in_mm_from_a_world_frame(machine, tmp_path,
     (tmp_path / "w2b.json").write_text(json.dumps({"quaternion": q_wb.tolist(),
                                                    "translation": (t_wb * 1e3).tolist(),
                                                    "units": "mm"}))  # fmt: skip
+    return abc, xyz_b, r_wb, t_wb, xyz_w
+
+
+def test_compensate_quaternion_poses_in_mm_from_a_world_frame(machine, tmp_path, capsys):
+    d, geometry = machine
+    abc, xyz_b, *_ = _world_poses(tmp_path)
     out = tmp_path / "commands.csv"
     assert main(["compensate", "--geometry", str(d / "calibrated.json"), "--poses",
                  str(tmp_path / "poses.csv"), "--pose-format", "quaternion", "--units", "mm",
@@ -121,19 +129,7 @@ def test_compensate_writes_corrected_poses_in_the_poses_own_columns(machine, tmp
     d, geometry = machine
     nominal = sj.zhuang_roth_1993()
     sj.save_geometry(nominal, tmp_path / "nominal.json")
-    abc = np.array([[0, 0, 0], [2, -3, 5], [0, 0, 0], [1, 1, 1.0]])
-    xyz_b = np.array([[0, 0, 1.0], [0.02, -0.01, 1.03], [0.4, 0, 1.0], [0, 0.01, 0.98]])
-    r_wb, t_wb = abc_to_matrix(np.array([0.0, 0.0, 30.0])), np.array([0.1, -0.2, 0.05])
-    rot_w = np.einsum("ji,njk->nik", r_wb, abc_to_matrix(abc))
-    xyz_w = (xyz_b - t_wb) @ r_wb
-    quat = np.stack([np.asarray(sj.model.rotations.matrix_to_quaternion(r)) for r in rot_w])
-    lines = ["qx,qy,qz,qw,x,y,z"] + [",".join(f"{v:.17g}" for v in (*q[1:], q[0], *p * 1e3))
-                                      for q, p in zip(quat, xyz_w)]  # fmt: skip
-    (tmp_path / "poses.csv").write_text("\n".join(lines) + "\n")
-    q_wb = np.asarray(sj.model.rotations.matrix_to_quaternion(r_wb))
-    (tmp_path / "w2b.json").write_text(json.dumps({"quaternion": q_wb.tolist(),
-                                                   "translation": (t_wb * 1e3).tolist(),
-                                                   "units": "mm"}))  # fmt: skip
+    abc, xyz_b, r_wb, t_wb, xyz_w = _world_poses(tmp_path)
     out = tmp_path / "corrected.csv"
     assert main(["compensate", "--geometry", str(d / "calibrated.json"), "--controller-geometry",
                  str(tmp_path / "nominal.json"), "--poses", str(tmp_path / "poses.csv"),
