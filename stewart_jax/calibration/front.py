@@ -87,8 +87,9 @@ def calibrate(
             deviations are reported as suspected outliers (`Calibration.outliers`).
         reject_outliers: refit without the suspected outliers (refused, with a
             `ValueError`, when they are more than 10 % of the rows).
-        folds: k >= 2 adds a k-fold cross-validated RMS leg residual (rows dealt to folds
-            in turn, row j to fold j mod k); 0 skips it (joint and per-leg).
+        folds: k >= 2 adds a k-fold cross-validated error of held-out rows (rows dealt to
+            folds in turn, row j to fold j mod k): the RMS leg residual (joint, per-leg) or
+            the RMS error of the measured quantity (output-error); 0 skips it.
         targets: output-error with `PointMeasurements`: the targets `(K, 3)` in {P}, m.
         distance_setup: output-error with `DistanceMeasurements`: the pivot and tool point.
         estimate_targets: output-error: the targets (or the pivot and tool point) are
@@ -170,8 +171,6 @@ def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, pre
                distance_setup, estimate_targets):
     """`calibrate` of measurements in {B}."""
     if method == "output-error":
-        if folds:
-            raise ValueError("folds: cross-validation is for the joint and per-leg methods")
         start = None
         if isinstance(measurements, Measurements) and nominal is not None:
             start = _equation_error_start(nominal, measurements, leg_scale, max_iterations)
@@ -180,7 +179,7 @@ def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, pre
             estimate=estimate_targets, leg_scale=leg_scale,
             pose_noise=pose_noise, loss=loss, f_scale_m=f_scale_m,
             max_iterations=max_iterations, outlier_threshold=outlier_threshold,
-            reject_outliers=reject_outliers, start=start,
+            reject_outliers=reject_outliers, start=start, folds=folds,
         )  # fmt: skip
     if not isinstance(measurements, Measurements):
         raise ValueError(

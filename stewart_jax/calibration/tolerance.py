@@ -13,7 +13,7 @@ millimetre standard deviations, and the warnings come grouped, after the answer.
 
 import numpy as np
 
-from ..model.geometry import actual_lengths
+from ..model.geometry import PARAMETER_NAMES, actual_lengths
 from .results import Calibration
 
 PARAMETER_SHARE = 0.5  # a parameter's std may use up this share of the position tolerance
@@ -86,17 +86,24 @@ def assess(cal, tolerance, commands) -> dict:
     """A calibration against `tolerance`: the verdict on its predicted pose error (over the
     measured `commands (n, 6)`, readings in metres) and, for a `Calibration`, the parameters
     less well determined than the tolerance asks, as one line (`"parameters_line"`, None if
-    none). An `OutputErrorCalibration`'s predicted error is of positions only."""
-    if not isinstance(cal, Calibration):
-        return fit_for_purpose(cal.predicted.get("p95"), None, tolerance,
-                               "predicted position error over the measured workspace") | {
-            "parameters_line": None}  # fmt: skip
-    p = cal.predicted or {}
-    verdict = fit_for_purpose(p.get("pos_err_p95_m"), p.get("rot_err_p95_rad"), tolerance,
-                              "predicted pose error over the measured workspace")  # fmt: skip
+    none). An `OutputErrorCalibration`'s predicted error is of the measured quantity's
+    position (target points, distances) or of the whole pose (full poses)."""
+    if isinstance(cal, Calibration):
+        p = cal.predicted or {}
+        verdict = fit_for_purpose(p.get("pos_err_p95_m"), p.get("rot_err_p95_rad"), tolerance,
+                                  "predicted pose error over the measured workspace")
+        names, std = cal.parameter_names, cal.std
+    else:  # output-error: the geometry's block of the unknowns, a leg a row
+        p = cal.predicted
+        what = ("predicted pose error" if "rot_p95_rad" in p
+                else "predicted position error")  # fmt: skip
+        verdict = fit_for_purpose(p.get("p95"), p.get("rot_p95_rad"), tolerance,
+                                  f"{what} over the measured workspace")  # fmt: skip
+        n = 8 if cal.leg_scale else 7
+        names, std = PARAMETER_NAMES[:n], cal.std[: 6 * n].reshape(6, n)
     mean_leg_length_m = float(np.mean(actual_lengths(cal.geometry, np.asarray(commands))))
     limits = tolerance_std_limits(tolerance, mean_leg_length_m)
-    loose = loose_parameters(cal.parameter_names, cal.std, limits)
+    loose = loose_parameters(names, std, limits)
     return verdict | {
         "std_limits": limits,
         "loose_parameters": [{"leg": leg, "parameter": n, "std": s} for leg, n, s in loose],

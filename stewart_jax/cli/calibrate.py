@@ -19,6 +19,8 @@ from .common import (
     _calibration_frame,
     _check_tolerance,
     _Clock,
+    _comparison_dict,
+    _comparison_text,
     _data_inputs,
     _finite,
     _fit_dict,
@@ -221,9 +223,6 @@ def _check_calibrate_arguments(args) -> None:
                             ("--estimate-targets", args.estimate_targets)):  # fmt: skip
             if given:
                 raise InputError(f"{flag}: needs --method output-error")
-    elif args.compare_models:
-        raise InputError("--compare-models: compares the joint method's two models; with "
-                         "--method output-error run it twice, with and without --leg-scale")
     elif args.max_fit_residual is not None:
         raise InputError("--max-fit-residual: the output-error method fits no poses to the "
                          "points; --reject-outliers names and drops bad rows")  # fmt: skip
@@ -241,6 +240,9 @@ def cmd_calibrate(args) -> int:
     inputs = _data_inputs(args) + [p for p in (args.nominal, args.distance_setup) if p]
     out = _output_file(args.output, inputs, args.overwrite)
     report_dir = _report_dir(args, "calibration", inputs)
+    if args.method is None:  # the best estimator the data and the nominal allow
+        full_poses = measurement_kind(args.measurements) == "poses"
+        args.method = "output-error" if full_poses and args.nominal else "joint"
     _check_calibrate_arguments(args)
     nominal = load_geometry(args.nominal, args.units) if args.nominal else None
     if args.method == "output-error":
@@ -282,13 +284,7 @@ def cmd_calibrate(args) -> int:
     if campaign.fit_rms_m is not None:
         diagnostics["pose_fit"] = _fit_dict(campaign)
     if comparison is not None:
-        diagnostics["model_comparison"] = {
-            "cross_validated_rms_m": {"geometric": comparison["cv_rms_m"]["geometric"],
-                                      "leg scale": comparison["cv_rms_m"]["leg_scale"]},
-            "folds": comparison["geometric"].cross_validation["folds"],
-            "supported": comparison["supported"],
-            "verdict": comparison["verdict"],
-        }  # fmt: skip
+        diagnostics["model_comparison"] = _comparison_dict(comparison)
     diagnostics["frame"] = cal.frame
     predicted = diagnostics.get("predicted_pose_error_at_measured_commands") or {}
     used = np.setdiff1d(np.arange(len(measurements.commands)), np.asarray(cal.rejected, int))
@@ -328,19 +324,3 @@ def _fit_line(args, campaign) -> str:
                  f"{args.max_fit_residual:g} m: rows "
                  + ", ".join(str(r) for r in campaign.rejected_rows[:20]))  # fmt: skip
     return line
-
-
-def _comparison_text(comparison, leg_scale: bool) -> str:
-    cv = comparison["cv_rms_m"]
-    folds = comparison["geometric"].cross_validation["folds"]
-    lines = [
-        f"model comparison ({folds}-fold cross-validated RMS leg residual):",
-        f"  geometric  (7 parameters a leg)  {cv['geometric']:.3e} m",
-        f"  leg scale  (8 parameters a leg)  {cv['leg_scale']:.3e} m",
-        f"  {comparison['verdict']}",
-    ]
-    written = "leg scale" if leg_scale else "geometric"
-    if written != comparison["supported"]:
-        hint = "add --leg-scale" if comparison["supported"] == "leg scale" else "drop --leg-scale"
-        lines.append(f"  (the {written} model was written; {hint} to write the other)")
-    return "\n".join(lines)

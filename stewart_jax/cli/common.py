@@ -266,3 +266,32 @@ def _campaign_ranges(args, nominal) -> str:
         raise InputError(f"--span: expected 0 < LOW < HIGH, got {args.span}")
     return (f"fixed leg {args.fixed_length:.4g} m, moving legs {args.span[0]:.4g} - "
             f"{args.span[1]:.4g} m: {source}")  # fmt: skip
+
+
+def _comparison_text(comparison, leg_scale: bool) -> str:
+    cv = comparison["cv_rms_m"]
+    folds = comparison["geometric"].cross_validation["folds"]
+    lines = [
+        f"model comparison ({folds}-fold cross-validated {comparison['measure']}):",
+        f"  geometric  (7 parameters a leg)  {cv['geometric']:.3e} {comparison['unit']}",
+        f"  leg scale  (8 parameters a leg)  {cv['leg_scale']:.3e} {comparison['unit']}",
+        f"  {comparison['verdict']}",
+    ]
+    written = "leg scale" if leg_scale else "geometric"
+    if written != comparison["supported"]:
+        hint = "add --leg-scale" if comparison["supported"] == "leg scale" else "drop --leg-scale"
+        lines.append(f"  (the {written} model was written; {hint} to write the other)")
+    return "\n".join(lines)
+
+
+def _comparison_dict(comparison) -> dict:
+    """The summary JSON's `model_comparison` block."""
+    return {
+        "cross_validated_rms_m": {"geometric": comparison["cv_rms_m"]["geometric"],
+                                  "leg scale": comparison["cv_rms_m"]["leg_scale"]},
+        "measure": comparison["measure"],
+        "unit": comparison["unit"],
+        "folds": comparison["geometric"].cross_validation["folds"],
+        "supported": comparison["supported"],
+        "verdict": comparison["verdict"],
+    }  # fmt: skip

@@ -5,6 +5,7 @@ and JSON."""
 import numpy as np
 
 from .._version import __version__
+from ..calibration.comparison import compare_models
 from ..calibration.consistency import instrument_block, residual_noise
 from ..calibration.front import calibrate
 from ..calibration.tolerance import assess
@@ -12,7 +13,15 @@ from ..campaign.frames import frame_line, to_base
 from ..campaign.io.csv_files import measurement_kind, read_campaign, read_partial
 from ..campaign.io.json_files import load_distance_setup, load_targets, save_geometry
 from ..campaign.io.parsing import InputError
-from .common import KIND_TEXT, _calibration_frame, _frame_extra, _given_transform, _write_report
+from .common import (
+    KIND_TEXT,
+    _calibration_frame,
+    _comparison_dict,
+    _comparison_text,
+    _frame_extra,
+    _given_transform,
+    _write_report,
+)
 
 
 def _read_partial_data(args, transform):
@@ -55,19 +64,26 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
     measurements, rows, kw = _read_partial_data(
         args, _given_transform(args) if kind == "distances" else None)
     clock.lap("read the measurements")
+    settings = dict(
+        method="output-error",
+        pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
+        loss=args.loss, f_scale_m=args.f_scale, outlier_threshold=args.outlier_threshold,
+        reject_outliers=args.reject_outliers, max_iterations=args.max_iterations,
+        estimate_targets=args.estimate_targets, world_to_base=transform,
+        world_frame=estimate, **kw,
+    )  # fmt: skip
+    comparison = None
     try:
-        cal = calibrate(
-            nominal, measurements, method="output-error", leg_scale=args.leg_scale,
-            pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
-            loss=args.loss, f_scale_m=args.f_scale, outlier_threshold=args.outlier_threshold,
-            reject_outliers=args.reject_outliers, max_iterations=args.max_iterations,
-            estimate_targets=args.estimate_targets, world_to_base=transform,
-            world_frame=estimate, **kw,
-        )  # fmt: skip
+        if args.compare_models:
+            comparison = compare_models(nominal, measurements, folds=args.folds or 5, **settings)
+            cal = comparison["leg_scale" if args.leg_scale else "geometric"]
+        else:
+            cal = calibrate(nominal, measurements, leg_scale=args.leg_scale, folds=args.folds,
+                            **settings)  # fmt: skip
     except ValueError as e:
         raise InputError(f"{args.measurements}: {e}") from None
     measurements = to_base(measurements, cal.world_to_base)  # for the report: in {B}
-    clock.lap("calibrate")
+    clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
     if cal.problems():
         raise InputError(f"{args.measurements}: " + "; ".join(cal.problems()))
     extra = {}
@@ -77,14 +93,16 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
         extra["pivot"], extra["tool"] = cal.pivot.tolist(), cal.tool.tolist()
     extra.update(_frame_extra(cal))
     diagnostics = _output_error_dict(cal, rows)
+    if comparison is not None:
+        diagnostics["model_comparison"] = _comparison_dict(comparison)
     # what verify needs to tell the instrument's noise from the machine's error
     used = np.setdiff1d(np.arange(len(rows)), np.asarray(cal.rejected + cal.unusable, int))
     machine = (cal.predicted or {}).get("rms")
     if cal.kind == "poses":
         diagnostics["instrument"] = instrument_block(
             cal.geometry, measurements, used, len(cal.parameter_names),
-            None if args.pose_noise is None else tuple(args.pose_noise), machine, None,
-            fits_poses=True)  # fmt: skip
+            None if args.pose_noise is None else tuple(args.pose_noise), machine,
+            cal.predicted.get("rot_rms_rad"), fits_poses=True)  # fmt: skip
     else:
         dof = len(used) * cal.residuals_m.shape[-1] - cal.rank
         key = "position_m" if cal.kind == "points" else "distance_m"
@@ -105,11 +123,15 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
     if fit is not None:
         print(fit["text"])
     print(_output_error_summary(cal, rows))
+    if comparison is not None:
+        print(_comparison_text(comparison, args.leg_scale))
     print(f"wrote {out}")
     if report_dir is not None:
+        notes = [frame_line(cal.frame, cal.kind == "distances")]
+        if comparison is not None:
+            notes.append(comparison["verdict"])
         _write_report(args, cal, report_dir, clock.stages, measurements=measurements,
-                      nominal=nominal, rows=rows,
-                      notes=[frame_line(cal.frame, cal.kind == "distances")],
+                      nominal=nominal, rows=rows, notes=notes,
                       tolerance=args.tolerance)  # fmt: skip
     return 0
 
@@ -165,10 +187,30 @@ def _output_error_dict(cal, rows) -> dict:
         "std": std.tolist(),
         "covariance": cal.covariance.tolist(),
         "predicted_error_at_measured_readings": dict(cal.predicted),
+        "cross_validation": _cross_validation_dict(cal.cross_validation),
         "problems": cal.problems(),
         "warnings": _output_error_warnings(cal, rows),
         "frame": cal.frame,
     }
+
+
+def _cross_validation_dict(cv) -> dict | None:
+    """The JSON's cross-validation block (its held-out errors are the rows' own)."""
+    return None if cv is None else {k: v for k, v in cv.items() if k != "held_out_errors"}
+
+
+def _cross_validation_line(cal) -> str | None:
+    cv = cal.cross_validation
+    if cv is None:
+        return None
+    if "skipped" in cv:
+        return f"cross-validation skipped: {cv['skipped']}"
+    what = {"points": "target position", "poses": "plate position",
+            "distances": "distance"}[cal.kind]  # fmt: skip
+    line = f"cross-validated RMS {what} error ({cv['folds']} folds): {cv['rms_m']:.3e} m"
+    if cal.kind == "poses":
+        line += f", orientation {cv['rotation_rms_rad']:.3e} rad"
+    return line
 
 
 def _output_error_summary(cal, rows) -> str:
@@ -210,9 +252,19 @@ def _output_error_summary(cal, rows) -> str:
         lines.append(f"pivot in {{B}}: {np.round(cal.pivot, 6).tolist()} m, tool in {{P}}: "
                      f"{np.round(cal.tool, 6).tolist()} m")  # fmt: skip
     lines.append(frame_line(cal.frame, cal.kind == "distances"))
+    if cal.rejected:
+        names = ", ".join(str(rows[i]) for i in cal.rejected[:20])
+        lines.append(f"rejected {len(cal.rejected)} outlier rows (beyond "
+                     f"{cal.outlier_threshold:g} robust standard deviations) and refitted "
+                     f"without them: rows {names}" + (" ..." if len(cal.rejected) > 20 else ""))
+    cv_line = _cross_validation_line(cal)
+    if cv_line:
+        lines.append(cv_line)
     pr = cal.predicted
     lines.append(f"predicted {pr['unit'].split(',')[0]} error at the {pr['rows']} measured "
-                 f"readings used: mean {pr['mean']:.2e} m (95 %: {pr['p95']:.2e} m)")  # fmt: skip
+                 f"readings used: mean {pr['mean']:.2e} m (95 %: {pr['p95']:.2e} m)"
+                 + (f", orientation mean {pr['rot_mean_rad']:.2e} rad (95 %: "
+                    f"{pr['rot_p95_rad']:.2e} rad)" if "rot_mean_rad" in pr else ""))  # fmt: skip
     if not cal.outliers:
         lines.append(f"no suspected outlier rows (threshold {cal.outlier_threshold:g} robust "
                      "standard deviations)")  # fmt: skip

@@ -78,16 +78,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--measurements", required=True, help="measurements CSV")
     p.add_argument("--output", required=True, help="identified geometry JSON to write")
-    p.add_argument("--method", default="joint", choices=list(METHODS),
-                   help="joint: every row constrains every leg (default); per-leg: the "
-                   "paper's eq. (7)-(10); output-error: target points, distances or poses "
-                   "through FK")  # fmt: skip
+    p.add_argument("--method", default=None, choices=list(METHODS),
+                   help="output-error: measured minus FK-predicted poses, target points or "
+                   "distances (the default for full poses with --nominal); joint: every row "
+                   "constrains every leg through its leg-length residuals (the default "
+                   "otherwise); per-leg: the paper's eq. (7)-(10)")  # fmt: skip
     p.add_argument(
         "--pose-noise",
         type=float,
         nargs=2,
         metavar=("ROT_RAD", "POS_M"),
-        help="device pose noise, standard deviations per axis: weight the joint residuals",
+        help="device pose noise, standard deviations per axis: weight the residuals",
     )
     p.add_argument("--max-iterations", type=int, default=100,
                    help="LM iteration limit a leg")
@@ -108,7 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refit without the suspected outliers (at most "
                    f"{100 * MAX_REJECT_FRACTION:.0f} %% of the rows)")  # fmt: skip
     p.add_argument("--folds", type=int, default=5,
-                   help="k-fold cross-validated RMS leg residual (0: skip; joint and per-leg)")
+                   help="k-fold cross-validated error of held-out rows: the RMS leg residual "
+                   "(joint, per-leg) or measured-quantity error (output-error); 0: skip")
     p.add_argument("--distance-setup", metavar="JSON",
                    help="distance instrument setup (pivot in {B}, tool point in {P}) for a "
                    "distance file fixed_leg,l1..l6,d (--method output-error)")  # fmt: skip

@@ -400,3 +400,45 @@ def test_pivoted_qr_equals_scipy():
     np.testing.assert_array_equal(perm, want)
     np.testing.assert_allclose(diag, np.abs(np.diag(r)), rtol=1e-12, atol=1e-14)
     assert diag[-1] < 1e-14 * diag[0] and diag[-2] > 1e-3 * diag[0]
+
+
+@pytest.mark.slow
+def test_output_error_cross_validation_predicts_each_fold_by_a_fit_to_the_others(platform):
+    """`folds=3`: row j is in fold j mod 3, and a fold's held-out errors are those of the fit
+    to the other folds' rows: here a separate calibration of those rows, its FK at the held-out
+    readings solved by scipy from the measured poses, against the measured poses."""
+    nominal, truth, _, _ = platform
+    camp = simulate_free_poses(jax.random.PRNGKey(4), truth, 30, noise="V").measurements
+    cal = sj.calibrate(nominal, camp, method="output-error", folds=3)
+    cv = cal.cross_validation
+    held = cv["held_out_errors"]
+    assert cv["folds"] == 3 and cv["converged_folds"] == 3 and held.shape == (30, 6)
+    test = np.arange(30) % 3 == 1
+    train = jax.tree.map(lambda a: np.asarray(a)[~test], camp)
+    g = sj.calibrate(nominal, train, method="output-error", predict=False).geometry
+    base, plate, offsets = (np.asarray(a) for a in (g.base, g.plate, g.offsets))
+    for j in np.flatnonzero(test):
+        r_meas, t_meas = np.asarray(camp.rotation[j]), np.asarray(camp.translation[j])
+        x0 = np.r_[Rotation.from_matrix(r_meas).as_rotvec(), t_meas]
+        r, t, worst = ref.fk_scipy(base, plate, offsets, np.asarray(camp.commands[j]), x0)
+        assert worst < 1e-12
+        np.testing.assert_allclose(held[j, :3], t - t_meas, rtol=0, atol=1e-9)
+        angle = Rotation.from_matrix(r @ r_meas.T).magnitude()
+        assert abs(np.linalg.norm(held[j, 3:]) - np.sin(angle)) < 1e-9
+    assert np.isclose(cv["rms_m"], np.sqrt(np.mean(held[:, :3] ** 2)))
+    assert cv["rms_m"] > np.sqrt(np.mean(cal.residuals_m[:, :3] ** 2))  # held out: larger
+    assert cv["rotation_rms_rad"] > 0 and cv["weighted_rms"] > 0
+
+
+@pytest.mark.slow
+def test_output_error_model_comparison_finds_reading_scales(platform):
+    """`compare_models` with the output-error method: reading scales of 2e-3 in the data are
+    supported by the cross-validated weighted pose error; without them, the geometric model."""
+    nominal, truth, _, _ = platform
+    scaled = dataclasses.replace(truth, scale=np.array([2e-3, -2e-3, 1.5e-3, -1e-3, 2e-3, 1e-3]))
+    for geometry, supported in ((scaled, "leg scale"), (truth, "geometric")):
+        camp = simulate_free_poses(jax.random.PRNGKey(5), geometry, 48, noise="V").measurements
+        comparison = sj.compare_models(nominal, camp, method="output-error", folds=3,
+                                       predict=False)  # fmt: skip
+        assert comparison["supported"] == supported, comparison["verdict"]
+        assert comparison["measure"] == "RMS weighted error of held-out rows"

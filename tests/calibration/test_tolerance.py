@@ -35,7 +35,7 @@ def test_calibrate_and_verify_with_a_tolerance(example, tmp_path, capsys):
     out = tmp_path / "cal.json"
     assert main(["calibrate", "--nominal", str(example / "nominal.json"), "--measurements",
                  str(example / "measurements.csv"), "--tolerance", "2e-4", "1e-4", "--output",
-                 str(out)]) == 0  # fmt: skip
+                 str(out), "--method", "joint"]) == 0  # fmt: skip
     text = capsys.readouterr().out.splitlines()
     assert text[1].startswith("NOT fit for purpose: predicted pose error")  # right below the method
     doc = json.loads(out.read_text())["diagnostics"]
@@ -47,8 +47,9 @@ def test_calibrate_and_verify_with_a_tolerance(example, tmp_path, capsys):
     assert len(grouped) == 1 and not any("poorly determined" in w for w in doc["warnings"])
     assert main(["calibrate", "--nominal", str(example / "nominal.json"), "--measurements",
                  str(example / "measurements.csv"), "--tolerance", "1e-2", "1e-2", "--output",
-                 str(tmp_path / "loose.json")]) == 0  # fmt: skip
+                 str(tmp_path / "loose.json"), "--folds", "0"]) == 0  # fmt: skip
     doc = json.loads((tmp_path / "loose.json").read_text())["diagnostics"]
+    assert doc["method"] == "output-error"  # the default for full poses with a nominal
     assert doc["fit_for_purpose"]["fit"] is True
     assert doc["fit_for_purpose"]["loose_parameters"] == []
     capsys.readouterr()

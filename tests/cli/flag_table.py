@@ -228,7 +228,7 @@ def _check_per_leg_one_iteration(w, r):
 def _calibrate_huber(w, d):
     return ["calibrate", "--nominal", _f(w, "nominal.json"), "--measurements",
             _f(w, "fixed.csv"), "--output", str(d / "cal.json"), "--loss", "huber",
-            "--f-scale", "1e-4", "--folds", "0"]  # fmt: skip
+            "--f-scale", "1e-4", "--folds", "0", "--method", "joint"]  # fmt: skip
 
 
 def _check_huber(w, r):
@@ -261,14 +261,18 @@ def _calibrate_reject(w, d):
 def _check_reject(w, r):
     diag = load_json(r.dir / "cal.json")["diagnostics"]
     assert diag["rejected_rows"] == [OUTLIER_ROW] and diag["rows_used"] == ROWS - 1
-    clean = sj.calibrate(w["nominal"], w["clean"], predict=False, folds=0).geometry
+    assert diag["method"] == "output-error"  # the default for full poses with a nominal
+    assert f"rejected 1 outlier rows (beyond 5 robust standard deviations) and refitted " \
+           f"without them: rows {OUTLIER_ROW}" in r.out
+    clean = sj.calibrate(w["nominal"], w["clean"], method="output-error", predict=False,
+                         folds=0).geometry  # fmt: skip
     assert joint_error(_geometry(r.dir / "cal.json"), clean) < 2e-4
 
 
 def _calibrate_scale(w, d):
     return ["calibrate", "--measurements", _f(w, "free.csv"), "--output", str(d / "cal.json"),
             "--leg-scale", "--compare-models", "--pose-noise", "1.15e-4", "1.15e-5",
-            "--nominal", _f(w, "nominal.json")]  # fmt: skip
+            "--nominal", _f(w, "nominal.json"), "--method", "joint"]  # fmt: skip
 
 
 def _check_scale(w, r):
@@ -283,6 +287,28 @@ def _check_scale(w, r):
     assert np.all((chi2 > 0.3) & (chi2 < 2)) and "chi2/dof" in r.out
     assert diag["model_comparison"]["supported"] == "leg scale"
     assert "the data support the leg-scale model" in r.out
+
+
+def _calibrate_default(w, d):
+    return ["calibrate", "--nominal", _f(w, "nominal.json"), "--measurements",
+            _f(w, "free.csv"), "--output", str(d / "cal.json"), "--leg-scale",
+            "--compare-models", "--folds", "3"]  # fmt: skip
+
+
+def _check_default(w, r):
+    """Full poses and a nominal: output-error by default, its cross-validation and the
+    model comparison in the output-error's terms (the scale errors 1-2e-3 are found)."""
+    diag = load_json(r.dir / "cal.json")["diagnostics"]
+    assert diag["method"] == "output-error" and diag["model"] == "leg scale"
+    cv = diag["cross_validation"]
+    assert cv["folds"] == 3 and cv["converged_folds"] == 3 and 0 < cv["rms_m"] < 1e-3
+    comparison = diag["model_comparison"]
+    assert comparison["folds"] == 3 and comparison["supported"] == "leg scale"
+    rms = comparison["cross_validated_rms_m"]
+    assert rms["leg scale"] < 0.95 * rms["geometric"]
+    assert "cross-validated RMS plate position error (3 folds)" in r.out
+    assert "RMS weighted error of held-out rows" in r.out
+    assert np.all(np.sign(load_json(r.dir / "cal.json")["scale"]) == np.sign(w["scaled"].scale))
 
 
 def _calibrate_points(w, d):
@@ -369,6 +395,8 @@ CALIBRATE = [
          _check_reject),
     Case("calibrate leg scale, compare models, pose noise", "calibrate",
          ("--leg-scale", "--compare-models", "--pose-noise"), _calibrate_scale, _check_scale),
+    Case("calibrate, the default for full poses: output-error, compare models", "calibrate",
+         ("--compare-models", "--folds", "--leg-scale"), _calibrate_default, _check_default),
     Case("calibrate tracker points in mm in {W}", "calibrate",
          ("--targets", "--units", "--world-to-base", "--max-fit-residual"), _calibrate_points,
          _check_points),

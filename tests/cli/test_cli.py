@@ -185,7 +185,11 @@ def test_per_leg_group_below_lemma1(data, tmp_path, capsys):
 def test_joint_needs_eight_rows(data, tmp_path, capsys):
     bad = _edit(data, tmp_path, lambda r: r.__delitem__(slice(8, None)))
     _run_bad(capsys, tmp_path, str(data / "nominal.json"), bad, "bad.csv",
-             "7 configurations", "at least 8")  # fmt: skip
+             "7 configurations", "at least 8", extra=("--method", "joint"))  # fmt: skip
+    # the default for full poses with a nominal (output-error): 42 numbers for 42 unknowns
+    _run_bad(capsys, tmp_path, str(data / "nominal.json"), bad, "bad.csv",
+             "7 usable rows give 42 pose components for 42 unknowns",
+             "needs at least 8 rows")  # fmt: skip
 
 
 def test_rank_deficient_leg(data, tmp_path, capsys):
@@ -210,7 +214,18 @@ def test_rank_deficient_leg(data, tmp_path, capsys):
         "translations.csv",
         "leg 1",
         "rank-deficient",
+        extra=("--method", "joint"),
     )
+    # output-error (the default) keeps what the data cannot determine at the nominal and
+    # names it: the plate joints along the unchanging orientation, against the base joints
+    out = tmp_path / "oe.json"
+    assert main(["calibrate", "--nominal", str(data / "nominal.json"), "--measurements", bad,
+                 "--output", str(out), "--folds", "0"]) == 0  # fmt: skip
+    summary = capsys.readouterr().out
+    assert "more directions the data cannot determine (kept at the nominal)" in summary
+    diag = json.loads(out.read_text())["diagnostics"]
+    assert diag["method"] == "output-error" and diag["identifiability"]["rank"] < 42
+    assert any("the data cannot determine the combination" in w for w in diag["warnings"])
 
 
 @pytest.mark.parametrize(

@@ -87,9 +87,14 @@ class OutputErrorCalibration:
             rows left out by `reject_outliers`, rows with a non-finite value or (points,
             distances) that the nominal FK could not solve (left out, never in any fit).
         predicted: predicted error of the measured quantity at the measured readings of
-            the rows used: `{"rows", "mean", "p95", "unit"}` (target position or distance
-            in m; poses: position m).
+            the rows used: `{"rows", "mean", "rms", "p95", "unit"}` (target position or
+            distance in m; poses: position m, and the orientation's `rot_mean_rad`,
+            `rot_rms_rad`, `rot_p95_rad`).
         loss, f_scale_m, outlier_threshold: as in `calibrate`.
+        cross_validation: with `folds`, the k-fold cross-validated error of held-out rows
+            (`{"folds", "rms_m", "rotation_rms_rad" (poses), "weighted_rms",
+            "converged_folds", "held_out_errors" (N, m)}`, or `{"folds", "skipped"}`), else
+            None.
         sigma: the residual standard deviation the covariance uses (1 with a known noise).
         model, data: the problem's layout and data (rows used), for `predict`.
 
@@ -135,6 +140,7 @@ class OutputErrorCalibration:
     model: Model = dataclasses.field(default=None, repr=False)
     data: _Data = dataclasses.field(default=None, repr=False)
     method: str = "output-error"
+    cross_validation: dict | None = None
     frame: dict = dataclasses.field(default_factory=lambda: frame_report(None, None))
 
     @property
@@ -253,6 +259,7 @@ def calibrate_output_error(
     outlier_threshold: float = 5.0,
     reject_outliers: bool = False,
     start: Geometry | None = None,
+    folds: int = 0,
 ) -> OutputErrorCalibration:
     """Output-error calibration (see the module): `calibrate(..., method="output-error")`.
 
@@ -275,6 +282,8 @@ def calibrate_output_error(
             the least-squares errors).
         start: the LM's first geometry instead of the nominal (`calibrate` gives the joint
             method's solution for full poses: an equation-error start).
+        folds: k >= 2 adds a k-fold cross-validated error of held-out rows
+            (`OutputErrorCalibration.cross_validation`, see `_cross_validate`); 0 skips it.
     """
     kind = _kind_of(measurements)
     if nominal is None:
@@ -363,6 +372,10 @@ def calibrate_output_error(
         f = np.broadcast_to(f_comp * data.weights, (len(rows), m)).ravel()
         out, x, errors = fit(used, x, loss, f)
         outliers = find_outliers(errors, used, outlier_threshold)
+    cv = None
+    if folds:
+        cv = _cross_validate(fit, used, x, loss, 1.0 if f_comp is None else f, folds, model,
+                             data.weights, needed)  # fmt: skip
     _, iterations, converged, cost, jac, res, _, errors_jac = (np.asarray(a) for a in out)
     if not (np.isfinite(jac).all() and np.isfinite(res).all()):
         raise ValueError(
@@ -400,7 +413,54 @@ def calibrate_output_error(
         predicted=predicted, loss=loss, f_scale_m=f_comp,
         outlier_threshold=float(outlier_threshold), sigma=sigma,
         model=model, data=dataclasses.replace(data, mask=used.astype(float)),
+        cross_validation=None if cv is None else _in_rows(cv, rows, n_rows),
     )  # fmt: skip
+
+
+def _cross_validate(fit, used, x, loss, f, folds, model, weights, needed) -> dict:
+    """k-fold cross-validation of the output-error fit: the `used` rows dealt to `folds`
+    folds in turn (the j-th used row to fold j mod k); each fold's rows are predicted by
+    the model fitted, from the full fit's `x` with the same loss, on the other folds' rows.
+    The same shapes every fold (a row mask): one compiled solve.
+
+    Returns `{"folds", "rms_m", "rotation_rms_rad" (poses), "weighted_rms",
+    "converged_folds", "held_out_errors"}` (RMS over every component of every held-out
+    row: target coordinates, distances, or the plate position; `weighted_rms` in the fit's
+    weighting, the measure `compare_models` compares), or `{"folds", "skipped": why}`."""
+    if folds < 2 or folds != int(folds):
+        raise ValueError(f"folds: must be 0 or an integer >= 2, got {folds}")
+    m = model.components
+    fold_of = np.full(len(used), -1)
+    fold_of[np.flatnonzero(used)] = np.arange(int(used.sum())) % folds
+    low = min(int(((fold_of >= 0) & (fold_of != k)).sum()) for k in range(folds))
+    if low * m < needed:
+        return {"folds": folds, "skipped": f"a fold leaves {low} training rows (at least "
+                f"{math.ceil(needed / m)} needed)"}  # fmt: skip
+    held = np.full((len(used), m), np.nan)
+    converged = 0
+    for k in range(folds):
+        out, _, errors = fit((fold_of >= 0) & (fold_of != k), x, loss, f)
+        held[fold_of == k] = errors[fold_of == k]
+        converged += bool(np.asarray(out[2]))
+    h = held[fold_of >= 0]
+    cv = {"folds": folds, "converged_folds": converged,
+          "weighted_rms": float(np.sqrt(np.mean((h * weights) ** 2))), "held_out_errors": held}
+    if model.kind == "poses":
+        cv["rms_m"] = float(np.sqrt(np.mean(h[:, :3] ** 2)))
+        cv["rotation_rms_rad"] = float(np.sqrt(np.mean(h[:, 3:] ** 2)))
+    else:
+        cv["rms_m"] = float(np.sqrt(np.mean(h**2)))
+    return cv
+
+
+def _in_rows(cv: dict, rows: np.ndarray, n_rows: int) -> dict:
+    """The cross-validation's held-out errors in the measurements' rows (NaN where unusable)."""
+    if "held_out_errors" not in cv:
+        return cv
+    held = cv["held_out_errors"]
+    full = np.full((n_rows, held.shape[1]), np.nan)
+    full[rows] = held
+    return {**cv, "held_out_errors": full}
 
 
 def _prediction_covariances(jac, cov) -> np.ndarray:
@@ -413,7 +473,7 @@ def _predicted_error(jac, model, cov, samples=2000) -> dict:
     """Mean, RMS and 95th percentile of the predicted error of the measured quantity (a target
     point's position, a distance, a pose's position) at the rows of the error Jacobian `jac
     (n, m, P)`, by sampling the propagated covariance (fixed seed)."""
-    c = _prediction_covariances(jac, cov)
+    full = c = _prediction_covariances(jac, cov)
     if model.kind == "poses":
         c = c[:, :3, :3]
     k = 3 if model.kind != "distances" else 1
@@ -425,9 +485,17 @@ def _predicted_error(jac, model, cov, samples=2000) -> dict:
     norms = np.linalg.norm(np.einsum("nkab,sb->snka", root, z), axis=-1)
     unit = {"points": "target position, m", "poses": "plate position, m",
             "distances": "distance, m"}[model.kind]  # fmt: skip
-    return {"rows": int(len(c)), "mean": float(norms.mean()),
-            "rms": float(np.sqrt(np.mean(norms**2))), "p95": float(np.percentile(norms, 95)),
-            "unit": unit}  # fmt: skip
+    out = {"rows": int(len(c)), "mean": float(norms.mean()),
+           "rms": float(np.sqrt(np.mean(norms**2))), "p95": float(np.percentile(norms, 95)),
+           "unit": unit}  # fmt: skip
+    if model.kind == "poses":  # the orientation error's too, the same way
+        w, v = np.linalg.eigh(full[:, 3:, 3:])
+        root = v * np.sqrt(np.maximum(w, 0.0))[..., None, :]
+        angles = np.linalg.norm(np.einsum("nab,sb->sna", root, z), axis=-1)
+        out |= {"rot_mean_rad": float(angles.mean()),
+                "rot_rms_rad": float(np.sqrt(np.mean(angles**2))),
+                "rot_p95_rad": float(np.percentile(angles, 95))}  # fmt: skip
+    return out
 
 
 def predict(cal: OutputErrorCalibration, commands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
