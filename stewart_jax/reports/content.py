@@ -359,6 +359,9 @@ def _verdicts(cal, legs, rows, rows_used, fit=None):
             out.append({"level": "warning", "leg": leg["leg"], "text": f"leg {leg['leg']}: "
                         + ", ".join(f"{p['name']} {p['flag']}" for p in flagged)})  # fmt: skip
     out += _outlier_lines(cal, rows, rows_used)
+    cv = cal.cross_validation
+    if cv is not None and "skipped" in cv:
+        out.append({"level": "note", "text": f"cross-validation skipped: {cv['skipped']}"})
     if isinstance(cal, Calibration):
         if cal.chi_square is not None:
             lo, hi = cal.chi_square_bounds
@@ -368,9 +371,6 @@ def _verdicts(cal, legs, rows, rows_used, fit=None):
                             "given pose noise: normalised chi-square " + ", ".join(
                                 f"leg {i + 1} {cal.chi_square[i]:.3g}" for i in bad)
                             + f" outside {lo:.3g}-{hi:.3g} (99 %)"})  # fmt: skip
-        cv = cal.cross_validation
-        if cv is not None and "skipped" in cv:
-            out.append({"level": "note", "text": f"cross-validation skipped: {cv['skipped']}"})
         ill = np.flatnonzero(cal.lift_condition >= LIFT_CONDITION_LIMIT)
         if ill.size:
             out.append({"level": "warning", "text": "closed-form start ill-conditioned for legs "
@@ -457,6 +457,17 @@ def calibration_content(
             "predicted_error_mean_m": _f(cal.predicted.get("mean")),
             "predicted_error_p95_m": _f(cal.predicted.get("p95")),
         })  # fmt: skip
+        if "rot_mean_rad" in cal.predicted:  # full poses
+            summary["predicted_rot_err_mean_rad"] = _f(cal.predicted["rot_mean_rad"])
+            summary["predicted_rot_err_p95_rad"] = _f(cal.predicted["rot_p95_rad"])
+        cv = cal.cross_validation
+        summary["cross_validated_error_rms_m"] = (None if cv is None or "rms_m" not in cv
+                                                  else float(cv["rms_m"]))  # fmt: skip
+        if cal.kind == "poses":
+            summary["cross_validated_rotation_rms_rad"] = (
+                None if cv is None or "rotation_rms_rad" not in cv
+                else float(cv["rotation_rms_rad"]))  # fmt: skip
+        summary["cross_validation_folds"] = None if cv is None else cv.get("folds")
     instrument = []
     if isinstance(cal, OutputErrorCalibration):
         n = 8 if cal.leg_scale else 7

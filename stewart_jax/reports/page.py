@@ -101,6 +101,9 @@ def _summary_rows(data, keys) -> list:
         "unusable_rows": "unusable rows",
         "predicted_error_mean_m": "predicted error at the readings, mean (m)",
         "predicted_error_p95_m": "predicted error, 95 % (m)",
+        "cross_validated_error_rms_m": "cross-validated RMS error of held-out rows (m; poses: "
+                                       "position)",
+        "cross_validated_rotation_rms_rad": "cross-validated RMS orientation error (rad)",
     }  # fmt: skip
     return [[labels.get(k, k), num(data, f"summary.{k}")] for k in keys if k in data["summary"]]
 

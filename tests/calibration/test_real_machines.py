@@ -232,7 +232,8 @@ def test_cli_names_the_bad_row_without_being_asked(capsys, bad_row_files):
     assert "rows 42: suspected outliers" in out  # row index 40 is spreadsheet row 42
     diag = json.loads((d / "cal.json").read_text())["diagnostics"]
     assert diag["outlier_rows"] == [42] and diag["rejected_rows"] == []
-    assert diag["predicted_pose_error_at_measured_commands"]["outliers_in_fit"] is True
+    assert diag["method"] == "output-error"  # the default for full poses with a nominal
+    assert any(w.startswith("rows 42: suspected outliers") for w in diag["warnings"])
     rc, out, _ = _cli(capsys, "calibrate", "--nominal", d / "nominal.json", "--measurements",
                       d / "bad.csv", "--output", d / "rej.json", "--reject-outliers",
                       "--folds", 0)  # fmt: skip

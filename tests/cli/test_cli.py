@@ -85,11 +85,12 @@ def test_simulate_then_calibrate(data, tmp_path, capsys):
     )
     assert rc == 0
     text = capsys.readouterr().out
-    assert "leg" in text and "converged" in text
+    assert text.startswith("method output-error (full poses), geometric model")
     doc = json.loads(out.read_text())
-    assert len(doc["diagnostics"]["legs"]) == 6
-    assert doc["diagnostics"]["method"] == "joint"  # the default
-    assert all(leg["converged"] and leg["rank"] == 7 for leg in doc["diagnostics"]["legs"])
+    diag = doc["diagnostics"]
+    assert diag["method"] == "output-error"  # the default for full poses with a nominal
+    assert diag["converged"] and diag["identifiability"]["rank"] == 42
+    assert diag["cross_validation"]["folds"] == 5 and diag["cross_validation"]["rms_m"] > 0
     cal = sj.load_geometry(out)  # an output is a valid geometry input
     truth = sj.load_geometry(data / "truth.json")
     nominal = sj.load_geometry(data / "nominal.json")

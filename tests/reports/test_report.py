@@ -140,11 +140,32 @@ def reports(tmp_path_factory):
     csv.write_text("\n".join(lines) + "\n")
     nominal = str(d / "cal" / "nominal.json")
     assert main(["calibrate", "--nominal", nominal, "--measurements", str(csv), "--output",
-                 str(d / "cal.json"), "--report", str(d / "cal-report")]) == 0  # fmt: skip
+                 str(d / "cal.json"), "--report", str(d / "cal-report"),
+                 "--method", "joint"]) == 0  # fmt: skip
+    # the default for these full poses: output-error, with its own report
+    assert main(["calibrate", "--nominal", nominal, "--measurements", str(csv), "--output",
+                 str(d / "oe.json"), "--report", str(d / "oe-report"), "--folds", "3"]) == 0
     assert main(["verify", "--geometry", str(d / "cal.json"), "--measurements",
                  str(d / "held" / "measurements.csv"), "--nominal", nominal, "--output",
                  str(d / "verify.json"), "--report", str(d / "verify-report")]) == 0  # fmt: skip
     return d
+
+
+@pytest.mark.slow
+def test_an_output_error_report_parses_and_equals_its_json(reports):
+    data, page = check_report(reports / "oe-report")
+    written = json.loads((reports / "oe.json").read_text())["diagnostics"]
+    s = data["summary"]
+    assert s["method"] == written["method"] == "output-error"
+    assert s["outlier_rows"] == written["outlier_rows"] == [OUTLIER_ROW]
+    cv = written["cross_validation"]
+    assert cv["folds"] == s["cross_validation_folds"] == 3
+    assert s["cross_validated_error_rms_m"] == cv["rms_m"] > 0
+    assert s["cross_validated_rotation_rms_rad"] == cv["rotation_rms_rad"] > 0
+    p = written["predicted_error_at_measured_readings"]
+    assert s["predicted_error_mean_m"] == p["mean"]
+    assert s["predicted_rot_err_mean_rad"] == p["rot_mean_rad"] > 0
+    assert any(f"row {OUTLIER_ROW}" in t for level, t in page.verdicts if level == "warning")
 
 
 @pytest.mark.slow
