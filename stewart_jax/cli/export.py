@@ -49,8 +49,9 @@ def _fit(args) -> dict | None:
     diagnostics = json.loads(_read_text(Path(args.geometry))).get("diagnostics") or {}
     if "predicted_error_at_measured_readings" in diagnostics:  # an output-error calibration
         p = diagnostics["predicted_error_at_measured_readings"]
-        return fit_for_purpose(p.get("p95"), None, args.tolerance,
-                               "predicted position error over the measured workspace")
+        what = "pose" if "rot_p95_rad" in p else "position"  # full poses, or points/distances
+        return fit_for_purpose(p.get("p95"), p.get("rot_p95_rad"), args.tolerance,
+                               f"predicted {what} error over the measured workspace")
     p = diagnostics.get("predicted_pose_error_at_measured_commands") or {}
     return fit_for_purpose(p.get("pos_err_p95_m"), p.get("rot_err_p95_rad"), args.tolerance,
                            "predicted pose error over the measured workspace")  # fmt: skip
