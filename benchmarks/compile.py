@@ -37,11 +37,15 @@ def entry_points(data: Path) -> dict[str, list[str]]:
     oe = ["--nominal", f"{data}/oe/nominal.json", "--measurements", f"{data}/oe/measurements.csv",
           "--targets", f"{data}/one.json", "--method", "output-error"]  # fmt: skip
     return {
-        "calibrate (joint)": ["cli", "calibrate", *ex, "--output", "out.json"],
+        "calibrate (joint)": ["cli", "calibrate", *ex, "--method", "joint", "--output",
+                              "out.json"],  # fmt: skip
+        # the CLI's default for full poses with a nominal since 0.10.0 (the pinned: joint)
+        "calibrate (default)": ["cli", "calibrate", *ex, "--output", "out.json"],
         "calibrate --method per-leg": ["cli", "calibrate", *ex, "--method", "per-leg",
                                        "--output", "out.json"],  # fmt: skip
         "calibrate --leg-scale --loss huber": ["cli", "calibrate", *ex, "--leg-scale",
-                                               "--loss", "huber", "--output", "out.json"],
+                                               "--loss", "huber", "--method", "joint",
+                                               "--output", "out.json"],  # fmt: skip
         "calibrate output-error, 1 target, 120 rows": ["cli", "calibrate", *oe,
                                                        "--output", "out.json"],  # fmt: skip
         "design --configurations 18": ["cli", "design", "--configurations", "18",
