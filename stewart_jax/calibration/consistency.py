@@ -21,46 +21,89 @@ calibration's (another region of the workspace); with the instrument's noise giv
 """
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ..model.geometry import Geometry, as_float64
-from ..model.kinematics import forward_kinematics
-from ..numerics.store import stored_jit
 
 CONFIDENCE_Z = 2.326  # one-sided 99 % of the standard normal
 
 
-def _rotation_vector(r):
-    """Rotation vector `(..., 3)` of rotation matrices near the identity (exact for any
-    angle below pi: the axis times the angle from atan2)."""
-    v = 0.5 * jnp.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
-                         r[..., 1, 0] - r[..., 0, 1]], axis=-1)  # fmt: skip
-    s = jnp.linalg.norm(v, axis=-1, keepdims=True)
-    c = 0.5 * (jnp.trace(r, axis1=-2, axis2=-1)[..., None] - 1.0)
-    angle = jnp.arctan2(s, c)
-    return jnp.where(s > 0, v * angle / jnp.where(s > 0, s, 1.0), v)
+FK_TOLERANCE_M = 1e-12  # a row's leg residuals after the Newton steps (else not valid)
+FK_STEPS = 12
 
 
-@stored_jit
+def _rotation_vector(r: np.ndarray) -> np.ndarray:
+    """Rotation vector `(..., 3)` of rotation matrices (exact for any angle below pi: the
+    axis times the angle from atan2)."""
+    v = 0.5 * np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
+                        r[..., 1, 0] - r[..., 0, 1]], axis=-1)  # fmt: skip
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    c = 0.5 * (np.trace(r, axis1=-2, axis2=-1)[..., None] - 1.0)
+    angle = np.arctan2(s, c)
+    return np.where(s > 0, v * angle / np.where(s > 0, s, 1.0), v)
+
+
+def _exp(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices `(n, 3, 3)` of rotation vectors `w (n, 3)` (Rodrigues)."""
+    theta = np.linalg.norm(w, axis=-1)[:, None, None]
+    k = np.zeros(w.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    k = k - np.swapaxes(k, -1, -2)
+    safe = np.where(theta > 0, theta, 1.0)
+    a = np.where(theta > 0, np.sin(theta) / safe, 1.0)
+    b = np.where(theta > 0, (1.0 - np.cos(theta)) / safe**2, 0.5)
+    return np.eye(3) + a * k + b * (k @ k)
+
+
 def pose_residual_vectors(geometry: Geometry, commands, rotation, translation):
     """`(position (n, 3) m, rotation (n, 3) rad, valid (n,))`: the FK pose of `geometry` at
     each row's readings (continued from the measured pose) less the measured pose, per axis
-    of {B} (the rotation as the rotation vector of `R_fk R_measuredᵀ`).
+    of {B} (the rotation as the rotation vector of `R_fk R_measuredᵀ`); NaN where not valid.
+
+    Newton's method on the six leg equations from the measured pose, with the multiplicative
+    update `R <- exp(δ) R` of `model.kinematics`, in numpy: a calibration's rows are within
+    the instrument's noise of their FK poses, so it converges in two or three steps, and a
+    diagnostic run once a calibration compiles no program of its own (an FK program is
+    about 6k lines of HLO and 3 s of a cold `calibrate`). `valid`: every leg residual below
+    `FK_TOLERANCE_M` after at most `FK_STEPS` steps.
 
     Conventions:
         - Frame: {B} (the measurements'); axes of {B}.
         - Units: Metres, radians.
         - Shape: `commands (n, 6)`, `rotation (n, 3, 3)`, `translation (n, 3)`.
-        - Paper: Section 4.2's verification, per axis (beyond the paper).
+        - Paper: Problem 1 (FK) from the measured pose; section 4.2's verification, per axis
+          (beyond the paper).
     """
-    geometry = as_float64(geometry)
-    fk = forward_kinematics(geometry, commands, (rotation, translation))
-    position = fk.translation - translation
-    rot = _rotation_vector(jnp.einsum("nij,nkj->nik", fk.rotation, rotation))
-    valid = fk.valid
-    return (jnp.where(valid[:, None], position, jnp.nan),
-            jnp.where(valid[:, None], rot, jnp.nan), valid)  # fmt: skip
+    g = jax.tree.map(lambda a: np.asarray(a, np.float64), as_float64(geometry))
+    lengths = (1.0 + g.scale) * np.asarray(commands, np.float64) + g.offsets
+    r_meas = np.asarray(rotation, np.float64)
+    t_meas = np.asarray(translation, np.float64)
+    r, t = r_meas.copy(), t_meas.copy()
+    for _ in range(FK_STEPS):
+        rp = np.einsum("nij,kj->nki", r, g.plate)  # R p_i, (n, 6, 3)
+        u = g.base[None] - rp - t[:, None]
+        norm = np.linalg.norm(u, axis=-1)
+        residual = norm - lengths
+        if np.all(np.abs(residual) <= FK_TOLERANCE_M) or not np.isfinite(residual).any():
+            break
+        e = u / norm[..., None]
+        # d L_i / d[δ, t] = [-(R p_i × e_i), -e_i] for R <- exp(δ) R, t <- t + dt
+        jac = np.concatenate([-np.cross(rp, e), -e], axis=-1)
+        bad = ~(np.isfinite(jac).all(axis=(1, 2)) & np.isfinite(residual).all(axis=1))
+        jac[bad], residual[bad] = np.eye(6), 0.0
+        try:
+            step = np.linalg.solve(jac, -residual[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # a singular row: its least-norm step
+            step = np.einsum("nij,nj->ni", np.linalg.pinv(jac), -residual)
+        step[bad] = np.nan
+        r, t = _exp(step[:, :3]) @ r, t + step[:, 3:]
+    norm = np.linalg.norm(g.base[None] - np.einsum("nij,kj->nki", r, g.plate) - t[:, None],
+                          axis=-1)  # fmt: skip
+    valid = np.all(np.abs(norm - lengths) <= FK_TOLERANCE_M, axis=-1)
+    position = t - t_meas
+    rot = _rotation_vector(np.einsum("nij,nkj->nik", r, r_meas))
+    return (np.where(valid[:, None], position, np.nan),
+            np.where(valid[:, None], rot, np.nan), valid)  # fmt: skip
 
 
 def noise_from_fit(geometry: Geometry, commands, rotation, translation, parameters: int,
@@ -71,8 +114,7 @@ def noise_from_fit(geometry: Geometry, commands, rotation, translation, paramete
     of other residuals (the joint and per-leg methods' leg lengths) leaves the machine's
     error in them: the predicted machine RMS `machine = (position m, orientation rad)` is
     taken out in quadrature (each axis in proportion; none left when it is larger)."""
-    pos, rot, valid = jax.device_get(pose_residual_vectors(geometry, commands, rotation,
-                                                           translation))  # fmt: skip
+    pos, rot, valid = pose_residual_vectors(geometry, commands, rotation, translation)
     pos, rot = np.asarray(pos)[valid], np.asarray(rot)[valid]
     n = len(pos)
     pos_std, rot_std = np.sqrt(np.mean(pos**2, axis=0)), np.sqrt(np.mean(rot**2, axis=0))
