@@ -803,7 +803,8 @@ def _check_design(w, r):
     np.testing.assert_array_equal(sj.load_measurements(sim / "measurements.csv").commands,
                                   commands)  # fmt: skip
     assert main(["calibrate", "--nominal", str(sim / "nominal.json"), "--measurements",
-                 str(sim / "measurements.csv"), "--output", str(r.dir / "cal.json")]) == 0
+                 str(sim / "measurements.csv"), "--output", str(r.dir / "cal.json"),
+                 "--method", "joint"]) == 0  # the method the plan was designed for
     legs = load_json(r.dir / "cal.json")["diagnostics"]["legs"]
     assert all(leg["converged"] and leg["rank"] == 7 for leg in legs)
     truth = _geometry(sim / "truth.json")
