@@ -46,6 +46,14 @@ def _joint_solves(starts, masks, rot, trans, cmds, noise, f_scale, loss, max_ite
     return jax.vmap(solve)(starts, masks)
 
 
+def deal_folds(used: np.ndarray, folds: int) -> np.ndarray:
+    """`(N,)` each row's fold: the `used` rows dealt to `folds` folds in turn (the j-th used
+    row to fold j mod k), -1 for a row not used."""
+    fold_of = np.full(len(used), -1)
+    fold_of[np.flatnonzero(used)] = np.arange(int(np.sum(used))) % folds
+    return fold_of
+
+
 def _subset(measurements: Measurements, rows: np.ndarray) -> Measurements:
     return jax.tree.map(lambda a: np.asarray(a)[rows], measurements)
 
@@ -69,9 +77,7 @@ def cross_validate(
     (`leg_residuals_m`, metres) enters the RMS. Returns `{"folds", "rms_m",
     "per_leg_rms_m", "converged_folds"}`, or `{"folds", "skipped": why}` when a fold's
     training rows are too few for the model."""
-    n = len(np.asarray(measurements.fixed_leg))
-    fold_of = np.full(n, -1)
-    fold_of[np.flatnonzero(used)] = np.arange(int(used.sum())) % folds
+    fold_of = deal_folds(used, folds)
     train = np.stack([(fold_of >= 0) & (fold_of != k) for k in range(folds)])  # (k, N)
     f = 1.0 if f_scale_m is None else np.asarray(f_scale_m, np.float64)
     fixed = np.asarray(measurements.fixed_leg)

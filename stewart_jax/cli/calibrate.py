@@ -5,9 +5,7 @@ import jax
 import numpy as np
 
 from .._version import __version__
-from ..calibration.comparison import compare_models
 from ..calibration.consistency import instrument_block
-from ..calibration.front import calibrate
 from ..calibration.kernel import LIFT_CONDITION_LIMIT
 from ..calibration.results import Calibration
 from ..calibration.tolerance import assess
@@ -16,6 +14,7 @@ from ..campaign.io.csv_files import measurement_kind
 from ..campaign.io.json_files import load_geometry, save_geometry
 from ..campaign.io.parsing import InputError
 from .common import (
+    _calibrate_or_compare,
     _calibration_frame,
     _check_tolerance,
     _Clock,
@@ -260,16 +259,7 @@ def cmd_calibrate(args) -> int:
         loss=args.loss, f_scale_m=args.f_scale, outlier_threshold=args.outlier_threshold,
         reject_outliers=args.reject_outliers, world_to_base=transform, world_frame=estimate,
     )  # fmt: skip
-    comparison = None
-    try:
-        if args.compare_models:
-            comparison = compare_models(nominal, measurements, folds=args.folds or 5, **settings)
-            cal = comparison["leg_scale" if args.leg_scale else "geometric"]
-        else:
-            cal = calibrate(nominal, measurements, leg_scale=args.leg_scale, folds=args.folds,
-                            **settings)  # fmt: skip
-    except ValueError as e:  # e.g. no nominal and too few configurations for the lift
-        raise InputError(f"{args.measurements}: {e}") from None
+    cal, comparison = _calibrate_or_compare(args, nominal, measurements, settings)
     clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
     measurements = to_base(measurements, cal.world_to_base)  # for the report: in {B}
     problems = cal.problems()

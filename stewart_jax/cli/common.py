@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..calibration.comparison import compare_models
+from ..calibration.front import calibrate
 from ..calibration.tolerance import check_tolerance
 from ..campaign.io.csv_files import read_campaign
 from ..campaign.io.json_files import load_instrument, load_targets, load_transform
@@ -282,6 +284,20 @@ def _comparison_text(comparison, leg_scale: bool) -> str:
         hint = "add --leg-scale" if comparison["supported"] == "leg scale" else "drop --leg-scale"
         lines.append(f"  (the {written} model was written; {hint} to write the other)")
     return "\n".join(lines)
+
+
+def _calibrate_or_compare(args, nominal, measurements, settings):
+    """`(calibration, comparison or None)`: with `--compare-models` both models fitted and
+    cross-validated (the one `--leg-scale` names returned), else the one model; a
+    `ValueError` of the data becomes the one-line input error naming the file."""
+    try:
+        if args.compare_models:
+            comparison = compare_models(nominal, measurements, folds=args.folds or 5, **settings)
+            return comparison["leg_scale" if args.leg_scale else "geometric"], comparison
+        return calibrate(nominal, measurements, leg_scale=args.leg_scale, folds=args.folds,
+                         **settings), None  # fmt: skip
+    except ValueError as e:  # e.g. no nominal and too few configurations for the lift
+        raise InputError(f"{args.measurements}: {e}") from None
 
 
 def _comparison_dict(comparison) -> dict:

@@ -5,9 +5,7 @@ and JSON."""
 import numpy as np
 
 from .._version import __version__
-from ..calibration.comparison import compare_models
 from ..calibration.consistency import instrument_block, residual_noise
-from ..calibration.front import calibrate
 from ..calibration.tolerance import assess
 from ..campaign.frames import frame_line, to_base
 from ..campaign.io.csv_files import measurement_kind, read_campaign, read_partial
@@ -15,6 +13,7 @@ from ..campaign.io.json_files import load_distance_setup, load_targets, save_geo
 from ..campaign.io.parsing import InputError
 from .common import (
     KIND_TEXT,
+    _calibrate_or_compare,
     _calibration_frame,
     _comparison_dict,
     _comparison_text,
@@ -72,16 +71,7 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
         estimate_targets=args.estimate_targets, world_to_base=transform,
         world_frame=estimate, **kw,
     )  # fmt: skip
-    comparison = None
-    try:
-        if args.compare_models:
-            comparison = compare_models(nominal, measurements, folds=args.folds or 5, **settings)
-            cal = comparison["leg_scale" if args.leg_scale else "geometric"]
-        else:
-            cal = calibrate(nominal, measurements, leg_scale=args.leg_scale, folds=args.folds,
-                            **settings)  # fmt: skip
-    except ValueError as e:
-        raise InputError(f"{args.measurements}: {e}") from None
+    cal, comparison = _calibrate_or_compare(args, nominal, measurements, settings)
     measurements = to_base(measurements, cal.world_to_base)  # for the report: in {B}
     clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
     if cal.problems():

@@ -42,6 +42,7 @@ from ...campaign.measurement import (
 )
 from ...model.geometry import Geometry, as_float64, joint_parameters, plate_rms_radius
 from ...numerics.lm import LOSSES
+from ..cross_validation import deal_folds
 from ..outliers import MAX_REJECT_FRACTION, default_f_scale, find_outliers, robust_std, row_scores
 from .gauge import _gauge_count, identifiability
 from .model import RANK_RTOL, Model, _Data, _errors_and_jacobian, _fk, solve, unpack
@@ -430,8 +431,7 @@ def _cross_validate(fit, used, x, loss, f, folds, model, weights, needed) -> dic
     if folds < 2 or folds != int(folds):
         raise ValueError(f"folds: must be 0 or an integer >= 2, got {folds}")
     m = model.components
-    fold_of = np.full(len(used), -1)
-    fold_of[np.flatnonzero(used)] = np.arange(int(used.sum())) % folds
+    fold_of = deal_folds(used, folds)
     low = min(int(((fold_of >= 0) & (fold_of != k)).sum()) for k in range(folds))
     if low * m < needed:
         return {"folds": folds, "skipped": f"a fold leaves {low} training rows (at least "
@@ -469,6 +469,14 @@ def _prediction_covariances(jac, cov) -> np.ndarray:
     return np.einsum("nap,pq,nbq->nab", jac, cov, jac)
 
 
+def _sampled_norms(cov: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """`(samples, ...)` norms of errors drawn from the covariances `cov (..., k, k)` with the
+    standard normal draws `z (samples, k)` (a symmetric root, negative eigenvalues as 0)."""
+    w, v = np.linalg.eigh(cov)
+    root = v * np.sqrt(np.maximum(w, 0.0))[..., None, :]
+    return np.linalg.norm(np.einsum("...ab,sb->s...a", root, z), axis=-1)
+
+
 def _predicted_error(jac, model, cov, samples=2000) -> dict:
     """Mean, RMS and 95th percentile of the predicted error of the measured quantity (a target
     point's position, a distance, a pose's position) at the rows of the error Jacobian `jac
@@ -479,19 +487,15 @@ def _predicted_error(jac, model, cov, samples=2000) -> dict:
     k = 3 if model.kind != "distances" else 1
     blocks = c.reshape(len(c), -1, k, c.shape[-1] // k, k)
     blocks = np.stack([blocks[:, j, :, j, :] for j in range(blocks.shape[1])], 1)  # (n, K, k, k)
-    w, v = np.linalg.eigh(blocks)
-    root = v * np.sqrt(np.maximum(w, 0.0))[..., None, :]
     z = np.random.default_rng(0).standard_normal((samples, k))
-    norms = np.linalg.norm(np.einsum("nkab,sb->snka", root, z), axis=-1)
+    norms = _sampled_norms(blocks, z)
     unit = {"points": "target position, m", "poses": "plate position, m",
             "distances": "distance, m"}[model.kind]  # fmt: skip
     out = {"rows": int(len(c)), "mean": float(norms.mean()),
            "rms": float(np.sqrt(np.mean(norms**2))), "p95": float(np.percentile(norms, 95)),
            "unit": unit}  # fmt: skip
     if model.kind == "poses":  # the orientation error's too, the same way
-        w, v = np.linalg.eigh(full[:, 3:, 3:])
-        root = v * np.sqrt(np.maximum(w, 0.0))[..., None, :]
-        angles = np.linalg.norm(np.einsum("nab,sb->sna", root, z), axis=-1)
+        angles = _sampled_norms(full[:, 3:, 3:], z)
         out |= {"rot_mean_rad": float(angles.mean()),
                 "rot_rms_rad": float(np.sqrt(np.mean(angles**2))),
                 "rot_p95_rad": float(np.percentile(angles, 95))}  # fmt: skip
