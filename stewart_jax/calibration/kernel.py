@@ -22,6 +22,7 @@ from ..campaign.measurement import (
     Measurements,
 )
 from ..model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters, joint_parameters
+from ..numerics.batching import padded_size
 from ..numerics.cache import ONE_SHOT
 from ..numerics.lm import robust_weights
 from ..numerics.store import stored_jit
@@ -39,17 +40,6 @@ LIFT_CONDITION_LIMIT = 1e8  # a lift worse conditioned than this is not used as 
 UNDETERMINED_RTOL = 1e-8
 POORLY_DETERMINED_RTOL = 1e-6
 POORLY_DETERMINED_STD = {"m": 1e-3, "s": 1e-3}
-
-
-def padded_size(n: int) -> int:
-    """The row count a kernel is compiled for: `n` rounded up to one of four sizes per
-    octave (8, 10, 12, 14, 16, 20, ..., 96, 112, 128, 160, ...; at most 25 % padding, mask
-    0). Campaigns of nearby sizes share one compiled computation, in memory and in the
-    persistent compilation cache."""
-    if n <= 8:
-        return 8
-    step = 2 ** (int(np.log2(n)) - 2)
-    return -(-n // step) * step
 
 
 def _best(costs, converged, valid):

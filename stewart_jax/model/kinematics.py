@@ -16,9 +16,10 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
-from ..numerics.batching import vmap_leading
+from ..numerics.batching import pad_rows, padded_size, vmap_leading
 from ..numerics.cache import ONE_SHOT
 from ..numerics.linalg import cholesky_solve_unrolled
 from ..numerics.store import stored_jit
@@ -479,13 +480,26 @@ def forward_kinematics(
     return vmap_leading(solve, (1, 2, 1))(geometry, lengths, rotation0, translation0)
 
 
-# `forward_kinematics` as a top-level program of its own, called outside any other (a
-# calibration's initial frame, the output-error fit's FK of every row): through the
-# exported-program store, compiled for a few runs (`cache.ONE_SHOT`)
-forward_kinematics_once = stored_jit(
+# `forward_kinematics` as a top-level program of its own: through the exported-program
+# store, compiled for a few runs (`cache.ONE_SHOT`)
+_forward_kinematics_program = stored_jit(
     forward_kinematics, static_argnames=("mode", "max_iterations", "tolerance_m"),
     compiler_options=ONE_SHOT,
 )  # fmt: skip
+
+
+def forward_kinematics_once(geometry, lengths, initial=None, **options) -> ForwardKinematics:
+    """`forward_kinematics` called outside any other program (a calibration's initial frame,
+    the output-error fit's FK of every row), as a program of its own: rows `(n, 6)` are
+    padded to `padded_size(n)` (copies of the last row), so that campaigns of nearby sizes
+    share one compiled program; the result has the `n` rows, as numpy arrays."""
+    if isinstance(lengths, jax.core.Tracer) or np.ndim(lengths) != 2 or not len(lengths):
+        return _forward_kinematics_program(geometry, lengths, initial, **options)
+    n = len(lengths)
+    size = padded_size(n)
+    initial = None if initial is None else pad_rows(initial, size)
+    fk = _forward_kinematics_program(geometry, pad_rows(lengths, size), initial, **options)
+    return jax.tree.map(lambda a: np.asarray(a)[:n], fk)
 
 
 # --- differentiable forward kinematics ----------------------------------------------------

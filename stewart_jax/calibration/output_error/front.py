@@ -41,6 +41,7 @@ from ...campaign.measurement import (
     PointMeasurements,
 )
 from ...model.geometry import Geometry, as_float64, joint_parameters, plate_rms_radius
+from ...numerics.batching import pad_rows, padded_size
 from ...numerics.lm import LOSSES
 from ..cross_validation import deal_folds
 from ..outliers import MAX_REJECT_FRACTION, default_f_scale, find_outliers, robust_std, row_scores
@@ -337,10 +338,8 @@ def calibrate_output_error(
         x_first[: len(geometry_block)] = geometry_block
 
     def fit(used, x_start, loss_, f):
-        d = dataclasses.replace(data, mask=used.astype(np.float64))
-        out = solve(x_start, x_ref, d, model, f, loss_, max_iterations)
-        x = np.asarray(out[0])
-        return out, x, np.asarray(out[6])
+        out = _padded_solve(x_start, x_ref, data, used, model, f, loss_, max_iterations)
+        return out, out[0], out[6]
 
     used = np.ones(len(rows), bool)
     out, x, errors = fit(used, x_first, "linear", 1.0)
@@ -416,6 +415,36 @@ def calibrate_output_error(
         model=model, data=dataclasses.replace(data, mask=used.astype(float)),
         cross_validation=None if cv is None else _in_rows(cv, rows, n_rows),
     )  # fmt: skip
+
+
+def _padded_rows(data: _Data, mask: np.ndarray, size: int) -> _Data:
+    """`data` with the row mask `mask`, its rows padded to `size` (copies of the last row,
+    mask 0: `numerics.batching.padded_size`, so that campaigns of nearby sizes share one
+    compiled solve)."""
+    commands, rotation, translation, measured = pad_rows(
+        (data.commands, data.start_rotation, data.start_translation, data.measured), size
+    )
+    padded_mask = np.zeros(size)
+    padded_mask[: len(mask)] = mask
+    return dataclasses.replace(data, commands=commands, start_rotation=rotation,
+                               start_translation=translation, measured=measured,
+                               mask=padded_mask)  # fmt: skip
+
+
+def _padded_solve(x_start, x_ref, data, used, model, f, loss, max_iterations) -> tuple:
+    """`solve` on the rows of `data` in the fit (`used`), run at the padded row count;
+    returns its outputs (numpy) for the real rows only. A per-residual margin `f (N m,)` is
+    padded alike."""
+    n, m = len(data.mask), model.components
+    size = padded_size(n)
+    f = np.asarray(f, np.float64)
+    if f.ndim:
+        f = pad_rows(f.reshape(n, m), size).ravel()
+    padded = _padded_rows(data, used.astype(np.float64), size)
+    out = [np.asarray(a) for a in solve(x_start, x_ref, padded, model, f, loss, max_iterations)]
+    x, iterations, converged, cost, jac, res, errors, error_jac = out
+    return (x, iterations, converged, cost, jac[: n * m], res[: n * m], errors[:n],
+            error_jac[:n])  # fmt: skip
 
 
 def _cross_validate(fit, used, x, loss, f, folds, model, weights, needed) -> dict:
@@ -517,7 +546,9 @@ def predict(cal: OutputErrorCalibration, commands: np.ndarray) -> tuple[np.ndarr
         start_translation=np.asarray(fk.translation),
         measured=np.zeros((len(commands), m)), mask=np.ones(len(commands)),
     )  # fmt: skip
-    values, jac = (np.array(a) for a in _errors_and_jacobian(cal.x, (data, cal.model)))
+    n = len(commands)
+    padded = _padded_rows(data, data.mask, padded_size(n)) if n else data
+    values, jac = (np.array(a)[:n] for a in _errors_and_jacobian(cal.x, (padded, cal.model)))
     if cal.kind == "poses":
         values[:, 3:] = 0.0
     if cal.world_to_base is not None and cal.kind != "distances":  # {B} -> {W}, per point
