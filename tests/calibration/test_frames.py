@@ -92,19 +92,45 @@ def machines(tmp_path_factory):
                                                    "tool": TOOL.tolist()}))  # fmt: skip
     (d / "setup_world.json").write_text(json.dumps({
         "pivot": ((PIVOT - t) @ r).tolist(), "tool": TOOL.tolist(), "frame": "world"}))
-    files = {}
-    for model, scale in (("geometric", 0.0), ("leg-scale", 0.003)):
-        truth = sj.perturb_geometry(jax.random.PRNGKey(24), nominal, 0.04, 0.01, scale)
-        free, held = _free_and_held(jax.random.PRNGKey(2), truth)
-        groups = sj.simulate_measurements(jax.random.PRNGKey(1), truth, configurations=10)
-        campaigns = {"groups": groups.measurements, "free": free, "held": held}
-        for instrument in INSTRUMENTS:
-            for frame in FRAMES:
-                files[model, instrument, frame] = {
-                    name: _write_campaign(d, f"{name}-{model}-{instrument}-{frame}", instrument,
-                                          frame, m)
-                    for name, m in campaigns.items()}  # fmt: skip
-    return d, nominal, files
+    return d, nominal, _Files(d, nominal)
+
+
+class _Files:
+    """`files[model, instrument, frame][campaign]`: the path of a campaign's file as the
+    instrument in the frame reads it. A machine's campaigns are simulated, and its files
+    written, when a test first asks for one (a test of one cell simulates only that)."""
+
+    def __init__(self, d, nominal):
+        self.d, self.nominal, self.campaigns = d, nominal, {}
+
+    def _campaign(self, model, name):
+        if (model, name) not in self.campaigns:
+            scale = {"geometric": 0.0, "leg-scale": 0.003}[model]
+            truth = sj.perturb_geometry(jax.random.PRNGKey(24), self.nominal, 0.04, 0.01, scale)
+            if name == "groups":
+                m = sj.simulate_measurements(jax.random.PRNGKey(1), truth, configurations=10)
+                self.campaigns[model, name] = m.measurements
+            else:
+                free, held = _free_and_held(jax.random.PRNGKey(2), truth)
+                self.campaigns[model, "free"], self.campaigns[model, "held"] = free, held
+        return self.campaigns[model, name]
+
+    def __getitem__(self, cell):
+        model, instrument, frame = cell
+        return _CellFiles(self, model, instrument, frame)
+
+
+class _CellFiles:
+    def __init__(self, files, model, instrument, frame):
+        self.files, self.cell = files, (model, instrument, frame)
+
+    def __getitem__(self, name):
+        model, instrument, frame = self.cell
+        path = self.files.d / f"{name}-{model}-{instrument}-{frame}.csv"
+        if not path.exists():
+            _write_campaign(self.files.d, path.stem, instrument, frame,
+                            self.files._campaign(model, name))  # fmt: skip
+        return path
 
 
 def _instrument_args(d, instrument, frame):

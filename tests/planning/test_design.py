@@ -49,24 +49,6 @@ def small_design(nominal):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", DESIGN_METHODS)
-def test_every_objective_has_a_finite_gradient(nominal, method):
-    plan = random_plan(jax.random.PRNGKey(2), nominal, 7, method)
-    poses = verification_poses(jax.random.PRNGKey(0), nominal, CONSTRAINTS, count=8)
-    sens = verification_sensitivity(nominal, poses)
-
-    def values(c):  # every objective at once: one compiled gradient program, not five
-        v = objective_values(nominal, c, plan.fixed_leg, method, noise_v(), sens)
-        return jnp.stack([v[name] for name in OBJECTIVES])
-
-    commands = jnp.asarray(plan.commands)
-    value, grads = jax.jit(lambda c: (values(c), jax.jacrev(values)(c)))(commands)
-    for name, v, grad in zip(OBJECTIVES, np.asarray(value), np.asarray(grads), strict=True):
-        assert np.isfinite(v), name
-        assert np.all(np.isfinite(grad)) and np.any(grad != 0), name
-
-
-@pytest.mark.slow
 def test_d_optimality_is_log_det_of_the_paper_jacobian(nominal):
     """The objective against an independent numpy computation from eq. (13)."""
     plan = random_plan(jax.random.PRNGKey(4), nominal, 8)
@@ -231,8 +213,15 @@ def test_designed_plan_beats_random_plans_in_monte_carlo(nominal, small_design):
     assert np.sqrt(np.mean(e_d[ok_d] ** 2)) * 3 < np.sqrt(np.mean(e_r[ok_r] ** 2))
 
 
-def test_plan_csv_round_trip_and_errors(tmp_path, nominal):
-    plan = random_plan(jax.random.PRNGKey(11), nominal, 7)
+def test_plan_csv_round_trip_and_errors(tmp_path):
+    """The file format (the sampler is tested above): a plan of the per-leg layout, each
+    group's fixed leg held at one length, written and read back bit for bit."""
+    rng = np.random.default_rng(11)
+    layout = plan_layout("per-leg", 7)
+    commands = rng.uniform(*CONSTRAINTS.box, (len(layout), 6))
+    held = rng.uniform(*CONSTRAINTS.box, 6)
+    commands[np.arange(len(layout)), layout - 1] = held[layout - 1]
+    plan = sj.Plan(commands=commands, fixed_leg=layout)
     path = tmp_path / "plan.csv"
     save_plan(plan.fixed_leg, plan.commands, path)
     fixed, commands = load_plan(path)
@@ -323,31 +312,36 @@ def test_configuration_buckets():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("method", DESIGN_METHODS)
-def test_a_padded_plan_scores_as_its_own_rows(nominal, method):
-    """Every objective and its gradient of a plan padded to its bucket (as `design` runs
-    it) equal those of the plan itself (to 1e-10); the padding rows get no gradient."""
+def test_every_objective_has_a_finite_gradient_and_a_padded_plan_scores_as_its_own_rows(
+    nominal, method
+):
+    """Every objective of a plan and its gradient are finite, the gradient not zero; the
+    plan padded to its bucket (as `design` runs it) has the same objectives and gradients
+    (to 1e-10) and its padding rows get no gradient. Each layout is one compiled program of
+    every objective and its Jacobian."""
     plan = random_plan(jax.random.PRNGKey(8), nominal, 9, method)
     poses = verification_poses(jax.random.PRNGKey(0), nominal, CONSTRAINTS, count=8)
     sens = verification_sensitivity(nominal, poses)
     fixed_leg, mask, fill = padded_layout(method, 9)
 
-    def own(c):
-        return objective_values(nominal, c, plan.fixed_leg, method, noise_v(), sens)
+    def scored(layout, row_mask):
+        def values(c):
+            v = objective_values(nominal, c, layout, method, noise_v(), sens, row_mask)
+            return jnp.stack([v[name] for name in OBJECTIVES])
 
-    def padded(c):
-        return objective_values(nominal, c, fixed_leg, method, noise_v(), sens, mask)
+        return jax.jit(lambda c: (values(c), jax.jacrev(values)(c)))
 
     c = jnp.asarray(plan.commands)
-    a, b = own(c), padded(c[fill])
-    for name in OBJECTIVES:
+    a, ga = (np.asarray(x) for x in scored(plan.fixed_leg, None)(c))
+    b, gb = (np.asarray(x) for x in scored(fixed_leg, mask)(c[fill]))
+    for k, name in enumerate(OBJECTIVES):
+        assert np.isfinite(a[k]) and np.all(np.isfinite(ga[k])) and np.any(ga[k] != 0), name
         # equal but for the order of the sums (inverses of Gram matrices of condition
         # about 1e4 amplify that to 1e-12)
-        np.testing.assert_allclose(float(b[name]), float(a[name]), rtol=1e-10, err_msg=name)
-        ga = jax.grad(lambda c, name=name: own(c)[name])(c)
-        gb = jax.grad(lambda c, name=name: padded(c)[name])(c[fill])
-        np.testing.assert_allclose(np.asarray(gb)[mask > 0], np.asarray(ga), rtol=1e-8,
-                                   atol=1e-10 * float(jnp.abs(ga).max()), err_msg=name)
-        assert np.all(np.asarray(gb)[mask == 0] == 0), name
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-10, err_msg=name)
+        np.testing.assert_allclose(gb[k][mask > 0], ga[k], rtol=1e-8,
+                                   atol=1e-10 * np.abs(ga[k]).max(), err_msg=name)  # fmt: skip
+        assert np.all(gb[k][mask == 0] == 0), name
 
 
 COMPILED = [0]

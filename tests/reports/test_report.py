@@ -313,10 +313,14 @@ def _bad(capsys, args, needle):
     assert needle in err, err
 
 
-def test_bad_report_paths_exit_2_with_one_line_before_any_output(reports, tmp_path, capsys):
-    cal = reports / "cal"
-    base = ["calibrate", "--nominal", str(cal / "nominal.json"), "--measurements",
-            str(cal / "measurements.csv")]  # fmt: skip
+def test_bad_report_paths_exit_2_with_one_line_before_any_output(tmp_path, capsys):
+    """The paths are refused before anything is computed (the shipped example's files, its
+    nominal as the geometry to verify)."""
+    ex = tmp_path / "ex"
+    assert main(["example", "--output-dir", str(ex)]) == 0
+    capsys.readouterr()
+    base = ["calibrate", "--nominal", str(ex / "nominal.json"), "--measurements",
+            str(ex / "measurements.csv")]  # fmt: skip
     out = tmp_path / "out.json"
     existing = tmp_path / "a-file"
     existing.write_text("keep\n")
@@ -328,8 +332,8 @@ def test_bad_report_paths_exit_2_with_one_line_before_any_output(reports, tmp_pa
          f"parent directory {missing.parent} does not exist")
     _bad(capsys, base + ["--output", str(tmp_path / "report.json"), "--report", str(tmp_path)],
          "would overwrite")
-    _bad(capsys, ["verify", "--geometry", str(reports / "cal.json"), "--measurements",
-                  str(reports / "held" / "measurements.csv"), "--report", str(existing)],
+    _bad(capsys, ["verify", "--geometry", str(ex / "nominal.json"), "--measurements",
+                  str(ex / "holdout.csv"), "--report", str(existing)],
          "exists and is not a directory")  # fmt: skip
     assert not out.exists() and not missing.parent.exists()
     assert not (tmp_path / "report.json").exists() and not (tmp_path / "index.html").exists()
