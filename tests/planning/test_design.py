@@ -279,21 +279,25 @@ def test_robust_slacks_bound_the_slacks_of_perturbed_platforms(nominal):
     wide = DesignConstraints(stroke=(1.075, 1.325), robust_m=0.01)
     plan = random_plan(jax.random.PRNGKey(5), nominal, 4, "joint", wide)
     fk = sj.forward_kinematics(nominal, plan.commands)
-    robust = jax.vmap(lambda r, t: robust_slacks(nominal, r, t, wide))(fk.rotation,
-                                                                        fk.translation)
-    plain = jax.vmap(lambda r, t: _slacks(nominal, r, t, wide))(fk.rotation, fk.translation)
-    assert np.all(np.asarray(robust) <= np.asarray(plain))  # tilt: zero first order at R = I
-    assert np.all(np.asarray(robust)[:, :12] < np.asarray(plain)[:, :12])
-    truths = jax.vmap(lambda k: sj.perturb_geometry(k, nominal, 0.01, 0.01))(
-        jax.random.split(jax.random.PRNGKey(6), 200)
-    )
 
-    def slacks_on(g):
-        f = sj.forward_kinematics(g, plan.commands, (fk.rotation, fk.translation))
-        return jax.vmap(lambda r, t: _slacks(g, r, t, wide))(f.rotation, f.translation)
+    @jax.jit  # one program (eagerly, every operation of the slacks compiles on its own)
+    def slacks(r, t):
+        robust = jax.vmap(lambda r, t: robust_slacks(nominal, r, t, wide))(r, t)
+        plain = jax.vmap(lambda r, t: _slacks(nominal, r, t, wide))(r, t)
+        truths = jax.vmap(lambda k: sj.perturb_geometry(k, nominal, 0.01, 0.01))(
+            jax.random.split(jax.random.PRNGKey(6), 200)
+        )
 
-    seen = np.asarray(jax.vmap(slacks_on)(truths))  # (200, rows, 14)
-    assert np.all(seen.min(axis=0) >= np.asarray(robust) - 1e-3)
+        def slacks_on(g):
+            f = sj.forward_kinematics(g, plan.commands, (r, t))
+            return jax.vmap(lambda r, t: _slacks(g, r, t, wide))(f.rotation, f.translation)
+
+        return robust, plain, jax.vmap(slacks_on)(truths)  # seen: (200, rows, 14)
+
+    robust, plain, seen = (np.asarray(a) for a in slacks(fk.rotation, fk.translation))
+    assert np.all(robust <= plain)  # tilt: zero first order at R = I
+    assert np.all(robust[:, :12] < plain[:, :12])
+    assert np.all(seen.min(axis=0) >= robust - 1e-3)
 
 
 def test_configuration_buckets():
