@@ -74,6 +74,27 @@ def unseen_geometry(seed=11):
     return nominal, truth, (home - 0.08, home + 0.08), home - 0.04
 
 
+# The modules that take longest (benchmarks/suite_profile.md), first and longest first:
+# `--dist loadfile` (with `--no-loadscope-reorder`) hands a free worker the next module in
+# this order, so no long module is left to run alone at the end while the other waits.
+LONGEST_FIRST = (
+    "planning/test_design.py", "test_docs_examples.py", "calibration/test_output_error.py",
+    "cli/test_flags_studies.py", "calibration/test_real_machines.py", "cli/test_cli.py",
+    "calibration/test_frames.py", "studies/test_studies.py",
+    "calibration/test_verify_consistency.py", "model/test_kinematics.py",
+    "cli/test_flags_calibrate.py", "calibration/test_identification.py",
+    "cli/test_flags_other_verbs.py", "studies/test_platform_study.py", "test_release.py",
+    "test_notebook_partial.py", "campaign/test_tracker.py", "calibration/test_joint.py",
+    "studies/test_study_cli.py", "numerics/test_store.py", "test_linuxcnc.py",
+    "test_notebooks.py",
+)  # fmt: skip
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {f"tests/{m}": i for i, m in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_code():
     """Drop JAX's compiled executables after each test module. One process compiling every
