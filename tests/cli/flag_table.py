@@ -9,6 +9,7 @@ when the parser has a flag that no case names."""
 import csv
 import dataclasses
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -742,8 +743,20 @@ def _check_simulate_distances(w, r):
 # --- design, study, reproduce ---------------------------------------------------------
 
 
+def design_limits():
+    """The design case's limits as the CLI builds them from its flags (`cmd_design`):
+    tests/planning/test_design.py designs with them too, the same method, bucket (10 and 11
+    configurations: 12), restarts and chunk (5 to 8 steps), so that the two share their
+    compiled programs through the suite's store, whichever runs first."""
+    from stewart_jax.planning.constraints import DesignConstraints
+
+    return DesignConstraints(stroke=(1.05, 1.3), joint_angle_rad=math.radians(70.0),
+                             max_tilt_rad=math.radians(20.0), max_fk_condition=25.0,
+                             robust_m=0.004)  # fmt: skip
+
+
 def _design(w, d):
-    return ["design", "--nominal", _f(w, "nominal.json"), "--configurations", "2",
+    return ["design", "--nominal", _f(w, "nominal.json"), "--configurations", "10",
             "--method", "joint", "--objective", "d-opt", "--stroke", "1.05", "1.3",
             "--joint-angle", "70", "--max-tilt", "20", "--max-condition", "25", "--margin",
             "0.004", "--restarts", "2", "--steps", "5", "--seed", "1", "--output",
@@ -768,7 +781,7 @@ def _check_design(w, r):
 
     assert replaced(r.dir / "plan.csv")
     fixed, commands = load_plan(r.dir / "plan.csv")
-    assert len(fixed) == 12 and set(fixed) == {0}  # --method joint: 6 M free rows
+    assert len(fixed) == 60 and set(fixed) == {0}  # --method joint: 6 M free rows
     assert commands.min() >= 1.05 and commands.max() <= 1.3  # --stroke
     valid, tilt, base, top = _angles_deg(w["nominal"], commands)
     assert valid.all() and tilt.max() <= 20 and max(base.max(), top.max()) <= 70
@@ -788,12 +801,9 @@ def _check_design(w, r):
                        "random start -> "))  # fmt: skip
     assert designed < start
     # --max-condition: the package's own check of every limit, the condition included
-    from stewart_jax.planning.constraints import DesignConstraints, feasible
+    from stewart_jax.planning.constraints import feasible
 
-    limits = DesignConstraints(stroke=(1.05, 1.3), joint_angle_rad=np.radians(70),
-                               max_tilt_rad=np.radians(20), max_fk_condition=25,
-                               robust_m=0.004)  # fmt: skip
-    assert np.asarray(feasible(w["nominal"], commands, limits)).all()
+    assert np.asarray(feasible(w["nominal"], commands, design_limits())).all()
     # the plan measured (noise-free) on a platform built to millimetres, then calibrated
     # from it: every leg converged at full rank, on the truth where the nominal is not
     sim = r.dir / "sim"

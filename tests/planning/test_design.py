@@ -31,6 +31,7 @@ from stewart_jax.planning.objectives import (
 from stewart_jax.planning.optimiser import design
 from stewart_jax.planning.sampling import random_plan, random_plans, verification_poses
 from tests import reference as ref
+from tests.cli.flag_table import design_limits
 
 CONSTRAINTS = DesignConstraints()
 
@@ -373,13 +374,17 @@ def test_designs_share_their_programs(nominal, small_design):
     assert COMPILED[0] == before
     assert again.plan.commands.shape == (48, 6) and again.trace.shape == (21, 2)
     assert np.asarray(feasible(nominal, again.plan.commands, CONSTRAINTS)).all()
-    design(jax.random.PRNGKey(5), nominal, 10, method="joint", restarts=1, steps=3)
+    # the joint designs of the CLI's design flag case (its limits, restarts, bucket and
+    # chunk): the first loads what that case stored, or stores it for that case
+    limits = design_limits()
+    design(jax.random.PRNGKey(5), nominal, 10, method="joint", constraints=limits, restarts=2,
+           steps=5)  # fmt: skip
     before = COMPILED[0]
     other = design(jax.random.PRNGKey(6), nominal, 11, method="joint", objective="d-opt",
-                   restarts=1, steps=4)  # fmt: skip
+                   constraints=limits, restarts=2, steps=6)  # fmt: skip
     assert COMPILED[0] == before  # 10 and 11 a leg: both in the bucket of 12
     assert other.plan.commands.shape == (66, 6)
-    assert np.asarray(feasible(nominal, other.plan.commands, CONSTRAINTS)).all()
+    assert np.asarray(feasible(nominal, other.plan.commands, limits)).all()
 
 
 @pytest.mark.slow  # the optimiser's first design compiles ~40 programs (~3 min)
