@@ -270,12 +270,15 @@ def test_cli_bad_robust_and_scale_options_exit_2_with_one_line(
 
 @pytest.mark.slow
 def test_cli_free_scale_campaign_round_trip(capsys, tmp_path):
+    """120 free poses: the size of the real-campaigns guide's scale rehearsal (and of the
+    partial-measurements notebook's campaign), whose compiled output-error solves these
+    share through the suite's store."""
     d = tmp_path / "free"
-    rc, out, err = _cli(capsys, "simulate", "--output-dir", d, "--free", 60,
+    rc, out, err = _cli(capsys, "simulate", "--output-dir", d, "--free", 120,
                         "--scale-perturbation", 0.005, "--perturbation", 0.01,
                         "--workspace", 0.04, 0.04, 0.04, 8, "--seed", 2)  # fmt: skip
     assert rc == 0, err
-    assert "60 free poses" in out
+    assert "120 free poses" in out
     truth = json.loads((d / "truth.json").read_text())
     assert len(truth["scale"]) == 6 and max(map(abs, truth["scale"])) <= 0.005
     assert sj.load_geometry(d / "truth.json").scale.tolist() == truth["scale"]
