@@ -67,7 +67,10 @@ def test_wheel_installs_and_runs_in_a_fresh_venv(tmp_path):
     work = tmp_path / "work"  # away from the source tree: only the installed wheel imports
     work.mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
-    env.update(XLA_FLAGS=child_xla_flags(), STEWART_JAX_NO_CACHE="1",
+    # the suite's compilation cache and store (inherited): the wheel's modules are the
+    # tree's, so the programs it builds are those the suite has stored (a changed source
+    # would only miss the store and trace); a user's cold first run is benchmarks/compile's
+    env.update(XLA_FLAGS=child_xla_flags(),
                PATH=f"{venv / 'bin'}{os.pathsep}{env.get('PATH', '')}")  # fmt: skip
     python, cli = str(venv / "bin" / "python"), str(venv / "bin" / "stewart-jax")
     where = _run([python, "-c", "import stewart_jax; print(stewart_jax.__file__)"], cwd=work,
