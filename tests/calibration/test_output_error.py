@@ -442,3 +442,36 @@ def test_output_error_model_comparison_finds_reading_scales(platform):
                                        predict=False)  # fmt: skip
         assert comparison["supported"] == supported, comparison["verdict"]
         assert comparison["measure"] == "RMS weighted error of held-out rows"
+
+
+TRACED = []
+
+
+def _traced(event, seconds, fun_name=None, **_):
+    if event == "/jax/core/compile/jaxpr_trace_duration":
+        TRACED.append(fun_name)
+
+
+jax.monitoring.register_event_duration_secs_listener(_traced)
+
+
+@pytest.mark.slow
+def test_nearby_row_counts_share_one_solve_and_the_padding_changes_nothing(platform, one_target):
+    """37 rows run padded to 40, the fixture's size: the fit traces no solve of its own, and
+    its result equals the solve of the 37 rows unpadded (noisy points, so the minimum is the
+    data's, not the truth)."""
+    from stewart_jax.calibration.output_error.front import _start
+
+    nominal, _, camp, _ = platform
+    sub = jax.tree.map(lambda a: np.asarray(a)[:37], camp)
+    clean = _points(sub, TARGET)
+    data = _point_data(sub, clean + 1e-5 * np.random.default_rng(7).standard_normal(clean.shape))
+    TRACED.clear()
+    cal = calibrate_output_error(nominal, data, targets=TARGET + 0.003, estimate=True)
+    assert "solve" not in TRACED, TRACED  # one_target's program (40 rows)
+    x0 = np.concatenate(_start("points", TARGET + 0.003, None, nominal, True, False))
+    x, _, converged, _, _, _, errors, _ = (np.asarray(a) for a in solve(
+        x0, x0, cal.data, cal.model, 1.0, "linear", 100))  # fmt: skip
+    assert converged and cal.converged
+    np.testing.assert_allclose(cal.x, x, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(cal.residuals_m, errors, rtol=0, atol=1e-13)
