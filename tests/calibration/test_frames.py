@@ -96,8 +96,8 @@ def machines(tmp_path_factory):
 
 
 class _Files:
-    """`files[model, instrument, frame][campaign]`: the path of a campaign's file as the
-    instrument in the frame reads it. A machine's campaigns are simulated, and its files
+    """`files.path((model, instrument, frame), campaign)`: the path of a campaign's file as
+    the instrument in the frame reads it. A machine's campaigns are simulated, and its files
     written, when a test first asks for one (a test of one cell simulates only that)."""
 
     def __init__(self, d, nominal):
@@ -115,21 +115,11 @@ class _Files:
                 self.campaigns[model, "free"], self.campaigns[model, "held"] = free, held
         return self.campaigns[model, name]
 
-    def __getitem__(self, cell):
+    def path(self, cell, name):
         model, instrument, frame = cell
-        return _CellFiles(self, model, instrument, frame)
-
-
-class _CellFiles:
-    def __init__(self, files, model, instrument, frame):
-        self.files, self.cell = files, (model, instrument, frame)
-
-    def __getitem__(self, name):
-        model, instrument, frame = self.cell
-        path = self.files.d / f"{name}-{model}-{instrument}-{frame}.csv"
+        path = self.d / f"{name}-{model}-{instrument}-{frame}.csv"
         if not path.exists():
-            _write_campaign(self.files.d, path.stem, instrument, frame,
-                            self.files._campaign(model, name))  # fmt: skip
+            _write_campaign(self.d, path.stem, instrument, frame, self._campaign(model, name))
         return path
 
 
@@ -151,8 +141,8 @@ def _cell(machines, cell, tmp_path, capsys):
     """Run one cell; returns the verification's worst error (m), or the refusal's line."""
     d, nominal, files = machines
     method, instrument, frame, model = cell
-    campaign = files[model, instrument, frame]
-    measured, held = campaign["groups" if method == "per-leg" else "free"], campaign["held"]
+    measured, held = (files.path((model, instrument, frame), name)
+                      for name in ("groups" if method == "per-leg" else "free", "held"))
     out, report = tmp_path / "cal.json", tmp_path / "verify.json"
     args = ["calibrate", "--method", method, "--nominal", str(d / "nominal.json"),
             "--measurements", str(measured), "--folds", "0", "--output", str(out),
@@ -231,7 +221,7 @@ def test_verify_refuses_an_ambiguous_frame(machines, tmp_path, capsys):
     """`verify --measurement-frame world` with a geometry calibrated in {B} and no transform,
     and `--measurement-frame base` with a transform, are refused with one line."""
     d, _, files = machines
-    measured, held = (files["geometric", "poses", "base"][k] for k in ("free", "held"))
+    measured, held = (files.path(("geometric", "poses", "base"), k) for k in ("free", "held"))
     out = tmp_path / "cal.json"
     assert main(["calibrate", "--nominal", str(d / "nominal.json"), "--measurements",
                  str(measured), "--folds", "0", "--output", str(out)]) == 0  # fmt: skip
@@ -284,7 +274,7 @@ def test_a_stored_transform_is_the_default_frame(machines, tmp_path, capsys):
     --nominal` with it maps new {W} poses as `verify` does, and says so;
     `--measurement-frame base` overrides it (and the {W} data then verify centimetres off)."""
     d, _, files = machines
-    measured, held = (files["geometric", "poses", "given"][k] for k in ("free", "held"))
+    measured, held = (files.path(("geometric", "poses", "given"), k) for k in ("free", "held"))
     first, again = tmp_path / "first.json", tmp_path / "again.json"
     assert main(["calibrate", "--nominal", str(d / "nominal.json"), "--measurements",
                  str(measured), "--world-to-base", str(d / "world.json"), "--folds", "0",
