@@ -26,22 +26,37 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import stewart_jax as sj  # noqa: E402
-from stewart_jax.numerics.cache import CACHE_MAX_BYTES  # noqa: E402
+from stewart_jax.numerics.cache import CACHE_MAX_BYTES, machine_key, user_cache_root  # noqa: E402
 
-# One persistent compilation cache for the whole run: the controller makes a fresh
-# directory, and its xdist workers and every subprocess a test starts (CLI runs, notebooks,
-# the documented examples) inherit it through the environment, so a program compiled by one
-# test is loaded by the next test, module or process that builds it. The cache is the CLI's
-# own (`use_compilation_cache`: bounded, and locked around each read and write, so two
-# workers never read an entry half written). A developer's own cache is not touched; the
-# directory goes when the run ends. Tests of the cache itself set their own.
+# One persistent compilation cache for the whole run, kept between runs on this machine:
+# the controller picks the directory, and its xdist workers and every subprocess a test
+# starts (CLI runs, notebooks, the documented examples) inherit it through the environment,
+# so a program compiled by one test is loaded by the next test, module or process that
+# builds it, and by the next run of the suite (CI after a developer's run is warm). The
+# directory is `<user cache>/stewart_jax/suite/<machine key>` (`XDG_CACHE_HOME`, else
+# `~/.cache`; the key names the JAX version and the processor's features, so another JAX or
+# another CPU finds an empty directory: a miss, never a program built for other
+# instructions). The store's entries are keyed by the package's source too, and both are
+# bounded (least recently used evicted). `STEWART_JAX_SUITE_COLD=1`: a fresh directory,
+# removed when the run ends (the cold suite of `python -m benchmarks --suite`). The cache
+# is the CLI's own (`use_compilation_cache`: locked around each read and write, so two
+# workers never read an entry half written). A developer's own cache is not touched. Tests
+# of the cache itself set their own.
 _SUITE_CACHE = "STEWART_JAX_SUITE_CACHE"
-_MADE_HERE = _SUITE_CACHE not in os.environ  # the controller (or a plain run): a fresh one
-if _MADE_HERE:
-    os.environ[_SUITE_CACHE] = tempfile.mkdtemp(prefix="stewart_jax_suite_cache_")
+_MADE_HERE = False  # a fresh directory of this run's controller, removed at its end
+if _SUITE_CACHE not in os.environ:  # the controller (or a plain run)
+    if os.environ.get("STEWART_JAX_SUITE_COLD", "") not in ("", "0"):
+        os.environ[_SUITE_CACHE] = tempfile.mkdtemp(prefix="stewart_jax_suite_cache_")
+        _MADE_HERE = True
+    else:
+        os.environ[_SUITE_CACHE] = str(user_cache_root() / "suite" / machine_key())
 os.environ["STEWART_JAX_CACHE_DIR"] = os.environ[_SUITE_CACHE]
 os.environ.pop("STEWART_JAX_NO_CACHE", None)
-sj.use_compilation_cache()
+if sj.use_compilation_cache() is None:  # an unwritable cache home: a fresh directory
+    os.environ[_SUITE_CACHE] = os.environ["STEWART_JAX_CACHE_DIR"] = tempfile.mkdtemp(
+        prefix="stewart_jax_suite_cache_")  # fmt: skip
+    _MADE_HERE = True
+    sj.use_compilation_cache()
 # the same settings for children that never call it (Python blocks, notebook kernels)
 os.environ.update(JAX_COMPILATION_CACHE_DIR=os.environ[_SUITE_CACHE],
                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",

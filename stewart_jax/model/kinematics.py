@@ -508,7 +508,11 @@ def forward_kinematics_once(geometry, lengths, initial=None, **options) -> Forwa
 @functools.partial(jax.custom_jvp, nondiff_argnums=(7,))
 def _implicit_pose(base, plate, offsets, scale, lengths, rotation0, translation0, mode):
     geometry = Geometry(base, plate, offsets, scale)
-    fk = _forward_kinematics(geometry, lengths, rotation0, translation0, mode, 20, 1e-13)
+    # the matrix form: a few hundred HLO lines where the scalar form is thousands, for
+    # programs that solve a few hundred poses (calibrations, design's objectives)
+    actual = actual_lengths(geometry, lengths)
+    solved = _newton_matrix_form(geometry, actual, rotation0, translation0, 20, 1e-13)
+    fk = _result(geometry, *solved, mode, 1e-13)
     return fk.rotation, fk.translation
 
 

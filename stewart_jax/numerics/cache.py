@@ -2,11 +2,15 @@
 command loads its compiled computations from disk instead of compiling them again."""
 
 import dataclasses
+import functools
+import hashlib
 import os
+import platform
 import time
 from pathlib import Path
 
 import jax
+import jaxlib
 
 from . import store
 
@@ -19,14 +23,42 @@ CACHE_MAX_BYTES = 2 << 30
 _ENTRY, _ATIME = "-cache", "-atime"
 
 
+@functools.cache
+def machine_key() -> str:
+    """What a compiled program depends on beyond its own text, as a short directory name:
+    the JAX and jaxlib versions and the processor XLA compiles for (its architecture and
+    instruction-set features: `/proc/cpuinfo`'s flags on Linux). A cache directory named by
+    it is never read by another JAX or another kind of processor: a mismatch is a miss (an
+    empty directory), never a program built for other instructions."""
+    features = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.split(":", 1)[0].strip() in ("flags", "Features"):
+                    features = " ".join(sorted(line.split(":", 1)[1].split()))
+                    break
+    except OSError:
+        pass
+    features = features or platform.processor()
+    text = repr((jax.__version__, jaxlib.__version__, platform.machine(), features))
+    return f"jax{jax.__version__}-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
+
+
+def user_cache_root() -> Path:
+    """`$XDG_CACHE_HOME/stewart_jax`, else `~/.cache/stewart_jax`."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "stewart_jax"
+
+
 def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     """Turn on JAX's persistent compilation cache (every compiled computation is kept, however
-    fast it compiled) in `path`, default `STEWART_JAX_CACHE_DIR` or the user's cache
-    directory (`$XDG_CACHE_HOME/stewart_jax`, `~/.cache/stewart_jax`). The command line does
-    this for every command. The directory is bounded (`CACHE_MAX_BYTES`, least recently
-    used entries evicted) and locked around each read and write, so processes may share
-    it. Returns the directory, or None when `STEWART_JAX_NO_CACHE=1` turns the cache off or
-    the directory cannot be created (then it runs without one).
+    fast it compiled) in `path`, default `STEWART_JAX_CACHE_DIR` or, under the user's cache
+    directory (`$XDG_CACHE_HOME/stewart_jax`, `~/.cache/stewart_jax`), the folder of this
+    JAX and processor (`machine_key`). The command line does this for every command. The
+    directory is bounded (`CACHE_MAX_BYTES`, least recently used entries evicted; the
+    exported-program store beside it `store.STORE_MAX_BYTES`) and locked around each read and
+    write, so processes may share it. Returns the directory, or None when
+    `STEWART_JAX_NO_CACHE=1` turns the cache off or the directory cannot be created (then it
+    runs without one).
 
     Conventions:
         - Frame: No frame.
@@ -36,13 +68,14 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     """
     if store.cache_off():
         return None
-    default = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "stewart_jax"
+    default = user_cache_root() / machine_key()
     where = Path(path if path is not None else os.environ.get("STEWART_JAX_CACHE_DIR", default))
     try:
         where.mkdir(parents=True, exist_ok=True)
     except OSError:  # an unwritable home: run without the cache
         return None
     _adopt_unbounded_entries(where)
+    store.prune(where / "programs")
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)

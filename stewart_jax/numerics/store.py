@@ -38,6 +38,10 @@ from .._version import __version__
 
 FORMAT = 1
 MEMORY_ENTRIES = 256  # programs a process keeps deserialized (least recently used dropped)
+# The store's bound on disk: entries of other source versions are never read again, so a
+# cache kept across versions (a developer's, the test suite's) would only grow; past the
+# bound the least recently used go first (a load touches its entry's modification time).
+STORE_MAX_BYTES = 512 << 20
 
 
 @dataclasses.dataclass
@@ -87,6 +91,28 @@ def store_directory() -> Path | None:
         return None
     cache = jax.config.jax_compilation_cache_dir
     return Path(cache) / "programs" if cache else None
+
+
+def prune(directory: Path, max_bytes: int = STORE_MAX_BYTES) -> int:
+    """Remove the least recently used entries (by modification time) of a store directory
+    until it holds at most `max_bytes`; returns how many were removed. A concurrent reader of
+    a removed entry finds none and traces its program again."""
+    try:
+        entries = [(p.stat(), p) for p in directory.glob("*.program")]
+    except OSError:
+        return 0
+    total = sum(st.st_size for st, _ in entries)
+    removed = 0
+    for st, p in sorted(entries, key=lambda e: e[0].st_mtime_ns):
+        if total <= max_bytes:
+            break
+        try:
+            p.unlink()
+        except OSError:
+            continue
+        total -= st.st_size
+        removed += 1
+    return removed
 
 
 def _spec(leaf) -> jax.ShapeDtypeStruct:
@@ -178,6 +204,10 @@ class StoredProgram:
         if not path.exists():
             return None
         t0 = time.perf_counter()
+        try:
+            os.utime(path)  # its last use, for `prune`
+        except OSError:
+            pass
         try:
             entry = pickle.loads(path.read_bytes())
             ok = (entry["format"] == FORMAT and entry["key"] == key

@@ -385,6 +385,43 @@ def test_use_compilation_cache(tmp_path, monkeypatch):
         jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
 
 
+def test_default_cache_is_keyed_by_jax_and_the_processor(tmp_path, monkeypatch):
+    """The default directory is under the user's cache home, in a folder named by the JAX
+    version and a hash of the processor's features: another JAX or CPU gets another folder
+    (a miss, never another machine's program)."""
+    from stewart_jax.numerics import cache
+
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.delenv("STEWART_JAX_NO_CACHE", raising=False)
+    monkeypatch.delenv("STEWART_JAX_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "home"))
+    try:
+        key = cache.machine_key()
+        assert key.startswith(f"jax{jax.__version__}-") and len(key.rsplit("-", 1)[1]) == 12
+        assert sj.use_compilation_cache() == tmp_path / "home" / "stewart_jax" / key
+        cache.machine_key.cache_clear()
+        monkeypatch.setattr(cache.platform, "machine", lambda: "another-architecture")
+        assert cache.machine_key() != key
+    finally:
+        cache.machine_key.cache_clear()
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_store_is_bounded_least_recently_used_first(tmp_path):
+    from stewart_jax.numerics import store
+
+    for i, name in enumerate(("old", "mid", "new")):
+        p = tmp_path / f"{name}.program"
+        p.write_bytes(bytes(100))
+        os.utime(p, ns=(10**18 + i * 10**9, 10**18 + i * 10**9))
+    (tmp_path / "other.txt").write_bytes(bytes(1000))  # not an entry: kept
+    assert store.prune(tmp_path, max_bytes=250) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mid.program", "new.program",
+                                                          "other.txt"]  # fmt: skip
+    assert store.prune(tmp_path, max_bytes=250) == 0
+    assert store.prune(tmp_path / "missing") == 0
+
+
 _SHARED_CACHE_CHILD = """
 import sys, jax, jax.numpy as jnp, numpy as np, stewart_jax as sj
 hits = []
