@@ -101,10 +101,11 @@ COLD_ONLY = ("design --configurations 18",)
 
 
 def profile(python: str, args: list[str], workdir: Path, cold_only: bool = False,
-            warm_repeats: int = 1) -> dict:
+            warm_repeats: int = 1, clean=None) -> dict:
     """The runs of one entry point under `python`: cold (cache off), the run that fills the
     cache, and the warm run (the fastest of `warm_repeats`); the first only, `cold_only`."""
     base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "STEWART_JAX_NO_CACHE")}
+    _clean = clean or _clean_outputs
     cache, dump = workdir / "cache", workdir / "dump"
     for d in (cache, dump):
         shutil.rmtree(d, ignore_errors=True)
@@ -112,7 +113,7 @@ def profile(python: str, args: list[str], workdir: Path, cold_only: bool = False
     if cold_only:
         _clean(workdir)
         return {"cold": cold, "warm": None, "programs": cold["programs"], "hlo_lines": None,
-                "largest": {}}  # fmt: skip
+                "largest": {}, "sizes": {}}  # fmt: skip
     env = dict(base, STEWART_JAX_CACHE_DIR=str(cache))
     _clean(workdir)
     fill = _probe(python, args, dict(env, XLA_FLAGS=f"--xla_dump_to={dump} "
@@ -131,10 +132,11 @@ def profile(python: str, args: list[str], workdir: Path, cold_only: bool = False
         "programs": fill["programs"],
         "hlo_lines": sum(sizes.values()),
         "largest": dict(top),
+        "sizes": sizes,
     }
 
 
-def _clean(workdir: Path) -> None:
+def _clean_outputs(workdir: Path) -> None:
     for name in ("out.json", "plan.csv", "rep", "study"):
         p = workdir / name
         if p.is_dir():

@@ -106,6 +106,14 @@ def main(argv=None):
                         "commit's too; merged into soak_results.json")
     parser.add_argument("--budget", type=float, default=7200, metavar="SECONDS",
                         help="with --soak-designs: stop our designs after this long (sampled)")
+    parser.add_argument("--ledger", action="store_true",
+                        help="the compile ledger (benchmarks/ledger.py): every CLI verb's "
+                        "programs, HLO sizes, tracing, compile and run seconds, with "
+                        "--baseline the pinned commit's from the same run; writes "
+                        "ledger_results.json and .md")
+    parser.add_argument("--suite-ledger", metavar="DIR",
+                        help="with --ledger: the suite's 20 slowest tests from a run of the "
+                        "README's test command with STEWART_JAX_LEDGER=DIR")
     parser.add_argument("--compare", metavar="OLD.json",
                         help="print each row's ratio to an earlier run's JSON and exit")
     parser.add_argument("--suite", action="store_true",
@@ -118,6 +126,34 @@ def main(argv=None):
     if args.compare:
         latest = "compile_results.json" if args.compile else "results.json"
         print(compare(HERE / latest, Path(args.compare)))
+        return
+    if args.ledger:
+        from benchmarks import ledger
+
+        path = HERE / "ledger_results.json"
+        saved = json.loads(path.read_text()) if path.exists() else {"rows": [], "meta": {}}
+        rows, meta = saved["rows"], saved["meta"]
+        if not args.suite_ledger or args.only:
+            new_rows = ledger.ledger_rows(args.baseline, args.only)
+            names = {r["row"] for r in new_rows}
+            rows = ([r for r in rows if r["row"] not in names] + new_rows if args.only
+                    else new_rows)  # fmt: skip
+            meta = meta | {"verbs": run_meta(args.quick) | {"baseline": args.baseline}}
+        suite = saved.get("suite")
+        if args.suite_ledger:
+            suite = ledger.suite_ledger(Path(args.suite_ledger))
+            meta = meta | {"suite": run_meta(args.quick)}
+        path.write_text(json.dumps({"meta": meta, "rows": rows, "suite": suite}, indent=2)
+                        + "\n")  # fmt: skip
+        v = meta["verbs"]
+        text = (f"Measured {v['date']} at {v['commit']} on {v['cores']} {v['machine']} cores, "
+                f"jax {v['jax']}, caches off for the cold runs; the pinned commit "
+                f"({v.get('baseline') or 'none'}) in the same run, one verb after the other."
+                + (f" The suite's tests: {meta['suite']['date']} at "
+                   f"{meta['suite']['commit']}." if "suite" in meta else "") + "\n\n"
+                + ledger.table(rows, suite, meta))  # fmt: skip
+        (HERE / "ledger_results.md").write_text(text)
+        print(text)
         return
     if args.compile:
         from benchmarks.compile import compile_rows, ratio_rows, suite_rows, table

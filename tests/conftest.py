@@ -68,6 +68,41 @@ def pytest_sessionfinish(session):
         shutil.rmtree(os.environ[_SUITE_CACHE], ignore_errors=True)
 
 
+# The compile ledger's suite rows (`python -m benchmarks --ledger --suite-ledger DIR`): with
+# `STEWART_JAX_LEDGER=DIR`, one JSON line per test (its wall seconds, setup and teardown
+# included, and the tracing, lowering and backend compile seconds and programs inside it)
+# in DIR/<worker>.jsonl.
+_LEDGER = os.environ.get("STEWART_JAX_LEDGER")
+_XLA = {"/jax/core/compile/jaxpr_trace_duration": "tracing_s",
+        "/jax/core/compile/jaxpr_to_mlir_module_duration": "lowering_s",
+        "/jax/core/compile/backend_compile_duration": "compile_s"}  # fmt: skip
+_XLA_TOTALS = dict.fromkeys(_XLA.values(), 0.0) | {"programs": 0}
+
+
+def _on_xla_duration(event, seconds, **_):
+    if event in _XLA:
+        _XLA_TOTALS[_XLA[event]] += seconds
+        _XLA_TOTALS["programs"] += event.endswith("backend_compile_duration")
+
+
+if _LEDGER:
+    jax.monitoring.register_event_duration_secs_listener(_on_xla_duration)
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        import json
+        import time
+
+        before, t0 = dict(_XLA_TOTALS), time.perf_counter()
+        yield
+        line = {"test": item.nodeid, "wall_s": time.perf_counter() - t0}
+        line |= {k: _XLA_TOTALS[k] - before[k] for k in _XLA_TOTALS}
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        os.makedirs(_LEDGER, exist_ok=True)
+        with open(os.path.join(_LEDGER, f"{worker}.jsonl"), "a") as f:
+            f.write(json.dumps(line) + "\n")
+
+
 def ring(radius, degrees, z=0.0):
     a = np.radians(np.asarray(degrees, float))
     return np.stack([radius * np.cos(a), radius * np.sin(a), np.full(a.shape, z)], -1)
