@@ -205,19 +205,24 @@ def levenberg_marquardt(
     history0 = (
         jnp.broadcast_to(x0, (max_iterations + 1, n)) if record_history else jnp.zeros((0, n))
     )
+    # Every entry of the state is made from `x0` (an exact 0 selected over it, NaN or not),
+    # so that under `vmap` the whole carry is batched from the start: the while loop's
+    # batching rule then batches its body once, not once more for each entry that the body
+    # makes batched (at each vmap level; most of a vmapped LM's tracing time).
+    zero = jnp.where(True, jnp.zeros((), x0.dtype), x0[0])
     state0 = dict(
-        first=jnp.asarray(True),
+        first=zero == 0,
         x=x0,
-        r=jnp.zeros(r0.shape, x0.dtype),
-        jac=jnp.zeros(r0.shape + (n,), x0.dtype),
-        cost=jnp.asarray(jnp.inf, x0.dtype),
-        weight=jnp.ones(r0.shape, x0.dtype),
-        aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), aux0),
-        lam=jnp.asarray(initial_damping, x0.dtype),
-        nu=jnp.asarray(2.0, x0.dtype),
-        it=jnp.asarray(0),
-        done=jnp.asarray(False),
-        converged=jnp.asarray(False),
+        r=jnp.zeros(r0.shape, x0.dtype) + zero,
+        jac=jnp.zeros(r0.shape + (n,), x0.dtype) + zero,
+        cost=jnp.asarray(jnp.inf, x0.dtype) + zero,
+        weight=jnp.ones(r0.shape, x0.dtype) + zero,
+        aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype) + zero.astype(a.dtype), aux0),
+        lam=jnp.asarray(initial_damping, x0.dtype) + zero,
+        nu=jnp.asarray(2.0, x0.dtype) + zero,
+        it=jnp.where(zero == 0, 0, 0),  # weakly typed, as a Python 0
+        done=zero != 0,
+        converged=zero != 0,
         history=history0,
     )
 
