@@ -101,7 +101,7 @@ def _draws_at(geometry, covariances, commands, rotation, translation, valid, key
     return valid, pos, rot
 
 
-@functools.partial(stored_jit, static_argnames=("samples", "mode"))
+@functools.partial(stored_jit, static_argnames=("samples",))
 def _pose_error_draws(geometry, covariances, commands, key, samples, mode):
     fk = forward_kinematics(geometry, commands, mode=mode)
     return _draws_at(geometry, covariances, commands, fk.rotation, fk.translation, fk.valid,

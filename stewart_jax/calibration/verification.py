@@ -59,7 +59,7 @@ def _pose_error(rotation, translation, valid, geometry, commands, mode):
     return jnp.where(ok, position, jnp.nan), jnp.where(ok, angle, jnp.nan), ok
 
 
-@functools.partial(stored_jit, static_argnames=("mode",))
+@stored_jit
 def pose_errors_from(
     rotation: Array,
     translation: Array,
@@ -84,7 +84,7 @@ def pose_errors_from(
     return PoseErrors(position_m=position, rotation_rad=angle, valid=ok)
 
 
-@functools.partial(stored_jit, static_argnames=("mode",))
+@stored_jit
 def pose_errors(
     reference: Geometry,
     geometry: Geometry,

@@ -103,7 +103,7 @@ class ReachableDraws:
     drawn: Array
 
 
-@functools.partial(jax.jit, static_argnames=("capacity", "span", "max_draws", "slots", "mode"))
+@functools.partial(jax.jit, static_argnames=("capacity", "span", "max_draws", "slots"))
 def sample_reachable(
     keys: Array,
     geometries: Geometry,
@@ -206,7 +206,7 @@ def sample_reachable(
 SLOTS = 4096  # candidate draws solved per sampling round
 
 
-@functools.partial(jax.jit, static_argnames=("n", "span", "max_draws", "mode"))
+@functools.partial(jax.jit, static_argnames=("n", "span", "max_draws"))
 def sample_commands(
     key: Array,
     geometry: Geometry,
@@ -246,7 +246,7 @@ def campaign_items(key: Array, fixed_lengths: Array):
     return keys, legs, jnp.broadcast_to(fixed_lengths, (6,))
 
 
-@functools.partial(jax.jit, static_argnames=("configurations", "span", "max_draws", "mode"))
+@functools.partial(jax.jit, static_argnames=("configurations", "span", "max_draws"))
 def _simulate(key, geometry, noise, fixed_lengths, configurations, span, max_draws, mode):
     k_draw, k_noise = jax.random.split(key)
     keys, legs, lengths = campaign_items(k_draw, fixed_lengths)
@@ -331,7 +331,7 @@ DEFAULT_WORKSPACE = (0.05, 0.05, 0.05, 10.0)  # free poses: +-DX, DY, DZ m, tilt
 FREE_POSE_TOLERANCE_M = 1e-9  # FK from home must return the drawn pose this closely
 
 
-@functools.partial(jax.jit, static_argnames=("count", "mode"))
+@functools.partial(jax.jit, static_argnames=("count",))
 def _free_pose_round(key, geometry, centre, half_widths, tilt_rad, span, count, mode):
     """`count` candidate poses: translation uniform in `centre ± half_widths`, rotation
     vector uniform in the ball of radius `tilt_rad` (by rejection from its cube, 0.52
@@ -353,7 +353,7 @@ def _free_pose_round(key, geometry, centre, half_widths, tilt_rad, span, count, 
     return cmds, rot, t, valid
 
 
-@functools.partial(jax.jit, static_argnames=("count", "max_rounds", "mode"))
+@functools.partial(jax.jit, static_argnames=("count", "max_rounds"))
 def sample_free_poses(
     key: Array,
     geometry: Geometry,

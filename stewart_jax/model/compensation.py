@@ -75,7 +75,7 @@ def _checks(geometry, rotation, translation, fk_rotation, fk_translation, mode):
     return in_mode, error_m, error_rad
 
 
-@functools.partial(stored_jit, static_argnames=("mode",))
+@stored_jit
 def leg_commands(
     geometry: Geometry,
     rotation: Array,
@@ -167,7 +167,7 @@ class CorrectedPoses:
     ok: Array
 
 
-@functools.partial(stored_jit, static_argnames=("mode",))
+@stored_jit
 def corrected_poses(
     calibrated: Geometry,
     controller: Geometry,

@@ -48,15 +48,22 @@ class WorkingMode:
         - Frame: Heights and tilts against the base plane and normal of {B}; joint angles against
           the base normal at `b_i` and the plate normal of {P} at `p_i`.
         - Units: Metres (`min_height_m`), radians (`max_tilt_rad`, `max_joint_angle_rad`).
-        - Shape: Scalars (static fields).
+        - Shape: Scalars (traced: one compiled program serves every limit; a pytree of
+          three leaves).
         - Paper: Problem 1's assembly modes; not in the paper's equations.
     """
 
-    min_height_m: float = dataclasses.field(default=0.0, metadata=dict(static=True))
-    max_tilt_rad: float = dataclasses.field(default=math.radians(45.0), metadata=dict(static=True))
-    max_joint_angle_rad: float = dataclasses.field(
-        default=math.radians(90.0), metadata=dict(static=True)
-    )
+    min_height_m: float = 0.0
+    max_tilt_rad: float = math.radians(45.0)
+    max_joint_angle_rad: float = math.radians(90.0)
+
+    def __post_init__(self):
+        # numbers as Python floats (weakly typed in a program), so that every limit given
+        # as a number, numpy's included, shares one compiled program (traced values pass)
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, (int, float, np.integer, np.floating)):
+                object.__setattr__(self, f.name, float(value))
 
 
 # No working-mode test at all: for FK continued from a known (measured) pose, in any frame
@@ -179,10 +186,10 @@ def fk_jacobian(geometry: Geometry, rotation: Array, translation: Array) -> Arra
 def in_working_mode(geometry: Geometry, rotation: Array, translation: Array, mode: WorkingMode):
     """Whether pose (R, t) is in the working mode `mode` (single instance)."""
     z_plate = rotation[:, 2]
-    tilt_ok = z_plate[2] >= math.cos(mode.max_tilt_rad)
+    tilt_ok = z_plate[2] >= jnp.cos(mode.max_tilt_rad)
     v = _leg_vectors(geometry, rotation, translation)
     leg_dir = -v / jnp.linalg.norm(v, axis=-1, keepdims=True)  # base joint -> plate joint
-    cos_limit = math.cos(mode.max_joint_angle_rad)
+    cos_limit = jnp.cos(mode.max_joint_angle_rad)
     base_ok = jnp.all(leg_dir[:, 2] >= cos_limit)
     plate_ok = jnp.all(leg_dir @ z_plate >= cos_limit)
     height_ok = translation[2] >= mode.min_height_m
@@ -426,7 +433,7 @@ def _pooled_forward_kinematics(geometry, lengths, rotation0, translation0, mode,
     return jax.vmap(lambda *a: _result(geometry, *a, mode, tolerance_m))(*solved)
 
 
-@functools.partial(jax.jit, static_argnames=("mode", "max_iterations", "tolerance_m"), inline=True)
+@functools.partial(jax.jit, static_argnames=("max_iterations", "tolerance_m"), inline=True)
 def forward_kinematics(
     geometry: Geometry,
     lengths: Array,
@@ -483,7 +490,7 @@ def forward_kinematics(
 # `forward_kinematics` as a top-level program of its own: through the exported-program
 # store, compiled for a few runs (`cache.ONE_SHOT`)
 _forward_kinematics_program = stored_jit(
-    forward_kinematics, static_argnames=("mode", "max_iterations", "tolerance_m"),
+    forward_kinematics, static_argnames=("max_iterations", "tolerance_m"),
     compiler_options=ONE_SHOT,
 )  # fmt: skip
 
@@ -505,7 +512,7 @@ def forward_kinematics_once(geometry, lengths, initial=None, **options) -> Forwa
 # --- differentiable forward kinematics ----------------------------------------------------
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(7,))
+@jax.custom_jvp
 def _implicit_pose(base, plate, offsets, scale, lengths, rotation0, translation0, mode):
     geometry = Geometry(base, plate, offsets, scale)
     # the matrix form: a few hundred HLO lines where the scalar form is thousands, for
@@ -517,9 +524,10 @@ def _implicit_pose(base, plate, offsets, scale, lengths, rotation0, translation0
 
 
 @_implicit_pose.defjvp
-def _implicit_pose_jvp(mode, primals, tangents):
-    rotation, translation = _implicit_pose(*primals, mode)
-    theta, theta_dot = primals[:5], tangents[:5]  # the start pose has no first-order effect
+def _implicit_pose_jvp(primals, tangents):
+    rotation, translation = _implicit_pose(*primals)
+    # the start pose has no first-order effect, the working mode (traced) none at all
+    theta, theta_dot = primals[:5], tangents[:5]
 
     def residual(dpose, base, plate, offsets, scale, lengths):  # eq. (2), zero at the solution
         r = so3_exp(dpose[:3]) @ rotation
@@ -533,7 +541,7 @@ def _implicit_pose_jvp(mode, primals, tangents):
     return (rotation, translation), (skew(d[:3]) @ rotation, d[3:])
 
 
-@functools.partial(jax.jit, static_argnames=("mode",), inline=True)
+@functools.partial(jax.jit, inline=True)
 def implicit_forward_kinematics(
     geometry: Geometry,
     lengths: Array,

@@ -22,7 +22,9 @@ from ..numerics.store import stored_jit
 
 @dataclasses.dataclass(frozen=True)
 class DesignConstraints:
-    """What a real hexapod allows (hashable: a static argument).
+    """What a real hexapod allows: a pytree whose limits and margins are traced (one compiled
+    program serves every limit set); `robust_platforms` and whether there is a margin at
+    all (`robust_m > 0`) shape the programs and are static.
 
     Attributes:
         stroke: `(min, max)` transducer readings, metres (default: the span of the paper's
@@ -62,6 +64,18 @@ class DesignConstraints:
     robust_platforms: int = 4
 
     def __post_init__(self):
+        # numbers as Python floats (weakly typed in a program): every limit set given as
+        # numbers, numpy's included, shares one compiled program
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name == "stroke":
+                value = tuple(float(v) for v in value)
+            elif f.name == "robust_platforms":
+                value = int(value)
+            else:
+                value = float(value)
+            object.__setattr__(self, f.name, value)
+        object.__setattr__(self, "_has_margin", self.robust_m > 0)
         lo, hi = self.stroke
         if not lo + 2 * self.stroke_margin_m < hi:
             raise ValueError(f"stroke: min {lo} must be below max {hi} (with margins)")
@@ -73,6 +87,11 @@ class DesignConstraints:
             raise ValueError(f"max_fk_condition: {self.max_fk_condition} must exceed 1")
 
     @property
+    def has_margin(self) -> bool:
+        """`robust_m > 0` (static: it decides which checks a program runs)."""
+        return self._has_margin
+
+    @property
     def box(self) -> tuple[float, float]:
         return self.stroke[0] + self.stroke_margin_m, self.stroke[1] - self.stroke_margin_m
 
@@ -82,6 +101,28 @@ class DesignConstraints:
                            max_joint_angle_rad=self.joint_angle_rad - m)  # fmt: skip
 
 
+_TRACED_FIELDS = ("stroke", "joint_angle_rad", "max_tilt_rad", "max_fk_condition",
+                  "stroke_margin_m", "angle_margin_rad", "robust_m")  # fmt: skip
+
+
+def _flatten_constraints(c):
+    return tuple(getattr(c, k) for k in _TRACED_FIELDS), (c.robust_platforms, c.has_margin)
+
+
+def _unflatten_constraints(static, leaves):
+    """A `DesignConstraints` of (maybe traced) leaves, without `__init__`'s checks."""
+    c = object.__new__(DesignConstraints)
+    for k, v in zip(_TRACED_FIELDS, leaves):
+        object.__setattr__(c, k, v)
+    object.__setattr__(c, "robust_platforms", static[0])
+    object.__setattr__(c, "_has_margin", static[1])
+    return c
+
+
+jax.tree_util.register_pytree_node(DesignConstraints, _flatten_constraints,
+                                   _unflatten_constraints)  # fmt: skip
+
+
 def _angle_slacks(geometry, rotation, translation, constraints):
     """`(13,)` cosines of the joint (base, plate) and tilt angles above their tightened
     limits, each positive inside."""
@@ -89,9 +130,9 @@ def _angle_slacks(geometry, rotation, translation, constraints):
     v = geometry.base - geometry.plate @ rotation.T - translation
     d = -v / jnp.linalg.norm(v, axis=-1, keepdims=True)
     z = rotation[:, 2]
-    cos_joint = math.cos(mode.max_joint_angle_rad)
+    cos_joint = jnp.cos(mode.max_joint_angle_rad)
     return jnp.concatenate([d[:, 2] - cos_joint, d @ z - cos_joint,
-                            jnp.array([z[2] - math.cos(mode.max_tilt_rad)])])  # fmt: skip
+                            (z[2] - jnp.cos(mode.max_tilt_rad))[None]])  # fmt: skip
 
 
 def _condition_slack(singular_values, constraints):
@@ -173,7 +214,7 @@ def _robust_and_plain_slacks(geometry, rotation, translation, constraints):
     # worst-case plate rotation instead, tilt + M Σ_θ |dω/dθ|
     tilt = jnp.arccos(jnp.clip(rotation[2, 2], -1.0, 1.0))
     turn = m * jnp.sum(jnp.linalg.norm(dpose[:3], axis=0))
-    cos_limit = math.cos(constraints.mode().max_tilt_rad)
+    cos_limit = jnp.cos(constraints.mode().max_tilt_rad)
     tilt_slack = jnp.cos(jnp.minimum(tilt + turn, jnp.pi)) - cos_limit
     robust_angles = robust_angles.at[12].set(jnp.minimum(robust_angles[12], tilt_slack))
     robust = jnp.concatenate([robust_angles, _condition_slack(moved, constraints)[None]])
@@ -191,7 +232,7 @@ def _row_feasible(geometry, commands, rotation, translation, valid, constraints)
     home_r, home_t = home_pose(geometry, commands)
     rotation = jnp.where(valid, rotation, home_r)
     translation = jnp.where(valid, translation, home_t)
-    if constraints.robust_m > 0:  # inside the tightened limits on every platform of the margin
+    if constraints.has_margin:  # inside the tightened limits on every platform of the margin
         slack, plain = _robust_and_plain_slacks(geometry, rotation, translation, constraints)
         loss = slack - plain
     else:
@@ -219,7 +260,7 @@ def _robust_platforms(geometry, constraints):
     return jax.tree.map(lambda *a: jnp.stack(a), *copies)
 
 
-@functools.partial(jax.jit, static_argnames=("constraints",))
+@jax.jit
 def feasible(geometry: Geometry, commands: Array, constraints: DesignConstraints) -> Array:
     """`(n,)` whether each leg-command set `(n, 6)` satisfies every constraint under
     `geometry`: the tightened stroke box; a valid FK solution whose joint angles, tilt and
@@ -253,7 +294,7 @@ def _limits(geometry, commands, rotation, translation, valid, constraints):
     )
 
 
-@functools.partial(jax.jit, static_argnames=("constraints", "platforms"))
+@functools.partial(jax.jit, static_argnames=("platforms",))
 def plan_validity(
     key: Array,
     nominal: Geometry,
@@ -303,13 +344,13 @@ FEASIBILITY_CHUNK = 4096  # rows per FK call when sampling: one shape for every 
 LIMITS_CHUNK = 512  # rows per slack call: one shape (its derivatives take long to compile)
 
 
-@stored_jit(static_argnames=("constraints",))
+@stored_jit
 def _reached_everywhere(geometry, commands, constraints):
     """`feasible`'s cheap part, `_reach` (its validity dropped: `reached` implies it)."""
     return _reach(as_float64(geometry), commands, constraints)[:3]
 
 
-@stored_jit(static_argnames=("constraints",))
+@stored_jit
 def _within_limits(geometry, commands, rotation, translation, constraints):
     """`feasible`'s costly part, `_limits` (with the rows' margin losses), for rows that
     passed `_reached_everywhere`."""

@@ -123,7 +123,7 @@ def compare_with_random(
 
     (rms_d, failed_d), (rms_r, failed_r) = rms(err_d), rms(err_r)
     validity = {}
-    if constraints.robust_m > 0:  # the margin, checked on random platforms within it
+    if constraints.has_margin:  # the margin, checked on random platforms within it
         k_valid = jax.random.fold_in(key, 5)
         v_d = plan_validity(k_valid, nominal, jnp.asarray(result.plan.commands), constraints)
         v_r = plan_validity(k_valid, nominal, jnp.asarray(random[0]), constraints)

@@ -212,7 +212,7 @@ def _optimizer(learning_rate, steps):
     return optax.adam(schedule)
 
 
-@functools.partial(jax.jit, static_argnames=("method", "constraints", "chunk"))
+@functools.partial(jax.jit, static_argnames=("method", "chunk"))
 def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, mask, objective,
                method, constraints, learning_rate, total_steps, chunk, steps):  # fmt: skip
     """`steps` (traced, at most `chunk`) projected Adam steps of one restart, each move cut
@@ -269,7 +269,7 @@ def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, m
     return commands, opt_state, trace, moved
 
 
-@stored_jit(static_argnames=("method", "constraints", "chunk"))
+@stored_jit(static_argnames=("method", "chunk"))
 def _run_restarts(commands, opt_state, loss, nominal, noise, sensitivity, layout, mask,
                   objective, learning_rate, total_steps, steps, method, constraints,
                   chunk):  # fmt: skip

@@ -148,6 +148,13 @@ def test_working_mode_limits_are_applied(paper):
     assert bool(sj.forward_kinematics(paper, lengths).valid)
     strict = sj.WorkingMode(max_tilt_rad=np.radians(15))
     assert not bool(sj.forward_kinematics(paper, lengths, mode=strict).valid)
+    before = sj.forward_kinematics._cache_size()
+    loose = sj.WorkingMode(max_tilt_rad=np.radians(25), max_joint_angle_rad=1.5, min_height_m=1)
+    assert bool(sj.forward_kinematics(paper, lengths, mode=loose).valid)
+    assert not bool(sj.forward_kinematics(paper, lengths, mode=sj.WorkingMode(
+        min_height_m=1.2)).valid)  # fmt: skip
+    # the limits are traced: every working mode given shares one compiled program
+    assert sj.forward_kinematics._cache_size() == before
 
 
 def test_compensation_reaches_the_desired_pose(unseen):

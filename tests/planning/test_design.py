@@ -365,8 +365,9 @@ jax.monitoring.register_event_duration_secs_listener(_count_compile)
 
 @pytest.mark.slow
 def test_designs_share_their_programs(nominal, small_design):
-    """A design of another objective, step size and step count, and one of another count
-    in the same bucket, compile nothing new: a session may design without limit."""
+    """A design of another objective, step size and step count, one of other limits and
+    margins (the same number of robust platforms), and one of another count in the same
+    bucket, compile nothing new: a session may design without limit."""
     result, _ = small_design  # 8 a leg, a-opt, 30 steps: its programs are compiled
     before = COMPILED[0]
     again = design(jax.random.PRNGKey(4), nominal, 8, objective="pose", restarts=2, steps=20,
@@ -374,6 +375,14 @@ def test_designs_share_their_programs(nominal, small_design):
     assert COMPILED[0] == before
     assert again.plan.commands.shape == (48, 6) and again.trace.shape == (21, 2)
     assert np.asarray(feasible(nominal, again.plan.commands, CONSTRAINTS)).all()
+    tight = DesignConstraints(stroke=(1.0, 1.3), joint_angle_rad=np.radians(75.0),
+                              max_tilt_rad=np.radians(30.0), max_fk_condition=28.0,
+                              stroke_margin_m=0.003, robust_m=0.002)  # fmt: skip
+    before = COMPILED[0]
+    limited = design(jax.random.PRNGKey(4), nominal, 8, constraints=tight, restarts=2, steps=20)
+    assert COMPILED[0] == before  # the limits are traced
+    assert np.asarray(feasible(nominal, limited.plan.commands, tight)).all()
+    assert not np.array_equal(limited.plan.commands, again.plan.commands)
     # the joint designs of the CLI's design flag case (its limits, restarts, bucket and
     # chunk): the first loads what that case stored, or stores it for that case
     limits = design_limits()
