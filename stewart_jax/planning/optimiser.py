@@ -137,14 +137,16 @@ CHUNK_STEPS = 25  # Adam steps a compiled chunk runs at most; each chunk's end i
 
 
 def _candidates_ok(nominal, commands, rotation, translation, deltas, mask, loss, constraints):
-    """`(k, a, n)` whether row n moved by `α deltas[k]` (α in `BACKTRACK`) is feasible on
-    the nominal, to first order in the margin: in the tightened box, with a valid FK
-    solution (continued from the row's pose `rotation, translation`, a few Newton steps,
-    where `feasible` starts from home) whose slacks, plus the row's margin loss `loss (n,
-    14)` (its robust slacks less its slacks where it is, at most zero), are positive. The
-    robust slacks themselves, through their 42 derivatives, are computed once a row for
-    the move taken (`_verified`), and the robust platforms' FK is left to `design`'s exact
-    check at the chunk's end. Padding rows (`mask` 0) never block."""
+    """`(ok (k, a, n), poses)`: whether row n moved by `α deltas[k]` (α in `BACKTRACK`) is
+    feasible on the nominal, to first order in the margin: in the tightened box, with a
+    valid FK solution (continued from the row's pose `rotation, translation`, a few Newton
+    steps, where `feasible` starts from home) whose slacks, plus the row's margin loss
+    `loss (n, 14)` (its robust slacks less its slacks where it is, at most zero), are
+    positive; and every candidate's FK `poses = (valid, rotation, translation)` `(k, a, n,
+    ...)` (invalid poses replaced by finite ones), which `_verified` checks the move taken
+    on. The robust slacks themselves, through their 42 derivatives, are computed once a row
+    for the move taken (`_verified`), and the robust platforms' FK is left to `design`'s
+    exact check at the chunk's end. Padding rows (`mask` 0) never block."""
     alphas = jnp.asarray(BACKTRACK)
     cands = commands + alphas[None, :, None, None] * jnp.stack(deltas)[:, None]  # (k, a, n, 6)
     shape = cands.shape[:3]
@@ -158,23 +160,25 @@ def _candidates_ok(nominal, commands, rotation, translation, deltas, mask, loss,
     slack = jax.vmap(lambda r, t: _slacks(nominal, r, t, constraints))(safe_r, safe_t)
     margin = jnp.broadcast_to(loss, shape + (loss.shape[-1],)).reshape(slack.shape)
     ok = fk.valid & in_box & jnp.all(slack + margin > 0, axis=-1)
-    return ok.reshape(shape) | (mask == 0)
+    poses = (fk.valid.reshape(shape), safe_r.reshape(shape + (3, 3)),
+             safe_t.reshape(shape + (3,)))  # fmt: skip
+    return ok.reshape(shape) | (mask == 0), poses
 
 
-def _verified(nominal, commands, new, rotation, translation, block, mask, loss, constraints):
+def _verified(nominal, commands, new, poses, block, mask, loss, constraints):
     """`(commands, loss)` after the move `commands -> new (n, 6)`, checked on the nominal
-    with each moved row's robust slacks (FK continued from its pose `rotation,
-    translation`): a block (rows grouped by `block (n,)`, indices below n) with a moved row
-    that fails stays where it was; the rows that moved get their new margin losses (robust
-    slacks less slacks), the others keep `loss (n, 14)`."""
+    with each moved row's robust slacks at its FK pose `poses = (valid, rotation,
+    translation)` (the candidate's own, from `_candidates_ok`: the same solve): a block
+    (rows grouped by `block (n,)`, indices below n) with a moved row that fails stays where
+    it was; the rows that moved get their new margin losses (robust slacks less slacks),
+    the others keep `loss (n, 14)`."""
     n = commands.shape[0]
-    fk = forward_kinematics(nominal, new, (rotation, translation), mode=constraints.mode(False))
-    safe_r, safe_t = _valid_poses(fk)
+    valid, safe_r, safe_t = poses
     robust, plain = jax.vmap(lambda r, t: _robust_and_plain_slacks(nominal, r, t, constraints))(
         safe_r, safe_t
     )
     changed = jnp.any(new != commands, axis=-1) & (mask > 0)
-    row_ok = (fk.valid & jnp.all(robust > 0, axis=-1)) | ~changed
+    row_ok = (valid & jnp.all(robust > 0, axis=-1)) | ~changed
     block_ok = jax.ops.segment_min(row_ok.astype(jnp.int32), block, num_segments=n) > 0
     keep = block_ok[block] & changed
     return (jnp.where(keep[:, None], new, commands),
@@ -185,7 +189,7 @@ def _backtrack(commands, deltas, blocks, ok):
     """For each move `k` (`deltas[k] (n, 6)`, rows grouped by `blocks[k] (n,)`, block
     indices below n): move each block by the largest `α deltas[k]`, α in `BACKTRACK`, for
     which `ok[k, α] (n,)` holds on all its rows, or not at all. Returns `[(new commands,
-    (n,) whether the block moved)]` per move."""
+    (n,) whether the block moved, (n,) the index of each row's α)]` per move."""
     n = commands.shape[0]
     alphas = jnp.asarray(BACKTRACK)
     out = []
@@ -195,8 +199,16 @@ def _backtrack(commands, deltas, blocks, ok):
         first = jnp.argmax(block_ok, axis=0)  # largest feasible α per block
         moved = jnp.any(block_ok, axis=0)
         row_alpha = jnp.where(moved[block], alphas[first[block]], 0.0)
-        out.append((commands + row_alpha[:, None] * deltas[k], moved))
+        out.append((commands + row_alpha[:, None] * deltas[k], moved, first[block]))
     return out
+
+
+def _taken_poses(poses, move, alpha):
+    """The FK poses `(valid, rotation, translation)` `(n, ...)` of the candidates each row
+    took (move `move (n,)`, α index `alpha (n,)` of `_candidates_ok`'s `(k, a, n)`); a row
+    that did not move keeps its pose (unused: `_verified` checks moved rows only)."""
+    rows = jnp.arange(move.shape[0])
+    return tuple(p[move, alpha, rows] for p in poses)
 
 
 def _optimizer(learning_rate, steps):
@@ -243,20 +255,25 @@ def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, m
             # feasible; a group that cannot move its shared length moves its rows' five
             # free legs, each row on its own
             deltas = [delta, jnp.where(onehot, 0.0, delta)]
-            ok = _candidates_ok(nominal, commands, rotation, translation, deltas, mask, loss,
-                                constraints)  # fmt: skip
-            (by_group, taken), (by_row, _) = _backtrack(commands, deltas, [layout - 1, rows], ok)
+            ok, poses = _candidates_ok(nominal, commands, rotation, translation, deltas, mask,
+                                       loss, constraints)  # fmt: skip
+            (by_group, taken, a_group), (by_row, _, a_row) = _backtrack(
+                commands, deltas, [layout - 1, rows], ok)  # fmt: skip
             by_group_row = taken[layout - 1]
             new = jnp.where(by_group_row[:, None], by_group, by_row)
             block = jnp.where(by_group_row, layout - 1, rows)  # a moved group, or a row
+            taken_poses = _taken_poses(poses, jnp.where(by_group_row, 0, 1),
+                                       jnp.where(by_group_row, a_group, a_row))  # fmt: skip
         else:
-            ok = _candidates_ok(nominal, commands, rotation, translation, [delta], mask, loss,
-                                constraints)  # fmt: skip
-            ((new, _),) = _backtrack(commands, [delta], [rows], ok)
+            ok, poses = _candidates_ok(nominal, commands, rotation, translation, [delta], mask,
+                                       loss, constraints)  # fmt: skip
+            ((new, _, a_row),) = _backtrack(commands, [delta], [rows], ok)
             block = rows
+            taken_poses = _taken_poses(poses, jnp.zeros_like(rows), a_row)
         # the move taken, checked with its own robust slacks (one set a row, where the
-        # candidates had first-order ones): a block with a row outside them stays put
-        new, loss = _verified(nominal, commands, new, rotation, translation, block, mask, loss,
+        # candidates had first-order ones) at the candidate's FK pose: a block with a row
+        # outside them stays put
+        new, loss = _verified(nominal, commands, new, taken_poses, block, mask, loss,
                               constraints)  # fmt: skip
         changed = jnp.any(new != commands, axis=-1)
         new_moved = moved + jnp.sum(mask * changed) / jnp.sum(mask)
