@@ -109,9 +109,15 @@ def _entry(p: dict, import_warm: float | None) -> dict:
     }  # fmt: skip
 
 
-def ledger_rows(baseline: str | None = None, only: list[str] | None = None) -> list[dict]:
+# the verbs measured under a second pinned commit too (`--second-baseline`: the issue's
+# calibrate targets name 223c64c beside the pinned 1221951)
+SECOND_VERBS = ("import", "calibrate")
+
+
+def ledger_rows(baseline: str | None = None, only: list[str] | None = None,
+                second: str | None = None) -> list[dict]:  # fmt: skip
     """One row a verb: ours and, with `baseline`, the pinned commit's, measured one after the
-    other in this run."""
+    other in this run; with `second`, a second pinned commit's for `SECOND_VERBS`."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -124,8 +130,9 @@ def ledger_rows(baseline: str | None = None, only: list[str] | None = None) -> l
             if only and name != "import stewart_jax" and not any(o in name for o in only):
                 continue
             row = {"row": f"ledger: {name}", "run_id": time.strftime("%Y-%m-%dT%H:%M:%S")}
-            for who, python in (("ours", sys.executable), ("pinned", baseline)):
-                if python is None:
+            for who, python in (("ours", sys.executable), ("pinned", baseline),
+                                ("second", second)):  # fmt: skip
+                if python is None or (who == "second" and not name.startswith(SECOND_VERBS)):
                     continue
                 _clean(work)
                 p = profile(python, args, work, warm_repeats=WARM_REPEATS, clean=_clean)
@@ -185,6 +192,18 @@ def table(rows: list[dict], suite: list[dict] | None = None, meta: dict | None =
         p = r.get("pinned")
         out.append(f"| {r['row'].removeprefix('ledger: ')} | {progs(r['ours'])} | "
                    f"{progs(p, 2) if p else '—'} |")
+    second = [r for r in rows if "second" in r and "ours" in r]
+    if second:
+        label = (meta or {}).get("verbs", {}).get("second_label", "the second pinned commit")
+        out += ["", f"Against {label} (same run):", "",
+                "| verb | cold wall | theirs | ratio | run | theirs | ratio |",
+                "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in second:
+            o, p = r["ours"], r["second"]
+            run = (f"{_f(o['run_s'])} | {_f(p['run_s'])} | {o['run_s'] / p['run_s']:.2f}x"
+                   if o["run_s"] and p["run_s"] else "— | — | —")  # fmt: skip
+            out.append(f"| {r['row'].removeprefix('ledger: ')} | {o['cold_s']:.2f} s | "
+                       f"{p['cold_s']:.2f} s | {o['cold_s'] / p['cold_s']:.2f}x | {run} |")
     if suite:
         where = (meta or {}).get("suite_run", "")
         out += ["", f"The suite's {len(suite)} slowest tests{where} (wall with setup; the "

@@ -76,6 +76,23 @@ def compare(new_path: Path, old_path: Path) -> str:
 PINNED_DESIGNS = 60  # --soak-designs --baseline: the pinned commit's designs
 
 
+def _pinned_label(python: str | None) -> str | None:
+    """The commit an interpreter's stewart_jax was installed from (its source tree's HEAD)."""
+    if python is None:
+        return None
+    import subprocess
+
+    from benchmarks.compile import _tree_of
+
+    try:
+        tree = _tree_of(python)
+        out = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True, check=True)  # fmt: skip
+        return out.stdout.strip()
+    except (SystemExit, subprocess.CalledProcessError, OSError):
+        return python
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true")
@@ -111,6 +128,9 @@ def main(argv=None):
                         "programs, HLO sizes, tracing, compile and run seconds, with "
                         "--baseline the pinned commit's from the same run; writes "
                         "ledger_results.json and .md")
+    parser.add_argument("--second-baseline", metavar="PYTHON",
+                        help="with --ledger: a second pinned commit's interpreter, for the "
+                        "import and calibrate verbs")
     parser.add_argument("--suite-ledger", metavar="DIR",
                         help="with --ledger: the suite's 20 slowest tests from a run of the "
                         "README's test command with STEWART_JAX_LEDGER=DIR")
@@ -134,11 +154,14 @@ def main(argv=None):
         saved = json.loads(path.read_text()) if path.exists() else {"rows": [], "meta": {}}
         rows, meta = saved["rows"], saved["meta"]
         if not args.suite_ledger or args.only:
-            new_rows = ledger.ledger_rows(args.baseline, args.only)
+            new_rows = ledger.ledger_rows(args.baseline, args.only, args.second_baseline)
             names = {r["row"] for r in new_rows}
             rows = ([r for r in rows if r["row"] not in names] + new_rows if args.only
                     else new_rows)  # fmt: skip
-            meta = meta | {"verbs": run_meta(args.quick) | {"baseline": args.baseline}}
+            meta = meta | {"verbs": run_meta(args.quick) | {
+                "baseline": args.baseline, "pinned_label": _pinned_label(args.baseline),
+                "second_baseline": args.second_baseline,
+                "second_label": _pinned_label(args.second_baseline)}}  # fmt: skip
         suite = saved.get("suite")
         if args.suite_ledger:
             suite = ledger.suite_ledger(Path(args.suite_ledger))
@@ -148,7 +171,7 @@ def main(argv=None):
         v = meta["verbs"]
         text = (f"Measured {v['date']} at {v['commit']} on {v['cores']} {v['machine']} cores, "
                 f"jax {v['jax']}, caches off for the cold runs; the pinned commit "
-                f"({v.get('baseline') or 'none'}) in the same run, one verb after the other."
+                f"{v.get('pinned_label') or 'none'} in the same run, one verb after the other."
                 + (f" The suite's tests: {meta['suite']['date']} at "
                    f"{meta['suite']['commit']}." if "suite" in meta else "") + "\n\n"
                 + ledger.table(rows, suite, meta))  # fmt: skip
