@@ -50,18 +50,25 @@ def compare_models(
         why = cals["leg_scale"].cross_validation.get("skipped") or cals[
             "geometric"].cross_validation.get("skipped")  # fmt: skip
         raise ValueError(f"cannot compare the models by cross-validation: {why}")
-    gain = 1.0 - cv["leg_scale"] / cv["geometric"]
-    supported = "leg scale" if gain >= SCALE_SUPPORT_GAIN else "geometric"
-    if supported == "leg scale":
-        verdict = (f"the data support the leg-scale model: its cross-validated residual is "
-                   f"{cv['geometric'] / cv['leg_scale']:.3g}x lower")  # fmt: skip
-    else:
-        verdict = (f"the data support the geometric model: the leg scale changes the "
-                   f"cross-validated residual by {-100 * gain:+.1f} % (less than "
-                   f"{100 * SCALE_SUPPORT_GAIN:.0f} % better)")  # fmt: skip
+    supported, verdict = model_verdict(cv["geometric"], cv["leg_scale"])
     measure = ("RMS weighted error of held-out rows" if method == "output-error"
                else "RMS leg residual of held-out rows")  # fmt: skip
     # with a pose noise the output-error weights are 1/σ: the errors in standard deviations
     unit = "sd" if method == "output-error" and kwargs.get("pose_noise") is not None else "m"
     return {**cals, "supported": supported, "cv_rms_m": cv, "measure": measure, "unit": unit,
             "verdict": verdict}
+
+
+def model_verdict(geometric: float, leg_scale: float) -> tuple[str, str]:
+    """`(supported, verdict)` from the two models' cross-validated residuals: the leg-scale
+    model when it is at least `SCALE_SUPPORT_GAIN` better (a residual of exactly zero, as
+    noise-free data can give, included), else the geometric one."""
+    gain = 1.0 - leg_scale / geometric if geometric > 0 else 0.0
+    if gain >= SCALE_SUPPORT_GAIN:
+        lower = (f"{geometric / leg_scale:.3g}x lower" if leg_scale > 0
+                 else f"zero, against {geometric:.3g}")  # fmt: skip
+        return "leg scale", ("the data support the leg-scale model: its cross-validated "
+                             f"residual is {lower}")  # fmt: skip
+    return "geometric", (f"the data support the geometric model: the leg scale changes the "
+                         f"cross-validated residual by {-100 * gain:+.1f} % (less than "
+                         f"{100 * SCALE_SUPPORT_GAIN:.0f} % better)")  # fmt: skip

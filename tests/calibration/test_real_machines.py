@@ -117,6 +117,17 @@ def test_cross_validation_supports_the_model_the_data_have(scaled, unseen, unsee
     assert without["supported"] == "geometric", without["verdict"]
 
 
+def test_model_verdict_takes_a_perfect_fit_and_the_margin():
+    from stewart_jax.calibration.comparison import model_verdict
+
+    supported, verdict = model_verdict(1e-4, 0.0)  # noise-free data, the model they have
+    assert supported == "leg scale" and "zero, against 0.0001" in verdict
+    assert model_verdict(1e-4, 5e-5) == ("leg scale", "the data support the leg-scale model: "
+                                         "its cross-validated residual is 2x lower")  # fmt: skip
+    assert model_verdict(1e-4, 0.97e-4)[0] == "geometric"  # 3 % better: not enough
+    assert model_verdict(0.0, 0.0)[0] == "geometric"  # both exact: the simpler model
+
+
 @pytest.mark.slow
 def test_a_leg_whose_readings_do_not_vary_cannot_identify_its_scale(unseen, unseen_campaigns):
     nominal, *_ = unseen
