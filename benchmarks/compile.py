@@ -16,6 +16,7 @@ For each entry point, three fresh processes (`probe.py`):
 each row gets the ratio.
 """
 
+import contextlib
 import json
 import os
 import shutil
@@ -145,16 +146,22 @@ def _clean_outputs(workdir: Path) -> None:
             p.unlink()
 
 
+@contextlib.contextmanager
+def workspace(prepare_data):
+    """`(data, work)`: two fresh folders, `data` filled by `prepare_data(data, python)`."""
+    with tempfile.TemporaryDirectory() as tmp:
+        data, work = Path(tmp) / "data", Path(tmp) / "work"
+        data.mkdir()
+        work.mkdir()
+        prepare_data(data, sys.executable)
+        yield data, work
+
+
 def compile_rows(baseline: str | None = None, only: list[str] | None = None) -> list[dict]:
     """One row per entry point; with `baseline`, the pinned interpreter's profile and the
     ratios next to it."""
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        data, work = tmp / "data", tmp / "work"
-        data.mkdir()
-        work.mkdir()
-        prepare(data, sys.executable)
+    with workspace(prepare) as (data, work):
         run_id = time.strftime("%Y-%m-%dT%H:%M:%S")  # the rows measured together
         for name, args in entry_points(data).items():
             if only and not any(o in name for o in only):

@@ -23,11 +23,10 @@ setup included, and the tracing, lowering and compile seconds and programs insid
 
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.compile import prepare, profile
+from benchmarks.compile import prepare, profile, workspace
 
 WARM_REPEATS = 3
 
@@ -119,12 +118,7 @@ def ledger_rows(baseline: str | None = None, only: list[str] | None = None,
     """One row a verb: ours and, with `baseline`, the pinned commit's, measured one after the
     other in this run; with `second`, a second pinned commit's for `SECOND_VERBS`."""
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        data, work = tmp / "data", tmp / "work"
-        data.mkdir()
-        work.mkdir()
-        prepare_ledger(data, sys.executable)
+    with workspace(prepare_ledger) as (data, work):
         imports = {}
         for name, args in verbs(data).items():
             if only and name != "import stewart_jax" and not any(o in name for o in only):
