@@ -4,13 +4,15 @@ against what they spend on work, ours beside the pinned commit's from the same r
     python -m benchmarks --ledger [--baseline PYTHON] [--only NAME ...]
     python -m benchmarks --ledger --suite-ledger DIR    # + the suite's 20 slowest tests
 
-For each verb (`verbs`), three fresh processes per interpreter (`compile.profile`):
+For each verb (`verbs`), fresh processes per interpreter (`ledger_profile`):
 
 1. cold: the compilation cache off; the wall time, its tracing, lowering and backend
-   compile seconds (`jax.monitoring`), each program's compile seconds;
-2. filling an empty cache with XLA's HLO dump on: each program's size (lines of HLO text
-   after optimisation);
-3. warm, the fastest of `WARM_REPEATS`: the cache full, as every later run of the verb.
+   compile seconds (`jax.monitoring`), each program's compile seconds; for the short verbs
+   the fastest of `COLD_REPEATS`, the interpreters taking turns;
+2. filling an empty cache;
+3. warm, the fastest of `WARM_REPEATS`: the cache full, as every later run of the verb;
+4. cold again with XLA's HLO dump on: each program's size (lines of HLO text after
+   optimisation), by its own name (with the cache on, a stored program is `jit_call`).
 
 The run column is the warm wall less the warm `import stewart_jax` (what a verb costs when
 nothing is compiled); `other` is the cold wall less the import, tracing, lowering and
@@ -22,13 +24,23 @@ setup included, and the tracing, lowering and compile seconds and programs insid
 """
 
 import json
+import os
+import shutil
 import sys
 import time
 from pathlib import Path
 
-from benchmarks.compile import prepare, profile, workspace
+from benchmarks.compile import _hlo_sizes, _probe, prepare, profile, workspace
 
 WARM_REPEATS = 3
+COLD_REPEATS = 3  # the short verbs' cold runs (the long ones: one)
+LONG_VERBS = ("design", "reproduce", "study")
+_PYTHON = {"ours": None, "pinned": None, "second": None}  # who -> interpreter, this run's
+
+
+def _cold_env() -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS",)}
+    return dict(env, STEWART_JAX_NO_CACHE="1")
 
 
 def verbs(data: Path) -> dict[str, list[str]]:
@@ -81,11 +93,25 @@ def prepare_ledger(data: Path, python: str) -> None:
 
 
 def _clean(work: Path) -> None:
-    import shutil
-
     for p in work.iterdir():
         if p.name not in ("cache", "dump"):
             shutil.rmtree(p) if p.is_dir() else p.unlink()
+
+
+def ledger_profile(python: str, args: list[str], work: Path) -> dict:
+    """`compile.profile`'s runs (cold, filling the cache, warm), with each program's HLO
+    size from a cold run of its own with XLA's dump on: with the cache on, a stored program
+    is compiled as `jit_call` (the exported program's call), without it by its own name."""
+    p = profile(python, args, work, warm_repeats=WARM_REPEATS, clean=_clean)
+    dump = work / "dump"
+    shutil.rmtree(dump, ignore_errors=True)
+    env = dict(_cold_env(), XLA_FLAGS=f"--xla_dump_to={dump} --xla_dump_hlo_as_text")
+    _probe(python, args, env, work)
+    _clean(work)
+    p["sizes"] = _hlo_sizes(dump)
+    p["hlo_lines"] = sum(p["sizes"].values())
+    shutil.rmtree(dump, ignore_errors=True)
+    return p
 
 
 def _entry(p: dict, import_warm: float | None) -> dict:
@@ -118,20 +144,32 @@ def ledger_rows(baseline: str | None = None, only: list[str] | None = None,
     """One row a verb: ours and, with `baseline`, the pinned commit's, measured one after the
     other in this run; with `second`, a second pinned commit's for `SECOND_VERBS`."""
     rows = []
+    _PYTHON.update(ours=sys.executable, pinned=baseline, second=second)
     with workspace(prepare_ledger) as (data, work):
         imports = {}
         for name, args in verbs(data).items():
             if only and name != "import stewart_jax" and not any(o in name for o in only):
                 continue
             row = {"row": f"ledger: {name}", "run_id": time.strftime("%Y-%m-%dT%H:%M:%S")}
-            for who, python in (("ours", sys.executable), ("pinned", baseline),
-                                ("second", second)):  # fmt: skip
+            profiles = {}
+            for who, python in _PYTHON.items():
                 if python is None or (who == "second" and not name.startswith(SECOND_VERBS)):
                     continue
                 _clean(work)
-                p = profile(python, args, work, warm_repeats=WARM_REPEATS, clean=_clean)
+                p = ledger_profile(python, args, work)
                 if name == "import stewart_jax":
                     imports[who] = p["warm"]["process_wall_s"]
+                profiles[who] = p
+            # the short verbs' cold runs: two more each, the interpreters taking turns (a
+            # drifting machine weighs on both alike), the fastest kept
+            if not name.startswith(LONG_VERBS):
+                for _ in range(COLD_REPEATS - 1):
+                    for who, p in profiles.items():
+                        _clean(work)
+                        again = _probe(_PYTHON[who], args, _cold_env(), work)
+                        if again["process_wall_s"] < p["cold"]["process_wall_s"]:
+                            p["cold"] = again
+            for who, p in profiles.items():
                 row[who] = _entry(p, None if name == "import stewart_jax" else imports[who])
             rows.append(row)
             print(_line(row), flush=True)
