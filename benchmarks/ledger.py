@@ -4,15 +4,13 @@ against what they spend on work, ours beside the pinned commit's from the same r
     python -m benchmarks --ledger [--baseline PYTHON] [--only NAME ...]
     python -m benchmarks --ledger --suite-ledger DIR    # + the suite's 20 slowest tests
 
-For each verb (`verbs`), fresh processes per interpreter (`ledger_profile`):
-
-1. cold: the compilation cache off; the wall time, its tracing, lowering and backend
-   compile seconds (`jax.monitoring`), each program's compile seconds; for the short verbs
-   the fastest of `COLD_REPEATS`, the interpreters taking turns;
-2. filling an empty cache;
-3. warm, the fastest of `WARM_REPEATS`: the cache full, as every later run of the verb;
-4. cold again with XLA's HLO dump on: each program's size (lines of HLO text after
-   optimisation), by its own name (with the cache on, a stored program is `jit_call`).
+For each verb (`verbs`), fresh processes per interpreter, the interpreters taking turns at
+every step (`interleaved_profiles`): a cold run with XLA's HLO dump on (each program's size,
+lines of HLO text after optimisation, by its own name), the run that fills an empty cache,
+then rounds of a cold run (the compilation cache off: the wall time, its tracing, lowering
+and backend compile seconds from `jax.monitoring`, each program's compile seconds) and a
+warm one (the cache full, as every later run of the verb), the fastest of each kept:
+`COLD_REPEATS` rounds for the short verbs, one for the long ones (`LONG_VERBS`).
 
 The run column is the warm wall less the warm `import stewart_jax` (what a verb costs when
 nothing is compiled); `other` is the cold wall less the import, tracing, lowering and
@@ -30,10 +28,9 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks.compile import _hlo_sizes, _probe, prepare, profile, workspace
+from benchmarks.compile import _hlo_sizes, _probe, prepare, workspace
 
-WARM_REPEATS = 3
-COLD_REPEATS = 3  # the short verbs' cold runs (the long ones: one)
+COLD_REPEATS = 3  # the short verbs' rounds of a cold and a warm run (the long ones: one)
 LONG_VERBS = ("design", "reproduce", "study")
 _PYTHON = {"ours": None, "pinned": None, "second": None}  # who -> interpreter, this run's
 
@@ -94,24 +91,51 @@ def prepare_ledger(data: Path, python: str) -> None:
 
 def _clean(work: Path) -> None:
     for p in work.iterdir():
-        if p.name not in ("cache", "dump"):
+        if not p.name.startswith(("cache", "dump")):
             shutil.rmtree(p) if p.is_dir() else p.unlink()
 
 
-def ledger_profile(python: str, args: list[str], work: Path) -> dict:
-    """`compile.profile`'s runs (cold, filling the cache, warm), with each program's HLO
-    size from a cold run of its own with XLA's dump on: with the cache on, a stored program
-    is compiled as `jit_call` (the exported program's call), without it by its own name."""
-    p = profile(python, args, work, warm_repeats=WARM_REPEATS, clean=_clean)
-    dump = work / "dump"
-    shutil.rmtree(dump, ignore_errors=True)
-    env = dict(_cold_env(), XLA_FLAGS=f"--xla_dump_to={dump} --xla_dump_hlo_as_text")
-    _probe(python, args, env, work)
-    _clean(work)
-    p["sizes"] = _hlo_sizes(dump)
-    p["hlo_lines"] = sum(p["sizes"].values())
-    shutil.rmtree(dump, ignore_errors=True)
-    return p
+def _fastest(a: dict | None, b: dict) -> dict:
+    return b if a is None or b["process_wall_s"] < a["process_wall_s"] else a
+
+
+def interleaved_profiles(pythons: dict[str, str], args: list[str], work: Path,
+                         repeats: int) -> dict[str, dict]:  # fmt: skip
+    """Each interpreter's runs of one verb, the interpreters taking turns at every step (a
+    machine that drifts during the row weighs on all alike):
+
+    1. a cold run with XLA's HLO dump on (cache off): each program's size by its own name
+       (with the cache on, a stored program compiles as `jit_call`, the exported call);
+    2. the run that fills the interpreter's own empty cache;
+    3. `repeats` rounds of a cold run (cache off) and a warm one (its cache full), the
+       fastest of each kept.
+    """
+    out = {who: {"cold": None, "warm": None} for who in pythons}
+    for who, python in pythons.items():
+        dump, cache = work / f"dump-{who}", work / f"cache-{who}"
+        for d in (dump, cache):
+            shutil.rmtree(d, ignore_errors=True)
+        env = dict(_cold_env(), XLA_FLAGS=f"--xla_dump_to={dump} --xla_dump_hlo_as_text")
+        _probe(python, args, env, work)
+        _clean(work)
+        out[who]["sizes"] = _hlo_sizes(dump)
+        out[who]["hlo_lines"] = sum(out[who]["sizes"].values())
+        shutil.rmtree(dump, ignore_errors=True)
+        _probe(python, args, _warm_env(cache), work)
+        _clean(work)
+    for _ in range(repeats):
+        for who, python in pythons.items():
+            out[who]["cold"] = _fastest(out[who]["cold"], _probe(python, args, _cold_env(), work))
+            _clean(work)
+            warm = _probe(python, args, _warm_env(work / f"cache-{who}"), work)
+            out[who]["warm"] = _fastest(out[who]["warm"], warm)
+            _clean(work)
+    return out
+
+
+def _warm_env(cache: Path) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "STEWART_JAX_NO_CACHE")}
+    return dict(env, STEWART_JAX_CACHE_DIR=str(cache))
 
 
 def _entry(p: dict, import_warm: float | None) -> dict:
@@ -151,24 +175,12 @@ def ledger_rows(baseline: str | None = None, only: list[str] | None = None,
             if only and name != "import stewart_jax" and not any(o in name for o in only):
                 continue
             row = {"row": f"ledger: {name}", "run_id": time.strftime("%Y-%m-%dT%H:%M:%S")}
-            profiles = {}
-            for who, python in _PYTHON.items():
-                if python is None or (who == "second" and not name.startswith(SECOND_VERBS)):
-                    continue
-                _clean(work)
-                p = ledger_profile(python, args, work)
-                if name == "import stewart_jax":
-                    imports[who] = p["warm"]["process_wall_s"]
-                profiles[who] = p
-            # the short verbs' cold runs: two more each, the interpreters taking turns (a
-            # drifting machine weighs on both alike), the fastest kept
-            if not name.startswith(LONG_VERBS):
-                for _ in range(COLD_REPEATS - 1):
-                    for who, p in profiles.items():
-                        _clean(work)
-                        again = _probe(_PYTHON[who], args, _cold_env(), work)
-                        if again["process_wall_s"] < p["cold"]["process_wall_s"]:
-                            p["cold"] = again
+            pythons = {who: python for who, python in _PYTHON.items() if python is not None
+                       and (who != "second" or name.startswith(SECOND_VERBS))}  # fmt: skip
+            repeats = 1 if name.startswith(LONG_VERBS) else COLD_REPEATS
+            profiles = interleaved_profiles(pythons, args, work, repeats)
+            if name == "import stewart_jax":
+                imports = {who: p["warm"]["process_wall_s"] for who, p in profiles.items()}
             for who, p in profiles.items():
                 row[who] = _entry(p, None if name == "import stewart_jax" else imports[who])
             rows.append(row)

@@ -6,7 +6,6 @@ origins (metres), the orientation error the angle of the relative rotation (radi
 """
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
