@@ -28,16 +28,13 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks.compile import _hlo_sizes, _probe, prepare, workspace
+from benchmarks.compile import _child_env, _hlo_sizes, _probe, prepare, workspace
 
 COLD_REPEATS = 3  # the short verbs' rounds of a cold and a warm run (the long ones: one)
 LONG_VERBS = ("design", "reproduce", "study")
 _PYTHON = {"ours": None, "pinned": None, "second": None}  # who -> interpreter, this run's
 
 
-def _cold_env() -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS",)}
-    return dict(env, STEWART_JAX_NO_CACHE="1")
 
 
 def verbs(data: Path) -> dict[str, list[str]]:
@@ -115,7 +112,7 @@ def interleaved_profiles(pythons: dict[str, str], args: list[str], work: Path,
         dump, cache = work / f"dump-{who}", work / f"cache-{who}"
         for d in (dump, cache):
             shutil.rmtree(d, ignore_errors=True)
-        env = dict(_cold_env(), XLA_FLAGS=f"--xla_dump_to={dump} --xla_dump_hlo_as_text")
+        env = dict(_child_env(), XLA_FLAGS=f"--xla_dump_to={dump} --xla_dump_hlo_as_text")
         _probe(python, args, env, work)
         _clean(work)
         out[who]["sizes"] = _hlo_sizes(dump)
@@ -125,7 +122,7 @@ def interleaved_profiles(pythons: dict[str, str], args: list[str], work: Path,
         _clean(work)
     for _ in range(repeats):
         for who, python in pythons.items():
-            out[who]["cold"] = _fastest(out[who]["cold"], _probe(python, args, _cold_env(), work))
+            out[who]["cold"] = _fastest(out[who]["cold"], _probe(python, args, _child_env(), work))
             _clean(work)
             warm = _probe(python, args, _warm_env(work / f"cache-{who}"), work)
             out[who]["warm"] = _fastest(out[who]["warm"], warm)

@@ -73,30 +73,21 @@ def pytest_sessionfinish(session):
 # included, and the tracing, lowering and backend compile seconds and programs inside it)
 # in DIR/<worker>.jsonl.
 _LEDGER = os.environ.get("STEWART_JAX_LEDGER")
-_XLA = {"/jax/core/compile/jaxpr_trace_duration": "tracing_s",
-        "/jax/core/compile/jaxpr_to_mlir_module_duration": "lowering_s",
-        "/jax/core/compile/backend_compile_duration": "compile_s"}  # fmt: skip
-_XLA_TOTALS = dict.fromkeys(_XLA.values(), 0.0) | {"programs": 0}
-
-
-def _on_xla_duration(event, seconds, **_):
-    if event in _XLA:
-        _XLA_TOTALS[_XLA[event]] += seconds
-        _XLA_TOTALS["programs"] += event.endswith("backend_compile_duration")
-
-
 if _LEDGER:
-    jax.monitoring.register_event_duration_secs_listener(_on_xla_duration)
 
     @pytest.hookimpl(hookwrapper=True)
     def pytest_runtest_protocol(item, nextitem):
         import json
-        import time
 
-        before, t0 = dict(_XLA_TOTALS), time.perf_counter()
+        from stewart_jax.numerics.cache import CompilationWatch
+
+        watch = CompilationWatch(None)  # the CLI's own counters (`--verbose`)
         yield
-        line = {"test": item.nodeid, "wall_s": time.perf_counter() - t0}
-        line |= {k: _XLA_TOTALS[k] - before[k] for k in _XLA_TOTALS}
+        c = watch.summary()
+        line = {"test": item.nodeid, "wall_s": c["wall_s"], "tracing_s": c["traced_s"],
+                "lowering_s": c["lowered_s"],  # compiled or loaded from the cache:
+                "compile_s": c["compiled_s"] + c["executables_from_cache_s"],
+                "programs": c["compiled"] + c["executables_from_cache"]}  # fmt: skip
         worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
         os.makedirs(_LEDGER, exist_ok=True)
         with open(os.path.join(_LEDGER, f"{worker}.jsonl"), "a") as f:
