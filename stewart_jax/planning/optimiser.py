@@ -206,7 +206,8 @@ def _backtrack(commands, deltas, blocks, ok):
 def _taken_poses(poses, move, alpha):
     """The FK poses `(valid, rotation, translation)` `(n, ...)` of the candidates each row
     took (move `move (n,)`, α index `alpha (n,)` of `_candidates_ok`'s `(k, a, n)`); a row
-    that did not move keeps its pose (unused: `_verified` checks moved rows only)."""
+    that did not move gets the pose of the candidate its indices name, which is unused
+    (`_verified` checks moved rows only)."""
     rows = jnp.arange(move.shape[0])
     return tuple(p[move, alpha, rows] for p in poses)
 
