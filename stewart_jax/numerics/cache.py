@@ -68,8 +68,8 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     """
     if store.cache_off():
         return None
-    default = user_cache_root() / machine_key()
-    where = Path(path if path is not None else os.environ.get("STEWART_JAX_CACHE_DIR", default))
+    where = path if path is not None else os.environ.get("STEWART_JAX_CACHE_DIR")
+    where = Path(where) if where is not None else user_cache_root() / machine_key()
     try:
         where.mkdir(parents=True, exist_ok=True)
     except OSError:  # an unwritable home: run without the cache
