@@ -32,8 +32,9 @@ def cholesky_solve_unrolled(a, g):
 
 
 def spd_solve(matrix: Array, rhs: Array) -> Array:
-    """`matrix⁻¹ rhs` for one symmetric positive definite `(n, n)` matrix and `(n,)` rhs,
-    by `cholesky_solve_unrolled` (n small: the code grows as n^3)."""
+    """`matrix⁻¹ rhs` for one symmetric positive definite `(n, n)` matrix and an `(n,)` or
+    `(n, k)` rhs (its k columns through one factorisation), by `cholesky_solve_unrolled` (n
+    small: the code grows as n^3)."""
     n = rhs.shape[0]
     a = {(i, j): matrix[i, j] for i in range(n) for j in range(i + 1)}
     return jnp.stack(cholesky_solve_unrolled(a, [rhs[i] for i in range(n)]))

@@ -172,41 +172,65 @@ def _robust_and_plain_slacks(geometry, rotation, translation, constraints):
 
     and `_slacks` of the nominal itself (its condition slack from the same Jacobi
     singular values)."""
-    theta0 = jnp.concatenate([geometry.base, geometry.plate, geometry.offsets[:, None]], -1)
-
-    def at(theta, dpose):
-        g = Geometry(theta[:, :3], theta[:, 3:6], theta[:, 6], geometry.scale)
-        return g, so3_exp(dpose[:3]) @ rotation, translation + dpose[3:]
-
-    def legs(theta, dpose):  # leg length minus offset: (1 + s) l, fixed by the readings
-        g, r, t = at(theta, dpose)
-        return jnp.linalg.norm(g.base - g.plate @ r.T - t, axis=-1) - g.offsets
-
-    def total(fn):  # d fn / d theta along the platform's FK solution, (..., 42)
-        f_theta = jax.jacfwd(fn, argnums=0)(theta0, zero)
-        f_pose = jax.jacfwd(fn, argnums=1)(theta0, zero)
-        return f_theta.reshape(f_theta.shape[:-2] + (42,)) + f_pose @ dpose
-
+    # Leg i's equation, its joint angles and its FK-Jacobian row depend on its own seven
+    # parameters `θ_i = [b_i, p_i, Δl_i]` and the pose only: their derivatives are taken
+    # leg by leg (7 tangents a leg, not 42 over all six) and placed block-diagonally.
+    theta = jnp.concatenate([geometry.base, geometry.plate, geometry.offsets[:, None]], -1)
     zero = jnp.zeros(6)
-    f_pose = jax.jacfwd(legs, argnums=1)(theta0, zero)
-    f_theta = jax.jacfwd(legs, argnums=0)(theta0, zero).reshape(6, 42)
+
+    def at(dpose):
+        return so3_exp(dpose[:3]) @ rotation, translation + dpose[3:]
+
+    def leg(th, dpose):  # (leg vector, R p_i) of one leg
+        r, t = at(dpose)
+        a = r @ th[3:6]
+        return th[:3] - a - t, a
+
+    def length(th, dpose):  # leg length minus offset: (1 + s) l, fixed by the readings
+        return jnp.linalg.norm(leg(th, dpose)[0]) - th[6]
+
+    def cone(th, dpose):  # the base and plate cone cosines of one leg
+        v, _ = leg(th, dpose)
+        d = -v / jnp.linalg.norm(v)
+        return jnp.stack([d[2], d @ at(dpose)[0][:, 2]])
+
+    def row(th, dpose):  # its row of the FK Jacobian
+        v, a = leg(th, dpose)
+        u = v / jnp.linalg.norm(v)
+        return -jnp.concatenate([jnp.cross(a, u), u])
+
+    def by_leg(fn):  # d fn_i / d θ_i (6, ..., 7) and d fn_i / d pose (6, ..., 6)
+        return (jax.vmap(jax.jacfwd(fn, argnums=0), (0, None))(theta, zero),
+                jax.vmap(jax.jacfwd(fn, argnums=1), (0, None))(theta, zero))  # fmt: skip
+
+    def spread(local):  # (6, 7) leg i's derivatives by θ_i -> (6, 42), block-diagonal
+        return (jnp.eye(6)[:, :, None] * local[:, None, :]).reshape(6, 42)
+
+    f_theta, f_pose = by_leg(length)  # (6, 7), (6, 6)
     # No LAPACK here (a batched LAPACK call in this graph stalled on some batches): the
     # implicit-function solve by unrolled Cholesky of the normal equations, the singular
     # values and vectors by unrolled Jacobi rotations of JᵀJ.
     normal = f_pose.T @ f_pose
-    dpose = -jax.vmap(lambda col: spd_solve(normal, col), in_axes=1, out_axes=1)(
-        f_pose.T @ f_theta
-    )  # (6, 42)
+    dpose = -spd_solve(normal, f_pose.T @ spread(f_theta))  # (6, 42): the pose's change
+    # with θ, the readings fixed (one factorisation for the 42 columns)
     m = constraints.robust_m
     angles = _angle_slacks(geometry, rotation, translation, constraints)
-    d_angles = total(lambda th, dp: _angle_slacks(*at(th, dp), constraints))
+    # d angles / d θ along the platform's FK solution (13, 42): leg i's cones (rows i and
+    # 6 + i) directly through θ_i, and every angle through the pose
+    cone_theta, _ = by_leg(cone)  # (6, 2, 7)
+    direct = jnp.concatenate([spread(cone_theta[:, 0]), spread(cone_theta[:, 1]),
+                              jnp.zeros((1, 42))])  # fmt: skip
+    angles_pose = jax.jacfwd(lambda dp: _angle_slacks(geometry, *at(dp), constraints))(zero)
+    d_angles = direct + angles_pose @ dpose
     jac = fk_jacobian(geometry, rotation, translation)
-    d_jac = total(lambda th, dp: fk_jacobian(*at(th, dp)))  # (6, 6, 42)
     eigenvalues, v = symmetric_eigh_jacobi(jax.lax.stop_gradient(jac.T @ jac))
     s = jnp.sqrt(jnp.maximum(eigenvalues[jnp.array([-1, 0])], 0.0))  # largest, smallest
     v = v[:, jnp.array([-1, 0])]
     u = (jac @ v) / jnp.where(s > 0, s, 1.0)
-    ds = jnp.einsum("ik,ijp,jk->kp", u, d_jac, v)  # (2, 42): dσ = uᵀ dJ v
+    # dσ = uᵀ (dJ/dθ) v (2, 42): row i of J directly through θ_i, every row through the pose
+    row_theta, row_pose = by_leg(row)  # (6, 6, 7), (6, 6, 6)
+    direct = (u.T[:, :, None] * jnp.einsum("ijp,jk->kip", row_theta, v)).reshape(2, 42)
+    ds = direct + jnp.einsum("ik,ijq,jk->kq", u, row_pose, v) @ dpose
     delta = m * jnp.sum(jnp.abs(ds), axis=-1)
     moved = jnp.stack([s[0] + delta[0], s[1] - delta[1]])
     robust_angles = angles - m * jnp.sum(jnp.abs(d_angles), axis=-1)

@@ -21,7 +21,8 @@ configuration. A log barrier keeps the iterates off the tightened boundary; with
 of steps an update is cut back, block by block, to what stays feasible on the nominal to
 first order in the margin (`_candidates_ok`: FK continued from the row's pose, its slacks
 less the margin loss the row had where it is), and the move taken is checked with its own
-robust slacks (`_verified`: a block with a row outside them stays put); at each chunk's end
+robust slacks (`_verified`: a block with a row outside them tries the move at half the
+step, and a per-leg group its rows' own moves, before it stays put); at each chunk's end
 every row is checked as `feasible` checks it (FK from home on the robust platforms too),
 and a block with a failing row goes back to its last checked state. Every plan a chunk
 hands on, and so the result, is feasible."""
@@ -165,24 +166,38 @@ def _candidates_ok(nominal, commands, rotation, translation, deltas, mask, loss,
     return ok.reshape(shape) | (mask == 0), poses
 
 
-def _verified(nominal, commands, new, poses, block, mask, loss, constraints):
-    """`(commands, loss)` after the move `commands -> new (n, 6)`, checked on the nominal
-    with each moved row's robust slacks at its FK pose `poses = (valid, rotation,
-    translation)` (the candidate's own, from `_candidates_ok`: the same solve): a block
-    (rows grouped by `block (n,)`, indices below n) with a moved row that fails stays where
-    it was; the rows that moved get their new margin losses (robust slacks less slacks),
-    the others keep `loss (n, 14)`."""
+def _verified(nominal, commands, tiers, mask, loss, constraints):
+    """`(commands, loss)` after the first of the moves `tiers = [(new (n, 6), poses,
+    block (n,))]` that passes for each row's block, checked on the nominal with each moved
+    row's robust slacks at its FK pose `poses = (valid, rotation, translation)` (the
+    candidate's own, from `_candidates_ok`: the same solve). A block (rows grouped by the
+    tier's `block`, indices below n) passes when every row it moves does; a row whose
+    blocks fail in every tier stays where it was. The rows that moved get their new margin
+    losses (robust slacks less slacks), the others keep `loss (n, 14)`."""
     n = commands.shape[0]
-    valid, safe_r, safe_t = poses
+    news = jnp.stack([t[0] for t in tiers])  # (tiers, n, 6)
+    blocks = jnp.stack([t[2] for t in tiers])  # (tiers, n)
+    valid, safe_r, safe_t = (jnp.concatenate([t[1][i] for t in tiers]) for i in range(3))
     robust, plain = jax.vmap(lambda r, t: _robust_and_plain_slacks(nominal, r, t, constraints))(
         safe_r, safe_t
     )
-    changed = jnp.any(new != commands, axis=-1) & (mask > 0)
+    robust = robust.reshape(len(tiers), n, -1)
+    plain = plain.reshape(len(tiers), n, -1)
+    valid = valid.reshape(len(tiers), n)
+    changed = jnp.any(news != commands, axis=-1) & (mask > 0)  # (tiers, n)
     row_ok = (valid & jnp.all(robust > 0, axis=-1)) | ~changed
-    block_ok = jax.ops.segment_min(row_ok.astype(jnp.int32), block, num_segments=n) > 0
-    keep = block_ok[block] & changed
-    return (jnp.where(keep[:, None], new, commands),
-            jnp.where(keep[:, None], robust - plain, loss))  # fmt: skip
+
+    def block_ok(ok, block):
+        return jax.ops.segment_min(ok.astype(jnp.int32), block, num_segments=n)[block] > 0
+
+    block_ok = jax.vmap(block_ok)(row_ok, blocks)  # (tiers, n)
+    # the first tier whose block passes (one past the last: none)
+    first = jnp.argmax(jnp.concatenate([block_ok, jnp.ones((1, n), bool)]), axis=0)
+    rows = jnp.arange(n)
+    pick = jnp.minimum(first, len(tiers) - 1)
+    keep = (first < len(tiers)) & changed[pick, rows]
+    return (jnp.where(keep[:, None], news[pick, rows], commands),
+            jnp.where(keep[:, None], (robust - plain)[pick, rows], loss))  # fmt: skip
 
 
 def _backtrack(commands, deltas, blocks, ok):
@@ -263,19 +278,29 @@ def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, m
             by_group_row = taken[layout - 1]
             new = jnp.where(by_group_row[:, None], by_group, by_row)
             block = jnp.where(by_group_row, layout - 1, rows)  # a moved group, or a row
-            taken_poses = _taken_poses(poses, jnp.where(by_group_row, 0, 1),
-                                       jnp.where(by_group_row, a_group, a_row))  # fmt: skip
+            move = jnp.where(by_group_row, 0, 1)
+            alpha = jnp.where(by_group_row, a_group, a_row)
         else:
-            ok, poses = _candidates_ok(nominal, commands, rotation, translation, [delta], mask,
+            deltas = [delta]
+            ok, poses = _candidates_ok(nominal, commands, rotation, translation, deltas, mask,
                                        loss, constraints)  # fmt: skip
             ((new, _, a_row),) = _backtrack(commands, [delta], [rows], ok)
             block = rows
-            taken_poses = _taken_poses(poses, jnp.zeros_like(rows), a_row)
-        # the move taken, checked with its own robust slacks (one set a row, where the
-        # candidates had first-order ones) at the candidate's FK pose: a block with a row
-        # outside them stays put
-        new, loss = _verified(nominal, commands, new, taken_poses, block, mask, loss,
-                              constraints)  # fmt: skip
+            move, alpha = jnp.zeros_like(rows), a_row
+        # the move taken, checked with its own robust slacks at the candidate's FK pose
+        # (where the candidates had first-order ones); where its block fails, the same move
+        # at half the step, and then (per-leg) a failed group's rows by their own moves:
+        # three sets a row, each at a pose already solved, where checking all eight
+        # candidates exactly cost eight (the plans of the two agree within 1 %)
+        moved_rows = jnp.any(new != commands, axis=-1)
+        row_delta = jnp.stack(deltas)[move, rows]
+        half = jnp.minimum(alpha + 1, len(BACKTRACK) - 1)
+        step = jnp.where(moved_rows, jnp.asarray(BACKTRACK)[half], 0.0)
+        tiers = [(new, _taken_poses(poses, move, alpha), block),
+                 (commands + step[:, None] * row_delta, _taken_poses(poses, move, half), block)]
+        if method == "per-leg":
+            tiers.append((by_row, _taken_poses(poses, jnp.ones_like(rows), a_row), rows))
+        new, loss = _verified(nominal, commands, tiers, mask, loss, constraints)
         changed = jnp.any(new != commands, axis=-1)
         new_moved = moved + jnp.sum(mask * changed) / jnp.sum(mask)
         out = (new, opt_state, new_moved, loss)
