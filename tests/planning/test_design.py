@@ -301,6 +301,126 @@ def test_robust_slacks_bound_the_slacks_of_perturbed_platforms(nominal):
     assert np.all(seen.min(axis=0) >= robust - 1e-3)
 
 
+def _robust_slacks_directly(geometry, rotation, translation, c):
+    """The robust slacks' first-order losses by derivatives over all 42 parameters at once
+    (`jax.jacfwd` of the whole platform, the implicit pose derivative by a dense solve):
+    the form the package's leg-by-leg derivatives must equal."""
+    from stewart_jax.model.rotations import so3_exp
+    from stewart_jax.planning.constraints import _angle_slacks
+
+    theta0 = jnp.concatenate([geometry.base, geometry.plate, geometry.offsets[:, None]], -1)
+
+    def at(theta, dpose):
+        g = sj.Geometry(theta[:, :3], theta[:, 3:6], theta[:, 6], geometry.scale)
+        return g, so3_exp(dpose[:3]) @ rotation, translation + dpose[3:]
+
+    def legs(theta, dpose):
+        g, r, t = at(theta, dpose)
+        return jnp.linalg.norm(g.base - g.plate @ r.T - t, axis=-1) - g.offsets
+
+    def jacobian(theta, dpose):
+        g, r, t = at(theta, dpose)
+        v = g.base - g.plate @ r.T - t
+        u = v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+        return -jnp.concatenate([jnp.cross(g.plate @ r.T, u), u], axis=-1)
+
+    zero = jnp.zeros(6)
+    f_pose = jax.jacfwd(legs, 1)(theta0, zero)
+    dpose = -jnp.linalg.solve(f_pose, jax.jacfwd(legs, 0)(theta0, zero).reshape(6, 42))
+
+    def total(fn):
+        f_theta = jax.jacfwd(fn, 0)(theta0, zero)
+        return f_theta.reshape(f_theta.shape[:-2] + (42,)) + jax.jacfwd(fn, 1)(theta0, zero) @ dpose
+
+    d_angles = total(lambda th, dp: _angle_slacks(*at(th, dp), c))
+    jac = jacobian(theta0, zero)
+    w, v = jnp.linalg.eigh(jac.T @ jac)
+    s = jnp.sqrt(w[jnp.array([-1, 0])])
+    v = v[:, jnp.array([-1, 0])]
+    ds = jnp.einsum("ik,ijp,jk->kp", jac @ v / s, total(jacobian), v)
+    loss_angles = c.robust_m * jnp.sum(jnp.abs(d_angles), axis=-1)
+    turn = c.robust_m * jnp.sum(jnp.linalg.norm(dpose[:3], axis=0))
+    return loss_angles, c.robust_m * jnp.sum(jnp.abs(ds), axis=-1), turn
+
+
+@pytest.mark.slow
+def test_robust_slacks_leg_by_leg_equal_the_derivatives_over_all_parameters(nominal):
+    """Each leg's equation, cones and Jacobian row depend on its own seven parameters and the
+    pose, so the package takes their derivatives leg by leg: its slack losses (angles, the
+    extreme singular values, the tilt's plate turn) equal those of derivatives over all 42
+    parameters at once, on tilted and shifted poses."""
+    from stewart_jax.model.rotations import so3_exp
+    from stewart_jax.planning.constraints import _robust_and_plain_slacks
+
+    wide = DesignConstraints(stroke=(1.075, 1.325), robust_m=0.01)
+    k1, k2 = jax.random.split(jax.random.PRNGKey(21))
+    rotation = jax.vmap(so3_exp)(jax.random.uniform(k1, (16, 3), minval=-0.2, maxval=0.2))
+    translation = jnp.array([0.0, 0.0, 1.0]) + 0.05 * jax.random.normal(k2, (16, 3))
+
+    @jax.jit
+    def both(r, t):
+        ours = jax.vmap(lambda r, t: _robust_and_plain_slacks(nominal, r, t, wide))(r, t)
+        return ours, jax.vmap(lambda r, t: _robust_slacks_directly(nominal, r, t, wide))(r, t)
+
+    (robust, plain), (loss_angles, loss_sigma, turn) = both(rotation, translation)
+    robust, plain = np.asarray(robust), np.asarray(plain)
+    np.testing.assert_allclose(plain[:, :12] - robust[:, :12], loss_angles[:, :12], atol=1e-12)
+    tilt = np.arccos(np.clip(np.asarray(rotation)[:, 2, 2], -1, 1))
+    tilt_slack = np.cos(tilt + np.asarray(turn)) - np.cos(wide.mode().max_tilt_rad)
+    expected_tilt = np.minimum(plain[:, 12] - np.asarray(loss_angles)[:, 12], tilt_slack)
+    np.testing.assert_allclose(robust[:, 12], expected_tilt, atol=1e-12)
+    sigma = np.sqrt(np.linalg.eigvalsh(_jtj(nominal, rotation, translation)))
+    s_max, s_min = sigma[:, -1], sigma[:, 0]
+    loss_sigma = np.asarray(loss_sigma)
+    moved = (s_min - loss_sigma[:, 1]) / (s_max + loss_sigma[:, 0])
+    np.testing.assert_allclose(robust[:, 13], moved - 1 / wide.max_fk_condition, atol=1e-12)
+    assert np.all(loss_sigma > 0) and np.all(np.asarray(loss_angles)[:, :12] > 0)
+
+
+def _jtj(geometry, rotation, translation):
+    from stewart_jax.model.kinematics import fk_jacobian
+
+    jac = np.asarray(jax.vmap(lambda r, t: fk_jacobian(geometry, r, t))(rotation, translation))
+    return np.einsum("nij,nik->njk", jac, jac)
+
+
+@pytest.mark.slow
+def test_a_step_whose_move_fails_takes_the_next_tier_block_by_block(nominal):
+    """`_verified` keeps, for each row, the first tier whose block passes its robust check:
+    rows 0 and 1 (one block in the first tier, which fails on row 0) take the second
+    tier's half step; row 2 keeps the first; a row that fails every tier stays put with its
+    old margin loss."""
+    from stewart_jax.planning.constraints import _robust_and_plain_slacks
+    from stewart_jax.planning.optimiser import _verified
+
+    # four rows about the middle of the stroke, inside every limit
+    commands = 1.16 + 0.02 * jnp.asarray(np.random.default_rng(8).uniform(-1, 1, (4, 6)))
+    delta = 0.004 * jnp.asarray([[1.0, -1, 1, -1, 1, -1]])
+    loss = jnp.full((4, 14), -0.5)
+
+    @jax.jit  # one program (eagerly, every operation compiles on its own)
+    def step(commands, loss):
+        start = sj.forward_kinematics(nominal, commands)
+
+        def tier(new, valid, block):
+            fk = sj.forward_kinematics(nominal, new, (start.rotation, start.translation))
+            return new, (jnp.asarray(valid) & fk.valid, fk.rotation, fk.translation), jnp.asarray(block)
+
+        tiers = [tier(commands + delta, [False, True, True, False], [0, 0, 2, 3]),
+                 tier(commands + delta / 2, [True, True, True, False], [0, 1, 2, 3])]
+        new, new_loss = _verified(nominal, commands, tiers, jnp.ones(4), loss, CONSTRAINTS)
+        return new, new_loss, jax.vmap(lambda r, t: _robust_and_plain_slacks(
+            nominal, r, t, CONSTRAINTS))(tiers[1][1][1], tiers[1][1][2])  # fmt: skip
+
+    new, new_loss, (robust, plain) = step(commands, loss)
+    np.testing.assert_array_equal(new[:2], (commands + delta / 2)[:2])
+    np.testing.assert_array_equal(new[2], (commands + delta)[2])
+    np.testing.assert_array_equal(new[3], commands[3])
+    np.testing.assert_array_equal(new_loss[3], loss[3])
+    np.testing.assert_allclose(new_loss[:2], (robust - plain)[:2], atol=1e-12)
+    assert np.all(robust[:3] > 0)  # the half step passes on its own rows
+
+
 def test_configuration_buckets():
     assert [bucket_configurations(m) for m in (2, 7, 8, 9, 12, 13, 17, 25, 33, 48, 49, 97)] \
         == [2, 7, 8, 12, 12, 16, 24, 32, 48, 48, 64, 128]  # fmt: skip
