@@ -4,7 +4,8 @@
 
 Each row runs one child script under each interpreter (the FK one here, the trial and
 batch ones of `compile.py` with their outputs saved), fresh, the compilation cache off, one
-after the other on the same machine: forward kinematics from home (N = 1e5), a batch of 64
+after the other on the same machine: forward kinematics of reachable poses and of random leg
+sets from home (N = 1e5), a batch of 64
 Monte Carlo trials (m = 18, noise V, capacity 36), `calibrate_batch` (joint, m = 18, 200
 sets), `stewart-jax design --configurations 18 --restarts 2 --steps 100` and `stewart-jax
 reproduce` (both cold, wall time). The kernel rows also save their outputs, and the row
@@ -45,6 +46,39 @@ np.savez(sys.argv[1], translation=np.asarray(fk.translation), valid=np.asarray(f
 print(json.dumps({"per_s": n / min(times), "first_s": first}))
 """
 
+# the poses users solve (compensation, verify, every draw the sampler keeps): tilt up to 10
+# degrees about a random axis, the plate within +-8 cm of its home position, readings by IK
+_FK_REACHABLE = """
+import json, sys, time, jax, jax.numpy as jnp, numpy as np
+import stewart_jax as sj
+from stewart_jax.model.kinematics import home_pose
+from stewart_jax.model.rotations import so3_exp
+g = sj.zhuang_roth_1993()
+n = int(sys.argv[2])
+rng = np.random.default_rng(0)
+axis = rng.normal(size=(n, 3))
+axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+angle = np.radians(10.0) * np.sqrt(rng.uniform(0, 1, n))
+rotation = jax.vmap(so3_exp)(jnp.asarray(axis * angle[:, None]))
+translation = np.asarray(home_pose(g, jnp.full(6, 1.2))[1]) + rng.uniform(-0.08, 0.08, (n, 3))
+lengths = sj.inverse_kinematics(g, rotation, jnp.asarray(translation))
+solve = jax.jit(lambda x: sj.forward_kinematics(g, x))
+t0 = time.perf_counter()
+fk = jax.block_until_ready(solve(lengths))
+first = time.perf_counter() - t0
+times = []
+for _ in range(3):
+    t0 = time.perf_counter()
+    jax.block_until_ready(solve(lengths))
+    times.append(time.perf_counter() - t0)
+assert bool(np.all(fk.valid)), "a reachable pose had no valid FK solution"
+np.savez(sys.argv[1], translation=np.asarray(fk.translation), valid=np.asarray(fk.valid),
+         rotation=np.asarray(fk.rotation))
+print(json.dumps({"per_s": n / min(times), "first_s": first,
+                  "max_error_m": float(np.max(np.abs(np.asarray(fk.translation) - translation)))}))
+"""
+
+
 def _agreement(ours: Path, theirs: Path) -> dict:
     """The largest difference of the float outputs (NaN where both are NaN counts as equal)
     and whether every boolean output is identical."""
@@ -76,7 +110,10 @@ def _wall(python: str, args: list[str], tmp: Path) -> float:
 def target_rows(baseline: str | None, quick: bool = False) -> list[dict]:
     pythons = {"project": sys.executable} | ({"pinned": baseline} if baseline else {})
     kernels = (
-        ("FK, N = 1e5, from home", _FK, 10_000 if quick else 100_000, "solves", 5.0),
+        ("FK, N = 1e5, reachable poses (tilt <= 10 deg, +-8 cm, readings by IK)",
+         _FK_REACHABLE, 10_000 if quick else 100_000, "solves", 2.0),
+        ("FK, N = 1e5, random leg sets of the paper's span, from home", _FK,
+         10_000 if quick else 100_000, "solves", 3.0),
         ("Monte Carlo trial, m = 18, noise V, batch 64, capacity 36", _TRIAL, 36, "trials",
          5.0),
         ("sj.calibrate_batch, joint, m = 18, 200 sets", _BATCH, 50 if quick else 200,

@@ -206,23 +206,41 @@ def test_fast_newton_equals_the_readable_matrix_form(paper):
     np.testing.assert_allclose(np.asarray(rs)[both], np.asarray(rm)[both], atol=1e-12)
 
 
-def test_pooled_newton_equals_one_loop_per_solve(paper):
-    """A batch above FK_POOL goes through the pool (each slot takes the next solve when
-    its own ends): the same validity flags, poses to 1e-12 and iteration counts within one
-    (rounding at the tolerance) as every solve in its own loop."""
+@pytest.mark.parametrize("case", ["half unreachable", "working poses", "4 iterations"])
+def test_pooled_newton_equals_one_loop_per_solve(paper, case):
+    """A batch above FK_POOL goes through the pool (each slot takes the next solve when its
+    own ends): the same validity flags, poses to 1e-12 and iteration counts within one
+    (rounding at the tolerance) as every solve in its own loop; for random sets (half of
+    them unreachable), for working poses (all ending together), and under an iteration
+    limit (where a residual ends at the tolerance itself, rounding may decide its flag)."""
     import jax
 
     from stewart_jax.model import kinematics
 
     rng = np.random.default_rng(11)
-    lengths = rng.uniform(1.075, 1.325, (kinematics.FK_POOL * 3 + 17, 6))
+    n = kinematics.FK_POOL * 3 + 17
+    lengths = rng.uniform(1.075, 1.325, (n, 6))
     lengths[::2, 0] = 1.0  # half the sets unreachable: slots end at different times
-    pooled = sj.forward_kinematics(paper, lengths)
-    alone = jax.jit(jax.vmap(lambda lg: sj.forward_kinematics(paper, lg)))(lengths)
-    valid = np.asarray(alone.valid)
-    assert 0.1 < valid.mean() < 0.9
-    np.testing.assert_array_equal(np.asarray(pooled.valid), valid)
-    np.testing.assert_array_equal(np.asarray(pooled.converged), np.asarray(alone.converged))
+    if case == "working poses":
+        r, t = _poses_near_home(n, 12)
+        lengths = np.asarray(sj.inverse_kinematics(paper, r, t))
+    options = {"max_iterations": 4} if case == "4 iterations" else {}
+    pooled = sj.forward_kinematics(paper, lengths, **options)
+    alone = jax.jit(jax.vmap(lambda lg: sj.forward_kinematics(paper, lg, **options)))(lengths)
+    valid = np.array(alone.valid)
+    if case == "working poses":
+        assert valid.all()
+    elif options:  # about 5 % of the random sets converge in 4 steps, a few at the
+        # tolerance itself, where rounding decides
+        assert 0.01 < valid.mean() < 0.9 and np.asarray(pooled.iterations).max() == 4
+        agree = np.asarray(pooled.valid) == valid
+        assert agree.mean() > 0.999
+        valid &= agree
+    else:
+        assert 0.1 < valid.mean() < 0.9
+    if not options:
+        np.testing.assert_array_equal(np.asarray(pooled.valid), valid)
+        np.testing.assert_array_equal(np.asarray(pooled.converged), np.asarray(alone.converged))
     np.testing.assert_allclose(np.asarray(pooled.translation)[valid],
                                np.asarray(alone.translation)[valid], atol=1e-12)  # fmt: skip
     np.testing.assert_allclose(np.asarray(pooled.rotation)[valid],

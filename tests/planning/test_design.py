@@ -404,7 +404,8 @@ def test_a_step_whose_move_fails_takes_the_next_tier_block_by_block(nominal):
 
         def tier(new, valid, block):
             fk = sj.forward_kinematics(nominal, new, (start.rotation, start.translation))
-            return new, (jnp.asarray(valid) & fk.valid, fk.rotation, fk.translation), jnp.asarray(block)
+            poses = (jnp.asarray(valid) & fk.valid, fk.rotation, fk.translation)
+            return new, poses, jnp.asarray(block)
 
         tiers = [tier(commands + delta, [False, True, True, False], [0, 0, 2, 3]),
                  tier(commands + delta / 2, [True, True, True, False], [0, 1, 2, 3])]
