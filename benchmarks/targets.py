@@ -26,12 +26,9 @@ import numpy as np
 
 from benchmarks.compile import _BATCH, _TRIAL, _child_env, _rate
 
-_FK = """
-import json, sys, time, jax, numpy as np
-import stewart_jax as sj
-g = sj.zhuang_roth_1993()
-n = int(sys.argv[2])
-lengths = jax.random.uniform(jax.random.PRNGKey(0), (n, 6), minval=1.075, maxval=1.325)
+# a child script's timed FK of `lengths` (N, 6) under `g`, after its setup: best of 3 after
+# the first (compiling) call; the poses saved to argv[1]; `checked(fk)` adds to the JSON
+_FK_TIMED = """
 solve = jax.jit(lambda x: sj.forward_kinematics(g, x))
 t0 = time.perf_counter()
 fk = jax.block_until_ready(solve(lengths))
@@ -43,8 +40,17 @@ for _ in range(3):
     times.append(time.perf_counter() - t0)
 np.savez(sys.argv[1], translation=np.asarray(fk.translation), valid=np.asarray(fk.valid),
          rotation=np.asarray(fk.rotation))
-print(json.dumps({"per_s": n / min(times), "first_s": first}))
+print(json.dumps({"per_s": n / min(times), "first_s": first} | checked(fk)))
 """
+
+_FK = """
+import json, sys, time, jax, numpy as np
+import stewart_jax as sj
+g = sj.zhuang_roth_1993()
+n = int(sys.argv[2])
+lengths = jax.random.uniform(jax.random.PRNGKey(0), (n, 6), minval=1.075, maxval=1.325)
+checked = lambda fk: {}
+""" + _FK_TIMED
 
 # the poses users solve (compensation, verify, every draw the sampler keeps): tilt up to 10
 # degrees about a random axis, the plate within +-8 cm of its home position, readings by IK
@@ -62,21 +68,11 @@ angle = np.radians(10.0) * np.sqrt(rng.uniform(0, 1, n))
 rotation = jax.vmap(so3_exp)(jnp.asarray(axis * angle[:, None]))
 translation = np.asarray(home_pose(g, jnp.full(6, 1.2))[1]) + rng.uniform(-0.08, 0.08, (n, 3))
 lengths = sj.inverse_kinematics(g, rotation, jnp.asarray(translation))
-solve = jax.jit(lambda x: sj.forward_kinematics(g, x))
-t0 = time.perf_counter()
-fk = jax.block_until_ready(solve(lengths))
-first = time.perf_counter() - t0
-times = []
-for _ in range(3):
-    t0 = time.perf_counter()
-    jax.block_until_ready(solve(lengths))
-    times.append(time.perf_counter() - t0)
-assert bool(np.all(fk.valid)), "a reachable pose had no valid FK solution"
-np.savez(sys.argv[1], translation=np.asarray(fk.translation), valid=np.asarray(fk.valid),
-         rotation=np.asarray(fk.rotation))
-print(json.dumps({"per_s": n / min(times), "first_s": first,
-                  "max_error_m": float(np.max(np.abs(np.asarray(fk.translation) - translation)))}))
-"""
+
+def checked(fk):
+    assert bool(np.all(fk.valid)), "a reachable pose had no valid FK solution"
+    return {"max_error_m": float(np.max(np.abs(np.asarray(fk.translation) - translation)))}
+""" + _FK_TIMED
 
 
 def _agreement(ours: Path, theirs: Path) -> dict:
