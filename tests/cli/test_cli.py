@@ -193,40 +193,33 @@ def test_joint_needs_eight_rows(data, tmp_path, capsys):
              "needs at least 8 rows")  # fmt: skip
 
 
-def test_rank_deficient_leg(data, tmp_path, capsys):
+@pytest.mark.parametrize("method", [None, "joint", "per-leg", "verify"])
+def test_one_orientation_in_every_row_is_refused_by_every_method(data, tmp_path, capsys, method):
+    """A poses file whose orientation is the same in every row (placeholder quaternions
+    from a position-only instrument) carries no orientation: every method, and verify,
+    exits 2 with one line naming the file, the columns, the cause and the fix (`--targets`),
+    writes nothing and leaves the inputs as they were. (Before, the output-error default
+    calibrated such data with exit 0.)"""
     rng = np.random.default_rng(0)
     lines = ["fixed_leg,l1,l2,l3,l4,l5,l6,x,y,z,qw,qx,qy,qz"]
     for leg in range(1, 7):
         for _ in range(9):
             t = rng.uniform(-0.05, 0.05, 3) + [0, 0, 1.1]
-            lines.append(
-                f"{leg},"
-                + ",".join(["1.2"] * 6)
-                + ","
-                + ",".join(f"{v:.17g}" for v in t)
-                + ",1,0,0,0"
-            )
+            lines.append(f"{leg}," + ",".join(["1.2"] * 6) + ","
+                         + ",".join(f"{v:.17g}" for v in t) + ",1,0,0,0")  # fmt: skip
     bad = _write(tmp_path / "translations.csv", lines)
-    _run_bad(
-        capsys,
-        tmp_path,
-        str(data / "nominal.json"),
-        bad,
-        "translations.csv",
-        "leg 1",
-        "rank-deficient",
-        extra=("--method", "joint"),
-    )
-    # output-error (the default) keeps what the data cannot determine at the nominal and
-    # names it: the plate joints along the unchanging orientation, against the base joints
-    out = tmp_path / "oe.json"
-    assert main(["calibrate", "--nominal", str(data / "nominal.json"), "--measurements", bad,
-                 "--output", str(out), "--folds", "0"]) == 0  # fmt: skip
-    summary = capsys.readouterr().out
-    assert "more directions the data cannot determine (kept at the nominal)" in summary
-    diag = json.loads(out.read_text())["diagnostics"]
-    assert diag["method"] == "output-error" and diag["identifiability"]["rank"] < 42
-    assert any("the data cannot determine the combination" in w for w in diag["warnings"])
+    needles = ("translations.csv", "qw,qx,qy,qz", "same orientation (1,0,0,0)", "--targets")
+    nominal = str(data / "nominal.json")
+    if method != "verify":
+        extra = ("--method", method) if method else ()
+        _run_bad(capsys, tmp_path, nominal, bad, *needles, extra=extra)
+        return
+    out = tmp_path / "verify.json"
+    before = _digest([nominal, bad])
+    rc = main(["verify", "--geometry", nominal, "--measurements", bad, "--output", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and all(n in err[0] for n in needles), err
+    assert not out.exists() and _digest([nominal, bad]) == before
 
 
 @pytest.mark.parametrize(

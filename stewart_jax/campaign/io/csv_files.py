@@ -89,7 +89,8 @@ def read_campaign(
 
     Lengths in the file are in `units` ("m" or "mm"); `fixed_leg` is 1-6 for a fixed-leg
     group, 0 for a free configuration. Checks every value, every quaternion's norm (within
-    1e-6 of 1; then normalised) and every leg group (the fixed reading constant). Any number
+    1e-6 of 1; then normalised), every leg group (the fixed reading constant) and that the
+    orientations change (a file with one orientation in every row is refused). Any number
     of rows is read; `method`, the identification the rows are for, adds its minimum, so
     the error names the file: "per-leg", every leg a group of at least 7 rows (Lemma 1);
     "joint", at least 8 rows in all. `world_to_base` `(R, t)` maps the poses into {B}."""
@@ -116,6 +117,7 @@ def read_campaign(
     if targets is None:
         rotation = quaternion_to_matrix(_unit_quaternions(path, row_numbers, values[:, 10:14]))
         translation = values[:, 7:10] * scale
+        _check_orientations(path, rotation, values[0, 10:14])
     else:
         points = values[:, 7:].reshape(len(values), len(targets), 3) * scale
         rotation, translation, fit_rms = fit_poses(targets, points)
@@ -148,6 +150,22 @@ def read_campaign(
     m = Measurements(fixed_leg=fixed, commands=commands, rotation=rotation,
                      translation=translation)  # fmt: skip
     return Campaign(m, row_numbers, fit_rms, rejected)
+
+
+def _check_orientations(path, rotation, first_quaternion):
+    """Refuse a poses file whose orientation is the same in every row: such poses carry no
+    orientation (an instrument that measures positions only writes a placeholder
+    quaternion), while calibration needs the plate to turn (eq. 13); the data would fit
+    without determining what it seems to. Measured orientations always differ by their
+    noise, so the test is exact to rounding."""
+    if len(rotation) > 1 and np.max(np.abs(rotation - rotation[0])) <= 1e-12:
+        q = ",".join(f"{v:g}" for v in first_quaternion)
+        raise InputError(
+            f"{path}: columns qw,qx,qy,qz: every row has the same orientation ({q}): the "
+            "poses carry no orientation (placeholder quaternions from a position-only "
+            "instrument?), and calibration and verification need it; measure three or more "
+            "plate targets instead (t1_x, t1_y, t1_z, ... columns, with --targets TARGETS.csv)"
+        )
 
 
 def load_measurements(
