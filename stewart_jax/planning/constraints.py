@@ -211,8 +211,8 @@ def _robust_and_plain_slacks(geometry, rotation, translation, constraints):
     # implicit-function solve by unrolled Cholesky of the normal equations, the singular
     # values and vectors by unrolled Jacobi rotations of JᵀJ.
     normal = f_pose.T @ f_pose
-    dpose = -spd_solve(normal, f_pose.T @ spread(f_theta))  # (6, 42): the pose's change
-    # with θ, the readings fixed (one factorisation for the 42 columns)
+    # the pose's change with θ, the readings fixed (6, 42): one factorisation, 42 columns
+    dpose = -spd_solve(normal, f_pose.T @ spread(f_theta))
     m = constraints.robust_m
     angles = _angle_slacks(geometry, rotation, translation, constraints)
     # d angles / d θ along the platform's FK solution (13, 42): leg i's cones (rows i and
