@@ -5,12 +5,12 @@
 Each row runs one child script under each interpreter (the FK one here, the trial and
 batch ones of `compile.py` with their outputs saved), fresh, the compilation cache off, one
 after the other on the same machine: forward kinematics of reachable poses and of random leg
-sets from home (N = 1e5), a batch of 64
-Monte Carlo trials (m = 18, noise V, capacity 36), `calibrate_batch` (joint, m = 18, 200
-sets), `stewart-jax design --configurations 18 --restarts 2 --steps 100` and `stewart-jax
-reproduce` (both cold, wall time). The kernel rows also save their outputs, and the row
-says how far the two commits' results are apart (the targets ask for the same poses,
-trials and calibrations to 1e-9 m) and whether their flags agree.
+sets from home (N = 1e5), a batch of 64 Monte Carlo trials (m = 18, noise V, capacity 36),
+`calibrate_batch` (joint, m = 18, 200 sets), `stewart-jax design --configurations 18
+--restarts 2 --steps 100` and `stewart-jax reproduce` (both cold, wall time). The kernel
+rows also save their outputs, and the row says how far the two commits' results are apart
+(the targets ask for the same poses, trials and calibrations to 1e-9 m) and whether their
+flags agree.
 
 Writes `benchmarks/targets_results.json` and `benchmarks/targets_results.md`.
 """

@@ -145,9 +145,10 @@ def _candidates_ok(nominal, commands, rotation, translation, deltas, mask, loss,
     `loss (n, 14)` (its robust slacks less its slacks where it is, at most zero), are
     positive; and every candidate's FK `poses = (valid, rotation, translation)` `(k, a, n,
     ...)` (invalid poses replaced by finite ones), which `_verified` checks the move taken
-    on. The robust slacks themselves, through their 42 derivatives, are computed once a row
-    for the move taken (`_verified`), and the robust platforms' FK is left to `design`'s
-    exact check at the chunk's end. Padding rows (`mask` 0) never block."""
+    on. The robust slacks themselves, through their 42 derivatives, are computed for at
+    most three of a row's candidates, the move taken and its fallbacks (`_verified`), and
+    the robust platforms' FK is left to `design`'s exact check at the chunk's end. Padding
+    rows (`mask` 0) never block."""
     alphas = jnp.asarray(BACKTRACK)
     cands = commands + alphas[None, :, None, None] * jnp.stack(deltas)[:, None]  # (k, a, n, 6)
     shape = cands.shape[:3]
@@ -266,13 +267,13 @@ def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, m
         updates, opt_state = optimizer.update(grad, opt_state, commands)
         proposal = jnp.clip(_tie(commands + updates, layout, mask), lo, hi)
         delta = (proposal - commands) * mask[:, None]
+        # per-leg: a group's shared length moves only as far as every row of the group
+        # stays feasible; a group that cannot move its shared length moves its rows' five
+        # free legs, each row on its own
+        deltas = [delta, jnp.where(onehot, 0.0, delta)] if method == "per-leg" else [delta]
+        ok, poses = _candidates_ok(nominal, commands, rotation, translation, deltas, mask,
+                                   loss, constraints)  # fmt: skip
         if method == "per-leg":
-            # a group's shared length moves only as far as every row of the group stays
-            # feasible; a group that cannot move its shared length moves its rows' five
-            # free legs, each row on its own
-            deltas = [delta, jnp.where(onehot, 0.0, delta)]
-            ok, poses = _candidates_ok(nominal, commands, rotation, translation, deltas, mask,
-                                       loss, constraints)  # fmt: skip
             (by_group, taken, a_group), (by_row, _, a_row) = _backtrack(
                 commands, deltas, [layout - 1, rows], ok)  # fmt: skip
             by_group_row = taken[layout - 1]
@@ -281,10 +282,7 @@ def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, m
             move = jnp.where(by_group_row, 0, 1)
             alpha = jnp.where(by_group_row, a_group, a_row)
         else:
-            deltas = [delta]
-            ok, poses = _candidates_ok(nominal, commands, rotation, translation, deltas, mask,
-                                       loss, constraints)  # fmt: skip
-            ((new, _, a_row),) = _backtrack(commands, [delta], [rows], ok)
+            ((new, _, a_row),) = _backtrack(commands, deltas, [rows], ok)
             block = rows
             move, alpha = jnp.zeros_like(rows), a_row
         # the move taken, checked with its own robust slacks at the candidate's FK pose

@@ -303,8 +303,9 @@ def test_robust_slacks_bound_the_slacks_of_perturbed_platforms(nominal):
 
 def _robust_slacks_directly(geometry, rotation, translation, c):
     """The robust slacks' first-order losses by derivatives over all 42 parameters at once
-    (`jax.jacfwd` of the whole platform, the implicit pose derivative by a dense solve):
-    the form the package's leg-by-leg derivatives must equal."""
+    (`jax.jacfwd` of the whole platform, the implicit pose derivative by a dense solve),
+    and the FK Jacobian's largest and smallest singular values: the form the package's
+    leg-by-leg derivatives must equal."""
     from stewart_jax.model.rotations import so3_exp
     from stewart_jax.planning.constraints import _angle_slacks
 
@@ -340,7 +341,7 @@ def _robust_slacks_directly(geometry, rotation, translation, c):
     ds = jnp.einsum("ik,ijp,jk->kp", jac @ v / s, total(jacobian), v)
     loss_angles = c.robust_m * jnp.sum(jnp.abs(d_angles), axis=-1)
     turn = c.robust_m * jnp.sum(jnp.linalg.norm(dpose[:3], axis=0))
-    return loss_angles, c.robust_m * jnp.sum(jnp.abs(ds), axis=-1), turn
+    return loss_angles, c.robust_m * jnp.sum(jnp.abs(ds), axis=-1), turn, s
 
 
 @pytest.mark.slow
@@ -362,26 +363,18 @@ def test_robust_slacks_leg_by_leg_equal_the_derivatives_over_all_parameters(nomi
         ours = jax.vmap(lambda r, t: _robust_and_plain_slacks(nominal, r, t, wide))(r, t)
         return ours, jax.vmap(lambda r, t: _robust_slacks_directly(nominal, r, t, wide))(r, t)
 
-    (robust, plain), (loss_angles, loss_sigma, turn) = both(rotation, translation)
+    (robust, plain), (loss_angles, loss_sigma, turn, sigma) = both(rotation, translation)
     robust, plain = np.asarray(robust), np.asarray(plain)
     np.testing.assert_allclose(plain[:, :12] - robust[:, :12], loss_angles[:, :12], atol=1e-12)
     tilt = np.arccos(np.clip(np.asarray(rotation)[:, 2, 2], -1, 1))
     tilt_slack = np.cos(tilt + np.asarray(turn)) - np.cos(wide.mode().max_tilt_rad)
     expected_tilt = np.minimum(plain[:, 12] - np.asarray(loss_angles)[:, 12], tilt_slack)
     np.testing.assert_allclose(robust[:, 12], expected_tilt, atol=1e-12)
-    sigma = np.sqrt(np.linalg.eigvalsh(_jtj(nominal, rotation, translation)))
-    s_max, s_min = sigma[:, -1], sigma[:, 0]
+    s_max, s_min = np.asarray(sigma).T
     loss_sigma = np.asarray(loss_sigma)
     moved = (s_min - loss_sigma[:, 1]) / (s_max + loss_sigma[:, 0])
     np.testing.assert_allclose(robust[:, 13], moved - 1 / wide.max_fk_condition, atol=1e-12)
     assert np.all(loss_sigma > 0) and np.all(np.asarray(loss_angles)[:, :12] > 0)
-
-
-def _jtj(geometry, rotation, translation):
-    from stewart_jax.model.kinematics import fk_jacobian
-
-    jac = np.asarray(jax.vmap(lambda r, t: fk_jacobian(geometry, r, t))(rotation, translation))
-    return np.einsum("nij,nik->njk", jac, jac)
 
 
 @pytest.mark.slow
