@@ -20,16 +20,34 @@ the final robust weights. `folds` adds a k-fold cross-validated leg residual, th
 `compare_models` uses to tell whether the data support the reading-scale model."""
 
 import dataclasses
+import functools
 import time
 
 import jax
 import numpy as np
 
-from ..campaign.frames import estimate_world_to_base, frame_report, to_base
-from ..campaign.measurement import DistanceMeasurements, DistanceSetup, Measurements
-from ..model.geometry import Geometry, as_float64
+from ..campaign.frames import (
+    check_sessions,
+    estimate_world_to_base,
+    frame_report,
+    frame_vector,
+    initial_session_frames,
+    map_sessions,
+    session_index,
+    session_report,
+    to_base,
+)
+from ..campaign.measurement import (
+    DistanceMeasurements,
+    DistanceSetup,
+    Measurements,
+    PointMeasurements,
+)
+from ..model.geometry import Geometry, as_float64, from_joint_parameters, joint_parameters
+from ..model.rotations import so3_exp
 from ..numerics.lm import LOSSES
 from .cross_validation import cross_validate
+from .joint import identify_joint_sessions
 from .kernel import _check_counts, _fit, _method_residuals
 from .outliers import MAX_REJECT_FRACTION, find_outliers, robust_std, row_scores
 from .output_error.front import OutputErrorCalibration, calibrate_output_error
@@ -58,6 +76,7 @@ def calibrate(
     estimate_targets: bool = False,
     world_to_base: tuple[np.ndarray, np.ndarray] | None = None,
     world_frame: bool = False,
+    sessions=None,
 ) -> Calibration | OutputErrorCalibration:
     """Identify the platform's parameters from measured configurations (problem 3).
 
@@ -101,6 +120,14 @@ def calibrate(
             estimated (`frames`: {B} is then where the identified base joints' rigid fit
             to the nominal's is the identity); needs the nominal. Without either, the
             points or poses are in {B}. Distances have no frame (their pivot is in {B}).
+        sessions: `(N,)` each row's session label (any text), for poses or points measured
+            in several instrument sessions whose frame moved between them. The first
+            session's frame (in row order) is the frame of the calibration (the one
+            `world_to_base` maps, or estimates); each later session's transform into it is
+            estimated with the geometry (`frames`, "sessions"): the joint method by one LM
+            over the legs and the frames, the output-error method with the frames as
+            unknowns of its fit. Needs the nominal; not the per-leg method. The result's
+            `sessions` gives each session's rows, frame change and transform to {B}.
     Returns:
         `Calibration`; see `Calibration.problems()` for rank-deficient or non-converged legs
         and `Calibration.warnings()` for poorly determined parameters and outliers.
@@ -122,6 +149,12 @@ def calibrate(
         outlier_threshold=outlier_threshold, reject_outliers=reject_outliers, folds=folds,
         targets=targets, distance_setup=distance_setup, estimate_targets=estimate_targets,
     )  # fmt: skip
+    fit_in_base = functools.partial(_calibrate, nominal)
+    first_rows = None
+    if sessions is not None and len(set(map(str, sessions))) > 1:
+        session = _session_setup(nominal, measurements, sessions, method)
+        first_rows = session[0] == 0
+        fit_in_base = functools.partial(_calibrate_sessions, nominal, session)
     source = None
     if world_frame or world_to_base is not None:
         if isinstance(measurements, DistanceMeasurements):
@@ -138,15 +171,109 @@ def calibrate(
         nominal = as_float64(nominal)
         first = dict(settings, folds=0, predict=False)
         world_to_base = estimate_world_to_base(
-            nominal, measurements, lambda m: _calibrate(nominal, m, **first).geometry,
-            targets=targets)  # fmt: skip
+            nominal, measurements, lambda m: fit_in_base(m, **first).geometry,
+            targets=targets, first_rows=first_rows)  # fmt: skip
         source = "estimated"
-    cal = _calibrate(nominal, to_base(measurements, world_to_base), **settings)
+    cal = fit_in_base(to_base(measurements, world_to_base), **settings)
     if source is None:
         return cal
     transform = tuple(np.asarray(a, np.float64) for a in world_to_base)
+    if cal.sessions is not None:  # each session's frame to {B}, through {W}
+        cal = dataclasses.replace(cal, sessions=session_report(
+            tuple(cal.sessions), session[0], _fitted_frames(cal.sessions),
+            _session_std(cal.sessions), transform))  # fmt: skip
     return dataclasses.replace(cal, world_to_base=transform,
                                frame=frame_report(source, transform))  # fmt: skip
+
+
+def _session_setup(nominal, measurements, labels, method) -> tuple:
+    """`(index, labels)` of a session column, checked (`ValueError` naming the problem)."""
+    labels = np.asarray(labels)
+    n = len(np.asarray(measurements.commands))
+    if labels.shape != (n,):
+        raise ValueError(f"sessions: expected one label a row ({n}), got shape {labels.shape}")
+    index, order = session_index(labels)
+    kind = ("distances" if isinstance(measurements, DistanceMeasurements) else
+            "points" if isinstance(measurements, PointMeasurements) else "poses")  # fmt: skip
+    problems = check_sessions(index, order, kind)
+    if method == "per-leg":
+        problems.append("the per-leg method cannot estimate a session's frame (each leg's "
+                        "group fixes that leg alone, in its own session's frame); use the "
+                        "default or the joint method")  # fmt: skip
+    if kind == "points" and method != "output-error":
+        problems.append(f"the {method} method needs full poses")
+    if nominal is None:
+        problems.append("estimating the sessions' frames needs the nominal (its forward "
+                        "kinematics starts each session's frame)")  # fmt: skip
+    if problems:
+        raise ValueError("sessions: " + "; ".join(problems))
+    return index, order
+
+
+def _fitted_frames(sessions: dict) -> list:
+    """Each session's move into the first's, `(R, t)`, from the session report of a fit in
+    {B} (whose "matrix" is that move)."""
+    return [(np.asarray(e["matrix"])[:3, :3], np.asarray(e["matrix"])[:3, 3])
+            for e in sessions.values()]  # fmt: skip
+
+
+def _session_std(sessions: dict) -> np.ndarray:
+    return np.array([np.r_[e.get("std_rotation_rad", [0.0] * 3),
+                           e.get("std_translation_m", [0.0] * 3)] for e in sessions.values()])
+
+
+def _calibrate_sessions(nominal, session, measurements, **settings):
+    """`_calibrate` of measurements in {B} whose later sessions each have a frame of their
+    own: first frames from the nominal (`initial_session_frames`); for full poses, the
+    joint method's coupled LM over the legs and the frames (`identify_joint_sessions`);
+    then the method itself, the joint method on the rows mapped by those frames, the
+    output-error method with the frames as unknowns of its fit."""
+    index, labels = session
+    targets = settings["targets"]
+    frames = initial_session_frames(nominal, measurements, index, targets)
+    std = None
+    start = None
+    if isinstance(measurements, Measurements):
+        x0 = np.asarray(joint_parameters(nominal, settings["leg_scale"]), np.float64)
+        mapped = map_sessions(measurements, index, frames)
+        first = _equation_error_start(nominal, mapped, settings["leg_scale"],
+                                      settings["max_iterations"])  # fmt: skip
+        if first is not None:
+            x0 = np.asarray(joint_parameters(first, settings["leg_scale"]), np.float64)
+        v0 = np.stack([frame_vector(f) for f in frames[1:]])
+        legs, v, converged, jac, res = (np.asarray(a) for a in identify_joint_sessions(
+            x0, v0, np.asarray(measurements.rotation, np.float64),
+            np.asarray(measurements.translation, np.float64),
+            np.asarray(measurements.commands, np.float64), index,
+            np.ones(len(index)), max_iterations=settings["max_iterations"]))  # fmt: skip
+        if converged and np.isfinite(v).all():
+            frames = [frames[0]] + [(np.asarray(so3_exp(w[:3])), w[3:]) for w in v]
+            start = from_joint_parameters(legs)
+            std = _frame_std(jac, res, len(frames))
+    if settings["method"] == "output-error":
+        cal = calibrate_output_error(
+            nominal, measurements, targets=targets, setup=settings["distance_setup"],
+            estimate=settings["estimate_targets"], leg_scale=settings["leg_scale"],
+            pose_noise=settings["pose_noise"], loss=settings["loss"],
+            f_scale_m=settings["f_scale_m"], max_iterations=settings["max_iterations"],
+            outlier_threshold=settings["outlier_threshold"],
+            reject_outliers=settings["reject_outliers"], start=start,
+            folds=settings["folds"], sessions=(index, labels, frames),
+        )  # fmt: skip
+        return cal
+    cal = _calibrate(nominal, map_sessions(measurements, index, frames), **settings)
+    return dataclasses.replace(cal, sessions=session_report(labels, index, frames, std))
+
+
+def _frame_std(jac, res, count) -> np.ndarray:
+    """`(S, 6)` standard deviations of the sessions' frames (the first's 0) from the coupled
+    LM's Jacobian and residuals (pseudo-inverse on the observable directions)."""
+    _, sv, vt = np.linalg.svd(jac, full_matrices=False)
+    keep = sv > 1e-8 * sv[0]
+    dof = max(len(res) - int(keep.sum()), 1)
+    cov = float(np.sum(res**2) / dof) * (vt[keep].T / sv[keep] ** 2) @ vt[keep]
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))[jac.shape[1] - 6 * (count - 1):]
+    return np.vstack([np.zeros(6), sd.reshape(-1, 6)])
 
 
 def _equation_error_start(nominal, measurements, leg_scale, max_iterations):

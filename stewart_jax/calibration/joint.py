@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from ..model.rotations import so3_exp
 from ..numerics.lm import levenberg_marquardt, robust_weights
 from .per_leg import RANK_RTOL, LegDiagnostics
 
@@ -142,3 +143,47 @@ def identify_joint(
         lambda x, c, f: solve(x, rotation, translation, c, mask, f_scale_m=f),
         in_axes=(0, 1, 0),
     )(x0, commands, f)
+
+
+def _session_residuals(x: Array, data) -> Array:
+    """Every leg's joint residual `(6 N,)` with the later sessions' frames as unknowns: `x =
+    [the six legs' parameters (6 n), each later session's [rotation vector, translation]]`;
+    a row of session s is mapped by its frame into the first session's before the
+    residual. `data = (rotation, translation, commands (N, 6), session (N,), mask (N,),
+    legs (6, n) as a template for n)`."""
+    rotation, translation, commands, session, mask, template = data
+    n = template.shape[1]
+    legs = x[: 6 * n].reshape(6, n)
+    v = x[6 * n :].reshape(-1, 6)
+    frames_r = jnp.concatenate([jnp.eye(3)[None], jax.vmap(so3_exp)(v[:, :3])])
+    frames_t = jnp.concatenate([jnp.zeros((1, 3)), v[:, 3:]])
+    r_s, t_s = frames_r[session], frames_t[session]
+    rot = r_s @ rotation
+    trans = jnp.einsum("nij,nj->ni", r_s, translation) + t_s
+    per_leg = jax.vmap(lambda xi, c: joint_residuals(xi, (rot, trans, c, mask)), in_axes=(0, 1))
+    return per_leg(legs, commands).ravel()
+
+
+@functools.partial(jax.jit, static_argnames=("max_iterations",))
+def identify_joint_sessions(x0: Array, frames0: Array, rotation: Array, translation: Array,
+                            commands: Array, session: Array, mask: Array,
+                            max_iterations: int = 100):  # fmt: skip
+    """The joint method's leg residuals over the six legs and the later sessions' frames at
+    once (the frames couple the legs): one LM on `6 n + 6 (S - 1)` unknowns.
+
+    Args:
+        x0: `(6, n)` the legs' start; frames0: `(S - 1, 6)` each later session's start
+            `[rotation vector, translation]` into the first session's frame.
+        rotation, translation, commands: the rows as measured, each in its session's frame.
+        session: `(N,)` each row's session, 0 the first; mask: `(N,)` 1 for a row to use.
+    Returns:
+        `(legs (6, n), frames (S - 1, 6), converged, jacobian (6 N, P), residuals (6 N,))`.
+    """
+    data = (rotation, translation, commands, session, mask, x0)
+    x = jnp.concatenate([x0.ravel(), frames0.ravel()])
+    sol = levenberg_marquardt(_session_residuals, x, data, max_iterations=max_iterations,
+                              solver="min-norm")  # fmt: skip
+    jac = jax.jacfwd(_session_residuals)(sol.value, data)
+    n = x0.size
+    return (sol.value[:n].reshape(x0.shape), sol.value[n:].reshape(frames0.shape),
+            sol.converged, jac, _session_residuals(sol.value, data))  # fmt: skip

@@ -60,6 +60,10 @@ class Calibration:
         frame: the frames of the calibration (`campaign.frames.frame_report`).
         timings_s: wall-clock seconds of the stages `calibrate` ran ("fit", "outlier
             refits", "cross-validation").
+        sessions: with a session column, per label (file order) its rows, its frame change
+            into the first session's frame, its standard deviations and the frame's
+            transform to {B} (`campaign.frames.session_report`), else None. The other
+            fields are those of the rows mapped by the fitted frames.
 
     Conventions:
         - Frame: Base joints `b_i` and poses in {B} (the measurements', or the frame
@@ -95,6 +99,7 @@ class Calibration:
     timings_s: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
     world_to_base: tuple[np.ndarray, np.ndarray] | None = None
     frame: dict = dataclasses.field(default_factory=lambda: frame_report(None, None))
+    sessions: dict | None = None
     _prediction: tuple | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @functools.cached_property

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from ..campaign.frames import to_base
+from ..campaign.frames import rotation_vector, to_base
 from ..campaign.measurement import (
     DistanceMeasurements,
     DistanceSetup,
@@ -20,8 +20,8 @@ from ..campaign.measurement import (
     PointMeasurements,
     measured_distances,
 )
-from ..campaign.tracker import target_points
-from ..model.geometry import Geometry
+from ..campaign.tracker import fit_poses, target_points
+from ..model.geometry import Geometry, plate_rms_radius
 from ..model.kinematics import ANY_MODE, WorkingMode, forward_kinematics
 from ..model.rotations import rotation_angle
 from ..numerics.batching import vmap_leading
@@ -256,3 +256,67 @@ def verify(
     return Verification(kind=kind, error_m=err, rotation_rad=rot, valid=ok,
                         quantity=QUANTITIES[kind], nominal=base,
                         target_errors_m=targets_err)  # fmt: skip
+
+
+FRAME_FOLDS = 5  # the cross-fit of a verification's frame change
+
+
+def _rigid_fit(measured: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`(R, t)` with `predicted ≈ R measured + t` (least squares over the points, Kabsch)."""
+    r, t, _ = fit_poses(measured.reshape(-1, 3), predicted.reshape(1, -1, 3))
+    return r[0], t[0]
+
+
+def frame_change(geometry: Geometry, measurements: Measurements,
+                 folds: int = FRAME_FOLDS) -> dict:  # fmt: skip
+    """The rigid frame change that best maps held-back poses onto where `geometry` puts
+    the plate, and the errors it leaves, cross-fitted so that they are not flattered.
+
+    Each row's pose is FK of the geometry at its readings (continued from the measured
+    pose). The change `(R, t)` is the least-squares rigid fit of the measured poses'
+    origin and three axis points (at the plate's RMS joint radius) onto the FK poses'.
+    Cross-fit: the reached rows are dealt to `folds` folds in turn; each fold's rows are
+    scored under the change fitted on the other folds.
+
+    Returns `{"rotation_rad", "rotation_vector_rad", "translation_m", "folds", "rows",
+    "position_m" (N,), "rotation_error_rad" (N,)}`: the change fitted on every reached
+    row (it maps the measurements' frame onto the geometry's), and each row's position and
+    orientation errors after its cross-fitted change (NaN where FK did not reach the row).
+    With fewer than `2 folds` reached rows it is fitted and scored on all of them.
+
+    Conventions:
+        - Frame: The measurements and the geometry in {B} (as `verify` maps them).
+        - Units: Metres, radians.
+        - Shape: `N` rows -> per-row `(N,)` errors.
+        - Paper: Beyond the paper (an instrument moved between calibration and verification).
+    """
+    rotation = np.asarray(measurements.rotation, np.float64)
+    translation = np.asarray(measurements.translation, np.float64)
+    fk = forward_kinematics(geometry, jnp.asarray(measurements.commands, jnp.float64),
+                            (jnp.asarray(rotation), jnp.asarray(translation)),
+                            mode=ANY_MODE)  # fmt: skip
+    ok = np.asarray(fk.valid)
+    length = float(plate_rms_radius(geometry))
+    axes = np.vstack([np.zeros(3), length * np.eye(3)])
+    measured = target_points(axes, rotation, translation)
+    predicted = target_points(axes, np.asarray(fk.rotation), np.asarray(fk.translation))
+    rows = np.flatnonzero(ok)
+    if len(rows) < 2:
+        raise ValueError(f"a frame change needs at least 2 reached rows, got {len(rows)}")
+    whole = _rigid_fit(measured[rows], predicted[rows])
+    k = folds if len(rows) >= 2 * folds else 1
+    fold_of = np.arange(len(rows)) % k
+    position = np.full(len(ok), np.nan)
+    angle = np.full(len(ok), np.nan)
+    for f in range(k):
+        train = rows[fold_of != f] if k > 1 else rows
+        test = rows[fold_of == f]
+        r, t = _rigid_fit(measured[train], predicted[train])
+        position[test] = np.linalg.norm(translation[test] @ r.T + t
+                                        - np.asarray(fk.translation)[test], axis=-1)  # fmt: skip
+        relative = np.swapaxes(r @ rotation[test], -1, -2) @ np.asarray(fk.rotation)[test]
+        angle[test] = np.asarray(jax.vmap(rotation_angle)(jnp.asarray(relative)))
+    vector = rotation_vector(whole[0])
+    return {"rotation_rad": float(np.linalg.norm(vector)), "rotation_vector_rad": vector.tolist(),
+            "translation_m": np.asarray(whole[1]).tolist(), "folds": k, "rows": int(len(rows)),
+            "position_m": position, "rotation_error_rad": angle}  # fmt: skip

@@ -100,10 +100,13 @@ def base_alignment(base: np.ndarray, nominal_base: np.ndarray) -> Transform:
     return r[0], t[0]
 
 
-def estimate_world_to_base(nominal: Geometry, measurements, fit, targets=None) -> Transform:
+def estimate_world_to_base(nominal: Geometry, measurements, fit, targets=None,
+                           first_rows=None) -> Transform:  # fmt: skip
     """The {W} -> {B} transform of measurements in {W} (see the module): `fit(measurements
-    in a frame near {B})` returns the identified geometry."""
-    first = initial_world_to_base(nominal, measurements, targets)
+    in a frame near {B})` returns the identified geometry. `first_rows` `(N,)` bool: the
+    rows in {W} itself (the first session's), which alone start the estimate."""
+    start = measurements if first_rows is None else _rows(measurements, first_rows)
+    first = initial_world_to_base(nominal, start, targets)
     geometry = fit(to_base(measurements, first))
     return compose(base_alignment(geometry.base, nominal.base), first)
 
@@ -147,3 +150,158 @@ def frame_line(frame: dict, distances: bool = False) -> str:
     return (f"frame: measurements in {{W}}; estimated {{W}} -> {{B}}: {moved}; {{B}} is where "
             "the identified base joints fit the nominal's (same centroid, no rotation); "
             "written with the geometry, verify uses it")  # fmt: skip
+
+
+# --- sessions: one instrument frame a session -------------------------------------------
+#
+# A campaign measured in several sessions (the tracker moved between stations, the motion
+# capture recalibrated) has one instrument frame a session. The first session's frame (in
+# file order) is the frame of the calibration, as for one session: {B}, or mapped to {B}
+# by the {W} -> {B} transform. Each later session s has its own transform `(R_s, t_s)`
+# into the first session's frame, estimated with the geometry (`calibrate(sessions=...)`):
+# the measurement's row, mapped by it, is where the geometry predicts it.
+
+
+def session_index(labels) -> tuple[np.ndarray, tuple[str, ...]]:
+    """`(index (N,), labels)`: each row's session as 0, 1, ... in order of first appearance
+    (the first session is 0: the calibration's frame), and the labels in that order."""
+    labels = [str(v) for v in labels]
+    order = list(dict.fromkeys(labels))
+    lookup = {label: k for k, label in enumerate(order)}
+    return np.array([lookup[v] for v in labels], np.int64), tuple(order)
+
+
+def rotation_vector(r: np.ndarray) -> np.ndarray:
+    """The rotation vector `(3,)` (axis times angle, rad) of a rotation matrix: the angle
+    from both its sine (the skew part) and cosine (the trace), so exact near 0; any angle
+    below pi."""
+    r = np.asarray(r, np.float64)
+    v = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    sine = np.linalg.norm(v) / 2.0
+    if sine == 0.0:
+        return np.zeros(3)
+    return v / (2.0 * sine) * np.arctan2(sine, (np.trace(r) - 1.0) / 2.0)
+
+
+def frame_vector(transform: Transform) -> np.ndarray:
+    """`(6,)` `[rotation vector, translation]` of a transform: the unknowns of a session."""
+    r, t = transform
+    return np.concatenate([rotation_vector(r), np.asarray(t, np.float64)])
+
+
+def map_sessions(measurements, index: np.ndarray, frames: list[Transform]):
+    """Poses or target points with each row mapped by its session's transform `frames[s]`
+    (session 0's is the identity), into the first session's frame."""
+    out = measurements
+    for s in range(1, len(frames)):
+        rows = np.asarray(index) == s
+        if not rows.any():
+            continue
+        moved = to_base(measurements, frames[s])
+        out = dataclasses.replace(out, **{
+            f: np.where(rows.reshape((-1,) + (1,) * (np.ndim(getattr(out, f)) - 1)),
+                        np.asarray(getattr(moved, f)), np.asarray(getattr(out, f)))
+            for f in (("points",) if isinstance(out, PointMeasurements)
+                      else ("rotation", "translation"))})  # fmt: skip
+    return out
+
+
+def _rows(measurements, keep: np.ndarray):
+    keep = np.asarray(keep, bool)
+    return dataclasses.replace(measurements, **{
+        f.name: np.asarray(getattr(measurements, f.name))[keep]
+        for f in dataclasses.fields(measurements)})  # fmt: skip
+
+
+def initial_session_frames(nominal: Geometry, measurements, index: np.ndarray,
+                           targets=None) -> list[Transform]:  # fmt: skip
+    """A first transform of every session into the first's: each session's rigid fit to
+    the nominal's predictions (`initial_world_to_base` on its rows), composed with the
+    inverse of the first session's, so that the nominal's own error, common to the
+    sessions, cancels to first order. `[identity, (R_1, t_1), ...]`."""
+    count = int(np.max(index)) + 1
+    fits = [initial_world_to_base(nominal, _rows(measurements, index == s), targets)
+            for s in range(count)]  # fmt: skip
+    back = invert_transform(fits[0])
+    return [(np.eye(3), np.zeros(3))] + [compose(back, fits[s]) for s in range(1, count)]
+
+
+MIN_SESSION_ROWS = 3
+
+
+def check_sessions(index: np.ndarray, labels: tuple[str, ...], kind: str) -> list[str]:
+    """What makes the sessions unusable, one line each: a session of fewer than
+    `MIN_SESSION_ROWS` rows has too few to fix its frame against the geometry, and
+    distances have no frame."""
+    if kind == "distances":
+        return ["distances have no frame: a session column is for poses and target points"]
+    lines = []
+    for s, label in enumerate(labels):
+        n = int(np.sum(index == s))
+        if n < MIN_SESSION_ROWS:
+            lines.append(f"session {label!r} has {n} row{'s' if n != 1 else ''}: too few to fix "
+                         f"its frame (at least {MIN_SESSION_ROWS})")  # fmt: skip
+    return lines
+
+
+def session_report(labels, index, frames: list[Transform], std=None,
+                   world_to_base: Transform | None = None) -> dict:  # fmt: skip
+    """The `sessions` entry of a calibration: per label, in file order, `{"rows",
+    "rotation_deg", "translation_m"` (the move into the first session's frame), `"matrix"`
+    (4x4, the session's instrument frame to {B}), `"units": "m"`, and with `std` `(S, 6)`
+    the standard deviations of the move `"std_rotation_rad"`, `"std_translation_m"`}."""
+    out = {}
+    for s, label in enumerate(labels):
+        r, t = (np.asarray(a, np.float64) for a in frames[s])
+        to_b = (r, t) if world_to_base is None else compose((r, t), world_to_base)
+        entry = {"rows": int(np.sum(np.asarray(index) == s)), "rotation_deg": rotation_deg(r),
+                 "rotation_rad": float(np.radians(rotation_deg(r))),
+                 "translation_m": t.tolist(),
+                 "matrix": np.vstack([np.c_[to_b[0], to_b[1]], [0, 0, 0, 1]]).tolist(),
+                 "units": "m"}  # fmt: skip
+        if std is not None and s > 0:
+            entry["std_rotation_rad"] = np.asarray(std[s][:3], np.float64).tolist()
+            entry["std_translation_m"] = np.asarray(std[s][3:], np.float64).tolist()
+        out[label] = entry
+    return out
+
+
+def session_lines(sessions: dict) -> list[str]:
+    """Summary lines: each session's rows and its frame change into the first's."""
+    lines = []
+    for k, (label, e) in enumerate(sessions.items()):
+        if k == 0:
+            lines.append(f"session {label!r}: {e['rows']} rows, the calibration's frame")
+            continue
+        t = np.asarray(e["translation_m"])
+        text = (f"session {label!r}: {e['rows']} rows, frame change {e['rotation_deg']:.4f} "
+                f"deg, {np.linalg.norm(t) * 1e3:.3f} mm (translation "
+                f"{np.round(t, 6).tolist()} m)")  # fmt: skip
+        if "std_rotation_rad" in e:
+            text += (f"; std {np.degrees(np.linalg.norm(e['std_rotation_rad'])):.2g} deg, "
+                     f"{np.linalg.norm(e['std_translation_m']) * 1e3:.2g} mm")
+        lines.append(text)
+    return lines
+
+
+def session_transform(sessions: dict, label: str) -> Transform:
+    """A session's instrument frame to {B}, `(R, t)`, from a session report or a geometry
+    JSON's "sessions" (its "matrix", metres)."""
+    m = np.asarray(sessions[label]["matrix"], np.float64)
+    return m[:3, :3], m[:3, 3]
+
+
+def measurements_in_base(measurements, world_to_base: Transform | None,
+                         sessions: dict | None = None, labels=None):  # fmt: skip
+    """Poses or points as measured, mapped into {B}: by each row's session's transform to
+    {B} where the calibration has sessions (`labels (N,)` each row's), else by
+    `world_to_base` (unchanged when it is None)."""
+    if not sessions or labels is None:
+        return to_base(measurements, world_to_base)
+    index, order = session_index(labels)
+    out = to_base(measurements, session_transform(sessions, order[0]))
+    frames = [(np.eye(3), np.zeros(3))] + [
+        compose(session_transform(sessions, label),
+                invert_transform(session_transform(sessions, order[0])))
+        for label in order[1:]]  # fmt: skip
+    return map_sessions(out, index, frames)

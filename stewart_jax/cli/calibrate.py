@@ -9,7 +9,7 @@ from ..calibration.consistency import instrument_block
 from ..calibration.kernel import LIFT_CONDITION_LIMIT
 from ..calibration.results import Calibration
 from ..calibration.tolerance import assess
-from ..campaign.frames import frame_line, to_base
+from ..campaign.frames import frame_line, measurements_in_base, session_lines
 from ..campaign.io.csv_files import measurement_kind
 from ..campaign.io.json_files import load_geometry, save_geometry
 from ..campaign.io.parsing import InputError
@@ -27,6 +27,7 @@ from .common import (
     _output_file,
     _read_data,
     _report_dir,
+    _sessions_dict,
     _write_report,
 )
 from .output_error import _calibrate_output_error
@@ -152,6 +153,7 @@ def _summary(cal: Calibration, rows: np.ndarray, fit: dict | None = None) -> str
             + (f"  {cal.chi_square[i]:>8.3f}" if cal.chi_square is not None else "")
         )
     lines.append(frame_line(cal.frame))
+    lines += session_lines(cal.sessions or {})
     if cal.loss != "linear":
         lines.append(
             f"{cal.loss} loss, soft margin f per leg {np.min(cal.f_scale_m):.2e}-"
@@ -258,10 +260,12 @@ def cmd_calibrate(args) -> int:
         pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
         loss=args.loss, f_scale_m=args.f_scale, outlier_threshold=args.outlier_threshold,
         reject_outliers=args.reject_outliers, world_to_base=transform, world_frame=estimate,
+        sessions=campaign.sessions,
     )  # fmt: skip
     cal, comparison = _calibrate_or_compare(args, nominal, measurements, settings)
     clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
-    measurements = to_base(measurements, cal.world_to_base)  # for the report: in {B}
+    measurements = measurements_in_base(measurements, cal.world_to_base, cal.sessions,
+                                        campaign.sessions)  # for the report: in {B}
     problems = cal.problems()
     if problems:
         raise InputError(f"{args.measurements}: " + "; ".join(problems))
@@ -276,6 +280,8 @@ def cmd_calibrate(args) -> int:
     if comparison is not None:
         diagnostics["model_comparison"] = _comparison_dict(comparison)
     diagnostics["frame"] = cal.frame
+    if cal.sessions:
+        diagnostics["sessions"] = _sessions_dict(cal)
     predicted = diagnostics.get("predicted_pose_error_at_measured_commands") or {}
     used = np.setdiff1d(np.arange(len(measurements.commands)), np.asarray(cal.rejected, int))
     diagnostics["instrument"] = instrument_block(
@@ -295,7 +301,8 @@ def cmd_calibrate(args) -> int:
             timings[stage] = seconds
             if stage.startswith("calibrate"):
                 timings.update({f"calibrate, of which: {k}": v for k, v in cal.timings_s.items()})
-        extra = [frame_line(cal.frame)] + ([] if comparison is None else [comparison["verdict"]])
+        extra = [frame_line(cal.frame)] + session_lines(cal.sessions or {}) + (
+            [] if comparison is None else [comparison["verdict"]])  # fmt: skip
         if campaign.fit_rms_m is not None:
             level = "warning" if campaign.rejected_rows else "note"
             extra.append({"level": level, "text": _fit_line(args, campaign)})

@@ -218,12 +218,25 @@ def _fit_dict(campaign) -> dict:
 
 
 def _frame_extra(cal) -> dict:
-    """The geometry JSON's "world_to_base" (metres) of a calibration from data in {W}."""
-    if cal.world_to_base is None:
-        return {}
-    r, t = cal.world_to_base
-    return {"world_to_base": {"matrix": np.vstack([np.c_[r, t], [0, 0, 0, 1]]).tolist(),
-                              "units": "m"}}  # fmt: skip
+    """The geometry JSON's "world_to_base" (metres) of a calibration from data in {W}, and
+    its "sessions" (each session's instrument frame to {B}) where it has them."""
+    out = {}
+    if cal.world_to_base is not None:
+        r, t = cal.world_to_base
+        out["world_to_base"] = {"matrix": np.vstack([np.c_[r, t], [0, 0, 0, 1]]).tolist(),
+                                "units": "m"}  # fmt: skip
+    if getattr(cal, "sessions", None):
+        out["sessions"] = {label: {"matrix": e["matrix"], "units": "m"}
+                           for label, e in cal.sessions.items()}  # fmt: skip
+    return out
+
+
+def _sessions_dict(cal) -> dict | None:
+    """The summary JSON's "sessions": per label its rows, frame change (into the first
+    session's frame, in {B}), standard deviations and transform to {B}."""
+    if not getattr(cal, "sessions", None):
+        return None
+    return {label: {k: v for k, v in e.items()} for label, e in cal.sessions.items()}
 
 
 # --- output-error ------------------------------------------------------------------------

@@ -7,7 +7,7 @@ import numpy as np
 from .._version import __version__
 from ..calibration.consistency import instrument_block, residual_noise
 from ..calibration.tolerance import assess
-from ..campaign.frames import frame_line, to_base
+from ..campaign.frames import frame_line, measurements_in_base, session_lines
 from ..campaign.io.csv_files import measurement_kind, read_campaign, read_partial
 from ..campaign.io.json_files import load_distance_setup, load_targets, save_geometry
 from ..campaign.io.parsing import InputError
@@ -19,6 +19,7 @@ from .common import (
     _comparison_text,
     _frame_extra,
     _given_transform,
+    _sessions_dict,
     _write_report,
 )
 
@@ -45,13 +46,14 @@ def _read_partial_data(args, transform):
         targets = load_targets(args.targets, args.units, for_poses=False)
         campaign = read_partial(args.measurements, units=args.units, targets=len(targets),
                                 world_to_base=transform)  # fmt: skip
-        return campaign.measurements, campaign.rows, dict(targets=targets)
+        return campaign.measurements, campaign.rows, dict(targets=targets,
+                                                          sessions=campaign.sessions)
     if args.estimate_targets:
         raise InputError(f"--estimate-targets: {args.measurements} holds full poses; there "
                          "are no targets to estimate")  # fmt: skip
     campaign = read_campaign(args.measurements, units=args.units,
                              targets=None, world_to_base=transform)  # fmt: skip
-    return campaign.measurements, campaign.rows, {}
+    return campaign.measurements, campaign.rows, dict(sessions=campaign.sessions)
 
 
 def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
@@ -72,7 +74,8 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
         world_frame=estimate, **kw,
     )  # fmt: skip
     cal, comparison = _calibrate_or_compare(args, nominal, measurements, settings)
-    measurements = to_base(measurements, cal.world_to_base)  # for the report: in {B}
+    measurements = measurements_in_base(measurements, cal.world_to_base, cal.sessions,
+                                        kw.get("sessions"))  # for the report: in {B}
     clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
     if cal.problems():
         raise InputError(f"{args.measurements}: " + "; ".join(cal.problems()))
@@ -85,6 +88,8 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
     diagnostics = _output_error_dict(cal, rows)
     if comparison is not None:
         diagnostics["model_comparison"] = _comparison_dict(comparison)
+    if cal.sessions:
+        diagnostics["sessions"] = _sessions_dict(cal)
     # what verify needs to tell the instrument's noise from the machine's error
     used = np.setdiff1d(np.arange(len(rows)), np.asarray(cal.rejected + cal.unusable, int))
     machine = (cal.predicted or {}).get("rms")
@@ -117,7 +122,8 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
         print(_comparison_text(comparison, args.leg_scale))
     print(f"wrote {out}")
     if report_dir is not None:
-        notes = [frame_line(cal.frame, cal.kind == "distances")]
+        notes = [frame_line(cal.frame, cal.kind == "distances")] + session_lines(
+            cal.sessions or {})  # fmt: skip
         if comparison is not None:
             notes.append(comparison["verdict"])
         _write_report(args, cal, report_dir, clock.stages, measurements=measurements,
@@ -242,6 +248,7 @@ def _output_error_summary(cal, rows) -> str:
         lines.append(f"pivot in {{B}}: {np.round(cal.pivot, 6).tolist()} m, tool in {{P}}: "
                      f"{np.round(cal.tool, 6).tolist()} m")  # fmt: skip
     lines.append(frame_line(cal.frame, cal.kind == "distances"))
+    lines += session_lines(cal.sessions or {})
     if cal.rejected:
         names = ", ".join(str(rows[i]) for i in cal.rejected[:20])
         lines.append(f"rejected {len(cal.rejected)} outlier rows (beyond "

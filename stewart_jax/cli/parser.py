@@ -148,6 +148,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tolerance", type=float, nargs=2, metavar=("ROT_RAD", "POS_M"),
                    help="the machine's pose tolerance (orientation, position): is the "
                    "measured error (95 %%) within it?")  # fmt: skip
+    p.add_argument("--session", metavar="LABEL",
+                   help="the rows were measured in this session of the calibration: mapped "
+                   "into {B} by its stored transform (a session column maps each row by its "
+                   "own)")  # fmt: skip
+    p.add_argument("--estimate-frame", action="store_true",
+                   help="the instrument may have moved: fit the frame change of these rows "
+                   "(cross-fitted, 5 folds) and score them after it")  # fmt: skip
     _data_arguments(p)
     _overwrite_argument(p)
     p.set_defaults(run=cmd_verify)
@@ -235,6 +242,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instrument noise, m (std): per point coordinate, or per distance")
     p.add_argument("--world-to-base", help="transform JSON {W} -> {B}: where the tracker is "
                    "(points, poses and a distance pivot are written in {W})")
+    p.add_argument("--sessions", type=int, default=1, metavar="N",
+                   help="measure the rows in N sessions (consecutive blocks), the instrument "
+                   "moved between them: a session column, the moves in sessions.json")
+    p.add_argument("--station-move", type=float, nargs=2, default=[2.0, 37.0],
+                   metavar=("DEG", "MM"),
+                   help="each move between sessions: a rotation of DEG degrees and a shift "
+                   "of MM millimetres, random directions (default 2 37)")  # fmt: skip
     p.add_argument("--units", default="m", choices=list(UNITS), help="lengths in the files")
     _overwrite_argument(p)
     p.set_defaults(run=cmd_simulate)

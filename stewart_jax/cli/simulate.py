@@ -2,11 +2,13 @@
 tracker points or distances) written as the files a real campaign would give."""
 
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..campaign.frames import to_base
+from ..campaign.frames import compose, map_sessions, session_index, session_report, to_base
 from ..campaign.io.csv_files import (
     save_distance_measurements,
     save_measurements,
@@ -15,6 +17,7 @@ from ..campaign.io.csv_files import (
 from ..campaign.io.json_files import load_distance_setup, load_geometry, load_targets, save_geometry
 from ..campaign.io.parsing import InputError
 from ..campaign.io.plans import load_plan
+from ..campaign.io.writing import atomic_write_text
 from ..campaign.measurement import Measurements, measured_distances, noise_half_widths
 from ..campaign.simulation import (
     DEFAULT_WORKSPACE,
@@ -24,11 +27,14 @@ from ..campaign.simulation import (
 )
 from ..campaign.tracker import apply_transform, invert_transform, target_points
 from ..model.geometry import perturb_geometry, zhuang_roth_1993
+from ..model.rotations import so3_exp
 from .common import _campaign_ranges, _given_transform, _output_dir
 
 
 def cmd_simulate(args) -> int:
     files = ["nominal.json", "truth.json", "measurements.csv"]
+    if args.sessions != 1:
+        files.append("sessions.json")
     inputs = [p for p in (args.nominal, args.plan, args.targets, args.world_to_base,
                           args.truth, args.distance_setup) if p]  # fmt: skip
     out = _output_dir(args.output_dir, files, inputs, args.overwrite)
@@ -61,6 +67,12 @@ def cmd_simulate(args) -> int:
         measurements, note = _free_campaign(args, key_meas, truth)
     else:
         measurements, note = _random_campaign(args, key_meas, truth)
+    labels, moves = _sessions(args, key_meas, len(measurements.commands))
+    if moves is not None:  # each session's rows as its moved station measures them
+        measurements = map_sessions(measurements, _index(labels),
+                                    [invert_transform(m) for m in moves])  # fmt: skip
+        note += (f", in {args.sessions} sessions (the instrument moved "
+                 f"{args.station_move[0]:g} deg and {args.station_move[1]:g} mm between them)")
     points = distances = None
     if args.targets and args.distance_setup:
         raise InputError("--targets and --distance-setup: give one instrument, not both")
@@ -78,18 +90,58 @@ def cmd_simulate(args) -> int:
     out.mkdir(exist_ok=True)
     save_geometry(nominal, out / "nominal.json")
     save_geometry(truth, out / "truth.json")
+    if moves is not None:
+        given = _given_transform(args) if args.world_to_base else None
+        truth_frames = session_report(tuple(dict.fromkeys(labels)), _index(labels), moves,
+                                      world_to_base=given)  # fmt: skip
+        atomic_write_text(out / "sessions.json", json.dumps(
+            {"sessions": truth_frames, "units": "m", "note": "each session's instrument "
+             "frame to {B} (matrix), and its move into the first session's frame"},
+            indent=2) + "\n")  # fmt: skip
     if distances is not None:
         save_distance_measurements(measurements.fixed_leg, measurements.commands, distances,
                                    out / "measurements.csv", args.units)  # fmt: skip
     elif points is None:
-        save_measurements(measurements, out / "measurements.csv")
+        save_measurements(measurements, out / "measurements.csv", sessions=labels)
     else:
         save_point_measurements(measurements.fixed_leg, measurements.commands, points,
-                                out / "measurements.csv", args.units)  # fmt: skip
+                                out / "measurements.csv", args.units, sessions=labels)  # fmt: skip
     print(f"simulated {note} in {out}/: {', '.join(files)}")
     if args.nominal and not args.plan:
         print(ranges)
     return 0
+
+
+def _index(labels):
+    return session_index(labels)[0]
+
+
+def _sessions(args, key, rows: int):
+    """`(labels (rows,) or None, moves or None)`: `--sessions N` deals the rows to N
+    sessions in consecutive blocks (labels s1, s2, ...); each later session's station is
+    moved by `--station-move` (a rotation of DEG about a random axis, a shift of MM in a
+    random direction) from the one before, `moves[s]` its frame's transform into the
+    first's."""
+    if args.sessions == 1:
+        return None, None
+    if args.sessions < 1 or args.sessions > rows:
+        raise InputError(f"--sessions: expected 1 to {rows} (the rows), got {args.sessions}")
+    if args.distance_setup:
+        raise InputError("--sessions: distances have no frame (sessions are for poses and "
+                         "target points)")  # fmt: skip
+    deg, mm = args.station_move
+    if not (np.isfinite(deg) and np.isfinite(mm) and deg >= 0 and mm >= 0):
+        raise InputError(f"--station-move: expected DEG MM >= 0, got {deg} {mm}")
+    block = np.arange(rows) * args.sessions // rows
+    labels = np.array([f"s{b + 1}" for b in block], dtype=object)
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel()[-1] + 4049)
+    moves = [(np.eye(3), np.zeros(3))]
+    for _ in range(1, args.sessions):
+        axis, shift = rng.normal(size=3), rng.normal(size=3)
+        step = (np.asarray(so3_exp(jnp.asarray(np.radians(deg) * axis / np.linalg.norm(axis)))),
+                mm * 1e-3 * shift / np.linalg.norm(shift))  # fmt: skip
+        moves.append(compose(step, moves[-1]))
+    return labels, moves
 
 
 def _tracker_points(args, key, measurements):

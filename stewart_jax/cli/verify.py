@@ -1,5 +1,6 @@
 """`stewart-jax verify`: a calibration checked on held-back measurements."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -7,7 +8,8 @@ import numpy as np
 
 from ..calibration.consistency import held_back_check, noise_given, with_noise
 from ..calibration.tolerance import measured_fit
-from ..calibration.verification import Verification, verify
+from ..calibration.verification import Verification, frame_change, verify
+from ..campaign.frames import measurements_in_base, session_transform
 from ..campaign.io.csv_files import measurement_kind, read_partial
 from ..campaign.io.json_files import load_distance_setup, load_geometry, load_instrument
 from ..campaign.io.parsing import InputError
@@ -41,7 +43,12 @@ def cmd_verify(args) -> int:
     instrument = load_instrument(args.geometry, args.units)
     kind = measurement_kind(args.measurements)
     noise = _given_noise(args, kind)  # checked before any work
-    transform, frame_text = _verification_frame(args, instrument, kind)
+    stored_sessions = instrument.get("sessions") or {}
+    transform, frame_text = _session_frame(args, stored_sessions, kind) or _verification_frame(
+        args, instrument, kind)  # fmt: skip
+    if args.estimate_frame and kind != "poses":
+        raise InputError(f"--estimate-frame: {args.measurements} holds {KIND_TEXT[kind]}; the "
+                         "frame change is fitted to full poses")  # fmt: skip
     print(frame_text)
     if kind == "distances" or (kind == "points" and "targets" in instrument):
         m, rows, kw = _partial_verification_data(args, instrument, kind, transform)
@@ -52,14 +59,32 @@ def cmd_verify(args) -> int:
                              "not distances (column d)")  # fmt: skip
         campaign = _read_data(args, method=None, transform=transform)
         m, rows, kw = campaign.measurements, campaign.rows, {}
+        if campaign.sessions is not None and args.session is None:
+            m, line = _rows_by_session(args, m, rows, campaign.sessions, stored_sessions)
+            frame_text += "; " + line
+            print(line)
         fixed = np.asarray(m.fixed_leg)
     clock.lap("read the measurements")
     ver = verify(geometry, m, nominal=nominal, **kw)
     clock.lap("verify" + (" (calibrated and nominal)" if nominal is not None else ""))
     _check_reached(args, ver.valid)
+    change = None
+    if kind == "poses" and ver.valid.sum() >= 2:
+        change = frame_change(geometry, m)
+    before = ver
+    if args.estimate_frame:
+        ver = dataclasses.replace(ver, error_m=change["position_m"],
+                                  rotation_rad=change["rotation_error_rad"])  # fmt: skip
     report = _verification_dict(ver, rows, fixed)
     report["frame"] = frame_text
+    if args.estimate_frame:
+        report["frame_change"] = _frame_change_dict(change)
+        b = before.stats()
+        report["before_frame_change"] = {"position_m": b["error_m"],
+                                         "rotation_rad": b["rotation_rad"]}  # fmt: skip
     check = _held_back_check(args.geometry, ver, noise)
+    if check is not None and change is not None and not args.estimate_frame:
+        check = _frame_hint(check, before, change)
     if check is not None:
         report["expected_error"] = check["expected"]
         report["consistency"] = {k: v for k, v in check.items() if k != "expected"}
@@ -71,7 +96,15 @@ def cmd_verify(args) -> int:
         fit = measured_fit(ver, args.tolerance)
         report["fit_for_purpose"] = fit
         print(f"  {fit['text']}")
-    _print_verification(ver, rows, "  ")
+    if args.estimate_frame:
+        print("  " + _frame_change_line(change))
+        print("  before the frame change:")
+        _print_verification(before, rows, "    ")
+        print("  after the frame change (each row under the change fitted on the other "
+              f"folds, {change['folds']} folds):")  # fmt: skip
+        _print_verification(ver, rows, "    ")
+    else:
+        _print_verification(ver, rows, "  ")
     if check is not None:
         _print_check(check)
     if nominal is not None:
@@ -87,9 +120,100 @@ def cmd_verify(args) -> int:
     clock.lap("write the results")
     if report_dir is not None:
         notes = [frame_text] + ([check["text"]] if check is not None else [])
+        if args.estimate_frame:
+            b = before.stats()
+            notes += [_frame_change_line(change),
+                      f"before the frame change: position error RMS {b['error_m']['rms']:.3g} "
+                      f"m, orientation error RMS {b['rotation_rad']['rms']:.3g} rad; the "
+                      "figures and errors are after it (cross-fitted)"]  # fmt: skip
         _write_report(args, ver, report_dir, clock.stages, rows=rows, notes=notes,
                       tolerance=args.tolerance)  # fmt: skip
     return 0
+
+
+def _session_frame(args, sessions: dict, kind: str):
+    """`(transform, line)` of `--session LABEL` (its stored transform to {B}), checked; None
+    without the flag."""
+    if args.session is None:
+        return None
+    if args.world_to_base or args.measurement_frame:
+        flag = "--world-to-base" if args.world_to_base else "--measurement-frame"
+        raise InputError(f"--session and {flag}: the session's stored transform says where "
+                         "the rows are; give one of them")  # fmt: skip
+    if kind == "distances":
+        raise InputError("--session: distances have no frame, so they have no session")
+    if not sessions:
+        raise InputError(f"--session {args.session}: {args.geometry} has no sessions (its "
+                         "calibration data had no session column)")  # fmt: skip
+    if args.session not in sessions:
+        raise InputError(f"--session {args.session}: not a session of {args.geometry} (its "
+                         f"sessions: {', '.join(sessions)})")  # fmt: skip
+    return session_transform(sessions, args.session), (
+        f"frame: {args.measurements} is in the frame of session {args.session!r}, mapped into "
+        f"{{B}} by its transform stored in {args.geometry}")  # fmt: skip
+
+
+def _rows_by_session(args, m, rows, labels, sessions: dict):
+    """Rows with a session column, each mapped into {B} by its session's stored transform
+    (every label must be one of the calibration's)."""
+    if not sessions:
+        raise InputError(f"{args.measurements}: column session: {args.geometry} has no "
+                         "sessions to map the rows with (give --session only for a session of "
+                         "the calibration; drop the column otherwise)")  # fmt: skip
+    for r, label in zip(rows, labels):
+        if label not in sessions:
+            raise InputError(f"{args.measurements}: row {r}, column session: {label!r} is not "
+                             f"a session of {args.geometry} ({', '.join(sessions)}); give "
+                             "--estimate-frame for rows of another session")  # fmt: skip
+    if args.world_to_base or args.measurement_frame:
+        raise InputError(f"{args.measurements}: column session and --world-to-base or "
+                         "--measurement-frame: the sessions' stored transforms say where the "
+                         "rows are; give one of them")  # fmt: skip
+    mapped = measurements_in_base(m, None, sessions, labels)
+    used = ", ".join(dict.fromkeys(str(v) for v in labels))
+    return mapped, f"each row mapped into {{B}} by its session's stored transform ({used})"
+
+
+def _frame_change_dict(change: dict) -> dict:
+    return {"rotation_rad": change["rotation_rad"],
+            "rotation_vector_rad": change["rotation_vector_rad"],
+            "translation_m": change["translation_m"],
+            "translation_norm_m": float(np.linalg.norm(change["translation_m"])),
+            "folds": change["folds"], "rows": change["rows"], "cross_fitted": change["folds"] > 1,
+            "meaning": "the rigid change that maps the rows' frame onto the geometry's {B}; "
+                       "each row is scored under the change fitted on the other folds"}
+
+
+def _frame_change_line(change: dict) -> str:
+    return (f"frame change fitted on the rows: {change['rotation_rad'] * 1e3:.3g} mrad, "
+            f"{np.linalg.norm(change['translation_m']) * 1e3:.3g} mm (translation "
+            f"{np.round(change['translation_m'], 6).tolist()} m)")  # fmt: skip
+
+
+HINT_FRACTION = 0.5  # a frame change that takes at least half the unmodelled error away
+
+
+def _frame_hint(check: dict, ver: Verification, change: dict) -> dict:
+    """The consistency line of an unmodelled error that a frame change of the rows would
+    mostly explain, with what it is and the flags that handle it."""
+    if check["consistent"]:
+        return check
+    q = check["quantities"]
+    ok = ver.valid
+    after = {"position": change["position_m"][ok], "rotation": change["rotation_error_rad"][ok]}
+    gone = []
+    for name, e in q.items():
+        want = e["expected_rms"]
+        rms = float(np.sqrt(np.nanmean(after[name] ** 2)))
+        left = np.sqrt(max(rms**2 - want**2, 0.0))
+        gone.append(e["unmodelled_rms"] <= 0 or left <= HINT_FRACTION * e["unmodelled_rms"])
+    if not all(gone):
+        return check
+    text = (check["text"] + "; a frame change of the rows explains most of it ("
+            + _frame_change_line(change).split(": ", 1)[1]
+            + "): the instrument may have moved since the calibration; --estimate-frame "
+            "scores the rows after it, --session LABEL maps a session of the calibration")
+    return {**check, "text": text, "frame_change_explains": True}
 
 
 def _held_back_check(geometry_path, ver: Verification, noise: dict | None) -> dict | None:

@@ -33,7 +33,7 @@ import math
 import jax
 import numpy as np
 
-from ...campaign.frames import frame_report
+from ...campaign.frames import compose, frame_report, frame_vector, map_sessions, session_report
 from ...campaign.measurement import (
     DistanceMeasurements,
     DistanceSetup,
@@ -41,6 +41,7 @@ from ...campaign.measurement import (
     PointMeasurements,
 )
 from ...model.geometry import Geometry, as_float64, joint_parameters, plate_rms_radius
+from ...model.rotations import so3_exp
 from ...numerics.batching import pad_rows, padded_size
 from ...numerics.lm import LOSSES
 from ..cross_validation import deal_folds
@@ -98,6 +99,9 @@ class OutputErrorCalibration:
             "converged_folds", "held_out_errors" (N, m)}`, or `{"folds", "skipped"}`), else
             None.
         sigma: the residual standard deviation the covariance uses (1 with a known noise).
+        sessions: with a session column, per label (file order) its rows, its frame change
+            into the first session's frame and the frame's transform to {B}
+            (`campaign.frames.session_report`), else None.
         model, data: the problem's layout and data (rows used), for `predict`.
 
     Conventions:
@@ -144,6 +148,7 @@ class OutputErrorCalibration:
     method: str = "output-error"
     cross_validation: dict | None = None
     frame: dict = dataclasses.field(default_factory=lambda: frame_report(None, None))
+    sessions: dict | None = None
 
     @property
     def std(self) -> np.ndarray:
@@ -262,6 +267,7 @@ def calibrate_output_error(
     reject_outliers: bool = False,
     start: Geometry | None = None,
     folds: int = 0,
+    sessions: tuple | None = None,
 ) -> OutputErrorCalibration:
     """Output-error calibration (see the module): `calibrate(..., method="output-error")`.
 
@@ -286,6 +292,11 @@ def calibrate_output_error(
             method's solution for full poses: an equation-error start).
         folds: k >= 2 adds a k-fold cross-validated error of held-out rows
             (`OutputErrorCalibration.cross_validation`, see `_cross_validate`); 0 skips it.
+        sessions: poses and points from several instrument sessions: `(index (N,), labels,
+            frames)`, each row's session (0 the first: the frame of the fit), the labels in
+            that order, and each session's first transform into the first's frame
+            (`campaign.frames.session_index`, `initial_session_frames`). The later sessions'
+            transforms are unknowns with the geometry (`OutputErrorCalibration.sessions`).
     """
     kind = _kind_of(measurements)
     if nominal is None:
@@ -296,8 +307,13 @@ def calibrate_output_error(
     targets = _check_inputs(kind, measurements, targets, setup, estimate)
     nominal = jax.tree.map(lambda a: np.asarray(a, np.float64), as_float64(nominal))
     commands = np.asarray(measurements.commands, np.float64)
+    n_rows = len(commands)
+    index, labels, frames = sessions if sessions else (np.zeros(n_rows, int), ("",), None)
+    if kind == "distances" and len(labels) > 1:
+        raise ValueError("distances have no frame: sessions are for poses and target points")
+    if kind == "poses" and frames is not None:  # into the first frame, to start FK there
+        measurements = map_sessions(measurements, index, frames)
     measured = _measured(kind, measurements)
-    n_rows = len(measured)
     ok = np.isfinite(measured).all(axis=1) & np.isfinite(commands).all(1)
     if kind == "poses":  # each row's FK continues from its measured pose
         start_r = np.asarray(measurements.rotation, np.float64)
@@ -309,7 +325,7 @@ def calibrate_output_error(
     rows = np.flatnonzero(ok)
     unusable = tuple(int(i) for i in np.flatnonzero(~ok))
     model = Model(kind, 8 if leg_scale else 7, len(targets) if kind == "points" else 0,
-                  bool(estimate))  # fmt: skip
+                  bool(estimate), tuple(labels[1:]))  # fmt: skip
     m = model.components  # measured numbers a row (the data of a pose are 12)
     gauge_lines = tuple(model.gauge(targets))
     g_dim = _gauge_count(model, targets)
@@ -330,8 +346,12 @@ def calibrate_output_error(
         targets=np.zeros((0, 3)) if targets is None else targets,
         pivot=np.zeros(3) if setup is None else np.asarray(setup.pivot, np.float64),
         tool=np.zeros(3) if setup is None else np.asarray(setup.tool, np.float64),
+        session=np.asarray(index, np.int64)[rows],
     )  # fmt: skip
-    x_ref = np.concatenate(_start(kind, targets, setup, nominal, estimate, leg_scale))
+    x_ref = np.concatenate(_start(kind, targets, setup, nominal, estimate, leg_scale)
+                           + [frame_vector(f) for f in (frames or [])[1:]])  # fmt: skip
+    if kind == "poses" and frames is not None:  # the rows are in the first frame already
+        x_ref[model.session_slice()] = 0.0
     x_first = x_ref.copy()
     if start is not None:
         geometry_block = np.asarray(joint_parameters(as_float64(start), leg_scale)).ravel()
@@ -390,7 +410,9 @@ def calibrate_output_error(
     sigma = 1.0 if known else float(np.sqrt(np.sum(res**2) / dof))
     cov = sigma**2 * (vt[keep].T / sv[keep] ** 2) @ vt[keep]
     ident = identifiability(jac, x, model, data)
-    predicted = _predicted_error(errors_jac[used], model, cov)
+    machine = errors_jac[used].copy()
+    machine[..., model.session_slice()] = 0.0  # the geometry's error, not the sessions'
+    predicted = _predicted_error(machine, model, cov)
     geometry, t_est, pivot, tool = jax.tree.map(np.asarray, unpack(x, model, data))
     full = np.full((n_rows, m), np.nan)
     full[rows] = errors
@@ -414,21 +436,37 @@ def calibrate_output_error(
         outlier_threshold=float(outlier_threshold), sigma=sigma,
         model=model, data=dataclasses.replace(data, mask=used.astype(float)),
         cross_validation=None if cv is None else _in_rows(cv, rows, n_rows),
+        sessions=_sessions(x, cov, model, index, labels, frames, kind),
     )  # fmt: skip
+
+
+def _sessions(x, cov, model, index, labels, frames, kind) -> dict | None:
+    """The session report (`campaign.frames.session_report`) of the fitted x: each later
+    session's fitted transform into the first's frame, composed with the transform its
+    poses were mapped by before the fit, and its standard deviations."""
+    if not model.sessions:
+        return None
+    v = np.asarray(x)[model.session_slice()].reshape(-1, 6)
+    sd = np.sqrt(np.maximum(np.diag(cov)[model.session_slice()], 0.0)).reshape(-1, 6)
+    fitted = [(np.eye(3), np.zeros(3))] + [(np.asarray(so3_exp(w[:3])), w[3:]) for w in v]
+    if kind == "poses":  # the poses were mapped by the first frames before the fit
+        fitted = [compose(f, g) for f, g in zip(fitted, frames)]
+    return session_report(labels, index, fitted, np.vstack([np.zeros(6), sd]))
 
 
 def _padded_rows(data: _Data, mask: np.ndarray, size: int) -> _Data:
     """`data` with the row mask `mask`, its rows padded to `size` (copies of the last row,
     mask 0: `numerics.batching.padded_size`, so that campaigns of nearby sizes share one
     compiled solve)."""
-    commands, rotation, translation, measured = pad_rows(
-        (data.commands, data.start_rotation, data.start_translation, data.measured), size
-    )
+    commands, rotation, translation, measured, session = pad_rows(
+        (data.commands, data.start_rotation, data.start_translation, data.measured,
+         data.session), size
+    )  # fmt: skip
     padded_mask = np.zeros(size)
     padded_mask[: len(mask)] = mask
     return dataclasses.replace(data, commands=commands, start_rotation=rotation,
                                start_translation=translation, measured=measured,
-                               mask=padded_mask)  # fmt: skip
+                               mask=padded_mask, session=session)  # fmt: skip
 
 
 def _padded_solve(x_start, x_ref, data, used, model, f, loss, max_iterations) -> tuple:
@@ -545,6 +583,7 @@ def predict(cal: OutputErrorCalibration, commands: np.ndarray) -> tuple[np.ndarr
         cal.data, commands=commands, start_rotation=np.asarray(fk.rotation),
         start_translation=np.asarray(fk.translation),
         measured=np.zeros((len(commands), m)), mask=np.ones(len(commands)),
+        session=np.zeros(len(commands), np.int64),
     )  # fmt: skip
     n = len(commands)
     padded = _padded_rows(data, data.mask, padded_size(n)) if n else data

@@ -13,6 +13,7 @@ from jax import Array
 from ...campaign.tracker import target_layout_problem
 from ...model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters
 from ...model.kinematics import ANY_MODE, forward_kinematics_once, implicit_forward_kinematics
+from ...model.rotations import so3_exp
 from ...numerics.cache import ONE_SHOT
 from ...numerics.lm import levenberg_marquardt, robust_weights
 from ...numerics.store import stored_jit
@@ -23,7 +24,8 @@ GAUGE_ROUNDS = 2  # gauge projections after the first solve, each followed by a 
 
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=[],
-                   meta_fields=["kind", "leg_columns", "targets", "estimate"])  # fmt: skip
+                   meta_fields=["kind", "leg_columns", "targets", "estimate",
+                                "sessions"])  # fmt: skip
 @dataclasses.dataclass(frozen=True)
 class Model:
     """The output-error problem's layout (static: no arrays).
@@ -33,12 +35,15 @@ class Model:
         leg_columns: 7 (`[b, p, Δl]` a leg) or 8 (with the reading scale `s`).
         targets: K, the targets a row (points), else 0.
         estimate: the targets (points) or the pivot and tool point (distances) are unknowns.
+        sessions: the labels of the later sessions (poses, points): each has a frame of its
+            own, 6 unknowns `[rotation vector, translation]` into the first session's frame.
     """
 
     kind: str
     leg_columns: int = 7
     targets: int = 0
     estimate: bool = False
+    sessions: tuple[str, ...] = ()
 
     @property
     def components(self) -> int:
@@ -52,7 +57,14 @@ class Model:
             out.append(("targets", 3 * self.targets))
         if self.estimate and self.kind == "distances":
             out.append(("pivot_tool", 6))
+        if self.sessions:
+            out.append(("sessions", 6 * len(self.sessions)))
         return tuple(out)
+
+    def session_slice(self) -> slice:
+        """The session frames' unknowns in x (empty without later sessions)."""
+        n = self.parameters
+        return slice(n - 6 * len(self.sessions), n)
 
     @property
     def parameters(self) -> int:
@@ -64,6 +76,9 @@ class Model:
         for block, _ in self.blocks[1:]:
             if block == "targets":
                 names += [f"target {k + 1} {a}" for k in range(self.targets) for a in "xyz"]
+            elif block == "sessions":
+                names += [f"session {label} {q}" for label in self.sessions
+                          for q in ("rot_x", "rot_y", "rot_z", "x", "y", "z")]  # fmt: skip
             else:
                 names += [f"pivot {a}" for a in "xyz"] + [f"tool {a}" for a in "xyz"]
         return tuple(names)
@@ -109,6 +124,7 @@ class _Data:
     targets: Array  # (K, 3) known (or first-guess) targets in {P}
     pivot: Array  # (3,) in {B}
     tool: Array  # (3,) in {P}
+    session: Array  # (N,) int: each row's session, 0 the first (the calibration's frame)
 
 
 def unpack(x: Array, model: Model, data: _Data):
@@ -120,10 +136,33 @@ def unpack(x: Array, model: Model, data: _Data):
     for block, size in model.blocks[1:]:
         if block == "targets":
             targets = x[i : i + size].reshape(-1, 3)
-        else:
+        elif block == "pivot_tool":
             pivot, tool = x[i : i + 3], x[i + 3 : i + 6]
         i += size
     return geometry, targets, pivot, tool
+
+
+def session_frames(x: Array, model: Model) -> tuple[Array, Array]:
+    """`(rotations (S, 3, 3), translations (S, 3))` of every session into the first's (the
+    first the identity)."""
+    v = x[model.session_slice()].reshape(-1, 6)
+    rotations = jnp.concatenate([jnp.eye(3)[None], jax.vmap(so3_exp)(v[:, :3])])
+    return rotations, jnp.concatenate([jnp.zeros((1, 3)), v[:, 3:]])
+
+
+def _measured_in_first_frame(x: Array, model: Model, data: _Data) -> Array:
+    """`data.measured` with each row mapped by its session's frame (unchanged without)."""
+    if not model.sessions:
+        return data.measured
+    rotations, translations = session_frames(x, model)
+    r, t = rotations[data.session], translations[data.session]  # (N, 3, 3), (N, 3)
+    n = data.measured.shape[0]
+    if model.kind == "poses":
+        rot = r @ data.measured[:, 3:].reshape(n, 3, 3)
+        trans = jnp.einsum("nij,nj->ni", r, data.measured[:, :3]) + t
+        return jnp.concatenate([trans, rot.reshape(n, 9)], 1)
+    points = data.measured.reshape(n, -1, 3)
+    return (jnp.einsum("nij,nkj->nki", r, points) + t[:, None]).reshape(n, -1)
 
 
 def predicted_poses(geometry: Geometry, data: _Data) -> tuple[Array, Array]:
@@ -140,6 +179,7 @@ def _errors(x: Array, args) -> Array:
     geometry, targets, pivot, tool = unpack(x, model, data)
     r, t = predicted_poses(geometry, data)
     n = r.shape[0]
+    data = dataclasses.replace(data, measured=_measured_in_first_frame(x, model, data))
     if model.kind == "points":
         points = jnp.einsum("nij,kj->nki", r, targets) + t[:, None, :]
         return points.reshape(n, -1) - data.measured

@@ -41,6 +41,33 @@ PLAN_COLUMNS = MEASUREMENT_COLUMNS[:7]
 FIXED_READING_TOLERANCE_M = 1e-9
 
 
+SESSION_COLUMN = "session"
+
+
+def _split_sessions(path, numbered, allowed: bool = True):
+    """`(numbered rows without the session column, labels (n,) or None)`: the optional
+    `session` column holds any label (text, stripped; never empty)."""
+    header_row, header = numbered[0]
+    if SESSION_COLUMN not in header:
+        return numbered, None
+    if not allowed:
+        raise InputError(f"{path}: row {header_row}: column session: distances have no frame, "
+                         "so they have no sessions (the column is for poses and points)")
+    if header.count(SESSION_COLUMN) > 1:
+        raise InputError(f"{path}: row {header_row}: duplicate column 'session'")
+    c = header.index(SESSION_COLUMN)
+    labels, rows = [], [(header_row, header[:c] + header[c + 1:])]
+    for row, fields in numbered[1:]:
+        if len(fields) != len(header):
+            raise InputError(f"{path}: row {row}: {len(fields)} fields, expected {len(header)}")
+        if not fields[c]:
+            raise InputError(f"{path}: row {row}, column session: empty (every row needs its "
+                             "session's label)")  # fmt: skip
+        labels.append(fields[c])
+        rows.append((row, fields[:c] + fields[c + 1:]))
+    return rows, np.array(labels, dtype=object)
+
+
 def _check_groups(path, row_numbers, fixed, commands):
     """Within each fixed-leg group the fixed leg's reading must be one value."""
     for leg in range(1, 7):
@@ -62,12 +89,14 @@ class Campaign:
     """A measurements file as read: the measurements (metres, poses in the frame the file's
     poses or points are in, or in {B} after a world-to-base transform), their spreadsheet
     row numbers, and for a target-point file each row's pose-fit RMS residual (m) and the
-    rows rejected for a residual above the threshold."""
+    rows rejected for a residual above the threshold; with a `session` column, each row's
+    session label (else None)."""
 
     measurements: Measurements
     rows: np.ndarray
     fit_rms_m: np.ndarray | None = None
     rejected_rows: tuple[int, ...] = ()
+    sessions: np.ndarray | None = None
 
 
 def read_campaign(
@@ -88,7 +117,8 @@ def read_campaign(
       RMS residual exceeds `max_fit_residual_m` is rejected (listed in `rejected_rows`).
 
     Lengths in the file are in `units` ("m" or "mm"); `fixed_leg` is 1-6 for a fixed-leg
-    group, 0 for a free configuration. Checks every value, every quaternion's norm (within
+    group, 0 for a free configuration; an optional `session` column labels each row's
+    instrument session (`Campaign.sessions`). Checks every value, every quaternion's norm (within
     1e-6 of 1; then normalised), every leg group (the fixed reading constant) and that the
     orientations change (a file with one orientation in every row is refused). Any number
     of rows is read; `method`, the identification the rows are for, adds its minimum, so
@@ -98,7 +128,7 @@ def read_campaign(
         raise ValueError(f"method: expected None, 'per-leg' or 'joint', got {method!r}")
     path = Path(path)
     scale = _units_scale("--units", units)
-    numbered = _csv_rows(path)  # the file is read once
+    numbered, sessions = _split_sessions(path, _csv_rows(path))  # the file is read once
     header = numbered[0][1]
     if targets is None:
         if "t1_x" in header:
@@ -126,6 +156,7 @@ def read_campaign(
             rejected = tuple(int(r) for r in row_numbers[bad])
             keep = ~bad
             row_numbers, fixed, commands = row_numbers[keep], fixed[keep], commands[keep]
+            sessions = None if sessions is None else sessions[keep]
             rotation, translation, fit_rms = rotation[keep], translation[keep], fit_rms[keep]
             if not len(row_numbers):
                 raise InputError(
@@ -149,7 +180,7 @@ def read_campaign(
                 )
     m = Measurements(fixed_leg=fixed, commands=commands, rotation=rotation,
                      translation=translation)  # fmt: skip
-    return Campaign(m, row_numbers, fit_rms, rejected)
+    return Campaign(m, row_numbers, fit_rms, rejected, sessions)
 
 
 def _check_orientations(path, rotation, first_quaternion):
@@ -191,9 +222,11 @@ def target_columns(count: int) -> tuple[str, ...]:
     return tuple(f"t{k}_{c}" for k in range(1, count + 1) for c in "xyz")
 
 
-def save_measurements(measurements: Measurements, path: str | os.PathLike) -> None:
+def save_measurements(measurements: Measurements, path: str | os.PathLike,
+                      sessions=None) -> None:  # fmt: skip
     """Write measurements as CSV (the `load_measurements` format), atomically, with 17
-    significant digits so a round trip is exact to the last bit.
+    significant digits so a round trip is exact to the last bit; `sessions` `(N,)` labels
+    add the `session` column.
 
     Conventions:
         - Frame: Pose of {P} in {B} (as measured).
@@ -211,7 +244,16 @@ def save_measurements(measurements: Measurements, path: str | os.PathLike) -> No
     for i in range(fixed.shape[0]):
         nums = np.concatenate([cmds[i], trans[i], quats[i]])
         lines.append(f"{int(fixed[i])}," + ",".join(f"{v:.17g}" for v in nums))
-    atomic_write_text(path, "\n".join(lines) + "\n")
+    atomic_write_text(path, _with_sessions(lines, sessions))
+
+
+def _with_sessions(lines: list[str], sessions) -> str:
+    """CSV text of `lines` (header first), with a last `session` column when labels are
+    given."""
+    if sessions is not None:
+        lines = [lines[0] + "," + SESSION_COLUMN] + [
+            f"{line},{label}" for line, label in zip(lines[1:], sessions)]  # fmt: skip
+    return "\n".join(lines) + "\n"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -222,6 +264,7 @@ class PartialCampaign:
 
     measurements: PointMeasurements | DistanceMeasurements
     rows: np.ndarray
+    sessions: np.ndarray | None = None
 
 
 DISTANCE_COLUMNS = PLAN_COLUMNS + ("d",)
@@ -251,7 +294,7 @@ def read_partial(
     value checked, every leg group's fixed reading constant."""
     path = Path(path)
     scale = _units_scale("--units", units)
-    numbered = _csv_rows(path)
+    numbered, sessions = _split_sessions(path, _csv_rows(path), allowed=targets is not None)
     columns = DISTANCE_COLUMNS if targets is None else PLAN_COLUMNS + target_columns(targets)
     row_numbers, values = _read_table(path, columns, numbered)
     fixed = values[:, 0].astype(np.int64)
@@ -268,7 +311,7 @@ def read_partial(
     if world_to_base is not None:
         r, t = world_to_base
         points = points @ r.T + t
-    return PartialCampaign(PointMeasurements(fixed, commands, points), row_numbers)
+    return PartialCampaign(PointMeasurements(fixed, commands, points), row_numbers, sessions)
 
 
 def save_distance_measurements(
@@ -288,10 +331,11 @@ def save_distance_measurements(
 
 
 def save_point_measurements(
-    fixed_leg, commands, points, path: str | os.PathLike, units: str = "m"
+    fixed_leg, commands, points, path: str | os.PathLike, units: str = "m", sessions=None
 ) -> None:
-    """Write a target-point measurements CSV (`fixed_leg,l1..l6,t1_x..tK_z`), lengths in
-    `units`, atomically; refuses NaN or infinite values."""
+    """Write a target-point measurements CSV (`fixed_leg,l1..l6,t1_x..tK_z`, and `session`
+    with `sessions` labels), lengths in `units`, atomically; refuses NaN or infinite
+    values."""
     scale = _units_scale("units", units)
     commands = np.asarray(commands, np.float64) / scale
     points = np.asarray(points, np.float64) / scale
@@ -302,4 +346,4 @@ def save_point_measurements(
     for leg, c, w in zip(np.asarray(fixed_leg), commands, points):
         nums = np.concatenate([c, w.ravel()])
         lines.append(f"{int(leg)}," + ",".join(f"{v:.17g}" for v in nums))
-    atomic_write_text(path, "\n".join(lines) + "\n")
+    atomic_write_text(path, _with_sessions(lines, sessions))

@@ -22,7 +22,7 @@ from .writing import atomic_write_text
 
 GEOMETRY_KEYS = ("base", "plate", "offsets", "scale", "units", "diagnostics",
                  # written by the output-error method, not part of the geometry:
-                 "targets", "pivot", "tool", "world_to_base")
+                 "targets", "pivot", "tool", "world_to_base", "sessions")
 MAX_ABS_SCALE = 0.5  # a reading scale error beyond +-50 % is a wrong file, not a drive
 
 
@@ -57,8 +57,9 @@ def load_geometry(path: str | os.PathLike, units: str = "m") -> Geometry:
 
 def load_instrument(path: str | os.PathLike, units: str = "m") -> dict:
     """The output-error method's additions to a geometry JSON, in metres: `{"targets": (K,
-    3) in {P}, "pivot": (3,) in {B}, "tool": (3,) in {P}, "world_to_base": (R, t)}`, each
-    present only when the file has it."""
+    3) in {P}, "pivot": (3,) in {B}, "tool": (3,) in {P}, "world_to_base": (R, t),
+    "sessions": {label: {"matrix": 4x4}}}` (each session's frame to {B}), each present only
+    when the file has it."""
     path = Path(path)
     doc, scale = _load_json_object(path, GEOMETRY_KEYS, ("base", "plate"), units)
     out = {}
@@ -73,6 +74,18 @@ def load_instrument(path: str | os.PathLike, units: str = "m") -> dict:
             isinstance(w, dict)) else scale  # fmt: skip
         body = {k: v for k, v in w.items() if k != "units"} if isinstance(w, dict) else w
         out["world_to_base"] = _transform_from(path, "world_to_base.", body, inner)
+    if "sessions" in doc:  # each session's instrument frame to {B}
+        if not isinstance(doc["sessions"], dict) or not doc["sessions"]:
+            raise InputError(f'{path}: "sessions": expected an object of session labels')
+        out["sessions"] = {}
+        for label, w in doc["sessions"].items():
+            if not isinstance(w, dict):
+                raise InputError(f'{path}: "sessions.{label}": expected an object with a '
+                                 '"matrix"')  # fmt: skip
+            inner = _units_scale(f'{path}: "sessions.{label}.units"', w.get("units", "m"))
+            body = {k: v for k, v in w.items() if k != "units"}
+            r, t = _transform_from(path, f"sessions.{label}.", body, inner)
+            out["sessions"][str(label)] = {"matrix": np.vstack([np.c_[r, t], [0, 0, 0, 1]])}
     return out
 
 
