@@ -986,6 +986,10 @@ ELSEWHERE = {
     ("study", "--processes"): "tests/studies/test_study_cli.py::"
     "test_study_is_the_same_in_processes_devices_and_after_an_interruption",
     ("", "--version"): "tests/test_docs.py::test_version_from_one_place",
+    # sessions: the column, the stored frames and verify's two flags, end to end
+    **{(verb, flag): "tests/campaign/test_sessions.py::test_sessions_through_the_cli"
+       for verb, flag in (("simulate", "--sessions"), ("simulate", "--station-move"),
+                          ("verify", "--session"), ("verify", "--estimate-frame"))},
     # the instrument's noise given to verify: checked on points and distances with a bent leg
     ("verify", "--instrument-noise"): "tests/calibration/test_verify_consistency.py::"
     "test_points_and_distances_tell_the_instrument_from_the_machine",

@@ -401,7 +401,8 @@ def calibrate_output_error(
         raise ValueError(
             f"the output-error solve failed after {int(iterations)} iterations: the forward "
             "kinematics has no solution at the estimate for some rows (check the units, the "
-            "frames and the targets' first guesses)"
+            "frames, a session column if the instrument moved between sessions, and the "
+            "targets' first guesses)"
         )
     _, sv, vt = np.linalg.svd(jac, full_matrices=False)
     keep = sv > RANK_RTOL * sv[0]  # the observable directions, as the solver's steps see them
