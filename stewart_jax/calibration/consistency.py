@@ -23,6 +23,7 @@ calibration's (another region of the workspace); with the instrument's noise giv
 import jax
 import numpy as np
 
+from ..campaign.frames import rotation_vector
 from ..model.geometry import Geometry, as_float64
 
 CONFIDENCE_Z = 2.326  # one-sided 99 % of the standard normal
@@ -30,17 +31,6 @@ CONFIDENCE_Z = 2.326  # one-sided 99 % of the standard normal
 
 FK_TOLERANCE_M = 1e-12  # a row's leg residuals after the Newton steps (else not valid)
 FK_STEPS = 12
-
-
-def _rotation_vector(r: np.ndarray) -> np.ndarray:
-    """Rotation vector `(..., 3)` of rotation matrices (exact for any angle below pi: the
-    axis times the angle from atan2)."""
-    v = 0.5 * np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
-                        r[..., 1, 0] - r[..., 0, 1]], axis=-1)  # fmt: skip
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    c = 0.5 * (np.trace(r, axis1=-2, axis2=-1)[..., None] - 1.0)
-    angle = np.arctan2(s, c)
-    return np.where(s > 0, v * angle / np.where(s > 0, s, 1.0), v)
 
 
 def _exp(w: np.ndarray) -> np.ndarray:
@@ -101,7 +91,7 @@ def pose_residual_vectors(geometry: Geometry, commands, rotation, translation):
                           axis=-1)  # fmt: skip
     valid = np.all(np.abs(norm - lengths) <= FK_TOLERANCE_M, axis=-1)
     position = t - t_meas
-    rot = _rotation_vector(np.einsum("nij,nkj->nik", r, r_meas))
+    rot = rotation_vector(np.einsum("nij,nkj->nik", r, r_meas))
     return (np.where(valid[:, None], position, np.nan),
             np.where(valid[:, None], rot, np.nan), valid)  # fmt: skip
 

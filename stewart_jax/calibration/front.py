@@ -76,7 +76,7 @@ def calibrate(
     estimate_targets: bool = False,
     world_to_base: tuple[np.ndarray, np.ndarray] | None = None,
     world_frame: bool = False,
-    sessions=None,
+    sessions: np.ndarray | list[str] | None = None,
 ) -> Calibration | OutputErrorCalibration:
     """Identify the platform's parameters from measured configurations (problem 3).
 
@@ -249,7 +249,7 @@ def _calibrate_sessions(nominal, session, measurements, **settings):
         if converged and np.isfinite(v).all():
             frames = [frames[0]] + [(np.asarray(so3_exp(w[:3])), w[3:]) for w in v]
             start = from_joint_parameters(legs)
-            std = _frame_std(jac, res, len(frames))
+            std = _frame_std(jac, res, labels)
     if settings["method"] == "output-error":
         cal = calibrate_output_error(
             nominal, measurements, targets=targets, setup=settings["distance_setup"],
@@ -265,14 +265,23 @@ def _calibrate_sessions(nominal, session, measurements, **settings):
     return dataclasses.replace(cal, sessions=session_report(labels, index, frames, std))
 
 
-def _frame_std(jac, res, count) -> np.ndarray:
+def _frame_std(jac, res, labels) -> np.ndarray:
     """`(S, 6)` standard deviations of the sessions' frames (the first's 0) from the coupled
-    LM's Jacobian and residuals (pseudo-inverse on the observable directions)."""
+    LM's Jacobian and residuals (pseudo-inverse on the observable directions); a session
+    whose frame has an unobservable direction is refused, with its label."""
     _, sv, vt = np.linalg.svd(jac, full_matrices=False)
     keep = sv > 1e-8 * sv[0]
+    frames = slice(jac.shape[1] - 6 * (len(labels) - 1), jac.shape[1])
+    for v in vt[~keep]:
+        part = v[frames].reshape(-1, 6)
+        worst = int(np.argmax(np.linalg.norm(part, axis=1)))
+        if np.linalg.norm(part[worst]) > 0.3:
+            raise ValueError(f"sessions: the rows of session {labels[worst + 1]!r} do not fix "
+                             "its frame (too few rows, or rows that do not move the plate "
+                             "enough)")  # fmt: skip
     dof = max(len(res) - int(keep.sum()), 1)
     cov = float(np.sum(res**2) / dof) * (vt[keep].T / sv[keep] ** 2) @ vt[keep]
-    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))[jac.shape[1] - 6 * (count - 1):]
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))[frames]
     return np.vstack([np.zeros(6), sd.reshape(-1, 6)])
 
 

@@ -172,15 +172,16 @@ def session_index(labels) -> tuple[np.ndarray, tuple[str, ...]]:
 
 
 def rotation_vector(r: np.ndarray) -> np.ndarray:
-    """The rotation vector `(3,)` (axis times angle, rad) of a rotation matrix: the angle
-    from both its sine (the skew part) and cosine (the trace), so exact near 0; any angle
-    below pi."""
+    """Rotation vectors `(..., 3)` (axis times angle, rad) of rotation matrices `(..., 3,
+    3)`: the angle from both its sine (the skew part) and cosine (the trace), so exact near
+    0; any angle below pi."""
     r = np.asarray(r, np.float64)
-    v = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    sine = np.linalg.norm(v) / 2.0
-    if sine == 0.0:
-        return np.zeros(3)
-    return v / (2.0 * sine) * np.arctan2(sine, (np.trace(r) - 1.0) / 2.0)
+    v = 0.5 * np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
+                        r[..., 1, 0] - r[..., 0, 1]], axis=-1)  # fmt: skip
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    c = 0.5 * (np.trace(r, axis1=-2, axis2=-1)[..., None] - 1.0)
+    angle = np.arctan2(s, c)
+    return np.where(s > 0, v * angle / np.where(s > 0, s, 1.0), v)
 
 
 def frame_vector(transform: Transform) -> np.ndarray:
