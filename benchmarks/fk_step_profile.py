@@ -79,7 +79,8 @@ def main():
         return tuple(cholesky_solve_unrolled(a, list(x[21:27])))
 
     def step(*x):
-        q, t, *_ = K._newton_step(base, plate, list(x[7:13]), x[0:4], x[4:7], 0, False, 1e-13)
+        r, jac = K._scalar_residual_jacobian(base, plate, list(x[7:13]), x[0:4], x[4:7])
+        q, t, _ = K._newton_update(x[0:4], x[4:7], r, jac, False, False)
         return q + t
 
     rows = [

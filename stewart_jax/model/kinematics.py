@@ -265,23 +265,15 @@ def _scalar_residual_jacobian(base, plate, actual, q, t):
     return residual, rows
 
 
-def _newton_step(base, plate, actual, q, t, it, bad, tolerance_m):
-    """One iteration of `_newton_scalar_form` on scalars: `(q, t, it, bad, done)` after it.
-    `done`: the residual at the incoming pose met the tolerance (or the solve had a
-    non-finite step): no step is taken and `it` does not count."""
-    r, jac = _scalar_residual_jacobian(base, plate, actual, q, t)
-    res = jnp.max(jnp.abs(jnp.stack(r)))
-    # done: converged (or a non-finite step); a done solve takes no step. No "hopeless"
-    # exit: unreachable leg sets run all max_iterations (measured: stopping when the
-    # residual stops halving after 8-12 steps also stopped 0.04-0.2 % of the reachable
-    # sets, whose Newton residual rises before it converges; measured too: the iterates of
-    # the sets that never converge approach a 2-cycle but reach none exactly in 20 steps)
-    done = bad | (res <= tolerance_m)
+def _newton_update(q, t, r, jac, bad, done):
+    """The Newton step from the residual `r` and Jacobian rows `jac` at `(q, t)` (scalars):
+    `(q, t, bad)` after it. A done (converged) or bad solve takes no step; a non-finite
+    step makes it bad (and it takes none)."""
     a = {(i, j): sum(row[i] * row[j] for row in jac) for i in range(6) for j in range(i + 1)}
     g = [-sum(row[i] * ri for row, ri in zip(jac, r)) for i in range(6)]
     step = jnp.stack(cholesky_solve_unrolled(a, g))
     step = step * _capped(step)
-    bad = bad | ~jnp.all(jnp.isfinite(step))
+    bad = bad | (~done & ~jnp.all(jnp.isfinite(step)))
     step = jnp.where(bad | done, 0.0, step)
     theta2 = step[0] ** 2 + step[1] ** 2 + step[2] ** 2
     small = theta2 < 1e-12
@@ -299,8 +291,26 @@ def _newton_step(base, plate, actual, q, t, it, bad, tolerance_m):
     inv = 1.0 / jnp.sqrt(sum(qk * qk for qk in q))
     q = tuple(qk * inv for qk in q)
     t = tuple(t[k] + step[3 + k] for k in range(3))
-    # iterations: the steps taken before the residual first met the tolerance
-    return q, t, it + jnp.where(done, 0, 1), bad, done
+    return q, t, bad
+
+
+def _evaluated(base, plate, actual, q, t, tolerance_m):
+    """`(r, jac, res, done)` at `(q, t)`: the residuals and Jacobian rows (scalars), the
+    largest residual, and whether it meets the tolerance."""
+    r, jac = _scalar_residual_jacobian(base, plate, actual, q, t)
+    res = jnp.max(jnp.abs(jnp.stack(r)))
+    return r, jac, res, res <= tolerance_m
+
+
+def _newton_step(base, plate, actual, q, t, r, jac, it, bad, tolerance_m):
+    """One iteration of `_newton_scalar_form` on scalars, from the residual and Jacobian
+    at the incoming pose (carried from the iteration before, so that each pose is
+    evaluated once): the step, then the evaluation at the new pose. Returns `(q, t, r, jac,
+    res, it, bad, done)`. A bad step (non-finite) stops the solve where it was."""
+    q1, t1, bad1 = _newton_update(q, t, r, jac, bad, jnp.asarray(False))
+    r1, jac1, res1, done1 = _evaluated(base, plate, actual, q1, t1, tolerance_m)
+    # iterations: the steps taken (a bad one included) before the residual met the tolerance
+    return q1, t1, r1, jac1, res1, it + 1, bad1, done1
 
 
 def _scalars(geometry):
@@ -317,34 +327,35 @@ def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iteration
     mode, so squaring it costs nothing in float64), and the rotation is carried as a unit
     quaternion updated by the exact exponential of the step. Every operation is scalar, so
     `vmap` turns the solve into long elementwise loops that XLA vectorises (about 10x the
-    matrix form on a CPU). Under `vmap` the loop ends when every solve of the batch is done;
-    `_newton_pool` ends each solve's own.
+    matrix form on a CPU). The residual and Jacobian of a pose are computed once, carried
+    into the step that uses them: a solve of k steps evaluates k + 1 poses and takes k
+    steps. Under `vmap` the loop ends when every solve of the batch is done; `_newton_pool`
+    ends each solve's own.
     """
     base, plate = _scalars(geometry)
     actual = [actual[i] for i in range(6)]
     q0 = matrix_to_quaternion(rotation0)
+    q0 = tuple(q0[k] for k in range(4))
+    t0 = tuple(translation0[k] for k in range(3))
+    r0, jac0, res0, done0 = _evaluated(base, plate, actual, q0, t0, tolerance_m)
 
     def cond(state):
-        return (state[2] < max_iterations) & ~state[4]
+        *_, it, bad, done = state
+        return (it < max_iterations) & ~done & ~bad
 
     def body(state):
-        return _newton_step(base, plate, actual, *state[:4], tolerance_m)
+        q, t, r, jac, _, it, bad, _ = state
+        out = _newton_step(base, plate, actual, q, t, r, jac, it, bad, tolerance_m)
+        q1, t1, r1, jac1, res1, it1, bad1, done1 = out
+        # a bad step stays where it was (the pose, its residual and Jacobian)
+        kept = jax.tree.map(lambda a, b: jnp.where(bad1, b, a), (q1, t1, r1, jac1, res1),
+                            (q, t, r, jac, state[4]))  # fmt: skip
+        return (*kept, it1, bad1, done1)
 
-    init = (
-        tuple(q0[k] for k in range(4)),
-        tuple(translation0[k] for k in range(3)),
-        jnp.asarray(0),
-        jnp.asarray(False),
-        jnp.asarray(False),
-    )
-    q, t, it, bad, _ = jax.lax.while_loop(cond, body, init)
-    return _finish(base, plate, actual, q, t, it, bad)
-
-
-def _finish(base, plate, actual, q, t, it, bad):
-    r, _ = _scalar_residual_jacobian(base, plate, actual, q, t)
+    init = (q0, t0, r0, jac0, res0, jnp.asarray(0), jnp.asarray(False), done0)
+    q, t, _, _, res, it, bad, _ = jax.lax.while_loop(cond, body, init)
     rotation = jnp.stack([jnp.stack(row) for row in _quaternion_matrix(q)])
-    return rotation, jnp.stack(t), it, jnp.max(jnp.abs(jnp.stack(r))), ~bad
+    return rotation, jnp.stack(t), it, res, ~bad
 
 
 def _newton_pool(geometry, actual, rotation0, translation0, max_iterations, tolerance_m, pool):
@@ -352,29 +363,42 @@ def _newton_pool(geometry, actual, rotation0, translation0, max_iterations, tole
     at its own end: `pool` slots iterate at once, and a slot whose solve is done (converged,
     non-finite, or out of iterations) takes the next unsolved one, so a batch costs its
     solves' own iterations rather than its slowest solve's for every solve. The same
-    iterates per solve as `_newton_scalar_form` (the same step, elementwise). Returns
+    iterates per solve as `_newton_scalar_form` (the same step, elementwise). Each
+    iteration evaluates every slot's pose (a solve's first, or the one its last step
+    reached), ends and refills the slots whose solve is done, and steps the others. Returns
     `_newton_scalar_form`'s outputs with a leading `(n,)`."""
     n = actual.shape[0]
     slots = min(pool, n)
     base, plate = _scalars(geometry)
     q0 = jax.vmap(matrix_to_quaternion)(rotation0)
 
-    def step(a, q, t, it, bad):
-        out = _newton_step(base, plate, list(a), tuple(q), tuple(t), it, bad, tolerance_m)
-        q, t, it, bad, done = out
-        return jnp.stack(q), jnp.stack(t), it, bad, done
+    def evaluate(a, q, t):
+        r, jac, res, done = _evaluated(base, plate, list(a), tuple(q), tuple(t), tolerance_m)
+        return jnp.stack(r), jnp.stack([jnp.stack(row) for row in jac]), res, done
+
+    def update(q, t, r, jac, bad, done):
+        q, t, bad = _newton_update(tuple(q), tuple(t), list(r), list(jac), bad, done)
+        return jnp.stack(q), jnp.stack(t), bad
 
     def body(state):
-        idx, nxt, q, t, it, bad, out_q, out_t, out_it, out_bad = state
+        idx, nxt, q, t, it, bad, out_q, out_t, out_it, out_bad, out_res = state
         active = idx < n
         a = actual[jnp.minimum(idx, n - 1)]
-        q, t, it, bad, done = jax.vmap(step)(a, q, t, it, bad)
+        r, jac, res, done = jax.vmap(evaluate)(a, q, t)
         end = active & (done | bad | (it >= max_iterations))
         at = jnp.where(end, idx, n)  # out of range: dropped
         out_q = out_q.at[at].set(q, mode="drop")
         out_t = out_t.at[at].set(t, mode="drop")
         out_it = out_it.at[at].set(it, mode="drop")
         out_bad = out_bad.at[at].set(bad, mode="drop")
+        out_res = out_res.at[at].set(res, mode="drop")
+        # the others step; a slot whose step is bad stays where it was, and ends next time
+        q1, t1, bad1 = jax.vmap(update)(q, t, r, jac, bad, end)
+        stepped = ~end & ~bad1
+        q = jnp.where(stepped[:, None], q1, q)
+        t = jnp.where(stepped[:, None], t1, t)
+        it = jnp.where(end, it, it + 1)  # a bad step counts, as in the scalar form
+        bad = bad | (~end & bad1)
         # refill the ended slots with the next solves, in slot order
         new = nxt + jnp.cumsum(end) - 1
         idx = jnp.where(end, jnp.where(new < n, new, n), idx)
@@ -384,7 +408,7 @@ def _newton_pool(geometry, actual, rotation0, translation0, max_iterations, tole
         t = jnp.where(end[:, None], translation0[take], t)
         it = jnp.where(end, 0, it)
         bad = jnp.where(end, False, bad)
-        return idx, nxt, q, t, it, bad, out_q, out_t, out_it, out_bad
+        return idx, nxt, q, t, it, bad, out_q, out_t, out_it, out_bad, out_res
 
     def cond(state):
         return jnp.any(state[0] < n)
@@ -393,12 +417,12 @@ def _newton_pool(geometry, actual, rotation0, translation0, max_iterations, tole
     init = (
         idx, jnp.asarray(slots), q0[:slots], translation0[:slots], jnp.zeros(slots, int),
         jnp.zeros(slots, bool), jnp.zeros((n, 4)), jnp.zeros((n, 3)), jnp.zeros(n, int),
-        jnp.zeros(n, bool),
+        jnp.zeros(n, bool), jnp.zeros(n),
     )  # fmt: skip
-    *_, q, t, it, bad = jax.lax.while_loop(cond, body, init)
-    finish = jax.vmap(lambda a, q, t, it, bad: _finish(base, plate, list(a), tuple(q),
-                                                        tuple(t), it, bad))  # fmt: skip
-    return finish(actual, q, t, it, bad)
+    *_, q, t, it, bad, res = jax.lax.while_loop(cond, body, init)
+    rotation = jax.vmap(lambda q: jnp.stack([jnp.stack(row) for row in
+                                             _quaternion_matrix(tuple(q))]))(q)  # fmt: skip
+    return rotation, t, it, res, ~bad
 
 
 def _forward_kinematics(
