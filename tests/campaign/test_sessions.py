@@ -204,3 +204,25 @@ def test_a_twin_of_the_motion_capture_case_tells_the_same_story(tmp_path, capsys
     assert v["position_m"]["mean"] < 0.7 * v["before_frame_change"]["position_m"]["mean"]
     report = (tmp_path / "rep/index.html").read_text()
     assert "before the frame change" in report and "frame change fitted on the rows" in report
+
+
+def test_tracker_points_from_two_stations(campaign):
+    """Three targets a row, the second station moved: the output-error fit places it."""
+    from stewart_jax.campaign.measurement import PointMeasurements
+    from stewart_jax.campaign.tracker import target_points
+
+    nominal, m, _, labels, _ = campaign
+    targets = np.array([[0.06, -0.04, 0.03], [-0.07, -0.05, 0.02], [0.01, 0.08, 0.04]])
+    index = (labels == "tuesday").astype(int)
+    truth_poses = (np.asarray(m.rotation), np.asarray(m.translation))  # with noise V
+    moved = map_sessions(sj.Measurements(m.fixed_leg, m.commands, *truth_poses), index,
+                         [None, invert_transform(MOVE)])  # fmt: skip
+    points = target_points(targets, np.asarray(moved.rotation), np.asarray(moved.translation))
+    cal = sj.calibrate(nominal, PointMeasurements(m.fixed_leg, m.commands, points),
+                       method="output-error", targets=targets, sessions=labels)  # fmt: skip
+    got = np.asarray(cal.sessions["tuesday"]["matrix"])
+    sd = cal.sessions["tuesday"]
+    assert np.all(np.abs(rotation_vector(got[:3, :3] @ MOVE[0].T))
+                  <= 4 * np.asarray(sd["std_rotation_rad"]))  # fmt: skip
+    assert np.all(np.abs(got[:3, 3] - MOVE[1]) <= 4 * np.asarray(sd["std_translation_m"]))
+    assert cal.rank == len(cal.parameter_names) == 48
