@@ -178,8 +178,9 @@ def design_row(geometry, configurations, restarts):
         geometry, x, r, t, [d, jnp.where(onehot, 0.0, d)], msk, m, c)))
     _, check_s = best_time(lambda: check(commands, rot, trans, delta, jnp.asarray(loss)))
     block = lay - 1  # every row moved with its group
+    # one tier: the move taken, at the poses it starts from (the timing's, not the plan's)
     verify = jax.jit(jax.vmap(lambda x, r, t, d, m: optimiser._verified(
-        geometry, x, x + d, r, t, block, msk, m, c)))
+        geometry, x, [(x + d, (jnp.ones(x.shape[0], bool), r, t), block)], msk, m, c)))
     _, verify_s = best_time(lambda: verify(commands, rot, trans, delta, jnp.asarray(loss)))
     chunk = optimiser.CHUNK_STEPS
     return {

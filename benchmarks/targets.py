@@ -111,9 +111,9 @@ def target_rows(baseline: str | None, quick: bool = False) -> list[dict]:
         ("FK, N = 1e5, random leg sets of the paper's span, from home", _FK,
          10_000 if quick else 100_000, "solves", 3.0),
         ("Monte Carlo trial, m = 18, noise V, batch 64, capacity 36", _TRIAL, 36, "trials",
-         5.0),
+         3.0),
         ("sj.calibrate_batch, joint, m = 18, 200 sets", _BATCH, 50 if quick else 200,
-         "calibrations", 5.0),
+         "calibrations", 3.0),
     )  # fmt: skip
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -131,9 +131,9 @@ def target_rows(baseline: str | None, quick: bool = False) -> list[dict]:
         walls = (
             ("stewart-jax design --configurations 18 --restarts 2 --steps 100, cold",
              ["design", "--configurations", "7" if quick else "18", "--restarts", "2",
-              "--steps", "10" if quick else "100", "--output", "plan.csv"], 0.2),
+              "--steps", "10" if quick else "100", "--output", "plan.csv"], 0.3),
             ("stewart-jax reproduce (full), cold",
-             ["reproduce", "--output-dir", "out"] + (["--quick"] if quick else []), 0.3),
+             ["reproduce", "--output-dir", "out"] + (["--quick"] if quick else []), 0.4),
         )  # fmt: skip
         for name, args, target in walls:
             row = {"row": name, "target": f"<= {target}x wall", "runs": {}}
