@@ -302,17 +302,6 @@ def _evaluated(base, plate, actual, q, t, tolerance_m):
     return r, jac, res, res <= tolerance_m
 
 
-def _newton_step(base, plate, actual, q, t, r, jac, it, bad, tolerance_m):
-    """One iteration of `_newton_scalar_form` on scalars, from the residual and Jacobian
-    at the incoming pose (carried from the iteration before, so that each pose is
-    evaluated once): the step, then the evaluation at the new pose. Returns `(q, t, r, jac,
-    res, it, bad, done)`. A bad step (non-finite) stops the solve where it was."""
-    q1, t1, bad1 = _newton_update(q, t, r, jac, bad, jnp.asarray(False))
-    r1, jac1, res1, done1 = _evaluated(base, plate, actual, q1, t1, tolerance_m)
-    # iterations: the steps taken (a bad one included) before the residual met the tolerance
-    return q1, t1, r1, jac1, res1, it + 1, bad1, done1
-
-
 def _scalars(geometry):
     base = [[geometry.base[i, k] for k in range(3)] for i in range(6)]
     plate = [[geometry.plate[i, k] for k in range(3)] for i in range(6)]
@@ -343,14 +332,14 @@ def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iteration
         *_, it, bad, done = state
         return (it < max_iterations) & ~done & ~bad
 
-    def body(state):
-        q, t, r, jac, _, it, bad, _ = state
-        out = _newton_step(base, plate, actual, q, t, r, jac, it, bad, tolerance_m)
-        q1, t1, r1, jac1, res1, it1, bad1, done1 = out
-        # a bad step stays where it was (the pose, its residual and Jacobian)
+    def body(state):  # the step from the carried evaluation, then the new pose's
+        q, t, r, jac, res, it, bad, _ = state
+        q1, t1, bad1 = _newton_update(q, t, r, jac, bad, jnp.asarray(False))
+        r1, jac1, res1, done1 = _evaluated(base, plate, actual, q1, t1, tolerance_m)
+        # a bad (non-finite) step stays where it was; it counts as an iteration
         kept = jax.tree.map(lambda a, b: jnp.where(bad1, b, a), (q1, t1, r1, jac1, res1),
-                            (q, t, r, jac, state[4]))  # fmt: skip
-        return (*kept, it1, bad1, done1)
+                            (q, t, r, jac, res))  # fmt: skip
+        return (*kept, it + 1, bad1, done1)
 
     init = (q0, t0, r0, jac0, res0, jnp.asarray(0), jnp.asarray(False), done0)
     q, t, _, _, res, it, bad, _ = jax.lax.while_loop(cond, body, init)
