@@ -5,8 +5,9 @@
 Compiles the scalar-form Newton step (`_newton_update` after `_scalar_residual_jacobian`)
 and its three parts, each vmapped over N = 1000 solves, and prints XLA's own cost analysis
 (flops, transcendentals, bytes accessed, per solve), the number of fusions in the compiled
-program and the best of 30 wall times per solve. A variant of the step on squared leg lengths (no square root or
-division per leg) is compiled beside it: fewer operations written, more executed.
+program and the best of 30 wall times per solve. A variant of the step on squared leg
+lengths (no square root or division per leg) is compiled beside it: fewer operations
+written, more executed.
 """
 
 import re

@@ -11,6 +11,7 @@ from ..campaign.measurement import (
     MIN_JOINT_CONFIGURATIONS,
     MIN_SCALE_CONFIGURATIONS,
     Measurements,
+    take_rows,
 )
 from ..model.geometry import Geometry, from_joint_parameters, joint_parameters, leg_parameters
 from ..numerics.cache import ONE_SHOT
@@ -52,10 +53,6 @@ def deal_folds(used: np.ndarray, folds: int) -> np.ndarray:
     fold_of = np.full(len(used), -1)
     fold_of[np.flatnonzero(used)] = np.arange(int(np.sum(used))) % folds
     return fold_of
-
-
-def _subset(measurements: Measurements, rows: np.ndarray) -> Measurements:
-    return jax.tree.map(lambda a: np.asarray(a)[rows], measurements)
 
 
 def cross_validate(
@@ -112,7 +109,7 @@ def cross_validate(
     held = []
     for k in range(folds):
         rows_k = np.flatnonzero(fold_of == k)
-        held.append(leg_residuals_m(from_joint_parameters(x[k]), _subset(measurements, rows_k)))
+        held.append(leg_residuals_m(from_joint_parameters(x[k]), take_rows(measurements, rows_k)))
     held = np.concatenate(held)
     return {
         "folds": folds,

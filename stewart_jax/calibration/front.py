@@ -35,7 +35,9 @@ from ..campaign.frames import (
     map_sessions,
     session_index,
     session_report,
+    through_world,
     to_base,
+    vector_frame,
 )
 from ..campaign.measurement import (
     DistanceMeasurements,
@@ -44,7 +46,6 @@ from ..campaign.measurement import (
     PointMeasurements,
 )
 from ..model.geometry import Geometry, as_float64, from_joint_parameters, joint_parameters
-from ..model.rotations import so3_exp
 from ..numerics.lm import LOSSES
 from .cross_validation import cross_validate
 from .joint import identify_joint_sessions
@@ -179,9 +180,7 @@ def calibrate(
         return cal
     transform = tuple(np.asarray(a, np.float64) for a in world_to_base)
     if cal.sessions is not None:  # each session's frame to {B}, through {W}
-        cal = dataclasses.replace(cal, sessions=session_report(
-            tuple(cal.sessions), session[0], _fitted_frames(cal.sessions),
-            _session_std(cal.sessions), transform))  # fmt: skip
+        cal = dataclasses.replace(cal, sessions=through_world(cal.sessions, transform))
     return dataclasses.replace(cal, world_to_base=transform,
                                frame=frame_report(source, transform))  # fmt: skip
 
@@ -210,18 +209,6 @@ def _session_setup(nominal, measurements, labels, method) -> tuple:
     return index, order
 
 
-def _fitted_frames(sessions: dict) -> list:
-    """Each session's move into the first's, `(R, t)`, from the session report of a fit in
-    {B} (whose "matrix" is that move)."""
-    return [(np.asarray(e["matrix"])[:3, :3], np.asarray(e["matrix"])[:3, 3])
-            for e in sessions.values()]  # fmt: skip
-
-
-def _session_std(sessions: dict) -> np.ndarray:
-    return np.array([np.r_[e.get("std_rotation_rad", [0.0] * 3),
-                           e.get("std_translation_m", [0.0] * 3)] for e in sessions.values()])
-
-
 def _calibrate_sessions(nominal, session, measurements, **settings):
     """`_calibrate` of measurements in {B} whose later sessions each have a frame of their
     own: first frames from the nominal (`initial_session_frames`); for full poses, the
@@ -247,7 +234,7 @@ def _calibrate_sessions(nominal, session, measurements, **settings):
             np.asarray(measurements.commands, np.float64), index,
             np.ones(len(index)), max_iterations=settings["max_iterations"]))  # fmt: skip
         if converged and np.isfinite(v).all():
-            frames = [frames[0]] + [(np.asarray(so3_exp(w[:3])), w[3:]) for w in v]
+            frames = [frames[0]] + [vector_frame(w) for w in v]
             start = from_joint_parameters(legs)
             std = _frame_std(jac, res, labels)
     if settings["method"] == "output-error":

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ..model.rotations import so3_exp
+from ..campaign.frames import frame_stack
 from ..numerics.lm import levenberg_marquardt, robust_weights
 from .per_leg import RANK_RTOL, LegDiagnostics
 
@@ -154,9 +154,7 @@ def _session_residuals(x: Array, data) -> Array:
     rotation, translation, commands, session, mask, template = data
     n = template.shape[1]
     legs = x[: 6 * n].reshape(6, n)
-    v = x[6 * n :].reshape(-1, 6)
-    frames_r = jnp.concatenate([jnp.eye(3)[None], jax.vmap(so3_exp)(v[:, :3])])
-    frames_t = jnp.concatenate([jnp.zeros((1, 3)), v[:, 3:]])
+    frames_r, frames_t = frame_stack(x[6 * n :].reshape(-1, 6))
     r_s, t_s = frames_r[session], frames_t[session]
     rot = r_s @ rotation
     trans = jnp.einsum("nij,nj->ni", r_s, translation) + t_s

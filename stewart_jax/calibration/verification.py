@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from ..campaign.frames import rotation_vector, to_base
+from ..campaign.frames import axis_points, rigid_fit, rotation_vector, to_base
 from ..campaign.measurement import (
     DistanceMeasurements,
     DistanceSetup,
@@ -20,9 +20,9 @@ from ..campaign.measurement import (
     PointMeasurements,
     measured_distances,
 )
-from ..campaign.tracker import fit_poses, target_points
+from ..campaign.tracker import target_points
 from ..model.geometry import Geometry, plate_rms_radius
-from ..model.kinematics import ANY_MODE, WorkingMode, forward_kinematics
+from ..model.kinematics import ANY_MODE, WorkingMode, forward_kinematics, forward_kinematics_once
 from ..model.rotations import rotation_angle
 from ..numerics.batching import vmap_leading
 from ..numerics.store import stored_jit
@@ -261,12 +261,6 @@ def verify(
 FRAME_FOLDS = 5  # the cross-fit of a verification's frame change
 
 
-def _rigid_fit(measured: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`(R, t)` with `predicted ≈ R measured + t` (least squares over the points, Kabsch)."""
-    r, t, _ = fit_poses(measured.reshape(-1, 3), predicted.reshape(1, -1, 3))
-    return r[0], t[0]
-
-
 def frame_change(geometry: Geometry, measurements: Measurements,
                  folds: int = FRAME_FOLDS) -> dict:  # fmt: skip
     """The rigid frame change that best maps held-back poses onto where `geometry` puts
@@ -292,18 +286,16 @@ def frame_change(geometry: Geometry, measurements: Measurements,
     """
     rotation = np.asarray(measurements.rotation, np.float64)
     translation = np.asarray(measurements.translation, np.float64)
-    fk = forward_kinematics(geometry, jnp.asarray(measurements.commands, jnp.float64),
-                            (jnp.asarray(rotation), jnp.asarray(translation)),
-                            mode=ANY_MODE)  # fmt: skip
+    fk = forward_kinematics_once(geometry, np.asarray(measurements.commands, np.float64),
+                                 (rotation, translation), mode=ANY_MODE)  # fmt: skip
     ok = np.asarray(fk.valid)
     length = float(plate_rms_radius(geometry))
-    axes = np.vstack([np.zeros(3), length * np.eye(3)])
-    measured = target_points(axes, rotation, translation)
-    predicted = target_points(axes, np.asarray(fk.rotation), np.asarray(fk.translation))
+    measured = axis_points(rotation, translation, length)
+    predicted = axis_points(np.asarray(fk.rotation), np.asarray(fk.translation), length)
     rows = np.flatnonzero(ok)
     if len(rows) < 2:
         raise ValueError(f"a frame change needs at least 2 reached rows, got {len(rows)}")
-    whole = _rigid_fit(measured[rows], predicted[rows])
+    whole = rigid_fit(measured[rows], predicted[rows])
     k = folds if len(rows) >= 2 * folds else 1
     fold_of = np.arange(len(rows)) % k
     position = np.full(len(ok), np.nan)
@@ -311,7 +303,7 @@ def frame_change(geometry: Geometry, measurements: Measurements,
     for f in range(k):
         train = rows[fold_of != f] if k > 1 else rows
         test = rows[fold_of == f]
-        r, t = _rigid_fit(measured[train], predicted[train])
+        r, t = rigid_fit(measured[train], predicted[train])
         position[test] = np.linalg.norm(translation[test] @ r.T + t
                                         - np.asarray(fk.translation)[test], axis=-1)  # fmt: skip
         relative = np.swapaxes(r @ rotation[test], -1, -2) @ np.asarray(fk.rotation)[test]

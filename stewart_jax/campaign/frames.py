@@ -24,12 +24,15 @@ every reported quantity is in the final {B}.
 
 import dataclasses
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax import Array
 
 from ..model.geometry import Geometry, plate_rms_radius
 from ..model.kinematics import forward_kinematics_once
-from ..model.rotations import rotation_angle
-from .measurement import DistanceMeasurements, PointMeasurements
+from ..model.rotations import rotation_angle, so3_exp
+from .measurement import DistanceMeasurements, PointMeasurements, take_rows
 from .tracker import apply_transform, fit_poses, invert_transform, target_points
 
 FRAMES = ("base", "world")
@@ -63,9 +66,17 @@ def rotation_deg(r: np.ndarray) -> float:
     return float(np.degrees(rotation_angle(np.asarray(r, np.float64))))
 
 
-def _axis_points(rotation, translation, length):
+def axis_points(rotation, translation, length):
     """Points that fix a pose: its origin and three axis points at `length`, `(n, 4, 3)`."""
     return target_points(np.vstack([np.zeros(3), length * np.eye(3)]), rotation, translation)
+
+
+def rigid_fit(source: np.ndarray, target: np.ndarray) -> Transform:
+    """The rigid motion `(R, t)` with `target ≈ R source + t` for corresponding points
+    `(..., 3)` (least squares, Kabsch: `tracker.fit_poses`)."""
+    r, t, _ = fit_poses(np.asarray(source, np.float64).reshape(-1, 3),
+                        np.asarray(target, np.float64).reshape(1, -1, 3))  # fmt: skip
+    return r[0], t[0]
 
 
 def initial_world_to_base(nominal: Geometry, measurements, targets=None) -> Transform:
@@ -80,24 +91,22 @@ def initial_world_to_base(nominal: Geometry, measurements, targets=None) -> Tran
         predicted = target_points(targets, np.asarray(fk.rotation), np.asarray(fk.translation))
     else:
         length = plate_rms_radius(nominal)
-        predicted = _axis_points(np.asarray(fk.rotation), np.asarray(fk.translation), length)
-        measured = _axis_points(np.asarray(measurements.rotation, np.float64),
-                                np.asarray(measurements.translation, np.float64), length)
+        predicted = axis_points(np.asarray(fk.rotation), np.asarray(fk.translation), length)
+        measured = axis_points(np.asarray(measurements.rotation, np.float64),
+                               np.asarray(measurements.translation, np.float64), length)
         ok &= np.isfinite(measured).all(axis=(1, 2))
     if ok.sum() < 3:
         raise ValueError(
             f"the nominal's forward kinematics reaches {int(ok.sum())} of {len(ok)} rows: too "
             "few to start the {W} -> {B} estimate (check the units and the nominal)"
         )
-    r, t, _ = fit_poses(predicted[ok].reshape(-1, 3), measured[ok].reshape(1, -1, 3))
-    return invert_transform((r[0], t[0]))  # the fit maps {B} to {W}
+    return invert_transform(rigid_fit(predicted[ok], measured[ok]))  # the fit maps {B} to {W}
 
 
 def base_alignment(base: np.ndarray, nominal_base: np.ndarray) -> Transform:
     """The rigid motion `(R, t)` whose image of the identified base joints `(6, 3)` fits the
     nominal's best (least squares, Kabsch)."""
-    r, t, _ = fit_poses(np.asarray(base, np.float64), np.asarray(nominal_base, np.float64)[None])
-    return r[0], t[0]
+    return rigid_fit(base, nominal_base)
 
 
 def estimate_world_to_base(nominal: Geometry, measurements, fit, targets=None,
@@ -105,7 +114,7 @@ def estimate_world_to_base(nominal: Geometry, measurements, fit, targets=None,
     """The {W} -> {B} transform of measurements in {W} (see the module): `fit(measurements
     in a frame near {B})` returns the identified geometry. `first_rows` `(N,)` bool: the
     rows in {W} itself (the first session's), which alone start the estimate."""
-    start = measurements if first_rows is None else _rows(measurements, first_rows)
+    start = measurements if first_rows is None else take_rows(measurements, first_rows)
     first = initial_world_to_base(nominal, start, targets)
     geometry = fit(to_base(measurements, first))
     return compose(base_alignment(geometry.base, nominal.base), first)
@@ -190,6 +199,20 @@ def frame_vector(transform: Transform) -> np.ndarray:
     return np.concatenate([rotation_vector(r), np.asarray(t, np.float64)])
 
 
+def vector_frame(v: np.ndarray) -> Transform:
+    """The transform `(R, t)` of a session's unknowns `[rotation vector, translation]` (6,)
+    (`frame_vector`'s inverse)."""
+    v = np.asarray(v, np.float64)
+    return np.asarray(so3_exp(jnp.asarray(v[:3]))), v[3:]
+
+
+def frame_stack(v: Array) -> tuple[Array, Array]:
+    """`(rotations (S, 3, 3), translations (S, 3))` of every session into the first's from
+    the later sessions' unknowns `v (S - 1, 6)` (the first's the identity); traceable."""
+    rotations = jnp.concatenate([jnp.eye(3)[None], jax.vmap(so3_exp)(v[:, :3])])
+    return rotations, jnp.concatenate([jnp.zeros((1, 3)), v[:, 3:]])
+
+
 def map_sessions(measurements, index: np.ndarray, frames: list[Transform]):
     """Poses or target points with each row mapped by its session's transform `frames[s]`
     (session 0's is the identity), into the first session's frame."""
@@ -207,13 +230,6 @@ def map_sessions(measurements, index: np.ndarray, frames: list[Transform]):
     return out
 
 
-def _rows(measurements, keep: np.ndarray):
-    keep = np.asarray(keep, bool)
-    return dataclasses.replace(measurements, **{
-        f.name: np.asarray(getattr(measurements, f.name))[keep]
-        for f in dataclasses.fields(measurements)})  # fmt: skip
-
-
 def initial_session_frames(nominal: Geometry, measurements, index: np.ndarray,
                            targets=None) -> list[Transform]:  # fmt: skip
     """A first transform of every session into the first's: each session's rigid fit to
@@ -221,7 +237,7 @@ def initial_session_frames(nominal: Geometry, measurements, index: np.ndarray,
     inverse of the first session's, so that the nominal's own error, common to the
     sessions, cancels to first order. `[identity, (R_1, t_1), ...]`."""
     count = int(np.max(index)) + 1
-    fits = [initial_world_to_base(nominal, _rows(measurements, index == s), targets)
+    fits = [initial_world_to_base(nominal, take_rows(measurements, index == s), targets)
             for s in range(count)]  # fmt: skip
     back = invert_transform(fits[0])
     return [(np.eye(3), np.zeros(3))] + [compose(back, fits[s]) for s in range(1, count)]
@@ -245,25 +261,35 @@ def check_sessions(index: np.ndarray, labels: tuple[str, ...], kind: str) -> lis
     return lines
 
 
-def session_report(labels, index, frames: list[Transform], std=None,
-                   world_to_base: Transform | None = None) -> dict:  # fmt: skip
-    """The `sessions` entry of a calibration: per label, in file order, `{"rows",
+def session_report(labels, index, frames: list[Transform], std=None) -> dict:
+    """The `sessions` entry of a fit in {B}: per label, in file order, `{"rows",
     "rotation_deg", "translation_m"` (the move into the first session's frame), `"matrix"`
-    (4x4, the session's instrument frame to {B}), `"units": "m"`, and with `std` `(S, 6)`
-    the standard deviations of the move `"std_rotation_rad"`, `"std_translation_m"`}."""
+    (4x4, the session's instrument frame to {B}: the move; `through_world` composes it
+    with a {W} -> {B} transform), `"units": "m"`, and with `std` `(S, 6)` the standard
+    deviations of the move `"std_rotation_rad"`, `"std_translation_m"`}."""
     out = {}
     for s, label in enumerate(labels):
         r, t = (np.asarray(a, np.float64) for a in frames[s])
-        to_b = (r, t) if world_to_base is None else compose((r, t), world_to_base)
         entry = {"rows": int(np.sum(np.asarray(index) == s)), "rotation_deg": rotation_deg(r),
                  "rotation_rad": float(np.radians(rotation_deg(r))),
                  "translation_m": t.tolist(),
-                 "matrix": np.vstack([np.c_[to_b[0], to_b[1]], [0, 0, 0, 1]]).tolist(),
+                 "matrix": np.vstack([np.c_[r, t], [0, 0, 0, 1]]).tolist(),
                  "units": "m"}  # fmt: skip
         if std is not None and s > 0:
             entry["std_rotation_rad"] = np.asarray(std[s][:3], np.float64).tolist()
             entry["std_translation_m"] = np.asarray(std[s][3:], np.float64).tolist()
         out[label] = entry
+    return out
+
+
+def through_world(sessions: dict, world_to_base: Transform) -> dict:
+    """A session report of a fit in {B} (each "matrix" the session's move into the first
+    session's frame) with each session's frame to {B} through the {W} -> {B} transform the
+    rows were first mapped by (`session_report`'s `world_to_base`)."""
+    out = {}
+    for label, e in sessions.items():
+        to_b = compose(session_transform(sessions, label), world_to_base)
+        out[label] = {**e, "matrix": np.vstack([np.c_[to_b[0], to_b[1]], [0, 0, 0, 1]]).tolist()}
     return out
 
 

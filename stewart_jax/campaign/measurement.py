@@ -122,6 +122,12 @@ class DistanceMeasurements:
     distances: Array
 
 
+def take_rows(measurements, rows: np.ndarray):
+    """The rows `rows` (indices or an `(N,)` bool mask) of any measurements (every field
+    rows first), as numpy arrays."""
+    return jax.tree.map(lambda a: np.asarray(a)[rows], measurements)
+
+
 @dataclasses.dataclass(frozen=True)
 class DistanceSetup:
     """Where a distance instrument is: its fixed `pivot (3,)` in {B} and its `tool (3,)`

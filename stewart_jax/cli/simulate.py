@@ -8,7 +8,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..campaign.frames import compose, map_sessions, session_index, session_report, to_base
+from ..campaign.frames import (
+    compose,
+    map_sessions,
+    session_index,
+    session_report,
+    through_world,
+    to_base,
+    vector_frame,
+)
 from ..campaign.io.csv_files import (
     save_distance_measurements,
     save_measurements,
@@ -27,7 +35,6 @@ from ..campaign.simulation import (
 )
 from ..campaign.tracker import apply_transform, invert_transform, target_points
 from ..model.geometry import perturb_geometry, zhuang_roth_1993
-from ..model.rotations import so3_exp
 from .common import _campaign_ranges, _given_transform, _output_dir
 
 
@@ -69,8 +76,8 @@ def cmd_simulate(args) -> int:
         measurements, note = _random_campaign(args, key_meas, truth)
     labels, moves = _sessions(args, key_meas, len(measurements.commands))
     if moves is not None:  # each session's rows as its moved station measures them
-        measurements = map_sessions(measurements, _index(labels),
-                                    [invert_transform(m) for m in moves])  # fmt: skip
+        index, order = session_index(labels)
+        measurements = map_sessions(measurements, index, [invert_transform(m) for m in moves])
         note += (f", in {args.sessions} sessions (the instrument moved "
                  f"{args.station_move[0]:g} deg and {args.station_move[1]:g} mm between them)")
     points = distances = None
@@ -91,9 +98,9 @@ def cmd_simulate(args) -> int:
     save_geometry(nominal, out / "nominal.json")
     save_geometry(truth, out / "truth.json")
     if moves is not None:
-        given = _given_transform(args) if args.world_to_base else None
-        truth_frames = session_report(tuple(dict.fromkeys(labels)), _index(labels), moves,
-                                      world_to_base=given)  # fmt: skip
+        truth_frames = session_report(order, index, moves)
+        if args.world_to_base:
+            truth_frames = through_world(truth_frames, _given_transform(args))
         atomic_write_text(out / "sessions.json", json.dumps(
             {"sessions": truth_frames, "units": "m", "note": "each session's instrument "
              "frame to {B} (matrix), and its move into the first session's frame"},
@@ -110,10 +117,6 @@ def cmd_simulate(args) -> int:
     if args.nominal and not args.plan:
         print(ranges)
     return 0
-
-
-def _index(labels):
-    return session_index(labels)[0]
 
 
 def _sessions(args, key, rows: int):
@@ -138,8 +141,8 @@ def _sessions(args, key, rows: int):
     moves = [(np.eye(3), np.zeros(3))]
     for _ in range(1, args.sessions):
         axis, shift = rng.normal(size=3), rng.normal(size=3)
-        step = (np.asarray(so3_exp(jnp.asarray(np.radians(deg) * axis / np.linalg.norm(axis)))),
-                mm * 1e-3 * shift / np.linalg.norm(shift))  # fmt: skip
+        step = vector_frame(np.r_[np.radians(deg) * axis / np.linalg.norm(axis),
+                                  mm * 1e-3 * shift / np.linalg.norm(shift)])  # fmt: skip
         moves.append(compose(step, moves[-1]))
     return labels, moves
 

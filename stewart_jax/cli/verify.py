@@ -68,11 +68,12 @@ def cmd_verify(args) -> int:
     ver = verify(geometry, m, nominal=nominal, **kw)
     clock.lap("verify" + (" (calibrated and nominal)" if nominal is not None else ""))
     _check_reached(args, ver.valid)
-    change = None
-    if kind == "poses" and ver.valid.sum() >= 2:
-        change = frame_change(geometry, m)
-    before = ver
+    before, change = ver, None
     if args.estimate_frame:
+        if ver.valid.sum() < 2:
+            raise InputError(f"--estimate-frame: the geometry reaches {int(ver.valid.sum())} "
+                             f"row of {args.measurements}; a frame change needs at least 2")
+        change = frame_change(geometry, m)
         ver = dataclasses.replace(ver, error_m=change["position_m"],
                                   rotation_rad=change["rotation_error_rad"])  # fmt: skip
     report = _verification_dict(ver, rows, fixed)
@@ -83,8 +84,10 @@ def cmd_verify(args) -> int:
         report["before_frame_change"] = {"position_m": b["error_m"],
                                          "rotation_rad": b["rotation_rad"]}  # fmt: skip
     check = _held_back_check(args.geometry, ver, noise)
-    if check is not None and change is not None and not args.estimate_frame:
-        check = _frame_hint(check, before, change)
+    if (check is not None and not check["consistent"] and kind == "poses"
+            and not args.estimate_frame and ver.valid.sum() >= 2):  # fmt: skip
+        # fitted only here: would a frame change of the rows explain the unmodelled error?
+        check = _frame_hint(check, ver, frame_change(geometry, m))
     if check is not None:
         report["expected_error"] = check["expected"]
         report["consistency"] = {k: v for k, v in check.items() if k != "expected"}
@@ -194,10 +197,8 @@ HINT_FRACTION = 0.5  # a frame change that takes at least half the unmodelled er
 
 
 def _frame_hint(check: dict, ver: Verification, change: dict) -> dict:
-    """The consistency line of an unmodelled error that a frame change of the rows would
-    mostly explain, with what it is and the flags that handle it."""
-    if check["consistent"]:
-        return check
+    """The consistency line of an unmodelled error (`check`, not consistent) that a frame
+    change of the rows would mostly explain, with what it is and the flags that handle it."""
     q = check["quantities"]
     ok = ver.valid
     after = {"position": change["position_m"][ok], "rotation": change["rotation_error_rad"][ok]}

@@ -33,7 +33,7 @@ import math
 import jax
 import numpy as np
 
-from ...campaign.frames import compose, frame_report, frame_vector, map_sessions, session_report
+from ...campaign.frames import frame_report, frame_vector, map_sessions
 from ...campaign.measurement import (
     DistanceMeasurements,
     DistanceSetup,
@@ -41,13 +41,21 @@ from ...campaign.measurement import (
     PointMeasurements,
 )
 from ...model.geometry import Geometry, as_float64, joint_parameters, plate_rms_radius
-from ...model.rotations import so3_exp
 from ...numerics.batching import pad_rows, padded_size
 from ...numerics.lm import LOSSES
 from ..cross_validation import deal_folds
 from ..outliers import MAX_REJECT_FRACTION, default_f_scale, find_outliers, robust_std, row_scores
 from .gauge import _gauge_count, identifiability
-from .model import RANK_RTOL, Model, _Data, _errors_and_jacobian, _fk, solve, unpack
+from .model import (
+    RANK_RTOL,
+    Model,
+    _Data,
+    _errors_and_jacobian,
+    _fk,
+    fitted_sessions,
+    solve,
+    unpack,
+)
 
 OUTLIER_ROUNDS = 3
 
@@ -348,10 +356,9 @@ def calibrate_output_error(
         tool=np.zeros(3) if setup is None else np.asarray(setup.tool, np.float64),
         session=np.asarray(index, np.int64)[rows],
     )  # fmt: skip
-    x_ref = np.concatenate(_start(kind, targets, setup, nominal, estimate, leg_scale)
-                           + [frame_vector(f) for f in (frames or [])[1:]])  # fmt: skip
-    if kind == "poses" and frames is not None:  # the rows are in the first frame already
-        x_ref[model.session_slice()] = 0.0
+    # the later sessions' unknowns start at their first frames; poses were mapped by them
+    moves = [np.zeros(6) if kind == "poses" else frame_vector(f) for f in (frames or [])[1:]]
+    x_ref = np.concatenate(_start(kind, targets, setup, nominal, estimate, leg_scale) + moves)
     x_first = x_ref.copy()
     if start is not None:
         geometry_block = np.asarray(joint_parameters(as_float64(start), leg_scale)).ravel()
@@ -437,22 +444,8 @@ def calibrate_output_error(
         outlier_threshold=float(outlier_threshold), sigma=sigma,
         model=model, data=dataclasses.replace(data, mask=used.astype(float)),
         cross_validation=None if cv is None else _in_rows(cv, rows, n_rows),
-        sessions=_sessions(x, cov, model, index, labels, frames, kind),
+        sessions=fitted_sessions(x, cov, model, index, labels, frames),
     )  # fmt: skip
-
-
-def _sessions(x, cov, model, index, labels, frames, kind) -> dict | None:
-    """The session report (`campaign.frames.session_report`) of the fitted x: each later
-    session's fitted transform into the first's frame, composed with the transform its
-    poses were mapped by before the fit, and its standard deviations."""
-    if not model.sessions:
-        return None
-    v = np.asarray(x)[model.session_slice()].reshape(-1, 6)
-    sd = np.sqrt(np.maximum(np.diag(cov)[model.session_slice()], 0.0)).reshape(-1, 6)
-    fitted = [(np.eye(3), np.zeros(3))] + [(np.asarray(so3_exp(w[:3])), w[3:]) for w in v]
-    if kind == "poses":  # the poses were mapped by the first frames before the fit
-        fitted = [compose(f, g) for f, g in zip(fitted, frames)]
-    return session_report(labels, index, fitted, np.vstack([np.zeros(6), sd]))
 
 
 def _padded_rows(data: _Data, mask: np.ndarray, size: int) -> _Data:

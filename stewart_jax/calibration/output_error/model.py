@@ -10,10 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ...campaign.frames import compose, frame_stack, session_report, vector_frame
 from ...campaign.tracker import target_layout_problem
 from ...model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters
 from ...model.kinematics import ANY_MODE, forward_kinematics_once, implicit_forward_kinematics
-from ...model.rotations import so3_exp
 from ...numerics.cache import ONE_SHOT
 from ...numerics.lm import levenberg_marquardt, robust_weights
 from ...numerics.store import stored_jit
@@ -145,9 +145,21 @@ def unpack(x: Array, model: Model, data: _Data):
 def session_frames(x: Array, model: Model) -> tuple[Array, Array]:
     """`(rotations (S, 3, 3), translations (S, 3))` of every session into the first's (the
     first the identity)."""
-    v = x[model.session_slice()].reshape(-1, 6)
-    rotations = jnp.concatenate([jnp.eye(3)[None], jax.vmap(so3_exp)(v[:, :3])])
-    return rotations, jnp.concatenate([jnp.zeros((1, 3)), v[:, 3:]])
+    return frame_stack(x[model.session_slice()].reshape(-1, 6))
+
+
+def fitted_sessions(x, cov, model: Model, index, labels, frames) -> dict | None:
+    """The session report (`campaign.frames.session_report`) of the fitted x: each later
+    session's fitted transform into the first's frame, composed with the transform its
+    poses were mapped by before the fit, and its standard deviations."""
+    if not model.sessions:
+        return None
+    v = np.asarray(x)[model.session_slice()].reshape(-1, 6)
+    sd = np.sqrt(np.maximum(np.diag(cov)[model.session_slice()], 0.0)).reshape(-1, 6)
+    fitted = [(np.eye(3), np.zeros(3))] + [vector_frame(w) for w in v]
+    if model.kind == "poses":  # the poses were mapped by the first frames before the fit
+        fitted = [compose(f, g) for f, g in zip(fitted, frames)]
+    return session_report(labels, index, fitted, np.vstack([np.zeros(6), sd]))
 
 
 def _measured_in_first_frame(x: Array, model: Model, data: _Data) -> Array:
