@@ -110,10 +110,14 @@ def cross_validate(
     for k in range(folds):
         rows_k = np.flatnonzero(fold_of == k)
         held.append(leg_residuals_m(from_joint_parameters(x[k]), take_rows(measurements, rows_k)))
+    converged = np.all(np.asarray(diag.converged), axis=-1)
+    fold_rms = [float(np.sqrt(np.mean(h**2))) for h in held]
     held = np.concatenate(held)
     return {
         "folds": folds,
         "rms_m": float(np.sqrt(np.mean(held**2))),
         "per_leg_rms_m": np.sqrt(np.mean(held**2, axis=0)).tolist(),
-        "converged_folds": int(np.all(np.asarray(diag.converged), axis=-1).sum()),
+        "converged_folds": int(converged.sum()),
+        "failed_folds": [k + 1 for k in range(folds) if not converged[k]],
+        "fold_rms_m": fold_rms,
     }

@@ -53,7 +53,9 @@ from .kernel import _check_counts, _fit, _method_residuals
 from .outliers import MAX_REJECT_FRACTION, find_outliers, robust_std, row_scores
 from .output_error.front import OutputErrorCalibration, calibrate_output_error
 from .results import Calibration
+from .row_order import MAX_STEPS
 from .uncertainty import chi_square_bounds
+from .verdict import failed, leg_checks, scale_factor
 
 METHODS = ("joint", "per-leg", "output-error")
 
@@ -77,7 +79,9 @@ def calibrate(
     estimate_targets: bool = False,
     world_to_base: tuple[np.ndarray, np.ndarray] | None = None,
     world_frame: bool = False,
-    sessions: np.ndarray | list[str] | None = None,
+    sessions: np.ndarray | list[str] | str | None = None,
+    instrument_noise: float | None = None,
+    confirm_steps: bool = True,
 ) -> Calibration | OutputErrorCalibration:
     """Identify the platform's parameters from measured configurations (problem 3).
 
@@ -129,6 +133,16 @@ def calibrate(
             over the legs and the frames, the output-error method with the frames as
             unknowns of its fit. Needs the nominal; not the per-leg method. The result's
             `sessions` gives each session's rows, frame change and transform to {B}.
+            "auto": calibrate, and where the row-order test (`checks["row_order"]`) finds
+            suspected station moves, calibrate again with a session from each (labels
+            "s1", "s2", ...; `sessions[label]["detected"]` True).
+        instrument_noise: output-error with points or distances: the instrument's noise,
+            metres (std per coordinate or distance), known in the covariance and tested by
+            the fit's chi2 (`checks`).
+        confirm_steps: a station move that the row-order test suspects is confirmed by a
+            refit with it as a session (its move then the refit's frame; the refit's own
+            test names a further one, up to `row_order.MAX_STEPS`); False keeps the first
+            scan's linear estimate.
     Returns:
         `Calibration`; see `Calibration.problems()` for rank-deficient or non-converged legs
         and `Calibration.warnings()` for poorly determined parameters and outliers.
@@ -144,11 +158,26 @@ def calibrate(
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    if isinstance(sessions, str):
+        if sessions != "auto":
+            raise ValueError(f"sessions: a label a row, or 'auto', got {sessions!r}")
+        return _calibrate_auto_sessions(
+            nominal, measurements, method=method, pose_noise=pose_noise,
+            max_iterations=max_iterations, predict=predict, leg_scale=leg_scale, loss=loss,
+            f_scale_m=f_scale_m, outlier_threshold=outlier_threshold,
+            reject_outliers=reject_outliers, folds=folds, targets=targets,
+            distance_setup=distance_setup, estimate_targets=estimate_targets,
+            world_to_base=world_to_base, world_frame=world_frame,
+            instrument_noise=instrument_noise)  # fmt: skip
+    if instrument_noise is not None and method != "output-error":
+        raise ValueError("instrument_noise: for points and distances (output-error); full "
+                         "poses state theirs by pose_noise")  # fmt: skip
     settings = dict(
         method=method, pose_noise=pose_noise, max_iterations=max_iterations, predict=predict,
         leg_scale=leg_scale, loss=loss, f_scale_m=f_scale_m,
         outlier_threshold=outlier_threshold, reject_outliers=reject_outliers, folds=folds,
         targets=targets, distance_setup=distance_setup, estimate_targets=estimate_targets,
+        instrument_noise=instrument_noise,
     )  # fmt: skip
     fit_in_base = functools.partial(_calibrate, nominal)
     first_rows = None
@@ -176,6 +205,12 @@ def calibrate(
             targets=targets, first_rows=first_rows)  # fmt: skip
         source = "estimated"
     cal = fit_in_base(to_base(measurements, world_to_base), **settings)
+    if (confirm_steps and sessions is None and method != "per-leg"
+            and not isinstance(measurements, DistanceMeasurements)):  # fmt: skip
+        kw = dict(settings, world_to_base=world_to_base if source == "given" else None,
+                  world_frame=world_frame)  # fmt: skip
+        if cal.checks and cal.checks["row_order"].get("steps"):
+            cal = _with_steps(cal, _confirmed_steps(nominal, measurements, cal, kw)[0])
     if source is None:
         return cal
     transform = tuple(np.asarray(a, np.float64) for a in world_to_base)
@@ -183,6 +218,83 @@ def calibrate(
         cal = dataclasses.replace(cal, sessions=through_world(cal.sessions, transform))
     return dataclasses.replace(cal, world_to_base=transform,
                                frame=frame_report(source, transform))  # fmt: skip
+
+
+def auto_session_labels(n_rows: int, checks: dict | None) -> list[str] | None:
+    """Session labels `(n_rows,)` from the suspected station moves of a fit's row-order test
+    ("s1" up to the first, then "s2", ...), or None when it found none."""
+    steps = [e for e in ((checks or {}).get("row_order") or {}).get("steps", [])
+             if e["model"] in ("station", "pivot")]  # fmt: skip
+    if not steps:
+        return None
+    labels = np.empty(n_rows, dtype=object)
+    starts = sorted(e["row_index"] for e in steps)
+    for k, (a, b) in enumerate(zip([0] + starts, starts + [n_rows])):
+        labels[a:b] = f"s{k + 1}"
+    return labels.tolist()
+
+
+def _confirmed_steps(nominal, measurements, cal, settings):
+    """`(steps, refit)`: the suspected station moves of `cal`'s row-order test confirmed by
+    refits, each with the moves found so far as sessions (the refit's own test, within each
+    session, then names the next: binary segmentation, up to `row_order.MAX_STEPS`). Each
+    step's move is the refit's session frame; `refit` the last refit, or None."""
+    n = len(np.asarray(measurements.commands))
+    steps, refit, current = [], None, cal
+    for _ in range(MAX_STEPS):
+        found = [e for e in (current.checks or {}).get("row_order", {}).get("steps", [])
+                 if e["model"] == "station"]  # fmt: skip
+        if not found:
+            break
+        steps += [dict(e) for e in found]
+        labels = auto_session_labels(n, {"row_order": {"steps": steps}})
+        try:
+            current = calibrate(nominal, measurements, sessions=labels, **settings)
+        except ValueError:
+            break
+        if current.problems() if hasattr(current, "problems") else False:
+            break
+        refit = current
+    if refit is not None:  # each step's move as the refit's frames give it
+        order = sorted(steps, key=lambda e: e["row_index"])
+        for k, e in enumerate(order):  # the refit's frame of the session from this row on
+            fr = refit.sessions.get(f"s{k + 2}", {})
+            if fr:
+                e["refit"] = {"rotation_rad": fr.get("rotation_rad"),
+                              "translation_m": fr.get("translation_m"), "into": "s1"}
+            e["confirmed"] = True
+        steps = order
+    return steps, refit
+
+
+def _with_steps(cal, steps):
+    """`cal` with its row-order steps replaced by the confirmed ones."""
+    if not steps:
+        return cal
+    checks = dict(cal.checks)
+    checks["row_order"] = {**checks["row_order"], "steps": steps, "suspected": True}
+    checks["failed"] = failed(checks)
+    return dataclasses.replace(cal, checks=checks)
+
+
+def _calibrate_auto_sessions(nominal, measurements, **settings):
+    """`calibrate(sessions="auto")`: the fit, then, where its row-order test found station
+    moves (confirmed by refits), the fit with a session from each (marked detected)."""
+    if settings["method"] == "per-leg":
+        raise ValueError("sessions='auto': the per-leg method cannot fit sessions (each "
+                         "leg's group fixes that leg alone); use the joint or the "
+                         "output-error method")  # fmt: skip
+    if isinstance(measurements, DistanceMeasurements):
+        raise ValueError("sessions='auto': distances have no frame (a moved pivot is named "
+                         "by the row-order test, not fitted)")  # fmt: skip
+    cal = calibrate(nominal, measurements, confirm_steps=False, **settings)
+    steps, refit = _confirmed_steps(nominal, measurements, cal, settings)
+    if refit is None:
+        return _with_steps(cal, steps)
+    sessions = {k: {**v, "detected": True} for k, v in (refit.sessions or {}).items()}
+    checks = {**refit.checks, "detected_sessions": {
+        "steps": steps, "first_rows": [e["row_index"] for e in steps]}}  # fmt: skip
+    return dataclasses.replace(refit, sessions=sessions, checks=checks)
 
 
 def _session_setup(nominal, measurements, labels, method) -> tuple:
@@ -246,9 +358,11 @@ def _calibrate_sessions(nominal, session, measurements, **settings):
             outlier_threshold=settings["outlier_threshold"],
             reject_outliers=settings["reject_outliers"], start=start,
             folds=settings["folds"], sessions=(index, labels, frames),
+            instrument_noise=settings["instrument_noise"],
         )  # fmt: skip
         return cal
-    cal = _calibrate(nominal, map_sessions(measurements, index, frames), **settings)
+    cal = _calibrate(nominal, map_sessions(measurements, index, frames), **settings,
+                     session_index=index)  # fmt: skip
     return dataclasses.replace(cal, sessions=session_report(labels, index, frames, std))
 
 
@@ -281,7 +395,7 @@ def _equation_error_start(nominal, measurements, leg_scale, max_iterations):
                          max_iterations=max_iterations, predict=False, leg_scale=leg_scale,
                          loss="linear", f_scale_m=None, outlier_threshold=5.0,
                          reject_outliers=False, folds=0, targets=None, distance_setup=None,
-                         estimate_targets=False)  # fmt: skip
+                         estimate_targets=False, run_checks=False)  # fmt: skip
     except ValueError:
         return None
     ok = not cal.problems() and all(np.isfinite(np.asarray(a)).all()
@@ -291,8 +405,10 @@ def _equation_error_start(nominal, measurements, leg_scale, max_iterations):
 
 def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, predict,
                leg_scale, loss, f_scale_m, outlier_threshold, reject_outliers, folds, targets,
-               distance_setup, estimate_targets):
-    """`calibrate` of measurements in {B}."""
+               distance_setup, estimate_targets, instrument_noise=None, session_index=None,
+               run_checks=True):
+    """`calibrate` of measurements in {B} (`session_index`: each row's session, the later
+    sessions' rows already mapped by their fitted frames)."""
     if method == "output-error":
         start = None
         if isinstance(measurements, Measurements) and nominal is not None:
@@ -303,6 +419,7 @@ def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, pre
             pose_noise=pose_noise, loss=loss, f_scale_m=f_scale_m,
             max_iterations=max_iterations, outlier_threshold=outlier_threshold,
             reject_outliers=reject_outliers, start=start, folds=folds,
+            instrument_noise=instrument_noise,
         )  # fmt: skip
     if not isinstance(measurements, Measurements):
         raise ValueError(
@@ -378,11 +495,22 @@ def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, pre
     bounds = None
     if fit.chi_square is not None:
         bounds = chi_square_bounds(int(used.sum()) - n_par)
+    in_fit = used & (np.asarray(measurements.fixed_leg) > 0) if method == "per-leg" else used
+    rank = np.asarray(fit.diagnostics.rank)
+    checks = None
+    if run_checks:
+        clock = time.perf_counter()
+        checks = leg_checks(method, fit.geometry, measurements, in_fit, pose_noise, leg_scale,
+                            int(np.sum(rank + 1 if method == "per-leg" else rank)), folds,
+                            np.asarray(fit.covariance), session=session_index, cv=cv)  # fmt: skip
+        timings["checks"] = time.perf_counter() - clock
+    factor = scale_factor(checks)
     return Calibration(
         geometry=fit.geometry,
         diagnostics=fit.diagnostics,
         method=method,
-        covariance=fit.covariance,
+        covariance=factor**2 * np.asarray(fit.covariance),
+        checks=checks,
         start=fit.start,
         lift_condition=fit.lift_condition,
         chi_square=fit.chi_square,

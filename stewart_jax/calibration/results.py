@@ -64,6 +64,11 @@ class Calibration:
             into the first session's frame, its standard deviations and the frame's
             transform to {B} (`campaign.frames.session_report`), else None. The other
             fields are those of the rows mapped by the fitted frames.
+        checks: the fit's tests of itself (`calibration.verdict`): `{"goodness"` (chi2 of
+            the pose-space residuals against the stated pose noise), `"row_order"` (a step
+            or a drift over the rows), `"prediction"` (the predicted leg residual against the
+            cross-validated one), `"failed"}`. With a Birge ratio S > 1 the covariance (so
+            `std` and `predicted`) is scaled by S² (`predicted["scaled_by"]`, `"reliable"`).
 
     Conventions:
         - Frame: Base joints `b_i` and poses in {B} (the measurements', or the frame
@@ -100,6 +105,7 @@ class Calibration:
     world_to_base: tuple[np.ndarray, np.ndarray] | None = None
     frame: dict = dataclasses.field(default_factory=lambda: frame_report(None, None))
     sessions: dict | None = None
+    checks: dict | None = None
     _prediction: tuple | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @functools.cached_property
@@ -110,8 +116,11 @@ class Calibration:
         if self._prediction is None:
             return None
         commands, rotation, translation = self._prediction
-        return predicted_pose_error(self.geometry, self.covariance, commands,
-                                    poses=(rotation, translation))  # fmt: skip
+        out = predicted_pose_error(self.geometry, self.covariance, commands,
+                                   poses=(rotation, translation))  # fmt: skip
+        g = (self.checks or {}).get("goodness") or {}
+        return {**out, "scaled_by": float(g.get("scaled_by", 1.0)),
+                "reliable": bool(g.get("reliable", True))}  # fmt: skip
 
     @property
     def std(self) -> np.ndarray:

@@ -13,6 +13,7 @@ from ..campaign.frames import frame_line, measurements_in_base, session_lines
 from ..campaign.io.csv_files import measurement_kind
 from ..campaign.io.json_files import load_geometry, save_geometry
 from ..campaign.io.parsing import InputError
+from .checks import check_lines, checks_dict, session_labels, strict_status
 from .common import (
     _calibrate_or_compare,
     _calibration_frame,
@@ -30,7 +31,7 @@ from .common import (
     _sessions_dict,
     _write_report,
 )
-from .output_error import _calibrate_output_error
+from .output_error import _calibrate_output_error, _scaled_text, _session_setting
 
 
 def _row_list(indices, rows) -> list[int]:
@@ -87,6 +88,7 @@ def _diagnostics_dict(cal: Calibration, rows: np.ndarray, fit: dict | None = Non
     out["undetermined"] = [dict(u) for u in cal.undetermined]
     out["problems"] = cal.problems()
     out["warnings"] = _warnings(cal, rows, fit)
+    out["checks"] = checks_dict(cal, rows)
     if cal.cross_validation is not None:
         out["cross_validation"] = cal.cross_validation
     if cal.chi_square is not None:
@@ -116,6 +118,7 @@ def _warnings(cal: Calibration, rows: np.ndarray, fit: dict | None = None) -> li
              and (fit is None or "poorly determined" not in w)]  # fmt: skip
     if fit is not None and fit["parameters_line"]:
         lines.insert(0, fit["parameters_line"])
+    lines += check_lines(cal, rows, "leg residual")[1]
     if cal.outliers:
         names = ", ".join(str(r) for r in _row_list(cal.outliers, rows)[:20])
         more = " ..." if len(cal.outliers) > 20 else ""
@@ -178,9 +181,10 @@ def _summary(cal: Calibration, rows: np.ndarray, fit: dict | None = None) -> str
         lo, hi = cal.chi_square_bounds
         ok = np.all((cal.chi_square >= lo) & (cal.chi_square <= hi))
         lines.append(
-            f"residuals {'are' if ok else 'are NOT'} consistent with the given pose noise "
-            f"(99 % range of chi2/dof: {lo:.3f}-{hi:.3f})"
+            f"each leg's residuals {'are' if ok else 'are NOT'} consistent with the given pose "
+            f"noise (99 % range of chi2/dof: {lo:.3f}-{hi:.3f})"
         )
+    lines += check_lines(cal, rows, "leg residual")[0]
     ill = np.flatnonzero(cal.lift_condition >= LIFT_CONDITION_LIMIT)
     if ill.size:
         lines.append(
@@ -194,6 +198,7 @@ def _summary(cal: Calibration, rows: np.ndarray, fit: dict | None = None) -> str
             f"{p['pos_err_mean_m']:.2e} m (95 %: {p['pos_err_p95_m']:.2e} m), orientation mean "
             f"{p['rot_err_mean_rad']:.2e} rad (95 %: {p['rot_err_p95_rad']:.2e} rad)"
             + (" -- assuming no outliers" if cal.outliers else "")
+            + _scaled_text(p)
         )
     if not cal.outliers:
         lines.append(
@@ -208,6 +213,18 @@ def _check_calibrate_arguments(args) -> None:
     """The calibrate options' values, before any file is read."""
     if args.pose_noise is not None and not all(np.isfinite(v) and v >= 0 for v in args.pose_noise):
         raise InputError(f"--pose-noise: expected two numbers >= 0, got {args.pose_noise}")
+    for flag, v in (("--point-noise", args.point_noise), ("--distance-noise", args.distance_noise)):
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise InputError(f"{flag}: expected a standard deviation > 0 m, got {v}")
+    kind = measurement_kind(args.measurements)
+    for flag, v, need in (("--point-noise", args.point_noise, "points"),
+                          ("--distance-noise", args.distance_noise, "distances"),
+                          ("--pose-noise", args.pose_noise, "poses")):  # fmt: skip
+        if v is not None and kind != need:
+            raise InputError(f"{flag}: {args.measurements} holds {kind}, not {need}")
+    if args.sessions == "auto" and args.method == "per-leg":
+        raise InputError("--sessions auto: the per-leg method cannot fit sessions (each leg's "
+                         "group fixes that leg alone); use --method joint or output-error")
     if args.f_scale is not None and not (np.isfinite(args.f_scale) and args.f_scale > 0):
         raise InputError(f"--f-scale: must be a positive number of metres, got {args.f_scale}")
     if args.f_scale is not None and args.loss == "linear":
@@ -260,12 +277,12 @@ def cmd_calibrate(args) -> int:
         pose_noise=None if args.pose_noise is None else tuple(args.pose_noise),
         loss=args.loss, f_scale_m=args.f_scale, outlier_threshold=args.outlier_threshold,
         reject_outliers=args.reject_outliers, world_to_base=transform, world_frame=estimate,
-        sessions=campaign.sessions,
+        sessions=_session_setting(args, campaign.sessions),
     )  # fmt: skip
     cal, comparison = _calibrate_or_compare(args, nominal, measurements, settings)
     clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
     measurements = measurements_in_base(measurements, cal.world_to_base, cal.sessions,
-                                        campaign.sessions)  # for the report: in {B}
+                                        session_labels(cal, settings["sessions"]))  # in {B}
     problems = cal.problems()
     if problems:
         raise InputError(f"{args.measurements}: " + "; ".join(problems))
@@ -309,7 +326,7 @@ def cmd_calibrate(args) -> int:
         _write_report(args, cal, report_dir, timings, measurements=measurements,
                       nominal=nominal, rows=campaign.rows, notes=extra,
                       tolerance=args.tolerance)  # fmt: skip
-    return 0
+    return strict_status(args, cal)
 
 
 def _fit_line(args, campaign) -> str:

@@ -9,8 +9,14 @@ from ..calibration.consistency import instrument_block, residual_noise
 from ..calibration.tolerance import assess
 from ..campaign.frames import frame_line, measurements_in_base, session_lines
 from ..campaign.io.csv_files import measurement_kind, read_campaign, read_partial
-from ..campaign.io.json_files import load_distance_setup, load_targets, save_geometry
+from ..campaign.io.json_files import (
+    load_distance_setup,
+    load_noise,
+    load_targets,
+    save_geometry,
+)
 from ..campaign.io.parsing import InputError
+from .checks import check_lines, checks_dict, determined_line, session_labels, strict_status
 from .common import (
     KIND_TEXT,
     _calibrate_or_compare,
@@ -35,7 +41,9 @@ def _read_partial_data(args, transform):
             raise InputError(f"--targets: {args.measurements} holds distances, not points")
         setup = load_distance_setup(args.distance_setup, args.units, transform)
         campaign = read_partial(args.measurements, units=args.units)
-        return campaign.measurements, campaign.rows, dict(distance_setup=setup)
+        noise = args.distance_noise or load_noise(args.distance_setup, "distances", args.units)
+        return campaign.measurements, campaign.rows, dict(distance_setup=setup,
+                                                          instrument_noise=noise)
     if args.distance_setup:
         raise InputError(f"--distance-setup: {args.measurements} holds {KIND_TEXT[kind]}, "
                          "not distances (column d)")  # fmt: skip
@@ -46,14 +54,28 @@ def _read_partial_data(args, transform):
         targets = load_targets(args.targets, args.units, for_poses=False)
         campaign = read_partial(args.measurements, units=args.units, targets=len(targets),
                                 world_to_base=transform)  # fmt: skip
-        return campaign.measurements, campaign.rows, dict(targets=targets,
-                                                          sessions=campaign.sessions)
+        noise = args.point_noise or load_noise(args.targets, "points", args.units)
+        return campaign.measurements, campaign.rows, dict(
+            targets=targets, sessions=_session_setting(args, campaign.sessions),
+            instrument_noise=noise)  # fmt: skip
     if args.estimate_targets:
         raise InputError(f"--estimate-targets: {args.measurements} holds full poses; there "
                          "are no targets to estimate")  # fmt: skip
     campaign = read_campaign(args.measurements, units=args.units,
                              targets=None, world_to_base=transform)  # fmt: skip
-    return campaign.measurements, campaign.rows, dict(sessions=campaign.sessions)
+    return campaign.measurements, campaign.rows, dict(
+        sessions=_session_setting(args, campaign.sessions))
+
+
+def _session_setting(args, column):
+    """`calibrate`'s `sessions`: the file's session column, or "auto" (`--sessions auto`,
+    refused beside a column)."""
+    if getattr(args, "sessions", None) != "auto":
+        return column
+    if column is not None:
+        raise InputError(f"--sessions auto: {args.measurements} has a session column; give "
+                         "one of them (the column's sessions are tested within each)")
+    return "auto"
 
 
 def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
@@ -75,7 +97,7 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
     )  # fmt: skip
     cal, comparison = _calibrate_or_compare(args, nominal, measurements, settings)
     measurements = measurements_in_base(measurements, cal.world_to_base, cal.sessions,
-                                        kw.get("sessions"))  # for the report: in {B}
+                                        session_labels(cal, kw.get("sessions")))  # in {B}
     clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
     if cal.problems():
         raise InputError(f"{args.measurements}: " + "; ".join(cal.problems()))
@@ -129,11 +151,12 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
         _write_report(args, cal, report_dir, clock.stages, measurements=measurements,
                       nominal=nominal, rows=rows, notes=notes,
                       tolerance=args.tolerance)  # fmt: skip
-    return 0
+    return strict_status(args, cal)
 
 
 def _output_error_warnings(cal, rows) -> list[str]:
     lines = [w for w in cal.warnings() if "suspected outlier rows" not in w]
+    lines += check_lines(cal, rows, _CV_WHAT[cal.kind])[1]
     if cal.outliers:
         names = ", ".join(str(rows[i]) for i in cal.outliers[:20])
         lines.append(
@@ -187,7 +210,21 @@ def _output_error_dict(cal, rows) -> dict:
         "problems": cal.problems(),
         "warnings": _output_error_warnings(cal, rows),
         "frame": cal.frame,
+        "checks": checks_dict(cal, rows),
     }
+
+
+_CV_WHAT = {"points": "target position", "poses": "plate position", "distances": "distance"}
+
+
+def _scaled_text(p: dict) -> str:
+    """The predicted error's scaling by the Birge ratio, and whether it can be relied on."""
+    text = ""
+    if p.get("scaled_by", 1.0) > 1.0:
+        text += f", scaled by the Birge ratio {p['scaled_by']:.3g}"
+    if not p.get("reliable", True):
+        text += " -- UNRELIABLE: the model does not explain the data"
+    return text
 
 
 def _cross_validation_dict(cv) -> dict | None:
@@ -232,7 +269,7 @@ def _output_error_summary(cal, rows) -> str:
                                                                  u["coefficients"]))
                   for u in cal.undetermined]  # fmt: skip
     else:
-        lines.append("every parameter combination beyond the gauge is determined")
+        lines.append(determined_line(cal))
     if cal.dependent_parameters:
         dep = ", ".join(cal.dependent_parameters[:12])
         more = " ..." if len(cal.dependent_parameters) > 12 else ""
@@ -257,11 +294,13 @@ def _output_error_summary(cal, rows) -> str:
     cv_line = _cross_validation_line(cal)
     if cv_line:
         lines.append(cv_line)
+    lines += check_lines(cal, rows, _CV_WHAT[cal.kind])[0]
     pr = cal.predicted
     lines.append(f"predicted {pr['unit'].split(',')[0]} error at the {pr['rows']} measured "
                  f"readings used: mean {pr['mean']:.2e} m (95 %: {pr['p95']:.2e} m)"
                  + (f", orientation mean {pr['rot_mean_rad']:.2e} rad (95 %: "
-                    f"{pr['rot_p95_rad']:.2e} rad)" if "rot_mean_rad" in pr else ""))  # fmt: skip
+                    f"{pr['rot_p95_rad']:.2e} rad)" if "rot_mean_rad" in pr else "")
+                 + _scaled_text(pr))  # fmt: skip
     if not cal.outliers:
         lines.append(f"no suspected outlier rows (threshold {cal.outlier_threshold:g} robust "
                      "standard deviations)")  # fmt: skip

@@ -124,6 +124,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the machine's pose tolerance (orientation, position): is the "
                    "predicted pose error (95 %%) within it? The parameter warnings then follow "
                    "it")  # fmt: skip
+    p.add_argument("--point-noise", type=float, metavar="M",
+                   help="target points: the tracker's noise, standard deviation per "
+                   "coordinate, m (default: a \"noise_m\" in the targets JSON, else "
+                   "estimated from the fit): the fit's chi2 is tested against it")  # fmt: skip
+    p.add_argument("--distance-noise", type=float, metavar="M",
+                   help="distances: the instrument's noise, standard deviation, m (default: "
+                   "a \"noise_m\" in the distance setup JSON, else estimated from the "
+                   "fit): the fit's chi2 is tested against it")  # fmt: skip
+    p.add_argument("--sessions", choices=["auto"],
+                   help="auto: where the row-order test finds the instrument moved (a step "
+                   "from some row on), calibrate with a session from that row on, as a "
+                   "session column would (marked detected in the JSON)")  # fmt: skip
+    p.add_argument("--strict", action="store_true",
+                   help="exit with status 3, after writing the outputs, when any check of "
+                   "the fit fails (chi2, the row order, the prediction against the "
+                   "cross-validation, a fold that did not converge)")  # fmt: skip
     _data_arguments(p)
     _overwrite_argument(p)
     p.set_defaults(run=cmd_calibrate)

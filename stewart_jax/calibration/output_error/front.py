@@ -44,7 +44,16 @@ from ...model.geometry import Geometry, as_float64, joint_parameters, plate_rms_
 from ...numerics.batching import pad_rows, padded_size
 from ...numerics.lm import LOSSES
 from ..cross_validation import deal_folds
+from ..goodness import scale_prediction
 from ..outliers import MAX_REJECT_FRACTION, default_f_scale, find_outliers, robust_std, row_scores
+from ..row_order import distance_models, point_models, pose_models
+from ..verdict import (
+    output_error_checks,
+    prediction_check,
+    reliable,
+    scale_factor,
+    stopped_text,
+)
 from .gauge import _gauge_count, identifiability
 from .model import (
     RANK_RTOL,
@@ -110,6 +119,12 @@ class OutputErrorCalibration:
         sessions: with a session column, per label (file order) its rows, its frame change
             into the first session's frame and the frame's transform to {B}
             (`campaign.frames.session_report`), else None.
+        checks: the fit's tests of itself (`calibration.verdict`): `{"goodness"` (chi2
+            against the stated noise), `"row_order"` (a step or a drift over the rows),
+            `"prediction"` (the predicted error against the cross-validated one),
+            `"failed"}`. With a Birge ratio S > 1 the covariance and `predicted` are scaled
+            by S (`predicted["scaled_by"]`, and `"reliable"` False where chi2 fails).
+        instrument_noise: `(σ_rot, σ_pos)` stated (points, distances: `(None, σ)`), or None.
         model, data: the problem's layout and data (rows used), for `predict`.
 
     Conventions:
@@ -157,6 +172,8 @@ class OutputErrorCalibration:
     cross_validation: dict | None = None
     frame: dict = dataclasses.field(default_factory=lambda: frame_report(None, None))
     sessions: dict | None = None
+    checks: dict | None = None
+    instrument_noise: tuple | None = None
 
     @property
     def std(self) -> np.ndarray:
@@ -174,7 +191,7 @@ class OutputErrorCalibration:
         """Lines on what makes the result unusable (empty when none): no convergence."""
         if not self.converged:
             return [f"the output-error solve did not converge in {self.iterations} iterations "
-                    f"(cost {self.cost:.3g})"]  # fmt: skip
+                    f"(cost {self.cost:.3g}); " + stopped_text(self.checks, self.rms_residual)]
         return []
 
     def warnings(self) -> list[str]:
@@ -276,6 +293,7 @@ def calibrate_output_error(
     start: Geometry | None = None,
     folds: int = 0,
     sessions: tuple | None = None,
+    instrument_noise: float | None = None,
 ) -> OutputErrorCalibration:
     """Output-error calibration (see the module): `calibrate(..., method="output-error")`.
 
@@ -305,6 +323,10 @@ def calibrate_output_error(
             that order, and each session's first transform into the first's frame
             (`campaign.frames.session_index`, `initial_session_frames`). The later sessions'
             transforms are unknowns with the geometry (`OutputErrorCalibration.sessions`).
+        instrument_noise: points and distances, the instrument's noise (m, standard
+            deviation per coordinate or distance): the covariance then uses it as known, and
+            the fit's chi2 is tested against it (`checks`). Poses state theirs by
+            `pose_noise`.
     """
     kind = _kind_of(measurements)
     if nominal is None:
@@ -312,6 +334,9 @@ def calibrate_output_error(
                          "kinematics starts every prediction")  # fmt: skip
     if loss not in LOSSES:
         raise ValueError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
+    if instrument_noise is not None and (kind == "poses" or not instrument_noise > 0):
+        raise ValueError("instrument_noise: a positive standard deviation in metres, for "
+                         "points and distances (poses: pose_noise)")  # fmt: skip
     targets = _check_inputs(kind, measurements, targets, setup, estimate)
     nominal = jax.tree.map(lambda a: np.asarray(a, np.float64), as_float64(nominal))
     commands = np.asarray(measurements.commands, np.float64)
@@ -405,22 +430,38 @@ def calibrate_output_error(
                              data.weights, needed)  # fmt: skip
     _, iterations, converged, cost, jac, res, _, errors_jac = (np.asarray(a) for a in out)
     if not (np.isfinite(jac).all() and np.isfinite(res).all()):
+        bad = ~np.isfinite(res.reshape(-1, m)).all(1) & used
+        good = res.reshape(-1, m)[used & ~bad]
+        showed = (f"{int(bad.sum())} of {int(used.sum())} rows had no solution; the others' "
+                  f"RMS weighted residual was {np.sqrt(np.mean(good**2)):.3g}"
+                  if good.size else "no row had a solution")  # fmt: skip
         raise ValueError(
             f"the output-error solve failed after {int(iterations)} iterations: the forward "
-            "kinematics has no solution at the estimate for some rows (check the units, the "
-            "frames, a session column if the instrument moved between sessions, and the "
-            "targets' first guesses)"
+            f"kinematics has no solution at the estimate for some rows ({showed}); check the "
+            "units (--units), the frames, a session column if the instrument moved between "
+            "sessions, and the targets' first guesses"
         )
     _, sv, vt = np.linalg.svd(jac, full_matrices=False)
     keep = sv > RANK_RTOL * sv[0]  # the observable directions, as the solver's steps see them
     dof = max(int(used.sum()) * m - int(keep.sum()), 1)
     known = kind == "poses" and pose_noise is not None
-    sigma = 1.0 if known else float(np.sqrt(np.sum(res**2) / dof))
+    if instrument_noise is not None:
+        sigma = float(instrument_noise)  # points, distances: unit weights, known noise
+    else:
+        sigma = 1.0 if known else float(np.sqrt(np.sum(res**2) / dof))
     cov = sigma**2 * (vt[keep].T / sv[keep] ** 2) @ vt[keep]
     ident = identifiability(jac, x, model, data)
     machine = errors_jac[used].copy()
     machine[..., model.session_slice()] = 0.0  # the geometry's error, not the sessions'
     predicted = _predicted_error(machine, model, cov)
+    geometry_est, t_fit, pivot_fit, tool_fit = jax.tree.map(np.asarray, unpack(x, model, data))
+    noise = ((float(pose_noise[0]), float(pose_noise[1])) if known else
+             (None, float(instrument_noise)) if instrument_noise is not None else None)
+    checks = _fit_checks(kind, errors_jac, errors, data, used, rows, int(keep.sum()), noise,
+                         t_fit, pivot_fit, tool_fit, folds, cv, sigma, predicted)  # fmt: skip
+    factor = scale_factor(checks)
+    cov = factor**2 * cov
+    predicted = scale_prediction(predicted, factor, reliable(checks))
     geometry, t_est, pivot, tool = jax.tree.map(np.asarray, unpack(x, model, data))
     full = np.full((n_rows, m), np.nan)
     full[rows] = errors
@@ -444,8 +485,35 @@ def calibrate_output_error(
         outlier_threshold=float(outlier_threshold), sigma=sigma,
         model=model, data=dataclasses.replace(data, mask=used.astype(float)),
         cross_validation=None if cv is None else _in_rows(cv, rows, n_rows),
-        sessions=fitted_sessions(x, cov, model, index, labels, frames),
+        sessions=fitted_sessions(x, cov, model, index, labels, frames), checks=checks,
+        instrument_noise=noise,
     )  # fmt: skip
+
+
+def _fit_checks(kind, errors_jac, errors, data, used, rows, rank, noise, targets, pivot, tool,
+                folds, cv, sigma, predicted) -> dict:  # fmt: skip
+    """`verdict.output_error_checks` of the fit: the step models at the rows' poses."""
+    n = len(errors)
+    if kind == "poses":
+        rot = np.asarray(data.measured[:, 3:]).reshape(n, 3, 3)
+        centre = np.asarray(data.measured[:, :3])
+        models = pose_models(rot, centre, -1.0)
+    elif kind == "points":
+        centre = np.asarray(data.start_translation)
+        models = point_models(np.asarray(data.start_rotation),
+                              np.asarray(data.measured).reshape(n, -1, 3), targets)
+    else:
+        centre = np.asarray(data.start_translation)
+        models = distance_models(np.asarray(data.start_rotation), centre, pivot, tool)
+    noise_sd = (noise[1] if noise is not None else
+                sigma / float(data.weights[0]))  # fmt: skip
+    prediction = None
+    if cv is not None and "skipped" not in cv:
+        prediction = prediction_check(cv, noise_sd, predicted.get("rms"), cv.get("fold_rms_m"),
+                                      dims=1 if kind == "distances" else 3)  # fmt: skip
+    return output_error_checks(kind, errors, errors_jac, data.weights, used, rows, rank, noise,
+                               models, np.asarray(data.session), centre, folds,
+                               prediction=prediction)  # fmt: skip
 
 
 def _padded_rows(data: _Data, mask: np.ndarray, size: int) -> _Data:
@@ -498,13 +566,18 @@ def _cross_validate(fit, used, x, loss, f, folds, model, weights, needed) -> dic
         return {"folds": folds, "skipped": f"a fold leaves {low} training rows (at least "
                 f"{math.ceil(needed / m)} needed)"}  # fmt: skip
     held = np.full((len(used), m), np.nan)
-    converged = 0
+    converged, failed_folds = 0, []
     for k in range(folds):
         out, _, errors = fit((fold_of >= 0) & (fold_of != k), x, loss, f)
         held[fold_of == k] = errors[fold_of == k]
         converged += bool(np.asarray(out[2]))
+        if not bool(np.asarray(out[2])):
+            failed_folds.append(k + 1)
     h = held[fold_of >= 0]
-    cv = {"folds": folds, "converged_folds": converged,
+    part = slice(0, 3) if model.kind == "poses" else slice(0, m)
+    cv = {"folds": folds, "converged_folds": converged, "failed_folds": failed_folds,
+          "fold_rms_m": [float(np.sqrt(np.mean(held[fold_of == k][:, part] ** 2)))
+                         for k in range(folds)],
           "weighted_rms": float(np.sqrt(np.mean((h * weights) ** 2))), "held_out_errors": held}
     if model.kind == "poses":
         cv["rms_m"] = float(np.sqrt(np.mean(h[:, :3] ** 2)))

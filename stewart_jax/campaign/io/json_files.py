@@ -131,7 +131,7 @@ def save_geometry(
 
 # --- targets and frames ----------------------------------------------------------------
 
-TARGETS_KEYS = ("targets", "units", "tool_to_plate")
+TARGETS_KEYS = ("targets", "units", "tool_to_plate", "noise")
 TRANSFORM_KEYS = ("matrix", "quaternion", "translation", "units")
 ORTHONORMAL_TOLERANCE = 1e-6
 
@@ -209,7 +209,25 @@ def load_targets(
     return targets
 
 
-DISTANCE_SETUP_KEYS = ("pivot", "tool", "frame", "units")
+DISTANCE_SETUP_KEYS = ("pivot", "tool", "frame", "units", "noise")
+
+
+def load_noise(path: str | os.PathLike, kind: str, units: str = "m") -> float | None:
+    """The instrument's noise an instrument file states, or None: a targets JSON's (`kind`
+    "points") or a distance setup JSON's ("distances") optional `"noise"`, the standard
+    deviation per coordinate or distance in the file's `"units"` (or `units`). Returns
+    metres."""
+    path = Path(path)
+    keys, required = ((TARGETS_KEYS, ("targets",)) if kind == "points" else
+                      (DISTANCE_SETUP_KEYS, ("pivot", "tool")))  # fmt: skip
+    doc, scale = _load_json_object(path, keys, required, units)
+    if "noise" not in doc:
+        return None
+    v = doc["noise"]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+        raise InputError(f'{path}: "noise": expected a standard deviation > 0 (in the file\'s '
+                         f"units), got {json.dumps(v)[:40]}")  # fmt: skip
+    return float(v) * scale
 
 
 def load_distance_setup(

@@ -1,0 +1,267 @@
+"""Every fit tests itself: its χ² against the stated noise (`goodness`), the order of its rows
+(`row_order`), and its predicted error against its cross-validated error.
+
+The linearisations the tests work on, per method (whitened: by the stated noise, else by the
+residuals' own RMS per component group):
+
+- output-error: the solve's own errors and their Jacobian in every unknown (sessions'
+  frames included);
+- joint and per-leg (full poses): the six leg residuals of a row map to the pose error that
+  explains them, `e_j = H_j⁻¹ h_j` (`H_j` the legs' lengths' Jacobian in the pose, `[δt,
+  δω]`), and the geometry's Jacobian likewise. A row's six leg residuals share its pose's
+  noise, so their χ² is that of `e_j` under the pose noise (each leg's χ² alone would ignore
+  the correlation). The per-leg method's χ² is its own: each group row's fixed-leg residual
+  against its first-order standard deviation, `N - 42` degrees of freedom.
+
+`fit_checks` returns the JSON block the results keep (`checks`); `scaled` applies its Birge
+ratio to a result's covariance."""
+
+import math
+
+import numpy as np
+
+from .goodness import goodness_of_fit
+from .row_order import Linearised, pose_models, test_row_order
+
+CV_SCATTER = 3.0  # the cross-validated error may exceed its expectation by this many SE
+
+
+# --- linearisations --------------------------------------------------------------------
+
+
+def _group_scale(e: np.ndarray, groups: list[slice]) -> np.ndarray:
+    """`(m,)` the RMS of `e (n, m)` over each component group, for whitening."""
+    w = np.ones(e.shape[1])
+    for g in groups:
+        rms = float(np.sqrt(np.mean(e[:, g] ** 2))) if e.size else 0.0
+        w[g] = 1.0 / rms if rms > 0 else 1.0
+    return w
+
+
+def leg_linearisation(geometry, rotation, translation, commands, leg_scale: bool,
+                      session: np.ndarray | None = None):  # fmt: skip
+    """`(e (n, 6), J (n, 6, P))`: the pose-space residual `[δt, δω]` of each row (measured
+    minus the pose the geometry's legs agree with, to first order) and its Jacobian in the
+    legs' parameters (6 x 7, or 8 with the scale) and, with `session (n,)`, each later
+    session's frame."""
+    base, plate = np.asarray(geometry.base), np.asarray(geometry.plate)
+    offsets, scale = np.asarray(geometry.offsets), np.asarray(geometry.scale)
+    a = np.einsum("nij,kj->nki", rotation, plate)  # (n, 6, 3)
+    v = base[None] - a - translation[:, None]
+    length = np.linalg.norm(v, axis=-1)
+    u = v / length[..., None]
+    h = length - (1.0 + scale) * commands - offsets  # (n, 6)
+    hmat = np.concatenate([-u, np.cross(u, a)], -1)  # (n, 6 legs, [δt, δω])
+    n = len(h)
+    cols = 8 if leg_scale else 7
+    dh = np.zeros((n, 6, 6, cols))
+    legs = np.arange(6)
+    dh[:, legs, legs, 0:3] = u
+    dh[:, legs, legs, 3:6] = -np.einsum("nki,nij->nkj", u, rotation)
+    dh[:, legs, legs, 6] = -1.0
+    if leg_scale:
+        dh[:, legs, legs, 7] = -commands
+    dh = dh.reshape(n, 6, 6 * cols)
+    if session is not None and session.max() > 0:
+        station = pose_models(rotation, translation, 1.0)["station"]  # in pose space
+        extra = np.zeros((n, 6, 6 * int(session.max())))
+        for k in range(1, int(session.max()) + 1):
+            extra[session == k, :, 6 * (k - 1):6 * k] = station[session == k]
+        dh_pose = np.concatenate([np.linalg.solve(hmat, dh), extra], -1)
+    else:
+        dh_pose = np.linalg.solve(hmat, dh)
+    e = np.linalg.solve(hmat, h[..., None])[..., 0]
+    return e, dh_pose, dh
+
+
+def _leg_residuals(geometry, rotation, translation, commands) -> np.ndarray:
+    """`(n, 6)` leg residuals, metres."""
+    v = np.asarray(geometry.base)[None] - np.einsum(
+        "nij,kj->nki", rotation, np.asarray(geometry.plate)) - translation[:, None]  # fmt: skip
+    return np.linalg.norm(v, axis=-1) - ((1.0 + np.asarray(geometry.scale)) * commands
+                                          + np.asarray(geometry.offsets))  # fmt: skip
+
+
+def _leg_residual_std(geometry, rotation, translation, noise) -> np.ndarray:
+    """`(n, 6)` first-order standard deviation of each leg residual under pose noise."""
+    a = np.einsum("nij,kj->nki", rotation, np.asarray(geometry.plate))
+    v = np.asarray(geometry.base)[None] - a - translation[:, None]
+    u = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    lever = np.sum(np.cross(a, u) ** 2, axis=-1)
+    return np.sqrt(noise[1] ** 2 + noise[0] ** 2 * lever)
+
+
+def _pose_whitening(e, noise):
+    if noise is not None:
+        return np.array([1 / noise[1]] * 3 + [1 / noise[0]] * 3)
+    return _group_scale(e, [slice(0, 3), slice(3, 6)])
+
+
+def leg_checks(method, geometry, measurements, used, pose_noise, leg_scale, rank, folds,
+               covariance, session=None, cv=None) -> dict:  # fmt: skip
+    """`fit_checks` of a joint or per-leg fit of full poses in {B} (`used (N,)` the rows in
+    the fit, `rank` the identified rank summed over the legs, `covariance (6, n, n)` the
+    legs' parameters')."""
+    rows = np.flatnonzero(used)
+    rot = np.asarray(measurements.rotation, np.float64)[rows]
+    trans = np.asarray(measurements.translation, np.float64)[rows]
+    cmds = np.asarray(measurements.commands, np.float64)[rows]
+    seg = None if session is None else np.asarray(session)[rows]
+    e, jac, dh = leg_linearisation(geometry, rot, trans, cmds, leg_scale, seg)
+    w = _pose_whitening(e, pose_noise)
+    if method == "per-leg":  # its own residual: each group row's fixed leg
+        fixed = np.asarray(measurements.fixed_leg)[rows] - 1
+        v = np.asarray(geometry.base)[fixed] - np.einsum(
+            "nij,nj->ni", rot, np.asarray(geometry.plate)[fixed]) - trans  # fmt: skip
+        h = np.linalg.norm(v, axis=-1) - np.asarray(geometry.offsets)[fixed] - cmds[
+            np.arange(len(rows)), fixed]  # fmt: skip
+        # the per-leg fit matches each group's mean length, not the reading: centre per leg
+        for k in range(6):
+            h[fixed == k] -= np.mean(h[fixed == k]) if np.any(fixed == k) else 0.0
+        chi2, dof = None, len(rows) - rank
+        if pose_noise is not None:
+            sd = _leg_residual_std(geometry, rot, trans, pose_noise)[np.arange(len(rows)), fixed]
+            chi2 = float(np.sum((h / sd) ** 2))
+    else:
+        flat = (e * w).ravel()
+        jw = (jac * w[None, :, None]).reshape(len(flat), -1)
+        basis = _svd_basis(jw)
+        proj = flat - basis @ (basis.T @ flat)
+        chi2, dof = float(proj @ proj), len(flat) - basis.shape[1]
+    goodness = goodness_of_fit(chi2 or 0.0, dof, "pose", pose_noise is not None)
+    prediction = None
+    if cv is not None and "skipped" not in cv:  # in leg residuals, metres
+        n, cols = len(rows), dh.shape[-1] // 6
+        grad = dh.reshape(n, 6, 6, cols)[:, np.arange(6), np.arange(6)]  # (n, 6 legs, cols)
+        # the cross-validation scores every leg of every held-out row, for both methods
+        var = np.einsum("nka,kab,nkb->nk", grad, covariance, grad)
+        pred = float(np.sqrt(np.mean(np.maximum(var, 0.0))))
+        if pose_noise is not None:
+            sd = _leg_residual_std(geometry, rot, trans, pose_noise)
+            noise_sd = float(np.sqrt(np.mean(sd**2)))
+        else:  # the fit's own residual scale, per residual number
+            own = h if method == "per-leg" else _leg_residuals(geometry, rot, trans, cmds)
+            noise_sd = float(np.sqrt(np.sum(own**2) / max(own.size - rank, 1)))
+        prediction = prediction_check(cv, noise_sd, pred, cv.get("fold_rms_m"), dims=1)
+    lin = Linearised(
+        residuals=e * w, jacobian=jac * w[None, :, None],
+        models={k: g * w[None, :, None] for k, g in pose_models(rot, trans, 1.0).items()},
+        rows=rows, segment=np.zeros(len(rows), int) if seg is None else seg, centre=trans,
+        noise=None if pose_noise is None else (float(pose_noise[0]), float(pose_noise[1])),
+        folds=folds or 5,
+    )  # fmt: skip
+    return assemble(goodness, test_row_order(lin), prediction)
+
+
+def _svd_basis(jac):
+    if jac.shape[1] == 0:
+        return np.zeros((jac.shape[0], 0))
+    u, s, _ = np.linalg.svd(jac, full_matrices=False)
+    return u[:, s > 1e-9 * s[0]] if s.size and s[0] > 0 else np.zeros((jac.shape[0], 0))
+
+
+def output_error_checks(kind, errors, error_jac, weights, used, rows, rank, noise, models,
+                        segment, centre, folds, prediction=None) -> dict:  # fmt: skip
+    """`fit_checks` of an output-error fit: `errors (n, m)` and `error_jac (n, m, P)` of the
+    rows in the fit (`rows`, 0-based into the measurements), the fit's `weights (m,)`,
+    `noise` `(σ_rot, σ_pos)` where stated (points and distances: `(None, σ)`), and the step
+    models' `(n, m, q)` Jacobians (unweighted)."""
+    e, jac = errors[used], error_jac[used]
+    m = e.shape[1]
+    if noise is not None and kind == "poses":
+        w = np.asarray(weights, np.float64)
+    elif noise is not None:
+        w = np.full(m, 1.0 / noise[1])
+    elif kind == "poses":
+        w = _group_scale(e, [slice(0, 3), slice(3, 6)])
+    else:
+        w = _group_scale(e, [slice(0, m)])
+    chi2 = float(np.sum((e * w) ** 2))
+    dof = e.size - rank
+    what = {"poses": "pose", "points": "point", "distances": "distance"}[kind]
+    goodness = goodness_of_fit(chi2, dof, what, noise is not None)
+    lin = Linearised(
+        residuals=e * w, jacobian=jac * w[None, :, None],
+        models={k: g[used] * w[None, :, None] for k, g in models.items()},
+        rows=rows[used], segment=segment[used], centre=None if centre is None else centre[used],
+        noise=noise, folds=folds or 5,
+    )  # fmt: skip
+    return assemble(goodness, test_row_order(lin), prediction)
+
+
+# --- the prediction against the cross-validation ----------------------------------------
+
+
+def prediction_check(cv: dict | None, noise_sd: float | None, predicted_rms: float | None,
+                     fold_rms: list[float] | None, dims: int = 3) -> dict | None:  # fmt: skip
+    """The cross-validated RMS error (per component) against what the noise and the
+    predicted error (`predicted_rms`: RMS of the error's norm over `dims` components)
+    explain, `√(σ² + k/(k-1) pred² / dims)` (a fold's fit has (k-1)/k of the rows); larger
+    than the folds' scatter allows (`CV_SCATTER` standard errors) is a failed check."""
+    if not cv or "skipped" in cv or noise_sd is None or predicted_rms is None:
+        return None
+    k = cv["folds"]
+    expected = math.sqrt(noise_sd**2 + k / (k - 1) * predicted_rms**2 / dims)
+    spread = np.asarray(fold_rms if fold_rms else [cv["rms_m"]], float)
+    se = float(np.std(spread, ddof=1) / math.sqrt(len(spread))) if len(spread) > 1 else 0.0
+    observed = float(cv["rms_m"])
+    bad = observed > 1.25 * expected and observed - expected > CV_SCATTER * se
+    return {"cross_validated_rms_m": observed, "expected_rms_m": expected,
+            "fold_standard_error_m": se, "passed": not bad,
+            "failed_folds": list(cv.get("failed_folds", []))}  # fmt: skip
+
+
+def assemble(goodness: dict, row_order: dict, prediction: dict | None) -> dict:
+    """The `checks` block: `{"goodness", "row_order", "prediction", "failed"}`."""
+    out = {"goodness": goodness, "row_order": row_order, "prediction": prediction}
+    out["failed"] = failed(out)
+    return out
+
+
+def failed(checks: dict | None) -> list[str]:
+    """The names of the checks that failed."""
+    if not checks:
+        return []
+    out = []
+    g = checks.get("goodness") or {}
+    if g.get("tested") and not g.get("passed"):
+        out.append("chi2")
+    ro = checks.get("row_order") or {}
+    if ro.get("suspected"):
+        out.append("row order")
+    if (ro.get("drift") or {}).get("named"):
+        out.append("drift")
+    p = checks.get("prediction") or {}
+    if p and not p.get("passed", True):
+        out.append("prediction")
+    if p and p.get("failed_folds"):
+        out.append("folds")
+    return out
+
+
+def scale_factor(checks: dict | None) -> float:
+    """max(1, S): the Birge ratio the covariance and the predicted errors are scaled by."""
+    return float(((checks or {}).get("goodness") or {}).get("scaled_by", 1.0))
+
+
+def reliable(checks: dict | None) -> bool:
+    return bool(((checks or {}).get("goodness") or {}).get("reliable", True))
+
+
+def stopped_text(checks: dict | None, rms: float | None = None) -> str:
+    """What a fit's residuals showed when it stopped without converging, and what to check:
+    the text after a "did not converge" line."""
+    parts = []
+    g = (checks or {}).get("goodness") or {}
+    if g.get("tested"):
+        parts.append(f"the residuals were {g['birge_ratio']:.3g}x the stated {g['what']} noise")
+    elif rms is not None:
+        parts.append(f"the RMS residual was {rms:.3g}")
+    steps = ((checks or {}).get("row_order") or {}).get("steps") or []
+    if steps:
+        parts.append(f"they change from row index {steps[0]['row_index']} on "
+                     f"({steps[0]['model']})")
+    what = "; ".join(parts) if parts else "the residuals did not settle"
+    return (f"when it stopped {what}: a model that does not fit the data, rarely too few "
+            "iterations; check a moved instrument (a session column, --sessions auto), the "
+            "units (--units), outliers and the noise figure before raising --max-iterations")
