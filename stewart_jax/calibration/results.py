@@ -10,6 +10,7 @@ from ..campaign.frames import frame_report
 from ..model.geometry import PARAMETER_NAMES, Geometry
 from .per_leg import LegDiagnostics
 from .uncertainty import observability, predicted_pose_error
+from .verdict import stopped_text
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,7 +175,7 @@ class Calibration:
             elif not d.converged[i]:
                 lines.append(
                     f"leg {i + 1}: identification did not converge in {d.iterations[i]} "
-                    f"iterations (cost {d.cost[i]:.3g})"
+                    f"iterations (cost {d.cost[i]:.3g}); " + stopped_text(self.checks)
                 )
         return lines
 

@@ -409,10 +409,12 @@ def step_lines(result: dict, method: str, rows=None, has_sessions: bool = False)
     for e in result.get("steps", []):
         move = (f"rotation {np.degrees(e['rotation_rad']):.3g} deg, " if "rotation_rad" in e
                 else "") + f"translation {1e3 * e['translation_m']:.3g} mm"
-        fix = ("the per-leg method cannot fit sessions: calibrate with --method output-error "
-               "or joint and a session column, or --sessions auto" if method == "per-leg" else
-               "add a session column (a new label from that row on), or pass --sessions "
-               "auto")  # fmt: skip
+        fix = {"per-leg": "the per-leg method cannot fit sessions: calibrate with --method "
+                          "output-error or joint and a session column, or --sessions auto",
+               "verify": "the instrument moved during these rows: add a session column and "
+                         "score each session by its own frame (--estimate-frame per file)"
+               }.get(method, "add a session column (a new label from that row on), or pass "
+                             "--sessions auto")  # fmt: skip
         lines.append(
             f"the rows change from row {first_row(e, rows)} on: a suspected new session, "
             f"{MODEL_TEXT.get(e['model'].split(' ')[0], e['model'])}"

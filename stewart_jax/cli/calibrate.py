@@ -9,6 +9,7 @@ from ..calibration.consistency import instrument_block
 from ..calibration.kernel import LIFT_CONDITION_LIMIT
 from ..calibration.results import Calibration
 from ..calibration.tolerance import assess
+from ..campaign.checks import check_campaign
 from ..campaign.frames import frame_line, measurements_in_base, session_lines
 from ..campaign.io.csv_files import measurement_kind
 from ..campaign.io.json_files import load_geometry, save_geometry
@@ -270,7 +271,10 @@ def cmd_calibrate(args) -> int:
                          "--method output-error and --distance-setup")  # fmt: skip
     transform, estimate = _calibration_frame(args, "poses")
     campaign = _read_data(args, method=args.method)
-    measurements = campaign.measurements
+    measurements = check_campaign(campaign.measurements, nominal, path=args.measurements,
+                                  rows=campaign.rows, units=args.units,
+                                  nominal_path=args.nominal,
+                                  in_base=transform is None and not estimate)  # fmt: skip
     clock.lap("read the measurements")
     settings = dict(
         method=args.method, max_iterations=args.max_iterations,

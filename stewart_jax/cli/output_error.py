@@ -7,6 +7,7 @@ import numpy as np
 from .._version import __version__
 from ..calibration.consistency import instrument_block, residual_noise
 from ..calibration.tolerance import assess
+from ..campaign.checks import check_campaign
 from ..campaign.frames import frame_line, measurements_in_base, session_lines
 from ..campaign.io.csv_files import measurement_kind, read_campaign, read_partial
 from ..campaign.io.json_files import (
@@ -86,6 +87,8 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
     transform, estimate = _calibration_frame(args, kind)
     measurements, rows, kw = _read_partial_data(
         args, _given_transform(args) if kind == "distances" else None)
+    check_campaign(measurements, nominal, path=args.measurements, rows=rows, units=args.units,
+                   nominal_path=args.nominal, in_base=transform is None and not estimate)
     clock.lap("read the measurements")
     settings = dict(
         method="output-error",

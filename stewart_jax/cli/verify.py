@@ -7,8 +7,10 @@ from pathlib import Path
 import numpy as np
 
 from ..calibration.consistency import held_back_check, noise_given, with_noise
+from ..calibration.row_order import first_row, note_lines, step_lines
 from ..calibration.tolerance import measured_fit
 from ..calibration.verification import Verification, frame_change, verify
+from ..calibration.verification_order import held_back_row_order
 from ..campaign.frames import measurements_in_base, session_transform
 from ..campaign.io.csv_files import measurement_kind, read_partial
 from ..campaign.io.json_files import load_distance_setup, load_geometry, load_instrument
@@ -76,8 +78,16 @@ def cmd_verify(args) -> int:
         change = frame_change(geometry, m)
         ver = dataclasses.replace(ver, error_m=change["position_m"],
                                   rotation_rad=change["rotation_error_rad"])  # fmt: skip
+    order = held_back_row_order(
+        geometry, m, valid=before.valid, noise=_stated_noise(args, kind),
+        targets=kw.get("targets"), setup=kw.get("distance_setup"),
+        world_to_base=kw.get("world_to_base"))  # fmt: skip
     report = _verification_dict(ver, rows, fixed)
     report["frame"] = frame_text
+    report["row_order"] = {**order, "steps": [{**e, "first_row": first_row(e, rows)}
+                                              for e in order["steps"]],
+                           "notes": [{**e, "first_row": first_row(e, rows)}
+                                     for e in order["notes"]]}  # fmt: skip
     if args.estimate_frame:
         report["frame_change"] = _frame_change_dict(change)
         b = before.stats()
@@ -110,6 +120,12 @@ def cmd_verify(args) -> int:
         _print_verification(ver, rows, "  ")
     if check is not None:
         _print_check(check)
+    for line in step_lines(order, "verify", rows):
+        print(f"  WARNING: {line}")
+    for line in note_lines(order, rows):
+        print(f"  {line}")
+    if order.get("tested") and not order["steps"] and not (order.get("drift") or {}).get("named"):
+        print(f"  row order: no step or drift within these rows (p = {order['p_value']:.2g})")
     if nominal is not None:
         print(f"nominal {args.nominal} on {ver.nominal.valid.sum()} of {len(rows)} "
               "configurations:")  # fmt: skip
@@ -235,6 +251,14 @@ def _held_back_check(geometry_path, ver: Verification, noise: dict | None) -> di
               "points": lambda: {"target position": ver.target_errors_m[ok].ravel()},
               "distances": lambda: {"distance": ver.error_m[ok]}}[ver.kind]()  # fmt: skip
     return held_back_check(instrument, errors)
+
+
+def _stated_noise(args, kind: str):
+    """`--instrument-noise` as `(σ_rot, σ_pos)` (points, distances: `(None, σ)`), or None."""
+    given = args.instrument_noise
+    if given is None:
+        return None
+    return (float(given[0]), float(given[1])) if kind == "poses" else (None, float(given[0]))
 
 
 def _given_noise(args, kind: str) -> dict | None:
