@@ -204,7 +204,8 @@ def calibrate(
             nominal, measurements, lambda m: fit_in_base(m, **first).geometry,
             targets=targets, first_rows=first_rows)  # fmt: skip
         source = "estimated"
-    cal = fit_in_base(to_base(measurements, world_to_base), **settings)
+    cal = _leg_boundaries(fit_in_base(to_base(measurements, world_to_base), **settings),
+                          measurements)  # fmt: skip
     if (confirm_steps and sessions is None and method != "per-leg"
             and not isinstance(measurements, DistanceMeasurements)):  # fmt: skip
         kw = dict(settings, world_to_base=world_to_base if source == "given" else None,
@@ -218,6 +219,21 @@ def calibrate(
         cal = dataclasses.replace(cal, sessions=through_world(cal.sessions, transform))
     return dataclasses.replace(cal, world_to_base=transform,
                                frame=frame_report(source, transform))  # fmt: skip
+
+
+def _leg_boundaries(cal, measurements):
+    """`cal` with each row-order step that falls where a fixed-leg group starts, in a file
+    sorted by leg, marked (`"leg_group_start"`: the leg): there a leg's own error can look
+    like a step."""
+    steps = ((cal.checks or {}).get("row_order") or {}).get("steps") or []
+    fixed = np.asarray(measurements.fixed_leg)
+    changes = np.flatnonzero(np.diff(fixed)) + 1
+    sorted_by_leg = len(changes) == len(np.unique(fixed)) - 1 and len(changes) > 0
+    for e in steps:
+        i = e["row_index"]
+        if sorted_by_leg and i in changes:
+            e["leg_group_start"] = int(fixed[i])
+    return cal
 
 
 def auto_session_labels(n_rows: int, checks: dict | None) -> list[str] | None:

@@ -19,13 +19,47 @@ import math
 P_LIMIT = 1e-3
 
 
-def chi_square_p_values(chi2: float, dof: int) -> tuple[float, float]:
-    """`(P(X >= chi2), P(X <= chi2))` for X ~ χ²(dof): the regularised incomplete gamma
-    functions (float64)."""
-    from jax.scipy.special import gammainc, gammaincc
+def _gamma_p_q(a: float, x: float) -> tuple[float, float]:
+    """The regularised incomplete gamma functions `(P(a, x), Q(a, x))`: the series below
+    `a + 1`, Lentz's continued fraction above (float64, relative error ~1e-14)."""
+    if x <= 0.0:
+        return 0.0, 1.0
+    log_front = a * math.log(x) - x - math.lgamma(a)
+    if x < a + 1.0:
+        term = total = 1.0 / a
+        k = a
+        for _ in range(10000):
+            k += 1.0
+            term *= x / k
+            total += term
+            if abs(term) < abs(total) * 1e-16:
+                break
+        p = min(1.0, total * math.exp(log_front))
+        return p, 1.0 - p
+    tiny = 1e-300
+    b = x + 1.0 - a
+    c, d = 1.0 / tiny, 1.0 / b
+    h = d
+    for i in range(1, 10000):
+        an = -i * (i - a)
+        b += 2.0
+        d = an * d + b
+        d = tiny if abs(d) < tiny else d
+        c = b + an / c
+        c = tiny if abs(c) < tiny else c
+        d = 1.0 / d
+        step = d * c
+        h *= step
+        if abs(step - 1.0) < 1e-16:
+            break
+    q = min(1.0, math.exp(log_front) * h)
+    return 1.0 - q, q
 
-    a, x = 0.5 * max(dof, 1), 0.5 * max(chi2, 0.0)
-    return float(gammaincc(a, x)), float(gammainc(a, x))
+
+def chi_square_p_values(chi2: float, dof: int) -> tuple[float, float]:
+    """`(P(X >= chi2), P(X <= chi2))` for X ~ χ²(dof) (no compiled code: numpy and math)."""
+    p, q = _gamma_p_q(0.5 * max(dof, 1), 0.5 * max(chi2, 0.0))
+    return q, p
 
 
 def goodness_of_fit(chi2: float, dof: int, what: str, noise_known: bool = True) -> dict:

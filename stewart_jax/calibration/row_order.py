@@ -423,6 +423,10 @@ def step_lines(result: dict, method: str, rows=None, has_sessions: bool = False)
             f"the cross-validated error by {100 * e['cv_reduction']:.3g} % (p < "
             f"{max(e['p_value'], 1 / (1 + result['draws'])):.2g}, corrected for the "
             f"{result['rows']} rows scanned); {fix}"
+            + (f" (the file is sorted by leg and the step falls where leg "
+               f"{e['leg_group_start']}'s group starts: that leg's own error can look like a "
+               "step; shuffle or interleave the groups when measuring)"
+               if e.get("leg_group_start") else "")  # fmt: skip
         )
     d = result.get("drift")
     if d and d.get("named"):
