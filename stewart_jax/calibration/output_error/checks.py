@@ -1,0 +1,128 @@
+"""The output-error fit's checks of itself: its k-fold cross-validation, its predicted
+error at the measured readings (the covariance propagated and sampled), and its `checks`
+(`calibration.verdict`) with the step models at the rows' poses."""
+
+import math
+
+import numpy as np
+
+from ..cross_validation import deal_folds
+from ..row_order import distance_models, point_models, pose_models
+from ..verdict import output_error_checks, prediction_check
+
+
+def fit_checks(kind, errors_jac, errors, data, used, rows, rank, noise, targets, pivot, tool,
+                folds, cv, sigma, predicted) -> dict:  # fmt: skip
+    """`verdict.output_error_checks` of the fit: the step models at the rows' poses."""
+    n = len(errors)
+    if kind == "poses":
+        rot = np.asarray(data.measured[:, 3:]).reshape(n, 3, 3)
+        centre = np.asarray(data.measured[:, :3])
+        models = pose_models(rot, centre, -1.0)
+    elif kind == "points":
+        centre = np.asarray(data.start_translation)
+        models = point_models(np.asarray(data.start_rotation),
+                              np.asarray(data.measured).reshape(n, -1, 3), targets)
+    else:
+        centre = np.asarray(data.start_translation)
+        models = distance_models(np.asarray(data.start_rotation), centre, pivot, tool)
+    noise_sd = (noise[1] if noise is not None else
+                sigma / float(data.weights[0]))  # fmt: skip
+    prediction = None
+    if cv is not None and "skipped" not in cv:
+        prediction = prediction_check(cv, noise_sd, predicted.get("rms"), cv.get("fold_rms_m"),
+                                      dims=1 if kind == "distances" else 3)  # fmt: skip
+    return output_error_checks(kind, errors, errors_jac, data.weights, used, rows, rank, noise,
+                               models, np.asarray(data.session), centre, folds,
+                               prediction=prediction)  # fmt: skip
+
+
+def cross_validate_fit(fit, used, x, loss, f, folds, model, weights, needed) -> dict:
+    """k-fold cross-validation of the output-error fit: the `used` rows dealt to `folds`
+    folds in turn (the j-th used row to fold j mod k); each fold's rows are predicted by
+    the model fitted, from the full fit's `x` with the same loss, on the other folds' rows.
+    The same shapes every fold (a row mask): one compiled solve.
+
+    Returns `{"folds", "rms_m", "rotation_rms_rad" (poses), "weighted_rms",
+    "converged_folds", "held_out_errors"}` (RMS over every component of every held-out
+    row: target coordinates, distances, or the plate position; `weighted_rms` in the fit's
+    weighting, the measure `compare_models` compares), or `{"folds", "skipped": why}`."""
+    if folds < 2 or folds != int(folds):
+        raise ValueError(f"folds: must be 0 or an integer >= 2, got {folds}")
+    m = model.components
+    fold_of = deal_folds(used, folds)
+    low = min(int(((fold_of >= 0) & (fold_of != k)).sum()) for k in range(folds))
+    if low * m < needed:
+        return {"folds": folds, "skipped": f"a fold leaves {low} training rows (at least "
+                f"{math.ceil(needed / m)} needed)"}  # fmt: skip
+    held = np.full((len(used), m), np.nan)
+    converged, failed_folds = 0, []
+    for k in range(folds):
+        out, _, errors = fit((fold_of >= 0) & (fold_of != k), x, loss, f)
+        held[fold_of == k] = errors[fold_of == k]
+        converged += bool(np.asarray(out[2]))
+        if not bool(np.asarray(out[2])):
+            failed_folds.append(k + 1)
+    h = held[fold_of >= 0]
+    part = slice(0, 3) if model.kind == "poses" else slice(0, m)
+    cv = {"folds": folds, "converged_folds": converged, "failed_folds": failed_folds,
+          "fold_rms_m": [float(np.sqrt(np.mean(held[fold_of == k][:, part] ** 2)))
+                         for k in range(folds)],
+          "weighted_rms": float(np.sqrt(np.mean((h * weights) ** 2))), "held_out_errors": held}
+    if model.kind == "poses":
+        cv["rms_m"] = float(np.sqrt(np.mean(h[:, :3] ** 2)))
+        cv["rotation_rms_rad"] = float(np.sqrt(np.mean(h[:, 3:] ** 2)))
+    else:
+        cv["rms_m"] = float(np.sqrt(np.mean(h**2)))
+    return cv
+
+
+def in_rows(cv: dict, rows: np.ndarray, n_rows: int) -> dict:
+    """The cross-validation's held-out errors in the measurements' rows (NaN where unusable)."""
+    if "held_out_errors" not in cv:
+        return cv
+    held = cv["held_out_errors"]
+    full = np.full((n_rows, held.shape[1]), np.nan)
+    full[rows] = held
+    return {**cv, "held_out_errors": full}
+
+
+def prediction_covariances(jac, cov) -> np.ndarray:
+    """`(N, m, m)` covariance of each row's predicted measured quantity, from the error
+    Jacobian `(N, m, P)`."""
+    return np.einsum("nap,pq,nbq->nab", jac, cov, jac)
+
+
+def sampled_norms(cov: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """`(samples, ...)` norms of errors drawn from the covariances `cov (..., k, k)` with the
+    standard normal draws `z (samples, k)` (a symmetric root, negative eigenvalues as 0)."""
+    w, v = np.linalg.eigh(cov)
+    root = v * np.sqrt(np.maximum(w, 0.0))[..., None, :]
+    return np.linalg.norm(np.einsum("...ab,sb->s...a", root, z), axis=-1)
+
+
+def predicted_error(jac, model, cov, samples=2000) -> dict:
+    """Mean, RMS and 95th percentile of the predicted error of the measured quantity (a target
+    point's position, a distance, a pose's position) at the rows of the error Jacobian `jac
+    (n, m, P)`, by sampling the propagated covariance (fixed seed)."""
+    full = c = prediction_covariances(jac, cov)
+    if model.kind == "poses":
+        c = c[:, :3, :3]
+    k = 3 if model.kind != "distances" else 1
+    blocks = c.reshape(len(c), -1, k, c.shape[-1] // k, k)
+    blocks = np.stack([blocks[:, j, :, j, :] for j in range(blocks.shape[1])], 1)  # (n, K, k, k)
+    z = np.random.default_rng(0).standard_normal((samples, k))
+    norms = sampled_norms(blocks, z)
+    unit = {"points": "target position, m", "poses": "plate position, m",
+            "distances": "distance, m"}[model.kind]  # fmt: skip
+    out = {"rows": int(len(c)), "mean": float(norms.mean()),
+           "rms": float(np.sqrt(np.mean(norms**2))), "p95": float(np.percentile(norms, 95)),
+           "unit": unit}  # fmt: skip
+    if model.kind == "poses":  # the orientation error's too, the same way
+        angles = sampled_norms(full[:, 3:, 3:], z)
+        out |= {"rot_mean_rad": float(angles.mean()),
+                "rot_rms_rad": float(np.sqrt(np.mean(angles**2))),
+                "rot_p95_rad": float(np.percentile(angles, 95))}  # fmt: skip
+    return out
+
+
