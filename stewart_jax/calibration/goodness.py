@@ -69,8 +69,8 @@ def goodness_of_fit(chi2: float, dof: int, what: str, noise_known: bool = True) 
     the dof is given and nothing is tested (the fit's own residual scale is its noise)."""
     dof = int(max(dof, 1))
     if not noise_known:
-        return {"noise": "estimated", "dof": dof, "tested": False, "scaled_by": 1.0,
-                "reliable": True}  # fmt: skip
+        return {"noise": "estimated", "what": what, "dof": dof, "tested": False,
+                "scaled_by": 1.0, "reliable": True}  # fmt: skip
     chi2 = float(chi2)
     upper, lower = chi_square_p_values(chi2, dof)
     s = math.sqrt(chi2 / dof)
@@ -86,9 +86,11 @@ def goodness_of_fit(chi2: float, dof: int, what: str, noise_known: bool = True) 
 def goodness_lines(g: dict) -> tuple[list[str], list[str]]:
     """`(summary lines, warning lines)` of a χ² block."""
     if not g.get("tested"):
+        flag = {"point": "--point-noise", "distance": "--distance-noise"}.get(
+            g.get("what"), "--pose-noise")  # fmt: skip
         return [f"goodness of fit: no stated noise, so no chi2 test (the fit's own residual "
                 f"scale is its noise; {g['dof']} degrees of freedom); state it with "
-                "--pose-noise, --point-noise or --distance-noise"], []  # fmt: skip
+                f"{flag}"], []  # fmt: skip
     line = (f"goodness of fit: chi2 {g['chi_square']:.4g} on {g['dof']} degrees of freedom "
             f"(chi2/dof {g['reduced_chi_square']:.3g}, p = {g['p_value']:.2g}) under the "
             f"stated {g['what']} noise")  # fmt: skip
@@ -104,7 +106,7 @@ def goodness_lines(g: dict) -> tuple[list[str], list[str]]:
         )
     elif g["scaled_by"] > 1.0:
         line += (f"; the standard deviations and predicted errors are scaled by the Birge "
-                 f"ratio {g['scaled_by']:.3g}")  # fmt: skip
+                 f"ratio {g['scaled_by']:.4g}")  # fmt: skip
     if g["too_small"]:
         warnings.append(
             f"the stated {g['what']} noise is larger than the data show: chi2/dof "

@@ -218,11 +218,16 @@ def _check_calibrate_arguments(args) -> None:
         if v is not None and not (np.isfinite(v) and v > 0):
             raise InputError(f"{flag}: expected a standard deviation > 0 m, got {v}")
     kind = measurement_kind(args.measurements)
-    for flag, v, need in (("--point-noise", args.point_noise, "points"),
-                          ("--distance-noise", args.distance_noise, "distances"),
-                          ("--pose-noise", args.pose_noise, "poses")):  # fmt: skip
-        if v is not None and kind != need:
-            raise InputError(f"{flag}: {args.measurements} holds {kind}, not {need}")
+    poses = ("poses", "points") if args.method != "output-error" else ("poses",)
+    for flag, v, need in (("--point-noise", args.point_noise, ("points",)),
+                          ("--distance-noise", args.distance_noise, ("distances",)),
+                          ("--pose-noise", args.pose_noise, poses)):  # fmt: skip
+        if v is not None and kind not in need:
+            raise InputError(f"{flag}: {args.measurements} holds {kind}, not "
+                             f"{' or '.join(need)}")  # fmt: skip
+    if args.point_noise is not None and args.method != "output-error":
+        raise InputError(f"--point-noise: the {args.method} method fits a pose to each row's "
+                         "points; give --pose-noise, or --method output-error")  # fmt: skip
     if args.sessions == "auto" and args.method == "per-leg":
         raise InputError("--sessions auto: the per-leg method cannot fit sessions (each leg's "
                          "group fixes that leg alone); use --method joint or output-error")
