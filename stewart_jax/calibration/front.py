@@ -53,9 +53,9 @@ from .kernel import _check_counts, _fit, _method_residuals
 from .outliers import MAX_REJECT_FRACTION, find_outliers, robust_std, row_scores
 from .output_error.front import OutputErrorCalibration, calibrate_output_error
 from .results import Calibration
-from .row_order import MAX_STEPS
+from .row_order import ALPHA, MAX_STEPS
 from .uncertainty import chi_square_bounds
-from .verdict import failed, leg_checks, scale_factor
+from .verdict import MisfitError, failed, leg_checks, scale_factor
 
 METHODS = ("joint", "per-leg", "output-error")
 
@@ -258,29 +258,59 @@ def _confirmed_steps(nominal, measurements, cal, settings):
     n = len(np.asarray(measurements.commands))
     steps, refit, current = [], None, cal
     for _ in range(MAX_STEPS):
-        found = [e for e in (current.checks or {}).get("row_order", {}).get("steps", [])
-                 if e["model"] == "station"]  # fmt: skip
+        ro = (current.checks or {}).get("row_order", {})
+        found = [dict(e) for e in ro.get("steps", []) if e["model"] == "station"]
+        other = [e for e in ro.get("steps", []) if e["model"] != "station"]
+        station = (ro.get("models") or {}).get("station")
+        if not found and other and station:  # the linearisation far from a fit can favour
+            found = [dict(other[0], **station, model="station", tried=other[0]["model"])]
         if not found:
             break
-        steps += [dict(e) for e in found]
-        labels = auto_session_labels(n, {"row_order": {"steps": steps}})
+        labels = auto_session_labels(n, {"row_order": {"steps": steps + found}})
         try:
-            current = calibrate(nominal, measurements, sessions=labels, **settings)
+            again = calibrate(nominal, measurements, sessions=labels, **settings)
         except ValueError:
             break
-        if current.problems() if hasattr(current, "problems") else False:
+        if again.problems() or (found[0].get("tried") and not _explains(current, again,
+                                                                      other[0])):  # fmt: skip
             break
-        refit = current
+        for e in found:
+            e.pop("tried", None)
+        steps += found
+        current = refit = again
     if refit is not None:  # each step's move as the refit's frames give it
-        order = sorted(steps, key=lambda e: e["row_index"])
-        for k, e in enumerate(order):  # the refit's frame of the session from this row on
-            fr = refit.sessions.get(f"s{k + 2}", {})
-            if fr:
-                e["refit"] = {"rotation_rad": fr.get("rotation_rad"),
-                              "translation_m": fr.get("translation_m"), "into": "s1"}
-            e["confirmed"] = True
-        steps = order
+        steps = sorted(steps, key=lambda e: e["row_index"])
+        share = 1.0 - _cost(refit) / max(_cost(cal), 1e-300)
+        for k, e in enumerate(steps):  # the session from this row on, against the one before
+            e.update(_refit_move(refit.sessions, f"s{k + 1}", f"s{k + 2}"), confirmed=True)
+            if len(steps) == 1:
+                e["chi_square_share"] = share
     return steps, refit
+
+
+def _refit_move(sessions: dict, before: str, after: str) -> dict:
+    """The frame change from session `after` into session `before` of a refit's sessions
+    (each a frame to {B}): rotation (rad) and translation (m), with their parameters."""
+    if before not in sessions or after not in sessions:
+        return {}
+    m0 = np.asarray(sessions[before]["matrix"], np.float64)
+    m1 = np.asarray(sessions[after]["matrix"], np.float64)
+    d = np.linalg.solve(m0, m1)
+    w = frame_vector((d[:3, :3], d[:3, 3]))
+    return {"parameters": w.tolist(), "rotation_rad": float(np.linalg.norm(w[:3])),
+            "translation_m": float(np.linalg.norm(d[:3, 3])),
+            "refit": {"rotation_rad": float(np.linalg.norm(w[:3])),
+                      "translation_m": d[:3, 3].tolist(), "from": after, "into": before}}
+
+
+def _cost(cal) -> float:
+    return float(cal.cost) if hasattr(cal, "cost") else float(np.sum(cal.diagnostics.cost))
+
+
+def _explains(before, after, step) -> bool:
+    """A station refit explains a step another model was named for: it removes at least 90 %
+    of the share of the cost that step's linearisation gave it."""
+    return _cost(after) <= _cost(before) * (1.0 - 0.9 * step["chi_square_share"])
 
 
 def _with_steps(cal, steps):
@@ -303,10 +333,22 @@ def _calibrate_auto_sessions(nominal, measurements, **settings):
     if isinstance(measurements, DistanceMeasurements):
         raise ValueError("sessions='auto': distances have no frame (a moved pivot is named "
                          "by the row-order test, not fitted)")  # fmt: skip
-    cal = calibrate(nominal, measurements, confirm_steps=False, **settings)
+    try:
+        cal = calibrate(nominal, measurements, confirm_steps=False, **settings)
+    except MisfitError as e:  # the fit failed where its start shows a moved station
+        labels = auto_session_labels(len(np.asarray(measurements.commands)),
+                                     {"row_order": {"steps": [dict(e.step, model="station")]}})
+        refit = calibrate(nominal, measurements, sessions=labels, **settings)
+        steps = [dict(e.step, model="station", confirmed=True)]
+        return _detected(refit, steps)
     steps, refit = _confirmed_steps(nominal, measurements, cal, settings)
     if refit is None:
         return _with_steps(cal, steps)
+    return _detected(refit, steps)
+
+
+def _detected(refit, steps):
+    """The refit of `sessions="auto"`, its sessions marked detected."""
     sessions = {k: {**v, "detected": True} for k, v in (refit.sessions or {}).items()}
     checks = {**refit.checks, "detected_sessions": {
         "steps": steps, "first_rows": [e["row_index"] for e in steps]}}  # fmt: skip
@@ -402,6 +444,20 @@ def _frame_std(jac, res, labels) -> np.ndarray:
     return np.vstack([np.zeros(6), sd.reshape(-1, 6)])
 
 
+def _start_step(start, measurements, pose_noise, leg_scale) -> dict | None:
+    """The row-order test's suspected step (a station move, or the best step) of the joint
+    start `start`'s residuals, or None."""
+    used = np.ones(len(np.asarray(measurements.commands)), bool)
+    x = np.asarray(joint_parameters(start, leg_scale))
+    checks = leg_checks("joint", start, measurements, used, pose_noise, leg_scale,
+                        x.size, 0, np.zeros((6,) + (x.shape[1],) * 2))  # fmt: skip
+    ro = checks["row_order"]
+    if ro.get("steps"):
+        return ro["steps"][0]
+    station = (ro.get("models") or {}).get("station")
+    return station if station and ro.get("p_value", 1.0) < ALPHA else None
+
+
 def _equation_error_start(nominal, measurements, leg_scale, max_iterations):
     """The joint method's least-squares geometry from full poses, the output-error method's
     start (from a nominal centimetres off, the FK-based solve alone can stall), or None
@@ -429,14 +485,21 @@ def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, pre
         start = None
         if isinstance(measurements, Measurements) and nominal is not None:
             start = _equation_error_start(nominal, measurements, leg_scale, max_iterations)
-        return calibrate_output_error(
-            nominal, measurements, targets=targets, setup=distance_setup,
-            estimate=estimate_targets, leg_scale=leg_scale,
-            pose_noise=pose_noise, loss=loss, f_scale_m=f_scale_m,
-            max_iterations=max_iterations, outlier_threshold=outlier_threshold,
-            reject_outliers=reject_outliers, start=start, folds=folds,
-            instrument_noise=instrument_noise,
-        )  # fmt: skip
+        try:
+            return calibrate_output_error(
+                nominal, measurements, targets=targets, setup=distance_setup,
+                estimate=estimate_targets, leg_scale=leg_scale,
+                pose_noise=pose_noise, loss=loss, f_scale_m=f_scale_m,
+                max_iterations=max_iterations, outlier_threshold=outlier_threshold,
+                reject_outliers=reject_outliers, start=start, folds=folds,
+                instrument_noise=instrument_noise,
+            )  # fmt: skip
+        except ValueError as e:  # where the joint start shows a step, say so
+            step = None if start is None or not run_checks else _start_step(
+                start, measurements, pose_noise, leg_scale)  # fmt: skip
+            if step is None or "no solution" not in str(e):
+                raise
+            raise MisfitError(str(e), step) from None
     if not isinstance(measurements, Measurements):
         raise ValueError(
             f"{type(measurements).__name__}: the {method} method needs full poses; "

@@ -307,13 +307,17 @@ def test_row_order(lin: Linearised, *, draws: int = DRAWS, alpha: float = ALPHA,
         if not scans:
             out["skipped"] = "too few rows a side to test the row order"
             return out
-        best = None
+        best, per_model = None, {}
         for name, sc in scans.items():
             dr = sc.delta_rss(r)
             f = _f_stat(dr, rss, sc.q, dof)
             i = int(np.argmax(f))
+            per_model[name] = {"row_index": int(lin.rows[sc.positions[i]]), "f": float(f[i]),
+                               "chi_square_share": float(dr[i]) / max(rss, 1e-300)}
             if best is None or f[i] > best[0]:
                 best = (float(f[i]), name, i, float(dr[i]))
+        if step == 0:
+            out["models"] = per_model  # each model's best first row
         f_best, name, i, delta = best
         # the null: a few draws first, all of them only where the step is not clearly absent
         used_draws = 0

@@ -26,6 +26,24 @@ from .row_order import Linearised, pose_models, test_row_order
 CV_SCATTER = 3.0  # the cross-validated error may exceed its expectation by this many SE
 
 
+class MisfitError(ValueError):
+    """A fit that failed (e.g. FK without solution at the estimate) where the row-order test
+    of its start names a step: `step` the test's entry (its `row_index` 0-based)."""
+
+    def __init__(self, message: str, step: dict):
+        self.step, self.message = step, message
+        super().__init__(self.text())
+
+    def text(self, rows=None) -> str:
+        """The message, the step's first row a spreadsheet row with `rows` (the
+        measurements' row numbers), else 0-based."""
+        where = (f"row {int(rows[self.step['row_index']])}" if rows is not None else
+                 f"row index {self.step['row_index']} (0-based)")  # fmt: skip
+        return (f"{self.message}; its start's residuals change from {where} on: the "
+                "instrument likely moved there (add a session column from that row, or "
+                "--sessions auto)")
+
+
 # --- linearisations --------------------------------------------------------------------
 
 

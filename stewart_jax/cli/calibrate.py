@@ -288,7 +288,8 @@ def cmd_calibrate(args) -> int:
         reject_outliers=args.reject_outliers, world_to_base=transform, world_frame=estimate,
         sessions=_session_setting(args, campaign.sessions),
     )  # fmt: skip
-    cal, comparison = _calibrate_or_compare(args, nominal, measurements, settings)
+    cal, comparison = _calibrate_or_compare(args, nominal, measurements, settings,
+                                             campaign.rows)  # fmt: skip
     clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
     measurements = measurements_in_base(measurements, cal.world_to_base, cal.sessions,
                                         session_labels(cal, settings["sessions"]))  # in {B}

@@ -9,6 +9,7 @@ import numpy as np
 from ..calibration.comparison import compare_models
 from ..calibration.front import calibrate
 from ..calibration.tolerance import check_tolerance
+from ..calibration.verdict import MisfitError
 from ..campaign.io.csv_files import read_campaign
 from ..campaign.io.json_files import load_instrument, load_targets, load_transform
 from ..campaign.io.parsing import InputError
@@ -299,7 +300,7 @@ def _comparison_text(comparison, leg_scale: bool) -> str:
     return "\n".join(lines)
 
 
-def _calibrate_or_compare(args, nominal, measurements, settings):
+def _calibrate_or_compare(args, nominal, measurements, settings, rows=None):
     """`(calibration, comparison or None)`: with `--compare-models` both models fitted and
     cross-validated (the one `--leg-scale` names returned), else the one model; a
     `ValueError` of the data becomes the one-line input error naming the file."""
@@ -310,7 +311,8 @@ def _calibrate_or_compare(args, nominal, measurements, settings):
         return calibrate(nominal, measurements, leg_scale=args.leg_scale, folds=args.folds,
                          **settings), None  # fmt: skip
     except ValueError as e:  # e.g. no nominal and too few configurations for the lift
-        raise InputError(f"{args.measurements}: {e}") from None
+        text = e.text(rows) if isinstance(e, MisfitError) else str(e)
+        raise InputError(f"{args.measurements}: {text}") from None
 
 
 def _comparison_dict(comparison) -> dict:

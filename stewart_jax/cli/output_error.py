@@ -98,7 +98,8 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
         estimate_targets=args.estimate_targets, world_to_base=transform,
         world_frame=estimate, **kw,
     )  # fmt: skip
-    cal, comparison = _calibrate_or_compare(args, nominal, measurements, settings)
+    cal, comparison = _calibrate_or_compare(args, nominal, measurements, settings,
+                                             rows)  # fmt: skip
     measurements = measurements_in_base(measurements, cal.world_to_base, cal.sessions,
                                         session_labels(cal, kw.get("sessions")))  # in {B}
     clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
@@ -224,7 +225,7 @@ def _scaled_text(p: dict) -> str:
     """The predicted error's scaling by the Birge ratio, and whether it can be relied on."""
     text = ""
     if p.get("scaled_by", 1.0) > 1.0:
-        text += f", scaled by the Birge ratio {p['scaled_by']:.3g}"
+        text += f", scaled by the Birge ratio {p['scaled_by']:.4g}"
     if not p.get("reliable", True):
         text += " -- UNRELIABLE: the model does not explain the data"
     return text

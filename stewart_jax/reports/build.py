@@ -72,7 +72,9 @@ def report(
     tolerance: tuple[float, float] | None = None,
     progress: bool = False,
 ) -> Report:
-    """A report of a calibration or a verification: summary and verdict lines, per-leg
+    """A report of a calibration or a verification: summary and verdict lines, the fit's
+    checks (its χ² against the stated noise and its row-order scan beside each row's residual
+    size against its row number, a suspected step marked; calibrations), per-leg
     parameter tables with 95 % intervals, correlations, residual plots with the outliers'
     row numbers, the predicted pose error over a slice of the workspace (calibrations), or
     the verification errors per row, their histogram, the worst and unreachable rows

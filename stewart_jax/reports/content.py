@@ -23,6 +23,7 @@ from ..campaign.measurement import Measurements
 from ..campaign.tracker import nearest_rotation
 from ..model.geometry import PARAMETER_NAMES, Geometry, actual_lengths, joint_parameters
 from ..model.kinematics import forward_kinematics, inverse_kinematics
+from .checks import check_verdicts, checks_content
 
 CORRELATION_LIMIT = 0.9  # parameter pairs above this |ρ| are listed
 # a parameter whose std is above this fraction of its scale is flagged; the scale of a
@@ -33,8 +34,8 @@ MAP_POINTS = 41  # the pose error map's grid, per axis
 WORST_ROWS = 10
 # the figures of each kind of report, in page order (drawn by `figures.DRAW`)
 FIGURES = {
-    "calibration": ("residuals", "residual_histogram", "parameters", "correlation",
-                    "pose_error_map"),
+    "calibration": ("fit_checks", "residuals", "residual_histogram", "parameters",
+                    "correlation", "pose_error_map"),
     "verification": ("verify_errors", "verify_histogram"),
 }
 
@@ -359,6 +360,7 @@ def _verdicts(cal, legs, rows, rows_used, fit=None):
             out.append({"level": "warning", "leg": leg["leg"], "text": f"leg {leg['leg']}: "
                         + ", ".join(f"{p['name']} {p['flag']}" for p in flagged)})  # fmt: skip
     out += _outlier_lines(cal, rows, rows_used)
+    out += check_verdicts(cal, rows)  # a failed check of the fit: after the outlier rows
     cv = cal.cross_validation
     if cv is not None and "skipped" in cv:
         out.append({"level": "note", "text": f"cross-validation skipped: {cv['skipped']}"})
@@ -480,6 +482,7 @@ def calibration_content(
         "stewart_jax_version": __version__,
         "summary": summary,
         "verdicts": _verdicts(cal, legs, rows, used, fit),
+        "fit_checks": checks_content(cal, measurements, rows, row_label),
         "legs": legs,
         "instrument_parameters": instrument,
         "correlation_limit": CORRELATION_LIMIT,

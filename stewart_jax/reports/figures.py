@@ -28,6 +28,106 @@ def _symlog_if_wide(ax, values, limit):
         ax.yaxis.set_minor_locator(NullLocator())
 
 
+def _chi2_text(g) -> str:
+    if not g or not g.get("tested"):
+        return "χ²: no stated noise, not tested"
+    return (f"χ² {g['chi_square']:.4g} on {g['dof']} dof: χ²/dof {g['reduced_chi_square']:.3g}, "
+            f"Birge ratio {g['birge_ratio']:.3g}, p = {g['p_value']:.2g}: "
+            + ("passed" if g["passed"] else "FAILED"))
+
+
+def _row_order_text(fc) -> str:
+    ro, d, steps = fc["row_order"], fc["drift"], fc["steps"]
+    if not ro or not ro["tested"]:
+        return "row order: not tested" + (f" ({ro['skipped']})" if ro and ro["skipped"] else "")
+    if d and d["named"]:
+        return (f"row order FAILED: a drift over the rows ({d['chi_square_percent']:.3g} % "
+                "of χ²)")  # fmt: skip
+    if steps:
+        return ("row order FAILED: a suspected new session from row "
+                + ", ".join(str(e["row"]) for e in steps))
+    if fc["notes"]:
+        return ("row order: passed, a small step of no consequence from row "
+                + ", ".join(str(e["row"]) for e in fc["notes"]))
+    return f"row order: no step or drift (p = {ro['p_value']:.2g}): passed"
+
+
+def _move_text(e) -> str:
+    move = [f"{e['rotation_deg']:.3g}°"] if e["rotation_deg"] is not None else []
+    if e["translation_mm"] is not None:
+        move.append(f"{e['translation_mm']:.3g} mm")
+    return f"{e['model']} moved " + ", ".join(move)
+
+
+def fit_checks(data: dict) -> Figure:
+    """Per row: its residual size (whitened by the stated noise, else in metres) against
+    its row number, each suspected step a vertical line labelled with its model and move,
+    the median between the steps, the χ² and row-order verdicts in the title (red when a
+    check failed)."""
+    fc = data["fit_checks"]
+    rows = np.asarray(fc["rows"], np.float64)
+    v = _arr(fc["size"])
+    about = fc["about"]
+    out, rej = set(fc["outlier_rows"]), set(fc["rejected_rows"])
+    marked = np.array([r in out for r in rows], bool)
+    dropped = np.array([r in rej for r in rows], bool)
+    ok = np.isfinite(v)
+    fig = Figure(figsize=(10, 4.6))
+    ax = fig.subplots()
+    keep = ok & ~marked & ~dropped
+    ax.plot(rows[keep], v[keep], ".", ms=4, color="C0", label="row")
+    edges = [-np.inf] + [e["line_x"] for e in fc["steps"]] + [np.inf]
+    for k, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+        sel = ok & ~dropped & (rows > a) & (rows < b)
+        if sel.any():
+            ax.hlines(np.median(v[sel]), rows[sel].min(), rows[sel].max(), color="C1", lw=1.6,
+                      label=(None if k else "median between the steps" if fc["steps"]
+                             else "median"))  # fmt: skip
+    ref = about["reference"]
+    if ref is not None:
+        ax.axhline(ref, color="0.3", ls="--", lw=0.9, label="the stated noise (1)")
+    for mask, color, mark, label in ((marked, OUTLIER, "o", "suspected outlier"),
+                                     (dropped, REJECTED, "x", "rejected")):  # fmt: skip
+        sel = mask & ok
+        if sel.any():
+            ax.plot(rows[sel], v[sel], mark, ms=6, mfc="none", color=color, label=label)
+            for r, y in zip(rows[sel][:12], v[sel][:12]):
+                ax.annotate(str(int(r)), (r, y), xytext=(4, 3), textcoords="offset points",
+                            fontsize=7, color=color)  # fmt: skip
+    pos = v[ok & (v > 0)]
+    room = bool(fc["steps"] or fc["notes"])  # headroom for the steps' labels
+    if pos.size and (pos.max() > 10 * (ref or np.inf) or pos.max() > 30 * np.median(pos)):
+        ax.set_yscale("log")
+        if room:
+            ax.set_ylim(top=pos.max() * 6)
+    elif pos.size:
+        ax.set_ylim(0, max(pos.max(), ref or 0) * (1.3 if room else 1.05))
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4))
+    span = (np.nanmin(rows), np.nanmax(rows)) if rows.size else (0, 1)
+    for entries, style, tag in ((fc["steps"], "-", ""), (fc["notes"], ":", "small step, ")):
+        for e in entries:
+            ax.axvline(e["line_x"], color=OUTLIER if not tag else "0.4", ls=style, lw=1.6,
+                       gid=f"step row {e['row']}")  # fmt: skip
+            right = e["line_x"] > span[0] + 0.7 * (span[1] - span[0])
+            ax.annotate(f"{tag}from row {e['row']}\n{_move_text(e)}", (e["line_x"], 1),
+                        xycoords=("data", "axes fraction"), xytext=(-4 if right else 4, -4),
+                        textcoords="offset points", ha="right" if right else "left", va="top",
+                        fontsize=8, color=OUTLIER if not tag else "0.3",
+                        bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "none",
+                              "alpha": 0.85})  # fmt: skip
+    ax.set_xlabel(fc["row_label"])
+    ax.set_ylabel(f"{about['label']} ({about['unit']})", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    bad = bool(fc["failed"])
+    title = (f"Residual size per row: {len(rows)} rows"
+             + f"\n{_chi2_text(fc['goodness'])}; {_row_order_text(fc)}"
+             + (f"\nfailed checks: {', '.join(fc['failed'])}" if bad else ""))  # fmt: skip
+    fig.suptitle(title, fontsize=9.5, color=OUTLIER if bad else "black")
+    fig.tight_layout()
+    return fig
+
+
 def residuals(data: dict) -> Figure:
     """Per row and leg (or measured quantity): the residuals, outliers marked with their row
     numbers, the outlier threshold as dashed lines."""
@@ -291,6 +391,7 @@ def verify_histogram(data: dict) -> Figure:
 
 
 DRAW = {
+    "fit_checks": fit_checks,
     "residuals": residuals,
     "residual_histogram": residual_histogram,
     "parameters": parameters,

@@ -31,6 +31,11 @@ figure { margin: 0.8em 0 1.4em; }
 figure img { max-width: 100%; border: 1px solid #eee; }
 figcaption { font-size: 0.85em; color: #444; }
 code { background: #f4f4f6; padding: 0 0.2em; }
+ul.checks { list-style: none; padding-left: 0; }
+ul.checks li { margin: 0.25em 0; padding: 0.35em 0.7em; border-radius: 4px; }
+li.failed { background: #fde2e1; border-left: 5px solid #c62828; font-weight: 600; }
+li.passed { background: #e3f4e6; border-left: 5px solid #2e7d32; }
+li.untested, li.info { background: #eef2f8; border-left: 5px solid #5b7db1; }
 .pair { display: flex; flex-wrap: wrap; gap: 0 1.5em; align-items: flex-start; }
 """
 
@@ -157,6 +162,104 @@ def _leg_table(data, i) -> str:
                       "std", "relative std", "flag"], rows, cls))  # fmt: skip
 
 
+def _check_items(data) -> list[tuple[str, str]]:
+    """`(status, html)` of each check line: the χ² test, the row order's steps or drift or
+    its pass, its small steps, the prediction."""
+    fc = data["fit_checks"]
+    st = fc["status"]
+    g, ro, d = fc["goodness"], fc["row_order"], fc["drift"]
+    items = []
+    if st["chi2"] == "untested":
+        dof = f" ({num(data, 'fit_checks.goodness.dof')} degrees of freedom)" if g else ""
+        items.append(("untested", "χ² test: no stated noise, so not tested: the fit's own "
+                      f"residual scale is its noise{dof}; state it with --pose-noise, "
+                      "--point-noise or --distance-noise"))  # fmt: skip
+    else:
+        k = "fit_checks.goodness"
+        text = (f"χ² {num(data, f'{k}.chi_square')} on {num(data, f'{k}.dof')} degrees of "
+                f"freedom under the stated {html.escape(g['what'])} noise: χ²/dof "
+                f"{num(data, f'{k}.reduced_chi_square', '.3g')}, Birge ratio "
+                f"{num(data, f'{k}.birge_ratio', '.3g')}, p = "
+                f"{num(data, f'{k}.p_value', '.3g')}")  # fmt: skip
+        if st["chi2"] == "failed":
+            text = ("χ² test FAILED: the model does not explain the data. " + text
+                    + f"; the standard deviations and predicted errors are scaled by "
+                    f"{num(data, f'{k}.scaled_by', '.3g')} and unreliable")  # fmt: skip
+        else:
+            text = "χ² test passed: " + text
+        items.append((st["chi2"], text))
+        if g.get("too_small"):
+            items.append(("info", "the stated noise is larger than the data show (χ²/dof "
+                          f"{num(data, f'{k}.reduced_chi_square', '.3g')}): the standard "
+                          "deviations are conservative"))  # fmt: skip
+    if st["row_order"] == "untested":
+        why = f" ({html.escape(ro['skipped'])})" if ro and ro["skipped"] else ""
+        items.append(("untested", f"row order: not tested{why}"))
+    else:
+        p = num(data, "fit_checks.row_order.p_value", ".3g")
+        p = (f"p ≤ {p}" if ro["p_value"] == ro["p_floor"] else f"p = {p}") + (
+            f", a bootstrap of {num(data, 'fit_checks.row_order.draws')} scans corrected for "
+            f"the {num(data, 'fit_checks.row_order.rows')} rows scanned")  # fmt: skip
+        for k, e in enumerate(fc["steps"]):
+            b = f"fit_checks.steps.{k}"
+            move = (f"rotation {num(data, f'{b}.rotation_deg', '.3g')} deg, "
+                    if e["rotation_deg"] is not None else "")
+            move += f"translation {num(data, f'{b}.translation_mm', '.3g')} mm"
+            model = f" ({html.escape(e['model'])})" if e["model"].startswith("target ") else ""
+            items.append(("failed", f"row order FAILED: the rows change from row "
+                          f"{num(data, f'{b}.row')} on (the red line): a suspected new session, "
+                          f"{html.escape(e['model_text'])}{model}, {move}; "
+                          f"it explains {num(data, f'{b}.chi_square_percent', '.3g')} % of χ² "
+                          f"({p}); add a session column from that row on, or pass --sessions "
+                          "auto"))  # fmt: skip
+        if d and d["named"]:
+            items.append(("failed", "row order FAILED: the residuals drift over the rows: a "
+                          "frame that moves steadily explains "
+                          f"{num(data, 'fit_checks.drift.chi_square_percent', '.3g')} % of χ² "
+                          f"(p = {num(data, 'fit_checks.drift.p_value', '.3g')}): a slow drift, "
+                          "not a session"))  # fmt: skip
+        if not fc["steps"] and not (d and d["named"]):
+            what = "no step that matters" if fc["notes"] else "no step or drift"
+            items.append(("passed", f"row order passed: {what} ({p})"))
+        for k, _ in enumerate(fc["notes"]):
+            b = f"fit_checks.notes.{k}"
+            items.append(("info", f"a small step from row {num(data, f'{b}.row')} "
+                          f"({html.escape(fc['notes'][k]['model'])}, the dotted line) is "
+                          "significant but of no practical consequence: "
+                          f"{num(data, f'{b}.chi_square_percent', '.3g')} % of χ²"))  # fmt: skip
+    pr = fc["prediction"]
+    if pr is not None:
+        b = "fit_checks.prediction"
+        items.append((st["prediction"], f"prediction {st['prediction']}: cross-validated RMS "
+                      f"error {num(data, f'{b}.cross_validated_rms_m', '.3g')} m against the "
+                      f"{num(data, f'{b}.expected_rms_m', '.3g')} m the noise and the predicted "
+                      f"error explain (folds' standard error "
+                      f"{num(data, f'{b}.fold_standard_error_m', '.3g')} m)"))  # fmt: skip
+    return items
+
+
+def _checks(data, images) -> str:
+    """The "Fit checks" section: the check lines (a failed one in red), the figure."""
+    fc = data["fit_checks"]
+    items = "".join(f'<li class="{s}">{t}</li>' for s, t in _check_items(data))
+    about = fc["about"]
+    caption = (f"Each row's residual size against its {fc['row_label']}: "
+               f"{about['quantity']}"
+               + (" (1 for a fit within the stated noise, dashed)" if about["reference"]
+                  else " (no noise stated, so in metres)")
+               + ("; orange: the median between the steps; red line: a suspected new session "
+                  "from the row it names, labelled with the step's model and move" if fc["steps"]
+                  else "; orange: the median")
+               + ("; dotted: a small significant step" if fc["notes"] else "")
+               + ("; the row-order test names a drift: the residuals' frame moves steadily "
+                  "over the rows" if (fc["drift"] or {}).get("named") else "")
+               + "; suspected outliers circled, rejected rows crossed.")  # fmt: skip
+    if fc["unusable_rows"]:
+        caption += f" {len(fc['unusable_rows'])} unusable rows are not shown."
+    return ("<h2>Fit checks</h2>" + f'<ul class="checks">{items}</ul>'
+            + _figure(images, "fit_checks", caption))
+
+
 def calibration_page(data: dict) -> str:
     """The page of a calibration report; `data["figures"]` maps figure names to files."""
     images = data["figures"]
@@ -167,6 +270,7 @@ def calibration_page(data: dict) -> str:
     body = [_header(data), "<h2>Verdict</h2>", _verdicts(data), "<h2>Summary</h2>",
             '<div class="pair">' + _table(["", "value"], rows[:half])
             + _table(["", "value"], rows[half:]) + "</div>"]  # fmt: skip
+    body.append(_checks(data, images))
     body.append("<h2>Residuals</h2>")
     what = ("Leg residuals" if s["method"] != "output-error" else
             "Errors of the measured quantity (predicted − measured)")  # fmt: skip
