@@ -209,6 +209,12 @@ def test_calibrate_report_parses_and_equals_its_json(reports):
     assert res["outlier_rows"] == [OUTLIER_ROW] and len(res["panels"]) == 6
     k = res["rows"].index(OUTLIER_ROW)
     assert max(abs(p["values"][k]) / (p["limit"] / res["threshold"]) for p in res["panels"]) > 5
+    # the fit checks: no noise stated, so no χ² test; the mistyped row is the largest residual
+    # of the residual-size figure, circled there too
+    fc = data["fit_checks"]
+    assert fc["status"]["chi2"] == "untested" and fc["about"]["unit"] == "m"
+    assert fc["outlier_rows"] == [OUTLIER_ROW]
+    assert fc["rows"][int(np.nanargmax(np.asarray(fc["size"], float)))] == OUTLIER_ROW
     # the pose error map: positive, finite where IK is defined, on the grid it names
     m = data["pose_error_map"]
     pos = np.asarray(m["position_rms_m"], float)
