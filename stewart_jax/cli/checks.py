@@ -3,9 +3,9 @@ the row order, the prediction against the cross-validation, `--strict`'s exit st
 
 import copy
 
-from ..calibration.front import auto_session_labels
 from ..calibration.goodness import goodness_lines
 from ..calibration.row_order import first_row, note_lines, step_lines
+from ..calibration.steps import auto_session_labels
 from ..calibration.verdict import failed
 
 STRICT_EXIT = 3
