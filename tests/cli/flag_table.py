@@ -62,7 +62,7 @@ class Case:
     flags: tuple[str, ...]
     argv: Callable[[dict, Path], list[str]]
     check: Callable[[dict, Run], None]
-    rc: int = 0  # 2 where the flag's effect is a refusal (named, nothing written)
+    rc: int = 0  # 2 where the flag's effect is a refusal (named, nothing written); 3 --strict
     env: dict | None = None  # run in a process of its own with this environment added
 
 
@@ -382,6 +382,102 @@ def _check_estimate(w, r):
     assert np.linalg.norm(np.array(doc["targets"][0]) - guess) > 1e-3
 
 
+# a station move half way through a campaign of free poses of the truth (noise V): the later
+# half measured in a frame turned 2 degrees and shifted 37 mm (simulate --sessions 2's move)
+MOVE_ROWS = 120
+MOVE = (Rotation.from_rotvec([0.011128, 0.012887, -0.030472]).as_matrix(),
+        np.array([0.006843, -0.027324, -0.023992]))  # fmt: skip
+# --strict: the 48 held-back rows moved by as much about another axis (with MOVE, the one-frame
+# joint fit of these rows is rank-deficient in a leg, which is refused before any check)
+STRICT_MOVE = (Rotation.from_rotvec(np.radians(2.0) * np.array([0.6, 0.0, 0.8])).as_matrix(),
+               np.array([0.021, -0.020, 0.023]))  # fmt: skip
+
+
+def _move_row(rows: int) -> int:
+    """The CSV row (header = row 1) of the first moved row."""
+    return rows // 2 + 2
+
+
+def _moved(w, d, rows: int = MOVE_ROWS, move=MOVE) -> str:
+    """A campaign of `rows` free poses with the instrument moved by `move` (rotation,
+    translation) from `_move_row(rows)` on, no session column (written into `d`); returns its
+    path."""
+    m = (w["held"] if rows == ROWS else simulate_free_poses(
+        jax.random.PRNGKey(16), w["truth"], rows, noise="V").measurements)  # fmt: skip
+    r, t = np.asarray(m.rotation).copy(), np.asarray(m.translation).copy()
+    later = np.arange(len(t)) >= rows // 2
+    r[later] = np.einsum("ij,njk->nik", move[0], r[later])
+    t[later] = t[later] @ move[0].T + move[1]
+    path = d / "moved.csv"
+    save_measurements(dataclasses.replace(m, rotation=r, translation=t), path)
+    return str(path)
+
+
+def _calibrate_auto_sessions(w, d):
+    return ["calibrate", "--nominal", _f(w, "nominal.json"), "--measurements", _moved(w, d),
+            "--output", str(d / "cal.json"), "--method", "joint", "--pose-noise", "1.15e-4",
+            "1.15e-5", "--sessions", "auto"]  # fmt: skip
+
+
+def _check_auto_sessions(w, r):
+    """The move is found at its row, calibrated as a session (marked detected) with the
+    move's frame change, and the refit passes its chi2 test."""
+    diag = load_json(r.dir / "cal.json")["diagnostics"]
+    checks = diag["checks"]
+    assert checks["detected_sessions"]["first_rows"] == [_move_row(MOVE_ROWS)]
+    assert checks["goodness"]["passed"] and checks["failed"] == []
+    later = diag["sessions"]["s2"]
+    assert later["detected"] and later["rows"] == MOVE_ROWS // 2
+    assert abs(later["rotation_deg"] - 2.0) < 0.05
+    assert (f"--sessions auto: calibrated with sessions detected from rows "
+            f"{_move_row(MOVE_ROWS)} on") in r.out
+
+
+def _calibrate_strict(w, d):
+    return ["calibrate", "--nominal", _f(w, "nominal.json"), "--measurements",
+            _moved(w, d, ROWS, STRICT_MOVE), "--output", str(d / "cal.json"), "--method", "joint",
+            "--pose-noise", "1.15e-4", "1.15e-5", "--strict"]  # fmt: skip
+
+
+def _check_strict(w, r):
+    """The moved campaign fails its chi2 and row-order checks: exit 3, the outputs written,
+    the step named at its row."""
+    checks = load_json(r.dir / "cal.json")["diagnostics"]["checks"]
+    assert {"chi2", "row order"} <= set(checks["failed"])
+    assert checks["row_order"]["steps"][0]["first_row"] == _move_row(ROWS)
+    assert checks["goodness"]["reliable"] is False and checks["goodness"]["scaled_by"] > 10
+    assert "--strict: the fit failed its chi2, row order" in r.out and "(exit 3" in r.out
+    assert f"the rows change from row {_move_row(ROWS)} on" in r.out
+
+
+def _calibrate_point_noise(w, d):
+    (d / "target.json").write_text(json.dumps({"targets": [TARGETS[0].tolist()]}))
+    return ["calibrate", "--method", "output-error", "--nominal", _f(w, "nominal.json"),
+            "--measurements", _f(w, "point1.csv"), "--targets", str(d / "target.json"),
+            "--point-noise", "1e-5", "--output", str(d / "cal.json")]  # fmt: skip
+
+
+def _check_point_noise(w, r):
+    """Noise-free points against a stated 0.01 mm: tested, and far too small a chi2 is
+    named (the stated noise is larger than the data show)."""
+    g = load_json(r.dir / "cal.json")["diagnostics"]["checks"]["goodness"]
+    assert g["noise"] == "stated" and g["what"] == "point" and g["passed"] and g["too_small"]
+    assert "under the stated point noise" in r.out
+    assert "the stated point noise is larger than the data show" in r.out
+
+
+def _calibrate_distance_noise(w, d):
+    return ["calibrate", "--method", "output-error", "--nominal", _f(w, "nominal.json"),
+            "--measurements", _f(w, "distances.csv"), "--distance-setup", _f(w, "setup.json"),
+            "--distance-noise", "1e-5", "--output", str(d / "cal.json")]  # fmt: skip
+
+
+def _check_distance_noise(w, r):
+    g = load_json(r.dir / "cal.json")["diagnostics"]["checks"]["goodness"]
+    assert g["noise"] == "stated" and g["what"] == "distance" and g["too_small"]
+    assert "under the stated distance noise" in r.out
+
+
 CALIBRATE = [
     Case("calibrate joint: folds, tolerance, report, overwrite", "calibrate",
          ("--nominal", "--measurements", "--output", "--overwrite", "--folds", "--tolerance",
@@ -407,6 +503,14 @@ CALIBRATE = [
          _calibrate_distances, _check_distances),
     Case("calibrate output-error, targets estimated", "calibrate", ("--estimate-targets",),
          _calibrate_estimate, _check_estimate),
+    Case("calibrate a moved instrument, sessions auto", "calibrate", ("--sessions",),
+         _calibrate_auto_sessions, _check_auto_sessions),
+    Case("calibrate a moved instrument, strict", "calibrate", ("--strict",), _calibrate_strict,
+         _check_strict, rc=3),
+    Case("calibrate points, the point noise stated", "calibrate", ("--point-noise",),
+         _calibrate_point_noise, _check_point_noise),
+    Case("calibrate distances, the distance noise stated", "calibrate", ("--distance-noise",),
+         _calibrate_distance_noise, _check_distance_noise),
 ]  # fmt: skip
 
 
