@@ -277,8 +277,7 @@ def stopped_text(checks: dict | None, rms: float | None = None) -> str:
         parts.append(f"the RMS residual was {rms:.3g}")
     steps = ((checks or {}).get("row_order") or {}).get("steps") or []
     if steps:
-        parts.append(f"they change from row index {steps[0]['row_index']} on "
-                     f"({steps[0]['model']})")
+        parts.append(f"they show a step over the rows ({steps[0]['model']})")
     what = "; ".join(parts) if parts else "the residuals did not settle"
     return (f"when it stopped {what}: a model that does not fit the data, rarely too few "
             "iterations; check a moved instrument (a session column, --sessions auto), the "

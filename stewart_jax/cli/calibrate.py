@@ -14,7 +14,7 @@ from ..campaign.frames import frame_line, measurements_in_base, session_lines
 from ..campaign.io.csv_files import measurement_kind
 from ..campaign.io.json_files import load_geometry, save_geometry
 from ..campaign.io.parsing import InputError
-from .checks import check_lines, checks_dict, session_labels, strict_status
+from .checks import check_lines, checks_dict, problem_text, session_labels, strict_status
 from .common import (
     _calibrate_or_compare,
     _calibration_frame,
@@ -293,9 +293,8 @@ def cmd_calibrate(args) -> int:
     clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
     measurements = measurements_in_base(measurements, cal.world_to_base, cal.sessions,
                                         session_labels(cal, settings["sessions"]))  # in {B}
-    problems = cal.problems()
-    if problems:
-        raise InputError(f"{args.measurements}: " + "; ".join(problems))
+    if cal.problems():
+        raise InputError(f"{args.measurements}: {problem_text(cal, campaign.rows)}")
     g = cal.geometry
     if not all(np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves(g)):
         raise InputError(f"{args.measurements}: identification produced non-finite values")

@@ -66,16 +66,26 @@ def check_lines(cal, rows, what: str) -> tuple[list[str], list[str]]:
             f"than the noise and the predicted error explain ({p['expected_rms_m']:.3g} m, "
             f"folds' standard error {p['fold_standard_error_m']:.2g} m): the predicted error "
             "understates the real one")  # fmt: skip
-    if p and p.get("failed_folds"):
-        names = ", ".join(str(k) for k in p["failed_folds"])
-        warn.append(f"cross-validation folds {names} did not converge (fold k holds every "
-                    "k-th row used): their held-out errors are of unconverged fits")
     cv = getattr(cal, "cross_validation", None) or {}
-    if not p and cv.get("failed_folds"):
-        names = ", ".join(str(k) for k in cv["failed_folds"])
-        warn.append(f"cross-validation folds {names} did not converge (fold k holds every "
-                    "k-th row used): their held-out errors are of unconverged fits")
+    failed_folds = (p or {}).get("failed_folds") or cv.get("failed_folds") or []
+    if failed_folds:
+        k = cv.get("folds", 5)
+        names = ", ".join(str(f) for f in failed_folds)
+        warn.append(f"cross-validation folds {names} did not converge or left held-out rows "
+                    f"without a solution (fold f holds the f-th row used and every {k}th "
+                    "after it): their held-out errors are of fits that failed")  # fmt: skip
     return info, warn
+
+
+def problem_text(cal, rows) -> str:
+    """The one line of a result's problems, with what the row-order test saw where it names
+    a step (spreadsheet rows)."""
+    text = "; ".join(cal.problems())
+    ro = (getattr(cal, "checks", None) or {}).get("row_order") or {}
+    steps = step_lines(ro, cal.method, rows)
+    if steps:
+        text += f"; the row-order test: {steps[0]}"
+    return text
 
 
 def session_labels(cal, setting):
@@ -106,7 +116,8 @@ def strict_status(args, cal) -> int:
     """`--strict`: 3 when a check of the fit failed, else 0."""
     if getattr(args, "strict", False) and failed(getattr(cal, "checks", None)):
         bad = ", ".join(failed(cal.checks))
-        print(f"stewart-jax: --strict: the fit failed its {bad} check (exit {STRICT_EXIT}; the "
-              "outputs are written)")  # fmt: skip
+        many = "s" if len(failed(cal.checks)) > 1 else ""
+        print(f"stewart-jax: --strict: the fit failed its {bad} check{many} (exit "
+              f"{STRICT_EXIT}; the outputs are written)")  # fmt: skip
         return STRICT_EXIT
     return 0

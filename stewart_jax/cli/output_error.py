@@ -17,7 +17,14 @@ from ..campaign.io.json_files import (
     save_geometry,
 )
 from ..campaign.io.parsing import InputError
-from .checks import check_lines, checks_dict, determined_line, session_labels, strict_status
+from .checks import (
+    check_lines,
+    checks_dict,
+    determined_line,
+    problem_text,
+    session_labels,
+    strict_status,
+)
 from .common import (
     KIND_TEXT,
     _calibrate_or_compare,
@@ -104,7 +111,7 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
                                         session_labels(cal, kw.get("sessions")))  # in {B}
     clock.lap("calibrate" + (" (both models, cross-validated)" if comparison else ""))
     if cal.problems():
-        raise InputError(f"{args.measurements}: " + "; ".join(cal.problems()))
+        raise InputError(f"{args.measurements}: {problem_text(cal, rows)}")
     extra = {}
     if cal.targets is not None:
         extra["targets"] = np.asarray(cal.targets).tolist()
@@ -247,6 +254,8 @@ def _cross_validation_line(cal) -> str | None:
     line = f"cross-validated RMS {what} error ({cv['folds']} folds): {cv['rms_m']:.3e} m"
     if cal.kind == "poses":
         line += f", orientation {cv['rotation_rms_rad']:.3e} rad"
+    if cv.get("unreached_rows"):
+        line += f" ({cv['unreached_rows']} held-out rows without a solution left out)"
     return line
 
 

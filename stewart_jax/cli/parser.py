@@ -126,11 +126,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "it")  # fmt: skip
     p.add_argument("--point-noise", type=float, metavar="M",
                    help="target points: the tracker's noise, standard deviation per "
-                   "coordinate, m (default: a \"noise_m\" in the targets JSON, else "
+                   "coordinate, m (default: a \"noise\" in the targets JSON, else "
                    "estimated from the fit): the fit's chi2 is tested against it")  # fmt: skip
     p.add_argument("--distance-noise", type=float, metavar="M",
                    help="distances: the instrument's noise, standard deviation, m (default: "
-                   "a \"noise_m\" in the distance setup JSON, else estimated from the "
+                   "a \"noise\" in the distance setup JSON, else estimated from the "
                    "fit): the fit's chi2 is tested against it")  # fmt: skip
     p.add_argument("--sessions", choices=["auto"],
                    help="auto: where the row-order test finds the instrument moved (a step "

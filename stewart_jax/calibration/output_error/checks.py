@@ -60,20 +60,30 @@ def cross_validate_fit(fit, used, x, loss, f, folds, model, weights, needed) -> 
     for k in range(folds):
         out, _, errors = fit((fold_of >= 0) & (fold_of != k), x, loss, f)
         held[fold_of == k] = errors[fold_of == k]
-        converged += bool(np.asarray(out[2]))
-        if not bool(np.asarray(out[2])):
+        ok = bool(np.asarray(out[2]))
+        converged += ok
+        # a fold whose fit leaves held-out rows without an FK solution failed too
+        if not ok or not np.isfinite(errors[fold_of == k]).all():
             failed_folds.append(k + 1)
-    h = held[fold_of >= 0]
+    finite = np.isfinite(held).all(1)
+    h = held[(fold_of >= 0) & finite]
     part = slice(0, 3) if model.kind == "poses" else slice(0, m)
+    if not len(h):
+        return {"folds": folds, "skipped": "no fold's fit reached its held-out rows",
+                "failed_folds": failed_folds}  # fmt: skip
+
+    def rms(a):
+        return float(np.sqrt(np.mean(a**2))) if a.size else float("nan")
+
     cv = {"folds": folds, "converged_folds": converged, "failed_folds": failed_folds,
-          "fold_rms_m": [float(np.sqrt(np.mean(held[fold_of == k][:, part] ** 2)))
-                         for k in range(folds)],
-          "weighted_rms": float(np.sqrt(np.mean((h * weights) ** 2))), "held_out_errors": held}
+          "unreached_rows": int(np.sum((fold_of >= 0) & ~finite)),
+          "fold_rms_m": [rms(held[(fold_of == k) & finite][:, part]) for k in range(folds)],
+          "weighted_rms": rms(h * weights), "held_out_errors": held}  # fmt: skip
+    cv["fold_rms_m"] = [v for v in cv["fold_rms_m"] if np.isfinite(v)]
     if model.kind == "poses":
-        cv["rms_m"] = float(np.sqrt(np.mean(h[:, :3] ** 2)))
-        cv["rotation_rms_rad"] = float(np.sqrt(np.mean(h[:, 3:] ** 2)))
+        cv["rms_m"], cv["rotation_rms_rad"] = rms(h[:, :3]), rms(h[:, 3:])
     else:
-        cv["rms_m"] = float(np.sqrt(np.mean(h**2)))
+        cv["rms_m"] = rms(h)
     return cv
 
 
