@@ -57,6 +57,8 @@ MODEL_TEXT = {
     "target": "a bumped target (3 parameters in {P})",
     "pivot": "a moved pivot (3 parameters in {B})",
     "tool point": "a moved tool point (3 parameters in {P})",
+    "group level": "a change inside a fixed-leg group (its leg's length, or the instrument, "
+                   "changed from that row: 1 parameter)",
 }
 
 
@@ -413,6 +415,8 @@ def step_lines(result: dict, method: str, rows=None, has_sessions: bool = False)
     for e in result.get("steps", []):
         move = (f"rotation {np.degrees(e['rotation_rad']):.3g} deg, " if "rotation_rad" in e
                 else "") + f"translation {1e3 * e['translation_m']:.3g} mm"
+        if e["model"] == "group level":
+            move = f"the leg's length changed by {1e3 * e['translation_m']:.3g} mm"
         fix = {"per-leg": "the per-leg method cannot fit sessions: calibrate with --method "
                           "output-error or joint and a session column, or --sessions auto",
                "verify": "the instrument moved during these rows: add a session column and "

@@ -100,9 +100,10 @@ def _cost(cal) -> float:
 
 
 def _explains(before, after, step) -> bool:
-    """A station refit explains a step another model was named for: it removes at least 90 %
-    of the share of the cost that step's linearisation gave it."""
-    return _cost(after) <= _cost(before) * (1.0 - 0.9 * step["chi_square_share"])
+    """A station refit explains a step another model was named for: it removes at least the
+    share of the cost that step's linearisation gave it (a remounted tool that a station
+    approximates keeps its name)."""
+    return _cost(after) <= _cost(before) * (1.0 - step["chi_square_share"])
 
 
 def with_steps(cal, steps):

@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from .goodness import goodness_of_fit
-from .row_order import Linearised, pose_models, test_row_order
+from .row_order import Linearised, pose_models, skew, test_row_order
 
 CV_SCATTER = 3.0  # the cross-validated error may exceed its expectation by this many SE
 
@@ -168,7 +168,42 @@ def leg_checks(method, geometry, measurements, used, pose_noise, leg_scale, rank
         noise=None if pose_noise is None else (float(pose_noise[0]), float(pose_noise[1])),
         folds=folds or 5,
     )  # fmt: skip
-    return assemble(goodness, test_row_order(lin), prediction)
+    order = test_row_order(lin)
+    if method == "per-leg" and not order.get("steps"):
+        within = test_row_order(_group_linearisation(geometry, rot, trans, fixed, h, rows,
+                                                     pose_noise, folds))  # fmt: skip
+        if within.get("steps"):  # a move inside a leg's group, its own residuals' step
+            order = {**within, "within_groups": True}
+    return assemble(goodness, order, prediction)
+
+
+def _group_linearisation(geometry, rot, trans, fixed, h, rows, pose_noise, folds):
+    """The per-leg method's own residuals, each group row's fixed leg `h (n,)` (centred),
+    their Jacobian in that leg's `[b, p, Δl]` (the 42 columns block-diagonal by group) and
+    the station model's, scanned within each group: a move inside a group is a step there
+    (across groups, each leg's own parameters absorb a frame of its own)."""
+    n = len(rows)
+    plate = np.asarray(geometry.plate)[fixed]
+    a = np.einsum("nij,nj->ni", rot, plate)
+    v = np.asarray(geometry.base)[fixed] - a - trans
+    u = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    jac = np.zeros((n, 1, 42))
+    for k, val in enumerate((u, -np.einsum("ni,nij->nj", u, rot))):
+        for j in range(n):
+            jac[j, 0, 7 * fixed[j] + k * 3: 7 * fixed[j] + k * 3 + 3] = val[j]
+    jac[np.arange(n), 0, 7 * fixed + 6] = -1.0
+    # the row's pose mapped by (ω, τ): v -> v + (R p + t) × ... : dh/dω = uᵀ[R p + t]ₓ
+    station = np.concatenate([np.einsum("ni,nij->nj", u, skew(a + trans)), -u], -1)[:, None]
+    if pose_noise is not None:
+        w = 1.0 / _leg_residual_std(geometry, rot, trans, pose_noise)[np.arange(n), fixed]
+    else:
+        w = np.ones(n) / max(float(np.sqrt(np.mean(h**2))), 1e-300)
+    level = np.ones((n, 1, 1))  # the leg's length changed (a group too short for 6)
+    return Linearised(residuals=(h * w)[:, None], jacobian=jac * w[:, None, None],
+                      models={"station": station * w[:, None, None],
+                              "group level": level * w[:, None, None]}, rows=rows,
+                      segment=fixed, centre=trans, noise=None if pose_noise is None else
+                      (float(pose_noise[0]), float(pose_noise[1])), folds=folds or 5)  # fmt: skip
 
 
 def _svd_basis(jac):
@@ -223,14 +258,24 @@ def prediction_check(cv: dict | None, noise_sd: float | None, predicted_rms: flo
     spread = np.asarray(fold_rms if fold_rms else [cv["rms_m"]], float)
     se = float(np.std(spread, ddof=1) / math.sqrt(len(spread))) if len(spread) > 1 else 0.0
     observed = float(cv["rms_m"])
-    bad = observed > 1.25 * expected and observed - expected > CV_SCATTER * se
     return {"cross_validated_rms_m": observed, "expected_rms_m": expected,
-            "fold_standard_error_m": se, "passed": not bad,
+            "fold_standard_error_m": se, "passed": _explained(observed, expected, se),
             "failed_folds": list(cv.get("failed_folds", []))}  # fmt: skip
+
+
+def _explained(observed: float, expected: float, se: float) -> bool:
+    return not (observed > 1.25 * expected and observed - expected > CV_SCATTER * se)
 
 
 def assemble(goodness: dict, row_order: dict, prediction: dict | None) -> dict:
     """The `checks` block: `{"goodness", "row_order", "prediction", "failed"}`."""
+    if prediction and goodness.get("scaled_by", 1.0) > 1.0:  # the noise and the prediction
+        factor = goodness["scaled_by"]  # as scaled by the Birge ratio
+        prediction = {**prediction, "expected_rms_m": prediction["expected_rms_m"] * factor,
+                      "scaled_by": factor}  # fmt: skip
+        prediction["passed"] = _explained(prediction["cross_validated_rms_m"],
+                                          prediction["expected_rms_m"],
+                                          prediction["fold_standard_error_m"])  # fmt: skip
     out = {"goodness": goodness, "row_order": row_order, "prediction": prediction}
     out["failed"] = failed(out)
     return out

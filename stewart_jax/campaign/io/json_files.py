@@ -196,6 +196,7 @@ def load_targets(
     Returns `(K, 3)` metres."""
     path = Path(path)
     doc, scale = _load_json_object(path, TARGETS_KEYS, ("targets",), units)
+    _noise_of(path, doc, scale)  # checked by every method that reads the file
     targets = _point_list(path, "targets", doc["targets"]) * scale
     if "tool_to_plate" in doc:
         r, t = _transform_from(path, "tool_to_plate.", doc["tool_to_plate"], scale)
@@ -221,6 +222,11 @@ def load_noise(path: str | os.PathLike, kind: str, units: str = "m") -> float | 
     keys, required = ((TARGETS_KEYS, ("targets",)) if kind == "points" else
                       (DISTANCE_SETUP_KEYS, ("pivot", "tool")))  # fmt: skip
     doc, scale = _load_json_object(path, keys, required, units)
+    return _noise_of(path, doc, scale)
+
+
+def _noise_of(path, doc: dict, scale: float) -> float | None:
+    """An instrument file's `"noise"` in metres (checked), or None."""
     if "noise" not in doc:
         return None
     v = doc["noise"]
@@ -241,6 +247,7 @@ def load_distance_setup(
     point in {P}, in the file's `"units"` or `units`. Returns metres."""
     path = Path(path)
     doc, scale = _load_json_object(path, DISTANCE_SETUP_KEYS, ("pivot", "tool"), units)
+    _noise_of(path, doc, scale)
     pivot = _float_array(path, "pivot", doc["pivot"], (3,)) * scale
     tool = _float_array(path, "tool", doc["tool"], (3,)) * scale
     frame = doc.get("frame", "base")
