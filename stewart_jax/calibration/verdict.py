@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from .goodness import goodness_of_fit
-from .row_order import Linearised, pose_models, skew, test_row_order
+from .row_order import Linearised, pose_models, range_basis, skew, test_row_order
 
 CV_SCATTER = 3.0  # the cross-validated error may exceed its expectation by this many SE
 
@@ -143,7 +143,7 @@ def leg_checks(method, geometry, measurements, used, pose_noise, leg_scale, rank
     else:
         flat = (e * w).ravel()
         jw = (jac * w[None, :, None]).reshape(len(flat), -1)
-        basis = _svd_basis(jw)
+        basis = range_basis(jw)
         proj = flat - basis @ (basis.T @ flat)
         chi2, dof = float(proj @ proj), len(flat) - basis.shape[1]
     goodness = goodness_of_fit(chi2 or 0.0, dof, "pose", pose_noise is not None)
@@ -160,7 +160,15 @@ def leg_checks(method, geometry, measurements, used, pose_noise, leg_scale, rank
         else:  # the fit's own residual scale, per residual number
             own = h if method == "per-leg" else _leg_residuals(geometry, rot, trans, cmds)
             noise_sd = float(np.sqrt(np.sum(own**2) / max(own.size - rank, 1)))
-        prediction = prediction_check(cv, noise_sd, pred, cv.get("fold_rms_m"), dims=1)
+        if method == "per-leg":  # leg k's parameters from its own group's rows only
+            informs, weights = fixed[:, None] == np.arange(6), np.ones((n, 6))
+        else:
+            informs = np.ones((n, 6), bool)
+            weights = (np.ones((n, 6)) if pose_noise is None else
+                       _leg_residual_std(geometry, rot, trans, pose_noise) ** -2.0)  # fmt: skip
+        prediction = prediction_check(cv, noise_sd, pred, cv.get("fold_rms_m"), dims=1,
+                                      inflation=fold_inflation(grad, informs, weights,
+                                                               cv["folds"]))  # fmt: skip
     lin = Linearised(
         residuals=e * w, jacobian=jac * w[None, :, None],
         models={k: g * w[None, :, None] for k, g in pose_models(rot, trans, 1.0).items()},
@@ -206,13 +214,6 @@ def _group_linearisation(geometry, rot, trans, fixed, h, rows, pose_noise, folds
                       (float(pose_noise[0]), float(pose_noise[1])), folds=folds or 5)  # fmt: skip
 
 
-def _svd_basis(jac):
-    if jac.shape[1] == 0:
-        return np.zeros((jac.shape[0], 0))
-    u, s, _ = np.linalg.svd(jac, full_matrices=False)
-    return u[:, s > 1e-9 * s[0]] if s.size and s[0] > 0 else np.zeros((jac.shape[0], 0))
-
-
 def output_error_checks(kind, errors, error_jac, weights, used, rows, rank, noise, models,
                         segment, centre, folds, prediction=None) -> dict:  # fmt: skip
     """`fit_checks` of an output-error fit: `errors (n, m)` and `error_jac (n, m, P)` of the
@@ -245,21 +246,50 @@ def output_error_checks(kind, errors, error_jac, weights, used, rows, rank, nois
 # --- the prediction against the cross-validation ----------------------------------------
 
 
+def fold_inflation(grad: np.ndarray, informs: np.ndarray, weights: np.ndarray,
+                   folds: int) -> float:  # fmt: skip
+    """How much larger the folds' fits' prediction variance is at their held-out rows than
+    the full fit's at every row, to first order: each leg's information `Σ w g gᵀ` from the
+    rows that inform it (`informs (n, 6)`; `grad (n, 6, c)` each row's leg residual's
+    gradient in that leg's parameters, `weights (n, 6)`), less a fold's rows (dealt in turn,
+    as the cross-validation deals them). It is `k/(k-1)` for a large design; for small ones
+    (the per-leg method: a group of 18 rows, 14 in a fold, for 7 unknowns) it is larger, as
+    Jensen's inequality for the inverse makes it."""
+    n = len(grad)
+    fold = np.arange(n) % folds
+    held = full = 0.0
+    for leg in range(grad.shape[1]):
+        g = grad[:, leg]
+        wg = g * (weights[:, leg] * informs[:, leg])[:, None]
+        info = wg.T @ g
+        full += float(np.einsum("na,ab,nb->", g, np.linalg.pinv(info, hermitian=True), g))
+        for k in range(folds):
+            out = fold == k
+            c = np.linalg.pinv(info - wg[out].T @ g[out], hermitian=True)
+            held += float(np.einsum("na,ab,nb->", g[out], c, g[out]))
+    return held / full if full > 0 and np.isfinite(held) else folds / (folds - 1)
+
+
 def prediction_check(cv: dict | None, noise_sd: float | None, predicted_rms: float | None,
-                     fold_rms: list[float] | None, dims: int = 3) -> dict | None:  # fmt: skip
+                     fold_rms: list[float] | None, dims: int = 3,
+                     inflation: float | None = None) -> dict | None:  # fmt: skip
     """The cross-validated RMS error (per component) against what the noise and the
     predicted error (`predicted_rms`: RMS of the error's norm over `dims` components)
-    explain, `√(σ² + k/(k-1) pred² / dims)` (a fold's fit has (k-1)/k of the rows); larger
-    than the folds' scatter allows (`CV_SCATTER` standard errors) is a failed check."""
+    explain, `√(σ² + c pred² / dims)` with `c` the folds' `inflation` of the prediction
+    variance (`fold_inflation`; default `k/(k-1)`: a fold's fit has (k-1)/k of the rows);
+    larger than the folds' scatter allows (`CV_SCATTER` standard errors) is a failed
+    check."""
     if not cv or "skipped" in cv or noise_sd is None or predicted_rms is None:
         return None
     k = cv["folds"]
-    expected = math.sqrt(noise_sd**2 + k / (k - 1) * predicted_rms**2 / dims)
+    c = k / (k - 1) if inflation is None else float(inflation)
+    expected = math.sqrt(noise_sd**2 + c * predicted_rms**2 / dims)
     spread = np.asarray(fold_rms if fold_rms else [cv["rms_m"]], float)
     se = float(np.std(spread, ddof=1) / math.sqrt(len(spread))) if len(spread) > 1 else 0.0
     observed = float(cv["rms_m"])
     return {"cross_validated_rms_m": observed, "expected_rms_m": expected,
-            "fold_standard_error_m": se, "passed": _explained(observed, expected, se),
+            "fold_inflation": c, "fold_standard_error_m": se,
+            "passed": _explained(observed, expected, se),
             "failed_folds": list(cv.get("failed_folds", []))}  # fmt: skip
 
 
