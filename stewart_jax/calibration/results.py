@@ -10,7 +10,7 @@ from ..campaign.frames import frame_report
 from ..model.geometry import PARAMETER_NAMES, Geometry
 from .per_leg import LegDiagnostics
 from .uncertainty import observability, predicted_pose_error
-from .verdict import stopped_text
+from .verdict import reliable, stopped_text
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,7 +121,7 @@ class Calibration:
                                    poses=(rotation, translation))  # fmt: skip
         g = (self.checks or {}).get("goodness") or {}
         return {**out, "scaled_by": float(g.get("scaled_by", 1.0)),
-                "reliable": bool(g.get("reliable", True))}  # fmt: skip
+                "reliable": reliable(self.checks)}  # fmt: skip
 
     @property
     def std(self) -> np.ndarray:
@@ -175,8 +175,10 @@ class Calibration:
             elif not d.converged[i]:
                 lines.append(
                     f"leg {i + 1}: identification did not converge in {d.iterations[i]} "
-                    f"iterations (cost {d.cost[i]:.3g}); " + stopped_text(self.checks)
+                    f"iterations (cost {d.cost[i]:.3g})"
                 )
+        if not all(d.converged):
+            lines.append(stopped_text(self.checks))
         return lines
 
     def warnings(self) -> list[str]:

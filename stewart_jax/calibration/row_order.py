@@ -430,10 +430,11 @@ def step_lines(result: dict, method: str, rows=None, has_sessions: bool = False)
                              "--sessions auto")  # fmt: skip
         lines.append(
             f"the rows change from row {first_row(e, rows)} on: a suspected new session, "
-            f"{MODEL_TEXT.get(e['model'].split(' ')[0], e['model'])}"
+            f"{MODEL_TEXT.get(e['model'], MODEL_TEXT.get(e['model'].split(' ')[0]))}"
             + (f" ({e['model']})" if e["model"].startswith("target ") else "")
-            + f", {move}; it explains {100 * e['chi_square_share']:.3g} % of chi2 and cuts "
-            f"the cross-validated error by {100 * e['cv_reduction']:.3g} % (p < "
+            + f", {move}; it explains {100 * e['chi_square_share']:.3g} % of the residuals' "
+            f"sum of squares and cuts the cross-validated error by "
+            f"{100 * e['cv_reduction']:.3g} % (p <= "
             f"{max(e['p_value'], 1 / (1 + result['draws'])):.2g}, corrected for the "
             f"{result['rows']} rows scanned); {fix}"
             + (f" (the file is sorted by leg and the step falls where leg "

@@ -135,8 +135,10 @@ def calibrate_auto_sessions(calibrate, nominal, measurements, **settings):
         steps = [dict(e.step, model="station", confirmed=True)]
         return _detected(refit, steps)
     steps, refit = confirmed_steps(calibrate, nominal, measurements, cal, settings)
-    if refit is None:
-        return with_steps(cal, steps)
+    if refit is None:  # none confirmed: the plain fit, saying so
+        cal = with_steps(cal, steps)
+        return dataclasses.replace(cal, checks={**cal.checks, "detected_sessions": {
+            "steps": [], "first_rows": []}})  # fmt: skip
     return _detected(refit, steps)
 
 

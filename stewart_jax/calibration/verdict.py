@@ -308,6 +308,7 @@ def assemble(goodness: dict, row_order: dict, prediction: dict | None) -> dict:
                                           prediction["fold_standard_error_m"])  # fmt: skip
     out = {"goodness": goodness, "row_order": row_order, "prediction": prediction}
     out["failed"] = failed(out)
+    out["reliable"] = not out["failed"]
     return out
 
 
@@ -338,7 +339,9 @@ def scale_factor(checks: dict | None) -> float:
 
 
 def reliable(checks: dict | None) -> bool:
-    return bool(((checks or {}).get("goodness") or {}).get("reliable", True))
+    """Whether a fit's predicted error can be relied on: no check of it failed (chi2, the
+    row order, a drift, the prediction against the cross-validation, a fold)."""
+    return not failed(checks)
 
 
 def stopped_text(checks: dict | None, rms: float | None = None) -> str:

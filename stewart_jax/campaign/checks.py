@@ -11,7 +11,9 @@ readings say so at once:
   to a fraction of the machine's size (`LENGTH_FRACTION` of the joint radius, for the
   median row; a nominal centimetres off stays far inside it);
 - plate positions (poses and target points in {B}) lie within `REACH_FACTOR` joint radii
-  of the base.
+  of the base, the median row and every row;
+- and no single row's readings are `ROW_LENGTH_FACTOR` joint radii off its pose's (a row
+  typed wrong).
 
 A failure is one `InputError` line naming the file, the row (spreadsheet numbering) and the
 column, and `--units` where a factor of 1000 would explain it. Data in a frame {W} whose
@@ -28,6 +30,7 @@ from .measurement import DistanceMeasurements, Measurements, PointMeasurements
 SIZE_FACTOR = 30.0
 LENGTH_FRACTION = 0.5
 REACH_FACTOR = 20.0
+ROW_LENGTH_FACTOR = 2.0  # one row's readings this many joint radii off its pose
 UNIT_FACTORS = {"mm": 1e-3, "m": 1e3}  # a file in mm read as m is 1000x too large
 
 
@@ -119,12 +122,31 @@ def _check_poses(m, nominal, lengths, size, path, rows, units, nominal_path) -> 
             f"(median) from the base's centre, beyond {REACH_FACTOR:g} joint radii "
             f"({size:.3g} m){hint}"
         )
+    far = np.flatnonzero(fine & (reach > REACH_FACTOR))
+    if far.size:  # one row typed wrong, where the others are the machine's
+        j = int(far[np.argmax(reach[far])])
+        raise InputError(
+            f"{path}: row {int(rows[j])}: column x: the plate position ({t[j, 0]:.4g}, "
+            f"{t[j, 1]:.4g}, {t[j, 2]:.4g}) m is {reach[j] * size:.4g} m from the base's "
+            f"centre, beyond {REACH_FACTOR:g} joint radii ({size:.3g} m) where the median row "
+            f"is {median * size:.3g} m: check the row"
+        )
     v = (np.asarray(nominal.base)[None] - np.einsum("nij,kj->nki", r, np.asarray(nominal.plate))
          - t[:, None])  # fmt: skip
     implied = np.linalg.norm(v, axis=-1)
     off = np.abs(lengths - implied)  # (n, 6)
     worst = np.nanmax(off, axis=1)
     fine = np.isfinite(worst)
+    gross = np.flatnonzero(fine & (worst > ROW_LENGTH_FACTOR * size))
+    if gross.size and np.median(worst[fine]) <= LENGTH_FRACTION * size:
+        j = int(gross[np.argmax(worst[gross])])
+        c = int(np.nanargmax(off[j]))
+        raise InputError(
+            f"{path}: row {int(rows[j])}: column l{c + 1}: the reading gives a leg length "
+            f"{lengths[j, c]:.4g} m where the row's pose needs {implied[j, c]:.4g} m under the "
+            f"nominal, more than {ROW_LENGTH_FACTOR:g} joint radii off where the median row is off by "
+            f"{np.median(worst[fine]):.3g} m: check the row's readings and pose"
+        )
     if fine.any() and np.median(worst[fine]) > LENGTH_FRACTION * size:
         j = int(np.nanargmax(worst))
         c = int(np.nanargmax(off[j]))

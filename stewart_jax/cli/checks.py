@@ -55,7 +55,10 @@ def check_lines(cal, rows, what: str) -> tuple[list[str], list[str]]:
     warn += step_lines(ro, cal.method, rows, sessions)
     info += note_lines(ro, rows)
     det = checks.get("detected_sessions")
-    if det:
+    if det is not None and not det["first_rows"]:
+        info.append("--sessions auto: no station move confirmed by a refit, so no session "
+                    "added (the fit is the plain one)")  # fmt: skip
+    elif det:
         names = ", ".join(str(first_row({"row_index": i}, rows)) for i in det["first_rows"])
         info.append(f"--sessions auto: calibrated with sessions detected from rows {names} on "
                     "(marked detected in the JSON)")  # fmt: skip

@@ -47,6 +47,9 @@ def _read_partial_data(args, transform):
                              "--distance-setup (the pivot in {B} and the tool point in {P})")
         if args.targets:
             raise InputError(f"--targets: {args.measurements} holds distances, not points")
+        if getattr(args, "sessions", None) == "auto":
+            raise InputError(f"--sessions auto: {args.measurements} holds distances, which "
+                             "have no frame (a moved pivot is named by the row-order test)")
         setup = load_distance_setup(args.distance_setup, args.units, transform)
         campaign = read_partial(args.measurements, units=args.units)
         noise = args.distance_noise or load_noise(args.distance_setup, "distances", args.units)
