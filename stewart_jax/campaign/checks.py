@@ -144,8 +144,8 @@ def _check_poses(m, nominal, lengths, size, path, rows, units, nominal_path) -> 
         raise InputError(
             f"{path}: row {int(rows[j])}: column l{c + 1}: the reading gives a leg length "
             f"{lengths[j, c]:.4g} m where the row's pose needs {implied[j, c]:.4g} m under the "
-            f"nominal, more than {ROW_LENGTH_FACTOR:g} joint radii off where the median row is off by "
-            f"{np.median(worst[fine]):.3g} m: check the row's readings and pose"
+            f"nominal, more than {ROW_LENGTH_FACTOR:g} joint radii off where the median row "
+            f"is off by {np.median(worst[fine]):.3g} m: check the row's readings and pose"
         )
     if fine.any() and np.median(worst[fine]) > LENGTH_FRACTION * size:
         j = int(np.nanargmax(worst))
