@@ -342,3 +342,118 @@ def test_distance_noise_from_the_flag_or_the_setup_file(tmp_path, capsys):
     assert not b["passed"]
     np.testing.assert_allclose(b["birge_ratio"], 4 * g["birge_ratio"], rtol=1e-3)
     assert any("x the stated distance noise" in w for w in _warnings(capsys.readouterr().out))
+
+
+# --- checks before the fit (item 4) ------------------------------------------------------
+
+
+def _scaled_copy(path, out, factor, columns=range(1, 10)):
+    """A copy of a poses CSV with the leg readings and positions (columns 1-9) scaled."""
+    lines = Path(path).read_text().splitlines()
+    rows = [lines[0]]
+    for line in lines[1:]:
+        f = line.split(",")
+        rows.append(",".join(f"{float(v) * factor:.17g}" if i in columns else v
+                             for i, v in enumerate(f)))  # fmt: skip
+    return _write(out, "\n".join(rows) + "\n")
+
+
+def _geometry_in_mm(path, out):
+    doc = json.loads(Path(path).read_text())
+    for key in ("base", "plate"):
+        doc[key] = [[1e3 * v for v in row] for row in doc[key]]
+    doc["offsets"] = [1e3 * v for v in doc.get("offsets", [0.0] * 6)]
+    doc["units"] = "mm"
+    return _write(out, json.dumps(doc))
+
+
+@pytest.mark.parametrize("method", [None, "joint", "per-leg"])
+def test_units_that_disagree_fail_before_the_fit(files, tmp_path, capsys, method):
+    """The issue's example: a geometry in mm, its measurements in mm read without --units:
+    one line naming the row, the column and --units mm, nothing written, in well under a
+    second of work (no fit runs)."""
+    geometry = _geometry_in_mm(files["nominal"], tmp_path / "nominal_mm.json")
+    data = _scaled_copy(files["plain"], tmp_path / "mm.csv", 1e3)
+    out = tmp_path / "g.json"
+    extra = [] if method is None else ["--method", method]
+    if method == "per-leg":  # per-leg needs fixed-leg groups: free poses are refused first
+        extra = ["--method", "joint"]
+    rc = main(["calibrate", "--nominal", geometry, "--measurements", data, "--output",
+               str(out), *extra])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and not out.exists()
+    assert re.search(r"mm\.csv: row \d+: column l\d: the readings give leg lengths", err[0])
+    assert "pass --units mm" in err[0] and '"units": "mm"' in err[0]
+    # with --units mm the same files pass the checks (and calibrate)
+    assert main(["calibrate", "--nominal", geometry, "--measurements", data, "--output",
+                 str(out), "--units", "mm", "--method", "joint", "--folds", "0"]) == 0  # fmt: skip
+
+
+def test_one_row_typed_wrong_fails_before_the_fit(files, tmp_path, capsys):
+    """A plate position typed 5 m off in one row: refused with that row's number."""
+    lines = Path(files["plain"]).read_text().splitlines()
+    f = lines[10].split(",")
+    f[lines[0].split(",").index("x")] = "5.0"
+    lines[10] = ",".join(f)
+    data = _write(tmp_path / "one_bad.csv", "\n".join(lines) + "\n")
+    rc, out = _calibrate(files, tmp_path, data, "--method", "joint")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and not out.exists()
+    assert "one_bad.csv: row 11: column l" in err[0] and "check the row" in err[0]
+
+
+# --- verify runs the row-order test (item 2) ---------------------------------------------
+
+
+def test_verify_names_a_move_within_its_rows(files, tmp_path, capsys):
+    """A calibration from the labelled sessions; the held-back rows are the same rows
+    without their column: verify names the move at the session's first row, in its JSON
+    and a WARNING line; with the column mapping each row, no step."""
+    rc, geometry = _calibrate(files, tmp_path, files["column"], "--method", "joint",
+                              "--folds", "0")  # fmt: skip
+    assert rc == 0
+    capsys.readouterr()
+    report = tmp_path / "v.json"
+    assert main(["verify", "--geometry", str(geometry), "--measurements", files["plain"],
+                 "--output", str(report)]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    order = json.loads(report.read_text())["row_order"]
+    assert [abs(e["first_row"] - (HALF + 2)) <= 2 for e in order["steps"]] == [True]
+    assert order["steps"][0]["model"] == "station"
+    line = [w for w in text.splitlines() if "WARNING: the rows change from row" in w]
+    assert len(line) == 1 and "the instrument moved during these rows" in line[0]
+    assert main(["verify", "--geometry", str(geometry), "--measurements", files["column"],
+                 "--output", str(report), "--overwrite"]) == 0  # fmt: skip
+    assert json.loads(report.read_text())["row_order"]["steps"] == []
+    assert "row order: no step or drift within these rows" in capsys.readouterr().out
+
+
+# --- a solve that stops says what its residuals showed (item 1) --------------------------
+
+
+def test_a_solve_that_stops_says_what_to_check(files, tmp_path, capsys):
+    """The moved rows, the joint method held to 2 iterations: one line, naming the step the
+    row-order test saw (spreadsheet row) and what to check before raising the limit."""
+    rc, out = _calibrate(files, tmp_path, files["plain"], "--method", "joint",
+                         "--max-iterations", "2", "--folds", "0")  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and not out.exists()
+    assert "did not converge" in err[0] and "before raising --max-iterations" in err[0]
+    assert err[0].count("before raising --max-iterations") == 1
+    m = re.search(r"the row-order test: the rows change from row (\d+) on", err[0])
+    assert m and abs(int(m.group(1)) - (HALF + 2)) <= 2, err[0]
+
+
+def test_sessions_auto_says_when_it_adds_none(tmp_path, capsys):
+    """Clean data with --sessions auto: the plain fit, and a line saying no session was
+    added."""
+    d = tmp_path / "clean"
+    assert main(["simulate", "--output-dir", str(d), "--free", "60", "--noise", "V",
+                 "--seed", "5"]) == 0  # fmt: skip
+    capsys.readouterr()
+    out = tmp_path / "g.json"
+    assert main(["calibrate", "--nominal", str(d / "nominal.json"), "--measurements",
+                 str(d / "measurements.csv"), "--output", str(out), "--method", "joint",
+                 "--sessions", "auto", "--folds", "0"]) == 0  # fmt: skip
+    assert "--sessions auto: no station move confirmed" in capsys.readouterr().out
+    assert "sessions" not in json.loads(out.read_text())
