@@ -310,10 +310,11 @@ def cmd_calibrate(args) -> int:
         diagnostics["sessions"] = _sessions_dict(cal)
     predicted = diagnostics.get("predicted_pose_error_at_measured_commands") or {}
     used = np.setdiff1d(np.arange(len(measurements.commands)), np.asarray(cal.rejected, int))
+    unscaled = 1.0 / predicted.get("scaled_by", 1.0)  # verify's machine error: the noise's
     diagnostics["instrument"] = instrument_block(
         cal.geometry, measurements, used, 6 * cal.covariance.shape[-1], settings["pose_noise"],
-        predicted.get("pos_err_rms_m"), predicted.get("rot_err_rms_rad"),
-        fits_poses=False)  # fmt: skip
+        _times(predicted.get("pos_err_rms_m"), unscaled),
+        _times(predicted.get("rot_err_rms_rad"), unscaled), fits_poses=False)  # fmt: skip
     save_geometry(cal.geometry, out, diagnostics=diagnostics, leg_scale=cal.leg_scale,
                   extra=_frame_extra(cal))  # fmt: skip
     clock.lap("write the geometry")
@@ -336,6 +337,10 @@ def cmd_calibrate(args) -> int:
                       nominal=nominal, rows=campaign.rows, notes=extra,
                       tolerance=args.tolerance)  # fmt: skip
     return strict_status(args, cal)
+
+
+def _times(value, factor):
+    return None if value is None else value * factor
 
 
 def _fit_line(args, campaign) -> str:

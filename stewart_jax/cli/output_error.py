@@ -128,12 +128,16 @@ def _calibrate_output_error(args, out, nominal, report_dir, clock) -> int:
         diagnostics["sessions"] = _sessions_dict(cal)
     # what verify needs to tell the instrument's noise from the machine's error
     used = np.setdiff1d(np.arange(len(rows)), np.asarray(cal.rejected + cal.unusable, int))
+    # verify's machine error is what the stated noise propagates to (unscaled: a misfit's
+    # Birge ratio would explain away the unmodelled error verify is there to find)
+    unscaled = 1.0 / (cal.predicted or {}).get("scaled_by", 1.0)
     machine = (cal.predicted or {}).get("rms")
+    machine = None if machine is None else machine * unscaled
     if cal.kind == "poses":
         diagnostics["instrument"] = instrument_block(
             cal.geometry, measurements, used, len(cal.parameter_names),
             None if args.pose_noise is None else tuple(args.pose_noise), machine,
-            cal.predicted.get("rot_rms_rad"), fits_poses=True)  # fmt: skip
+            cal.predicted.get("rot_rms_rad", 0.0) * unscaled, fits_poses=True)  # fmt: skip
     else:
         dof = len(used) * cal.residuals_m.shape[-1] - cal.rank
         key = "position_m" if cal.kind == "points" else "distance_m"
