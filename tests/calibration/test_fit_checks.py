@@ -472,7 +472,8 @@ def test_auto_sessions_calibrate_with_the_detected_session(campaign, method):
     assert np.abs(ma[:3, 3] - mb[:3, 3]).max() < 1e-3
     # without a move, "auto" is the plain fit
     plain = sj.calibrate(campaign.nominal, campaign.clean, method=method, sessions="auto")
-    assert plain.sessions is None and "detected_sessions" not in plain.checks
+    assert plain.sessions is None
+    assert plain.checks["detected_sessions"] == {"steps": [], "first_rows": []}
 
 
 def _drifting(m, deg, mm):

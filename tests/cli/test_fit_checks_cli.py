@@ -236,7 +236,7 @@ def test_sessions_auto_calibrates_with_the_detected_session(files, tmp_path, cap
 
 
 @pytest.mark.slow
-def test_a_misfit_says_chi2_row_order_and_prediction(files, tmp_path, capsys):
+def test_a_misfit_says_chi2_and_row_order(files, tmp_path, capsys):
     """The joint fit of the moved rows with the pose noise stated: chi2 fails (one line, its
     Birge ratio), the station is named, and the cross-validated leg residual is beyond what
     the noise and the predicted error explain; the predicted error is marked UNRELIABLE."""
@@ -245,13 +245,16 @@ def test_a_misfit_says_chi2_row_order_and_prediction(files, tmp_path, capsys):
     text = capsys.readouterr().out
     assert rc == 3
     checks = json.loads(out.read_text())["diagnostics"]["checks"]
-    assert {"chi2", "row order", "prediction"} <= set(checks["failed"])
+    # the prediction check takes the noise and the prediction as the Birge ratio scales
+    # them: no second alarm for the misfit chi2 names
+    assert {"chi2", "row order"} <= set(checks["failed"])
+    assert "prediction" not in checks["failed"] and checks["prediction"]["scaled_by"] > 100
     warn = _warnings(text)
     chi2 = [w for w in warn if w.startswith("the model does not explain the data")]
     assert len(chi2) == 1
     s = checks["goodness"]["birge_ratio"]
     assert f"residuals {s:.3g}x the stated pose noise" in chi2[0] and "likely causes" in chi2[0]
-    assert sum("the predicted error understates the real one" in w for w in warn) == 1
+    assert sum("the predicted error understates the real one" in w for w in warn) == 0
     assert "UNRELIABLE" in text
     _, row = _step_line(text)
     assert abs(row - (HALF + 2)) <= 2
