@@ -263,13 +263,17 @@ def joint_sandwich(cal, truth, m, noise) -> dict:
     return {"pred_mean_sandwich_m": float(norms.mean())}
 
 
+def _job_campaign(job):
+    """`(seed, noise, method, stated, campaign or None)` of a job."""
+    seed, layout, noise = job["seed"], job["layout"], job["noise"]
+    return seed, noise, job["method"], job["stated"], _campaign(seed, layout, noise)
+
+
 def clean_job(job):
     """One clean campaign of a cell: its checks and its predicted against true error."""
     import stewart_jax as sj
 
-    seed, layout, noise, method, stated = (job[k] for k in ("seed", "layout", "noise",
-                                                            "method", "stated"))  # fmt: skip
-    got = _campaign(seed, layout, noise)
+    seed, noise, method, stated, got = _job_campaign(job)
     if got is None:
         return {**job, "skipped": "incomplete campaign"}
     nominal, truth, m = got
@@ -303,9 +307,7 @@ def moved_job(job):
     """One campaign with a step: is it named, at the right row, with the right model?"""
     import stewart_jax as sj
 
-    seed, layout, noise, method, stated = (job[k] for k in ("seed", "layout", "noise",
-                                                            "method", "stated"))  # fmt: skip
-    got = _campaign(seed, layout, noise)
+    seed, noise, method, stated, got = _job_campaign(job)
     if got is None:
         return {**job, "skipped": "incomplete campaign"}
     nominal, truth, m = got

@@ -20,7 +20,9 @@ import math
 
 import numpy as np
 
+from ..campaign.measurement import take_rows
 from .goodness import goodness_of_fit
+from .kernel import leg_residuals_m
 from .row_order import Linearised, pose_models, range_basis, skew, test_row_order
 
 CV_SCATTER = 3.0  # the cross-validated error may exceed its expectation by this many SE
@@ -92,14 +94,6 @@ def leg_linearisation(geometry, rotation, translation, commands, leg_scale: bool
     return e, dh_pose, dh
 
 
-def _leg_residuals(geometry, rotation, translation, commands) -> np.ndarray:
-    """`(n, 6)` leg residuals, metres."""
-    v = np.asarray(geometry.base)[None] - np.einsum(
-        "nij,kj->nki", rotation, np.asarray(geometry.plate)) - translation[:, None]  # fmt: skip
-    return np.linalg.norm(v, axis=-1) - ((1.0 + np.asarray(geometry.scale)) * commands
-                                          + np.asarray(geometry.offsets))  # fmt: skip
-
-
 def _leg_residual_std(geometry, rotation, translation, noise) -> np.ndarray:
     """`(n, 6)` first-order standard deviation of each leg residual under pose noise."""
     a = np.einsum("nij,kj->nki", rotation, np.asarray(geometry.plate))
@@ -158,7 +152,8 @@ def leg_checks(method, geometry, measurements, used, pose_noise, leg_scale, rank
             sd = _leg_residual_std(geometry, rot, trans, pose_noise)
             noise_sd = float(np.sqrt(np.mean(sd**2)))
         else:  # the fit's own residual scale, per residual number
-            own = h if method == "per-leg" else _leg_residuals(geometry, rot, trans, cmds)
+            own = h if method == "per-leg" else leg_residuals_m(
+                geometry, take_rows(measurements, rows))  # fmt: skip
             noise_sd = float(np.sqrt(np.sum(own**2) / max(own.size - rank, 1)))
         if method == "per-leg":  # leg k's parameters from its own group's rows only
             informs, weights = fixed[:, None] == np.arange(6), np.ones((n, 6))
