@@ -225,11 +225,8 @@ def joint_sandwich(cal, truth, m, noise) -> dict:
     pose noise stated, else each group's (position, rotation) from the leg
     residuals' moments. A diagnostic of item 4 (numpy, at the calibrated geometry)."""
     import stewart_jax as sj
-    from stewart_jax.calibration.verdict import (
-        _leg_residual_std,
-        _leg_residuals,
-        leg_linearisation,
-    )
+    from stewart_jax.calibration.kernel import leg_residuals_m
+    from stewart_jax.calibration.verdict import _leg_residual_std, leg_linearisation
 
     g = cal.geometry
     rot, trans, cmds = (np.asarray(a, float) for a in (m.rotation, m.translation, m.commands))
@@ -240,7 +237,7 @@ def joint_sandwich(cal, truth, m, noise) -> dict:
     hmat = np.concatenate([-u, np.cross(u, a)], -1)  # (n, 6 legs, [δt, δω])
     n, p = len(cmds), dh.shape[-1]
     if noise is None:  # E h² = σ_pos² + σ_rot² |a × u|²: moments of the leg residuals
-        h = _leg_residuals(g, rot, trans, cmds).ravel() ** 2 * (6 * n / (6 * n - p))
+        h = leg_residuals_m(g, m).ravel() ** 2 * (6 * n / (6 * n - p))
         lever = np.sum(np.cross(a, u) ** 2, axis=-1).ravel()
         coef = np.maximum(np.linalg.lstsq(np.stack([np.ones_like(lever), lever], 1), h,
                                           rcond=None)[0], 0.0)  # fmt: skip
