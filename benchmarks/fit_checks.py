@@ -27,9 +27,10 @@ benchmark measures, on simulated campaigns of machines centimetres off the paper
    the mean over the rows of the error's norm on both sides, over the rows where both FK
    solves have a solution (the prediction recomputed on those where some have none), and
    the RMS beside it (a single near-singular row can dominate an RMS); median and quartiles
-   of the ratio over the campaigns. For the joint cells, the same with the joint fit's full
-   first-order (sandwich) covariance (`joint_sandwich`: a row's six leg residuals share its
-   pose's noise), a diagnostic of the per-leg blocks `calibrate` keeps. Two misfits (a
+   of the ratio over the campaigns. For the joint cells, the same from the legs' own
+   covariance blocks alone (`joint_blocks`), which `cal.predicted` used before it took the
+   full covariance (`cal.full_covariance`: a row's six leg residuals share its pose's
+   noise). Two misfits (a
    noise understated 3x, an unmodelled station move) show the prediction scaled and marked
    unreliable. With `folds=5`, the prediction check (`checks["prediction"]`) on clean
    per-leg and joint fits, the per-leg one also with the fold inflation `k/(k-1)` it had
@@ -217,47 +218,20 @@ def _prediction_on(cal, m, ok):
     return q["pos_err_mean_m"], q["pos_err_rms_m"]
 
 
-def joint_sandwich(cal, truth, m, noise) -> dict:
-    """The joint fit's predicted mean plate position error at the measured readings with its
-    full first-order covariance, the sandwich `A⁺ B A⁺` over all legs' parameters (`A =
-    Σ Jᵀ W J`, `B = Σ_j J_jᵀ W Σ_j W J_j`, `Σ_j = H_j Σ_pose H_jᵀ`: a row's six leg
-    residuals share its pose's noise), against the per-leg blocks `calibrate` keeps; the
-    pose noise stated, else each group's (position, rotation) from the leg
-    residuals' moments. A diagnostic of item 4 (numpy, at the calibrated geometry)."""
+def joint_blocks(cal, truth, m) -> dict:
+    """The joint fit's predicted mean plate position error at the measured readings from
+    the legs' own covariance blocks alone (`cal.covariance`, as before issue 54), against
+    `cal.predicted`'s full covariance (`cal.full_covariance`: a row's six leg residuals
+    share its pose's noise), over the rows where the true error has a solution."""
     import stewart_jax as sj
-    from stewart_jax.calibration.kernel import leg_residuals_m
-    from stewart_jax.calibration.verdict import _leg_residual_std, leg_linearisation
+    from stewart_jax.calibration.uncertainty import predicted_pose_error
 
-    g = cal.geometry
-    rot, trans, cmds = (np.asarray(a, float) for a in (m.rotation, m.translation, m.commands))
-    e, dh_pose, dh = leg_linearisation(g, rot, trans, cmds, False)
-    a = np.einsum("nij,kj->nki", rot, np.asarray(g.plate))
-    v = np.asarray(g.base)[None] - a - trans[:, None]
-    u = v / np.linalg.norm(v, axis=-1, keepdims=True)
-    hmat = np.concatenate([-u, np.cross(u, a)], -1)  # (n, 6 legs, [δt, δω])
-    n, p = len(cmds), dh.shape[-1]
-    if noise is None:  # E h² = σ_pos² + σ_rot² |a × u|²: moments of the leg residuals
-        h = leg_residuals_m(g, m).ravel() ** 2 * (6 * n / (6 * n - p))
-        lever = np.sum(np.cross(a, u) ** 2, axis=-1).ravel()
-        coef = np.maximum(np.linalg.lstsq(np.stack([np.ones_like(lever), lever], 1), h,
-                                          rcond=None)[0], 0.0)  # fmt: skip
-        noise = (np.sqrt(coef[1]), np.sqrt(coef[0]))
-        w = np.ones((n, 6))
-    else:
-        w = _leg_residual_std(g, rot, trans, noise) ** -2.0
-    pose = np.diag([noise[1] ** 2] * 3 + [noise[0] ** 2] * 3)
-    sh = np.einsum("nka,ab,nlb->nkl", hmat, pose, hmat)
-    ai = np.linalg.pinv(np.einsum("nka,nk,nkb->ab", dh, w, dh), hermitian=True)
-    cov = ai @ np.einsum("nka,nk,nkl,nl,nlb->ab", dh, w, sh, w, dh) @ ai
-    cov *= float((cal.predicted or {}).get("scaled_by", 1.0)) ** 2
-    true = np.asarray(sj.pose_errors(truth, g, cmds).position_m, float)
+    true = np.asarray(sj.pose_errors(truth, cal.geometry, m.commands).position_m, float)
     ok = np.isfinite(true)
-    c3 = np.einsum("nia,ab,njb->nij", dh_pose[ok], cov, dh_pose[ok])[:, :3, :3]
-    wv, vv = np.linalg.eigh(c3)
-    root = vv * np.sqrt(np.maximum(wv, 0.0))[..., None, :]
-    z = np.random.default_rng(0).standard_normal((2000, 3))
-    norms = np.linalg.norm(np.einsum("nab,sb->sna", root, z), axis=-1)
-    return {"pred_mean_sandwich_m": float(norms.mean())}
+    q = predicted_pose_error(cal.geometry, cal.covariance, np.asarray(m.commands)[ok],
+                             poses=(np.asarray(m.rotation)[ok],
+                                    np.asarray(m.translation)[ok]))  # fmt: skip
+    return {"pred_mean_blocks_m": q["pos_err_mean_m"]}
 
 
 def _job_campaign(job):
@@ -290,7 +264,7 @@ def clean_job(job):
     seconds = time.perf_counter() - clock
     extra = {}
     if method == "joint":
-        extra = joint_sandwich(cal, truth, m, std_of(noise) if stated else None)
+        extra = joint_blocks(cal, truth, m)
     ch = cal.checks
     ro, g = ch["row_order"], ch["goodness"]
     return {**job, "seconds": seconds, "failed": ch["failed"],

@@ -102,7 +102,7 @@ def summarise(results):
         ratios[key] = {"campaigns": len(rs), "mean": _quartiles(rs, "mean"),
                        "rms": _quartiles(rs, "rms"),
                        "rms_all_rows": _quartiles(rs, "rms", "_all"),
-                       "mean_full_covariance": _quartiles(rs, "mean", "_sandwich"),
+                       "mean_leg_blocks": _quartiles(rs, "mean", "_blocks"),
                        "with_unsolved_rows": sum(r["nan_rows"] > 0 for r in rs),
                        "unreliable": sum(r["reliable"] is False for r in rs),
                        "scaled": sum((r["scaled_by"] or 1) > 1 for r in rs)}  # fmt: skip
@@ -272,16 +272,17 @@ def markdown(s, meta):
               "(rows where an FK solve has no solution left out of both), quartiles over the "
               "campaigns; the RMS beside it (one near-singular row can dominate an RMS). "
               "Target: median in [0.7, 1.4].", "",
-              "The joint cells' last column: the same with the joint fit's full first-order "
-              "(sandwich) covariance, which keeps the correlation of a row's six leg residuals "
-              "through its pose's noise (`calibrate` keeps per-leg blocks).", "",
+              "The joint method's prediction propagates its full covariance "
+              "(`full_covariance`: a row's six leg residuals share its pose's noise, so the "
+              "legs' estimates correlate). Its cells' last column: the same from the legs' "
+              "own blocks alone, as before.", "",
               "| cell | campaigns | mean: 25 % | median | 75 % | RMS: median | campaigns "
-              "with unsolved rows | scaled (S > 1) | unreliable | full covariance: median |",
+              "with unsolved rows | scaled (S > 1) | unreliable | legs' blocks alone: median |",
               "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     nan3 = [float("nan")] * 3
     for k, r in s["uncertainty"].items():
         q, rq = r["mean"] or nan3, r["rms"] or nan3
-        full = f"{r['mean_full_covariance'][1]:.2f}" if r["mean_full_covariance"] else "-"
+        full = f"{r['mean_leg_blocks'][1]:.2f}" if r.get("mean_leg_blocks") else "-"
         lines.append(
             f"| {k} | {r['campaigns']} | {q[0]:.2f} | {q[1]:.2f} | {q[2]:.2f} | "
             f"{rq[1]:.2f} | {r['with_unsolved_rows']} | {r['scaled']} | "

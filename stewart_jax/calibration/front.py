@@ -60,7 +60,7 @@ from .steps import (
     start_step,
     with_steps,
 )
-from .uncertainty import chi_square_bounds
+from .uncertainty import chi_square_bounds, shared_noise_covariance
 from .verdict import MisfitError, leg_checks, scale_factor
 
 METHODS = ("joint", "per-leg", "output-error")
@@ -442,11 +442,19 @@ def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, pre
                             np.asarray(fit.covariance), session=session_index, cv=cv)  # fmt: skip
         timings["checks"] = time.perf_counter() - clock
     factor = scale_factor(checks)
+    full = None
+    if method == "joint":  # the legs' correlation through each row's shared pose noise
+        rows = np.flatnonzero(used)
+        full = factor**2 * shared_noise_covariance(
+            fit.geometry, *(np.asarray(a, np.float64)[rows] for a in (
+                measurements.rotation, measurements.translation, measurements.commands)),
+            leg_scale, pose_noise, None if fit.f_scale_m is None else (loss, fit.f_scale_m))  # fmt: skip
     return Calibration(
         geometry=fit.geometry,
         diagnostics=fit.diagnostics,
         method=method,
         covariance=factor**2 * np.asarray(fit.covariance),
+        full_covariance=full,
         checks=checks,
         start=fit.start,
         lift_condition=fit.lift_condition,

@@ -24,6 +24,14 @@ class Calibration:
         method: "per-leg" or "joint".
         covariance: `(6, n, n)` covariance of each leg's `[b, p, Δl]` (n = 7, m^2) or
             `[b, p, Δl, s]` (n = 8) from the rows used, with the final robust weights.
+        full_covariance: the joint method's `(6 n, 6 n)` covariance of the six legs'
+            stacked parameters (`uncertainty.shared_noise_covariance`): the legs are fitted
+            apart, but a row's six leg residuals share its pose's noise, so their estimates
+            correlate; `predicted` propagates it (the legs' blocks alone overstate the plate's
+            error about 1.7x: the cross-leg terms cancel in the pose). Its diagonal
+            blocks equal `covariance` with a stated noise; without one they use the noise
+            estimated from the residuals' moments, where `covariance` scales each leg by its
+            residual variance. None for the per-leg method (its legs' rows are disjoint).
         start: per leg, the start the kept solution came from ("nominal", "lift",
             "per-leg").
         lift_condition: `(6,)` condition number of the closed-form lift (NaN if not used).
@@ -88,6 +96,7 @@ class Calibration:
     covariance: np.ndarray
     start: tuple[str, ...]
     lift_condition: np.ndarray
+    full_covariance: np.ndarray | None = None
     chi_square: np.ndarray | None = None
     chi_square_bounds: tuple[float, float] | None = None
     per_leg_diagnostics: LegDiagnostics | None = None
@@ -117,7 +126,8 @@ class Calibration:
         if self._prediction is None:
             return None
         commands, rotation, translation = self._prediction
-        out = predicted_pose_error(self.geometry, self.covariance, commands,
+        cov = self.covariance if self.full_covariance is None else self.full_covariance
+        out = predicted_pose_error(self.geometry, cov, commands,
                                    poses=(rotation, translation))  # fmt: skip
         g = (self.checks or {}).get("goodness") or {}
         return {**out, "scaled_by": float(g.get("scaled_by", 1.0)),

@@ -22,6 +22,7 @@ from ..model.geometry import Geometry, from_joint_parameters, joint_parameters
 from ..model.kinematics import WorkingMode, forward_kinematics, inverse_kinematics
 from ..model.rotations import so3_exp
 from ..numerics.cache import ONE_SHOT
+from ..numerics.lm import robust_weights
 from ..numerics.store import stored_jit
 
 
@@ -52,6 +53,69 @@ def covariance(jacobian: Array, residuals: Array, dof_rows: Array, known_noise: 
     n = jacobian.shape[-1]
     s2 = 1.0 if known_noise else jnp.sum(residuals**2) / jnp.maximum(dof_rows - n, 1)
     return s2 * jnp.linalg.pinv(jacobian.T @ jacobian)
+
+
+def leg_vectors(geometry, rotation: np.ndarray, translation: np.ndarray) -> tuple:
+    """`(a, u, length)` of every row and leg (numpy): `a = R_j p_i` `(n, 6, 3)` the plate
+    joints from the plate origin in {B}, `u` `(n, 6, 3)` the unit leg vector along
+    `b_i - R_j p_i - t_j`, `length` `(n, 6)` its norm, metres."""
+    a = np.einsum("nij,kj->nki", rotation, np.asarray(geometry.plate, np.float64))
+    v = np.asarray(geometry.base, np.float64)[None] - a - translation[:, None]
+    length = np.linalg.norm(v, axis=-1)
+    return a, v / length[..., None], length
+
+
+def leg_pose_jacobian(a: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """`(n, 6 legs, 6)` each leg length's derivative in the pose increment `[δt, δω]` (m,
+    rad; the rotation applied in {B}, `R -> exp(δω) R`), from `leg_vectors`."""
+    return np.concatenate([-u, np.cross(u, a)], -1)
+
+
+def shared_noise_covariance(geometry, rotation, translation, commands, leg_scale: bool,
+                            pose_noise=None, robust=None) -> np.ndarray:  # fmt: skip
+    """`(6 n, 6 n)` first-order covariance of the joint method's six leg fits together, the
+    legs' `[b, p, Δl(, s)]` stacked, at the rows given (the rows the fit used, in {B}).
+
+    The six legs are fitted apart, but a row's six leg residuals share its pose's noise:
+    `Cov = Σ_j M_j S_j M_jᵀ` (the sandwich of the separate fits), `M_j` the legs'
+    influences `A_i⁺ g_ij ω_ij` (`A_i = Σ_j ω_ij g_ij g_ijᵀ`, `g_ij` leg i's residual
+    gradient at row j, `ω_ij` the fit's weight: `1 / var` with a stated pose noise, else
+    1, times the final robust weight) and `S_j = H_j Σ_pose H_jᵀ` the six residuals'
+    covariance (`leg_pose_jacobian`). With no stated noise, `σ_pos` and `σ_rot` are
+    estimated from the residuals' second moments, `E h² = σ_pos² + σ_rot² |u × a|²` (the
+    dof corrected). The diagonal blocks are each leg's own covariance (with a stated
+    noise, `(Σ ω g gᵀ)⁻¹` exactly); the others are the legs' correlation.
+
+    `robust`: `(loss, f_scale_m (6,))` for the final IRLS weights, or None (least squares).
+    """
+    rotation, translation, commands = (np.asarray(x, np.float64)
+                                       for x in (rotation, translation, commands))  # fmt: skip
+    a, u, length = leg_vectors(geometry, rotation, translation)
+    scale = np.asarray(geometry.scale, np.float64)
+    h = length - (1.0 + scale) * commands - np.asarray(geometry.offsets, np.float64)
+    rows, cols = len(h), 8 if leg_scale else 7
+    grad = np.concatenate([u, -np.einsum("nki,nij->nkj", u, rotation), -np.ones((rows, 6, 1))]
+                          + ([-commands[..., None]] if leg_scale else []), -1)  # fmt: skip
+    hmat = leg_pose_jacobian(a, u)
+    lever = np.sum(np.cross(u, a) ** 2, axis=-1)
+    if pose_noise is None:  # the residuals' moments: E h² = σ_pos² + σ_rot² lever
+        h2 = h.ravel() ** 2 * (h.size / max(h.size - 6 * cols, 1))
+        design = np.stack([np.ones(h.size), lever.ravel()], 1)
+        coef = np.maximum(np.linalg.lstsq(design, h2, rcond=None)[0], 0.0)
+        sd_pos, sd_rot = np.sqrt(coef)
+        weights = np.ones_like(h)
+    else:
+        sd_rot, sd_pos = (float(x) for x in pose_noise)
+        weights = 1.0 / (sd_pos**2 + sd_rot**2 * lever)
+    if robust is not None and robust[0] != "linear":
+        weights = weights * np.asarray(robust_weights(robust[0], h, np.asarray(robust[1])))
+    pose = np.array([sd_pos**2] * 3 + [sd_rot**2] * 3)
+    shared = np.einsum("nka,a,nla->nkl", hmat, pose, hmat)  # (n, 6, 6) the legs' noise
+    info = np.einsum("nka,nk,nkb->kab", grad, weights, grad)
+    inverse = np.stack([np.linalg.pinv(m, rcond=1e-12, hermitian=True) for m in info])
+    influence = np.einsum("kab,nkb,nk->nka", inverse, grad, weights)
+    cov = np.einsum("nka,nkl,nlb->kalb", influence, shared, influence)
+    return cov.reshape(6 * cols, 6 * cols)
 
 
 def chi_square_bounds(dof: float, level: float = 0.99) -> tuple[float, float]:
@@ -91,7 +155,8 @@ def _pose_covariances(geometry, big, commands, rotation, translation, valid):
 
 
 def _draws_at(geometry, covariances, commands, rotation, translation, valid, key, samples):
-    big = jax.scipy.linalg.block_diag(*covariances)  # (6 n, 6 n), legs independent
+    big = (covariances if covariances.ndim == 2 else  # (6 n, 6 n); per leg: independent
+           jax.scipy.linalg.block_diag(*covariances))  # fmt: skip
     pose_cov = _pose_covariances(geometry, big, commands, rotation, translation, valid)
     z = jax.random.normal(key, (samples, 6))
     chol = jnp.linalg.cholesky(pose_cov + 1e-30 * jnp.eye(6))
@@ -126,7 +191,9 @@ def predicted_pose_error(
     poses: tuple[Array, Array] | None = None,
 ) -> dict:
     """Predicted verification error of `geometry` at leg commands `(n, 6)` given per-leg
-    parameter covariances `(6, 7, 7)` (`[b, p, Δl]`) or `(6, 8, 8)` (`[b, p, Δl, s]`): mean,
+    parameter covariances `(6, 7, 7)` (`[b, p, Δl]`) or `(6, 8, 8)` (`[b, p, Δl, s]`), legs
+    independent, or one `(6 n, 6 n)` over the legs' stacked parameters (with the cross-leg
+    terms: `Calibration.full_covariance`): mean,
     RMS and 95 % bound of the position error (m) and of the orientation error (rad), by sampling
     the propagated pose covariance
     (`samples` Gaussian draws per command set, a fixed key by default).
@@ -139,7 +206,7 @@ def predicted_pose_error(
     Conventions:
         - Frame: Poses in {B} (or the measurements' frame with `poses`).
         - Units: Metres, radians.
-        - Shape: `commands (n, 6)`, covariances `(6, 7, 7)` or `(6, 8, 8)`.
+        - Shape: `commands (n, 6)`, covariances `(6, k, k)` or `(6 k, 6 k)` (k = 7 or 8).
         - Paper: Section 4.2's verification error, predicted (beyond the paper).
     """
     if key is None:  # PRNGKey(0); for the default generator without a dispatch

@@ -24,6 +24,7 @@ from ..campaign.measurement import take_rows
 from .goodness import goodness_of_fit
 from .kernel import leg_residuals_m
 from .row_order import Linearised, pose_models, range_basis, skew, test_row_order
+from .uncertainty import leg_pose_jacobian, leg_vectors
 
 CV_SCATTER = 3.0  # the cross-validated error may exceed its expectation by this many SE
 
@@ -64,14 +65,10 @@ def leg_linearisation(geometry, rotation, translation, commands, leg_scale: bool
     minus the pose the geometry's legs agree with, to first order) and its Jacobian in the
     legs' parameters (6 x 7, or 8 with the scale) and, with `session (n,)`, each later
     session's frame."""
-    base, plate = np.asarray(geometry.base), np.asarray(geometry.plate)
     offsets, scale = np.asarray(geometry.offsets), np.asarray(geometry.scale)
-    a = np.einsum("nij,kj->nki", rotation, plate)  # (n, 6, 3)
-    v = base[None] - a - translation[:, None]
-    length = np.linalg.norm(v, axis=-1)
-    u = v / length[..., None]
+    a, u, length = leg_vectors(geometry, rotation, translation)  # (n, 6, 3)
     h = length - (1.0 + scale) * commands - offsets  # (n, 6)
-    hmat = np.concatenate([-u, np.cross(u, a)], -1)  # (n, 6 legs, [δt, δω])
+    hmat = leg_pose_jacobian(a, u)  # (n, 6 legs, [δt, δω])
     n = len(h)
     cols = 8 if leg_scale else 7
     dh = np.zeros((n, 6, 6, cols))
@@ -96,9 +93,7 @@ def leg_linearisation(geometry, rotation, translation, commands, leg_scale: bool
 
 def _leg_residual_std(geometry, rotation, translation, noise) -> np.ndarray:
     """`(n, 6)` first-order standard deviation of each leg residual under pose noise."""
-    a = np.einsum("nij,kj->nki", rotation, np.asarray(geometry.plate))
-    v = np.asarray(geometry.base)[None] - a - translation[:, None]
-    u = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    a, u, _ = leg_vectors(geometry, rotation, translation)
     lever = np.sum(np.cross(a, u) ** 2, axis=-1)
     return np.sqrt(noise[1] ** 2 + noise[0] ** 2 * lever)
 

@@ -252,7 +252,10 @@ def _leg_tables(cal, measurements, nominal, std_limits, relative_limit):
             for k in cal.parameter_names
         ]
         pairs = _pairs(_correlation(full), all_names)
-    return legs, pairs, (legs_cov if full is None else full[: 6 * n, : 6 * n])
+    if full is None:  # the joint method's legs correlate through the rows' pose noise
+        return legs, pairs, (legs_cov if getattr(cal, "full_covariance", None) is None
+                             else np.asarray(cal.full_covariance))  # fmt: skip
+    return legs, pairs, full[: 6 * n, : 6 * n]
 
 
 def _residual_panels(cal, measurements, rows_used):

@@ -3,6 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 import stewart_jax as sj
 from stewart_jax.calibration.lift import joint_lift, per_leg_lift
@@ -265,3 +266,33 @@ def test_padded_row_counts_give_the_unpadded_calibration(unseen, unseen_campaign
     # the same rows by the scipy reference, on the unpadded data
     ref = _joint_scipy(_x(a.geometry), sub)
     np.testing.assert_allclose(_x(a.geometry), ref, atol=1e-8)
+
+
+def test_joint_full_covariance_predicts_the_plate_error_its_leg_blocks_overstate(paper):
+    """The joint method's six leg fits share each row's pose noise: over repeated noise on
+    the same poses, the mean plate position error at the readings is what `predicted`
+    (from `full_covariance`) says, where the legs' blocks alone overstate it; with a stated
+    noise the full covariance's diagonal blocks are the legs' own (the fit's weights are
+    taken at the iterate before the last, hence 1e-4)."""
+    truth = sj.perturb_geometry(jax.random.PRNGKey(3), paper, 0.01, 0.005)
+    clean = sj.simulate_free_poses(jax.random.PRNGKey(4), truth, 60).measurements
+    clean = jax.tree.map(np.asarray, clean)
+    sd_rot, sd_pos = 1e-4, 1e-5
+    rng = np.random.default_rng(5)
+    full, blocks, true = [], [], []
+    for _ in range(24):
+        w = sd_rot * rng.standard_normal((60, 3))
+        rot = np.stack([Rotation.from_rotvec(v).as_matrix() for v in w]) @ clean.rotation
+        m = sj.Measurements(fixed_leg=clean.fixed_leg, commands=clean.commands, rotation=rot,
+                            translation=clean.translation + sd_pos * rng.standard_normal((60, 3)))
+        cal = sj.calibrate(paper, m, method="joint", pose_noise=(sd_rot, sd_pos))
+        n = cal.covariance.shape[-1]
+        for i in range(6):
+            np.testing.assert_allclose(cal.full_covariance[i * n:(i + 1) * n, i * n:(i + 1) * n],
+                                       cal.covariance[i], rtol=1e-4, atol=1e-18)
+        full.append(cal.predicted["pos_err_mean_m"])
+        blocks.append(sj.predicted_pose_error(cal.geometry, cal.covariance, m.commands,
+                                              poses=(m.rotation, m.translation))["pos_err_mean_m"])
+        true.append(np.mean(np.asarray(sj.pose_errors(truth, cal.geometry, m.commands).position_m)))
+    assert 0.8 < np.mean(full) / np.mean(true) < 1.25
+    assert np.mean(blocks) / np.mean(true) > 1.4

@@ -475,3 +475,25 @@ def test_nearby_row_counts_share_one_solve_and_the_padding_changes_nothing(platf
     assert converged and cal.converged
     np.testing.assert_allclose(cal.x, x, rtol=0, atol=1e-10)
     np.testing.assert_allclose(cal.residuals_m, errors, rtol=0, atol=1e-13)
+
+
+def test_output_error_without_a_noise_scales_position_and_rotation_apart(paper):
+    """Without a stated noise, the position and rotation residuals each get their own
+    variance (the weighting by `rotation_length_m` is a guess): over repeated noise on the
+    same poses, the predicted mean plate position error is the true one (one pooled
+    residual scale put the rotation's share into the position's: 1.8x)."""
+    truth = sj.perturb_geometry(jax.random.PRNGKey(3), paper, 0.01, 0.005)
+    clean = jax.tree.map(np.asarray, simulate_free_poses(jax.random.PRNGKey(4), truth, 60)
+                         .measurements)  # fmt: skip
+    sd_rot, sd_pos = 1e-4, 1e-5  # the rotation's displacement at 0.2 m: twice the position
+    rng = np.random.default_rng(6)
+    predicted, true = [], []
+    for _ in range(12):
+        w = sd_rot * rng.standard_normal((60, 3))
+        rot = np.stack([Rotation.from_rotvec(v).as_matrix() for v in w]) @ clean.rotation
+        m = sj.Measurements(fixed_leg=clean.fixed_leg, commands=clean.commands, rotation=rot,
+                            translation=clean.translation + sd_pos * rng.standard_normal((60, 3)))
+        cal = calibrate_output_error(paper, m)
+        predicted.append(cal.predicted["mean"])
+        true.append(np.mean(np.asarray(sj.pose_errors(truth, cal.geometry, m.commands).position_m)))
+    assert 0.8 < np.mean(predicted) / np.mean(true) < 1.25

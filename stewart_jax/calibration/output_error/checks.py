@@ -12,8 +12,10 @@ from ..verdict import output_error_checks, prediction_check
 
 
 def fit_checks(kind, errors_jac, errors, data, used, rows, rank, noise, targets, pivot, tool,
-                folds, cv, sigma, predicted) -> dict:  # fmt: skip
-    """`verdict.output_error_checks` of the fit: the step models at the rows' poses."""
+                folds, cv, noise_sd, predicted) -> dict:  # fmt: skip
+    """`verdict.output_error_checks` of the fit: the step models at the rows' poses;
+    `noise_sd` the measured quantity's noise (m, the position's for poses), stated or
+    estimated, for the prediction check."""
     n = len(errors)
     if kind == "poses":
         rot = np.asarray(data.measured[:, 3:]).reshape(n, 3, 3)
@@ -26,8 +28,6 @@ def fit_checks(kind, errors_jac, errors, data, used, rows, rank, noise, targets,
     else:
         centre = np.asarray(data.start_translation)
         models = distance_models(np.asarray(data.start_rotation), centre, pivot, tool)
-    noise_sd = (noise[1] if noise is not None else
-                sigma / float(data.weights[0]))  # fmt: skip
     prediction = None
     if cv is not None and "skipped" not in cv:
         prediction = prediction_check(cv, noise_sd, predicted.get("rms"), cv.get("fold_rms_m"),

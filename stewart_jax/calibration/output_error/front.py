@@ -453,6 +453,9 @@ def calibrate_output_error(
     else:
         sigma = 1.0 if known else float(np.sqrt(np.sum(res**2) / dof))
     cov = sigma**2 * (vt[keep].T / sv[keep] ** 2) @ vt[keep]
+    group_sd = None
+    if kind == "poses" and not known:  # position and rotation: each its own residual scale
+        cov, group_sd = _group_sandwich(jac, res, m, dof, sv[keep], vt[keep])
     ident = identifiability(jac, x, model, data)
     machine = errors_jac[used].copy()
     machine[..., model.session_slice()] = 0.0  # the geometry's error, not the sessions'
@@ -460,8 +463,10 @@ def calibrate_output_error(
     geometry_est, t_fit, pivot_fit, tool_fit = jax.tree.map(np.asarray, unpack(x, model, data))
     noise = ((float(pose_noise[0]), float(pose_noise[1])) if known else
              (None, float(instrument_noise)) if instrument_noise is not None else None)
+    noise_sd = (group_sd[0] if group_sd is not None else
+                sigma / float(data.weights[0]) if noise is None else noise[1])  # fmt: skip
     checks = fit_checks(kind, errors_jac, errors, data, used, rows, int(keep.sum()), noise,
-                         t_fit, pivot_fit, tool_fit, folds, cv, sigma, predicted)  # fmt: skip
+                         t_fit, pivot_fit, tool_fit, folds, cv, noise_sd, predicted)  # fmt: skip
     factor = scale_factor(checks)
     cov = factor**2 * cov
     predicted = scale_prediction(predicted, factor, reliable(checks))
@@ -491,6 +496,21 @@ def calibrate_output_error(
         sessions=fitted_sessions(x, cov, model, index, labels, frames), checks=checks,
         instrument_noise=noise,
     )  # fmt: skip
+
+
+def _group_sandwich(jac, res, m, dof, sv, vt) -> tuple[np.ndarray, tuple[float, float]]:
+    """Poses without a stated noise: the covariance `A⁺ (Jᵀ D J) A⁺` (`A = JᵀJ`) with `D`
+    each group's own residual variance, position and rotation (each from its share of the
+    residual sum of squares, the dof split in proportion to the components), for their
+    weighting by `rotation_length_m` is a guess; and the two groups' standard deviations
+    in their own units (m; the rotation's in the weighted unit, m)."""
+    r = res.reshape(-1, m)
+    var = [float(np.sum(r[:, g] ** 2)) * m / (3 * dof) for g in (slice(0, 3), slice(3, 6))]
+    d = np.repeat(np.array(var)[None], len(r), 0)
+    d = np.repeat(d, 3, 1).ravel()
+    a_pinv = (vt.T / sv**2) @ vt
+    middle = jac.T @ (d[:, None] * jac)
+    return a_pinv @ middle @ a_pinv, (math.sqrt(var[0]), math.sqrt(var[1]))
 
 
 def _padded_rows(data: _Data, mask: np.ndarray, size: int) -> _Data:
