@@ -14,6 +14,7 @@ from ..campaign.measurement import (
     take_rows,
 )
 from ..model.geometry import Geometry, from_joint_parameters, joint_parameters, leg_parameters
+from ..numerics.batching import pad_rows, padded_size
 from ..numerics.cache import ONE_SHOT
 from ..numerics.store import stored_jit
 from .joint import identify_joint
@@ -86,6 +87,11 @@ def cross_validate(
             return {"folds": folds, "skipped": f"a fold leaves a leg group {low} rows "
                     f"(at least {MIN_CONFIGURATIONS} needed)"}  # fmt: skip
         rot, trans, _, fixed_cmd = group_by_leg(measurements)
+        # the groups padded to their bucket (copies of a group's first row, mask 0)
+        size = padded_size(rot.shape[1])
+        rot, trans, fixed_cmd = (np.swapaxes(pad_rows(np.swapaxes(a, 0, 1), size), 0, 1)
+                                 for a in (rot, trans, fixed_cmd))  # fmt: skip
+        masks = np.pad(masks, ((0, 0), (0, 0), (0, size - masks.shape[-1])))
         x0 = np.asarray(leg_parameters(geometry))
         x, offsets, diag = _per_leg_solves(np.broadcast_to(x0, (folds,) + x0.shape),
                                            masks.astype(np.float64), rot, trans, fixed_cmd, f,
@@ -99,12 +105,12 @@ def cross_validate(
                     f"(at least {need} needed)"}  # fmt: skip
         x0 = np.asarray(joint_parameters(geometry, leg_scale))
         noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
+        size = padded_size(len(fold_of))  # the rows padded to their bucket (mask 0)
+        rows = pad_rows(tuple(np.asarray(a, np.float64) for a in (
+            measurements.rotation, measurements.translation, measurements.commands)), size)  # fmt: skip
         x, diag = _joint_solves(np.broadcast_to(x0, (folds,) + x0.shape),
-                                train.astype(np.float64),
-                                np.asarray(measurements.rotation, np.float64),
-                                np.asarray(measurements.translation, np.float64),
-                                np.asarray(measurements.commands, np.float64), noise, f, loss,
-                                max_iterations)[:2]  # fmt: skip
+                                np.pad(train, ((0, 0), (0, size - len(fold_of)))).astype(
+                                    np.float64), *rows, noise, f, loss, max_iterations)[:2]  # fmt: skip
         x = np.asarray(x)
     held = []
     for k in range(folds):

@@ -46,6 +46,7 @@ from ..campaign.measurement import (
     PointMeasurements,
 )
 from ..model.geometry import Geometry, as_float64, from_joint_parameters, joint_parameters
+from ..numerics.batching import pad_rows, padded_size
 from ..numerics.lm import LOSSES
 from .cross_validation import cross_validate
 from .joint import identify_joint_sessions
@@ -270,11 +271,17 @@ def _calibrate_sessions(nominal, session, measurements, **settings):
         if first is not None:
             x0 = np.asarray(joint_parameters(first, settings["leg_scale"]), np.float64)
         v0 = np.stack([frame_vector(f) for f in frames[1:]])
+        n, size = len(index), padded_size(len(index))  # the rows' bucket: copies, mask 0
+        rows = pad_rows((np.asarray(measurements.rotation, np.float64),
+                         np.asarray(measurements.translation, np.float64),
+                         np.asarray(measurements.commands, np.float64),
+                         np.asarray(index, np.int64)), size)  # fmt: skip
         legs, v, converged, jac, res = (np.asarray(a) for a in identify_joint_sessions(
-            x0, v0, np.asarray(measurements.rotation, np.float64),
-            np.asarray(measurements.translation, np.float64),
-            np.asarray(measurements.commands, np.float64), index,
-            np.ones(len(index)), max_iterations=settings["max_iterations"]))  # fmt: skip
+            x0, v0, *rows, (np.arange(size) < n).astype(np.float64),
+            max_iterations=settings["max_iterations"]))  # fmt: skip
+        # the real rows' entries (each leg's N rows in turn)
+        jac = jac.reshape(6, size, -1)[:, :n].reshape(6 * n, -1)
+        res = res.reshape(6, size)[:, :n].ravel()
         if converged and np.isfinite(v).all():
             frames = [frames[0]] + [vector_frame(w) for w in v]
             start = from_joint_parameters(legs)

@@ -19,7 +19,9 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..campaign.frames import frame_stack
+from ..numerics.cache import ONE_SHOT
 from ..numerics.lm import levenberg_marquardt, robust_weights
+from ..numerics.store import stored_jit
 from .per_leg import RANK_RTOL, LegDiagnostics
 
 
@@ -38,7 +40,8 @@ def joint_residuals(x: Array, data: tuple[Array, Array, Array, Array]) -> Array:
     rotation, translation, commands, weights = data
     v = x[:3] - jnp.einsum("nij,j->ni", rotation, x[3:6]) - translation
     reading = commands * (1.0 + x[7]) if x.shape[0] == 8 else commands
-    return weights * (jnp.linalg.norm(v, axis=-1) - reading - x[6])
+    # padding (weight 0) gives exact zeros whatever its values
+    return jnp.where(weights > 0, weights * (jnp.linalg.norm(v, axis=-1) - reading - x[6]), 0.0)
 
 
 def residual_std(x: Array, rotation: Array, translation: Array, pose_noise: Array) -> Array:
@@ -162,7 +165,7 @@ def _session_residuals(x: Array, data) -> Array:
     return per_leg(legs, commands).ravel()
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations",))
+@functools.partial(stored_jit, static_argnames=("max_iterations",), compiler_options=ONE_SHOT)
 def identify_joint_sessions(x0: Array, frames0: Array, rotation: Array, translation: Array,
                             commands: Array, session: Array, mask: Array,
                             max_iterations: int = 100):  # fmt: skip

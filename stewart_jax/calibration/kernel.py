@@ -85,13 +85,15 @@ def _per_leg_covariance(x, rot, trans, mask):
     return jax.vmap(one)(x, rot, trans, mask)
 
 
-def _with_lift(starts, lift):
+def _with_lift(starts, lift, allowed=True):
     """Starts `(k, 6, n)` and their validity `(k,)` with the closed-form `lift = (x,
-    condition)` appended (valid when finite and conditioned better than
-    `LIFT_CONDITION_LIMIT`; an invalid lift runs from the first start instead, or zeros)."""
+    condition)` appended (valid when finite, conditioned better than `LIFT_CONDITION_LIMIT`
+    and `allowed`, a traced flag: the data's counts; an invalid lift runs from the first
+    start instead, or zeros, and is never picked)."""
     x, cond = lift
-    ok = jnp.all(jnp.isfinite(x)) & (jnp.max(cond) < LIFT_CONDITION_LIMIT)
+    ok = jnp.all(jnp.isfinite(x)) & (jnp.max(cond) < LIFT_CONDITION_LIMIT) & allowed
     fallback = starts[0] if starts else jnp.zeros_like(x)
+    cond = jnp.where(allowed, cond, jnp.nan)  # a lift the data rule out: not used
     return starts + [jnp.where(ok, x, fallback)], [True] * len(starts) + [ok], cond
 
 
@@ -111,7 +113,8 @@ def _robust_margin(loss, residuals, used, f_scale_m):
     return default_f_scale(loss, residuals, used)
 
 
-def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, full):
+def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, full,
+                   lift_ok=True):  # fmt: skip
     """The per-leg problem from the nominal and/or the lift (least squares), then, with a
     robust `loss`, a refit from that solution; `full` adds the covariance and the
     equilibrated SVD of the Jacobian. Returns a dict of arrays."""
@@ -119,7 +122,8 @@ def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, ful
     starts = [] if nominal_x is None else [nominal_x[:, :6]]
     valid, cond = [True] * len(starts), jnp.full(6, jnp.nan)
     if lift:
-        starts, valid, cond = _with_lift(starts, jax.vmap(per_leg_lift)(rot, trans, mask))
+        starts, valid, cond = _with_lift(starts, jax.vmap(per_leg_lift)(rot, trans, mask),
+                                         lift_ok)  # fmt: skip
     valid = jnp.stack([jnp.asarray(v) for v in valid])
 
     def solve(x0, f, loss):
@@ -147,7 +151,8 @@ def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, ful
     return out
 
 
-def _joint_stage(start, rows, noise, lift, leg_scale, loss, f_scale_m, max_iterations):
+def _joint_stage(start, rows, noise, lift, leg_scale, loss, f_scale_m, max_iterations,
+                 lift_ok=True):  # fmt: skip
     """The joint problem from `start` (the per-leg solution or the nominal) and/or the
     lift; with `leg_scale` extended by the reading scale from the geometric solution; with a
     robust `loss` refitted from the least-squares solution. Returns a dict of arrays."""
@@ -156,8 +161,9 @@ def _joint_stage(start, rows, noise, lift, leg_scale, loss, f_scale_m, max_itera
     valid, cond = [True] * len(starts), jnp.full(6, jnp.nan)
     if lift:
         starts, valid, cond = _with_lift(
-            starts, jax.vmap(lambda c: joint_lift(rot, trans, c, mask), in_axes=1)(cmds)
-        )
+            starts, jax.vmap(lambda c: joint_lift(rot, trans, c, mask), in_axes=1)(cmds),
+            lift_ok,
+        )  # fmt: skip
     valid = jnp.stack([jnp.asarray(v) for v in valid])
 
     def solve(x0, f, loss):
@@ -192,26 +198,33 @@ _KERNEL_STATIC = ("method", "leg_scale", "loss", "max_iterations", "per_leg", "l
 
 
 @functools.partial(jax.jit, static_argnames=_KERNEL_STATIC)
-def _fit_kernel(nominal_x, groups, rows, noise, f_scale_m, *, method, leg_scale, loss,
-                max_iterations, per_leg, lifts):  # fmt: skip
+def _fit_kernel(nominal_x, groups, rows, noise, f_scale_m, enabled=None, *, method, leg_scale,
+                loss, max_iterations, per_leg, lifts):  # fmt: skip
     """One compiled computation for a calibration's whole fit: the per-leg stage (when
     `per_leg`), then, for the joint method, the joint stage from its solution. `lifts`:
-    (per-leg, joint) whether the closed-form starts are used."""
+    (per-leg, joint) whether the closed-form starts are compiled in. `enabled`: optional
+    traced `(3,)` booleans, what the data's counts allow of what is compiled in (the
+    per-leg stage as the joint method's start, the per-leg lift, the joint lift): a stage
+    or start they rule out runs but is never picked (the joint method then starts from the
+    nominal), so campaigns of one bucket share one program whatever their groups' sizes."""
+    ok = jnp.ones(3, bool) if enabled is None else enabled
     out = {}
     if per_leg:
         out["per_leg"] = _per_leg_stage(
             nominal_x, groups, lifts[0], loss if method == "per-leg" else "linear",
-            f_scale_m, max_iterations, full=method == "per-leg",
+            f_scale_m, max_iterations, full=method == "per-leg", lift_ok=ok[1],
         )  # fmt: skip
+        out["per_leg"]["no_start"] = out["per_leg"]["no_start"] & ok[0]
     if method == "joint":
-        if per_leg:
+        nominal_start = None if nominal_x is None else nominal_x.at[:, 6].set(0.0)
+        if per_leg and nominal_x is not None:
+            start = jnp.where(ok[0], out["per_leg"]["x"], nominal_start)
+        elif per_leg:
             start = out["per_leg"]["x"]
-        elif nominal_x is not None:
-            start = nominal_x.at[:, 6].set(0.0)
         else:
-            start = None
+            start = nominal_start
         out["joint"] = _joint_stage(start, rows, noise, lifts[1], leg_scale, loss, f_scale_m,
-                                    max_iterations)  # fmt: skip
+                                    max_iterations, lift_ok=ok[2])  # fmt: skip
     return out
 
 
@@ -429,19 +442,35 @@ def _stages(method, have_nominal, group_rows_min, rows):
     return per_leg, lifts, names
 
 
+def _bucket_stages(method, have_nominal, per_leg, group_size, rows_size):
+    """The stages compiled in for a bucket (`_fit_kernel`'s static `per_leg, lifts`): all
+    that any campaign of its group size and row count may use, whatever its groups' own
+    sizes (what the data allow is traced, `enabled`). Without a nominal the per-leg stage
+    is the data's own choice (it then starts the joint method alone)."""
+    lifts = (group_size >= MIN_PER_LEG_LIFT, rows_size >= MIN_JOINT_LIFT)
+    if method == "per-leg" or not have_nominal:
+        return per_leg, lifts
+    return group_size >= MIN_CONFIGURATIONS, lifts
+
+
 def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, loss,
          f_scale_m, used):  # fmt: skip
     """Identify from the `used` rows: one kernel call, one transfer back."""
     counts = _check_counts(measurements, method, leg_scale, used)
     per_leg, lifts, names = _stages(method, nominal is not None, counts.min(), int(used.sum()))
     groups, rows, _ = _kernel_inputs(measurements, used)
+    static_per_leg, static_lifts = _bucket_stages(method, nominal is not None, per_leg,
+                                                  groups[2].shape[-1], rows[3].shape[-1])
+    enabled = np.array([per_leg, lifts[0], lifts[1]])
     nominal_x = None if nominal is None else np.asarray(joint_parameters(nominal))
     noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
     f = None if f_scale_m is None else np.float64(f_scale_m)
     out = jax.device_get(_fit_once(
-        nominal_x, groups, rows, noise, f, method=method, leg_scale=leg_scale, loss=loss,
-        max_iterations=max_iterations, per_leg=per_leg, lifts=lifts,
+        nominal_x, groups, rows, noise, f, enabled, method=method, leg_scale=leg_scale,
+        loss=loss, max_iterations=max_iterations, per_leg=static_per_leg, lifts=static_lifts,
     ))  # fmt: skip
+    if not per_leg:  # compiled in for the bucket, not used by these data
+        out.pop("per_leg", None)
     fit = out["joint" if method == "joint" else "per_leg"]
     if any(stage["no_start"] for stage in out.values()):
         raise ValueError("no nominal geometry and the closed-form start is not usable "

@@ -21,6 +21,7 @@ from jax import Array
 from ..model.geometry import Geometry, from_joint_parameters, joint_parameters
 from ..model.kinematics import WorkingMode, forward_kinematics, inverse_kinematics
 from ..model.rotations import so3_exp
+from ..numerics.batching import pad_rows, padded_size
 from ..numerics.cache import ONE_SHOT
 from ..numerics.lm import robust_weights
 from ..numerics.store import stored_jit
@@ -154,6 +155,15 @@ def _pose_covariances(geometry, big, commands, rotation, translation, valid):
     return sens @ big @ jnp.swapaxes(sens, -1, -2)
 
 
+def _block_diagonal(blocks: np.ndarray) -> np.ndarray:
+    """`(6 n, 6 n)` of the legs' blocks `(6, n, n)` (numpy: no program of its own)."""
+    k, n = blocks.shape[0], blocks.shape[-1]
+    out = np.zeros((k * n, k * n))
+    for i in range(k):
+        out[i * n:(i + 1) * n, i * n:(i + 1) * n] = blocks[i]
+    return out
+
+
 def _draws_at(geometry, covariances, commands, rotation, translation, valid, key, samples):
     big = (covariances if covariances.ndim == 2 else  # (6 n, 6 n); per leg: independent
            jax.scipy.linalg.block_diag(*covariances))  # fmt: skip
@@ -213,13 +223,18 @@ def predicted_pose_error(
         threefry = jax.config.jax_default_prng_impl == "threefry2x32"
         key = np.zeros(2, np.uint32) if threefry else jax.random.PRNGKey(0)
     covariances = np.asarray(covariances, np.float64)
+    if covariances.ndim == 3:  # one program for every method: the (6 n, 6 n) form
+        covariances = _block_diagonal(covariances)
     commands = np.asarray(commands, np.float64)
+    n, size = len(commands), padded_size(len(commands))  # padded: copies, sliced off
     if poses is None:
-        valid, pos, rot = _pose_error_draws(geometry, covariances, commands, key, samples, mode)
+        valid, pos, rot = _pose_error_draws(geometry, covariances, pad_rows(commands, size),
+                                            key, samples, mode)  # fmt: skip
     else:
-        rotation, translation = (np.asarray(a, np.float64) for a in poses)
-        valid, pos, rot = _pose_error_draws_at(geometry, covariances, commands, rotation,
-                                               translation, key, samples)  # fmt: skip
+        rotation, translation = pad_rows(tuple(np.asarray(a, np.float64) for a in poses), size)
+        valid, pos, rot = _pose_error_draws_at(geometry, covariances, pad_rows(commands, size),
+                                               rotation, translation, key, samples)  # fmt: skip
+    valid, pos, rot = (np.asarray(a)[:n] for a in (valid, pos, rot))
     ok = np.asarray(valid)
     if not ok.any():
         return {"poses": 0}
@@ -265,7 +280,9 @@ def pose_error_rms(
     """
     covariance = np.asarray(covariance, np.float64)
     if covariance.ndim == 3:
-        covariance = np.asarray(jax.scipy.linalg.block_diag(*covariance))
-    pos, rot = _pose_error_rms(geometry, covariance, np.asarray(rotation, np.float64),
-                               np.asarray(translation, np.float64))  # fmt: skip
-    return np.asarray(pos), np.asarray(rot)
+        covariance = _block_diagonal(covariance)
+    k = len(np.asarray(translation))
+    poses = pad_rows((np.asarray(rotation, np.float64), np.asarray(translation, np.float64)),
+                     padded_size(k))  # copies of the last pose, sliced off  # fmt: skip
+    pos, rot = _pose_error_rms(geometry, covariance, *poses)
+    return np.asarray(pos)[:k], np.asarray(rot)[:k]

@@ -79,11 +79,12 @@ def rigid_fit(source: np.ndarray, target: np.ndarray) -> Transform:
     return r[0], t[0]
 
 
-def initial_world_to_base(nominal: Geometry, measurements, targets=None) -> Transform:
+def initial_world_to_base(nominal: Geometry, measurements, targets=None, fk=None) -> Transform:
     """{W} -> {B} from the rigid fit of the nominal's predictions (FK at the rows' readings,
-    from the home pose) to the measured poses or points (rows the nominal cannot reach are
-    left out)."""
-    fk = forward_kinematics_once(nominal, np.asarray(measurements.commands, np.float64))
+    from the home pose; `fk` those already solved, numpy) to the measured poses or points
+    (rows the nominal cannot reach are left out)."""
+    if fk is None:
+        fk = forward_kinematics_once(nominal, np.asarray(measurements.commands, np.float64))
     ok = np.array(fk.valid, bool)
     if isinstance(measurements, PointMeasurements):
         measured = np.asarray(measurements.points, np.float64)
@@ -237,7 +238,11 @@ def initial_session_frames(nominal: Geometry, measurements, index: np.ndarray,
     inverse of the first session's, so that the nominal's own error, common to the
     sessions, cancels to first order. `[identity, (R_1, t_1), ...]`."""
     count = int(np.max(index)) + 1
-    fits = [initial_world_to_base(nominal, take_rows(measurements, index == s), targets)
+    # one FK of every row (the campaign's bucket), not one a session (a program keyed by
+    # where the sessions split)
+    fk = forward_kinematics_once(nominal, np.asarray(measurements.commands, np.float64))
+    fits = [initial_world_to_base(nominal, take_rows(measurements, index == s), targets,
+                                  jax.tree.map(lambda a, s=s: np.asarray(a)[index == s], fk))
             for s in range(count)]  # fmt: skip
     back = invert_transform(fits[0])
     return [(np.eye(3), np.zeros(3))] + [compose(back, fits[s]) for s in range(1, count)]

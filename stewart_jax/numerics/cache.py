@@ -156,7 +156,7 @@ def _entries(directory: Path | None) -> set[str]:
 def _since(now, then) -> dict:
     """Each field of the counters `now` less its value in the snapshot `then`."""
     return {f.name: getattr(now, f.name) - getattr(then, f.name)
-            for f in dataclasses.fields(now) if f.name != "hit_pending"}  # fmt: skip
+            for f in dataclasses.fields(now) if f.name not in ("hit_pending", "keys")}  # fmt: skip
 
 
 class CompilationWatch:

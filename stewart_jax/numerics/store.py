@@ -56,6 +56,11 @@ class StoreActivity:
     exported_s: float = 0.0
     fallbacks: int = 0
     unstorable: int = 0
+    # every key a stored program met in memory for the first time, in order: `(name,
+    # statics {name: repr}, argument shapes [(path, shape, dtype)], "loaded" | "exported" |
+    # "plain", the arguments' tree structure)`, for a compile audit
+    # (`benchmarks/compile_audit.py`)
+    keys: list = dataclasses.field(default_factory=list)
 
 
 ACTIVITY = StoreActivity()
@@ -182,8 +187,15 @@ class StoredProgram:
             return self.jitted(*args, **kwargs)
         key = self.key(statics, in_tree, leaves)
         if key not in self._memory:
-            self._memory[key] = self._load(root, key) or self._export(root, key, statics,
-                                                                      in_tree, leaves)
+            paths = [jax.tree_util.keystr(p) for p, _ in
+                     jax.tree_util.tree_flatten_with_path(arguments)[0]]  # fmt: skip
+            ACTIVITY.keys.append((self.name, {k: repr(v) for k, v in statics.items()},
+                                  [(p, tuple(np.shape(x)), str(_spec(x).dtype))
+                                   for p, x in zip(paths, leaves)], None, str(in_tree)))  # fmt: skip
+            loaded = self._load(root, key)
+            self._memory[key] = loaded or self._export(root, key, statics, in_tree, leaves)
+            how = "loaded" if loaded else "exported" if self._memory[key] else "plain"
+            ACTIVITY.keys[-1] = ACTIVITY.keys[-1][:3] + (how,) + ACTIVITY.keys[-1][4:]
             while len(self._memory) > MEMORY_ENTRIES:
                 self._memory.popitem(last=False)
         self._memory.move_to_end(key)

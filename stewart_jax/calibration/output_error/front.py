@@ -361,7 +361,7 @@ def calibrate_output_error(
     rows = np.flatnonzero(ok)
     unusable = tuple(int(i) for i in np.flatnonzero(~ok))
     model = Model(kind, 8 if leg_scale else 7, len(targets) if kind == "points" else 0,
-                  bool(estimate), tuple(labels[1:]))  # fmt: skip
+                  bool(estimate), len(labels) - 1, tuple(labels[1:]))  # fmt: skip
     m = model.components  # measured numbers a row (the data of a pose are 12)
     gauge_lines = tuple(model.gauge(targets))
     g_dim = _gauge_count(model, targets)

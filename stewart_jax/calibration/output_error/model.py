@@ -23,9 +23,11 @@ RANK_RTOL = 1e-8  # relative singular value of an unobservable direction
 GAUGE_ROUNDS = 2  # gauge projections after the first solve, each followed by a re-solve
 
 
+# the session labels are names only: out of the static key (`drop_fields`), so campaigns
+# whose sessions differ by their labels alone share one compiled program
 @functools.partial(jax.tree_util.register_dataclass, data_fields=[],
-                   meta_fields=["kind", "leg_columns", "targets", "estimate",
-                                "sessions"])  # fmt: skip
+                   meta_fields=["kind", "leg_columns", "targets", "estimate", "sessions"],
+                   drop_fields=["session_labels"])  # fmt: skip
 @dataclasses.dataclass(frozen=True)
 class Model:
     """The output-error problem's layout (static: no arrays).
@@ -35,15 +37,18 @@ class Model:
         leg_columns: 7 (`[b, p, Δl]` a leg) or 8 (with the reading scale `s`).
         targets: K, the targets a row (points), else 0.
         estimate: the targets (points) or the pivot and tool point (distances) are unknowns.
-        sessions: the labels of the later sessions (poses, points): each has a frame of its
+        sessions: the number of later sessions (poses, points): each has a frame of its
             own, 6 unknowns `[rotation vector, translation]` into the first session's frame.
+        session_labels: their labels, for the parameters' names (host side only: not in
+            the compiled program's key, and absent inside it).
     """
 
     kind: str
     leg_columns: int = 7
     targets: int = 0
     estimate: bool = False
-    sessions: tuple[str, ...] = ()
+    sessions: int = 0
+    session_labels: tuple[str, ...] = ()
 
     @property
     def components(self) -> int:
@@ -58,13 +63,13 @@ class Model:
         if self.estimate and self.kind == "distances":
             out.append(("pivot_tool", 6))
         if self.sessions:
-            out.append(("sessions", 6 * len(self.sessions)))
+            out.append(("sessions", 6 * self.sessions))
         return tuple(out)
 
     def session_slice(self) -> slice:
         """The session frames' unknowns in x (empty without later sessions)."""
         n = self.parameters
-        return slice(n - 6 * len(self.sessions), n)
+        return slice(n - 6 * self.sessions, n)
 
     @property
     def parameters(self) -> int:
@@ -77,7 +82,8 @@ class Model:
             if block == "targets":
                 names += [f"target {k + 1} {a}" for k in range(self.targets) for a in "xyz"]
             elif block == "sessions":
-                names += [f"session {label} {q}" for label in self.sessions
+                labels = self.session_labels or tuple(str(k + 2) for k in range(self.sessions))
+                names += [f"session {label} {q}" for label in labels
                           for q in ("rot_x", "rot_y", "rot_z", "x", "y", "z")]  # fmt: skip
             else:
                 names += [f"pivot {a}" for a in "xyz"] + [f"tool {a}" for a in "xyz"]
