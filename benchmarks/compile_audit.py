@@ -48,8 +48,16 @@ RUNS = [
     ("leg scale", "calibrate", "all", None, ["--method", "joint", "--leg-scale"]),
     ("leg scale, first 102 rows", "calibrate", "first102", "leg scale",
      ["--method", "joint", "--leg-scale"]),
+    ("free poses, 110 rows", "calibrate", "free110", None, []),
+    ("free poses, 100 rows (bucket 112)", "calibrate", "free100", "free poses, 110 rows", []),
     ("verify", "verify", "holdout", None, []),
     ("verify, 36 rows (bucket 40)", "verify", "holdout36", "verify", []),
+    ("compensate, 40 poses", "compensate", "poses40", None, []),
+    ("compensate, 35 poses (bucket 40)", "compensate", "poses35", "compensate, 40 poses", []),
+    ("export", "export", None, None, []),
+    ("simulate --free 110", "simulate", None, None, ["--free", "110"]),
+    ("simulate --free 100 (bucket 112)", "simulate", None, "simulate --free 110",
+     ["--free", "100"]),
 ]
 
 
@@ -94,7 +102,22 @@ def campaigns(root: Path) -> dict:
     fields[7] = repr(float(fields[7]) + 0.01)  # 1 cm in x: a gross outlier
     bad[40] = ",".join(fields)
     write("outlier", header, bad)
+    import jax
+    import numpy as np
+
+    import stewart_jax as sj
+    from stewart_jax.campaign.simulation import simulate_free_poses
+
+    truth = sj.load_geometry(EXAMPLE / "truth.json")
+    free = simulate_free_poses(jax.random.PRNGKey(55), truth, 110, noise="V").measurements
+    for name, n in (("free110", 110), ("free100", 100)):
+        path = root / f"{name}.csv"
+        sj.save_measurements(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], free), path)
+        out[name] = path
     h_head, h_rows = _rows(EXAMPLE / "holdout.csv")
+    poses = ["x,y,z,qw,qx,qy,qz"] + [",".join(r.split(",")[7:]) for r in h_rows]
+    write("poses40", poses[0], poses[1:41])
+    write("poses35", poses[0], poses[1:36])
     write("holdout", h_head, h_rows)
     write("holdout36", h_head, h_rows[:36])
     return out
@@ -149,16 +172,25 @@ def run(verb, args, csv, out_dir, log):
 
     out = out_dir / f"out-{time.monotonic_ns()}.json"
     data = EXAMPLE
+    geometry = out_dir / "verify-geometry.json"
+    if verb != "calibrate" and not geometry.exists():
+        with contextlib.redirect_stdout(io.StringIO()):
+            main(["calibrate", "--nominal", str(data / "nominal.json"), "--measurements",
+                  str(data / "measurements.csv"), "--output", str(geometry)])
     if verb == "calibrate":
         argv = ["calibrate", "--nominal", str(data / "nominal.json"), "--measurements",
                 str(csv), "--output", str(out), *args]
-    else:
-        geometry = out_dir / "verify-geometry.json"
-        if not geometry.exists():
-            with contextlib.redirect_stdout(io.StringIO()):
-                main(["calibrate", "--nominal", str(data / "nominal.json"), "--measurements",
-                      str(data / "measurements.csv"), "--output", str(geometry)])
+    elif verb == "verify":
         argv = ["verify", "--geometry", str(geometry), "--measurements", str(csv), *args]
+    elif verb == "compensate":
+        argv = ["compensate", "--geometry", str(geometry), "--poses", str(csv), "--output",
+                str(out.with_suffix(".csv")), *args]
+    elif verb == "export":
+        argv = ["export", "--geometry", str(geometry), "--output-dir", str(out.with_suffix("")),
+                *args]
+    else:  # simulate
+        argv = ["simulate", "--nominal", str(data / "nominal.json"), "--output-dir",
+                str(out.with_suffix("")), "--noise", "V", *args]
     from stewart_jax.numerics import store
 
     log.compiled.clear()
@@ -172,9 +204,21 @@ def run(verb, args, csv, out_dir, log):
             "keys": [list(k) for k in store.ACTIVITY.keys[first:]]}
 
 
+def _key_diff(new, old) -> list[str]:
+    """What differs between two keys `(statics, shapes, tree)` of one stored program."""
+    (statics, shapes, tree), (s_old, sh_old, tree_old) = new, old
+    d = [f"{k}={statics.get(k)} (was {s_old.get(k)})"
+         for k in sorted(set(statics) | set(s_old)) if statics.get(k) != s_old.get(k)]
+    old_map = {p: sh for p, sh, _ in sh_old}
+    d += [f"{p} {sh} (was {old_map.get(p)})" for p, sh, _ in shapes if old_map.get(p) != sh]
+    if tree != tree_old:
+        d.append("the arguments' structure (static fields of a pytree)")
+    return d
+
+
 def key_changes(keys, seen) -> list[dict]:
     """Each stored program's new key against the closest key it had before (`seen`: name
-    -> list of (statics, shapes)): the static arguments and argument shapes that differ."""
+    -> list of (statics, shapes, tree)): the static arguments and shapes that differ."""
     out = []
     for name, statics, shapes, how, tree in keys:
         before = seen.setdefault(name, [])
@@ -182,17 +226,7 @@ def key_changes(keys, seen) -> list[dict]:
         if not before:
             out.append({"program": short, "how": how, "selected_by": "first use"})
         else:
-            def diff(old):
-                s_old, sh_old, tree_old = old
-                d = [f"{k}={statics.get(k)} (was {s_old.get(k)})"
-                     for k in sorted(set(statics) | set(s_old)) if statics.get(k) != s_old.get(k)]
-                old_map = {p: sh for p, sh, _ in sh_old}
-                d += [f"{p} {sh} (was {old_map.get(p)})" for p, sh, _ in shapes
-                      if old_map.get(p) != sh]
-                if tree != tree_old:
-                    d.append("the arguments' structure (static fields of a pytree)")
-                return d
-            best = min((diff(o) for o in before), key=len)
+            best = min((_key_diff((statics, shapes, tree), o) for o in before), key=len)
             out.append({"program": short, "how": how,
                         "selected_by": "; ".join(best[:4]) + (" ..." if len(best) > 4 else "")})
         before.append((statics, shapes, tree))
@@ -228,14 +262,15 @@ def main(argv=None):
     files = campaigns(work)
     results, seen = [], {}
     for name, verb, campaign, shares, extra in chosen:
-        r = run(verb, extra, files[campaign], work, log)
+        r = run(verb, extra, files.get(campaign), work, log)
         big = [c for c in r["compiled"] if _interesting(c)]
         changes = key_changes(r["keys"], seen)
         results.append({"run": name, "verb": verb, "campaign": campaign, "options": extra,
                         "shares_with": shares, "exit": r["exit"], "seconds": r["seconds"],
                         "compiled": len(r["compiled"]),
                         "compile_s": sum(c["seconds"] for c in r["compiled"]),
-                        "programs": big, "misses": r["misses"], "stored_keys": changes})  # fmt: skip
+                        "programs": big, "misses": r["misses"],
+                        "stored_keys": changes})  # fmt: skip
         print(f"{name}: exit {r['exit']}, {r['seconds']:.1f} s, {len(r['compiled'])} compiled "
               f"({len(big)} beyond one-op glue, {results[-1]['compile_s']:.1f} s)", flush=True)
         for c in big:
@@ -265,7 +300,8 @@ def write(results):
              "A run that shares its bucket, method and options with the run named in 'should "
              "reuse' should compile nothing; what it compiles is keyed by the data.", "",
              "| run | should reuse | wall | programs compiled (beyond one-op glue) | compile s "
-             "| stored programs' new keys: what differs |", "|---|---|---|---|---|---|"]  # fmt: skip
+             "| stored programs' new keys: what differs |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
     for r in results:
         names = ", ".join(sorted({c["program"] for c in r["programs"]})) or "none"
         lines.append(f"| {r['run']} | {r['shares_with'] or '-'} | {r['seconds']:.1f} s | "

@@ -107,10 +107,10 @@ def cross_validate(
         noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)
         size = padded_size(len(fold_of))  # the rows padded to their bucket (mask 0)
         rows = pad_rows(tuple(np.asarray(a, np.float64) for a in (
-            measurements.rotation, measurements.translation, measurements.commands)), size)  # fmt: skip
-        x, diag = _joint_solves(np.broadcast_to(x0, (folds,) + x0.shape),
-                                np.pad(train, ((0, 0), (0, size - len(fold_of)))).astype(
-                                    np.float64), *rows, noise, f, loss, max_iterations)[:2]  # fmt: skip
+            measurements.rotation, measurements.translation, measurements.commands)), size)
+        masks = np.pad(train, ((0, 0), (0, size - len(fold_of)))).astype(np.float64)
+        x, diag = _joint_solves(np.broadcast_to(x0, (folds,) + x0.shape), masks, *rows, noise,
+                                f, loss, max_iterations)[:2]  # fmt: skip
         x = np.asarray(x)
     held = []
     for k in range(folds):

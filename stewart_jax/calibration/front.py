@@ -452,10 +452,11 @@ def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, pre
     full = None
     if method == "joint":  # the legs' correlation through each row's shared pose noise
         rows = np.flatnonzero(used)
+        robust = None if fit.f_scale_m is None else (loss, fit.f_scale_m)
         full = factor**2 * shared_noise_covariance(
             fit.geometry, *(np.asarray(a, np.float64)[rows] for a in (
                 measurements.rotation, measurements.translation, measurements.commands)),
-            leg_scale, pose_noise, None if fit.f_scale_m is None else (loss, fit.f_scale_m))  # fmt: skip
+            leg_scale, pose_noise, robust)  # fmt: skip
     return Calibration(
         geometry=fit.geometry,
         diagnostics=fit.diagnostics,

@@ -24,7 +24,7 @@ from ..campaign.tracker import target_points
 from ..model.geometry import Geometry, plate_rms_radius
 from ..model.kinematics import ANY_MODE, WorkingMode, forward_kinematics, forward_kinematics_once
 from ..model.rotations import rotation_angle
-from ..numerics.batching import pad_rows, padded_size, vmap_leading
+from ..numerics.batching import pad_rows, padded_size, row_bucketed, vmap_leading
 from ..numerics.store import stored_jit
 
 
@@ -58,6 +58,7 @@ def _pose_error(rotation, translation, valid, geometry, commands, mode):
     return jnp.where(ok, position, jnp.nan), jnp.where(ok, angle, jnp.nan), ok
 
 
+@row_bucketed(rotation=2, translation=1, commands=1)
 @stored_jit
 def pose_errors_from(
     rotation: Array,
@@ -83,6 +84,7 @@ def pose_errors_from(
     return PoseErrors(position_m=position, rotation_rad=angle, valid=ok)
 
 
+@row_bucketed(commands=1)
 @stored_jit
 def pose_errors(
     reference: Geometry,

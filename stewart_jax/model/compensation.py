@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ..numerics.batching import vmap_leading
+from ..numerics.batching import row_bucketed, vmap_leading
 from ..numerics.store import stored_jit
 from .geometry import Geometry, as_float64, readings_of
 from .kinematics import WorkingMode, _leg_vectors, forward_kinematics, in_working_mode
@@ -75,6 +75,7 @@ def _checks(geometry, rotation, translation, fk_rotation, fk_translation, mode):
     return in_mode, error_m, error_rad
 
 
+@row_bucketed(rotation=2, translation=1)
 @stored_jit
 def leg_commands(
     geometry: Geometry,
@@ -167,6 +168,7 @@ class CorrectedPoses:
     ok: Array
 
 
+@row_bucketed(rotation=2, translation=1)
 @stored_jit
 def corrected_poses(
     calibrated: Geometry,

@@ -1,6 +1,9 @@
 """Batching helpers: single-instance kinematic functions over leading batch dimensions, and
 row counts rounded up to a few compiled sizes."""
 
+import functools
+import inspect
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -49,3 +52,41 @@ def vmap_leading(fn, core_dims: tuple[int, ...]):
         return f(geometry, *arrays)
 
     return batched
+
+
+class RowBucketed:
+    """A top-level program whose row arguments (named in `rows`, the rows their leading
+    axis, `core` their per-row dimensions) are padded to `padded_size` with copies of the
+    last row and whose every output leaf is sliced back to the rows (numpy): campaigns and
+    pose lists of nearby sizes share one compiled program. Inside a transformation
+    (tracers), with more than one leading axis or with no rows, it is the program itself.
+    Other attributes are the program's (`jitted`, `lower`, ...)."""
+
+    def __init__(self, program, rows: dict[str, int]):
+        self.program, self.rows = program, dict(rows)
+        self._signature = inspect.signature(program)
+        functools.update_wrapper(self, program)
+
+    def __getattr__(self, attr):
+        return getattr(self.program, attr)
+
+    def __call__(self, *args, **kwargs):
+        bound = self._signature.bind(*args, **kwargs)
+        given = {k: bound.arguments[k] for k in self.rows if k in bound.arguments}
+        if not given or any(isinstance(v, jax.core.Tracer) for v in jax.tree.leaves(given)):
+            return self.program(*args, **kwargs)
+        leading = {np.ndim(v) - self.rows[k] for k, v in given.items()}
+        lengths = {np.shape(v)[0] for v in given.values() if np.ndim(v)}
+        if leading != {1} or len(lengths) != 1 or not min(lengths):
+            return self.program(*args, **kwargs)
+        n = lengths.pop()
+        for k, v in given.items():
+            bound.arguments[k] = pad_rows(np.asarray(v), padded_size(n))
+        out = self.program(*bound.args, **bound.kwargs)
+        return jax.tree.map(lambda a: np.asarray(a)[:n], out)
+
+
+def row_bucketed(**rows: int):
+    """Decorator: `RowBucketed(program, rows)`, e.g. `@row_bucketed(commands=1)` over a
+    `stored_jit` program whose `commands` are `(n, 6)`."""
+    return lambda program: RowBucketed(program, rows)

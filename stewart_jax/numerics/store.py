@@ -189,9 +189,10 @@ class StoredProgram:
         if key not in self._memory:
             paths = [jax.tree_util.keystr(p) for p, _ in
                      jax.tree_util.tree_flatten_with_path(arguments)[0]]  # fmt: skip
-            ACTIVITY.keys.append((self.name, {k: repr(v) for k, v in statics.items()},
-                                  [(p, tuple(np.shape(x)), str(_spec(x).dtype))
-                                   for p, x in zip(paths, leaves)], None, str(in_tree)))  # fmt: skip
+            shapes = [(p, tuple(np.shape(x)), str(_spec(x).dtype))
+                      for p, x in zip(paths, leaves)]  # fmt: skip
+            ACTIVITY.keys.append((self.name, {k: repr(v) for k, v in statics.items()}, shapes,
+                                  None, str(in_tree)))  # fmt: skip
             loaded = self._load(root, key)
             self._memory[key] = loaded or self._export(root, key, statics, in_tree, leaves)
             how = "loaded" if loaded else "exported" if self._memory[key] else "plain"
