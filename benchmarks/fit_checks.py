@@ -51,7 +51,7 @@ scored; confirming it refits with a session). The campaigns run on two worker pr
 (`ProcessPoolExecutor(2)`, spawned, each with the persistent compilation cache and one BLAS
 thread; XLA keeps its pool), each campaign's outcome appended to `--raw` as it comes
 (`--resume` keeps those done); the cost of 6 is timed afterwards in a fresh process with
-the default threads. About 15 minutes on two cores. Writes `fit_checks_results.json`,
+the default threads. About 19 minutes on two cores. Writes `fit_checks_results.json`,
 `fit_checks_results.md` and `fit_checks_detection.png`.
 
     python benchmarks/fit_checks.py [--scale F] [--raw FILE.jsonl] [--resume]

@@ -20,16 +20,19 @@ ROW_TOLERANCE = 2
 CLEAN_CELLS = [
     ("free", "V", "output-error", True, 110),
     ("free", "V", "output-error", False, 110),
-    ("free", "mocap", "output-error", True, 60),
+    ("free", "mocap", "output-error", True, 120),
     ("free", "V", "joint", True, 120),
     ("free", "V", "joint", False, 120),
     ("free", "mocap", "joint", False, 80),
-    ("fixed", "V", "output-error", True, 60),
+    ("fixed", "V", "output-error", True, 120),
     ("fixed", "V", "joint", True, 120),
     ("fixed", "V", "joint", False, 120),
     ("fixed", "V", "per-leg", True, 120),
     ("fixed", "V", "per-leg", False, 120),
-    ("fixed", "mocap", "per-leg", True, 60),
+    ("fixed", "mocap", "per-leg", True, 120),
+    # appended (cells keep their numbers, so their seeds): chi2 on at least 1000 campaigns
+    ("free", "mocap", "joint", True, 120),
+    ("fixed", "mocap", "joint", True, 120),
 ]
 # power rows: (method, stated, campaigns)
 POWER_ROWS = [("output-error", True, 200), ("output-error", False, 200), ("joint", True, 200),

@@ -25,6 +25,7 @@ from stewart_jax.campaign.measurement import (
     DistanceSetup,
     PointMeasurements,
     measured_distances,
+    take_rows,
 )
 from stewart_jax.cli.checks import check_lines, determined_line
 from stewart_jax.model.geometry import perturb_geometry
@@ -154,6 +155,31 @@ def test_output_error_chi2_equals_an_independent_computation(campaign, fit):
     assert "chi2" not in cal.checks["failed"]
     info, warn = goodness_lines(g)
     assert warn == [] and "under the stated pose noise" in info[0]
+
+
+@pytest.mark.slow
+def test_robust_chi2_is_the_plain_weighted_residuals_of_the_rows_kept(campaign):
+    """With a robust loss, chi2 is computed on the plain (not robust-weighted) whitened
+    residuals of the rows the fit kept: one gross outlier row, rejected, is out of it (and
+    of its dof); kept (Huber alone), it is in, and fails the test."""
+    m = campaign.clean
+    bad = dataclasses.replace(m, translation=np.asarray(m.translation).copy())
+    bad.translation[17, 0] += 2e-3  # 2 mm: 170 noise standard deviations
+    kept = sj.calibrate(campaign.nominal, bad, method="output-error", pose_noise=SIGMA,
+                        loss="huber", reject_outliers=True, folds=0)  # fmt: skip
+    g = kept.checks["goodness"]
+    assert kept.rejected == (17,)
+    rows = np.setdiff1d(np.arange(N), [17])
+    want = _pose_chi2(kept.geometry, take_rows(bad, rows), SIGMA)
+    np.testing.assert_allclose(g["chi_square"], want, rtol=1e-6)
+    assert g["dof"] == 6 * (N - 1) - kept.rank and g["passed"]
+    huber = sj.calibrate(campaign.nominal, bad, method="output-error", pose_noise=SIGMA,
+                         loss="huber", folds=0)  # fmt: skip
+    h = huber.checks["goodness"]
+    np.testing.assert_allclose(h["chi_square"], _pose_chi2(huber.geometry, bad, SIGMA),
+                               rtol=1e-6)  # fmt: skip
+    assert h["dof"] == 6 * N - huber.rank and not h["passed"]
+    assert "chi2" in huber.checks["failed"]
 
 
 @pytest.mark.slow

@@ -50,6 +50,11 @@ def test_groups_below_the_lift_size_share_the_bucket_and_give_the_unpadded_fit(e
     assert np.all(np.abs(np.asarray(cal.diagnostics.iterations)
                          - np.asarray(exact.diagnostics.iterations)) <= 1)
     assert np.isnan(cal.lift_condition).all() == np.isnan(exact.lift_condition).all()
+    # zero (padded) rows add no singular value: the rank decisions are the unpadded fit's
+    np.testing.assert_array_equal(np.asarray(cal.diagnostics.rank),
+                                  np.asarray(exact.diagnostics.rank))  # fmt: skip
+    np.testing.assert_allclose(np.asarray(cal.diagnostics.singular_values),
+                               np.asarray(exact.diagnostics.singular_values), rtol=1e-6)
 
 
 @pytest.mark.parametrize("method", ["joint", "per-leg"])
