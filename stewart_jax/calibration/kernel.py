@@ -459,8 +459,10 @@ def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, l
     counts = _check_counts(measurements, method, leg_scale, used)
     per_leg, lifts, names = _stages(method, nominal is not None, counts.min(), int(used.sum()))
     groups, rows, _ = _kernel_inputs(measurements, used)
+    # the group bucket (0 for free poses: no group, no per-leg stage compiled in)
+    group_bucket = groups[2].shape[-1] if counts.max() > 0 else 0
     static_per_leg, static_lifts = _bucket_stages(method, nominal is not None, per_leg,
-                                                  groups[2].shape[-1], rows[3].shape[-1])
+                                                  group_bucket, rows[3].shape[-1])
     enabled = np.array([per_leg, lifts[0], lifts[1]])
     nominal_x = None if nominal is None else np.asarray(joint_parameters(nominal))
     noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)

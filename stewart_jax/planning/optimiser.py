@@ -33,7 +33,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jax import Array
 from tqdm import tqdm
 
@@ -237,6 +236,8 @@ def _optimizer(learning_rate, steps):
         count = jnp.minimum(count, steps)
         cosine_decay = 0.5 * (1 + jnp.cos(jnp.pi * count / steps))
         return learning_rate * ((1 - 0.01) * cosine_decay**1.0 + 0.01)
+
+    import optax  # here, not at import: 0.08 s that only `design` needs
 
     return optax.adam(schedule)
 
