@@ -66,6 +66,15 @@ def leg_vectors(geometry, rotation: np.ndarray, translation: np.ndarray) -> tupl
     return a, v / length[..., None], length
 
 
+def leg_residual_std(geometry, rotation, translation, noise) -> np.ndarray:
+    """`(n, 6)` first-order standard deviation of each leg residual under pose noise
+    `(σ_rot rad, σ_pos m)` per axis (numpy; `joint.residual_std` is one leg's, traceable):
+    `√(σ_pos² + σ_rot² |R p × u|²)`."""
+    a, u, _ = leg_vectors(geometry, rotation, translation)
+    lever = np.sum(np.cross(a, u) ** 2, axis=-1)
+    return np.sqrt(noise[1] ** 2 + noise[0] ** 2 * lever)
+
+
 def leg_pose_jacobian(a: np.ndarray, u: np.ndarray) -> np.ndarray:
     """`(n, 6 legs, 6)` each leg length's derivative in the pose increment `[δt, δω]` (m,
     rad; the rotation applied in {B}, `R -> exp(δω) R`), from `leg_vectors`."""
@@ -98,8 +107,8 @@ def shared_noise_covariance(geometry, rotation, translation, commands, leg_scale
     grad = np.concatenate([u, -np.einsum("nki,nij->nkj", u, rotation), -np.ones((rows, 6, 1))]
                           + ([-commands[..., None]] if leg_scale else []), -1)  # fmt: skip
     hmat = leg_pose_jacobian(a, u)
-    lever = np.sum(np.cross(u, a) ** 2, axis=-1)
-    if pose_noise is None:  # the residuals' moments: E h² = σ_pos² + σ_rot² lever
+    if pose_noise is None:  # the residuals' moments: E h² = σ_pos² + σ_rot² |u × a|²
+        lever = np.sum(np.cross(u, a) ** 2, axis=-1)
         h2 = h.ravel() ** 2 * (h.size / max(h.size - 6 * cols, 1))
         design = np.stack([np.ones(h.size), lever.ravel()], 1)
         coef = np.maximum(np.linalg.lstsq(design, h2, rcond=None)[0], 0.0)
@@ -107,7 +116,7 @@ def shared_noise_covariance(geometry, rotation, translation, commands, leg_scale
         weights = np.ones_like(h)
     else:
         sd_rot, sd_pos = (float(x) for x in pose_noise)
-        weights = 1.0 / (sd_pos**2 + sd_rot**2 * lever)
+        weights = leg_residual_std(geometry, rotation, translation, pose_noise) ** -2.0
     if robust is not None and robust[0] != "linear":
         weights = weights * np.asarray(robust_weights(robust[0], h, np.asarray(robust[1])))
     pose = np.array([sd_pos**2] * 3 + [sd_rot**2] * 3)
@@ -165,9 +174,8 @@ def _block_diagonal(blocks: np.ndarray) -> np.ndarray:
 
 
 def _draws_at(geometry, covariances, commands, rotation, translation, valid, key, samples):
-    big = (covariances if covariances.ndim == 2 else  # (6 n, 6 n); per leg: independent
-           jax.scipy.linalg.block_diag(*covariances))  # fmt: skip
-    pose_cov = _pose_covariances(geometry, big, commands, rotation, translation, valid)
+    # (6 n, 6 n): `predicted_pose_error` gives the legs' blocks as one matrix
+    pose_cov = _pose_covariances(geometry, covariances, commands, rotation, translation, valid)
     z = jax.random.normal(key, (samples, 6))
     chol = jnp.linalg.cholesky(pose_cov + 1e-30 * jnp.eye(6))
     draws = jnp.einsum("kij,sj->ksi", chol, z)  # (k, samples, 6)

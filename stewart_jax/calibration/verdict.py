@@ -24,7 +24,7 @@ from ..campaign.measurement import take_rows
 from .goodness import goodness_of_fit
 from .kernel import leg_residuals_m
 from .row_order import Linearised, pose_models, range_basis, skew, test_row_order
-from .uncertainty import leg_pose_jacobian, leg_vectors
+from .uncertainty import leg_pose_jacobian, leg_residual_std, leg_vectors
 
 CV_SCATTER = 3.0  # the cross-validated error may exceed its expectation by this many SE
 
@@ -91,13 +91,6 @@ def leg_linearisation(geometry, rotation, translation, commands, leg_scale: bool
     return e, dh_pose, dh
 
 
-def _leg_residual_std(geometry, rotation, translation, noise) -> np.ndarray:
-    """`(n, 6)` first-order standard deviation of each leg residual under pose noise."""
-    a, u, _ = leg_vectors(geometry, rotation, translation)
-    lever = np.sum(np.cross(a, u) ** 2, axis=-1)
-    return np.sqrt(noise[1] ** 2 + noise[0] ** 2 * lever)
-
-
 def _pose_whitening(e, noise):
     if noise is not None:
         return np.array([1 / noise[1]] * 3 + [1 / noise[0]] * 3)
@@ -127,7 +120,7 @@ def leg_checks(method, geometry, measurements, used, pose_noise, leg_scale, rank
             h[fixed == k] -= np.mean(h[fixed == k]) if np.any(fixed == k) else 0.0
         chi2, dof = None, len(rows) - rank
         if pose_noise is not None:
-            sd = _leg_residual_std(geometry, rot, trans, pose_noise)[np.arange(len(rows)), fixed]
+            sd = leg_residual_std(geometry, rot, trans, pose_noise)[np.arange(len(rows)), fixed]
             chi2 = float(np.sum((h / sd) ** 2))
     else:
         flat = (e * w).ravel()
@@ -144,7 +137,7 @@ def leg_checks(method, geometry, measurements, used, pose_noise, leg_scale, rank
         var = np.einsum("nka,kab,nkb->nk", grad, covariance, grad)
         pred = float(np.sqrt(np.mean(np.maximum(var, 0.0))))
         if pose_noise is not None:
-            sd = _leg_residual_std(geometry, rot, trans, pose_noise)
+            sd = leg_residual_std(geometry, rot, trans, pose_noise)
             noise_sd = float(np.sqrt(np.mean(sd**2)))
         else:  # the fit's own residual scale, per residual number
             own = h if method == "per-leg" else leg_residuals_m(
@@ -155,7 +148,7 @@ def leg_checks(method, geometry, measurements, used, pose_noise, leg_scale, rank
         else:
             informs = np.ones((n, 6), bool)
             weights = (np.ones((n, 6)) if pose_noise is None else
-                       _leg_residual_std(geometry, rot, trans, pose_noise) ** -2.0)  # fmt: skip
+                       leg_residual_std(geometry, rot, trans, pose_noise) ** -2.0)  # fmt: skip
         prediction = prediction_check(cv, noise_sd, pred, cv.get("fold_rms_m"), dims=1,
                                       inflation=fold_inflation(grad, informs, weights,
                                                                cv["folds"]))  # fmt: skip
@@ -193,7 +186,7 @@ def _group_linearisation(geometry, rot, trans, fixed, h, rows, pose_noise, folds
     # the row's pose mapped by (ω, τ): v -> v + (R p + t) × ... : dh/dω = uᵀ[R p + t]ₓ
     station = np.concatenate([np.einsum("ni,nij->nj", u, skew(a + trans)), -u], -1)[:, None]
     if pose_noise is not None:
-        w = 1.0 / _leg_residual_std(geometry, rot, trans, pose_noise)[np.arange(n), fixed]
+        w = 1.0 / leg_residual_std(geometry, rot, trans, pose_noise)[np.arange(n), fixed]
     else:
         w = np.ones(n) / max(float(np.sqrt(np.mean(h**2))), 1e-300)
     level = np.ones((n, 1, 1))  # the leg's length changed (a group too short for 6)

@@ -506,8 +506,7 @@ def _group_sandwich(jac, res, m, dof, sv, vt) -> tuple[np.ndarray, tuple[float, 
     in their own units (m; the rotation's in the weighted unit, m)."""
     r = res.reshape(-1, m)
     var = [float(np.sum(r[:, g] ** 2)) * m / (3 * dof) for g in (slice(0, 3), slice(3, 6))]
-    d = np.repeat(np.array(var)[None], len(r), 0)
-    d = np.repeat(d, 3, 1).ravel()
+    d = np.tile(np.repeat(var, 3), len(r))  # each residual's group variance, row by row
     a_pinv = (vt.T / sv**2) @ vt
     middle = jac.T @ (d[:, None] * jac)
     return a_pinv @ middle @ a_pinv, (math.sqrt(var[0]), math.sqrt(var[1]))
