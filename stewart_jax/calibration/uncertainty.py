@@ -21,7 +21,7 @@ from jax import Array
 from ..model.geometry import Geometry, from_joint_parameters, joint_parameters
 from ..model.kinematics import WorkingMode, forward_kinematics, inverse_kinematics
 from ..model.rotations import so3_exp
-from ..numerics.batching import pad_rows, padded_size
+from ..numerics.batching import row_bucketed
 from ..numerics.cache import ONE_SHOT
 from ..numerics.lm import robust_weights
 from ..numerics.store import stored_jit
@@ -184,6 +184,7 @@ def _draws_at(geometry, covariances, commands, rotation, translation, valid, key
     return valid, pos, rot
 
 
+@row_bucketed(commands=1)
 @functools.partial(stored_jit, static_argnames=("samples",))
 def _pose_error_draws(geometry, covariances, commands, key, samples, mode):
     fk = forward_kinematics(geometry, commands, mode=mode)
@@ -191,6 +192,7 @@ def _pose_error_draws(geometry, covariances, commands, key, samples, mode):
                      key, samples)  # fmt: skip
 
 
+@row_bucketed(commands=1, rotation=2, translation=1)
 @functools.partial(stored_jit, static_argnames=("samples",), compiler_options=ONE_SHOT)
 def _pose_error_draws_at(geometry, covariances, commands, rotation, translation, key, samples):
     valid = jnp.all(jnp.isfinite(translation), axis=-1)
@@ -234,15 +236,12 @@ def predicted_pose_error(
     if covariances.ndim == 3:  # one program for every method: the (6 n, 6 n) form
         covariances = _block_diagonal(covariances)
     commands = np.asarray(commands, np.float64)
-    n, size = len(commands), padded_size(len(commands))  # padded: copies, sliced off
-    if poses is None:
-        valid, pos, rot = _pose_error_draws(geometry, covariances, pad_rows(commands, size),
-                                            key, samples, mode)  # fmt: skip
+    if poses is None:  # the programs pad their rows to the bucket (`row_bucketed`)
+        valid, pos, rot = _pose_error_draws(geometry, covariances, commands, key, samples, mode)
     else:
-        rotation, translation = pad_rows(tuple(np.asarray(a, np.float64) for a in poses), size)
-        valid, pos, rot = _pose_error_draws_at(geometry, covariances, pad_rows(commands, size),
-                                               rotation, translation, key, samples)  # fmt: skip
-    valid, pos, rot = (np.asarray(a)[:n] for a in (valid, pos, rot))
+        rotation, translation = (np.asarray(a, np.float64) for a in poses)
+        valid, pos, rot = _pose_error_draws_at(geometry, covariances, commands, rotation,
+                                               translation, key, samples)  # fmt: skip
     ok = np.asarray(valid)
     if not ok.any():
         return {"poses": 0}
@@ -258,6 +257,7 @@ def predicted_pose_error(
     }
 
 
+@row_bucketed(rotation=2, translation=1)
 @stored_jit
 def _pose_error_rms(geometry, big, rotation, translation):
     commands = inverse_kinematics(geometry, rotation, translation)
@@ -289,8 +289,6 @@ def pose_error_rms(
     covariance = np.asarray(covariance, np.float64)
     if covariance.ndim == 3:
         covariance = _block_diagonal(covariance)
-    k = len(np.asarray(translation))
-    poses = pad_rows((np.asarray(rotation, np.float64), np.asarray(translation, np.float64)),
-                     padded_size(k))  # copies of the last pose, sliced off  # fmt: skip
-    pos, rot = _pose_error_rms(geometry, covariance, *poses)
-    return np.asarray(pos)[:k], np.asarray(rot)[:k]
+    pos, rot = _pose_error_rms(geometry, covariance, np.asarray(rotation, np.float64),
+                               np.asarray(translation, np.float64))  # fmt: skip
+    return np.asarray(pos), np.asarray(rot)

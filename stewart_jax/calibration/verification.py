@@ -24,7 +24,7 @@ from ..campaign.tracker import target_points
 from ..model.geometry import Geometry, plate_rms_radius
 from ..model.kinematics import ANY_MODE, WorkingMode, forward_kinematics, forward_kinematics_once
 from ..model.rotations import rotation_angle
-from ..numerics.batching import pad_rows, padded_size, row_bucketed, vmap_leading
+from ..numerics.batching import row_bucketed, vmap_leading
 from ..numerics.store import stored_jit
 
 
@@ -107,6 +107,8 @@ def pose_errors(
     return pose_errors_from(a.rotation, a.translation, geometry, commands, mode=mode)
 
 
+@row_bucketed(commands=1, rotation=2, translation=1)
+@stored_jit
 def verification_residuals(
     geometry: Geometry, commands: Array, rotation: Array, translation: Array
 ) -> PoseErrors:
@@ -114,18 +116,8 @@ def verification_residuals(
     calibrated `geometry` puts the plate for their leg commands `(n, 6)`: FK under
     `geometry` from each measured pose, then the position distance (m) and the angle of the
     relative rotation (rad). Frame-agnostic: geometry and poses must share a frame. The rows
-    are padded to their bucket (`padded_size`, copies of the last row, sliced off), so
-    files of nearby sizes share one compiled program."""
-    rows = tuple(np.asarray(a, np.float64) for a in (commands, rotation, translation))
-    n = len(rows[0])
-    out = _verification_residuals(geometry, *pad_rows(rows, padded_size(n)))
-    return jax.tree.map(lambda a: np.asarray(a)[:n], out)
-
-
-@stored_jit
-def _verification_residuals(
-    geometry: Geometry, commands: Array, rotation: Array, translation: Array
-) -> PoseErrors:
+    are padded to their bucket (`row_bucketed`), so files of nearby sizes share one
+    compiled program."""
     fk = forward_kinematics(
         geometry, commands, (rotation, translation), mode=ANY_MODE
     )  # continued from the measured pose

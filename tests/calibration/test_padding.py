@@ -77,12 +77,12 @@ def test_prediction_and_verification_padded_are_the_unpadded(example):
     c, r, t = (np.asarray(a)[rows] for a in (m.commands, m.rotation, m.translation))
     key = np.zeros(2, np.uint32)
     got = sj.predicted_pose_error(cal.geometry, cal.full_covariance, c, poses=(r, t))
-    valid, pos, rot = uncertainty._pose_error_draws_at(cal.geometry, cal.full_covariance, c,
-                                                       r, t, key, 2000)
+    valid, pos, rot = uncertainty._pose_error_draws_at.program(  # unpadded
+        cal.geometry, cal.full_covariance, c, r, t, key, 2000)
     assert got["poses"] == int(np.sum(valid))
     np.testing.assert_allclose(got["pos_err_mean_m"], np.mean(np.asarray(pos)), rtol=1e-12)
     e = verification.verification_residuals(cal.geometry, c, r, t)
-    plain = verification._verification_residuals(cal.geometry, c, r, t)
+    plain = verification.verification_residuals.program(cal.geometry, c, r, t)  # unpadded
     assert e.position_m.shape == (37,)
     np.testing.assert_allclose(e.position_m, np.asarray(plain.position_m), rtol=1e-12)
 
