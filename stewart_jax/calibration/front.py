@@ -47,6 +47,7 @@ from ..campaign.measurement import (
 )
 from ..model.geometry import Geometry, as_float64, from_joint_parameters, joint_parameters
 from ..numerics.batching import pad_rows, padded_size
+from ..numerics.linalg import tall_svd_np
 from ..numerics.lm import LOSSES
 from .cross_validation import cross_validate
 from .joint import identify_joint_sessions
@@ -307,7 +308,7 @@ def _frame_std(jac, res, labels) -> np.ndarray:
     """`(S, 6)` standard deviations of the sessions' frames (the first's 0) from the coupled
     LM's Jacobian and residuals (pseudo-inverse on the observable directions); a session
     whose frame has an unobservable direction is refused, with its label."""
-    _, sv, vt = np.linalg.svd(jac, full_matrices=False)
+    sv, vt = tall_svd_np(jac)
     keep = sv > 1e-8 * sv[0]
     frames = slice(jac.shape[1] - 6 * (len(labels) - 1), jac.shape[1])
     for v in vt[~keep]:

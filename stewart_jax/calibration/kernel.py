@@ -24,6 +24,7 @@ from ..campaign.measurement import (
 from ..model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters, joint_parameters
 from ..numerics.batching import padded_size
 from ..numerics.cache import ONE_SHOT
+from ..numerics.linalg import tall_svd
 from ..numerics.lm import robust_weights
 from ..numerics.store import stored_jit
 from .joint import identify_joint
@@ -101,8 +102,7 @@ def _equilibrated_svd(jac):
     """Singular values and right vectors `(6, n)`, `(6, n, n)` of each leg's Jacobian with
     unit-norm columns (masked rows are zero rows)."""
     norms = jnp.linalg.norm(jac, axis=-2, keepdims=True)
-    _, s, vt = jnp.linalg.svd(jac / jnp.where(norms > 0, norms, 1.0), full_matrices=False)
-    return s, vt
+    return tall_svd(jac / jnp.where(norms > 0, norms, 1.0))
 
 
 def _robust_margin(loss, residuals, used, f_scale_m):

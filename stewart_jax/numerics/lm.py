@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .linalg import spd_solve
+from .linalg import spd_solve, tall_svd
 
 LOSSES = ("linear", "huber", "soft-l1", "cauchy")
 
@@ -58,9 +58,9 @@ def _min_norm_step(jac, r, weight, lam, rank_rtol):
     root = jnp.sqrt(weight)
     wj, wr = root[:, None] * jac, root * r
     finite = jnp.all(jnp.isfinite(wj)) & jnp.all(jnp.isfinite(wr))
-    u, sv, vt = jnp.linalg.svd(jnp.where(finite, wj, 0.0), full_matrices=False)
+    sv, vt, utr = tall_svd(jnp.where(finite, wj, 0.0), jnp.where(finite, wr, 0.0))
     keep = sv > rank_rtol * sv[0]
-    coef = jnp.where(keep, sv * (u.T @ jnp.where(finite, wr, 0.0)), 0.0)
+    coef = jnp.where(keep, sv * utr, 0.0)
     coef = coef / (sv**2 + lam * sv[0] ** 2 + jnp.finfo(sv.dtype).tiny)
     return jnp.where(finite, -(vt.T @ coef), jnp.nan)
 

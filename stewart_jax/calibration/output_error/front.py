@@ -42,6 +42,7 @@ from ...campaign.measurement import (
 )
 from ...model.geometry import Geometry, as_float64, joint_parameters, plate_rms_radius
 from ...numerics.batching import pad_rows, padded_size
+from ...numerics.linalg import tall_svd_np
 from ...numerics.lm import LOSSES
 from ..goodness import scale_prediction
 from ..outliers import MAX_REJECT_FRACTION, default_f_scale, find_outliers, robust_std, row_scores
@@ -444,7 +445,7 @@ def calibrate_output_error(
             "units (--units), the frames, a session column if the instrument moved between "
             "sessions, and the targets' first guesses"
         )
-    _, sv, vt = np.linalg.svd(jac, full_matrices=False)
+    sv, vt = tall_svd_np(jac)
     keep = sv > RANK_RTOL * sv[0]  # the observable directions, as the solver's steps see them
     dof = max(int(used.sum()) * m - int(keep.sum()), 1)
     known = kind == "poses" and pose_noise is not None

@@ -6,6 +6,7 @@ and the undetermined combinations from the column-scaled Jacobian (QR with colum
 import jax
 import numpy as np
 
+from ...numerics.linalg import tall_svd_np
 from .model import RANK_RTOL, Model, _Data, unpack
 
 POORLY_DETERMINED_RTOL = 1e-6
@@ -120,7 +121,7 @@ def identifiability(jacobian: np.ndarray, x: np.ndarray, model: Model, data: _Da
     scaled = jac / np.where(norms > 0, norms, 1.0)
     diag, perm = pivoted_qr(scaled)
     rank = int(np.sum(diag > RANK_RTOL * diag[0])) if diag.size else 0
-    _, sv, vt = np.linalg.svd(jac, full_matrices=False)
+    sv, vt = tall_svd_np(jac)
     ratio = sv / sv[0]
     null = vt[ratio < RANK_RTOL].T  # (P, k)
     gauge = gauge_basis(x, model, data)

@@ -15,6 +15,7 @@ from ...campaign.tracker import target_layout_problem
 from ...model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters
 from ...model.kinematics import ANY_MODE, forward_kinematics_once, implicit_forward_kinematics
 from ...numerics.cache import ONE_SHOT
+from ...numerics.linalg import tall_svd
 from ...numerics.lm import levenberg_marquardt, robust_weights
 from ...numerics.store import stored_jit
 
@@ -262,7 +263,7 @@ def errors_and_jacobian(x: Array, args) -> tuple[Array, Array]:
 
 
 def _null_projector(jac, rtol):
-    _, sv, vt = jnp.linalg.svd(jnp.where(jnp.isfinite(jac), jac, 0.0), full_matrices=False)
+    sv, vt = tall_svd(jnp.where(jnp.isfinite(jac), jac, 0.0))
     v = vt * (sv < rtol * sv[0])[:, None]
     return v.T @ v
 
@@ -290,10 +291,13 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
         return root[:, None] * jac, root * r, errors, error_jac
 
     def round_(k, carry):  # round 0: the solve; then gauge projection and re-solve
-        x, iterations, _, _, (jac, *_) = carry  # jac: at x (unused in round 0)
-        moved = x - _null_projector(jac, RANK_RTOL) @ (x - x_ref)
-        # second order off the fit, the projection must still have FK solutions everywhere
-        x = jnp.where((k > 0) & jnp.all(jnp.isfinite(output_residuals(moved, args))), moved, x)
+        x, iterations, _, _, (jac, *_) = carry  # jac: at x (none yet in round 0)
+
+        def projected():  # second order off the fit, it must still have FK solutions
+            moved = x - _null_projector(jac, RANK_RTOL) @ (x - x_ref)
+            return jnp.where(jnp.all(jnp.isfinite(output_residuals(moved, args))), moved, x)
+
+        x = jax.lax.cond(k > 0, projected, lambda: x)
         s = lm(x0=x, args=(data, model, x, (k > 0) | ~scales))
         # the LM's own last evaluation: the errors and their Jacobian at s.value (the held
         # unknowns did not move, so the staged point is s.value)
