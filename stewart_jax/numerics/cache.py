@@ -74,12 +74,35 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
         where.mkdir(parents=True, exist_ok=True)
     except OSError:  # an unwritable home: run without the cache
         return None
-    _adopt_unbounded_entries(where)
-    store.prune(where / "programs")
+    if _housekeeping_due(where):
+        _adopt_unbounded_entries(where)
+        store.prune(where / "programs")
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     return where
+
+
+HOUSEKEEPING_PERIOD_S = 3600.0  # how often a command scans the cache (a big one: 0.06 s)
+_STAMP = ".housekept"
+
+
+def _housekeeping_due(where: Path) -> bool:
+    """Whether the cache directory's scans (`_adopt_unbounded_entries`, the store's
+    `prune`) are due: at most once in `HOUSEKEEPING_PERIOD_S` (the stamp file's age), so
+    a warm command does not list thousands of entries. JAX bounds its own entries on
+    every write; the store may then exceed its bound by an hour's new programs."""
+    stamp = where / _STAMP
+    try:
+        if time.time() - stamp.stat().st_mtime < HOUSEKEEPING_PERIOD_S:
+            return False
+    except OSError:  # none yet
+        pass
+    try:
+        stamp.touch()
+    except OSError:  # read-only: scan every time, as before
+        pass
+    return True
 
 
 def _adopt_unbounded_entries(where: Path) -> None:

@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -12,7 +13,7 @@ import pytest
 
 import stewart_jax as sj
 from stewart_jax.cli import build_parser, main
-from stewart_jax.numerics.cache import CACHE_MAX_BYTES
+from stewart_jax.numerics.cache import CACHE_MAX_BYTES, HOUSEKEEPING_PERIOD_S
 from tests.conftest import child_xla_flags
 
 
@@ -366,6 +367,15 @@ def test_use_compilation_cache(tmp_path, monkeypatch):
         # adopted by the bounded cache: its last-access time beside it (JAX's eviction
         # reads one for every entry and writes nothing while one is missing)
         assert len((tmp_path / "c" / "jit_f-0123-atime").read_bytes()) == 8
+        # the scans run at most hourly (a stamp file): a second entry is adopted only then
+        (tmp_path / "c" / "jit_g-0123-cache").write_bytes(b"another")
+        assert sj.use_compilation_cache(tmp_path / "c") == tmp_path / "c"
+        assert not (tmp_path / "c" / "jit_g-0123-atime").exists()
+        stamp = tmp_path / "c" / ".housekept"
+        old = time.time() - 2 * HOUSEKEEPING_PERIOD_S
+        os.utime(stamp, (old, old))
+        assert sj.use_compilation_cache(tmp_path / "c") == tmp_path / "c"
+        assert len((tmp_path / "c" / "jit_g-0123-atime").read_bytes()) == 8
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
         assert jax.config.jax_compilation_cache_max_size == CACHE_MAX_BYTES  # bounded, locked
         assert (tmp_path / "c").is_dir()
