@@ -94,8 +94,8 @@ def _housekeeping_due(where: Path) -> bool:
     every write; the store may then exceed its bound by an hour's new programs."""
     stamp = where / _STAMP
     try:
-        if time.time() - stamp.stat().st_mtime < HOUSEKEEPING_PERIOD_S:
-            return False
+        if 0.0 <= time.time() - stamp.stat().st_mtime < HOUSEKEEPING_PERIOD_S:
+            return False  # (a stamp from the future, a skewed clock: due now)
     except OSError:  # none yet
         pass
     try:

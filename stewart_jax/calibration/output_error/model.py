@@ -278,6 +278,7 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
     converged, cost, jacobian (N m, P), residuals (N m,), errors (N, m), error Jacobian (N,
     m, P))`: the LM Jacobian and residuals with the final robust weights' roots, the errors
     unweighted."""
+    args = (data, model)
     lm = functools.partial(levenberg_marquardt, _staged_residuals,
                            linearisation=_staged_linearisation, loss=loss, f_scale=f_scale,
                            max_iterations=max_iterations, solver="min-norm",
@@ -290,18 +291,17 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
         return root[:, None] * jac, root * r, errors, error_jac
 
     def round_(k, carry):  # round 0: the solve; then gauge projection and re-solve
-        x, iterations, converged, cost, previous = carry  # previous[0]: the Jacobian at x
-        moved = jax.lax.cond(k > 0, lambda: x - _null_projector(previous[0], RANK_RTOL)
-                             @ (x - x_ref), lambda: x)  # fmt: skip
-        s = lm(x0=moved, args=(data, model, moved, (k > 0) | ~scales))
+        x, iterations, _, _, (jac, *_) = carry  # jac: at x (none yet in round 0)
+
+        def projected():  # second order off the fit, it must still have FK solutions
+            moved = x - _null_projector(jac, RANK_RTOL) @ (x - x_ref)
+            return jnp.where(jnp.all(jnp.isfinite(output_residuals(moved, args))), moved, x)
+
+        x = jax.lax.cond(k > 0, projected, lambda: x)
+        s = lm(x0=x, args=(data, model, x, (k > 0) | ~scales))
         # the LM's own last evaluation: the errors and their Jacobian at s.value (the held
         # unknowns did not move, so the staged point is s.value)
-        new = (s.value, iterations + s.iterations, s.converged, s.cost, carried(*s.aux))
-        # second order off the fit, a projection that leaves some row without an FK
-        # solution (an infinite cost from its start on) is not taken: x stays
-        kept = (x, iterations + s.iterations, converged, cost, previous)
-        ok = (k == 0) | jnp.isfinite(s.cost)
-        return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, kept)
+        return s.value, iterations + s.iterations, s.converged, s.cost, carried(*s.aux)
 
     zero = jnp.zeros((), jnp.int32)
     n, m = data.measured.shape[0], model.components
