@@ -44,45 +44,38 @@ def spd_solve(matrix: Array, rhs: Array) -> Array:
 
 def symmetric_eigh_jacobi(a: Array, sweeps: int = 8) -> tuple[Array, Array]:
     """Eigenvalues `(n,)` (ascending) and eigenvectors `(n, n)` (columns) of one small
-    symmetric matrix by cyclic Jacobi rotations: pure elementwise arithmetic on the
-    matrix's entries held as scalars (no gather or scatter), so a vmapped batch runs as long
-    vectorised loops, without a LAPACK call per instance (and never hands LAPACK a NaN).
-    One sweep is unrolled (each rotation updates two rows and columns), the sweeps are a
-    loop. Converges quadratically; `sweeps` = 8 reaches float64 rounding for n = 6."""
+    symmetric matrix by cyclic Jacobi rotations, without LAPACK (a vmapped batch never
+    makes a batched LAPACK call, and never hands LAPACK a NaN). Rolled: one loop over
+    `sweeps` times the n (n - 1) / 2 pairs in cyclic order, each rotation reading and
+    rewriting two columns and two rows of A and two columns of V by dynamic slices at the
+    pair (unbatched indices: under `vmap` they stay slices), so the program is one small
+    loop body whatever n (an unrolled sweep took XLA about 10 s to compile under a batch
+    of rows). Converges quadratically; `sweeps` = 8 reaches float64 rounding for n = 6."""
     n = a.shape[0]
+    pairs = jnp.asarray([(p, q) for p in range(n - 1) for q in range(p + 1, n)], jnp.int32)
+    dslice, dupdate = jax.lax.dynamic_slice_in_dim, jax.lax.dynamic_update_slice_in_dim
 
-    def rotate(p, q, a, v):
-        apq = a[p][q]
-        tau = (a[q][q] - a[p][p]) / (2.0 * jnp.where(apq == 0, 1.0, apq))
+    def turn(x, p, q, c, s, axis):  # x <- x R (axis 1: columns p, q) or Rᵀ x (axis 0: rows)
+        xp, xq = dslice(x, p, 1, axis), dslice(x, q, 1, axis)
+        x = dupdate(x, c * xp - s * xq, p, axis)
+        return dupdate(x, s * xp + c * xq, q, axis)
+
+    def rotate(k, state):
+        a, v = state
+        p, q = pairs[k % len(pairs), 0], pairs[k % len(pairs), 1]
+        col_p, col_q = dslice(a, p, 1, 1)[:, 0], dslice(a, q, 1, 1)[:, 0]
+        app, apq, aqq = dslice(col_p, p, 1, 0)[0], dslice(col_q, p, 1, 0)[0], \
+            dslice(col_q, q, 1, 0)[0]  # fmt: skip
+        tau = (aqq - app) / (2.0 * jnp.where(apq == 0, 1.0, apq))
         t = jnp.sign(tau + (tau == 0)) / (jnp.abs(tau) + jnp.sqrt(1.0 + tau * tau))
         t = jnp.where(apq == 0, 0.0, t)
         c = 1.0 / jnp.sqrt(1.0 + t * t)
         s = t * c
-        a = [list(row) for row in a]
-        for i in range(n):  # A <- A R: columns p, q
-            cp, cq = a[i][p], a[i][q]
-            a[i][p], a[i][q] = c * cp - s * cq, s * cp + c * cq
-        for j in range(n):  # A <- Rᵀ A: rows p, q
-            rp, rq = a[p][j], a[q][j]
-            a[p][j], a[q][j] = c * rp - s * rq, s * rp + c * rq
-        v = [list(row) for row in v]
-        for i in range(n):
-            vp, vq = v[i][p], v[i][q]
-            v[i][p], v[i][q] = c * vp - s * vq, s * vp + c * vq
-        return a, v
+        return turn(turn(a, p, q, c, s, 1), p, q, c, s, 0), turn(v, p, q, c, s, 1)
 
-    def sweep(_, state):
-        a, v = state
-        for p in range(n - 1):
-            for q in range(p + 1, n):
-                a, v = rotate(p, q, a, v)
-        return a, v
-
-    entries = [[a[i, j] for j in range(n)] for i in range(n)]
-    eye = [[jnp.asarray(float(i == j), a.dtype) for j in range(n)] for i in range(n)]
-    entries, v = jax.lax.fori_loop(0, sweeps, sweep, (entries, eye))
-    w = jnp.stack([entries[i][i] for i in range(n)])
-    v = jnp.stack([jnp.stack(row) for row in v])
+    eye = jnp.eye(n, dtype=a.dtype)
+    a, v = jax.lax.fori_loop(0, sweeps * len(pairs), rotate, (a, eye))
+    w = jnp.diagonal(a)
     order = jnp.argsort(w)
     return w[order], v[:, order]
 

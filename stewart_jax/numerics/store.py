@@ -126,6 +126,25 @@ def _spec(leaf) -> jax.ShapeDtypeStruct:
                                 jax.numpy.asarray(leaf).dtype)  # fmt: skip
 
 
+def _placed(leaves: list) -> list:
+    """`leaves` all committed to one device: the device of those already committed (the
+    outputs of earlier programs), else the default one, where `jit` would put them. A
+    program called once with fresh (uncommitted) arrays and then with its own outputs
+    otherwise lowers two shardings, and compiles twice (seen: the design's step program,
+    14 s a time) and keeps two cache entries. Leaves on several devices stay as they are."""
+    devices = set()
+    for x in leaves:
+        if isinstance(x, jax.Array) and x.committed:
+            devices.update(x.devices())
+    if len(devices) > 1:
+        return leaves
+    default = jax.config.jax_default_device
+    device = (devices.pop() if devices else default if isinstance(default, jax.Device)
+              else jax.devices()[0])  # fmt: skip
+    return [x if isinstance(x, jax.Array) and x.committed else jax.device_put(x, device)
+            for x in leaves]  # fmt: skip
+
+
 def _write_atomic(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
@@ -204,7 +223,7 @@ class StoredProgram:
         if entry is None:  # could not be exported: the plain program
             return self.jitted(*args, **kwargs)
         call, out_tree = entry
-        return jax.tree.unflatten(out_tree, call(*leaves))
+        return jax.tree.unflatten(out_tree, call(*_placed(leaves)))
 
     def _path(self, root: Path, key: str) -> Path:
         return root / f"{self.name.rsplit('.', 1)[-1].strip('_')}-{key[:40]}.program"

@@ -34,3 +34,27 @@ def test_tall_svd_batches():
     sv, vt = jax.jit(tall_svd)(jnp.asarray(a))
     np.testing.assert_allclose(sv, np.linalg.svd(a, compute_uv=False), rtol=1e-12)
     assert vt.shape == (4, 6, 6)
+
+
+def test_rolled_jacobi_equals_lapack_eigh_under_vmap():
+    """`symmetric_eigh_jacobi` (rolled, no LAPACK): the eigenvalues of numpy's `eigh`
+    to float64 rounding, orthonormal eigenvectors that diagonalise the matrix, for random
+    6x6 Gram matrices, a diagonal one, an exactly singular one and zero."""
+    from stewart_jax.numerics.linalg import symmetric_eigh_jacobi
+
+    rng = np.random.default_rng(3)
+    m = rng.normal(size=(64, 6, 6))
+    a = m @ np.swapaxes(m, 1, 2)
+    a[0] = np.diag([6.0, 1.0, 5.0, 2.0, 4.0, 3.0])
+    a[1] = a[1] - np.linalg.eigvalsh(a[1])[0] * np.eye(6)  # smallest eigenvalue exactly 0
+    a[2] = 0.0
+    w, v = jax.jit(jax.vmap(symmetric_eigh_jacobi))(jnp.asarray(a))
+    w, v = np.asarray(w), np.asarray(v)
+    scale = np.abs(a).max(axis=(1, 2), keepdims=True)[:, :, 0].clip(1e-300)
+    np.testing.assert_allclose(w / scale, np.linalg.eigvalsh(a) / scale, rtol=0, atol=1e-14)
+    assert np.all(np.diff(w, axis=1) >= 0)  # ascending
+    np.testing.assert_allclose(np.swapaxes(v, 1, 2) @ v, np.broadcast_to(np.eye(6), v.shape),
+                               atol=1e-13)  # fmt: skip
+    recon = v @ (w[:, :, None] * np.swapaxes(v, 1, 2))
+    np.testing.assert_allclose(recon / scale[:, :, None], a / scale[:, :, None], atol=1e-13)
+    np.testing.assert_array_equal(w[0], [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])  # no rotation taken

@@ -16,11 +16,14 @@ from stewart_jax.numerics import store
 # the calibration's stored programs, by the name their tracing is recorded under
 CALIBRATE_PROGRAMS = {"_fit_kernel", "_joint_solves", "_pose_error_draws_at"}
 TRACED = collections.Counter()
+COMPILED = collections.Counter()
 
 
 def _count(event, seconds, fun_name=None, **_):
     if event == "/jax/core/compile/jaxpr_trace_duration":
         TRACED[fun_name] += 1
+    if event == "/jax/core/compile/backend_compile_duration":
+        COMPILED[fun_name] += 1
 
 
 jax.monitoring.register_event_duration_secs_listener(_count)
@@ -156,6 +159,25 @@ def test_a_stored_program_is_its_jit_inside_transformations_and_keys_its_statics
     np.testing.assert_array_equal(batched, [14.0, 56.0])
     np.testing.assert_array_equal(jax.grad(lambda v: _toy(v, power=2)["sum"])(x), 2 * x)
     assert len(list(fresh_store.glob("*.program"))) == 2  # tracers: the plain jit
+
+
+@store.stored_jit
+def _toy_step(x, y):
+    return x + 1.0, y * 2.0
+
+
+def test_a_stored_program_compiles_once_for_fresh_arrays_and_its_own_outputs(fresh_store):
+    """Called first with fresh arrays (numpy, uncommitted) and then with its own outputs
+    (committed to their device), a stored program is one program: one compile, one
+    entry (its callable once lowered both placements and compiled twice)."""
+    x, y = np.arange(3.0), jnp.arange(3.0)  # numpy, and a jax array not yet committed
+    COMPILED.clear()
+    for _ in range(3):
+        x, y = _toy_step(x, y)
+    np.testing.assert_array_equal(x, [3.0, 4.0, 5.0])
+    np.testing.assert_array_equal(y, [0.0, 8.0, 16.0])
+    assert COMPILED["jit(call)"] == 1, COMPILED
+    assert len(list(fresh_store.glob("toy_step-*.program"))) == 1
 
 
 def _toy_partial_target(x, *, power):
