@@ -128,7 +128,9 @@ def verification_poses(
 ) -> tuple[Array, Array]:
     """`count` random feasible poses (rotation, translation) under `nominal`: the workspace
     sample over which the `pose` objective averages the predicted error."""
-    plan = random_plan(key, nominal, count, "joint", constraints)
+    # a joint plan of M has 6 M rows, each drawn from its own place in the key's streams:
+    # the first `count` rows of the smallest plan that holds them are those of any larger
+    plan = random_plan(key, nominal, -(-count // 6), "joint", constraints)
     return _poses(as_float64(nominal), jnp.asarray(plan.commands[:count]))
 
 

@@ -100,6 +100,21 @@ def test_random_plans_are_feasible_structured_and_deterministic(nominal):
 
 
 @pytest.mark.slow
+def test_a_joint_plans_first_rows_do_not_depend_on_its_size(nominal):
+    """Each free row is drawn from its own place in the key's streams and checked on its
+    own, so a joint plan's first rows are those of any larger plan: `verification_poses`
+    samples ceil(count / 6) configurations, not count (6 count rows), for the same poses."""
+    key = jax.random.PRNGKey(11)
+    small = random_plan(key, nominal, 3, "joint", CONSTRAINTS).commands
+    large = random_plan(key, nominal, 11, "joint", CONSTRAINTS).commands
+    np.testing.assert_array_equal(small, large[:18])
+    rotation, translation = verification_poses(key, nominal, CONSTRAINTS, count=17)
+    fk = sj.forward_kinematics(nominal, jnp.asarray(small[:17]))
+    np.testing.assert_array_equal(rotation, fk.rotation)
+    np.testing.assert_array_equal(translation, fk.translation)
+
+
+@pytest.mark.slow
 def test_feasibility_agrees_with_a_direct_check(nominal):
     """`feasible` against numpy: angles and tilt from the FK pose, stroke box, condition
     number, and reachability within the (untightened) limits on the perturbed platforms."""
