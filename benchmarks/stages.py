@@ -29,7 +29,7 @@ from stewart_jax.model.kinematics import forward_kinematics
 from stewart_jax.planning import optimiser
 from stewart_jax.planning.constraints import DesignConstraints, _checked_rows
 from stewart_jax.planning.objectives import noise_v, padded_layout, verification_sensitivity
-from stewart_jax.planning.sampling import _random_plans_of_keys, verification_poses
+from stewart_jax.planning.sampling import _random_plans_of_keys, verification_commands
 from stewart_jax.studies import paper_trials
 from stewart_jax.studies.paper_trials import StudyPoint, StudySettings
 
@@ -156,7 +156,8 @@ def design_row(geometry, configurations, restarts):
     rows = np.flatnonzero(mask)
     k_verify, k_starts = jax.random.split(jax.random.PRNGKey(0))
     noise = noise_v()
-    sensitivity = verification_sensitivity(geometry, verification_poses(k_verify, geometry, c))
+    sensitivity = verification_sensitivity(
+        geometry, jnp.asarray(verification_commands(k_verify, geometry, c)))
     starts = np.concatenate(_random_plans_of_keys(
         jax.random.split(k_starts, restarts), geometry, configurations, "per-leg", c
     ))[:, fill]  # fmt: skip

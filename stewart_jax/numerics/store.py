@@ -128,7 +128,8 @@ def _spec(leaf) -> jax.ShapeDtypeStruct:
 
 def _placed(leaves: list) -> list:
     """`leaves` all committed to one device: the device of those already committed (the
-    outputs of earlier programs), else the default one, where `jit` would put them. A
+    outputs of earlier programs), else the default one, where `jit` would put them (this
+    process's first device: `jax.devices()[0]` is process 0's in a multi-process run). A
     program called once with fresh (uncommitted) arrays and then with its own outputs
     otherwise lowers two shardings, and compiles twice (seen: the design's step program,
     14 s a time) and keeps two cache entries. Leaves on several devices stay as they are."""
@@ -140,7 +141,7 @@ def _placed(leaves: list) -> list:
         return leaves
     default = jax.config.jax_default_device
     device = (devices.pop() if devices else default if isinstance(default, jax.Device)
-              else jax.devices()[0])  # fmt: skip
+              else jax.local_devices()[0])  # (in a multi-process run, this process's own)
     return [x if isinstance(x, jax.Array) and x.committed else jax.device_put(x, device)
             for x in leaves]  # fmt: skip
 

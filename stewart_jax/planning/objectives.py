@@ -13,7 +13,7 @@ from jax import Array
 from ..calibration.joint import joint_residuals, residual_std
 from ..calibration.per_leg import leg_jacobian
 from ..model.geometry import Geometry, as_float64, leg_parameters
-from ..model.kinematics import implicit_forward_kinematics, inverse_kinematics
+from ..model.kinematics import implicit_forward_kinematics
 from ..numerics.cache import ONE_SHOT
 from ..numerics.store import stored_jit
 
@@ -118,19 +118,19 @@ def _information(nominal, rotation, translation, method, noise, mask):
 
 
 @stored_jit(compiler_options=ONE_SHOT)  # once a design
-def verification_sensitivity(nominal: Geometry, poses: tuple[Array, Array]) -> Array:
-    """`(k, 3, 6, 7)` sensitivity of the plate position at `k` verification poses to each
-    leg's `[b_i, p_i, Δl_i]`, by the implicit FK derivative at the nominal (constant during
-    a design, so computed once)."""
+def verification_sensitivity(nominal: Geometry, commands: Array) -> Array:
+    """`(k, 3, 6, 7)` sensitivity of the plate position at `k` verification poses, the FK
+    solutions of the leg commands `commands (k, 6)`, to each leg's `[b_i, p_i, Δl_i]`, by
+    the implicit FK derivative at the nominal (constant during a design, so computed
+    once)."""
     nominal = as_float64(nominal)
-    lengths = inverse_kinematics(nominal, *poses)
     theta = jnp.concatenate([nominal.base, nominal.plate, nominal.offsets[:, None]], -1)
 
     def position(theta, c):
         g = Geometry(theta[:, :3], theta[:, 3:6], theta[:, 6])
         return implicit_forward_kinematics(g, c)[1]
 
-    return jax.vmap(lambda c: jax.jacfwd(position)(theta, c))(lengths)
+    return jax.vmap(lambda c: jax.jacfwd(position)(theta, c))(commands)
 
 
 def _objectives(nominal, rotation, translation, method, noise, sensitivity, mask):

@@ -59,7 +59,7 @@ from .objectives import (
     plan_layout,
     verification_sensitivity,
 )
-from .sampling import _random_plans_of_keys, verification_poses
+from .sampling import _random_plans_of_keys, verification_commands
 
 
 def _tie(commands, fixed_leg, mask):
@@ -382,7 +382,7 @@ def design(
     rows = np.flatnonzero(mask)
     k_verify, k_starts = jax.random.split(key)
     sensitivity = verification_sensitivity(
-        nominal, verification_poses(k_verify, nominal, constraints)
+        nominal, jnp.asarray(verification_commands(k_verify, nominal, constraints))
     )
     # each restart's start is `random_plan` of its key, the restarts sampled side by side
     starts = np.concatenate(_random_plans_of_keys(

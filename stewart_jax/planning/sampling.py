@@ -1,18 +1,14 @@
 """Random feasible plans: the baseline a design is compared with, and the design's random
-restarts (`random_plans`, `random_plan`, `verification_poses`)."""
+restarts (`random_plans`, `random_plan`, `verification_commands`)."""
 
 
 import math
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
 from ..model.geometry import Geometry, as_float64
-from ..model.kinematics import forward_kinematics
-from ..numerics.cache import ONE_SHOT
-from ..numerics.store import stored_jit
 from .constraints import DesignConstraints, _feasible_rows
 from .objectives import Plan, plan_layout
 
@@ -123,18 +119,12 @@ def random_plan(
     return Plan(commands=commands, fixed_leg=plan_layout(method, configurations))
 
 
-def verification_poses(
+def verification_commands(
     key: Array, nominal: Geometry, constraints: DesignConstraints, count: int = 64
-) -> tuple[Array, Array]:
-    """`count` random feasible poses (rotation, translation) under `nominal`: the workspace
-    sample over which the `pose` objective averages the predicted error."""
+) -> np.ndarray:
+    """`count` random feasible leg-command sets `(count, 6)` under `nominal`: the workspace
+    sample over which the `pose` objective averages the predicted error (its poses are
+    their FK solutions, which `verification_sensitivity` solves for)."""
     # a joint plan of M has 6 M rows, each drawn from its own place in the key's streams:
     # the first `count` rows of the smallest plan that holds them are those of any larger
-    plan = random_plan(key, nominal, -(-count // 6), "joint", constraints)
-    return _poses(as_float64(nominal), jnp.asarray(plan.commands[:count]))
-
-
-@stored_jit(compiler_options=ONE_SHOT)  # once a design
-def _poses(nominal, commands):
-    fk = forward_kinematics(nominal, commands)
-    return fk.rotation, fk.translation
+    return random_plan(key, nominal, -(-count // 6), "joint", constraints).commands[:count]

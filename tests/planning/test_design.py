@@ -29,7 +29,7 @@ from stewart_jax.planning.objectives import (
     verification_sensitivity,
 )
 from stewart_jax.planning.optimiser import design
-from stewart_jax.planning.sampling import random_plan, random_plans, verification_poses
+from stewart_jax.planning.sampling import random_plan, random_plans, verification_commands
 from tests import reference as ref
 from tests.cli.flag_table import design_limits
 
@@ -102,16 +102,14 @@ def test_random_plans_are_feasible_structured_and_deterministic(nominal):
 @pytest.mark.slow
 def test_a_joint_plans_first_rows_do_not_depend_on_its_size(nominal):
     """Each free row is drawn from its own place in the key's streams and checked on its
-    own, so a joint plan's first rows are those of any larger plan: `verification_poses`
-    samples ceil(count / 6) configurations, not count (6 count rows), for the same poses."""
+    own, so a joint plan's first rows are those of any larger plan: the verification
+    commands come from ceil(count / 6) configurations, not count (6 count rows)."""
     key = jax.random.PRNGKey(11)
     small = random_plan(key, nominal, 3, "joint", CONSTRAINTS).commands
     large = random_plan(key, nominal, 11, "joint", CONSTRAINTS).commands
     np.testing.assert_array_equal(small, large[:18])
-    rotation, translation = verification_poses(key, nominal, CONSTRAINTS, count=17)
-    fk = sj.forward_kinematics(nominal, jnp.asarray(small[:17]))
-    np.testing.assert_array_equal(rotation, fk.rotation)
-    np.testing.assert_array_equal(translation, fk.translation)
+    np.testing.assert_array_equal(verification_commands(key, nominal, CONSTRAINTS, count=17),
+                                  small[:17])  # fmt: skip
 
 
 @pytest.mark.slow
@@ -186,7 +184,7 @@ def test_design_returns_a_feasible_plan_better_than_its_start(nominal, small_des
 
 # design's programs, stored (`stored_jit`): a later process loads them, tracing none
 DESIGN_PROGRAMS = {"_run_restarts", "_reached_everywhere", "_within_limits", "_values_jit",
-                   "_poses", "verification_sensitivity"}  # fmt: skip
+                   "verification_sensitivity"}  # fmt: skip
 
 
 @pytest.mark.slow
@@ -454,8 +452,8 @@ def test_every_objective_has_a_finite_gradient_and_a_padded_plan_scores_as_its_o
     (to 1e-10) and its padding rows get no gradient. Each layout is one compiled program of
     every objective and its Jacobian."""
     plan = random_plan(jax.random.PRNGKey(8), nominal, 9, method)
-    poses = verification_poses(jax.random.PRNGKey(0), nominal, CONSTRAINTS, count=8)
-    sens = verification_sensitivity(nominal, poses)
+    commands = verification_commands(jax.random.PRNGKey(0), nominal, CONSTRAINTS, count=8)
+    sens = verification_sensitivity(nominal, jnp.asarray(commands))
     fixed_leg, mask, fill = padded_layout(method, 9)
 
     def scored(layout, row_mask):
