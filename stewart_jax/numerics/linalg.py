@@ -1,8 +1,9 @@
-"""Small dense linear algebra: solves written on scalars, for batches of tiny systems, and
-the SVD of a tall Jacobian through its QR.
+"""Small dense linear algebra: solves written on scalars and a rolled Jacobi eigensolver, for
+batches of tiny systems, and the SVD of a tall Jacobian through its QR.
 
-Under `jax.vmap` a LAPACK call runs once per instance; the unrolled forms are pure
-elementwise arithmetic, so a batch becomes long vectorised loops.
+Under `jax.vmap` a LAPACK call runs once per instance (and a batched one may stall: see
+docs/decisions.md); the forms here are pure elementwise arithmetic, so a batch becomes long
+vectorised loops.
 """
 
 import jax
@@ -52,6 +53,8 @@ def symmetric_eigh_jacobi(a: Array, sweeps: int = 8) -> tuple[Array, Array]:
     loop body whatever n (an unrolled sweep took XLA about 10 s to compile under a batch
     of rows). Converges quadratically; `sweeps` = 8 reaches float64 rounding for n = 6."""
     n = a.shape[0]
+    if n < 2:  # no pair to rotate
+        return jnp.diagonal(a), jnp.eye(n, dtype=a.dtype)
     pairs = jnp.asarray([(p, q) for p in range(n - 1) for q in range(p + 1, n)], jnp.int32)
     dslice, dupdate = jax.lax.dynamic_slice_in_dim, jax.lax.dynamic_update_slice_in_dim
 

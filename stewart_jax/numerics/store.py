@@ -139,11 +139,20 @@ def _placed(leaves: list) -> list:
             devices.update(x.devices())
     if len(devices) > 1:
         return leaves
-    default = jax.config.jax_default_device
-    device = (devices.pop() if devices else default if isinstance(default, jax.Device)
-              else jax.local_devices()[0])  # (in a multi-process run, this process's own)
-    return [x if isinstance(x, jax.Array) and x.committed else jax.device_put(x, device)
-            for x in leaves]  # fmt: skip
+    if devices:
+        device = devices.pop()
+    else:  # as `jit` chooses: the default device (a device or a platform), else this
+        default = jax.config.jax_default_device  # process's first (multi-process: its own)
+        device = (default if isinstance(default, jax.Device) else
+                  jax.local_devices(backend=default)[0] if isinstance(default, str) else
+                  jax.local_devices()[0])  # fmt: skip
+    fresh = [i for i, x in enumerate(leaves) if not (isinstance(x, jax.Array) and x.committed)]
+    if not fresh:
+        return leaves
+    placed = list(leaves)
+    for i, x in zip(fresh, jax.device_put([leaves[i] for i in fresh], device)):
+        placed[i] = x
+    return placed
 
 
 def _write_atomic(path: Path, data: bytes) -> None:

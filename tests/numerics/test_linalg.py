@@ -46,7 +46,7 @@ def test_rolled_jacobi_equals_lapack_eigh_under_vmap():
     m = rng.normal(size=(64, 6, 6))
     a = m @ np.swapaxes(m, 1, 2)
     a[0] = np.diag([6.0, 1.0, 5.0, 2.0, 4.0, 3.0])
-    a[1] = a[1] - np.linalg.eigvalsh(a[1])[0] * np.eye(6)  # smallest eigenvalue exactly 0
+    a[1] = a[1] - np.linalg.eigvalsh(a[1])[0] * np.eye(6)  # smallest eigenvalue ~1e-15
     a[2] = 0.0
     w, v = jax.jit(jax.vmap(symmetric_eigh_jacobi))(jnp.asarray(a))
     w, v = np.asarray(w), np.asarray(v)
@@ -58,3 +58,7 @@ def test_rolled_jacobi_equals_lapack_eigh_under_vmap():
     recon = v @ (w[:, :, None] * np.swapaxes(v, 1, 2))
     np.testing.assert_allclose(recon / scale[:, :, None], a / scale[:, :, None], atol=1e-13)
     np.testing.assert_array_equal(w[0], [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])  # no rotation taken
+    w1, v1 = jax.jit(symmetric_eigh_jacobi)(jnp.asarray(a[3]))  # unbatched: the same
+    np.testing.assert_allclose(w1, w[3], rtol=1e-14)
+    w0, v0 = symmetric_eigh_jacobi(jnp.asarray([[2.5]]))  # n = 1: no pair to rotate
+    assert float(w0[0]) == 2.5 and float(v0[0, 0]) == 1.0

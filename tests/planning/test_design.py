@@ -108,8 +108,10 @@ def test_a_joint_plans_first_rows_do_not_depend_on_its_size(nominal):
     small = random_plan(key, nominal, 3, "joint", CONSTRAINTS).commands
     large = random_plan(key, nominal, 11, "joint", CONSTRAINTS).commands
     np.testing.assert_array_equal(small, large[:18])
+    # what the verification commands were before: the first rows of a plan of `count`
+    before = random_plan(key, nominal, 17, "joint", CONSTRAINTS).commands[:17]
     np.testing.assert_array_equal(verification_commands(key, nominal, CONSTRAINTS, count=17),
-                                  small[:17])  # fmt: skip
+                                  before)  # fmt: skip
 
 
 @pytest.mark.slow
