@@ -19,30 +19,22 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 HERE = Path(__file__).parent
-PROBE = HERE / "probe.py"
+sys.path.insert(0, str(HERE.parent))
+from benchmarks.compile import _probe  # noqa: E402
+
 ARGS = ["cli", "design", "--configurations", "18", "--restarts", "2", "--steps", "100",
         "--output", "plan.csv", "--overwrite"]  # fmt: skip
 
 
-def _probe(python: str, env: dict, cwd: Path) -> dict:
-    result = cwd / "probe.json"
-    t0 = time.perf_counter()
-    run = subprocess.run([python, str(PROBE), str(result), *ARGS], cwd=cwd, env=env,
-                         capture_output=True, text=True)  # fmt: skip
-    wall = time.perf_counter() - t0
-    if run.returncode:
-        raise RuntimeError(f"{python}: {run.stderr[-2000:]}")
-    out = json.loads(result.read_text())
-    result.unlink()
-    out["plan"] = (cwd / "plan.csv").read_text()
-    return out | {"process_wall_s": wall}
+def _design_probe(python: str, env: dict, cwd: Path) -> dict:
+    """One fresh-process design (`compile._probe`), with the plan it wrote."""
+    return _probe(python, ARGS, env, cwd) | {"plan": (cwd / "plan.csv").read_text()}
 
 
 def measure(pythons: dict[str, str], repeats: int) -> dict:
@@ -53,13 +45,13 @@ def measure(pythons: dict[str, str], repeats: int) -> dict:
         work = Path(tmp)
         for _ in range(repeats):
             for name, python in pythons.items():
-                runs[name]["cold"].append(_probe(python, dict(base, STEWART_JAX_NO_CACHE="1"),
-                                                 work))  # fmt: skip
+                cold = dict(base, STEWART_JAX_NO_CACHE="1")
+                runs[name]["cold"].append(_design_probe(python, cold, work))
                 cache = work / f"cache-{name}"
                 shutil.rmtree(cache, ignore_errors=True)
                 env = dict(base, STEWART_JAX_CACHE_DIR=str(cache))
-                runs[name]["first"].append(_probe(python, env, work))
-                runs[name]["warm"].append(_probe(python, env, work))
+                runs[name]["first"].append(_design_probe(python, env, work))
+                runs[name]["warm"].append(_design_probe(python, env, work))
     return runs
 
 

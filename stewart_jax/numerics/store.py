@@ -133,10 +133,10 @@ def _placed(leaves: list) -> list:
     program called once with fresh (uncommitted) arrays and then with its own outputs
     otherwise lowers two shardings, and compiles twice (seen: the design's step program,
     14 s a time) and keeps two cache entries. Leaves on several devices stay as they are."""
-    devices = set()
-    for x in leaves:
-        if isinstance(x, jax.Array) and x.committed:
-            devices.update(x.devices())
+    committed = [isinstance(x, jax.Array) and x.committed for x in leaves]
+    if all(committed):
+        return leaves
+    devices = set().union(*(x.devices() for x, c in zip(leaves, committed) if c))
     if len(devices) > 1:
         return leaves
     if devices:
@@ -146,13 +146,8 @@ def _placed(leaves: list) -> list:
         device = (default if isinstance(default, jax.Device) else
                   jax.local_devices(backend=default)[0] if isinstance(default, str) else
                   jax.local_devices()[0])  # fmt: skip
-    fresh = [i for i, x in enumerate(leaves) if not (isinstance(x, jax.Array) and x.committed)]
-    if not fresh:
-        return leaves
-    placed = list(leaves)
-    for i, x in zip(fresh, jax.device_put([leaves[i] for i in fresh], device)):
-        placed[i] = x
-    return placed
+    fresh = iter(jax.device_put([x for x, c in zip(leaves, committed) if not c], device))
+    return [x if c else next(fresh) for x, c in zip(leaves, committed)]
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
