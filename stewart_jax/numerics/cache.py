@@ -6,6 +6,7 @@ import functools
 import hashlib
 import os
 import platform
+import re
 import time
 from pathlib import Path
 
@@ -119,12 +120,39 @@ def _adopt_unbounded_entries(where: Path) -> None:
         pass
 
 
+# XLA:CPU's MLIR fusion emitters (jaxlib's default) spend most of a program's backend
+# compile generating its kernels: the classic emitters compile a calibration's programs in
+# about 0.4x the time and the design's once-a-design checks in about half, and what they
+# compile runs 10-35 % slower in the hot loops (FK, the study's trials, calibrate_batch:
+# benchmarks/emitters_results.md). So the classic emitters are for programs a command runs
+# a few times, never for a batched or long-running one. XLA has since removed the option,
+# and a program compiled with an option XLA does not know fails, so it is asked for only
+# from the jaxlib releases it was checked in.
+_CLASSIC_EMITTERS_JAXLIB = ((0, 7, 0), (0, 10, 2))  # jax>=0.7 needs jaxlib>=0.7
+
+
+def _release(version: str) -> tuple[int, ...]:
+    """`(major, minor, patch)` of a version string (`0.10.2`, `0.9.0.1`), `()` if unparsed."""
+    match = re.match(r"(\d+)\.(\d+)\.(\d+)", version)
+    return tuple(int(g) for g in match.groups()) if match else ()
+
+
+def classic_emitters(jaxlib_version: str) -> dict:
+    """The compiler option for XLA:CPU's classic fusion emitters, `{}` for a jaxlib outside
+    the releases it was checked in."""
+    release = _release(jaxlib_version)
+    low, high = _CLASSIC_EMITTERS_JAXLIB
+    return {"xla_cpu_use_fusion_emitters": False} if release and low <= release <= high else {}
+
+
+FEW_RUNS = classic_emitters(jaxlib.__version__)
+
 # Compiler options of the programs a command compiles once and runs a few times on small
 # data (one calibration's fit, cross-validation, predicted error, the output-error solve):
-# LLVM's optimisation passes are most of XLA:CPU's compile time, and at level 0 these
-# compile in about 0.6x the time and run in milliseconds still. Batched and long-running
-# programs (calibrate_batch, studies, design) keep XLA's default.
-ONE_SHOT = {"xla_backend_optimization_level": 0}
+# the classic emitters (`FEW_RUNS`), and LLVM at level 0: these compile in about 0.6x the
+# time and run in milliseconds still. Batched and long-running programs (calibrate_batch,
+# studies, design's steps) keep XLA's defaults.
+ONE_SHOT = {"xla_backend_optimization_level": 0, **FEW_RUNS}
 
 
 # --- what the caches did in a command (`--verbose`) -----------------------------------

@@ -14,6 +14,7 @@ from jax import Array
 from ..model.geometry import Geometry, as_float64, perturb_geometry
 from ..model.kinematics import WorkingMode, fk_jacobian, forward_kinematics, home_pose
 from ..model.rotations import so3_exp
+from ..numerics.cache import FEW_RUNS
 from ..numerics.linalg import spd_solve, symmetric_eigh_jacobi
 from ..numerics.store import stored_jit
 
@@ -368,13 +369,13 @@ FEASIBILITY_CHUNK = 4096  # rows per FK call when sampling: one shape for every 
 LIMITS_CHUNK = 512  # rows per slack call: one shape (its derivatives take long to compile)
 
 
-@stored_jit
+@stored_jit(compiler_options=FEW_RUNS)  # a few calls a design
 def _reached_everywhere(geometry, commands, constraints):
     """`feasible`'s cheap part, `_reach` (its validity dropped: `reached` implies it)."""
     return _reach(as_float64(geometry), commands, constraints)[:3]
 
 
-@stored_jit
+@stored_jit(compiler_options=FEW_RUNS)  # a few calls a design
 def _within_limits(geometry, commands, rotation, translation, constraints):
     """`feasible`'s costly part, `_limits` (with the rows' margin losses), for rows that
     passed `_reached_everywhere`."""
