@@ -102,9 +102,12 @@ def _geometry(path: Path) -> np.ndarray:
 
 
 def _output(name: str, work: Path):
+    """The run's result to compare across settings: the geometry, the plan, or None."""
     if name.startswith("calibrate"):
         return _geometry(work / "out.json")
-    return np.genfromtxt(work / "plan.csv", delimiter=",", skip_header=1)
+    if name.startswith("design"):
+        return np.genfromtxt(work / "plan.csv", delimiter=",", skip_header=1)
+    return None
 
 
 def main() -> None:
@@ -129,7 +132,7 @@ def main() -> None:
             for setting in settings:
                 cold[name][setting].append(_cold(setting, argv, work))
                 print(f"round {r + 1} {name} {setting}: {cold[name][setting][-1]}", flush=True)
-                if r == 0 and setting != "pinned":
+                if r == 0 and setting != "pinned" and _output(name, work) is not None:
                     outputs[setting] = _output(name, work)
             for setting in ("after", "global"):
                 if outputs:
