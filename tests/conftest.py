@@ -24,24 +24,9 @@ def child_xla_flags(*extra: str) -> str:
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from jax._src import xla_bridge  # noqa: E402
 
 import stewart_jax as sj  # noqa: E402
-from stewart_jax.numerics.cache import (  # noqa: E402
-    CACHE_MAX_BYTES,
-    FEW_RUNS,
-    machine_key,
-    user_cache_root,
-)
-
-# For the same reason, every program of the suite takes XLA:CPU's classic fusion emitters
-# (`cache.FEW_RUNS`, which the package gives only the programs a command runs a few times:
-# they compile in about 0.4x the time and run 10-35 % slower), where this jaxlib has them.
-# Set before JAX's CPU backend starts (importing stewart_jax starts none); inherited alike.
-_CLASSIC = "--xla_cpu_use_fusion_emitters=false"
-if FEW_RUNS and "xla_cpu_use_fusion_emitters" not in os.environ["XLA_FLAGS"]:
-    assert not xla_bridge.backends_are_initialized(), "XLA_FLAGS set after the backend started"
-    os.environ["XLA_FLAGS"] = f"{os.environ['XLA_FLAGS']} {_CLASSIC}"
+from stewart_jax.numerics.cache import CACHE_MAX_BYTES, machine_key, user_cache_root  # noqa: E402
 
 # One persistent compilation cache for the whole run, kept between runs on this machine:
 # the controller picks the directory, and its xdist workers and every subprocess a test

@@ -122,10 +122,10 @@ def _adopt_unbounded_entries(where: Path) -> None:
 
 # XLA:CPU's MLIR fusion emitters (jaxlib's default) spend most of a program's backend
 # compile generating its kernels: the classic emitters compile a calibration's programs in
-# about 0.4x the time and the design's once-a-design checks in about half, and what they
-# compile runs 10-35 % slower in the hot loops (FK, the study's trials, calibrate_batch:
+# about 0.4x the time and the design's step program in about 0.6x, and what they compile
+# runs 20-37 % slower in the hot loops (FK over 1e5 leg sets, the study's trials:
 # benchmarks/emitters_results.md). So the classic emitters are for programs a command runs
-# a few times, never for a batched or long-running one. XLA has since removed the option,
+# a few times, not for a batched or long-running one. XLA has since removed the option,
 # and a program compiled with an option XLA does not know fails, so it is asked for only
 # from the jaxlib releases it was checked in.
 _CLASSIC_EMITTERS_JAXLIB = ((0, 7, 0), (0, 10, 2))  # jax>=0.7 needs jaxlib>=0.7
