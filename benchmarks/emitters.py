@@ -29,11 +29,13 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
+import stewart_jax as sj  # noqa: E402
 from benchmarks.compile import _BATCH, _TRIAL, prepare  # noqa: E402
 from benchmarks.targets import _FK, _FK_REACHABLE, _agreement  # noqa: E402
 
@@ -96,15 +98,11 @@ RATES = {  # name -> (script, argv beyond the npz, unit)
 }
 
 
-def _geometry(path: Path) -> np.ndarray:
-    out = json.loads(path.read_text())
-    return np.concatenate([np.ravel(out[k]) for k in ("base", "plate", "offsets")])
-
-
 def _output(name: str, work: Path):
     """The run's result to compare across settings: the geometry, the plan, or None."""
     if name.startswith("calibrate"):
-        return _geometry(work / "out.json")
+        geometry = sj.load_geometry(work / "out.json")
+        return np.concatenate([np.ravel(a) for a in jax.tree.leaves(geometry)])
     if name.startswith("design"):
         return np.genfromtxt(work / "plan.csv", delimiter=",", skip_header=1)
     return None
@@ -132,8 +130,9 @@ def main() -> None:
             for setting in settings:
                 cold[name][setting].append(_cold(setting, argv, work))
                 print(f"round {r + 1} {name} {setting}: {cold[name][setting][-1]}", flush=True)
-                if r == 0 and setting != "pinned" and _output(name, work) is not None:
-                    outputs[setting] = _output(name, work)
+                result = _output(name, work) if r == 0 and setting != "pinned" else None
+                if result is not None:
+                    outputs[setting] = result
             for setting in ("after", "global"):
                 if outputs:
                     agreement[f"{name}: {setting}"] = {"max_abs_diff_m": float(np.max(np.abs(

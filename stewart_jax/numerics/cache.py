@@ -150,8 +150,9 @@ FEW_RUNS = classic_emitters(jaxlib.__version__)
 # Compiler options of the programs a command compiles once and runs a few times on small
 # data (one calibration's fit, cross-validation, predicted error, the output-error solve):
 # the classic emitters (`FEW_RUNS`), and LLVM at level 0: these compile in about 0.6x the
-# time and run in milliseconds still. Batched and long-running programs (calibrate_batch,
-# studies, design's steps) keep XLA's defaults.
+# time and run in milliseconds still. Batched and long-running programs keep LLVM's
+# default level (calibrate_batch and the studies also jaxlib's emitters; design's step
+# program and limit checks take `FEW_RUNS` alone).
 ONE_SHOT = {"xla_backend_optimization_level": 0, **FEW_RUNS}
 
 
