@@ -25,3 +25,48 @@ if _FLAG not in _XLA_FLAGS:
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+def _lapack_without_scipy_linalg() -> bool:
+    """Give jaxlib's CPU LAPACK kernels their LAPACK without importing all of `scipy.linalg`.
+
+    jaxlib takes its LAPACK and BLAS routines from scipy's Cython capsules
+    (`scipy.linalg.cython_lapack`, `cython_blas`), importing them on the first program that
+    holds a LAPACK call (an SVD, QR, eigh, solve). That import runs `scipy.linalg`'s
+    `__init__`, 0.3-0.4 s on this project's machines: a third of a warm `calibrate` beyond
+    the import (`benchmarks/warm_profile_results.md`). Here the two extension modules are
+    loaded directly, jaxlib's kernels initialised from them, and the entries removed from
+    `sys.modules` again (jaxlib reads the capsules once; a later `import scipy.linalg` finds
+    the loaded modules and works as ever). Anything unexpected (another layout of scipy, a
+    jax without the private `initialize_lapack`) leaves it to jaxlib's own import: slower,
+    never different. Returns whether the shortcut was taken."""
+    import importlib.machinery
+    import importlib.util
+    import sys
+
+    if "scipy.linalg" in sys.modules:  # already imported: nothing to save
+        return False
+    loaded = []
+    try:
+        from jax._src.lax.linalg import initialize_lapack
+
+        folder = os.path.join(importlib.util.find_spec("scipy").submodule_search_locations[0],
+                              "linalg")  # fmt: skip
+        for name in ("cython_blas", "cython_lapack"):
+            path = next(p for suffix in importlib.machinery.EXTENSION_SUFFIXES
+                        if os.path.exists(p := os.path.join(folder, name + suffix)))  # fmt: skip
+            spec = importlib.util.spec_from_file_location(f"scipy.linalg.{name}", path)
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[spec.name] = module
+            loaded.append(spec.name)
+            spec.loader.exec_module(module)
+        initialize_lapack()
+        return True
+    except Exception:  # noqa: BLE001 (an optimisation only: jaxlib imports scipy itself)
+        return False
+    finally:
+        for name in loaded:
+            sys.modules.pop(name, None)
+
+
+LAPACK_SHORTCUT = _lapack_without_scipy_linalg()

@@ -333,7 +333,7 @@ def _equation_error_start(nominal, measurements, leg_scale, max_iterations):
                          max_iterations=max_iterations, predict=False, leg_scale=leg_scale,
                          loss="linear", f_scale_m=None, outlier_threshold=5.0,
                          reject_outliers=False, folds=0, targets=None, distance_setup=None,
-                         estimate_targets=False, run_checks=False)  # fmt: skip
+                         estimate_targets=False, run_checks=False, as_start=True)  # fmt: skip
     except ValueError:
         return None
     ok = not cal.problems() and all(np.isfinite(np.asarray(a)).all()
@@ -344,7 +344,7 @@ def _equation_error_start(nominal, measurements, leg_scale, max_iterations):
 def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, predict,
                leg_scale, loss, f_scale_m, outlier_threshold, reject_outliers, folds, targets,
                distance_setup, estimate_targets, instrument_noise=None, session_index=None,
-               run_checks=True):
+               run_checks=True, as_start=False):
     """`calibrate` of measurements in {B} (`session_index`: each row's session, the later
     sessions' rows already mapped by their fitted frames)."""
     if method == "output-error":
@@ -391,7 +391,7 @@ def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, pre
     clock = time.perf_counter()
     timings = {}
     fit = _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, loss,
-               f_scale_m, used)  # fmt: skip
+               f_scale_m, used, as_start)  # fmt: skip
     residuals = _method_residuals(method, fit.geometry, measurements)
     outliers = find_outliers(residuals, used, outlier_threshold)
     timings["fit"] = time.perf_counter() - clock

@@ -454,8 +454,12 @@ def _bucket_stages(method, have_nominal, per_leg, group_size, rows_size):
 
 
 def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, loss,
-         f_scale_m, used):  # fmt: skip
-    """Identify from the `used` rows: one kernel call, one transfer back."""
+         f_scale_m, used, as_start=False):  # fmt: skip
+    """Identify from the `used` rows: one kernel call, one transfer back. `as_start`: the
+    joint solution only starts another fit (the output-error method's): where the bucket
+    compiles the joint lift in and there is a nominal, the joint stage starts from those
+    two alone, without the per-leg stage (the per-leg solution is one more start of the
+    joint problem; its program is most of the kernel's compile)."""
     counts = _check_counts(measurements, method, leg_scale, used)
     per_leg, lifts, names = _stages(method, nominal is not None, counts.min(), int(used.sum()))
     groups, rows, _ = _kernel_inputs(measurements, used)
@@ -463,6 +467,9 @@ def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, l
     group_bucket = groups[2].shape[-1] if counts.max() > 0 else 0
     static_per_leg, static_lifts = _bucket_stages(method, nominal is not None, per_leg,
                                                   group_bucket, rows[3].shape[-1])
+    if as_start and method == "joint" and nominal is not None and static_lifts[1]:
+        per_leg = static_per_leg = False
+        names = ["nominal", "lift"]
     enabled = np.array([per_leg, lifts[0], lifts[1]])
     nominal_x = None if nominal is None else np.asarray(joint_parameters(nominal))
     noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)

@@ -497,3 +497,24 @@ def test_output_error_without_a_noise_scales_position_and_rotation_apart(paper):
         predicted.append(cal.predicted["mean"])
         true.append(np.mean(np.asarray(sj.pose_errors(truth, cal.geometry, m.commands).position_m)))
     assert 0.8 < np.mean(predicted) / np.mean(true) < 1.25
+
+
+def test_the_equation_error_start_is_the_joint_methods_solution_without_its_per_leg_stage():
+    """The output-error method's start (the joint method's least squares on full poses)
+    runs the joint stage from the nominal and the closed-form lift only: on the shipped
+    example (noisy, the nominal millimetres off) it is the joint method's geometry, which
+    also starts from the per-leg solution; the per-leg stage is not compiled in."""
+    from stewart_jax.calibration import front, kernel
+
+    example = Path(sj.__file__).parent / "data" / "example"
+    nominal = load_geometry(example / "nominal.json")
+    camp = sj.load_measurements(example / "measurements.csv")
+    start = front._equation_error_start(nominal, camp, False, 100)
+    joint = sj.calibrate(nominal, camp, method="joint", folds=0)
+    assert joint.per_leg_diagnostics is not None  # the joint method: the per-leg stage too
+    for field in ("base", "plate", "offsets"):
+        np.testing.assert_allclose(getattr(start, field), getattr(joint.geometry, field),
+                                   atol=1e-10)  # fmt: skip
+    fit = kernel._fit(nominal, camp, "joint", None, 100, False, "linear", None,
+                      np.ones(len(camp.fixed_leg), bool), as_start=True)  # fmt: skip
+    assert fit.per_leg_diagnostics is None and set(fit.start) <= {"nominal", "lift"}

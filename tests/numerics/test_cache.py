@@ -33,3 +33,29 @@ def test_a_one_shot_program_compiles_with_the_users_flags():
                          text=True, timeout=300)  # fmt: skip
     assert run.returncode == 0, run.stderr[-2000:]
     assert abs(float(run.stdout.split()[0]) - 2 * 0.8414709848078965) < 1e-15
+
+
+def test_lapack_starts_without_importing_scipy_linalg_and_scipy_still_works():
+    """`_config`'s shortcut: jaxlib's CPU LAPACK gets its routines from the two extension
+    modules alone (a fresh process: no `scipy.linalg` import for an SVD), and a later
+    `import scipy.linalg` is the usual module, its capsules and routines included."""
+    code = (
+        "import sys\n"
+        "import numpy as np, jax.numpy as jnp\n"
+        "import stewart_jax._config as c\n"
+        "a = np.arange(12.0).reshape(4, 3) ** 1.5\n"
+        "s = np.asarray(jnp.linalg.svd(jnp.asarray(a), compute_uv=False))\n"
+        "q = np.asarray(jnp.linalg.eigh(jnp.asarray(a.T @ a))[0])\n"
+        "before = 'scipy.linalg' in sys.modules\n"
+        "import scipy.linalg\n"
+        "from scipy.linalg import cython_lapack\n"
+        "ok = (np.allclose(s, scipy.linalg.svdvals(a), rtol=1e-13)\n"
+        "      and np.allclose(q, np.linalg.eigvalsh(a.T @ a), rtol=1e-12)\n"
+        "      and 'dgesdd' in cython_lapack.__pyx_capi__\n"
+        "      and scipy.linalg.cython_lapack is cython_lapack)\n"
+        "print(c.LAPACK_SHORTCUT, before, ok)\n"
+    )  # fmt: skip
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.split() == ["True", "False", "True"], run.stdout

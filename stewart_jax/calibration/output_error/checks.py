@@ -41,7 +41,9 @@ def cross_validate_fit(fit, used, x, loss, f, folds, model, weights, needed) -> 
     """k-fold cross-validation of the output-error fit: the `used` rows dealt to `folds`
     folds in turn (the j-th used row to fold j mod k); each fold's rows are predicted by
     the model fitted, from the full fit's `x` with the same loss, on the other folds' rows.
-    The same shapes every fold (a row mask): one compiled solve.
+    The same shapes every fold (a row mask): one compiled solve, the full fit's, without
+    its gauge projection (`fit(..., gauge_rounds=0)`): the gauge's directions change no
+    held-out prediction.
 
     Returns `{"folds", "rms_m", "rotation_rms_rad" (poses), "weighted_rms",
     "converged_folds", "held_out_errors"}` (RMS over every component of every held-out
@@ -58,7 +60,7 @@ def cross_validate_fit(fit, used, x, loss, f, folds, model, weights, needed) -> 
     held = np.full((len(used), m), np.nan)
     converged, failed_folds = 0, []
     for k in range(folds):
-        out, _, errors = fit((fold_of >= 0) & (fold_of != k), x, loss, f)
+        out, _, errors = fit((fold_of >= 0) & (fold_of != k), x, loss, f, 0)  # no gauge
         held[fold_of == k] = errors[fold_of == k]
         ok = bool(np.asarray(out[2]))
         converged += ok

@@ -60,6 +60,7 @@ from .checks import (
 )
 from .gauge import _gauge_count, identifiability
 from .model import (
+    GAUGE_ROUNDS,
     RANK_RTOL,
     Model,
     _Data,
@@ -393,8 +394,9 @@ def calibrate_output_error(
         geometry_block = np.asarray(joint_parameters(as_float64(start), leg_scale)).ravel()
         x_first[: len(geometry_block)] = geometry_block
 
-    def fit(used, x_start, loss_, f):
-        out = _padded_solve(x_start, x_ref, data, used, model, f, loss_, max_iterations)
+    def fit(used, x_start, loss_, f, gauge_rounds=GAUGE_ROUNDS):
+        out = _padded_solve(x_start, x_ref, data, used, model, f, loss_, max_iterations,
+                            gauge_rounds)  # fmt: skip
         return out, out[0], out[6]
 
     used = np.ones(len(rows), bool)
@@ -528,7 +530,8 @@ def _padded_rows(data: _Data, mask: np.ndarray, size: int) -> _Data:
                                mask=padded_mask, session=session)  # fmt: skip
 
 
-def _padded_solve(x_start, x_ref, data, used, model, f, loss, max_iterations) -> tuple:
+def _padded_solve(x_start, x_ref, data, used, model, f, loss, max_iterations,
+                  gauge_rounds=GAUGE_ROUNDS) -> tuple:  # fmt: skip
     """`solve` on the rows of `data` in the fit (`used`), run at the padded row count;
     returns its outputs (numpy) for the real rows only. A per-residual margin `f (N m,)` is
     padded alike."""
@@ -538,7 +541,8 @@ def _padded_solve(x_start, x_ref, data, used, model, f, loss, max_iterations) ->
     if f.ndim:
         f = pad_rows(f.reshape(n, m), size).ravel()
     padded = _padded_rows(data, used.astype(np.float64), size)
-    out = [np.asarray(a) for a in solve(x_start, x_ref, padded, model, f, loss, max_iterations)]
+    out = [np.asarray(a) for a in solve(x_start, x_ref, padded, model, f, loss, max_iterations,
+                                        np.int32(gauge_rounds))]  # fmt: skip
     x, iterations, converged, cost, jac, res, errors, error_jac = out
     return (x, iterations, converged, cost, jac[: n * m], res[: n * m], errors[:n],
             error_jac[:n])  # fmt: skip

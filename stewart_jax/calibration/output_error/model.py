@@ -270,9 +270,12 @@ def _null_projector(jac, rtol):
 
 @functools.partial(stored_jit, static_argnames=("loss", "max_iterations"),
                    compiler_options=ONE_SHOT)  # fmt: skip
-def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
-    """Minimum-norm LM from `x0`, then `GAUGE_ROUNDS` times: project the unobservable part of
-    `x - x_ref` out and re-solve. With the reading scales, the first solve holds them at
+def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100,
+          gauge_rounds=GAUGE_ROUNDS):
+    """Minimum-norm LM from `x0`, then `gauge_rounds` times (traced: one program whatever
+    the count): project the unobservable part of `x - x_ref` out and re-solve. A fit whose
+    only use is to predict other rows (a cross-validation fold) takes 0: the gauge's
+    directions change no prediction. With the reading scales, the first solve holds them at
     their start (the geometric problem first: from a nominal centimetres off, the joint
     scale-and-geometry solve alone can stall far from the fit). Returns `(x, iterations,
     converged, cost, jacobian (N m, P), residuals (N m,), errors (N, m), error Jacobian (N,
@@ -308,7 +311,7 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100):
     p = x0.shape[0]
     blank = (jnp.zeros((n * m, p)), jnp.zeros(n * m), jnp.zeros((n, m)), jnp.zeros((n, m, p)))
     x, iterations, converged, cost, (jac, res, errors, error_jac) = jax.lax.fori_loop(
-        0, GAUGE_ROUNDS + 1, round_,
+        0, jnp.asarray(gauge_rounds, jnp.int32) + 1, round_,
         (x0, zero, jnp.asarray(False), jnp.asarray(jnp.inf), blank),
     )  # fmt: skip
     return x, iterations, converged, cost, jac, res, errors, error_jac
