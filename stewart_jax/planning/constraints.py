@@ -14,7 +14,7 @@ from jax import Array
 from ..model.geometry import Geometry, as_float64, perturb_geometry
 from ..model.kinematics import WorkingMode, fk_jacobian, forward_kinematics, home_pose
 from ..model.rotations import so3_exp
-from ..numerics.cache import FEW_RUNS
+from ..numerics.cache import SEVERAL_RUNS
 from ..numerics.linalg import spd_solve, symmetric_eigh_jacobi
 from ..numerics.store import stored_jit
 
@@ -365,17 +365,20 @@ def plan_validity(
 # --- random feasible plans ----------------------------------------------------------------
 
 
-FEASIBILITY_CHUNK = 4096  # rows per FK call when sampling: one shape for every plan size
+# rows per FK call (random plans' candidates, each chunk's exact check): one shape for
+# every plan size; 512, not 4096, since a design's checks hold 100-300 rows (2 restarts of
+# 108: 4096 was 95 % padding, 0.22 s a call warm) and its sampling a few thousand
+FEASIBILITY_CHUNK = 512
 LIMITS_CHUNK = 512  # rows per slack call: one shape (its derivatives take long to compile)
 
 
-@stored_jit(compiler_options=FEW_RUNS)  # a few calls a design
+@stored_jit(compiler_options=SEVERAL_RUNS)  # a few calls a design
 def _reached_everywhere(geometry, commands, constraints):
     """`feasible`'s cheap part, `_reach` (its validity dropped: `reached` implies it)."""
     return _reach(as_float64(geometry), commands, constraints)[:3]
 
 
-@stored_jit(compiler_options=FEW_RUNS)  # a few calls a design
+@stored_jit(compiler_options=SEVERAL_RUNS)  # a few calls a design
 def _within_limits(geometry, commands, rotation, translation, constraints):
     """`feasible`'s costly part, `_limits` (with the rows' margin losses), for rows that
     passed `_reached_everywhere`."""

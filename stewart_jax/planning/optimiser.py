@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from ..model.geometry import Geometry, as_float64
 from ..model.kinematics import forward_kinematics, implicit_forward_kinematics
-from ..numerics.cache import FEW_RUNS, ONE_SHOT
+from ..numerics.cache import ONE_SHOT, SEVERAL_RUNS
 from ..numerics.store import stored_jit
 from .constraints import (
     DesignConstraints,
@@ -311,7 +311,7 @@ def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, m
     return commands, opt_state, trace, moved
 
 
-@stored_jit(static_argnames=("method", "chunk"), compiler_options=FEW_RUNS)
+@stored_jit(static_argnames=("method", "chunk"), compiler_options=SEVERAL_RUNS)
 def _run_restarts(commands, opt_state, loss, nominal, noise, sensitivity, layout, mask,
                   objective, learning_rate, total_steps, steps, method, constraints,
                   chunk):  # fmt: skip
