@@ -159,7 +159,7 @@ ONE_SHOT = {"xla_backend_optimization_level": 0, **FEW_RUNS}
 # program and its exact checks): the classic emitters and LLVM at level 1, which compiles
 # them in 0.8x the default level's time (the step program 6.7-6.8 s against 8.4-9.2 s,
 # the FK check 3.2-3.5 s against 4.2-4.7 s) and runs them as fast; level 0 compiles in
-# half the time but runs 2.4-3x slower (benchmarks/design_compile_results.md).
+# half the time but runs 2-3x slower (docs/decisions.md, benchmarks/cold_warm_results.md).
 SEVERAL_RUNS = {"xla_backend_optimization_level": 1, **FEW_RUNS}
 
 
