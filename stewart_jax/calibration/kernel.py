@@ -459,7 +459,8 @@ def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, l
     joint solution only starts another fit (the output-error method's): where the bucket
     compiles the joint lift in and there is a nominal, the joint stage starts from those
     two alone, without the per-leg stage (the per-leg solution is one more start of the
-    joint problem; its program is most of the kernel's compile)."""
+    joint problem; its program is most of the kernel's compile), and the groups are not
+    passed: campaigns of one row bucket share the start whatever their groups' sizes."""
     counts = _check_counts(measurements, method, leg_scale, used)
     per_leg, lifts, names = _stages(method, nominal is not None, counts.min(), int(used.sum()))
     groups, rows, _ = _kernel_inputs(measurements, used)
@@ -470,6 +471,7 @@ def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, l
     if as_start and method == "joint" and nominal is not None and static_lifts[1]:
         per_leg = static_per_leg = False
         names = ["nominal", "lift"]
+        groups = None  # not in the program: its key is the rows' bucket alone
     enabled = np.array([per_leg, lifts[0], lifts[1]])
     nominal_x = None if nominal is None else np.asarray(joint_parameters(nominal))
     noise = None if pose_noise is None else np.asarray(pose_noise, np.float64)

@@ -515,6 +515,23 @@ def test_the_equation_error_start_is_the_joint_methods_solution_without_its_per_
     for field in ("base", "plate", "offsets"):
         np.testing.assert_allclose(getattr(start, field), getattr(joint.geometry, field),
                                    atol=1e-10)  # fmt: skip
-    fit = kernel._fit(nominal, camp, "joint", None, 100, False, "linear", None,
-                      np.ones(len(camp.fixed_leg), bool), as_start=True)  # fmt: skip
+    calls = []
+
+    def recorded(*args, **kwargs):  # the start's program key: shapes and static arguments
+        calls.append((jax.tree.map(np.shape, args), kwargs))
+        return original(*args, **kwargs)
+
+    original = kernel._fit_once
+    try:
+        kernel._fit_once = recorded
+        fit = kernel._fit(nominal, camp, "joint", None, 100, False, "linear", None,
+                          np.ones(len(camp.fixed_leg), bool), as_start=True)  # fmt: skip
+        # the same row bucket, leg 1's group twice the size: the same program
+        rows = np.r_[np.arange(102), np.flatnonzero(np.asarray(camp.fixed_leg) == 1)[:6]]
+        other = jax.tree.map(lambda a: np.asarray(a)[rows], camp)
+        kernel._fit(nominal, other, "joint", None, 100, False, "linear", None,
+                    np.ones(len(rows), bool), as_start=True)  # fmt: skip
+    finally:
+        kernel._fit_once = original
     assert fit.per_leg_diagnostics is None and set(fit.start) <= {"nominal", "lift"}
+    assert calls[0] == calls[1]
