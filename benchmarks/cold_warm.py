@@ -12,7 +12,8 @@ Rows:
   whole command and `python -c "import stewart_jax"` (beyond the import: their
   difference); the same design.
 
-It also compares what the trees wrote: the calibrated geometry, the design's plan. Writes
+It also compares what the trees wrote (the last warm runs' files, which the cold runs wrote
+too): the calibrated geometry, the design's plan. Writes
 `cold_warm_results.{json,md}` beside this file. Run it with nothing else on the machine.
 """
 
@@ -64,7 +65,8 @@ def _cli(python: str, args: list[str], work: Path, cache: Path | None) -> float:
                          env=_env(cache), capture_output=True, text=True)  # fmt: skip
     wall = time.perf_counter() - t0
     if run.returncode not in (0, 3):
-        raise RuntimeError(f"{python} {' '.join(args)}: exit {run.returncode}\n{run.stderr[-3000:]}")
+        raise RuntimeError(f"{python} {' '.join(args)}: exit {run.returncode}\n"
+                           f"{run.stderr[-3000:]}")
     return wall
 
 
@@ -168,7 +170,8 @@ def main() -> None:
     for row in COLD:
         lines.append(f"- {row}: " + "; ".join(
             f"{t} " + ", ".join(f"{x['wall_s']:.1f}" for x in cold[row][t]) for t in trees))
-    lines += ["", f"| warm (a filled cache) | this tree | {before} | {pinned} |", "|---|---|---|---|"]
+    lines += ["", f"| warm (a filled cache) | this tree | {before} | {pinned} |",
+              "|---|---|---|---|"]
     lines.append("| `import stewart_jax` | " + " | ".join(f"{min(imports[t]):.2f} s" for t in trees)
                  + " |")  # fmt: skip
     for row in WARM:

@@ -7,7 +7,7 @@ Importing it also sets the XLA:CPU scheduler flag before JAX's CPU backend start
 `_config.py` for why).
 """
 
-from . import _config  # noqa: F401  (float64 and the XLA flag, before anything compiles)
+from . import _config  # noqa: F401  (float64, the XLA flag and LAPACK, before anything compiles)
 from ._version import __version__ as __version__
 from .calibration import (
     Calibration,

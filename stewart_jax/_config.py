@@ -1,5 +1,6 @@
 """The process settings every stewart_jax import makes first: float64 throughout
-(`jax_enable_x64`) and, before JAX's CPU backend starts, the XLA:CPU scheduler flag.
+(`jax_enable_x64`), before JAX's CPU backend starts the XLA:CPU scheduler flag, and jaxlib's
+CPU LAPACK started without importing `scipy.linalg` (`_lapack_without_scipy_linalg`).
 
 Importing it before JAX's CPU backend starts also turns off XLA:CPU's concurrency-optimised
 scheduler (`XLA_FLAGS`, unless the flag is already set). The reason is one jaxlib 0.10 bug,

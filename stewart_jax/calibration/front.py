@@ -415,7 +415,7 @@ def _calibrate(nominal, measurements, *, method, pose_noise, max_iterations, pre
             used[list(rejected)] = False
             _check_counts(measurements, method, leg_scale, used, " after rejecting outliers")
             fit = _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale,
-                       loss, f_scale_m, used)  # fmt: skip
+                       loss, f_scale_m, used, as_start)  # fmt: skip
             residuals = _method_residuals(method, fit.geometry, measurements)
             # every row, the rejected ones too, judged on the scale of the rows used
             again = np.flatnonzero(row_scores(residuals, used) > outlier_threshold)

@@ -470,6 +470,7 @@ def _fit(nominal, measurements, method, pose_noise, max_iterations, leg_scale, l
                                                   group_bucket, rows[3].shape[-1])
     if as_start and method == "joint" and nominal is not None and static_lifts[1]:
         per_leg = static_per_leg = False
+        lifts, static_lifts = (False, lifts[1]), (False, static_lifts[1])
         names = ["nominal", "lift"]
         groups = None  # not in the program: its key is the rows' bucket alone
     enabled = np.array([per_leg, lifts[0], lifts[1]])

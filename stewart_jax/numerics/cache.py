@@ -151,15 +151,15 @@ FEW_RUNS = classic_emitters(jaxlib.__version__)
 # data (one calibration's fit, cross-validation, predicted error, the output-error solve):
 # the classic emitters (`FEW_RUNS`), and LLVM at level 0: these compile in about 0.6x the
 # time and run in milliseconds still. Batched and long-running programs keep LLVM's
-# default level and jaxlib's emitters (calibrate_batch, the studies, FK); design's step
-# program and limit checks take `SEVERAL_RUNS`.
+# default level and jaxlib's emitters (calibrate_batch, the studies, the samplers' batched
+# FK); design's step program and limit checks take `SEVERAL_RUNS`.
 ONE_SHOT = {"xla_backend_optimization_level": 0, **FEW_RUNS}
 
 # Compiler options of the programs a command runs tens to hundreds of times (design's step
 # program and its exact checks): the classic emitters and LLVM at level 1, which compiles
 # them in 0.8x the default level's time (the step program 6.7-6.8 s against 8.4-9.2 s,
 # the FK check 3.2-3.5 s against 4.2-4.7 s) and runs them as fast; level 0 compiles in
-# half the time but runs 2-3x slower (docs/decisions.md, benchmarks/cold_warm_results.md).
+# half the time but runs 2-3x slower (docs/decisions.md, docs/benchmarks.md).
 SEVERAL_RUNS = {"xla_backend_optimization_level": 1, **FEW_RUNS}
 
 

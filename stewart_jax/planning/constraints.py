@@ -372,13 +372,13 @@ FEASIBILITY_CHUNK = 512
 LIMITS_CHUNK = 512  # rows per slack call: one shape (its derivatives take long to compile)
 
 
-@stored_jit(compiler_options=SEVERAL_RUNS)  # a few calls a design
+@stored_jit(compiler_options=SEVERAL_RUNS)  # tens of calls a design
 def _reached_everywhere(geometry, commands, constraints):
     """`feasible`'s cheap part, `_reach` (its validity dropped: `reached` implies it)."""
     return _reach(as_float64(geometry), commands, constraints)[:3]
 
 
-@stored_jit(compiler_options=SEVERAL_RUNS)  # a few calls a design
+@stored_jit(compiler_options=SEVERAL_RUNS)  # tens of calls a design
 def _within_limits(geometry, commands, rotation, translation, constraints):
     """`feasible`'s costly part, `_limits` (with the rows' margin losses), for rows that
     passed `_reached_everywhere`."""

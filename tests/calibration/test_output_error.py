@@ -403,24 +403,34 @@ def test_pivoted_qr_equals_scipy():
 
 
 @pytest.mark.slow
-def test_output_error_cross_validation_predicts_each_fold_by_a_fit_to_the_others(platform):
+@pytest.mark.parametrize("leg_scale", [False, True], ids=["geometric", "leg scale"])
+def test_output_error_cross_validation_predicts_each_fold_by_a_fit_to_the_others(platform,
+                                                                                 leg_scale):
     """`folds=3`: row j is in fold j mod 3, and a fold's held-out errors are those of the fit
     to the other folds' rows: here a separate calibration of those rows, its FK at the held-out
-    readings solved by scipy from the measured poses, against the measured poses."""
+    readings solved by scipy from the measured poses, against the measured poses. With the
+    reading scales, the folds fit them too (a fold's solve starts from the full fit, whose
+    scales saw the held-out rows)."""
     nominal, truth, _, _ = platform
+    if leg_scale:
+        truth = dataclasses.replace(truth, scale=np.linspace(-2e-3, 2e-3, 6))
     camp = simulate_free_poses(jax.random.PRNGKey(4), truth, 30, noise="V").measurements
-    cal = sj.calibrate(nominal, camp, method="output-error", folds=3)
+    cal = sj.calibrate(nominal, camp, method="output-error", folds=3, leg_scale=leg_scale)
     cv = cal.cross_validation
     held = cv["held_out_errors"]
     assert cv["folds"] == 3 and cv["converged_folds"] == 3 and held.shape == (30, 6)
     test = np.arange(30) % 3 == 1
     train = jax.tree.map(lambda a: np.asarray(a)[~test], camp)
-    g = sj.calibrate(nominal, train, method="output-error", predict=False).geometry
+    g = sj.calibrate(nominal, train, method="output-error", predict=False,
+                     leg_scale=leg_scale).geometry  # fmt: skip
     base, plate, offsets = (np.asarray(a) for a in (g.base, g.plate, g.offsets))
+    if leg_scale:
+        assert np.abs(np.asarray(g.scale) - np.asarray(cal.geometry.scale)).max() > 1e-7
     for j in np.flatnonzero(test):
         r_meas, t_meas = np.asarray(camp.rotation[j]), np.asarray(camp.translation[j])
         x0 = np.r_[Rotation.from_matrix(r_meas).as_rotvec(), t_meas]
-        r, t, worst = ref.fk_scipy(base, plate, offsets, np.asarray(camp.commands[j]), x0)
+        lengths = (1 + np.asarray(g.scale)) * np.asarray(camp.commands[j])
+        r, t, worst = ref.fk_scipy(base, plate, offsets, lengths, x0)
         assert worst < 1e-12
         np.testing.assert_allclose(held[j, :3], t - t_meas, rtol=0, atol=1e-9)
         angle = Rotation.from_matrix(r @ r_meas.T).magnitude()
@@ -503,7 +513,8 @@ def test_the_equation_error_start_is_the_joint_methods_solution_without_its_per_
     """The output-error method's start (the joint method's least squares on full poses)
     runs the joint stage from the nominal and the closed-form lift only: on the shipped
     example (noisy, the nominal millimetres off) it is the joint method's geometry, which
-    also starts from the per-leg solution; the per-leg stage is not compiled in."""
+    also starts from the per-leg solution; the per-leg stage is not compiled in, and
+    campaigns of one row bucket (other groups, free poses) call the same program."""
     from stewart_jax.calibration import front, kernel
 
     example = Path(sj.__file__).parent / "data" / "example"
@@ -526,12 +537,33 @@ def test_the_equation_error_start_is_the_joint_methods_solution_without_its_per_
         kernel._fit_once = recorded
         fit = kernel._fit(nominal, camp, "joint", None, 100, False, "linear", None,
                           np.ones(len(camp.fixed_leg), bool), as_start=True)  # fmt: skip
-        # the same row bucket, leg 1's group twice the size: the same program
+        # the same row bucket: leg 1's group of 24 rows and leg 6's of 12; free poses
         rows = np.r_[np.arange(102), np.flatnonzero(np.asarray(camp.fixed_leg) == 1)[:6]]
         other = jax.tree.map(lambda a: np.asarray(a)[rows], camp)
-        kernel._fit(nominal, other, "joint", None, 100, False, "linear", None,
-                    np.ones(len(rows), bool), as_start=True)  # fmt: skip
+        free = dataclasses.replace(camp, fixed_leg=np.zeros_like(np.asarray(camp.fixed_leg)))
+        for data in (other, free):
+            kernel._fit(nominal, data, "joint", None, 100, False, "linear", None,
+                        np.ones(len(data.fixed_leg), bool), as_start=True)  # fmt: skip
     finally:
         kernel._fit_once = original
-    assert fit.per_leg_diagnostics is None and set(fit.start) <= {"nominal", "lift"}
-    assert calls[0] == calls[1]
+    assert fit.per_leg_diagnostics is None
+    assert calls[0][1]["per_leg"] is False and calls[0][1]["lifts"] == (False, True)
+    assert calls[0] == calls[1] == calls[2]
+
+
+@pytest.mark.slow
+def test_the_equation_error_start_from_a_nominal_centimetres_off(paper):
+    """The start without the per-leg stage, from a nominal 3 cm off (joints) and 1 cm
+    (offsets), Table II noise V: the same geometry as the joint method, which also starts
+    from the per-leg solution."""
+    from stewart_jax.calibration import front
+
+    truth = sj.perturb_geometry(jax.random.PRNGKey(7), paper, 0.03, 0.01)
+    camp = sj.simulate_measurements(jax.random.PRNGKey(8), truth, configurations=18,
+                                    noise="V").measurements  # fmt: skip
+    start = front._equation_error_start(paper, camp, False, 100)
+    joint = sj.calibrate(paper, camp, method="joint", folds=0)
+    assert start is not None
+    for field in ("base", "plate", "offsets"):
+        np.testing.assert_allclose(getattr(start, field), getattr(joint.geometry, field),
+                                   atol=1e-9)  # fmt: skip

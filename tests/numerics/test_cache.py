@@ -38,7 +38,9 @@ def test_a_one_shot_program_compiles_with_the_users_flags():
 def test_lapack_starts_without_importing_scipy_linalg_and_scipy_still_works():
     """`_config`'s shortcut: jaxlib's CPU LAPACK gets its routines from the two extension
     modules alone (a fresh process: no `scipy.linalg` import for an SVD), and a later
-    `import scipy.linalg` is the usual module, its capsules and routines included."""
+    `import scipy.linalg` is the usual module, its capsules and routines included. The
+    shortcut uses jax's private `initialize_lapack`: on a jax without it the first check
+    fails, on purpose (the 0.3-0.4 s are back; see `_config.py`)."""
     code = (
         "import sys\n"
         "import numpy as np, jax.numpy as jnp\n"
@@ -48,11 +50,12 @@ def test_lapack_starts_without_importing_scipy_linalg_and_scipy_still_works():
         "q = np.asarray(jnp.linalg.eigh(jnp.asarray(a.T @ a))[0])\n"
         "before = 'scipy.linalg' in sys.modules\n"
         "import scipy.linalg\n"
-        "from scipy.linalg import cython_lapack\n"
+        "lu, piv = scipy.linalg.lu_factor(a.T @ a + np.eye(3))\n"  # scipy's own Cython
         "ok = (np.allclose(s, scipy.linalg.svdvals(a), rtol=1e-13)\n"
         "      and np.allclose(q, np.linalg.eigvalsh(a.T @ a), rtol=1e-12)\n"
-        "      and 'dgesdd' in cython_lapack.__pyx_capi__\n"
-        "      and scipy.linalg.cython_lapack is cython_lapack)\n"
+        "      and np.allclose(scipy.linalg.lu_solve((lu, piv), np.ones(3)),\n"
+        "                      np.linalg.solve(a.T @ a + np.eye(3), np.ones(3)))\n"
+        "      and 'dgesdd' in scipy.linalg.cython_lapack.__pyx_capi__)\n"
         "print(c.LAPACK_SHORTCUT, before, ok)\n"
     )  # fmt: skip
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

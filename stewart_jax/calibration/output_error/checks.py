@@ -42,8 +42,8 @@ def cross_validate_fit(fit, used, x, loss, f, folds, model, weights, needed) -> 
     folds in turn (the j-th used row to fold j mod k); each fold's rows are predicted by
     the model fitted, from the full fit's `x` with the same loss, on the other folds' rows.
     The same shapes every fold (a row mask): one compiled solve, the full fit's, without
-    its gauge projection (`fit(..., gauge_rounds=0)`): the gauge's directions change no
-    held-out prediction.
+    its gauge projection (the gauge's directions change no held-out prediction): no gauge
+    round, or with the reading scales one, the solve that frees them.
 
     Returns `{"folds", "rms_m", "rotation_rms_rad" (poses), "weighted_rms",
     "converged_folds", "held_out_errors"}` (RMS over every component of every held-out
@@ -58,9 +58,12 @@ def cross_validate_fit(fit, used, x, loss, f, folds, model, weights, needed) -> 
         return {"folds": folds, "skipped": f"a fold leaves {low} training rows (at least "
                 f"{math.ceil(needed / m)} needed)"}  # fmt: skip
     held = np.full((len(used), m), np.nan)
+    # no gauge projection; with the reading scales one round, where they are free (the
+    # first solve holds them at the start: here the full fit's, which saw the held-out rows)
+    rounds = int(model.leg_columns == 8)
     converged, failed_folds = 0, []
     for k in range(folds):
-        out, _, errors = fit((fold_of >= 0) & (fold_of != k), x, loss, f, 0)  # no gauge
+        out, _, errors = fit((fold_of >= 0) & (fold_of != k), x, loss, f, rounds)
         held[fold_of == k] = errors[fold_of == k]
         ok = bool(np.asarray(out[2]))
         converged += ok

@@ -268,16 +268,21 @@ def _null_projector(jac, rtol):
     return v.T @ v
 
 
+_GAUGE_ROUNDS = np.int32(GAUGE_ROUNDS)  # the default, as `_padded_solve` passes it (int32)
+
+
 @functools.partial(stored_jit, static_argnames=("loss", "max_iterations"),
                    compiler_options=ONE_SHOT)  # fmt: skip
 def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100,
-          gauge_rounds=GAUGE_ROUNDS):
+          gauge_rounds=_GAUGE_ROUNDS):
     """Minimum-norm LM from `x0`, then `gauge_rounds` times (traced: one program whatever
-    the count): project the unobservable part of `x - x_ref` out and re-solve. A fit whose
-    only use is to predict other rows (a cross-validation fold) takes 0: the gauge's
-    directions change no prediction. With the reading scales, the first solve holds them at
-    their start (the geometric problem first: from a nominal centimetres off, the joint
-    scale-and-geometry solve alone can stall far from the fit). Returns `(x, iterations,
+    the count): project the unobservable part of `x - x_ref` out and re-solve (the reading
+    scales free). A fit whose only use is to predict other rows (a cross-validation fold)
+    needs no projection, since the gauge's directions change no prediction: 0 rounds, or
+    1 with the reading scales, which only the re-solves free. With the reading scales, the
+    first solve holds them at their start (the geometric problem first: from a nominal
+    centimetres off, the joint scale-and-geometry solve alone can stall far from the fit).
+    Returns `(x, iterations,
     converged, cost, jacobian (N m, P), residuals (N m,), errors (N, m), error Jacobian (N,
     m, P))`: the LM Jacobian and residuals with the final robust weights' roots, the errors
     unweighted."""
