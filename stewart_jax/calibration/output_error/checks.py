@@ -9,6 +9,7 @@ import numpy as np
 from ..cross_validation import deal_folds
 from ..row_order import distance_models, point_models, pose_models
 from ..verdict import output_error_checks, prediction_check
+from .model import _scale_mask
 
 
 def fit_checks(kind, errors_jac, errors, data, used, rows, rank, noise, targets, pivot, tool,
@@ -60,7 +61,7 @@ def cross_validate_fit(fit, used, x, loss, f, folds, model, weights, needed) -> 
     held = np.full((len(used), m), np.nan)
     # no gauge projection; with the reading scales one round, where they are free (the
     # first solve holds them at the start: here the full fit's, which saw the held-out rows)
-    rounds = int(model.leg_columns == 8)
+    rounds = int(_scale_mask(model).any())
     converged, failed_folds = 0, []
     for k in range(folds):
         out, _, errors = fit((fold_of >= 0) & (fold_of != k), x, loss, f, rounds)
