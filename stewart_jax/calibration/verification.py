@@ -58,6 +58,16 @@ def _pose_error(rotation, translation, valid, geometry, commands, mode):
     return jnp.where(ok, position, jnp.nan), jnp.where(ok, angle, jnp.nan), ok
 
 
+def pose_errors_per_row(rotation, translation, geometry, commands, mode: WorkingMode) -> PoseErrors:
+    """`pose_errors_from` with one geometry per row: `rotation (N, 3, 3)`, `translation (N,
+    3)`, `commands (N, 6)` and `geometry` with a leading `(N,)`, as one flat batch of N FK
+    solves (for use inside a program)."""
+    valid = jnp.all(jnp.isfinite(translation), axis=-1)
+    fn = jax.vmap(lambda g, r, t, v, c: _pose_error(r, t, v, g, c, mode))
+    position, angle, ok = fn(geometry, rotation, translation, valid, commands)
+    return PoseErrors(position_m=position, rotation_rad=angle, valid=ok)
+
+
 @row_bucketed(rotation=2, translation=1, commands=1)
 @stored_jit
 def pose_errors_from(

@@ -25,7 +25,7 @@ from jax import Array
 from jax.sharding import Mesh
 
 from ..calibration.per_leg import identify_legs
-from ..calibration.verification import pose_errors_from
+from ..calibration.verification import pose_errors_per_row
 from ..campaign.measurement import PAPER_FIXED_LENGTH_M, PAPER_SPAN_M, noise_half_widths
 from ..campaign.simulation import SLOTS, campaign_items, sample_reachable, scaled_pose_noise
 from ..model.geometry import Geometry, as_float64, leg_parameters, perturb_geometry
@@ -142,16 +142,29 @@ def _identify_point(x0, rot, trans, found, unit_w, unit_e, m, noise, settings, r
 def verification_errors(ver, identified: Geometry, nominal: Geometry, mode: WorkingMode):
     """Pose errors `(n, P, V)` of each trial's identified geometries `(n, P, ...)` and
     `(n, V)` of the nominal on the verification draws `ver` `(n, V)`: FK under each geometry
-    against the true poses the sampler solved (one FK call site for all of them)."""
-    n = ver.found.shape[0]
+    against the true poses the sampler solved, as one flat batch of `n (P + 1) V` solves
+    (one FK call site for all of them; nested vmaps of the same solves compiled in twice
+    the time)."""
+    n, v = ver.commands.shape[:2]
     stacked = jax.tree.map(
         lambda a, b: jnp.concatenate([a, jnp.broadcast_to(b, (n, 1) + b.shape)], axis=1),
         identified,
         jax.tree.map(jnp.asarray, nominal),
     )
-    err = jax.vmap(
-        lambda r, t, c, g: jax.vmap(lambda gp: pose_errors_from(r, t, gp, c, mode=mode))(g)
-    )(ver.rotation, ver.translation, ver.commands, stacked)  # (n, P + 1, V)
+    p1 = stacked.base.shape[1]
+
+    def flat(a, core):  # (n, [P + 1,] V, *core) -> (n (P + 1) V, *core)
+        if a.ndim == 2 + core:
+            a = jnp.broadcast_to(a[:, None], (n, p1) + a.shape[1:])
+        return a.reshape((-1,) + a.shape[3:])
+
+    geometry = jax.tree.map(
+        lambda a: jnp.broadcast_to(a[:, :, None], (n, p1, v) + a.shape[2:]).reshape(
+            (-1,) + a.shape[2:]), stacked)  # fmt: skip
+    err = pose_errors_per_row(
+        flat(ver.rotation, 2), flat(ver.translation, 1), geometry, flat(ver.commands, 1), mode
+    )
+    err = jax.tree.map(lambda a: a.reshape(n, p1, v), err)  # (n, P + 1, V)
     return jax.tree.map(lambda a: a[:, :-1], err), jax.tree.map(lambda a: a[:, -1], err)
 
 
