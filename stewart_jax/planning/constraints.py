@@ -302,9 +302,13 @@ def _reach(geometry, commands, constraints):
     tightened box with a valid FK solution on the nominal and on every robust platform
     (one FK solve over all of them); the nominal's poses and validity."""
     platforms = _robust_platforms(geometry, constraints)
-    fk = jax.vmap(lambda g: forward_kinematics(g, commands, mode=constraints.mode(False)))(
-        platforms
+    k, n = platforms.base.shape[0], commands.shape[0]
+    # one flat batch of k n solves, a platform per row (a vmap over the platforms of the
+    # rows' vmapped solve compiled in about twice the time)
+    fk = jax.vmap(lambda g, c: forward_kinematics(g, c, mode=constraints.mode(False)))(
+        jax.tree.map(lambda a: jnp.repeat(a, n, axis=0), platforms), jnp.tile(commands, (k, 1))
     )
+    fk = jax.tree.map(lambda a: a.reshape((k, n) + a.shape[1:]), fk)
     lo, hi = constraints.box
     in_box = jnp.all((commands >= lo - 1e-12) & (commands <= hi + 1e-12), axis=-1)
     return in_box & jnp.all(fk.valid, axis=0), fk.rotation[0], fk.translation[0], fk.valid[0]
