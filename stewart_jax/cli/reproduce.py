@@ -1,5 +1,7 @@
 """`stewart-jax reproduce`: the paper's simulation study, its tables and figures."""
 
+import concurrent.futures
+import importlib
 import json
 import os
 import tempfile
@@ -20,14 +22,18 @@ REPRODUCE_FILES = [
 
 
 def cmd_reproduce(args) -> int:
-    from ..studies import figures as plots
     from ..studies.paper import report_markdown, reproduce, table1_markdown
 
     out = _output_dir(args.output_dir, REPRODUCE_FILES, [], args.overwrite)
     if args.trials is not None and args.trials < 1:
         raise InputError(f"--trials: must be at least 1, got {args.trials}")
     trials = args.trials or (32 if args.quick else 1000)
-    report = reproduce(trials, seed=args.seed, chunk=min(trials, 250))
+    # matplotlib's import (about 1.2 s) on a second thread, while XLA compiles the study
+    # (which releases the GIL); the figures are drawn after the study, on this thread
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        figures = pool.submit(importlib.import_module, "stewart_jax.studies.figures")
+        report = reproduce(trials, seed=args.seed, chunk=min(trials, 250))
+        plots = figures.result()
     out.mkdir(exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out) as tmp:  # figures: written, then renamed
         tmp = Path(tmp)
