@@ -232,6 +232,11 @@ def test_calibrate_batch_equals_one_calibration_at_a_time(unseen, unseen_campaig
             np.testing.assert_allclose(getattr(out.geometry, name)[k],
                                        getattr(one.geometry, name), atol=1e-12, err_msg=name)
         np.testing.assert_allclose(out.covariance[k], one.covariance, rtol=1e-6, atol=1e-20)
+        # the batch's diagnostics: the final stage's singular values, rank and condition
+        d, e = out.diagnostics, one.diagnostics
+        np.testing.assert_allclose(d.singular_values[k], e.singular_values, rtol=1e-9)
+        np.testing.assert_array_equal(d.rank[k], e.rank)
+        np.testing.assert_allclose(d.condition_number[k], e.condition_number, rtol=1e-9)
         if k:  # noise-free, several starts reach the same minimum: either may be kept
             assert tuple(out.start[k]) == one.start
     np.testing.assert_allclose(out.geometry.base[0], truth.base, atol=1e-9)  # noise-free set
