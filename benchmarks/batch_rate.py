@@ -50,7 +50,9 @@ PROBE = textwrap.dedent("""
 
 
 def run(python, batch, cwd, path=None):
-    env = dict(os.environ, **({"PYTHONPATH": path} if path else {}))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    if path:  # this tree; the others import their own install
+        env["PYTHONPATH"] = path
     out = subprocess.run([python, "-c", PROBE, str(batch)], capture_output=True, text=True,
                          cwd=cwd, check=True, env=env)  # fmt: skip
     return json.loads(out.stdout.strip().splitlines()[-1])

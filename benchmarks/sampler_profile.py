@@ -4,7 +4,7 @@ pose-space sampler would have to cover (issue 56's groundwork).
     python benchmarks/sampler_profile.py [--draws 200000]
 
 The paper's setup (section 4.2): the nominal perturbed by +-3 cm joints and +-1 cm offsets
-(one true platform per leg item here), leg k held at 1 m, the five others uniform in 1.2 +-
+(one true platform for all six legs here), leg k held at 1 m, the five others uniform in 1.2 +-
 0.125 m, FK from the home pose (20 iterations at most, the working mode). For each fixed
 leg it reports the acceptance, the share of the FK iterations spent on rejected draws and
 why they were rejected (no convergence in 20 iterations, converged outside the working

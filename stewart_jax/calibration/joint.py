@@ -130,8 +130,9 @@ def identify_joint(
             standard deviation (then the cost is a chi-square).
         loss: a robust loss of `lm.LOSSES` (default least squares).
         f_scale_m: its soft margin, metres of leg residual; scalar or one per leg `(6,)`.
-        singular_values: compute the diagnostics' singular values (False: NaN, for a
-            caller that decomposes the Jacobian it keeps, `jacobian_decomposition`).
+        singular_values: compute the diagnostics' singular values (False: NaN, and the
+            rank and condition number meaningless, for a caller that decomposes the
+            Jacobian it keeps, `jacobian_decomposition`, and `with_singular_values`).
     Returns:
         `(x (6, n), LegDiagnostics, jacobian (6, N, n), residuals (6, N), residuals_m (6,
         N))`: the Jacobian and residuals as weighted in the fit (device noise and final

@@ -148,7 +148,8 @@ def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, ful
         out["f_scale"] = f
     if full or not batch:
         jac = jax.vmap(lambda x, r, t, m: leg_jacobian(x, (r, t, m)))(x, rot, trans, mask)
-        sv, _, svd = jax.vmap(lambda j: jacobian_decomposition(j, equilibrated=not batch))(jac)
+        sv, _, svd = jax.vmap(
+            lambda j: jacobian_decomposition(j, equilibrated=full and not batch))(jac)
         diag = with_singular_values(diag, sv)
     out.update(x=jnp.concatenate([x, offsets[:, None]], axis=-1), diagnostics=diag)
     if full:  # not needed when the estimate only starts the joint method

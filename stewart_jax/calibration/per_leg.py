@@ -217,8 +217,9 @@ def identify_legs(
         loss: a robust loss of `lm.LOSSES` (default least squares) on the centred residual.
         f_scale_m: its soft margin in metres of leg length, scalar or per leg `(6,)`
             (`2 L f` in the squared-length residual).
-        singular_values: compute the diagnostics' singular values (False: NaN, for a
-            caller that decomposes the Jacobian it keeps, `jacobian_decomposition`).
+        singular_values: compute the diagnostics' singular values (False: NaN, and the
+            rank and condition number meaningless, for a caller that decomposes the
+            Jacobian it keeps, `jacobian_decomposition`, and `with_singular_values`).
     Returns:
         `(x (6, 6), offsets (6,), LegDiagnostics)`.
 

@@ -62,6 +62,8 @@ def pose_errors_per_row(rotation, translation, geometry, commands, mode: Working
     """`pose_errors_from` with one geometry per row: `rotation (N, 3, 3)`, `translation (N,
     3)`, `commands (N, 6)` and `geometry` with a leading `(N,)`, as one flat batch of N FK
     solves (for use inside a program)."""
+    rotation, translation, commands = (jnp.asarray(a, jnp.float64)
+                                       for a in (rotation, translation, commands))  # fmt: skip
     valid = jnp.all(jnp.isfinite(translation), axis=-1)
     fn = jax.vmap(lambda g, r, t, v, c: _pose_error(r, t, v, g, c, mode))
     position, angle, ok = fn(geometry, rotation, translation, valid, commands)

@@ -2,6 +2,7 @@
 
 import concurrent.futures
 import importlib
+import importlib.util
 import json
 import os
 import tempfile
@@ -28,6 +29,8 @@ def cmd_reproduce(args) -> int:
     if args.trials is not None and args.trials < 1:
         raise InputError(f"--trials: must be at least 1, got {args.trials}")
     trials = args.trials or (32 if args.quick else 1000)
+    if importlib.util.find_spec("matplotlib") is None:  # before the study, not after it
+        raise InputError("reproduce draws its figures with matplotlib, which is not installed")
     # matplotlib's import (about 1.2 s) on a second thread, while XLA compiles the study
     # (which releases the GIL); the figures are drawn after the study, on this thread
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
