@@ -6,6 +6,7 @@ checked against the numbers. Everything runs as one study: every trial is evalua
 point (common random numbers), so one compiled function serves the whole reproduction.
 """
 
+import functools
 import time
 
 import jax
@@ -14,7 +15,16 @@ import numpy as np
 
 from ..campaign.measurement import NOISE_TYPES
 from ..model.geometry import Geometry, perturb_geometry, table1_leg1, zhuang_roth_1993
-from .paper_trials import StudyPoint, StudySettings, local_mesh, run_study, run_trials, summarize
+from ..numerics.cache import SEVERAL_RUNS
+from .paper_trials import (
+    StudyPoint,
+    StudySettings,
+    local_mesh,
+    run_study,
+    run_trials,
+    split_keys,
+    summarize,
+)
 
 CONFIGURATIONS = (7, 8, 10, 12, 14, 18, 24, 36)  # Fig. 6 sweep, configurations per leg
 NOISE_STUDY_CONFIGURATIONS = 18  # the paper's Fig. 5 setting
@@ -35,6 +45,18 @@ def paper_truth(key: jax.Array) -> Geometry:
         offsets=truth.offsets,
         scale=truth.scale,
     )
+
+
+# the Table I platform as a program of its own at LLVM level 1 (see `_truths_program`)
+_paper_truth_program = jax.jit(paper_truth, compiler_options=SEVERAL_RUNS)
+
+
+@functools.partial(jax.jit, compiler_options=SEVERAL_RUNS)
+def _reproduction_keys(seed):
+    """The study's key, the Table I draws' key and the Table I platform's key of `seed`,
+    in one small program (eager, each split and fold compiled on its own)."""
+    key_study, key_table = jax.random.split(jax.random.PRNGKey(seed))
+    return key_study, key_table, jax.random.fold_in(key_table, 1)
 
 
 def study_points() -> list[StudyPoint]:
@@ -81,7 +103,7 @@ def reproduce(
     nominal = zhuang_roth_1993()
     points = study_points()
     index = {p.name: i for i, p in enumerate(points)}
-    key_study, key_table = jax.random.split(jax.random.PRNGKey(seed))
+    key_study, key_table, key_truth = _reproduction_keys(seed)
     mesh = local_mesh()
     table_draws = min(chunk, trials)
     bar = tqdm(total=trials + table_draws, desc="trials", unit="trial", disable=not progress)
@@ -90,10 +112,10 @@ def reproduce(
         progress=bar, record_history=True,
     )  # fmt: skip
     # Table I: the paper's platform (leg 1 = Table I's actual values), repeated draws
-    truth = paper_truth(jax.random.fold_in(key_table, 1))
+    truth = _paper_truth_program(key_truth)
     truths = jax.tree.map(lambda a: jnp.broadcast_to(a, (table_draws,) + a.shape), truth)
     table = run_trials(
-        jax.random.split(key_table, table_draws), nominal, points, settings=settings,
+        split_keys(key_table, table_draws), nominal, points, settings=settings,
         truths=truths, record_history=True,
     )  # fmt: skip
     table = jax.tree.map(np.asarray, table)

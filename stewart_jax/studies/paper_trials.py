@@ -30,6 +30,7 @@ from ..campaign.measurement import PAPER_FIXED_LENGTH_M, PAPER_SPAN_M, noise_hal
 from ..campaign.simulation import SLOTS, campaign_items, sample_reachable, scaled_pose_noise
 from ..model.geometry import Geometry, as_float64, leg_parameters, perturb_geometry
 from ..model.kinematics import WorkingMode
+from ..numerics.cache import SEVERAL_RUNS
 from ..numerics.store import stored_jit
 from .distributed import over_devices
 
@@ -246,6 +247,24 @@ def _truths(keys, nominal, settings):
     )(keys)  # fmt: skip
 
 
+# Random draws outside the study program as programs of their own at LLVM level 1
+# (`cache.SEVERAL_RUNS`): eager, each of threefry's splits, folds and uniforms compiled at
+# the default level (0.2-0.9 s each, 3 s in a cold `reproduce --quick`); at level 1 in about
+# half the time, bit for bit the same draws. Inside another program (tracer keys), the
+# plain functions.
+_truths_program = jax.jit(_truths, static_argnames=("settings",), compiler_options=SEVERAL_RUNS)
+_split_program = jax.jit(jax.random.split, static_argnames=("num",),
+                         compiler_options=SEVERAL_RUNS)  # fmt: skip
+
+
+def split_keys(key: Array, num: int) -> Array:
+    """`jax.random.split(key, num)`, the same keys, as a program of its own outside a
+    transformation (`_split_program`)."""
+    if isinstance(key, jax.core.Tracer):
+        return jax.random.split(key, num)
+    return _split_program(key, num)
+
+
 @dataclasses.dataclass(frozen=True)
 class StudyPoint:
     """One point of a sweep: `configurations` per leg and noise half-widths
@@ -290,7 +309,8 @@ def run_trials(
     nominal = as_float64(nominal)
     keys = jnp.asarray(keys)
     if truths is None:
-        truths = _truths(keys, nominal, settings)
+        draw = _truths if isinstance(keys, jax.core.Tracer) else _truths_program
+        truths = draw(keys, nominal, settings)
     ms = jnp.array([pt.configurations for pt in points])
     noises = jnp.array([pt.noise for pt in points], jnp.float64)
     return _run_trials(keys, nominal, truths, ms, noises, settings, record_history)
@@ -331,7 +351,7 @@ def run_study(
     `jax.devices()` and pass it here: the same code shards over every host's devices.
     `progress` (e.g. a tqdm bar) advances by the trials done.
     """
-    keys = jax.random.split(key, trials)
+    keys = split_keys(key, trials)
     devices = 1 if mesh is None else mesh.devices.size
     chunk = -(-min(chunk, trials) // devices) * devices
 
