@@ -17,12 +17,9 @@ from .results import CalibrationBatch
     static_argnames=("method", "leg_scale", "loss", "max_iterations", "per_leg", "lifts"),
 )
 def _fit_batch(nominal_x, groups, rows, noise, f_scale_m, **static):
-    # the batch form: no singular values for a start, no equilibrated SVD (the batch
-    # reports neither)
-    def one(g, r):
-        return _fit_kernel(nominal_x, g, r, noise, f_scale_m, batch=True, **static)
-
-    return jax.vmap(one)(groups, rows)
+    return jax.vmap(lambda g, r: _fit_kernel(nominal_x, g, r, noise, f_scale_m, **static))(
+        groups, rows
+    )
 
 
 def calibrate_batch(

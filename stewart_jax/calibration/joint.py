@@ -22,7 +22,7 @@ from ..campaign.frames import frame_stack
 from ..numerics.cache import ONE_SHOT
 from ..numerics.lm import levenberg_marquardt, robust_weights
 from ..numerics.store import stored_jit
-from .per_leg import LegDiagnostics, with_singular_values
+from .per_leg import RANK_RTOL, LegDiagnostics
 
 
 def joint_residuals(x: Array, data: tuple[Array, Array, Array, Array]) -> Array:
@@ -55,8 +55,7 @@ def residual_std(x: Array, rotation: Array, translation: Array, pose_noise: Arra
 
 
 def _identify_joint_leg(
-    x0, rotation, translation, commands, mask, pose_noise, f_scale_m, loss, max_iterations,
-    singular_values=True,
+    x0, rotation, translation, commands, mask, pose_noise, f_scale_m, loss, max_iterations
 ):
     weighted = pose_noise is not None
 
@@ -85,25 +84,22 @@ def _identify_joint_leg(
     root = jnp.sqrt(irls)
     r = root * r  # the final IRLS weights: what the covariance and the diagnostics see
     jac = root[:, None] * jax.jacfwd(joint_residuals)(sol.value, data)
+    s = jnp.linalg.svd(jac, compute_uv=False)
     count = jnp.sum(mask)
-    # without `singular_values`, the caller decomposes the Jacobian of the solve it keeps
-    # (`jacobian_decomposition`, `with_singular_values`): NaN until then
-    s = (jnp.linalg.svd(jac, compute_uv=False) if singular_values
-         else jnp.full(jac.shape[-1], jnp.nan))  # fmt: skip
-    diag = with_singular_values(LegDiagnostics(
+    diag = LegDiagnostics(
         configurations=count.astype(jnp.int32),
         iterations=sol.iterations,
         converged=sol.converged,
         cost=jnp.sum(r * r),
         rms_residual=jnp.sqrt(jnp.sum(r * r) / count),
-        singular_values=s, rank=None, condition_number=None,
-    ), s)  # fmt: skip
+        singular_values=s,
+        rank=jnp.sum(s > RANK_RTOL * s[0]),
+        condition_number=s[0] / s[-1],
+    )
     return sol.value, diag, jac, r, metres
 
 
-@functools.partial(
-    jax.jit, static_argnames=("loss", "max_iterations", "singular_values"), inline=True
-)
+@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"), inline=True)
 def identify_joint(
     x0: Array,
     rotation: Array,
@@ -115,7 +111,6 @@ def identify_joint(
     *,
     loss: str = "linear",
     f_scale_m: Array | float = 1.0,
-    singular_values: bool = True,
 ):
     """All six joint problems as one vmapped LM solve.
 
@@ -130,9 +125,6 @@ def identify_joint(
             standard deviation (then the cost is a chi-square).
         loss: a robust loss of `lm.LOSSES` (default least squares).
         f_scale_m: its soft margin, metres of leg residual; scalar or one per leg `(6,)`.
-        singular_values: compute the diagnostics' singular values (False: NaN, and the
-            rank and condition number meaningless, for a caller that decomposes the
-            Jacobian it keeps, `jacobian_decomposition`, and `with_singular_values`).
     Returns:
         `(x (6, n), LegDiagnostics, jacobian (6, N, n), residuals (6, N), residuals_m (6,
         N))`: the Jacobian and residuals as weighted in the fit (device noise and final
@@ -147,8 +139,7 @@ def identify_joint(
         - Paper: Eq. (2) fitted over all poses (the joint refinement, beyond the paper).
     """
     solve = functools.partial(
-        _identify_joint_leg, pose_noise=pose_noise, loss=loss, max_iterations=max_iterations,
-        singular_values=singular_values,
+        _identify_joint_leg, pose_noise=pose_noise, loss=loss, max_iterations=max_iterations
     )
     f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), x0.shape[:1])
     return jax.vmap(

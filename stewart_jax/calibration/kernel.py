@@ -24,20 +24,13 @@ from ..campaign.measurement import (
 from ..model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters, joint_parameters
 from ..numerics.batching import padded_size
 from ..numerics.cache import ONE_SHOT
-from ..numerics.linalg import jacobian_decomposition
+from ..numerics.linalg import tall_svd
 from ..numerics.lm import robust_weights
 from ..numerics.store import stored_jit
 from .joint import identify_joint
 from .lift import MIN_JOINT_LIFT, MIN_PER_LEG_LIFT, joint_lift, per_leg_lift
 from .outliers import default_f_scale
-from .per_leg import (
-    LegDiagnostics,
-    identify_legs,
-    leg_jacobian,
-    leg_residuals,
-    squared_leg_lengths,
-    with_singular_values,
-)
+from .per_leg import LegDiagnostics, identify_legs, leg_jacobian, leg_residuals, squared_leg_lengths
 from .uncertainty import covariance
 
 LIFT_CONDITION_LIMIT = 1e8  # a lift worse conditioned than this is not used as a start
@@ -105,6 +98,13 @@ def _with_lift(starts, lift, allowed=True):
     return starts + [jnp.where(ok, x, fallback)], [True] * len(starts) + [ok], cond
 
 
+def _equilibrated_svd(jac):
+    """Singular values and right vectors `(6, n)`, `(6, n, n)` of each leg's Jacobian with
+    unit-norm columns (masked rows are zero rows)."""
+    norms = jnp.linalg.norm(jac, axis=-2, keepdims=True)
+    return tall_svd(jac / jnp.where(norms > 0, norms, 1.0))
+
+
 def _robust_margin(loss, residuals, used, f_scale_m):
     """The robust loss's margin per leg: given, or `default_f_scale` of the least-squares
     residuals `(N, 6)` (NaN where a method does not use an entry)."""
@@ -114,13 +114,10 @@ def _robust_margin(loss, residuals, used, f_scale_m):
 
 
 def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, full,
-                   lift_ok=True, batch=False):  # fmt: skip
+                   lift_ok=True):  # fmt: skip
     """The per-leg problem from the nominal and/or the lift (least squares), then, with a
     robust `loss`, a refit from that solution; `full` adds the covariance and the
-    equilibrated SVD of the Jacobian. The kept solve's Jacobian is decomposed once, for its
-    singular values and the equilibrated SVD; in the `batch` form, a start (not `full`)
-    carries no singular values (NaN: no one reads them) and no stage the equilibrated SVD.
-    Returns a dict of arrays."""
+    equilibrated SVD of the Jacobian. Returns a dict of arrays."""
     rot, trans, mask, fixed = groups
     starts = [] if nominal_x is None else [nominal_x[:, :6]]
     valid, cond = [True] * len(starts), jnp.full(6, jnp.nan)
@@ -131,7 +128,7 @@ def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, ful
 
     def solve(x0, f, loss):
         return identify_legs(x0, rot, trans, mask, fixed, max_iterations, loss=loss,
-                             f_scale_m=f, singular_values=False)  # fmt: skip
+                             f_scale_m=f)  # fmt: skip
 
     x, offsets, diag = jax.vmap(lambda x0: solve(x0, 1.0, "linear"))(jnp.stack(starts))
     pick = _best(diag.cost, diag.converged, valid)
@@ -146,25 +143,19 @@ def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, ful
         lengths = jnp.sqrt(jax.vmap(squared_leg_lengths)(x, rot, trans))
         weights = mask * robust_weights(loss, lengths - (fixed + offsets[:, None]), f[:, None])
         out["f_scale"] = f
-    if full or not batch:
-        jac = jax.vmap(lambda x, r, t, m: leg_jacobian(x, (r, t, m)))(x, rot, trans, mask)
-        sv, _, svd = jax.vmap(
-            lambda j: jacobian_decomposition(j, equilibrated=full and not batch))(jac)
-        diag = with_singular_values(diag, sv)
     out.update(x=jnp.concatenate([x, offsets[:, None]], axis=-1), diagnostics=diag)
     if full:  # not needed when the estimate only starts the joint method
         out["covariance"] = _per_leg_covariance(x, rot, trans, weights)
-        if not batch:
-            out["svd"] = svd
+        jac = jax.vmap(lambda x, r, t, m: leg_jacobian(x, (r, t, m)))(x, rot, trans, mask)
+        out["svd"] = _equilibrated_svd(jac)
     return out
 
 
 def _joint_stage(start, rows, noise, lift, leg_scale, loss, f_scale_m, max_iterations,
-                 lift_ok=True, batch=False):  # fmt: skip
+                 lift_ok=True):  # fmt: skip
     """The joint problem from `start` (the per-leg solution or the nominal) and/or the
     lift; with `leg_scale` extended by the reading scale from the geometric solution; with a
-    robust `loss` refitted from the least-squares solution; in the `batch` form without the
-    equilibrated SVD. Returns a dict of arrays."""
+    robust `loss` refitted from the least-squares solution. Returns a dict of arrays."""
     rot, trans, cmds, mask = rows
     starts = [] if start is None else [start]
     valid, cond = [True] * len(starts), jnp.full(6, jnp.nan)
@@ -175,9 +166,9 @@ def _joint_stage(start, rows, noise, lift, leg_scale, loss, f_scale_m, max_itera
         )  # fmt: skip
     valid = jnp.stack([jnp.asarray(v) for v in valid])
 
-    def solve(x0, f, loss):  # the kept solve's Jacobian is decomposed once, at the end
+    def solve(x0, f, loss):
         return identify_joint(x0, rot, trans, cmds, mask, noise, max_iterations, loss=loss,
-                              f_scale_m=f, singular_values=False)  # fmt: skip
+                              f_scale_m=f)  # fmt: skip
 
     out = jax.vmap(lambda x0: solve(x0, 1.0, "linear"))(jnp.stack(starts))
     pick = _best(out[1].cost, out[1].converged, valid)
@@ -192,47 +183,36 @@ def _joint_stage(start, rows, noise, lift, leg_scale, loss, f_scale_m, max_itera
         x, diag, jac, res, _ = solve(x, f, loss)
         result["f_scale"] = f
     count = jnp.sum(mask > 0)
-    # one QR of each leg's Jacobian: the diagnostics' singular values, the covariance's
-    # (JᵀJ)⁺ and the equilibrated SVD (three SVDs of it, one of them tall, before)
-    sv, gram_pinv, svd = jax.vmap(lambda j: jacobian_decomposition(j, equilibrated=not batch))(
-        jac)
     result.update(
         x=x,
-        diagnostics=with_singular_values(diag, sv),
-        covariance=jax.vmap(lambda r, g: covariance(None, r, count, noise is not None, g))(
-            res, gram_pinv),
+        diagnostics=diag,
+        covariance=jax.vmap(lambda j, r: covariance(j, r, count, noise is not None))(jac, res),
+        svd=_equilibrated_svd(jac),
     )
-    if not batch:
-        result["svd"] = svd
     if noise is not None:
         result["chi_square"] = diag.cost / (count - x.shape[-1])
     return result
 
 
-_KERNEL_STATIC = ("method", "leg_scale", "loss", "max_iterations", "per_leg", "lifts",
-                  "batch")  # fmt: skip
+_KERNEL_STATIC = ("method", "leg_scale", "loss", "max_iterations", "per_leg", "lifts")
 
 
 @functools.partial(jax.jit, static_argnames=_KERNEL_STATIC)
 def _fit_kernel(nominal_x, groups, rows, noise, f_scale_m, enabled=None, *, method, leg_scale,
-                loss, max_iterations, per_leg, lifts, batch=False):  # fmt: skip
+                loss, max_iterations, per_leg, lifts):  # fmt: skip
     """One compiled computation for a calibration's whole fit: the per-leg stage (when
     `per_leg`), then, for the joint method, the joint stage from its solution. `lifts`:
     (per-leg, joint) whether the closed-form starts are compiled in. `enabled`: optional
     traced `(3,)` booleans, what the data's counts allow of what is compiled in (the
     per-leg stage as the joint method's start, the per-leg lift, the joint lift): a stage
     or start they rule out runs but is never picked (the joint method then starts from the
-    nominal), so campaigns of one bucket share one program whatever their groups' sizes.
-    `batch`: the form `calibrate_batch` runs, which reports the final stage's estimate,
-    diagnostics and covariance alone: the joint method's per-leg start carries no singular
-    values (NaN) and no stage the equilibrated SVD."""
+    nominal), so campaigns of one bucket share one program whatever their groups' sizes."""
     ok = jnp.ones(3, bool) if enabled is None else enabled
     out = {}
     if per_leg:
         out["per_leg"] = _per_leg_stage(
             nominal_x, groups, lifts[0], loss if method == "per-leg" else "linear",
             f_scale_m, max_iterations, full=method == "per-leg", lift_ok=ok[1],
-            batch=batch,
         )  # fmt: skip
         out["per_leg"]["no_start"] = out["per_leg"]["no_start"] & ok[0]
     if method == "joint":
@@ -244,7 +224,7 @@ def _fit_kernel(nominal_x, groups, rows, noise, f_scale_m, enabled=None, *, meth
         else:
             start = nominal_start
         out["joint"] = _joint_stage(start, rows, noise, lifts[1], leg_scale, loss, f_scale_m,
-                                    max_iterations, lift_ok=ok[2], batch=batch)  # fmt: skip
+                                    max_iterations, lift_ok=ok[2])  # fmt: skip
     return out
 
 

@@ -141,17 +141,9 @@ class LegDiagnostics:
     history: Array | None = None
 
 
-def with_singular_values(diag: LegDiagnostics, sv: Array) -> LegDiagnostics:
-    """`diag` with its singular values, rank and condition number from `sv (..., n)`."""
-    return dataclasses.replace(
-        diag, singular_values=sv, rank=jnp.sum(sv > RANK_RTOL * sv[..., :1], axis=-1),
-        condition_number=sv[..., 0] / sv[..., -1],
-    )  # fmt: skip
-
-
 def _identify_leg(
     x0, rotation, translation, mask, fixed_commands, f_scale_m, loss, max_iterations,
-    record_history, singular_values=True,
+    record_history,
 ):  # fmt: skip
     """One leg: LM on the centred residual, then eq. (9) offset and diagnostics."""
     data = (rotation, translation, mask)
@@ -170,28 +162,26 @@ def _identify_leg(
     x = sol.value
     count = jnp.sum(mask)
     r = leg_residuals(x, data)
-    # without `singular_values`, the caller decomposes the Jacobian of the solve it keeps
-    # (`jacobian_decomposition`, `with_singular_values`): NaN until then
-    s = (jnp.linalg.svd(leg_jacobian(x, data), compute_uv=False) if singular_values
-         else jnp.full(x.shape[-1], jnp.nan))  # fmt: skip
+    jac = leg_jacobian(x, data)
+    s = jnp.linalg.svd(jac, compute_uv=False)
     actual = jnp.sqrt(squared_leg_lengths(x, rotation, translation))
     offset = jnp.sum(mask * (actual - fixed_commands)) / count  # eq. (9)
-    diag = with_singular_values(LegDiagnostics(
+    diag = LegDiagnostics(
         configurations=count.astype(jnp.int32),
         iterations=sol.iterations,
         converged=sol.converged,
         cost=count * jnp.sum(r * r),
         rms_residual=jnp.sqrt(jnp.sum(r * r) / count),
-        singular_values=s, rank=None, condition_number=None,
+        singular_values=s,
+        rank=jnp.sum(s > RANK_RTOL * s[0]),
+        condition_number=s[0] / s[-1],
         history=sol.history,
-    ), s)  # fmt: skip
+    )
     return x, offset, diag
 
 
 @functools.partial(
-    jax.jit,
-    static_argnames=("max_iterations", "record_history", "loss", "singular_values"),
-    inline=True,
+    jax.jit, static_argnames=("max_iterations", "record_history", "loss"), inline=True
 )
 def identify_legs(
     x0: Array,
@@ -204,7 +194,6 @@ def identify_legs(
     *,
     loss: str = "linear",
     f_scale_m: Array | float = 1.0,
-    singular_values: bool = True,
 ) -> tuple[Array, Array, LegDiagnostics]:
     """All six per-leg problems as one vmapped LM solve (array level, jit-compiled).
 
@@ -217,9 +206,6 @@ def identify_legs(
         loss: a robust loss of `lm.LOSSES` (default least squares) on the centred residual.
         f_scale_m: its soft margin in metres of leg length, scalar or per leg `(6,)`
             (`2 L f` in the squared-length residual).
-        singular_values: compute the diagnostics' singular values (False: NaN, and the
-            rank and condition number meaningless, for a caller that decomposes the
-            Jacobian it keeps, `jacobian_decomposition`, and `with_singular_values`).
     Returns:
         `(x (6, 6), offsets (6,), LegDiagnostics)`.
 
@@ -231,9 +217,8 @@ def identify_legs(
         - Paper: Eq. (7)-(13) per leg, offsets eq. (9).
     """
     solve = functools.partial(
-        _identify_leg, loss=loss, max_iterations=max_iterations, record_history=record_history,
-        singular_values=singular_values,
-    )  # fmt: skip
+        _identify_leg, loss=loss, max_iterations=max_iterations, record_history=record_history
+    )
     f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), x0.shape[:1])
     return jax.vmap(solve)(x0, rotation, translation, mask, fixed_commands, f)
 

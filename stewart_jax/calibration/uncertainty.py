@@ -47,17 +47,13 @@ def observability(singular_values: Array) -> dict[str, Array]:
     }
 
 
-def covariance(jacobian: Array | None, residuals: Array, dof_rows: Array, known_noise: bool,
-               gram_pinv: Array | None = None) -> Array:  # fmt: skip
+def covariance(jacobian: Array, residuals: Array, dof_rows: Array, known_noise: bool) -> Array:
     """`(n, n)` parameter covariance `s^2 (JᵀJ)⁻¹` from one leg's Jacobian `(N, n)` and
     residuals `(N,)`; `dof_rows` is the number of independent rows (N, or m - 1 for the
-    centred per-leg residual). `gram_pinv`: `(JᵀJ)⁺` when the caller has it (then
-    `jacobian` is not used)."""
-    if gram_pinv is None:
-        gram_pinv = jnp.linalg.pinv(jacobian.T @ jacobian)
-    n = gram_pinv.shape[-1]
+    centred per-leg residual)."""
+    n = jacobian.shape[-1]
     s2 = 1.0 if known_noise else jnp.sum(residuals**2) / jnp.maximum(dof_rows - n, 1)
-    return s2 * gram_pinv
+    return s2 * jnp.linalg.pinv(jacobian.T @ jacobian)
 
 
 def leg_vectors(geometry, rotation: np.ndarray, translation: np.ndarray) -> tuple:

@@ -111,33 +111,3 @@ def tall_svd_np(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return sv, vt
     _, sv, vt = np.linalg.svd(np.linalg.qr(a, mode="r"))
     return sv, vt
-
-
-def jacobian_decomposition(jacobian: Array, gram_rtol: float | None = None,
-                           equilibrated: bool = True):  # fmt: skip
-    """What a fit needs of its Jacobian `(m, n)`, from one QR (`J = Q R`, R only): `(singular
-    values (n,), the pseudo-inverse of JᵀJ (n, n), (singular values (n,), right vectors (n,
-    n)) of J with unit-norm columns)`. `JᵀJ = RᵀR`, and `J D⁻¹ = Q (R D⁻¹)` with D the
-    column norms of J, which are R's: so two SVDs of R-sized matrices give the three
-    (a matrix with m <= n is its own R). `gram_rtol`: `jnp.linalg.pinv`'s cut-off on the
-    eigenvalues of JᵀJ, relative to the largest (None: pinv's default for an (n, n) matrix,
-    `10 n eps`). Without `equilibrated`, the third is None (one SVD fewer).
-
-    Conventions:
-        - Frame: No frame.
-        - Units: The Jacobian's; `(JᵀJ)⁺` in their inverse squares.
-        - Shape: `(m, n)` -> `(n,)`, `(n, n)`, `((n,), (n, n))` (`min(m, n)` values when m < n).
-        - Paper: Eq. (13)'s Jacobian, its rank and the covariance (beyond the paper).
-    """
-    m, n = jacobian.shape[-2:]
-    r = jnp.linalg.qr(jacobian, mode="r")[:n, :n] if m > n else jacobian
-    _, sv, vt = jnp.linalg.svd(r, full_matrices=False)
-    rtol = 10.0 * n * jnp.finfo(r.dtype).eps if gram_rtol is None else gram_rtol
-    eig = sv**2
-    inv = jnp.where(eig > rtol * eig[0], 1.0 / jnp.where(eig > 0, eig, 1.0), 0.0)
-    gram_pinv = (vt.T * inv) @ vt
-    if not equilibrated:
-        return sv, gram_pinv, None
-    norms = jnp.linalg.norm(r, axis=0)
-    _, eq_sv, eq_vt = jnp.linalg.svd(r / jnp.where(norms > 0, norms, 1.0), full_matrices=False)
-    return sv, gram_pinv, (eq_sv, eq_vt)

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stewart_jax.numerics.linalg import jacobian_decomposition, tall_svd, tall_svd_np
+from stewart_jax.numerics.linalg import tall_svd, tall_svd_np
 
 
 @pytest.mark.parametrize("shape", [(300, 12), (5, 9), (9, 9)])
@@ -62,30 +62,3 @@ def test_rolled_jacobi_equals_lapack_eigh_under_vmap():
     np.testing.assert_allclose(w1, w[3], rtol=1e-14)
     w0, v0 = symmetric_eigh_jacobi(jnp.asarray([[2.5]]))  # n = 1: no pair to rotate
     assert float(w0[0]) == 2.5 and float(v0[0, 0]) == 1.0
-
-
-@pytest.mark.parametrize("shape, rank", [((108, 7), 7), ((18, 6), 6), ((40, 8), 6), ((5, 7), 5)])
-def test_jacobian_decomposition_equals_numpy(shape, rank):
-    """One QR gives what three SVDs gave: the singular values, the pseudo-inverse of JᵀJ
-    (numpy's, with jnp.linalg.pinv's cut-off) and the SVD of J with unit-norm columns, for
-    full-rank, rank-deficient (two columns repeated) and wide matrices."""
-    rng = np.random.default_rng(shape[0])
-    a = rng.standard_normal(shape) * np.logspace(0, 2, shape[1])
-    if rank < min(shape):
-        a[:, rank:] = a[:, : shape[1] - rank] * 3.0  # exact dependencies
-    sv, gram_pinv, (eq_sv, eq_vt) = jacobian_decomposition(jnp.asarray(a))
-    want_sv = np.linalg.svd(a, compute_uv=False)
-    np.testing.assert_allclose(np.asarray(sv)[:rank], want_sv[:rank], rtol=1e-12)
-    gram = a.T @ a
-    want_pinv = np.linalg.pinv(gram, rcond=10 * shape[1] * np.finfo(float).eps)
-    scale = np.abs(want_pinv).max()
-    np.testing.assert_allclose(np.asarray(gram_pinv), want_pinv, atol=1e-9 * scale)
-    eq = a / np.linalg.norm(a, axis=0)
-    _, want_eq, want_vt = np.linalg.svd(eq, full_matrices=False)
-    np.testing.assert_allclose(np.asarray(eq_sv)[:rank], want_eq[:rank], rtol=1e-10)
-    # right vectors up to sign, on the determined directions
-    dots = np.abs(np.sum(np.asarray(eq_vt)[:rank] * want_vt[:rank], axis=-1))
-    np.testing.assert_allclose(dots, 1.0, atol=1e-8)
-    no_eq = jacobian_decomposition(jnp.asarray(a), equilibrated=False)
-    assert no_eq[2] is None
-    np.testing.assert_array_equal(np.asarray(no_eq[0]), np.asarray(sv))
