@@ -154,17 +154,14 @@ def verification_errors(ver, identified: Geometry, nominal: Geometry, mode: Work
     )
     p1 = stacked.base.shape[1]
 
-    def flat(a, core):  # (n, [P + 1,] V, *core) -> (n (P + 1) V, *core)
-        if a.ndim == 2 + core:
-            a = jnp.broadcast_to(a[:, None], (n, p1) + a.shape[1:])
-        return a.reshape((-1,) + a.shape[3:])
+    def flat(a, missing):  # (n, P + 1 or V, *core), its missing axis -> (n (P + 1) V, *core)
+        a = jnp.expand_dims(a, missing)
+        return jnp.broadcast_to(a, (n, p1, v) + a.shape[3:]).reshape((-1,) + a.shape[3:])
 
-    geometry = jax.tree.map(
-        lambda a: jnp.broadcast_to(a[:, :, None], (n, p1, v) + a.shape[2:]).reshape(
-            (-1,) + a.shape[2:]), stacked)  # fmt: skip
     err = pose_errors_per_row(
-        flat(ver.rotation, 2), flat(ver.translation, 1), geometry, flat(ver.commands, 1), mode
-    )
+        flat(ver.rotation, 1), flat(ver.translation, 1),
+        jax.tree.map(lambda a: flat(a, 2), stacked), flat(ver.commands, 1), mode,
+    )  # fmt: skip
     err = jax.tree.map(lambda a: a.reshape(n, p1, v), err)  # (n, P + 1, V)
     return jax.tree.map(lambda a: a[:, :-1], err), jax.tree.map(lambda a: a[:, -1], err)
 
