@@ -162,6 +162,13 @@ ONE_SHOT = {"xla_backend_optimization_level": 0, **FEW_RUNS}
 # half the time but runs 2-3x slower (docs/decisions.md, docs/benchmarks.md).
 SEVERAL_RUNS = {"xla_backend_optimization_level": 1, **FEW_RUNS}
 
+# Compiler options of the study's sampler (`studies.paper_trials._sample_trials`): jaxlib's
+# own emitters (the classic ones run its batched FK 2x slower) and LLVM at level 1, which
+# compiles it in 0.8x the default level's time (3.7 s against 4.5-4.9 s), runs it as fast,
+# and gives the same bits (measured on 64 trials; a test). Not for the identification: at
+# levels 1 and 2 its LM results depend on the batch they run in.
+SAMPLER_RUNS = {"xla_backend_optimization_level": 1}
+
 
 # --- what the caches did in a command (`--verbose`) -----------------------------------
 

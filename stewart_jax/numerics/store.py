@@ -181,6 +181,10 @@ class StoredProgram:
         self.name = name or f"{inner.__module__}.{inner.__qualname__}"
         self.jitted = jax.jit(fun, static_argnames=self.static_argnames,
                               compiler_options=compiler_options)  # fmt: skip
+        # inside another program's trace: a nested jit takes no compiler options (the
+        # outer program's apply)
+        self.nested = (jax.jit(fun, static_argnames=self.static_argnames)
+                       if compiler_options else self.jitted)  # fmt: skip
         self._memory = collections.OrderedDict()  # key -> (call, out_tree) or None
         self._signature = inspect.signature(fun)
         PROGRAMS.add(self)
@@ -201,14 +205,15 @@ class StoredProgram:
     def __call__(self, *args, **kwargs):
         root = store_directory()
         if root is None:
-            return self.jitted(*args, **kwargs)
+            traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs)))
+            return (self.nested if traced else self.jitted)(*args, **kwargs)
         bound = self._signature.bind(*args, **kwargs)
         bound.apply_defaults()
         arguments = dict(bound.arguments)  # by name, the static ones apart
         statics = {k: arguments.pop(k) for k in self.static_argnames if k in arguments}
         leaves, in_tree = jax.tree.flatten(arguments)
         if any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside a transformation
-            return self.jitted(*args, **kwargs)
+            return self.nested(*args, **kwargs)
         key = self.key(statics, in_tree, leaves)
         if key not in self._memory:
             paths = [jax.tree_util.keystr(p) for p, _ in

@@ -391,15 +391,18 @@ def block_function(fn: Callable, devices: int) -> Callable:
                         stored=True)  # fmt: skip
 
 
-def over_devices(fn: Callable, mesh: Mesh, stored: bool = False) -> Callable:
+def over_devices(fn: Callable, mesh: Mesh, stored: bool = False, own: bool = False) -> Callable:
     """`fn(keys, *args)` jitted over the devices of `mesh` (one axis): the leading axis of
     `keys` and of every output split over them, the other arguments replicated, no
     communication (`shard_map`). When every device is a CPU device of this process, they
     compute their slices one after another instead (`one_device_at_a_time`), each slice
-    through the store when `stored` (`block_function`)."""
+    through the store when `stored` (`block_function`), or, with `own`, through `fn` as it
+    is: `fn` calls its own top-level program, so each slice runs the program (and its
+    compiler options) that one device runs, not a second jit around it."""
     here = jax.process_index()
     if all(d.platform == "cpu" and d.process_index == here for d in mesh.devices.flat):
-        return one_device_at_a_time((stored_jit if stored else jax.jit)(fn), mesh.devices.size)
+        program = fn if own else (stored_jit if stored else jax.jit)(fn)
+        return one_device_at_a_time(program, mesh.devices.size)
     axis = PartitionSpec(mesh.axis_names[0])
 
     def sharded(keys, *args):

@@ -30,7 +30,7 @@ from ..campaign.measurement import PAPER_FIXED_LENGTH_M, PAPER_SPAN_M, noise_hal
 from ..campaign.simulation import SLOTS, campaign_items, sample_reachable, scaled_pose_noise
 from ..model.geometry import Geometry, as_float64, leg_parameters, perturb_geometry
 from ..model.kinematics import WorkingMode
-from ..numerics.cache import SEVERAL_RUNS
+from ..numerics.cache import FEW_RUNS, SAMPLER_RUNS, SEVERAL_RUNS
 from ..numerics.store import stored_jit
 from .distributed import over_devices
 
@@ -166,22 +166,40 @@ def verification_errors(ver, identified: Geometry, nominal: Geometry, mode: Work
     return jax.tree.map(lambda a: a[:, :-1], err), jax.tree.map(lambda a: a[:, -1], err)
 
 
-@stored_jit(static_argnames=("settings", "record_history"))
-def _run_trials(keys, nominal, truths, ms, noises, settings, record_history):
-    n, cap = keys.shape[0], settings.capacity
+# A batch of trials is three programs, each compiled with the options that compile it
+# fastest without making a trial's results depend on its batch:
+# - the sampler and the unit noise draws (`_sample_trials`) at LLVM level 1 with jaxlib's
+#   emitters (`cache.SAMPLER_RUNS`): the same bits as the default level, in 0.8x the compile
+#   time (the classic emitters run its batched FK 2x slower);
+# - the identification (`_identify_trials`) and the verification and scores
+#   (`_score_trials`) with the classic emitters at LLVM's default level (`cache.FEW_RUNS`):
+#   as fast, in 0.6-0.8x the compile time. At LLVM levels 1 and 2 the identification's
+#   results depend on the batch (4e-12 m and 3 LM iterations between chunks of 64 and 16
+#   trials); at the default level they are the same bits in every chunk.
+# One program of all three compiled in 12.4 s at the default options (32 trials); these
+# compile in 3.9 + 1.8 + 3.1 s (XLA's compile time grows faster than a program's size, and
+# the threefry draws cost less at level 1), and run as fast.
+@stored_jit(static_argnames=("settings",), compiler_options=SAMPLER_RUNS)
+def _sample_trials(keys, truths, settings):
     split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
     k_campaign, k_noise, k_verify = split[:, 0], split[:, 1], split[:, 2]
-
     # one campaign of `capacity` configurations a leg per trial: its first m rows are the
     # trial's m-configuration campaign (the sampler keeps the first valid draws in order)
     draws, ver = _sample(k_campaign, k_verify, truths, settings)
+    cap = settings.capacity  # each trial's unit noise draws (its points scale them)
+    unit = jax.vmap(lambda k: jax.random.uniform(k, (2, 6, cap, 3), minval=-1.0, maxval=1.0))(
+        k_noise
+    )
+    return unit, draws, ver
+
+
+@stored_jit(static_argnames=("settings", "record_history"), compiler_options=FEW_RUNS)
+def _identify_trials(unit, draws, nominal, ms, noises, settings, record_history):
+    n, cap = unit.shape[0], settings.capacity
     found = draws.found.reshape(n, 6)
     have = (jnp.arange(cap) < found[..., None])[..., None]
     rot = jnp.where(have[..., None], draws.rotation.reshape(n, 6, cap, 3, 3), jnp.eye(3))
     trans = jnp.where(have, draws.translation.reshape(n, 6, cap, 3), 0.0)
-    unit = jax.vmap(lambda k: jax.random.uniform(k, (2, 6, cap, 3), minval=-1.0, maxval=1.0))(
-        k_noise
-    )
     x0 = leg_parameters(nominal)
 
     def per_trial(rot, trans, found, unit):
@@ -191,9 +209,13 @@ def _run_trials(keys, nominal, truths, ms, noises, settings, record_history):
         )  # fmt: skip
         return jax.vmap(per_point)(ms, noises)
 
-    x, offsets, diag = jax.vmap(per_trial)(rot, trans, found, unit)  # (n, P, 6, ...)
-    identified = Geometry(x[..., :3], x[..., 3:], offsets, jnp.zeros_like(offsets))
+    return jax.vmap(per_trial)(rot, trans, found, unit)  # (n, P, 6, ...)
 
+
+@stored_jit(static_argnames=("settings", "record_history"), compiler_options=FEW_RUNS)
+def _score_trials(x, offsets, diag, found, ver, nominal, truths, ms, settings, record_history):
+    found = found.reshape(-1, 6)
+    identified = Geometry(x[..., :3], x[..., 3:], offsets, jnp.zeros_like(offsets))
     err, nominal_err = verification_errors(ver, identified, nominal, settings.mode)
     true_x = jnp.concatenate([truths.base, truths.plate], axis=-1)[:, None]  # (n, 1, 6, 6)
     dx = x - true_x
@@ -310,7 +332,11 @@ def run_trials(
         truths = draw(keys, nominal, settings)
     ms = jnp.array([pt.configurations for pt in points])
     noises = jnp.array([pt.noise for pt in points], jnp.float64)
-    return _run_trials(keys, nominal, truths, ms, noises, settings, record_history)
+    unit, draws, ver = _sample_trials(keys, truths, settings)
+    x, offsets, diag = _identify_trials(unit, draws, nominal, ms, noises, settings,
+                                        record_history)  # fmt: skip
+    return _score_trials(x, offsets, diag, draws.found, ver, nominal, truths, ms, settings,
+                         record_history)  # fmt: skip
 
 
 def trial(key: Array, nominal: Geometry, points: Sequence[StudyPoint], **kw) -> TrialResults:
@@ -356,7 +382,7 @@ def run_study(
         return run_trials(k, nominal, points, settings=settings, record_history=record_history)
 
     if devices > 1:  # each device its slice of the chunk (CPU devices in turn)
-        fn = over_devices(fn, mesh)
+        fn = over_devices(fn, mesh, own=True)
     outs = []
     for start in range(0, trials, chunk):
         part = keys[start : start + chunk]

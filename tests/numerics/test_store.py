@@ -229,9 +229,10 @@ def test_a_study_trial_batch_is_stored(fresh_store):
 
     first = run()
     names = {p.name.split("-")[0] for p in fresh_store.glob("*.program")}
-    assert {"calibration_trials", "run_trials"} <= names, names
+    programs = {"calibration_trials", "sample_trials", "identify_trials", "score_trials"}
+    assert programs <= names, names
     _as_fresh_process()
     again = run()
-    assert not {"_calibration_trials", "_run_trials"} & set(TRACED), TRACED
+    assert not {f"_{p}" for p in programs} & set(TRACED), TRACED
     for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(again), strict=True):
         np.testing.assert_array_equal(a, b)

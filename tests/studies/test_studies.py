@@ -111,6 +111,27 @@ def test_study_chunks_do_not_change_results(paper, batch):
                                    atol=1e-12, err_msg=name)  # fmt: skip
 
 
+@pytest.mark.slow
+def test_the_sampler_program_gives_the_default_levels_bits(paper):
+    # `_sample_trials` compiles at LLVM level 1 (`cache.SAMPLER_RUNS`) for its compile time,
+    # on the measurement that it then draws the same bits as at XLA's default level (3;
+    # named here, since this suite compiles at level 0 unless a program says otherwise)
+    from stewart_jax.numerics.cache import SAMPLER_RUNS
+    from stewart_jax.studies import paper_trials
+
+    settings = StudySettings()
+    keys = jax.random.split(jax.random.PRNGKey(4), 4)
+    truths = paper_trials._truths_program(keys, paper, settings)
+    lowered = jax.jit(paper_trials._sample_trials.__wrapped__, static_argnames=("settings",)
+                      ).lower(keys, truths, settings)  # fmt: skip
+    default = lowered.compile(compiler_options={"xla_backend_optimization_level": 3})(keys, truths)
+    level_1 = lowered.compile(compiler_options=SAMPLER_RUNS)(keys, truths)
+    assert SAMPLER_RUNS == {"xla_backend_optimization_level": 1}
+    assert int(np.sum(default[1].found)) > 0
+    for a, b in zip(jax.tree.leaves(default), jax.tree.leaves(level_1), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 SHARDING_SCRIPT = textwrap.dedent(
     """
     import jax, numpy as np
