@@ -96,7 +96,9 @@ def trial_row(geometry, trials, seconds_per_iteration):
     identified = identify(draws)
     verify = jax.jit(lambda v, g: paper_trials.verification_errors(v, g, geometry, settings.mode))
     _, verify_s = best_time(lambda: verify(ver, identified))
-    whole = jax.jit(lambda k: paper_trials.run_trials(k, geometry, point, settings=settings))
+    def whole(k):  # the trials' own three programs, with their compiler options (0.12.5)
+        return paper_trials.run_trials(k, geometry, point, settings=settings)
+
     _, whole_s = best_time(lambda: whole(keys))
 
     # the sampler's draws again, one by one, to see what each cost: item g's draws are

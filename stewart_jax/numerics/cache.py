@@ -123,9 +123,11 @@ def _adopt_unbounded_entries(where: Path) -> None:
 # XLA:CPU's MLIR fusion emitters (jaxlib's default) spend most of a program's backend
 # compile generating its kernels: the classic emitters compile a calibration's programs in
 # about 0.4x the time and the design's step program in about 0.6x, and what they compile
-# runs 20-37 % slower in the hot loops (FK over 1e5 leg sets, the study's trials:
-# benchmarks/emitters_results.md). So the classic emitters are for programs a command runs
-# a few times, not for a batched or long-running one. XLA has since removed the option,
+# runs 20-37 % slower in the hot loops (FK over 1e5 leg sets, the study's trials as one
+# program: benchmarks/emitters_results.md). So the classic emitters are for programs a
+# command runs a few times, and for the batched ones measured to run as fast with them (the
+# study's identification and scores, 0.12.5), not for FK's batched loops (the samplers, the
+# studies' sampler, calibrate_batch's). XLA has since removed the option,
 # and a program compiled with an option XLA does not know fails, so it is asked for only
 # from the jaxlib releases it was checked in.
 _CLASSIC_EMITTERS_JAXLIB = ((0, 7, 0), (0, 10, 2))  # jax>=0.7 needs jaxlib>=0.7
@@ -151,8 +153,10 @@ FEW_RUNS = classic_emitters(jaxlib.__version__)
 # data (one calibration's fit, cross-validation, predicted error, the output-error solve):
 # the classic emitters (`FEW_RUNS`), and LLVM at level 0: these compile in about 0.6x the
 # time and run in milliseconds still. Batched and long-running programs keep LLVM's
-# default level and jaxlib's emitters (calibrate_batch, the studies, the samplers' batched
-# FK); design's step program and limit checks take `SEVERAL_RUNS`.
+# default level (calibrate_batch, the studies, the samplers' batched FK) and jaxlib's
+# emitters, but for the study's identification and scores (`FEW_RUNS`, as fast with the
+# classic ones) and its sampler (`SAMPLER_RUNS`); design's step program and limit checks
+# take `SEVERAL_RUNS`.
 ONE_SHOT = {"xla_backend_optimization_level": 0, **FEW_RUNS}
 
 # Compiler options of the programs a command runs tens to hundreds of times (design's step
@@ -164,9 +168,10 @@ SEVERAL_RUNS = {"xla_backend_optimization_level": 1, **FEW_RUNS}
 
 # Compiler options of the study's sampler (`studies.paper_trials._sample_trials`): jaxlib's
 # own emitters (the classic ones run its batched FK 2x slower) and LLVM at level 1, which
-# compiles it in 0.8x the default level's time (3.7 s against 4.5-4.9 s), runs it as fast,
-# and gives the same bits (measured on 64 trials; a test). Not for the identification: at
-# levels 1 and 2 its LM results depend on the batch they run in.
+# compiles it in 0.7-0.8x the default level's time (benchmarks/study_compile_results.md),
+# runs it as fast, and gives the same bits (measured on 4 and 64 trials; a test). Not for
+# the identification: at levels 1 and 2 its LM results depend more on the batch they run
+# in (docs/decisions.md).
 SAMPLER_RUNS = {"xla_backend_optimization_level": 1}
 
 

@@ -169,16 +169,22 @@ def verification_errors(ver, identified: Geometry, nominal: Geometry, mode: Work
 # A batch of trials is three programs, each compiled with the options that compile it
 # fastest without making a trial's results depend on its batch:
 # - the sampler and the unit noise draws (`_sample_trials`) at LLVM level 1 with jaxlib's
-#   emitters (`cache.SAMPLER_RUNS`): the same bits as the default level, in 0.8x the compile
-#   time (the classic emitters run its batched FK 2x slower);
+#   emitters (`cache.SAMPLER_RUNS`): the same bits as the default level, in 0.7-0.8x the
+#   compile time (the classic emitters run its batched FK 2x slower);
 # - the identification (`_identify_trials`) and the verification and scores
 #   (`_score_trials`) with the classic emitters at LLVM's default level (`cache.FEW_RUNS`):
 #   as fast, in 0.6-0.8x the compile time. At LLVM levels 1 and 2 the identification's
-#   results depend on the batch (4e-12 m and 3 LM iterations between chunks of 64 and 16
-#   trials); at the default level they are the same bits in every chunk.
-# One program of all three compiled in 12.4 s at the default options (32 trials); these
-# compile in 3.9 + 1.8 + 3.1 s (XLA's compile time grows faster than a program's size, and
-# the threefry draws cost less at level 1), and run as fast.
+#   results depend more on the batch (ill-conditioned trials 4e-12 m and 3-4 LM
+#   iterations apart between chunks of 64, 16 and 7 trials, beyond `run_study`'s 1e-12 m;
+#   the default level gave those chunks the same bits). At every level, with either
+#   emitters, some splits round differently (8 trials against 5 + 3: 1e-15 m on the
+#   well-posed points, as before 0.12.5).
+# One program of all three compiled in 12.4 s at the default options (32 trials, one
+# morning probe); these in 3.9-4.2, 1.8-2.1 and 3.1-3.4 s (XLA's compile time grows faster
+# than a program's size, and the threefry draws cost less at level 1), and run as fast.
+# On a mesh of accelerators or of several processes' devices (`over_devices`' shard_map)
+# the three run inside one sharded program at XLA's default options: the same trials,
+# equal to one device's to rounding.
 @stored_jit(static_argnames=("settings",), compiler_options=SAMPLER_RUNS)
 def _sample_trials(keys, truths, settings):
     split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
@@ -366,12 +372,14 @@ def run_study(
 ) -> TrialResults:
     """`trials` trials at every point, computed in chunks of `chunk` trials (bounded
     memory). Trial i uses `split(key, trials)[i]`, so the results depend neither on `chunk`
-    nor on the mesh.
+    nor on the CPU devices of this process (to rounding: 1e-12 m, the same validity).
 
     With `mesh` (e.g. `local_mesh()`), each chunk's trials are sharded over the mesh's
     "trials" axis by `jax.shard_map`: every device runs its share with no communication.
     On several hosts, call `jax.distributed.initialize()` first on each, build the mesh over
-    `jax.devices()` and pass it here: the same code shards over every host's devices.
+    `jax.devices()` and pass it here: the same code shards over every host's devices. Such
+    a mesh (or one of accelerators) runs the trials as one sharded program at XLA's default
+    options (the trials' three programs each take their own options on CPU: see above).
     `progress` (e.g. a tqdm bar) advances by the trials done.
     """
     keys = split_keys(key, trials)

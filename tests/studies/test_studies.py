@@ -132,6 +132,41 @@ def test_the_sampler_program_gives_the_default_levels_bits(paper):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
+def test_the_identification_at_its_shipped_options_does_not_depend_on_the_batch(paper):
+    # this suite compiles at LLVM level 0 (conftest); `_identify_trials` ships with the
+    # classic emitters at XLA's default level (3): 8 trials identified at once and as 5 + 3
+    # (remainders in every vectorised loop) agree as `run_study` promises, to 1e-12 m on
+    # the well-posed points (m = 18) with the same iterations, convergence and rank
+    from stewart_jax.numerics.cache import FEW_RUNS
+    from stewart_jax.studies import paper_trials
+
+    settings = StudySettings()
+    keys = jax.random.split(jax.random.PRNGKey(6), 8)
+    truths = paper_trials._truths_program(keys, paper, settings)
+    unit, draws, _ = paper_trials._sample_trials(keys, truths, settings)
+    ms = np.array([p.configurations for p in POINTS])
+    noises = np.array([p.noise for p in POINTS], np.float64)
+    identify = jax.jit(paper_trials._identify_trials.__wrapped__,
+                       static_argnames=("settings", "record_history"))  # fmt: skip
+    options = {**FEW_RUNS, "xla_backend_optimization_level": 3}
+
+    def run(a, b):
+        u, d = unit[a:b], jax.tree.map(lambda x: x[6 * a : 6 * b], draws)
+        lowered = identify.lower(u, d, paper, ms, noises, settings, False)
+        out = lowered.compile(compiler_options=options)(u, d, paper, ms, noises)
+        return jax.tree.map(lambda x: np.asarray(x)[:, :3], out)  # the m = 18 points
+
+    whole = run(0, 8)
+    parts = jax.tree.map(lambda *a: np.concatenate(a), run(0, 5), run(5, 8))
+    (x, offsets, diag), (x2, offsets2, diag2) = whole, parts
+    assert diag.converged.all() and (diag.rank == 6).all()
+    np.testing.assert_allclose(x, x2, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(offsets, offsets2, rtol=0, atol=1e-12)
+    for name in ("iterations", "converged", "rank"):
+        np.testing.assert_array_equal(getattr(diag, name), getattr(diag2, name), err_msg=name)
+
+
 SHARDING_SCRIPT = textwrap.dedent(
     """
     import jax, numpy as np
