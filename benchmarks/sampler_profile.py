@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import stewart_jax as sj
+from stewart_jax.campaign.measurement import PAPER_FIXED_LENGTH_M, PAPER_SPAN_M
 from stewart_jax.model.geometry import actual_lengths
 from stewart_jax.model.kinematics import (
     WorkingMode,
@@ -34,8 +35,8 @@ from stewart_jax.model.kinematics import (
 from stewart_jax.model.rotations import rotation_angle
 
 HERE = Path(__file__).resolve().parent
-SPAN = (1.075, 1.325)
-FIXED = 1.0
+SPAN = PAPER_SPAN_M  # the paper's setup (section 4.2), as the study samples it
+FIXED = PAPER_FIXED_LENGTH_M
 
 
 @jax.jit

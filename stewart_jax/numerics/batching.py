@@ -54,6 +54,12 @@ def vmap_leading(fn, core_dims: tuple[int, ...]):
     return batched
 
 
+def in_trace(tree) -> bool:
+    """Whether a call with arguments `tree` is inside another program's trace (a leaf is a
+    tracer: jit, vmap, grad)."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
+
+
 class RowBucketed:
     """A top-level program whose row arguments (named in `rows`, the rows their leading
     axis, `core` their per-row dimensions) are padded to `padded_size` with copies of the
@@ -73,7 +79,7 @@ class RowBucketed:
     def __call__(self, *args, **kwargs):
         bound = self._signature.bind(*args, **kwargs)
         given = {k: bound.arguments[k] for k in self.rows if k in bound.arguments}
-        if not given or any(isinstance(v, jax.core.Tracer) for v in jax.tree.leaves(given)):
+        if not given or in_trace(given):
             return self.program(*args, **kwargs)
         leading = {np.ndim(v) - self.rows[k] for k, v in given.items()}
         lengths = {np.shape(v)[0] for v in given.values() if np.ndim(v)}

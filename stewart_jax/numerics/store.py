@@ -35,6 +35,7 @@ import jaxlib
 import numpy as np
 
 from .._version import __version__
+from .batching import in_trace
 
 FORMAT = 1
 MEMORY_ENTRIES = 256  # programs a process keeps deserialized (least recently used dropped)
@@ -162,6 +163,21 @@ def _write_atomic(path: Path, data: bytes) -> None:
         raise
 
 
+class TopLevelJit:
+    """`jax.jit(fun, static_argnames=..., compiler_options=...)` for top-level calls; inside
+    another program's trace the same jit without the options (XLA takes compiler options on
+    top-level programs only: a nested jit's are the outer program's)."""
+
+    def __init__(self, fun, static_argnames=(), compiler_options=None):
+        self.jitted = jax.jit(fun, static_argnames=static_argnames,
+                              compiler_options=compiler_options)  # fmt: skip
+        self.nested = (jax.jit(fun, static_argnames=static_argnames)
+                       if compiler_options else self.jitted)  # fmt: skip
+
+    def __call__(self, *args, **kwargs):
+        return (self.nested if in_trace((args, kwargs)) else self.jitted)(*args, **kwargs)
+
+
 class StoredProgram:
     """A `jax.jit` program whose top-level calls go through the store (`stored_jit`)."""
 
@@ -179,12 +195,9 @@ class StoredProgram:
             raise TypeError(f"stored_jit of a closure ({inner.__qualname__}): pass what it "
                             "captures as (static) arguments or a partial's keywords")  # fmt: skip
         self.name = name or f"{inner.__module__}.{inner.__qualname__}"
-        self.jitted = jax.jit(fun, static_argnames=self.static_argnames,
-                              compiler_options=compiler_options)  # fmt: skip
-        # inside another program's trace: a nested jit takes no compiler options (the
-        # outer program's apply)
-        self.nested = (jax.jit(fun, static_argnames=self.static_argnames)
-                       if compiler_options else self.jitted)  # fmt: skip
+        # (not `program`: `RowBucketed` copies this `__dict__` and has a `program` of its own)
+        self._top = TopLevelJit(fun, self.static_argnames, compiler_options)
+        self.jitted = self._top.jitted
         self._memory = collections.OrderedDict()  # key -> (call, out_tree) or None
         self._signature = inspect.signature(fun)
         PROGRAMS.add(self)
@@ -204,16 +217,13 @@ class StoredProgram:
 
     def __call__(self, *args, **kwargs):
         root = store_directory()
-        if root is None:
-            traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs)))
-            return (self.nested if traced else self.jitted)(*args, **kwargs)
+        if root is None or in_trace((args, kwargs)):  # no store, or inside a transformation
+            return self._top(*args, **kwargs)
         bound = self._signature.bind(*args, **kwargs)
         bound.apply_defaults()
         arguments = dict(bound.arguments)  # by name, the static ones apart
         statics = {k: arguments.pop(k) for k in self.static_argnames if k in arguments}
         leaves, in_tree = jax.tree.flatten(arguments)
-        if any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside a transformation
-            return self.nested(*args, **kwargs)
         key = self.key(statics, in_tree, leaves)
         if key not in self._memory:
             paths = [jax.tree_util.keystr(p) for p, _ in

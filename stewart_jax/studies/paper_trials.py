@@ -31,7 +31,7 @@ from ..campaign.simulation import SLOTS, campaign_items, sample_reachable, scale
 from ..model.geometry import Geometry, as_float64, leg_parameters, perturb_geometry
 from ..model.kinematics import WorkingMode
 from ..numerics.cache import FEW_RUNS, SAMPLER_RUNS, SEVERAL_RUNS
-from ..numerics.store import stored_jit
+from ..numerics.store import TopLevelJit, stored_jit
 from .distributed import over_devices
 
 
@@ -275,18 +275,14 @@ def _truths(keys, nominal, settings):
 # Random draws outside the study program as programs of their own at LLVM level 1
 # (`cache.SEVERAL_RUNS`): eager, each of threefry's splits, folds and uniforms compiled at
 # the default level (0.2-0.9 s each, 3 s in a cold `reproduce --quick`); at level 1 in about
-# half the time, bit for bit the same draws. Inside another program (tracer keys), the
-# plain functions.
-_truths_program = jax.jit(_truths, static_argnames=("settings",), compiler_options=SEVERAL_RUNS)
-_split_program = jax.jit(jax.random.split, static_argnames=("num",),
-                         compiler_options=SEVERAL_RUNS)  # fmt: skip
+# half the time, bit for bit the same draws. Inside another program, the plain jits.
+_truths_program = TopLevelJit(_truths, ("settings",), SEVERAL_RUNS)
+_split_program = TopLevelJit(jax.random.split, ("num",), SEVERAL_RUNS)
 
 
 def split_keys(key: Array, num: int) -> Array:
-    """`jax.random.split(key, num)`, the same keys, as a program of its own outside a
-    transformation (`_split_program`)."""
-    if isinstance(key, jax.core.Tracer):
-        return jax.random.split(key, num)
+    """`jax.random.split(key, num)`, the same keys, as a program of its own
+    (`_split_program`)."""
     return _split_program(key, num)
 
 
@@ -334,8 +330,7 @@ def run_trials(
     nominal = as_float64(nominal)
     keys = jnp.asarray(keys)
     if truths is None:
-        draw = _truths if isinstance(keys, jax.core.Tracer) else _truths_program
-        truths = draw(keys, nominal, settings)
+        truths = _truths_program(keys, nominal, settings)
     ms = jnp.array([pt.configurations for pt in points])
     noises = jnp.array([pt.noise for pt in points], jnp.float64)
     unit, draws, ver = _sample_trials(keys, truths, settings)
