@@ -24,7 +24,6 @@ import numpy as np
 import stewart_jax as sj
 from benchmarks.timing import best_time
 from stewart_jax.campaign.simulation import PAPER_SPAN_M
-from stewart_jax.model.geometry import leg_parameters
 from stewart_jax.model.kinematics import forward_kinematics
 from stewart_jax.planning import optimiser
 from stewart_jax.planning.constraints import DesignConstraints, _checked_rows
@@ -74,22 +73,13 @@ def trial_row(geometry, trials, seconds_per_iteration):
     _, sample_s = best_time(lambda: sample(k_campaign, k_verify, truths))
     draws, ver = sample(k_campaign, k_verify, truths)
 
+    unit = jax.vmap(lambda k: jax.random.uniform(k, (2, 6, settings.capacity, 3),
+                                                 minval=-1.0, maxval=1.0))(k_noise)  # fmt: skip
+
     @jax.jit
-    def identify(draws):
-        cap = settings.capacity
-        found = draws.found.reshape(trials, 6)
-        have = (jnp.arange(cap) < found[..., None])[..., None]
-        rot = jnp.where(have[..., None], draws.rotation.reshape(trials, 6, cap, 3, 3), jnp.eye(3))
-        trans = jnp.where(have, draws.translation.reshape(trials, 6, cap, 3), 0.0)
-        unit = jax.vmap(lambda k: jax.random.uniform(k, (2, 6, cap, 3), minval=-1.0,
-                                                     maxval=1.0))(k_noise)  # fmt: skip
-        x0 = leg_parameters(geometry)
-
-        def per_trial(rot, trans, found, unit):
-            return jax.vmap(lambda m, nz: paper_trials._identify_point(
-                x0, rot, trans, found, unit[0], unit[1], m, nz, settings, False))(ms, noises)
-
-        x, offsets, _ = jax.vmap(per_trial)(rot, trans, found, unit)
+    def identify(draws):  # the trials' identification, without its compiler options
+        x, offsets, _ = paper_trials._identify_trials.fun(unit, draws, geometry, ms, noises,
+                                                          settings, False)  # fmt: skip
         return sj.Geometry(x[..., :3], x[..., 3:], offsets, jnp.zeros_like(offsets))
 
     _, identify_s = best_time(lambda: identify(draws))

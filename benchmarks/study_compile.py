@@ -6,8 +6,9 @@ draws (`_sample_trials`), the identification (`_identify_trials`) and the verifi
 with its scores (`_score_trials`), at `reproduce --quick`'s shapes (32 trials, the paper's
 19 points, Fig. 4's history recorded). Each is lowered once and compiled at XLA's default
 options, with the classic emitters (`cache.FEW_RUNS`), at LLVM level 1 (`SAMPLER_RUNS`) and
-both (`SEVERAL_RUNS`); then run twice, the second timed; and its outputs compared bit for
-bit with the default's. Writes `study_compile_results.{json,md}` beside this file.
+both (`SEVERAL_RUNS`), and the classic emitters at LLVM level 0 (`ONE_SHOT`); then run
+twice, the second timed; and its outputs compared bit for bit with the default's.
+Writes `study_compile_results.{json,md}` beside this file.
 
     python benchmarks/study_compile.py
 """
@@ -17,18 +18,22 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from stewart_jax.numerics.cache import FEW_RUNS, SAMPLER_RUNS, SEVERAL_RUNS  # noqa: E402
+from stewart_jax.numerics.cache import (  # noqa: E402
+    FEW_RUNS,
+    ONE_SHOT,
+    SAMPLER_RUNS,
+    SEVERAL_RUNS,
+)
 from stewart_jax.studies import paper  # noqa: E402
 from stewart_jax.studies import paper_trials as pt  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 OPTIONS = {"default": None, "classic emitters": FEW_RUNS, "LLVM level 1": SAMPLER_RUNS,
-           "both": SEVERAL_RUNS}  # fmt: skip
+           "both": SEVERAL_RUNS, "classic, LLVM level 0": ONE_SHOT}  # fmt: skip
 
 
 def _programs():
@@ -37,8 +42,8 @@ def _programs():
     settings = pt.StudySettings()
     keys = jax.random.split(jax.random.PRNGKey(0), 32)
     truths = pt._truths_program(keys, nominal, settings)
-    ms = jnp.array([p.configurations for p in points])
-    noises = jnp.array([p.noise for p in points], jnp.float64)
+    ms = np.array([p.configurations for p in points])
+    noises = np.array([p.noise for p in points], np.float64)
     unit, draws, ver = pt._sample_trials(keys, truths, settings)
     x, offsets, diag = pt._identify_trials(unit, draws, nominal, ms, noises, settings, True)
     return {

@@ -198,7 +198,8 @@ def identify_legs(
     """All six per-leg problems as one vmapped LM solve (array level, jit-compiled).
 
     Args:
-        x0: `(6, 6)` starting `[b_i, p_i]` per leg, metres.
+        x0: `(6, 6)` starting `[b_i, p_i]` per leg, metres (or `(L, 6)`: any number of
+            independent leg problems, one per leading index of every argument).
         rotation: `(6, M, 3, 3)` poses of each leg's group, padded to M rows.
         translation: `(6, M, 3)` metres.
         mask: `(6, M)` 1 for a measured row, 0 for padding.

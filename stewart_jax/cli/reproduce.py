@@ -3,6 +3,7 @@
 import concurrent.futures
 import importlib
 import importlib.util
+import io
 import json
 import os
 import tempfile
@@ -32,17 +33,29 @@ def cmd_reproduce(args) -> int:
     if importlib.util.find_spec("matplotlib") is None:  # before the study, not after it
         raise InputError("reproduce draws its figures with matplotlib, which is not installed")
     # matplotlib's import (about 1.2 s) on a second thread, while XLA compiles the study
-    # (which releases the GIL); the figures are drawn after the study, on this thread
+    # (which releases the GIL); Figs. 5 and 6 are drawn (in memory) on this thread while
+    # XLA computes the Table I trials, Fig. 4 after them
+    drawn = {}
+
+    def draw_study(study):
+        plots = figures.result()
+        for name, draw in (("fig5_noise.png", plots.fig5_noise),
+                           ("fig6_configurations.png", plots.fig6_configurations)):  # fmt: skip
+            buffer = io.BytesIO()
+            draw(study, buffer)
+            drawn[name] = buffer.getvalue()
+
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         figures = pool.submit(importlib.import_module, "stewart_jax.studies.figures")
-        report = reproduce(trials, seed=args.seed, chunk=min(trials, 250))
+        report = reproduce(trials, seed=args.seed, chunk=min(trials, 250),
+                           while_table_runs=draw_study)  # fmt: skip
         plots = figures.result()
     out.mkdir(exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out) as tmp:  # figures: written, then renamed
         tmp = Path(tmp)
         plots.fig4_convergence(report, tmp / "fig4_convergence.png")
-        plots.fig5_noise(report, tmp / "fig5_noise.png")
-        plots.fig6_configurations(report, tmp / "fig6_configurations.png")
+        for name, data in drawn.items():
+            (tmp / name).write_bytes(data)
         for name in ("fig4_convergence.png", "fig5_noise.png", "fig6_configurations.png"):
             os.replace(tmp / name, out / name)
     atomic_write_text(out / "table1.md", table1_markdown(report))

@@ -71,11 +71,12 @@ def zhuang_roth_1993() -> Geometry:
         - Shape: A `Geometry`: `base (6, 3)`, `plate (6, 3)`, `offsets (6,)`.
         - Paper: Section 4.2, Fig. 3, Table I.
     """
+    # placed on the device from numpy: eager `jnp` would compile a program for each
     return Geometry(
-        base=jnp.asarray(_ring(BASE_RADIUS_M, BASE_ANGLES_DEG)),
-        plate=jnp.asarray(_ring(PLATE_RADIUS_M, PLATE_ANGLES_DEG)),
-        offsets=jnp.zeros(6),
-        scale=jnp.zeros(6),
+        base=jax.device_put(_ring(BASE_RADIUS_M, BASE_ANGLES_DEG)),
+        plate=jax.device_put(_ring(PLATE_RADIUS_M, PLATE_ANGLES_DEG)),
+        offsets=jax.device_put(np.zeros(6)),
+        scale=jax.device_put(np.zeros(6)),
     )
 
 

@@ -18,7 +18,7 @@ FLOOR = 1e-16  # plotted in place of exact zeros on log axes
 
 def _save(fig, path):
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=130, format="png")  # a path or a binary file
     plt.close(fig)
 
 

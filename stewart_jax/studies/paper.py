@@ -47,16 +47,13 @@ def paper_truth(key: jax.Array) -> Geometry:
     )
 
 
-# the Table I platform as a program of its own at LLVM level 1 (see `_truths_program`)
-_paper_truth_program = jax.jit(paper_truth, compiler_options=SEVERAL_RUNS)
-
-
 @functools.partial(jax.jit, compiler_options=SEVERAL_RUNS)
-def _reproduction_keys(seed):
-    """The study's key, the Table I draws' key and the Table I platform's key of `seed`,
-    in one small program (eager, each split and fold compiled on its own)."""
+def _reproduction_inputs(seed):
+    """The study's key, the Table I draws' key and the Table I platform (`paper_truth` of
+    a third key) of `seed`, in one small program at LLVM level 1 (see `_truths_program`):
+    eager, each split and fold compiled on its own; as two programs, 0.1 s more."""
     key_study, key_table = jax.random.split(jax.random.PRNGKey(seed))
-    return key_study, key_table, jax.random.fold_in(key_table, 1)
+    return key_study, key_table, paper_truth(jax.random.fold_in(key_table, 1))
 
 
 def study_points() -> list[StudyPoint]:
@@ -95,15 +92,22 @@ def reproduce(
     chunk: int = 250,
     progress: bool = True,
     settings: StudySettings = StudySettings(),
+    while_table_runs=None,
 ) -> dict:
-    """Run the reproduction; returns the report (JSON-ready, metres and radians)."""
+    """Run the reproduction; returns the report (JSON-ready, metres and radians).
+
+    `while_table_runs`, if given, is called with the study's part of the report (its
+    `settings` but the elapsed time, and the noise, configuration, amplitude and Lemma 1
+    studies) while the Table I trials compute, after the study: the CLI draws Figs. 5 and
+    6 then (on this thread; XLA computes on its own)."""
     from tqdm import tqdm
 
     start = time.perf_counter()
     nominal = zhuang_roth_1993()
     points = study_points()
     index = {p.name: i for i, p in enumerate(points)}
-    key_study, key_table, key_truth = _reproduction_keys(seed)
+    key_study, key_table, truth = _reproduction_inputs(seed)
+    truth = jax.tree.map(np.asarray, truth)
     mesh = local_mesh()
     table_draws = min(chunk, trials)
     bar = tqdm(total=trials + table_draws, desc="trials", unit="trial", disable=not progress)
@@ -112,25 +116,44 @@ def reproduce(
         progress=bar, record_history=True,
     )  # fmt: skip
     # Table I: the paper's platform (leg 1 = Table I's actual values), repeated draws
-    truth = _paper_truth_program(key_truth)
-    truths = jax.tree.map(lambda a: jnp.broadcast_to(a, (table_draws,) + a.shape), truth)
+    truths = jax.tree.map(lambda a: np.broadcast_to(a, (table_draws,) + a.shape), truth)
     table = run_trials(
         split_keys(key_table, table_draws), nominal, points, settings=settings,
         truths=truths, record_history=True,
-    )  # fmt: skip
+    )  # fmt: skip (dispatched: computed while the study is summarised)
+    summaries = {p.name: summarize(results, i) for i, p in enumerate(points)}
+    for p in points:
+        summaries[p.name]["noise"] = list(p.noise)
+        summaries[p.name]["configurations"] = p.configurations
+    run_settings = {
+        "trials_per_point": trials,
+        "seed": seed,
+        "perturbation_m": settings.perturbation_m,
+        "offset_perturbation_m": settings.offset_perturbation_m,
+        "fixed_length_m": settings.fixed_length_m,
+        "span_m": list(settings.span_m),
+        "verification_poses": settings.verification_poses,
+        "configurations_noise_study": NOISE_STUDY_CONFIGURATIONS,
+        "noise_configuration_study": CONFIGURATION_STUDY_NOISE,
+        "devices": len(mesh.devices.flat),
+        "device_kind": jax.devices()[0].device_kind,
+    }
+    studies = {
+        "noise_study": {t: summaries[f"fig5:{t}"] for t in NOISE_TYPES if t != "none"},
+        "configuration_study": {str(m): summaries[f"fig6:{m}"] for m in CONFIGURATIONS},
+        "noise_amplitude_study": {f"{f:g}": summaries[f"ladder:{f:g}"] for f in LADDER},
+        "lemma1": {"m6": summaries["lemma1"], "m7": summaries["fig4"]},
+    }
+    if while_table_runs is not None:
+        while_table_runs({"settings": dict(run_settings), **studies})
     table = jax.tree.map(np.asarray, table)
     bar.update(table_draws)
     bar.close()
     elapsed = time.perf_counter() - start
 
-    summaries = {p.name: summarize(results, i) for i, p in enumerate(points)}
-    for p in points:
-        summaries[p.name]["noise"] = list(p.noise)
-        summaries[p.name]["configurations"] = p.configurations
-
     # Table I and Fig. 4
     t1 = table1_leg1()
-    true_leg1 = np.asarray(jnp.r_[truth.base[0], truth.plate[0]])
+    true_leg1 = np.r_[truth.base[0], truth.plate[0]]
     err7 = np.asarray(table.param_err_max_m[:, index["fig4"]])  # all legs, max abs
     hist7 = np.asarray(table.leg1_history_rms_m[:, index["fig4"]])
     hist8 = np.asarray(table.leg1_history_rms_m[:, index["table1:8"]])
@@ -144,17 +167,7 @@ def reproduce(
 
     report = {
         "settings": {
-            "trials_per_point": trials,
-            "seed": seed,
-            "perturbation_m": settings.perturbation_m,
-            "offset_perturbation_m": settings.offset_perturbation_m,
-            "fixed_length_m": settings.fixed_length_m,
-            "span_m": list(settings.span_m),
-            "verification_poses": settings.verification_poses,
-            "configurations_noise_study": NOISE_STUDY_CONFIGURATIONS,
-            "noise_configuration_study": CONFIGURATION_STUDY_NOISE,
-            "devices": len(mesh.devices.flat),
-            "device_kind": jax.devices()[0].device_kind,
+            **run_settings,
             "elapsed_s": elapsed,
             "units": {"length": "m", "angle": "rad"},
         },
@@ -182,10 +195,7 @@ def reproduce(
             ),
             "share_converged": float(len(iterations_to_converge) / max(h.shape[0], 1)),
         },
-        "noise_study": {t: summaries[f"fig5:{t}"] for t in NOISE_TYPES if t != "none"},
-        "configuration_study": {str(m): summaries[f"fig6:{m}"] for m in CONFIGURATIONS},
-        "noise_amplitude_study": {f"{f:g}": summaries[f"ladder:{f:g}"] for f in LADDER},
-        "lemma1": {"m6": summaries["lemma1"], "m7": summaries["fig4"]},
+        **studies,
     }
     report["claims"] = check_claims(report)
     return report

@@ -15,7 +15,6 @@ instead (see `campaign.simulation.sample_reachable`), with the same per-trial re
 """
 
 import dataclasses
-import functools
 from collections.abc import Sequence
 
 import jax
@@ -129,17 +128,6 @@ def _sample(k_campaign, k_verify, truths, settings, campaign=True):
     return draws, verify
 
 
-def _identify_point(x0, rot, trans, found, unit_w, unit_e, m, noise, settings, record_history):
-    """Identify one trial's six legs for one point: the first m rows of each leg's campaign,
-    with the point's noise."""
-    cap = settings.capacity
-    mask = (jnp.arange(cap) < jnp.minimum(found, m)[:, None]).astype(jnp.float64)  # (6, cap)
-    noisy = jax.vmap(jax.vmap(lambda w, e, R, T: scaled_pose_noise(w, e, R, T, *noise)))
-    r, t = noisy(unit_w, unit_e, rot, trans)
-    fixed = jnp.full((6, cap), settings.fixed_length_m)
-    return identify_legs(x0, r, t, mask, fixed, settings.max_iterations, record_history)
-
-
 def verification_errors(ver, identified: Geometry, nominal: Geometry, mode: WorkingMode):
     """Pose errors `(n, P, V)` of each trial's identified geometries `(n, P, ...)` and
     `(n, V)` of the nominal on the verification draws `ver` `(n, V)`: FK under each geometry
@@ -199,23 +187,35 @@ def _sample_trials(keys, truths, settings):
     return unit, draws, ver
 
 
-@stored_jit(static_argnames=("settings", "record_history"), compiler_options=FEW_RUNS)
+@stored_jit(static_argnames=("settings", "record_history"), compiler_options=SEVERAL_RUNS)
 def _identify_trials(unit, draws, nominal, ms, noises, settings, record_history):
-    n, cap = unit.shape[0], settings.capacity
+    """Identify every trial's six legs at every point `(n, P, 6, ...)`: point p uses the
+    first m_p rows of each leg's campaign, with the point's noise. One flat batch of
+    `n P 6` per-leg LM solves (`identify_legs` on items of any count): nested vmaps over
+    trials, points and legs batched the LM's loop three times, traced in 2.9x the time and
+    compiled in 1.6x (32 trials, 19 points)."""
+    n, cap, p = unit.shape[0], settings.capacity, ms.shape[0]
     found = draws.found.reshape(n, 6)
     have = (jnp.arange(cap) < found[..., None])[..., None]
     rot = jnp.where(have[..., None], draws.rotation.reshape(n, 6, cap, 3, 3), jnp.eye(3))
     trans = jnp.where(have, draws.translation.reshape(n, 6, cap, 3), 0.0)
-    x0 = leg_parameters(nominal)
 
-    def per_trial(rot, trans, found, unit):
-        per_point = functools.partial(
-            _identify_point, x0, rot, trans, found, unit[0], unit[1],
-            settings=settings, record_history=record_history,
-        )  # fmt: skip
-        return jax.vmap(per_point)(ms, noises)
+    def per_trial(a):  # (n, 6, ...) of each trial's legs -> (n P 6, ...) items
+        a = jnp.broadcast_to(a[:, None], (n, p) + a.shape[1:])
+        return a.reshape((-1,) + a.shape[3:])
 
-    return jax.vmap(per_trial)(rot, trans, found, unit)  # (n, P, 6, ...)
+    def per_point(a):  # (P,) -> (n P 6,)
+        return jnp.broadcast_to(a[None, :, None], (n, p, 6)).reshape(-1)
+
+    m = per_point(ms)
+    mask = (jnp.arange(cap) < jnp.minimum(per_trial(found), m)[:, None]).astype(jnp.float64)
+    noisy = jax.vmap(jax.vmap(scaled_pose_noise, (0, 0, 0, 0, None, None)))
+    r, t = noisy(per_trial(unit[:, 0]), per_trial(unit[:, 1]), per_trial(rot),
+                 per_trial(trans), per_point(noises[:, 0]), per_point(noises[:, 1]))  # fmt: skip
+    x0 = jnp.broadcast_to(leg_parameters(nominal), (n * p, 6, 6)).reshape(-1, 6)
+    fixed = jnp.full(mask.shape, settings.fixed_length_m)
+    out = identify_legs(x0, r, t, mask, fixed, settings.max_iterations, record_history)
+    return jax.tree.map(lambda a: a.reshape((n, p, 6) + a.shape[1:]), out)
 
 
 @stored_jit(static_argnames=("settings", "record_history"), compiler_options=FEW_RUNS)
@@ -331,8 +331,8 @@ def run_trials(
     keys = jnp.asarray(keys)
     if truths is None:
         truths = _truths_program(keys, nominal, settings)
-    ms = jnp.array([pt.configurations for pt in points])
-    noises = jnp.array([pt.noise for pt in points], jnp.float64)
+    ms = np.array([pt.configurations for pt in points])  # numpy: no eager program
+    noises = np.array([pt.noise for pt in points], np.float64)
     unit, draws, ver = _sample_trials(keys, truths, settings)
     x, offsets, diag = _identify_trials(unit, draws, nominal, ms, noises, settings,
                                         record_history)  # fmt: skip

@@ -135,10 +135,11 @@ def test_the_sampler_program_gives_the_default_levels_bits(paper):
 @pytest.mark.slow
 def test_the_identification_at_its_shipped_options_does_not_depend_on_the_batch(paper):
     # this suite compiles at LLVM level 0 (conftest); `_identify_trials` ships with the
-    # classic emitters at XLA's default level (3): 8 trials identified at once and as 5 + 3
-    # (remainders in every vectorised loop) agree as `run_study` promises, to 1e-12 m on
-    # the well-posed points (m = 18) with the same iterations, convergence and rank
-    from stewart_jax.numerics.cache import FEW_RUNS
+    # classic emitters at LLVM level 1 (`cache.SEVERAL_RUNS`, named explicitly, so the
+    # suite's level does not apply): 8 trials identified at once and as 5 + 3 (remainders
+    # in every vectorised loop) agree as `run_study` promises, to 1e-12 m on the
+    # well-posed points (m = 18) with the same iterations, convergence and rank
+    from stewart_jax.numerics.cache import SEVERAL_RUNS
     from stewart_jax.studies import paper_trials
 
     settings = StudySettings()
@@ -149,7 +150,8 @@ def test_the_identification_at_its_shipped_options_does_not_depend_on_the_batch(
     noises = np.array([p.noise for p in POINTS], np.float64)
     identify = jax.jit(paper_trials._identify_trials.__wrapped__,
                        static_argnames=("settings", "record_history"))  # fmt: skip
-    options = {**FEW_RUNS, "xla_backend_optimization_level": 3}
+    options = paper_trials._identify_trials.compiler_options
+    assert options == SEVERAL_RUNS and options["xla_backend_optimization_level"] == 1
 
     def run(a, b):
         u, d = unit[a:b], jax.tree.map(lambda x: x[6 * a : 6 * b], draws)
