@@ -399,7 +399,7 @@ def _padded_calls(fn, size, rows, *more):
         k = len(parts[0])
         padded = [np.concatenate([p, np.broadcast_to(p[:1], (size - k,) + p.shape[1:])])
                   for p in parts]  # fmt: skip
-        out = fn(*map(jnp.asarray, padded))
+        out = fn(*padded)  # numpy in: an eager `jnp.asarray` compiles a program
         outs.append(jax.tree.map(lambda a, k=k: np.asarray(a)[:k], out))
     return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 

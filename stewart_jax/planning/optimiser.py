@@ -59,7 +59,7 @@ from .objectives import (
     plan_layout,
     verification_sensitivity,
 )
-from .sampling import _random_plans_of_keys, verification_commands
+from .sampling import _random_plans_of_keys, _two_keys, verification_commands
 
 
 def _tie(commands, fixed_leg, mask):
@@ -242,6 +242,13 @@ def _optimizer(learning_rate, steps):
     return optax.adam(schedule)
 
 
+@jax.jit
+def _initial_state(commands):
+    """The optimiser's state of each restart's `commands` as one small program, shared by
+    every design of the shape (the schedule's step size and length do not enter it)."""
+    return jax.vmap(_optimizer(1.0, 1).init)(commands)
+
+
 @functools.partial(jax.jit, static_argnames=("method", "chunk"))
 def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, mask, objective,
                method, constraints, learning_rate, total_steps, chunk, steps):  # fmt: skip
@@ -380,22 +387,24 @@ def design(
     # compiled at the bucket's size: designs of nearby sizes share their programs
     padded, mask, fill = padded_layout(method, configurations)
     rows = np.flatnonzero(mask)
-    k_verify, k_starts = jax.random.split(key)
+    k_verify, k_starts = _two_keys(key)
     sensitivity = verification_sensitivity(
-        nominal, jnp.asarray(verification_commands(k_verify, nominal, constraints))
+        nominal, verification_commands(k_verify, nominal, constraints)
     )
     # each restart's start is `random_plan` of its key, the restarts sampled side by side
     starts = np.concatenate(_random_plans_of_keys(
         jax.random.split(k_starts, restarts), nominal, configurations, method, constraints
     ))  # fmt: skip
-    commands = jnp.asarray(starts[:, fill])
-    opt_state = jax.vmap(_optimizer(learning_rate, steps).init)(commands)
+    # arrays placed from numpy, the optimiser's state by one small program: eager, each
+    # `jnp` conversion and each of optax's initial zeros compiles a program of its own
+    commands = jax.device_put(starts[:, fill])
+    opt_state = _initial_state(commands)
     # steps a program runs (and between exact checks): 1, 2, 4, 8, 16, CHUNK_STEPS
     chunk = min(1 << (steps - 1).bit_length(), CHUNK_STEPS)
     statics = dict(method=method, constraints=constraints, chunk=chunk)
-    traced = (nominal, noise, sensitivity, jnp.asarray(padded), jnp.asarray(mask),
-              jnp.asarray(OBJECTIVES.index(objective)))
-    schedule = (jnp.asarray(learning_rate, jnp.float64), jnp.asarray(steps, jnp.float64))
+    traced = (nominal, noise, sensitivity, *jax.device_put((
+        np.asarray(padded), np.asarray(mask), np.asarray(OBJECTIVES.index(objective)))))
+    schedule = jax.device_put((np.float64(learning_rate), np.float64(steps)))
 
     def run(commands, opt_state, loss, n):
         return _run_restarts(commands, opt_state, loss, *traced, *schedule, n, **statics)
@@ -428,12 +437,12 @@ def design(
     with tqdm(total=steps, desc="design", unit="step", disable=not progress) as bar:
         while done < steps:
             n = min(chunk, steps - done)
-            commands, opt_state, values, m = run(commands, opt_state, jnp.asarray(loss),
-                                                 jnp.asarray(n))  # fmt: skip
+            commands, opt_state, values, m = run(commands, opt_state, jax.device_put(loss),
+                                                 jax.device_put(np.asarray(n)))  # fmt: skip
             back, new_loss = check(commands)
             checked = np.where(back[..., None], checked, np.asarray(commands))
             loss = np.where(back[..., None], loss, new_loss)
-            commands = jnp.asarray(checked)
+            commands = jax.device_put(checked)
             reverted += [len(np.unique(block[b])) for b in back]
             trace.append(np.asarray(values).T[:n])
             moved += np.asarray(m)
@@ -441,6 +450,7 @@ def design(
             bar.update(n)
     # the final objective of each restart through the one compiled `_values_jit` (also used
     # for the reported values), not a second, vmapped program
+    commands = np.asarray(commands)
     final = np.array([float(_scaled(objective, values_of(c)[objective])) for c in commands])
     trace = np.concatenate(trace + [final[None]], axis=0)
     # every restart's plan passed (or went back to) the last exact check
@@ -471,6 +481,6 @@ def _values_jit(commands, nominal, fixed_leg, mask, method, noise, sensitivity):
 
 
 def _values_dict(nominal, commands, fixed_leg, mask, method, noise, sensitivity):
-    v = _values_jit(jnp.asarray(commands), nominal, jnp.asarray(fixed_leg), jnp.asarray(mask),
+    v = _values_jit(np.asarray(commands), nominal, np.asarray(fixed_leg), np.asarray(mask),
                     method, noise, sensitivity)  # fmt: skip
     return {k: float(x) for k, x in v.items()}

@@ -40,6 +40,14 @@ def random_plans(
                                  candidates, max_rounds)[0]  # fmt: skip
 
 
+@jax.jit
+def _two_keys(key):
+    """`jax.random.split(key)` unpacked in one program (eager, the unpacking compiles its
+    own)."""
+    k1, k2 = jax.random.split(key)
+    return k1, k2
+
+
 def _random_plans_of_keys(keys, nominal, configurations, method, constraints, count=1,
                           candidates=16, max_rounds=40):  # fmt: skip
     """`random_plans` of each key in `keys`, `[(count, n, 6)]`, each the same as on its
@@ -52,7 +60,7 @@ def _random_plans_of_keys(keys, nominal, configurations, method, constraints, co
     onehot = layout[:, None] == np.arange(1, 7)  # (n, 6) the row's fixed leg
     states = []
     for key in keys:
-        k_fixed, k_rows = jax.random.split(key)
+        k_fixed, k_rows = _two_keys(key)
         fixed_len = _uniform(k_fixed, (count, 6), lo, hi)
         held = np.where(onehot[None], fixed_len[:, None, :], np.nan)  # (count, n, 6)
         states.append(dict(k_rows=k_rows, fixed_len=fixed_len, held=held,
