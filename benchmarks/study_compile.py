@@ -90,8 +90,9 @@ def main() -> None:
             r = row[label]
             lines.append(f"| {name} | {label} | {r['compile_s']:.2f} | {r['run_s']:.3f} | "
                          f"{'yes' if r['same_bits'] else 'no'} |")  # fmt: skip
-    lines += ["", "Shipped: the sampler at LLVM level 1, the other two with the classic "
-              "emitters (`docs/decisions.md`)."]  # fmt: skip
+    lines += ["", "Shipped: the sampler at LLVM level 1 (`SAMPLER_RUNS`), the identification "
+              "at level 1 with the classic emitters (`SEVERAL_RUNS`), the scores with the "
+              "classic emitters (`FEW_RUNS`) (`docs/decisions.md`)."]  # fmt: skip
     (HERE / "study_compile_results.md").write_text("\n".join(lines) + "\n")
 
 

@@ -197,24 +197,26 @@ def identify_legs(
 ) -> tuple[Array, Array, LegDiagnostics]:
     """All six per-leg problems as one vmapped LM solve (array level, jit-compiled).
 
+    The leading axis is the legs' (6), or any number L of independent leg problems (the
+    Monte Carlo study solves every trial's, point's and leg's as one flat batch).
+
     Args:
-        x0: `(6, 6)` starting `[b_i, p_i]` per leg, metres (or `(L, 6)`: any number of
-            independent leg problems, one per leading index of every argument).
-        rotation: `(6, M, 3, 3)` poses of each leg's group, padded to M rows.
-        translation: `(6, M, 3)` metres.
-        mask: `(6, M)` 1 for a measured row, 0 for padding.
-        fixed_commands: `(6, M)` the fixed leg's transducer reading in each row, metres.
+        x0: `(L, 6)` starting `[b_i, p_i]` per leg (L = 6 for one platform), metres.
+        rotation: `(L, M, 3, 3)` poses of each leg's group, padded to M rows.
+        translation: `(L, M, 3)` metres.
+        mask: `(L, M)` 1 for a measured row, 0 for padding.
+        fixed_commands: `(L, M)` the fixed leg's transducer reading in each row, metres.
         loss: a robust loss of `lm.LOSSES` (default least squares) on the centred residual.
-        f_scale_m: its soft margin in metres of leg length, scalar or per leg `(6,)`
+        f_scale_m: its soft margin in metres of leg length, scalar or per leg `(L,)`
             (`2 L f` in the squared-length residual).
     Returns:
-        `(x (6, 6), offsets (6,), LegDiagnostics)`.
+        `(x (L, 6), offsets (L,), LegDiagnostics)` (each field with a leading `(L,)`).
 
     Conventions:
         - Frame: `b_i` and poses in {B}, `p_i` in {P}.
         - Units: Metres.
-        - Shape: `x0 (6, 6)`, `rotation (6, M, 3, 3)`, `translation (6, M, 3)`, `mask`,
-          `fixed_commands (6, M)`.
+        - Shape: `x0 (L, 6)`, `rotation (L, M, 3, 3)`, `translation (L, M, 3)`, `mask`,
+          `fixed_commands (L, M)`; L = 6 for one platform's legs.
         - Paper: Eq. (7)-(13) per leg, offsets eq. (9).
     """
     solve = functools.partial(

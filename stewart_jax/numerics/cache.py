@@ -154,13 +154,14 @@ FEW_RUNS = classic_emitters(jaxlib.__version__)
 # the classic emitters (`FEW_RUNS`), and LLVM at level 0: these compile in about 0.6x the
 # time and run in milliseconds still. Batched and long-running programs keep LLVM's
 # default level (calibrate_batch, the studies, the samplers' batched FK) and jaxlib's
-# emitters, but for the study's identification and scores (`FEW_RUNS`, as fast with the
-# classic ones) and its sampler (`SAMPLER_RUNS`); design's step program and limit checks
-# take `SEVERAL_RUNS`.
+# emitters, but for the study's scores (`FEW_RUNS`, as fast with the classic ones), its
+# identification (`SEVERAL_RUNS`) and its sampler (`SAMPLER_RUNS`); design's step program
+# and limit checks take `SEVERAL_RUNS`.
 ONE_SHOT = {"xla_backend_optimization_level": 0, **FEW_RUNS}
 
 # Compiler options of the programs a command runs tens to hundreds of times (design's step
-# program and its exact checks): the classic emitters and LLVM at level 1, which compiles
+# program and its exact checks; the study's identification, whose bits are the same at
+# levels 1 to 3 since 0.12.6): the classic emitters and LLVM at level 1, which compiles
 # them in 0.8x the default level's time (the step program 6.7-6.8 s against 8.4-9.2 s,
 # the FK check 3.2-3.5 s against 4.2-4.7 s) and runs them as fast; level 0 compiles in
 # half the time but runs 2-3x slower (docs/decisions.md, docs/benchmarks.md).
@@ -169,9 +170,7 @@ SEVERAL_RUNS = {"xla_backend_optimization_level": 1, **FEW_RUNS}
 # Compiler options of the study's sampler (`studies.paper_trials._sample_trials`): jaxlib's
 # own emitters (the classic ones run its batched FK 2x slower) and LLVM at level 1, which
 # compiles it in 0.7-0.8x the default level's time (benchmarks/study_compile_results.md),
-# runs it as fast, and gives the same bits (measured on 4 and 64 trials; a test). Not for
-# the identification: at levels 1 and 2 its LM results depend more on the batch they run
-# in (docs/decisions.md).
+# runs it as fast, and gives the same bits (measured on 4 and 64 trials; a test).
 SAMPLER_RUNS = {"xla_backend_optimization_level": 1}
 
 

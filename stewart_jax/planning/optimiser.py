@@ -249,17 +249,15 @@ def _initial_state(commands):
     return jax.vmap(_optimizer(1.0, 1).init)(commands)
 
 
-@functools.partial(jax.jit, static_argnames=("method", "chunk"))
-def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, mask, objective,
-               method, constraints, learning_rate, total_steps, chunk, steps):  # fmt: skip
-    """`steps` (traced, at most `chunk`) projected Adam steps of one restart, each move cut
-    back to what stays feasible on the nominal to first order in the margin, from the rows'
-    margin losses `loss (N, 14)` (`_candidates_ok`, those of the last exact check at first,
-    then each verified move's, `_verified`); `design` checks the result on every platform.
-    The scan has the static length `chunk` and leaves the state unchanged after `steps`, so
-    a last, shorter chunk does not compile a second program. The
-    plan is padded to its bucket's size (`layout`, `mask`: see `padded_layout`): padding
-    rows never move and count for nothing, so plans of nearby sizes share this program."""
+def _chunk_step(nominal, noise, sensitivity, layout, mask, objective, method, constraints,
+                learning_rate, total_steps):  # fmt: skip
+    """One projected Adam step of one restart, `step((commands, opt_state, moved, loss),
+    active) -> (carry, scaled objective)`: the move cut back to what stays feasible on the
+    nominal to first order in the margin, from the rows' margin losses `loss (N, 14)`
+    (`_candidates_ok`, those of the last exact check at first, then each verified move's,
+    `_verified`); an inactive step leaves the carry as it was. The plan is padded to its
+    bucket's size (`layout`, `mask`: see `padded_layout`): padding rows never move and
+    count for nothing, so plans of nearby sizes share the program."""
     optimizer = _optimizer(learning_rate, total_steps)
     lo, hi = constraints.box
     value_and_grad = jax.value_and_grad(_penalised, has_aux=True)
@@ -312,25 +310,26 @@ def _run_chunk(commands, opt_state, loss, nominal, noise, sensitivity, layout, m
         out = (new, opt_state, new_moved, loss)
         return jax.tree.map(lambda a, b: jnp.where(active, a, b), out, carry), scaled
 
-    (commands, opt_state, moved, _), trace = jax.lax.scan(
-        step, (commands, opt_state, jnp.zeros(()), loss), jnp.arange(chunk) < steps
-    )
-    return commands, opt_state, trace, moved
+    return step
 
 
 @stored_jit(static_argnames=("method", "chunk"), compiler_options=SEVERAL_RUNS)
 def _run_restarts(commands, opt_state, loss, nominal, noise, sensitivity, layout, mask,
                   objective, learning_rate, total_steps, steps, method, constraints,
                   chunk):  # fmt: skip
-    """`_run_chunk` vmapped over the restarts, as one top-level program: its compiled form is
-    found by this function's own cache on every call (an eager `vmap` of the jitted chunk
-    rebuilt its batched program through JAX's bounded caches, and a long session that had
-    pushed it out compiled it again)."""
-    return jax.vmap(
-        lambda c, o, m: _run_chunk(c, o, m, nominal, noise, sensitivity, layout, mask,
-                                   objective, method, constraints, learning_rate, total_steps,
-                                   chunk, steps)
-    )(commands, opt_state, loss)  # fmt: skip
+    """`steps` (traced, at most `chunk`) steps of every restart (`_chunk_step`), as one
+    top-level program; `design` checks the result on every platform. The scan has the
+    static length `chunk` and leaves the state unchanged after `steps`, so a last, shorter
+    chunk does not compile a second program. One scan whose step is vmapped over the
+    restarts, not a vmap of each restart's scan: batching a scan re-batches its body (and
+    the FK loops in it, each with its own fixpoint), which traced the program in 4.4 s.
+    Returns `(commands, opt_state, trace (restarts, chunk), moved (restarts,))`."""
+    step = jax.vmap(_chunk_step(nominal, noise, sensitivity, layout, mask, objective, method,
+                                constraints, learning_rate, total_steps), in_axes=(0, None))
+    carry = (commands, opt_state, jnp.zeros(commands.shape[:1]), loss)
+    (commands, opt_state, moved, _), trace = jax.lax.scan(step, carry,
+                                                          jnp.arange(chunk) < steps)
+    return commands, opt_state, jnp.swapaxes(trace, 0, 1), moved
 
 
 def design(

@@ -144,12 +144,16 @@ def reproduce(
         "noise_amplitude_study": {f"{f:g}": summaries[f"ladder:{f:g}"] for f in LADDER},
         "lemma1": {"m6": summaries["lemma1"], "m7": summaries["fig4"]},
     }
-    if while_table_runs is not None:
-        while_table_runs({"settings": dict(run_settings), **studies})
-    table = jax.tree.map(np.asarray, table)
-    bar.update(table_draws)
-    bar.close()
-    elapsed = time.perf_counter() - start
+    drawing = time.perf_counter()
+    try:
+        if while_table_runs is not None:
+            while_table_runs({"settings": dict(run_settings), **studies})
+        drawing = time.perf_counter() - drawing  # not the study's time
+        table = jax.tree.map(np.asarray, table)
+        bar.update(table_draws)
+    finally:
+        bar.close()
+    elapsed = time.perf_counter() - start - drawing
 
     # Table I and Fig. 4
     t1 = table1_leg1()

@@ -159,16 +159,16 @@ def verification_errors(ver, identified: Geometry, nominal: Geometry, mode: Work
 # - the sampler and the unit noise draws (`_sample_trials`) at LLVM level 1 with jaxlib's
 #   emitters (`cache.SAMPLER_RUNS`): the same bits as the default level, in 0.7-0.8x the
 #   compile time (the classic emitters run its batched FK 2x slower);
-# - the identification (`_identify_trials`) and the verification and scores
-#   (`_score_trials`) with the classic emitters at LLVM's default level (`cache.FEW_RUNS`):
-#   as fast, in 0.6-0.8x the compile time. At LLVM levels 1 and 2 the identification's
-#   results depend more on the batch (ill-conditioned trials 4e-12 m and 3-4 LM
-#   iterations apart between chunks of 64, 16 and 7 trials, beyond `run_study`'s 1e-12 m;
-#   the default level gave those chunks the same bits). At every level, with either
-#   emitters, some splits round differently (8 trials against 5 + 3: 1e-15 m on the
-#   well-posed points, as before 0.12.5).
+# - the identification (`_identify_trials`), one flat batch of (trial, point, leg) LM
+#   solves, at LLVM level 1 with the classic emitters (`cache.SEVERAL_RUNS`): the same bits
+#   as at the default level, in 0.45x its compile time (0.12.6; the nested vmaps of 0.12.5
+#   depended on the batch at levels 1 and 2). Chunks of 16 and 7 trials gave the bits of
+#   64 at once; chunks of 5 round differently (2.5e-15 m, the same iterations and rank);
+# - the verification and scores (`_score_trials`) with the classic emitters at LLVM's
+#   default level (`cache.FEW_RUNS`): as fast, in 0.9x the compile time (level 0 compiles
+#   them in a third of the time but runs them 3x slower: every warm study would pay).
 # One program of all three compiled in 12.4 s at the default options (32 trials, one
-# morning probe); these in 3.9-4.2, 1.8-2.1 and 3.1-3.4 s (XLA's compile time grows faster
+# morning probe); these in about 3.1, 0.7 and 2.4 s (XLA's compile time grows faster
 # than a program's size, and the threefry draws cost less at level 1), and run as fast.
 # On a mesh of accelerators or of several processes' devices (`over_devices`' shard_map)
 # the three run inside one sharded program at XLA's default options: the same trials,
