@@ -341,7 +341,11 @@ def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iteration
                             (q, t, r, jac, res))  # fmt: skip
         return (*kept, it + 1, bad1, done1)
 
-    init = (q0, t0, r0, jac0, res0, jnp.asarray(0), jnp.asarray(False), done0)
+    # the counter and the flag start batched wherever the pose is (under `vmap`): the loop's
+    # batching then settles in one pass over its body instead of three (tracing time only;
+    # XLA folds both back to constants)
+    it0, bad0 = jnp.where(done0, 0, 0), done0 & False
+    init = (q0, t0, r0, jac0, res0, it0, bad0, done0)
     q, t, _, _, res, it, bad, _ = jax.lax.while_loop(cond, body, init)
     rotation = jnp.stack([jnp.stack(row) for row in _quaternion_matrix(q)])
     return rotation, jnp.stack(t), it, res, ~bad
