@@ -56,9 +56,6 @@ def cmd_reproduce(args) -> int:
         plots.fig4_convergence(report, tmp / "fig4_convergence.png")
         for name, data in drawn.items():
             (tmp / name).write_bytes(data)
-        if len(drawn) < 2:  # (the study always calls back; drawn here if it did not)
-            plots.fig5_noise(report, tmp / "fig5_noise.png")
-            plots.fig6_configurations(report, tmp / "fig6_configurations.png")
         for name in ("fig4_convergence.png", "fig5_noise.png", "fig6_configurations.png"):
             os.replace(tmp / name, out / name)
     atomic_write_text(out / "table1.md", table1_markdown(report))

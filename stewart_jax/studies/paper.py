@@ -117,10 +117,11 @@ def reproduce(
     )  # fmt: skip
     # Table I: the paper's platform (leg 1 = Table I's actual values), repeated draws
     truths = jax.tree.map(lambda a: np.broadcast_to(a, (table_draws,) + a.shape), truth)
+    # dispatched: computed while the study is summarised (and its figures drawn)
     table = run_trials(
         split_keys(key_table, table_draws), nominal, points, settings=settings,
         truths=truths, record_history=True,
-    )  # fmt: skip (dispatched: computed while the study is summarised)
+    )  # fmt: skip
     summaries = {p.name: summarize(results, i) for i, p in enumerate(points)}
     for p in points:
         summaries[p.name]["noise"] = list(p.noise)
@@ -144,16 +145,16 @@ def reproduce(
         "noise_amplitude_study": {f"{f:g}": summaries[f"ladder:{f:g}"] for f in LADDER},
         "lemma1": {"m6": summaries["lemma1"], "m7": summaries["fig4"]},
     }
-    drawing = time.perf_counter()
+    called = time.perf_counter()
     try:
         if while_table_runs is not None:
             while_table_runs({"settings": dict(run_settings), **studies})
-        drawing = time.perf_counter() - drawing  # not the study's time
+        drawing_s = time.perf_counter() - called  # the caller's time, not the study's
         table = jax.tree.map(np.asarray, table)
         bar.update(table_draws)
     finally:
         bar.close()
-    elapsed = time.perf_counter() - start - drawing
+    elapsed = time.perf_counter() - start - drawing_s
 
     # Table I and Fig. 4
     t1 = table1_leg1()
