@@ -1,5 +1,5 @@
 """`python -m stewart_jax`: the `stewart-jax` command line."""
 
-from .cli.parser import main
+from .cli.parser import run
 
-raise SystemExit(main())
+run()

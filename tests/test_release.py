@@ -48,7 +48,7 @@ def test_wheel_installs_and_runs_in_a_fresh_venv(tmp_path):
                  "licenses/LICENSE"):  # fmt: skip
         assert name in names, name
     assert not any(n.startswith(("tests/", "docs/", "benchmarks/")) for n in names)
-    assert "stewart-jax = stewart_jax.cli:main" in entry_points
+    assert "stewart-jax = stewart_jax.cli:run" in entry_points
     for field in ("Requires-Python: >=3.11", "License-Expression: MIT",
                   "Classifier: Programming Language :: Python :: 3.11",
                   "Project-URL: Documentation", "Project-URL: Changelog",

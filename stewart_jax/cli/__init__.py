@@ -1,6 +1,7 @@
 """The `stewart-jax` command line, the top layer: it only wires.
 
-- `parser`: the argparse parser and `main`; it imports the verbs.
+- `parser`: the argparse parser, `main` and the console script's `run`; it imports the
+  verbs.
 - one module a verb: `simulate`, `calibrate` (with `output_error`), `verify`, `design`,
   `study`, `reproduce`, `example`; no verb imports another.
 - `common`: what the verbs share (outputs, reports, reading a campaign and its frame).
@@ -8,3 +9,4 @@
 
 from .parser import build_parser as build_parser
 from .parser import main as main
+from .parser import run as run

@@ -4,6 +4,7 @@ Bad input exits with status 2 and one line on stderr naming the file and the row
 leg; nothing is written then, and no input is ever overwritten."""
 
 import argparse
+import logging
 import os
 import sys
 
@@ -25,7 +26,7 @@ from ..numerics.cache import (
 from ..numerics.lm import LOSSES
 from ..planning.constraints import DesignConstraints
 from ..planning.objectives import DESIGN_METHODS, OBJECTIVES
-from ..studies.distributed import START_TIMEOUT_S
+from ..studies.distributed import ENV_COORDINATOR, START_TIMEOUT_S
 from .calibrate import cmd_calibrate
 from .compensate import cmd_compensate
 from .design import cmd_design
@@ -393,5 +394,36 @@ def main(argv: list[str] | None = None) -> int:
     return code
 
 
+def run() -> None:
+    """The `stewart-jax` console script and `python -m stewart_jax`: `main`, then the
+    process ends at once (`os._exit`, after flushing stdout, stderr and logging): Python's
+    finalisation of JAX's and XLA's objects (executables, thread pools, the client) takes
+    0.3 s of a 1 s warm `calibrate` and does nothing a finished command needs, since
+    every output was written and closed before `main` returned. A process joined to
+    others (the study's processes, `jax.distributed`) ends as usual, so that it leaves
+    its peers in order. `main` itself, as tests and scripts call it, returns."""
+    code = main()
+    if _joined_to_others():
+        raise SystemExit(code)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (`| head`), a closed stream
+            pass
+    logging.shutdown()
+    os._exit(int(code or 0))
+
+
+def _joined_to_others() -> bool:
+    """Whether this process is one of several (launched as the study's processes, or
+    joined by `jax.distributed`)."""
+    if os.environ.get(ENV_COORDINATOR):
+        return True
+    distributed = sys.modules.get("jax._src.distributed")
+    state = getattr(distributed, "global_state", None)
+    return getattr(state, "client", None) is not None or getattr(state, "service",
+                                                                   None) is not None
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -259,6 +259,9 @@ class CompilationWatch:
             "cache_directory": None if self.directory is None else str(self.directory),
             "programs_from_store": s["loaded"],
             "programs_from_store_s": s["loaded_s"],
+            "executables_from_store": s["executables"],
+            "executables_written": s["executables_written"],
+            "executables_not_usable": s["executable_fallbacks"],
             "programs_exported": s["exported"],
             "programs_exported_s": s["exported_s"],
             "store_fallbacks": s["fallbacks"],
@@ -285,7 +288,9 @@ def describe_compilation(s: dict) -> str:
     """One line for `--verbose`."""
     where = s["cache_directory"] or "off"
     return (f"compilation: {s['programs_from_store']} programs from the store "
-            f"({s['programs_from_store_s']:.2f} s), {s['programs_exported']} exported "
+            f"({s['programs_from_store_s']:.2f} s; {s['executables_from_store']} as "
+            f"executables, {s['executables_written']} executables written, "
+            f"{s['executables_not_usable']} not usable), {s['programs_exported']} exported "
             f"({s['programs_exported_s']:.2f} s), {s['store_fallbacks']} entries not usable, "
             f"{s['programs_not_storable']} not exportable, "
             f"{s['executables_from_cache']} executables from the cache "

@@ -6,6 +6,15 @@ program is traced once per key, exported (`jax.export`, StableHLO) and written b
 compilation cache (`<cache>/programs/`); a later process deserializes it and calls it, so
 nothing is traced and its compile is a cache hit.
 
+Beside each program the store keeps its compiled executable for this machine's device
+(`<name>-<key>-<device key>.executable`, `jax.experimental.serialize_executable`): a later
+process deserializes that and calls it, without lowering the StableHLO again or looking
+it up in the compilation cache (on a warm `calibrate`, 0.04-0.16 s a program: the first
+lowering of a process also builds MLIR's context). The device key holds what XLA compiled
+it for beyond the program's text: `XLA_FLAGS`, the backend's platform version and the
+device. An executable that does not load is not used: the program is loaded from its
+StableHLO (or traced) as without one, and its executable written again.
+
 The key holds the package version and a hash of its source, the JAX and jaxlib versions,
 the backend, the x64 flag, the program's name, its static arguments and the structure,
 shapes and dtypes of its array arguments. An entry that does not match (another version,
@@ -22,9 +31,11 @@ import dataclasses
 import functools
 import hashlib
 import inspect
+import io
 import os
 import pickle
 import tempfile
+import threading
 import time
 import weakref
 from pathlib import Path
@@ -57,6 +68,11 @@ class StoreActivity:
     exported_s: float = 0.0
     fallbacks: int = 0
     unstorable: int = 0
+    # of `loaded`: the programs whose compiled executable was loaded (no lowering, no
+    # compilation-cache lookup); executables written; executables on disk not usable
+    executables: int = 0
+    executables_written: int = 0
+    executable_fallbacks: int = 0
     # every key a stored program met in memory for the first time, in order: `(name,
     # statics {name: repr}, argument shapes [(path, shape, dtype)], "loaded" | "exported" |
     # "plain", the arguments' tree structure)`, for a compile audit
@@ -104,7 +120,8 @@ def prune(directory: Path, max_bytes: int = STORE_MAX_BYTES) -> int:
     until it holds at most `max_bytes`; returns how many were removed. A concurrent reader of
     a removed entry finds none and traces its program again."""
     try:
-        entries = [(p.stat(), p) for p in directory.glob("*.program")]
+        entries = [(p.stat(), p) for pattern in ("*.program", "*.executable")
+                   for p in directory.glob(pattern)]  # fmt: skip
     except OSError:
         return 0
     total = sum(st.st_size for st, _ in entries)
@@ -149,6 +166,29 @@ def _placed(leaves: list) -> list:
                   jax.local_devices()[0])  # fmt: skip
     fresh = iter(jax.device_put([x for x, c in zip(leaves, committed) if not c], device))
     return [x if c else next(fresh) for x, c in zip(leaves, committed)]
+
+
+def _device_of(leaves: list):
+    """The one device all `leaves` are committed to (after `_placed`), else None."""
+    devices = set()
+    for x in leaves:
+        if not (isinstance(x, jax.Array) and x.committed):
+            return None
+        devices |= x.devices()
+        if len(devices) > 1:
+            return None
+    return devices.pop() if devices else None
+
+
+def _device_key(device) -> str | None:
+    """What an executable for `device` was compiled for beyond its program's text (None:
+    no executable is kept, e.g. a multi-process run, where devices are not this
+    process's alone)."""
+    if device is None or jax.process_count() > 1:
+        return None
+    text = repr((os.environ.get("XLA_FLAGS", ""), device.client.platform_version,
+                 device.platform, device.device_kind, device.id, jax.device_count()))  # fmt: skip
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -225,6 +265,9 @@ class StoredProgram:
         statics = {k: arguments.pop(k) for k in self.static_argnames if k in arguments}
         leaves, in_tree = jax.tree.flatten(arguments)
         key = self.key(statics, in_tree, leaves)
+        placed = _placed(leaves)
+        device = _device_of(placed)
+        device_key = _device_key(device)
         if key not in self._memory:
             paths = [jax.tree_util.keystr(p) for p, _ in
                      jax.tree_util.tree_flatten_with_path(arguments)[0]]  # fmt: skip
@@ -232,9 +275,12 @@ class StoredProgram:
                       for p, x in zip(paths, leaves)]  # fmt: skip
             ACTIVITY.keys.append((self.name, {k: repr(v) for k, v in statics.items()}, shapes,
                                   None, str(in_tree)))  # fmt: skip
-            loaded = self._load(root, key)
-            self._memory[key] = loaded or self._export(root, key, statics, in_tree, leaves)
-            how = "loaded" if loaded else "exported" if self._memory[key] else "plain"
+            entry = self._load_executable(root, key, device, device_key)
+            if entry is None:
+                entry = self._load(root, key) or self._export(root, key, statics, in_tree,
+                                                               leaves)  # fmt: skip
+            self._memory[key] = entry
+            how = "loaded" if entry and entry.loaded else "exported" if entry else "plain"
             ACTIVITY.keys[-1] = ACTIVITY.keys[-1][:3] + (how,) + ACTIVITY.keys[-1][4:]
             while len(self._memory) > MEMORY_ENTRIES:
                 self._memory.popitem(last=False)
@@ -242,14 +288,84 @@ class StoredProgram:
         entry = self._memory[key]
         if entry is None:  # could not be exported: the plain program
             return self.jitted(*args, **kwargs)
-        call, out_tree = entry
-        return jax.tree.unflatten(out_tree, call(*_placed(leaves)))
+        if device_key is None or device_key not in entry.compiled:
+            if entry.jitted is None:  # loaded as an executable for another device
+                again = self._load(root, key) or self._export(root, key, statics, in_tree,
+                                                               leaves)  # fmt: skip
+                if again is None:
+                    return self.jitted(*args, **kwargs)
+                entry.jitted, entry.exported = again.jitted, again.exported
+            if device_key is not None:  # compile it for this device, and keep it
+                entry.compiled[device_key] = self._compiled(root, key, entry, placed, device,
+                                                            device_key)  # fmt: skip
+        compiled = entry.compiled.get(device_key)  # None: not compiled apart, the jit
+        call = compiled if compiled is not None else entry.jitted
+        return jax.tree.unflatten(entry.out_tree, call(*placed))
 
     def _path(self, root: Path, key: str) -> Path:
         return root / f"{self.name.rsplit('.', 1)[-1].strip('_')}-{key[:40]}.program"
 
+    def _executable_path(self, root: Path, key: str, device_key: str) -> Path:
+        return root / f"{self._path(root, key).stem}-{device_key}.executable"
+
     def _callable(self, exported):
         return jax.jit(exported.call, compiler_options=self.compiler_options)
+
+    def _compiled(self, root: Path, key: str, entry, placed: list, device, device_key: str):
+        """The entry's program compiled for `device` (a compilation-cache hit where JAX
+        has it), its executable written to the store; None where it cannot be (the jit
+        is called instead)."""
+        sharding = jax.sharding.SingleDeviceSharding(device)
+        specs = [jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding)
+                 for s in map(_spec, placed)]  # fmt: skip
+        try:
+            with _CacheBytes() as seen:
+                compiled = entry.jitted.lower(*specs).compile()
+        except Exception:  # e.g. what the lowering for explicit specs does not take
+            return None
+        try:
+            data, in_tree, out_tree = _serialized(compiled, seen)
+            body = pickle.dumps({"format": FORMAT, "key": key, "device_key": device_key,
+                                 "in_tree": in_tree, "out_tree": out_tree, "executable": data,
+                                 "program_out_tree": entry.out_tree,
+                                 "sha256": hashlib.sha256(data).hexdigest()})  # fmt: skip
+            _write_atomic(self._executable_path(root, key, device_key), body)
+            ACTIVITY.executables_written += 1
+        except Exception:  # no intact executable to keep, a full disk: kept in memory only
+            pass
+        return compiled
+
+    def _load_executable(self, root: Path, key: str, device, device_key: str | None):
+        """The program's executable for `device` from the store, or None."""
+        if device_key is None:
+            return None
+        path = self._executable_path(root, key, device_key)
+        if not path.exists():
+            return None
+        t0 = time.perf_counter()
+        try:
+            os.utime(path)  # its last use, for `prune`
+        except OSError:
+            pass
+        try:
+            from jax.experimental import serialize_executable
+
+            entry = pickle.loads(path.read_bytes())
+            ok = (entry["format"] == FORMAT and entry["key"] == key
+                  and entry["device_key"] == device_key
+                  and hashlib.sha256(entry["executable"]).hexdigest() == entry["sha256"])
+            if not ok:
+                raise ValueError("not this program's executable")
+            compiled = serialize_executable.deserialize_and_load(
+                entry["executable"], entry["in_tree"], entry["out_tree"],
+                backend=device.client, execution_devices=[device])  # fmt: skip
+        except Exception:  # truncated, corrupt, not loadable here: the program instead
+            ACTIVITY.executable_fallbacks += 1
+            return None
+        ACTIVITY.loaded += 1
+        ACTIVITY.executables += 1
+        ACTIVITY.loaded_s += time.perf_counter() - t0
+        return _Entry(entry["program_out_tree"], loaded=True, compiled={device_key: compiled})
 
     def _load(self, root: Path, key: str):
         path = self._path(root, key)
@@ -267,7 +383,8 @@ class StoredProgram:
             if not ok:
                 raise ValueError("not this program's entry")
             exported = jax.export.deserialize(bytearray(entry["exported"]))
-            out = (self._callable(exported), entry["out_tree"])
+            out = _Entry(entry["out_tree"], loaded=True, jitted=self._callable(exported),
+                         exported=exported)  # fmt: skip
         except Exception:  # truncated, corrupt, another format: trace it again
             ACTIVITY.fallbacks += 1
             return None
@@ -301,7 +418,86 @@ class StoredProgram:
             pass
         ACTIVITY.exported += 1
         ACTIVITY.exported_s += time.perf_counter() - t0
-        return self._callable(exported), box[-1]
+        return _Entry(box[-1], jitted=self._callable(exported), exported=exported)
+
+
+class _CacheBytes:
+    """While open, the serialized executables that JAX's compilation cache reads or writes
+    in this thread, as `[(LoadedExecutable, bytes)]`: the bytes JAX itself keeps and loads.
+    (XLA:CPU cannot serialize again an executable it deserialized: the copy lacks its
+    kernels' code and fails when run, `Function ... not found`. So a program compiled from
+    a cache hit is kept as the cache entry's own bytes.) Through `compilation_cache`'s
+    module functions, checked in jax 0.10.2; where they differ nothing is seen, and no
+    executable is kept."""
+
+    def __enter__(self):
+        from jax._src import compilation_cache as cc
+
+        self.cc, self.seen, thread = cc, [], threading.get_ident()
+        self.get0, self.put0 = cc.get_executable_and_time, cc.put_executable_and_time
+        get0, put0, seen = self.get0, self.put0, self.seen
+
+        def get(cache_key, compile_options, backend, executable_devices):
+            out = get0(cache_key, compile_options, backend, executable_devices)
+            if out[0] is not None and threading.get_ident() == thread:
+                try:
+                    raw = cc.decompress_executable(cc._get_cache(backend).get(cache_key))
+                    seen.append((out[0], cc.extract_executable_and_time(raw)[0]))
+                except Exception:
+                    pass
+            return out
+
+        def put(cache_key, module_name, executable, backend, compile_time):
+            put0(cache_key, module_name, executable, backend, compile_time)
+            if threading.get_ident() == thread:
+                seen.append((executable, backend.serialize_executable(executable)))
+
+        cc.get_executable_and_time, cc.put_executable_and_time = get, put
+        return self.seen
+
+    def __exit__(self, *exc):
+        self.cc.get_executable_and_time = self.get0
+        self.cc.put_executable_and_time = self.put0
+        return False
+
+
+def _serialized(compiled, seen) -> tuple[bytes, object, object]:
+    """`jax.experimental.serialize_executable.serialize(compiled)`, with the executable's
+    bytes those the compilation cache read or wrote for it (`_CacheBytes`); raises where
+    there are none, or where the compiled program holds another executable."""
+    from jax.experimental import serialize_executable
+
+    unloaded = compiled._executable._unloaded_executable
+    ours = [data for executable, data in seen if executable is unloaded.xla_executable]
+    if len(ours) != 1 or compiled._params.const_args:
+        raise ValueError("no executable bytes of the cache's for this program")
+
+    class Pickler(serialize_executable._JaxPjrtPickler):
+        def persistent_id(self, obj):
+            if obj is unloaded.xla_executable:
+                return ("exec", ours[0])
+            pid = super().persistent_id(obj)
+            if pid is not None and pid[0] == "exec":
+                raise ValueError("another executable in the program")
+            return pid
+
+    args_info_flat, in_tree = jax.tree_util.tree_flatten(compiled.args_info)
+    with io.BytesIO() as file:
+        Pickler(file).dump((unloaded, args_info_flat, compiled._no_kwargs))
+        return file.getvalue(), in_tree, compiled.out_tree
+
+
+@dataclasses.dataclass
+class _Entry:
+    """A stored program in memory: its output structure, the jit of its exported program
+    (any device; None when only its executable was loaded) and its compiled executables by
+    device key."""
+
+    out_tree: object
+    loaded: bool = False
+    jitted: object = None
+    exported: object = None
+    compiled: dict = dataclasses.field(default_factory=dict)
 
 
 def stored_jit(fun=None, *, static_argnames=(), compiler_options=None):

@@ -315,10 +315,25 @@ def test_console_script_in_a_fresh_process(data, tmp_path):
 
     ok = calibrate(data / "measurements.csv", tmp_path / "c.json")
     assert ok.returncode == 0, ok.stderr
+    # it ends at once (`cli.run`), its report flushed whole and its output written
+    assert ok.stdout.rstrip().endswith(f"wrote {tmp_path / 'c.json'}"), ok.stdout[-300:]
+    assert json.loads((tmp_path / "c.json").read_text())["base"]
     bad = calibrate(tmp_path / "missing.csv", tmp_path / "d.json")
     assert bad.returncode == 2
     assert bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
     assert not (tmp_path / "d.json").exists()
+
+
+def test_a_process_joined_to_others_ends_as_usual(monkeypatch):
+    """The console script ends at once (`os._exit`) except in a process of several, which
+    must leave its peers in order."""
+    from stewart_jax.cli import parser
+    from stewart_jax.studies.distributed import ENV_COORDINATOR
+
+    monkeypatch.delenv(ENV_COORDINATOR, raising=False)
+    assert not parser._joined_to_others()
+    monkeypatch.setenv(ENV_COORDINATOR, "127.0.0.1:1234")
+    assert parser._joined_to_others()
 
 
 @pytest.mark.slow
@@ -503,7 +518,9 @@ def test_verbose_says_what_the_caches_did_and_a_cache_that_never_hits_is_reporte
     quiet, said = calibrate(3)
     assert said == [] and quiet == first
 
-    for entry in (tmp_path / "cache").glob("*-cache"):
+    # (the store's executables too: they would load without the cache)
+    for entry in [*(tmp_path / "cache").glob("*-cache"),
+                  *(tmp_path / "cache" / "programs").glob("*.executable")]:  # fmt: skip
         entry.write_bytes(b"not an executable")
     rejected, said = calibrate(4)
     assert len(said) == 1 and "is on but loaded nothing" in said[0] and "jax#38445" in said[0]

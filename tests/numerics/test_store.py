@@ -17,6 +17,7 @@ from stewart_jax.numerics import store
 CALIBRATE_PROGRAMS = {"_fit_kernel", "_joint_solves", "_pose_error_draws_at"}
 TRACED = collections.Counter()
 COMPILED = collections.Counter()
+LOWERED = collections.Counter()
 
 
 def _count(event, seconds, fun_name=None, **_):
@@ -24,6 +25,8 @@ def _count(event, seconds, fun_name=None, **_):
         TRACED[fun_name] += 1
     if event == "/jax/core/compile/backend_compile_duration":
         COMPILED[fun_name] += 1
+    if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+        LOWERED[fun_name] += 1
 
 
 jax.monitoring.register_event_duration_secs_listener(_count)
@@ -52,6 +55,7 @@ def _as_fresh_process():
     store.forget_loaded()
     jax.clear_caches()
     TRACED.clear()
+    LOWERED.clear()
 
 
 def _calibrate(nominal, m):
@@ -82,6 +86,46 @@ def test_a_later_process_calls_the_stored_programs_without_tracing_them(campaign
     assert store.ACTIVITY.loaded - loaded == len(CALIBRATE_PROGRAMS)
     assert not CALIBRATE_PROGRAMS & set(TRACED), TRACED  # none of them traced
     _same(warm, first)
+
+
+def test_a_later_process_loads_the_executables_and_one_from_a_cache_hit_runs(
+        campaign, fresh_store):  # fmt: skip
+    """Beside each program its executable: a later process loads it and lowers nothing. One
+    written from a compilation-cache hit is the cache entry's own bytes (XLA:CPU cannot
+    serialize an executable it deserialized: that copy fails when run), and runs; a
+    truncated one is not used (the program instead) and is written again."""
+    nominal, m = campaign
+    first = _calibrate(nominal, m)
+    executables = sorted(fresh_store.glob("*.executable"))
+    assert len(executables) == len(CALIBRATE_PROGRAMS), executables
+
+    # the executables gone: the programs load, their compiles are hits of the suite's
+    # compilation cache, and the executables are written from the cache's bytes
+    for path in executables:
+        path.unlink()
+    _as_fresh_process()
+    written = store.ACTIVITY.executables_written
+    _same(_calibrate(nominal, m), first)
+    assert store.ACTIVITY.executables_written - written == len(CALIBRATE_PROGRAMS)
+
+    _as_fresh_process()
+    loaded = store.ACTIVITY.executables
+    _same(_calibrate(nominal, m), first)  # they run: the bug would fail here
+    assert store.ACTIVITY.executables - loaded == len(CALIBRATE_PROGRAMS)
+    assert not LOWERED["jit(call)"] and not CALIBRATE_PROGRAMS & set(TRACED), (LOWERED, TRACED)
+
+    for path in fresh_store.glob("*.executable"):
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    _as_fresh_process()
+    fallbacks, loaded = store.ACTIVITY.executable_fallbacks, store.ACTIVITY.loaded
+    _same(_calibrate(nominal, m), first)
+    assert store.ACTIVITY.executable_fallbacks - fallbacks == len(CALIBRATE_PROGRAMS)
+    assert store.ACTIVITY.loaded - loaded == len(CALIBRATE_PROGRAMS)  # from the programs
+    assert not CALIBRATE_PROGRAMS & set(TRACED), TRACED
+    _as_fresh_process()
+    loaded = store.ACTIVITY.executables
+    _same(_calibrate(nominal, m), first)
+    assert store.ACTIVITY.executables - loaded == len(CALIBRATE_PROGRAMS)
 
 
 @pytest.mark.slow
@@ -130,7 +174,7 @@ def test_another_source_or_a_truncated_entry_is_traced_again(campaign, fresh_sto
     monkeypatch.setattr(store, "source_hash", lambda: real)
 
     # a truncated entry (a disk full mid-write elsewhere, a copy cut short): traced again
-    for path in entries:
+    for path in entries + sorted(fresh_store.glob("*.executable")):
         path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     _as_fresh_process()
     fallbacks, exported = store.ACTIVITY.fallbacks, store.ACTIVITY.exported
