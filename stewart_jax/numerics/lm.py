@@ -99,7 +99,7 @@ class LMResult:
 @functools.partial(
     jax.jit,
     static_argnames=(
-        "fn", "jacobian", "linearisation", "loss", "max_iterations", "xtol", "ftol", "gtol",
+        "fn", "jacobian", "linearisation", "loss", "max_iterations", "xtol", "gtol",
         "record_history", "solver", "rank_rtol",
     ),
     inline=True,
@@ -159,7 +159,8 @@ def levenberg_marquardt(
         args: pytree of data passed to `fn`.
         max_iterations: iteration limit; fixed shapes make the loop vmap-friendly.
         xtol: relative step tolerance, as above.
-        ftol: relative predicted-reduction tolerance, as above.
+        ftol: relative predicted-reduction tolerance, as above; an array may be passed
+            (traced: one program for any tolerance).
         gtol: gradient tolerance `||Jᵀr||_inf`, as above (0: not used).
         initial_damping: λ at the start, relative to `diag(JᵀJ)`.
         record_history: store the iterate after every iteration (for convergence plots).

@@ -441,6 +441,29 @@ def test_output_error_cross_validation_predicts_each_fold_by_a_fit_to_the_others
 
 
 @pytest.mark.slow
+def test_a_fold_solved_to_its_precision_predicts_as_one_solved_to_the_rounding(
+        platform, monkeypatch):  # fmt: skip
+    """The folds' LM stops within `FOLD_PRECISION` (1e-3) of a standard deviation of its
+    optimum, from a Gauss-Newton first step: their held-out errors agree with folds solved
+    as the fit itself is (`model.FTOL`, `model.DAMPING`) within 1e-3 of each held-out
+    prediction's standard deviation."""
+    from stewart_jax.calibration.output_error import checks
+    from stewart_jax.calibration.output_error import model as oe_model
+
+    nominal, truth, _, _ = platform
+    camp = simulate_free_poses(jax.random.PRNGKey(4), truth, 30, noise="V").measurements
+    loose = sj.calibrate(nominal, camp, method="output-error", folds=3)
+    monkeypatch.setattr(checks, "FOLD_DAMPING", oe_model.DAMPING)
+    monkeypatch.setattr(checks, "fold_ftol", lambda *_: oe_model.FTOL)
+    tight = sj.calibrate(nominal, camp, method="output-error", folds=3)
+    _, cov = predict(tight, np.asarray(camp.commands))
+    sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))[:, :3]  # the position's, m
+    a, b = (c.cross_validation["held_out_errors"][:, :3] for c in (loose, tight))
+    assert np.all(np.abs(a - b) <= 1e-3 * sd), np.max(np.abs(a - b) / sd)
+    assert loose.cross_validation["converged_folds"] == 3
+
+
+@pytest.mark.slow
 def test_output_error_model_comparison_finds_reading_scales(platform):
     """`compare_models` with the output-error method: reading scales of 2e-3 in the data are
     supported by the cross-validated weighted pose error; without them, the geometric model."""

@@ -38,13 +38,36 @@ def fit_checks(kind, errors_jac, errors, data, used, rows, rank, noise, targets,
                                prediction=prediction)  # fmt: skip
 
 
+# How close to its own optimum a cross-validation fold's fit is solved: within this
+# fraction of a standard deviation of its parameters (`fold_ftol`).
+FOLD_PRECISION = 1e-3
+# A fold's LM starts at the full fit's optimum, within about a standard deviation of its
+# own: its first step is Gauss-Newton's (the damping guards a start far off, and grows
+# again on a step that does not lower the cost). From the fit's 1e-6 a fold of the
+# example took 6 iterations, from this 2.
+FOLD_DAMPING = 1e-12
+
+
+def fold_ftol(rows: int, components: int, parameters: int) -> float:
+    """The LM's predicted-reduction tolerance for a fold fitted on `rows` rows: it stops
+    when the step it proposes would lower the cost by at most `ftol` times the cost. Near
+    the optimum the cost is `0.5 dof σ²` and a point `d` standard deviations (Mahalanobis)
+    from the optimum lies `0.5 d² σ²` above it, so stopping there leaves the fold's
+    parameters within `d = sqrt(ftol dof)` standard deviations of its optimum:
+    `ftol = FOLD_PRECISION² / dof`. (The fit itself solves to the rounding of the cost,
+    `model.FTOL`; a fold only predicts its held-out rows.)"""
+    dof = max(rows * components - parameters, 1)
+    return FOLD_PRECISION**2 / dof
+
+
 def cross_validate_fit(fit, used, x, loss, f, folds, model, weights, needed) -> dict:
     """k-fold cross-validation of the output-error fit: the `used` rows dealt to `folds`
     folds in turn (the j-th used row to fold j mod k); each fold's rows are predicted by
     the model fitted, from the full fit's `x` with the same loss, on the other folds' rows.
-    The same shapes every fold (a row mask): one compiled solve, the full fit's, without
-    its gauge projection (the gauge's directions change no held-out prediction): no gauge
-    round, or with the reading scales one, the solve that frees them.
+    The same shapes every fold (a row mask): one compiled solve, the full fit's, solved to
+    `FOLD_PRECISION` of a standard deviation (`fold_ftol`), without its gauge projection
+    (the gauge's directions change no held-out prediction): no gauge round, or with the
+    reading scales one, the solve that frees them.
 
     Returns `{"folds", "rms_m", "rotation_rms_rad" (poses), "weighted_rms",
     "converged_folds", "held_out_errors"}` (RMS over every component of every held-out
@@ -64,7 +87,9 @@ def cross_validate_fit(fit, used, x, loss, f, folds, model, weights, needed) -> 
     rounds = int(_scale_mask(model).any())
     converged, failed_folds = 0, []
     for k in range(folds):
-        out, _, errors = fit((fold_of >= 0) & (fold_of != k), x, loss, f, rounds)
+        train = (fold_of >= 0) & (fold_of != k)
+        ftol = fold_ftol(int(train.sum()), m, model.parameters)
+        out, _, errors = fit(train, x, loss, f, rounds, ftol, FOLD_DAMPING)
         held[fold_of == k] = errors[fold_of == k]
         ok = bool(np.asarray(out[2]))
         converged += ok
@@ -106,7 +131,7 @@ def in_rows(cv: dict, rows: np.ndarray, n_rows: int) -> dict:
 def prediction_covariances(jac, cov) -> np.ndarray:
     """`(N, m, m)` covariance of each row's predicted measured quantity, from the error
     Jacobian `(N, m, P)`."""
-    return np.einsum("nap,pq,nbq->nab", jac, cov, jac)
+    return jac @ cov @ np.swapaxes(jac, -1, -2)  # (matmuls: einsum's loop took 30 ms)
 
 
 def sampled_norms(cov: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -114,7 +139,7 @@ def sampled_norms(cov: np.ndarray, z: np.ndarray) -> np.ndarray:
     standard normal draws `z (samples, k)` (a symmetric root, negative eigenvalues as 0)."""
     w, v = np.linalg.eigh(cov)
     root = v * np.sqrt(np.maximum(w, 0.0))[..., None, :]
-    return np.linalg.norm(np.einsum("...ab,sb->s...a", root, z), axis=-1)
+    return np.linalg.norm(np.moveaxis(root @ z.T, -1, 0), axis=-1)  # (s, ..., a), by matmul
 
 
 def predicted_error(jac, model, cov, samples=2000) -> dict:

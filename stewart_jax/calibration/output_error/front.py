@@ -60,6 +60,8 @@ from .checks import (
 )
 from .gauge import _gauge_count, identifiability
 from .model import (
+    DAMPING,
+    FTOL,
     GAUGE_ROUNDS,
     RANK_RTOL,
     Model,
@@ -394,9 +396,9 @@ def calibrate_output_error(
         geometry_block = np.asarray(joint_parameters(as_float64(start), leg_scale)).ravel()
         x_first[: len(geometry_block)] = geometry_block
 
-    def fit(used, x_start, loss_, f, gauge_rounds=GAUGE_ROUNDS):
+    def fit(used, x_start, loss_, f, gauge_rounds=GAUGE_ROUNDS, ftol=FTOL, damping=DAMPING):
         out = _padded_solve(x_start, x_ref, data, used, model, f, loss_, max_iterations,
-                            gauge_rounds)  # fmt: skip
+                            gauge_rounds, ftol, damping)  # fmt: skip
         return out, out[0], out[6]
 
     used = np.ones(len(rows), bool)
@@ -531,7 +533,7 @@ def _padded_rows(data: _Data, mask: np.ndarray, size: int) -> _Data:
 
 
 def _padded_solve(x_start, x_ref, data, used, model, f, loss, max_iterations,
-                  gauge_rounds=GAUGE_ROUNDS) -> tuple:  # fmt: skip
+                  gauge_rounds=GAUGE_ROUNDS, ftol=FTOL, damping=DAMPING) -> tuple:  # fmt: skip
     """`solve` on the rows of `data` in the fit (`used`), run at the padded row count;
     returns its outputs (numpy) for the real rows only. A per-residual margin `f (N m,)` is
     padded alike."""
@@ -542,7 +544,8 @@ def _padded_solve(x_start, x_ref, data, used, model, f, loss, max_iterations,
         f = pad_rows(f.reshape(n, m), size).ravel()
     padded = _padded_rows(data, used.astype(np.float64), size)
     out = [np.asarray(a) for a in solve(x_start, x_ref, padded, model, f, loss, max_iterations,
-                                        np.int32(gauge_rounds))]  # fmt: skip
+                                        np.int32(gauge_rounds), np.float64(ftol),
+                                        np.float64(damping))]  # fmt: skip
     x, iterations, converged, cost, jac, res, errors, error_jac = out
     return (x, iterations, converged, cost, jac[: n * m], res[: n * m], errors[:n],
             error_jac[:n])  # fmt: skip

@@ -269,12 +269,18 @@ def _null_projector(jac, rtol):
 
 
 _GAUGE_ROUNDS = np.int32(GAUGE_ROUNDS)  # the default, as `_padded_solve` passes it (int32)
+# The LM's relative predicted-reduction tolerance and initial damping
+# (`levenberg_marquardt`'s defaults): the fit's own. A cross-validation fold, which starts
+# at the fit's optimum, passes a looser tolerance and a Gauss-Newton first step
+# (`checks.fold_ftol`, `checks.FOLD_DAMPING`).
+FTOL, DAMPING = 1e-18, 1e-6
+_FTOL, _DAMPING = np.float64(FTOL), np.float64(DAMPING)  # as `_padded_solve` passes them
 
 
 @functools.partial(stored_jit, static_argnames=("loss", "max_iterations"),
                    compiler_options=ONE_SHOT)  # fmt: skip
 def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100,
-          gauge_rounds=_GAUGE_ROUNDS):
+          gauge_rounds=_GAUGE_ROUNDS, ftol=_FTOL, initial_damping=_DAMPING):
     """Minimum-norm LM from `x0`, then `gauge_rounds` times (traced: one program whatever
     the count): project the unobservable part of `x - x_ref` out and re-solve (the reading
     scales free). A fit whose only use is to predict other rows (a cross-validation fold)
@@ -285,12 +291,13 @@ def solve(x0, x_ref, data, model, f_scale, loss="linear", max_iterations=100,
     Returns `(x, iterations,
     converged, cost, jacobian (N m, P), residuals (N m,), errors (N, m), error Jacobian (N,
     m, P))`: the LM Jacobian and residuals with the final robust weights' roots, the errors
-    unweighted."""
+    unweighted. `ftol` and `initial_damping` (traced) are the LM's (`levenberg_marquardt`)."""
     args = (data, model)
     lm = functools.partial(levenberg_marquardt, _staged_residuals,
                            linearisation=_staged_linearisation, loss=loss, f_scale=f_scale,
                            max_iterations=max_iterations, solver="min-norm",
-                           rank_rtol=RANK_RTOL)  # fmt: skip
+                           rank_rtol=RANK_RTOL, ftol=jnp.asarray(ftol, x0.dtype),
+                           initial_damping=jnp.asarray(initial_damping, x0.dtype))  # fmt: skip
     scales = jnp.asarray(_scale_mask(model))
 
     def carried(errors, error_jac):  # the LM Jacobian (every column) and residuals, weighted
