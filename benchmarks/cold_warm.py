@@ -58,8 +58,11 @@ def _env(cache: Path | None) -> dict:
 
 
 def _cli(python: str, args: list[str], work: Path, cache: Path | None) -> float:
-    """Wall seconds of one `stewart-jax ARGS` process (import included)."""
-    code = "import sys; from stewart_jax.cli import main; sys.exit(main(sys.argv[1:]))"
+    """Wall seconds of one `stewart-jax ARGS` process (import included), as its console
+    script runs it: `cli.run` where the tree has it (0.12.7: it ends with `os._exit`),
+    else `sys.exit(cli.main())`."""
+    code = ("import sys\ntry:\n    from stewart_jax.cli import run\nexcept ImportError:\n"
+            "    from stewart_jax.cli import main\n    run = lambda: sys.exit(main())\nrun()")
     t0 = time.perf_counter()
     run = subprocess.run([python, "-c", code, *args, "--overwrite"], cwd=work,
                          env=_env(cache), capture_output=True, text=True)  # fmt: skip

@@ -180,11 +180,22 @@ def _device_of(leaves: list):
     return devices.pop() if devices else None
 
 
+# The jax releases `_CacheBytes` was checked in (it reads jax's compilation cache through
+# `compilation_cache`'s module functions); outside them no executable is kept.
+_EXECUTABLES_JAX = ((0, 10, 2), (0, 10, 2))
+
+
+def _jax_release() -> tuple[int, ...]:
+    parts = jax.__version__.split(".")[:3]
+    return tuple(int(p) for p in parts) if all(p.isdigit() for p in parts) else ()
+
+
 def _device_key(device) -> str | None:
     """What an executable for `device` was compiled for beyond its program's text (None:
-    no executable is kept, e.g. a multi-process run, where devices are not this
-    process's alone)."""
-    if device is None or jax.process_count() > 1:
+    no executable is kept: a multi-process run, where devices are not this process's
+    alone, or a jax outside `_EXECUTABLES_JAX`)."""
+    low, high = _EXECUTABLES_JAX
+    if device is None or jax.process_count() > 1 or not low <= _jax_release() <= high:
         return None
     text = repr((os.environ.get("XLA_FLAGS", ""), device.client.platform_version,
                  device.platform, device.device_kind, device.id, jax.device_count()))  # fmt: skip

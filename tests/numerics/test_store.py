@@ -224,6 +224,21 @@ def test_a_stored_program_compiles_once_for_fresh_arrays_and_its_own_outputs(fre
     assert len(list(fresh_store.glob("toy_step-*.program"))) == 1
 
 
+def test_no_executable_is_kept_under_a_jax_it_was_not_checked_in(fresh_store, monkeypatch):
+    """The executables read jax's compilation cache through its module functions: under a
+    jax outside the releases that was checked in, the store keeps programs only."""
+    x, y = np.arange(3.0), np.arange(3.0)
+    _toy_step(x, y)
+    assert len(list(fresh_store.glob("toy_step-*.executable"))) == 1
+    store.forget_loaded()
+    for p in fresh_store.iterdir():
+        p.unlink()
+    monkeypatch.setattr(store, "_EXECUTABLES_JAX", ((99, 0, 0), (99, 0, 0)))
+    np.testing.assert_array_equal(_toy_step(x, y)[0], x + 1.0)
+    assert len(list(fresh_store.glob("toy_step-*.program"))) == 1
+    assert not list(fresh_store.glob("*.executable"))
+
+
 def _toy_partial_target(x, *, power):
     return jnp.sum(x**power)
 
