@@ -368,7 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
     for p in sub.choices.values():
         p.add_argument("--verbose", action="store_true",
                        help="say on stderr what the caches did: programs loaded from the "
-                       "exported-program store, executables from the compilation cache, "
+                       "exported-program store (and of them, those loaded as compiled "
+                       "executables), executables from the compilation cache, "
                        "programs compiled and functions traced, with their times")  # fmt: skip
     return parser
 
@@ -401,13 +402,15 @@ def run() -> None:
     0.3 s of a 1 s warm `calibrate` and does nothing a finished command needs, since
     every output was written and closed before `main` returned. A process joined to
     others (the study's processes, `jax.distributed`) ends as usual, so that it leaves
-    its peers in order. `main` itself, as tests and scripts call it, returns."""
+    its peers in order, and so does one run under a profiler or a coverage tracer (their
+    reports are written at exit). `main` itself, as tests and scripts call it, returns."""
     code = main()
-    if _joined_to_others():
+    if _joined_to_others() or sys.gettrace() is not None or sys.getprofile() is not None:
         raise SystemExit(code)
     for stream in (sys.stdout, sys.stderr):
         try:
-            stream.flush()
+            if stream is not None:  # (None: started with the descriptor closed)
+                stream.flush()
         except (OSError, ValueError):  # a closed pipe (`| head`), a closed stream
             pass
     logging.shutdown()

@@ -191,14 +191,27 @@ def _jax_release() -> tuple[int, ...]:
 
 
 def _device_key(device) -> str | None:
-    """What an executable for `device` was compiled for beyond its program's text (None:
-    no executable is kept: a multi-process run, where devices are not this process's
-    alone, or a jax outside `_EXECUTABLES_JAX`)."""
+    """What an executable for `device` was compiled for beyond its program's text, as far
+    as this process can change it (`XLA_FLAGS`, the platform's version, the device, the
+    devices' count, the host processor's features: `cache.machine_key`; the program's
+    compiler options are in its source), or None: no executable is kept (a multi-process
+    run, where devices are not this process's alone, or a jax outside
+    `_EXECUTABLES_JAX`)."""
     low, high = _EXECUTABLES_JAX
-    if device is None or jax.process_count() > 1 or not low <= _jax_release() <= high:
+    if device is None or not low <= _jax_release() <= high:
+        return None
+    return _device_key_of(device)
+
+
+@functools.cache
+def _device_key_of(device) -> str | None:
+    from .cache import machine_key
+
+    if jax.process_count() > 1:
         return None
     text = repr((os.environ.get("XLA_FLAGS", ""), device.client.platform_version,
-                 device.platform, device.device_kind, device.id, jax.device_count()))  # fmt: skip
+                 device.platform, device.device_kind, device.id, jax.device_count(),
+                 machine_key()))  # fmt: skip
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -249,7 +262,7 @@ class StoredProgram:
         # (not `program`: `RowBucketed` copies this `__dict__` and has a `program` of its own)
         self._top = TopLevelJit(fun, self.static_argnames, compiler_options)
         self.jitted = self._top.jitted
-        self._memory = collections.OrderedDict()  # key -> (call, out_tree) or None
+        self._memory = collections.OrderedDict()  # key -> _Entry, or None (plain jit)
         self._signature = inspect.signature(fun)
         PROGRAMS.add(self)
         functools.update_wrapper(self, inner)
@@ -279,7 +292,8 @@ class StoredProgram:
         placed = _placed(leaves)
         device = _device_of(placed)
         device_key = _device_key(device)
-        if key not in self._memory:
+        met = key in self._memory  # (else its executable for this device was just tried)
+        if not met:
             paths = [jax.tree_util.keystr(p) for p, _ in
                      jax.tree_util.tree_flatten_with_path(arguments)[0]]  # fmt: skip
             shapes = [(p, tuple(np.shape(x)), str(_spec(x).dtype))
@@ -299,19 +313,47 @@ class StoredProgram:
         entry = self._memory[key]
         if entry is None:  # could not be exported: the plain program
             return self.jitted(*args, **kwargs)
+        if met and device_key is not None and device_key not in entry.compiled:
+            loaded = self._load_executable(root, key, device, device_key)  # another device's
+            if loaded is not None:
+                entry.compiled.update(loaded.compiled)
+                entry.unchecked |= loaded.unchecked
         if device_key is None or device_key not in entry.compiled:
             if entry.jitted is None:  # loaded as an executable for another device
-                again = self._load(root, key) or self._export(root, key, statics, in_tree,
-                                                               leaves)  # fmt: skip
-                if again is None:
+                if not self._program_of(root, key, statics, in_tree, leaves, entry):
                     return self.jitted(*args, **kwargs)
-                entry.jitted, entry.exported = again.jitted, again.exported
             if device_key is not None:  # compile it for this device, and keep it
                 entry.compiled[device_key] = self._compiled(root, key, entry, placed, device,
                                                             device_key)  # fmt: skip
         compiled = entry.compiled.get(device_key)  # None: not compiled apart, the jit
+        if compiled is not None and device_key in entry.unchecked:
+            # an executable from disk runs once under watch: one that fails (a kernel it
+            # lacks) is removed, and the program's StableHLO is compiled instead
+            entry.unchecked.discard(device_key)
+            try:
+                return jax.tree.unflatten(entry.out_tree,
+                                          jax.block_until_ready(compiled(*placed)))  # fmt: skip
+            except jax.errors.JaxRuntimeError:
+                ACTIVITY.executable_fallbacks += 1
+                self._executable_path(root, key, device_key).unlink(missing_ok=True)
+                del entry.compiled[device_key]
+                if entry.jitted is None and not self._program_of(root, key, statics, in_tree,
+                                                                 leaves, entry):  # fmt: skip
+                    return self.jitted(*args, **kwargs)
+                compiled = entry.compiled[device_key] = self._compiled(
+                    root, key, entry, placed, device, device_key)  # fmt: skip
         call = compiled if compiled is not None else entry.jitted
         return jax.tree.unflatten(entry.out_tree, call(*placed))
+
+    def _program_of(self, root: Path, key: str, statics, in_tree, leaves, entry) -> bool:
+        """Give an entry loaded as an executable alone its program (loaded, or traced and
+        exported): False where there is none (the plain jit then)."""
+        again = self._load(root, key, count=False) or self._export(root, key, statics, in_tree,
+                                                                   leaves)  # fmt: skip
+        if again is None:
+            return False
+        entry.jitted, entry.exported = again.jitted, again.exported
+        return True
 
     def _path(self, root: Path, key: str) -> Path:
         return root / f"{self.name.rsplit('.', 1)[-1].strip('_')}-{key[:40]}.program"
@@ -354,8 +396,9 @@ class StoredProgram:
         if not path.exists():
             return None
         t0 = time.perf_counter()
-        try:
-            os.utime(path)  # its last use, for `prune`
+        try:  # its last use and its program's, for `prune`
+            os.utime(path)
+            os.utime(self._path(root, key))
         except OSError:
             pass
         try:
@@ -376,9 +419,10 @@ class StoredProgram:
         ACTIVITY.loaded += 1
         ACTIVITY.executables += 1
         ACTIVITY.loaded_s += time.perf_counter() - t0
-        return _Entry(entry["program_out_tree"], loaded=True, compiled={device_key: compiled})
+        return _Entry(entry["program_out_tree"], loaded=True, compiled={device_key: compiled},
+                      unchecked={device_key})  # fmt: skip
 
-    def _load(self, root: Path, key: str):
+    def _load(self, root: Path, key: str, count: bool = True):
         path = self._path(root, key)
         if not path.exists():
             return None
@@ -399,8 +443,9 @@ class StoredProgram:
         except Exception:  # truncated, corrupt, another format: trace it again
             ACTIVITY.fallbacks += 1
             return None
-        ACTIVITY.loaded += 1
-        ACTIVITY.loaded_s += time.perf_counter() - t0
+        if count:  # (not for the program of an executable already counted as loaded)
+            ACTIVITY.loaded += 1
+            ACTIVITY.loaded_s += time.perf_counter() - t0
         return out
 
     def _export(self, root: Path, key: str, statics: dict, in_tree, leaves):
@@ -432,43 +477,64 @@ class StoredProgram:
         return _Entry(box[-1], jitted=self._callable(exported), exported=exported)
 
 
+_COLLECTING = threading.local()  # this thread's open `_CacheBytes` lists
+_HOOKED = []  # the compilation cache's functions, wrapped once (`_hook`)
+_HOOK_LOCK = threading.Lock()
+
+
+def _hook() -> None:
+    """Wrap `compilation_cache`'s read and write of executables, once per process: each
+    passes through, and appends what it read or wrote to the calling thread's open
+    `_CacheBytes` lists (none open: nothing kept)."""
+    from jax._src import compilation_cache as cc
+
+    with _HOOK_LOCK:
+        if _HOOKED:
+            return
+        get0, put0 = cc.get_executable_and_time, cc.put_executable_and_time
+
+        def get(cache_key, compile_options, backend, executable_devices):
+            out = get0(cache_key, compile_options, backend, executable_devices)
+            if out[0] is not None and getattr(_COLLECTING, "lists", None):
+                try:
+                    raw = cc.decompress_executable(cc._get_cache(backend).get(cache_key))
+                    data = cc.extract_executable_and_time(raw)[0]
+                except Exception:
+                    return out
+                for seen in _COLLECTING.lists:
+                    seen.append((out[0], data))
+            return out
+
+        def put(cache_key, module_name, executable, backend, compile_time):
+            put0(cache_key, module_name, executable, backend, compile_time)
+            if getattr(_COLLECTING, "lists", None):
+                try:
+                    data = backend.serialize_executable(executable)
+                except Exception:
+                    return
+                for seen in _COLLECTING.lists:
+                    seen.append((executable, data))
+
+        cc.get_executable_and_time, cc.put_executable_and_time = get, put
+        _HOOKED.append(True)
+
+
 class _CacheBytes:
     """While open, the serialized executables that JAX's compilation cache reads or writes
     in this thread, as `[(LoadedExecutable, bytes)]`: the bytes JAX itself keeps and loads.
     (XLA:CPU cannot serialize again an executable it deserialized: the copy lacks its
     kernels' code and fails when run, `Function ... not found`. So a program compiled from
     a cache hit is kept as the cache entry's own bytes.) Through `compilation_cache`'s
-    module functions, checked in jax 0.10.2; where they differ nothing is seen, and no
-    executable is kept."""
+    module functions (`_hook`), checked in jax 0.10.2 (`_EXECUTABLES_JAX`)."""
 
     def __enter__(self):
-        from jax._src import compilation_cache as cc
-
-        self.cc, self.seen, thread = cc, [], threading.get_ident()
-        self.get0, self.put0 = cc.get_executable_and_time, cc.put_executable_and_time
-        get0, put0, seen = self.get0, self.put0, self.seen
-
-        def get(cache_key, compile_options, backend, executable_devices):
-            out = get0(cache_key, compile_options, backend, executable_devices)
-            if out[0] is not None and threading.get_ident() == thread:
-                try:
-                    raw = cc.decompress_executable(cc._get_cache(backend).get(cache_key))
-                    seen.append((out[0], cc.extract_executable_and_time(raw)[0]))
-                except Exception:
-                    pass
-            return out
-
-        def put(cache_key, module_name, executable, backend, compile_time):
-            put0(cache_key, module_name, executable, backend, compile_time)
-            if threading.get_ident() == thread:
-                seen.append((executable, backend.serialize_executable(executable)))
-
-        cc.get_executable_and_time, cc.put_executable_and_time = get, put
+        _hook()
+        self.seen = []
+        _COLLECTING.lists = [*getattr(_COLLECTING, "lists", []), self.seen]
         return self.seen
 
     def __exit__(self, *exc):
-        self.cc.get_executable_and_time = self.get0
-        self.cc.put_executable_and_time = self.put0
+        _COLLECTING.lists = [x for x in _COLLECTING.lists if x is not self.seen]
         return False
 
 
@@ -480,7 +546,8 @@ def _serialized(compiled, seen) -> tuple[bytes, object, object]:
 
     unloaded = compiled._executable._unloaded_executable
     ours = [data for executable, data in seen if executable is unloaded.xla_executable]
-    if len(ours) != 1 or compiled._params.const_args:
+    mutable = getattr(unloaded, "mut", None)
+    if len(ours) != 1 or compiled._params.const_args or (mutable and mutable.in_mut):
         raise ValueError("no executable bytes of the cache's for this program")
 
     class Pickler(serialize_executable._JaxPjrtPickler):
@@ -501,14 +568,15 @@ def _serialized(compiled, seen) -> tuple[bytes, object, object]:
 @dataclasses.dataclass
 class _Entry:
     """A stored program in memory: its output structure, the jit of its exported program
-    (any device; None when only its executable was loaded) and its compiled executables by
-    device key."""
+    (any device; None when only its executable was loaded), its compiled executables by
+    device key (None: compiled by the jit alone) and those loaded from disk not yet run."""
 
     out_tree: object
     loaded: bool = False
     jitted: object = None
     exported: object = None
     compiled: dict = dataclasses.field(default_factory=dict)
+    unchecked: set = dataclasses.field(default_factory=set)  # loaded, not yet run
 
 
 def stored_jit(fun=None, *, static_argnames=(), compiler_options=None):

@@ -447,15 +447,25 @@ def test_a_fold_solved_to_its_precision_predicts_as_one_solved_to_the_rounding(
     optimum, from a Gauss-Newton first step: their held-out errors agree with folds solved
     as the fit itself is (`model.FTOL`, `model.DAMPING`) within 1e-3 of each held-out
     prediction's standard deviation."""
-    from stewart_jax.calibration.output_error import checks
+    from stewart_jax.calibration.output_error import checks, front
     from stewart_jax.calibration.output_error import model as oe_model
 
     nominal, truth, _, _ = platform
     camp = simulate_free_poses(jax.random.PRNGKey(4), truth, 30, noise="V").measurements
+    iterations, solve0 = [], front._padded_solve
+
+    def recorded(*args, **kwargs):
+        out = solve0(*args, **kwargs)
+        iterations.append(int(out[1]))
+        return out
+
+    monkeypatch.setattr(front, "_padded_solve", recorded)
     loose = sj.calibrate(nominal, camp, method="output-error", folds=3)
+    loose_folds = iterations[-3:]
     monkeypatch.setattr(checks, "FOLD_DAMPING", oe_model.DAMPING)
     monkeypatch.setattr(checks, "fold_ftol", lambda *_: oe_model.FTOL)
     tight = sj.calibrate(nominal, camp, method="output-error", folds=3)
+    assert sum(loose_folds) < sum(iterations[-3:]), (loose_folds, iterations[-3:])
     _, cov = predict(tight, np.asarray(camp.commands))
     sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))[:, :3]  # the position's, m
     a, b = (c.cross_validation["held_out_errors"][:, :3] for c in (loose, tight))

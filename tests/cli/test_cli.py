@@ -306,7 +306,7 @@ def test_argument_errors_are_one_line(capsys):
 def test_console_script_in_a_fresh_process(data, tmp_path):
     """The installed entry point: success, and a bad input with no traceback."""
     exe = Path(sys.executable).with_name("stewart-jax")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "stewart_jax.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "stewart_jax"]
 
     def calibrate(measurements, output):
         args = ["calibrate", "--nominal", str(data / "nominal.json"),
@@ -330,10 +330,20 @@ def test_a_process_joined_to_others_ends_as_usual(monkeypatch):
     from stewart_jax.cli import parser
     from stewart_jax.studies.distributed import ENV_COORDINATOR
 
+    ended = []
+    monkeypatch.setattr(parser, "main", lambda: 3)
+    monkeypatch.setattr(parser.os, "_exit", ended.append)
+    monkeypatch.setattr(parser.sys, "gettrace", lambda: None)  # (as without a debugger,
+    monkeypatch.setattr(parser.sys, "getprofile", lambda: None)  # a profiler, coverage)
     monkeypatch.delenv(ENV_COORDINATOR, raising=False)
     assert not parser._joined_to_others()
+    parser.run()
+    assert ended == [3]
     monkeypatch.setenv(ENV_COORDINATOR, "127.0.0.1:1234")
     assert parser._joined_to_others()
+    with pytest.raises(SystemExit) as e:
+        parser.run()
+    assert e.value.code == 3 and ended == [3]
 
 
 @pytest.mark.slow

@@ -20,6 +20,15 @@ COMPILED = collections.Counter()
 LOWERED = collections.Counter()
 
 
+def _hit(event, **_):
+    if event == "/jax/compilation_cache/cache_hits":
+        HITS.append(1)
+
+
+HITS = []
+jax.monitoring.register_event_listener(_hit)
+
+
 def _count(event, seconds, fun_name=None, **_):
     if event == "/jax/core/compile/jaxpr_trace_duration":
         TRACED[fun_name] += 1
@@ -89,7 +98,7 @@ def test_a_later_process_calls_the_stored_programs_without_tracing_them(campaign
 
 
 def test_a_later_process_loads_the_executables_and_one_from_a_cache_hit_runs(
-        campaign, fresh_store):  # fmt: skip
+        campaign, fresh_store, monkeypatch):  # fmt: skip
     """Beside each program its executable: a later process loads it and lowers nothing. One
     written from a compilation-cache hit is the cache entry's own bytes (XLA:CPU cannot
     serialize an executable it deserialized: that copy fails when run), and runs; a
@@ -104,9 +113,11 @@ def test_a_later_process_loads_the_executables_and_one_from_a_cache_hit_runs(
     for path in executables:
         path.unlink()
     _as_fresh_process()
-    written = store.ACTIVITY.executables_written
+    written, hits = store.ACTIVITY.executables_written, len(HITS)
     _same(_calibrate(nominal, m), first)
     assert store.ACTIVITY.executables_written - written == len(CALIBRATE_PROGRAMS)
+    assert len(HITS) - hits >= len(CALIBRATE_PROGRAMS)  # written from cache hits, the bug's case
+    assert LOWERED["jit(call)"] >= len(CALIBRATE_PROGRAMS)  # (the name the lowering is under)
 
     _as_fresh_process()
     loaded = store.ACTIVITY.executables
@@ -126,6 +137,28 @@ def test_a_later_process_loads_the_executables_and_one_from_a_cache_hit_runs(
     loaded = store.ACTIVITY.executables
     _same(_calibrate(nominal, m), first)
     assert store.ACTIVITY.executables - loaded == len(CALIBRATE_PROGRAMS)
+
+    # executables that load but fail when run (written as the bug wrote them: serialized
+    # again from a cache hit's deserialized copy): each is removed on its first run, the
+    # program compiled instead, with the same results, and a sound executable written
+    from jax.experimental import serialize_executable
+
+    for path in fresh_store.glob("*.executable"):
+        path.unlink()
+    _as_fresh_process()
+    with monkeypatch.context() as patch:
+        patch.setattr(store, "_serialized",
+                      lambda compiled, seen: serialize_executable.serialize(compiled))
+        _same(_calibrate(nominal, m), first)
+    assert len(list(fresh_store.glob("*.executable"))) == len(CALIBRATE_PROGRAMS)
+    _as_fresh_process()
+    fallbacks = store.ACTIVITY.executable_fallbacks
+    _same(_calibrate(nominal, m), first)
+    assert store.ACTIVITY.executable_fallbacks - fallbacks == len(CALIBRATE_PROGRAMS)
+    _as_fresh_process()
+    fallbacks = store.ACTIVITY.executable_fallbacks
+    _same(_calibrate(nominal, m), first)
+    assert store.ACTIVITY.executable_fallbacks == fallbacks
 
 
 @pytest.mark.slow
