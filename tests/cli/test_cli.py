@@ -438,13 +438,14 @@ def test_default_cache_is_keyed_by_jax_and_the_processor(tmp_path, monkeypatch):
 def test_store_is_bounded_least_recently_used_first(tmp_path):
     from stewart_jax.numerics import store
 
-    for i, name in enumerate(("old", "mid", "new")):
-        p = tmp_path / f"{name}.program"
+    for i, name in enumerate(("old.program", "old-d.executable", "mid.program", "new.program",
+                              "new-d.executable")):  # fmt: skip
+        p = tmp_path / name
         p.write_bytes(bytes(100))
         os.utime(p, ns=(10**18 + i * 10**9, 10**18 + i * 10**9))
     (tmp_path / "other.txt").write_bytes(bytes(1000))  # not an entry: kept
-    assert store.prune(tmp_path, max_bytes=250) == 1
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["mid.program", "new.program",
+    assert store.prune(tmp_path, max_bytes=250) == 3  # programs and executables alike
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new-d.executable", "new.program",
                                                           "other.txt"]  # fmt: skip
     assert store.prune(tmp_path, max_bytes=250) == 0
     assert store.prune(tmp_path / "missing") == 0
