@@ -198,9 +198,26 @@ def _device_key(device) -> str | None:
     run, where devices are not this process's alone, or a jax outside
     `_EXECUTABLES_JAX`)."""
     low, high = _EXECUTABLES_JAX
-    if device is None or not low <= _jax_release() <= high:
+    if device is None or not low <= _jax_release() <= high or not _lapack_ready():
         return None
     return _device_key_of(device)
+
+
+@functools.cache
+def _lapack_ready() -> bool:
+    """jaxlib's CPU LAPACK kernels given their routines (scipy's), which lowering a program
+    with a LAPACK call does (`prepare_lapack_call`) and a process that only loads
+    executables never does: run without it, such an executable's first LAPACK call
+    dereferences a null routine (a segfault, seen in a notebook that imported scipy before
+    stewart_jax, so that `_config`'s own start of the kernels was skipped). False where
+    jax's initialiser is not there: no executable is kept or loaded then."""
+    try:
+        from jax._src.lax.linalg import initialize_lapack
+
+        initialize_lapack()  # (a no-op once started: `_config.LAPACK_SHORTCUT`, a lowering)
+    except Exception:
+        return False
+    return True
 
 
 @functools.cache

@@ -257,6 +257,40 @@ def test_a_stored_program_compiles_once_for_fresh_arrays_and_its_own_outputs(fre
     assert len(list(fresh_store.glob("toy_step-*.program"))) == 1
 
 
+_SCIPY_FIRST = """
+import sys
+import scipy.linalg  # before stewart_jax: its own start of jaxlib's LAPACK kernels is skipped
+from stewart_jax.cli import main
+from stewart_jax.numerics import store
+code = main(sys.argv[1:])
+print("executables", store.ACTIVITY.executables)
+sys.exit(code)
+"""
+
+
+def test_executables_run_in_a_process_that_imported_scipy_first(tmp_path):
+    """A process that lowers nothing never starts jaxlib's LAPACK kernels by lowering; with
+    scipy imported before stewart_jax (a notebook's order) `_config` does not start them
+    either: the store starts them before it loads an executable (run without, its first
+    LAPACK call was a segfault)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tests.conftest import child_xla_flags
+
+    example = Path(sj.__file__).parent / "data" / "example"
+    env = {**__import__("os").environ, "XLA_FLAGS": child_xla_flags()}
+    args = ["calibrate", "--nominal", str(example / "nominal.json"), "--measurements",
+            str(example / "measurements.csv"), "--method", "per-leg", "--output"]  # fmt: skip
+    for n in (1, 2):  # the second loads what the first (or the suite) kept
+        run = subprocess.run([sys.executable, "-c", _SCIPY_FIRST, *args,
+                              str(tmp_path / f"c{n}.json")], env=env, capture_output=True,
+                             text=True, timeout=600)  # fmt: skip
+        assert run.returncode == 0, (run.returncode, run.stderr[-2000:])
+    assert int(run.stdout.split("executables")[-1]) > 0, run.stdout[-500:]
+
+
 def test_no_executable_is_kept_under_a_jax_it_was_not_checked_in(fresh_store, monkeypatch):
     """The executables read jax's compilation cache through its module functions: under a
     jax outside the releases that was checked in, the store keeps programs only."""
