@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import stewart_jax as sj
-from stewart_jax.numerics import store
+from stewart_jax.numerics import executables, store
 
 # the calibration's stored programs, by the name their tracing is recorded under
 CALIBRATE_PROGRAMS = {"_fit_kernel", "_joint_solves", "_pose_error_draws_at"}
@@ -105,12 +105,12 @@ def test_a_later_process_loads_the_executables_and_one_from_a_cache_hit_runs(
     truncated one is not used (the program instead) and is written again."""
     nominal, m = campaign
     first = _calibrate(nominal, m)
-    executables = sorted(fresh_store.glob("*.executable"))
-    assert len(executables) == len(CALIBRATE_PROGRAMS), executables
+    written_first = sorted(fresh_store.glob("*.executable"))
+    assert len(written_first) == len(CALIBRATE_PROGRAMS), written_first
 
     # the executables gone: the programs load, their compiles are hits of the suite's
     # compilation cache, and the executables are written from the cache's bytes
-    for path in executables:
+    for path in written_first:
         path.unlink()
     _as_fresh_process()
     written, hits = store.ACTIVITY.executables_written, len(HITS)
@@ -147,7 +147,7 @@ def test_a_later_process_loads_the_executables_and_one_from_a_cache_hit_runs(
         path.unlink()
     _as_fresh_process()
     with monkeypatch.context() as patch:
-        patch.setattr(store, "_serialized",
+        patch.setattr(executables, "serialized",
                       lambda compiled, seen: serialize_executable.serialize(compiled))
         _same(_calibrate(nominal, m), first)
     assert len(list(fresh_store.glob("*.executable"))) == len(CALIBRATE_PROGRAMS)
@@ -300,7 +300,7 @@ def test_no_executable_is_kept_under_a_jax_it_was_not_checked_in(fresh_store, mo
     store.forget_loaded()
     for p in fresh_store.iterdir():
         p.unlink()
-    monkeypatch.setattr(store, "_EXECUTABLES_JAX", ((99, 0, 0), (99, 0, 0)))
+    monkeypatch.setattr(executables, "EXECUTABLES_JAX", ((99, 0, 0), (99, 0, 0)))
     np.testing.assert_array_equal(_toy_step(x, y)[0], x + 1.0)
     assert len(list(fresh_store.glob("toy_step-*.program"))) == 1
     assert not list(fresh_store.glob("*.executable"))

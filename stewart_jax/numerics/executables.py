@@ -1,0 +1,167 @@
+"""The compiled executables the exported-program store keeps beside its programs
+(`numerics.store`): which device and settings an executable is for, jaxlib's LAPACK kernels
+started before one is loaded, and the bytes of a compile as jax's compilation cache read
+or wrote them (never an executable serialized again: XLA:CPU's copy of a deserialized one
+lacks its kernels)."""
+
+import functools
+import hashlib
+import io
+import os
+import threading
+
+import jax
+
+
+def device_of(leaves: list):
+    """The one device all `leaves` are committed to (after `_placed`), else None."""
+    devices = set()
+    for x in leaves:
+        if not (isinstance(x, jax.Array) and x.committed):
+            return None
+        devices |= x.devices()
+        if len(devices) > 1:
+            return None
+    return devices.pop() if devices else None
+
+
+# The jax releases `CacheBytes` was checked in (it reads jax's compilation cache through
+# `compilation_cache`'s module functions); outside them no executable is kept.
+EXECUTABLES_JAX = ((0, 10, 2), (0, 10, 2))
+
+
+def jax_release() -> tuple[int, ...]:
+    parts = jax.__version__.split(".")[:3]
+    return tuple(int(p) for p in parts) if all(p.isdigit() for p in parts) else ()
+
+
+def device_key(device) -> str | None:
+    """What an executable for `device` was compiled for beyond its program's text, as far
+    as this process can change it (`XLA_FLAGS`, the platform's version, the device, the
+    devices' count, the host processor's features: `cache.machine_key`; the program's
+    compiler options are in its source), or None: no executable is kept (a multi-process
+    run, where devices are not this process's alone, or a jax outside
+    `EXECUTABLES_JAX`)."""
+    low, high = EXECUTABLES_JAX
+    if device is None or not low <= jax_release() <= high or not lapack_ready():
+        return None
+    return _device_key_of(device)
+
+
+@functools.cache
+def lapack_ready() -> bool:
+    """jaxlib's CPU LAPACK kernels given their routines (scipy's), which lowering a program
+    with a LAPACK call does (`prepare_lapack_call`) and a process that only loads
+    executables never does: run without it, such an executable's first LAPACK call
+    dereferences a null routine (a segfault, seen in a notebook that imported scipy before
+    stewart_jax, so that `_config`'s own start of the kernels was skipped). False where
+    jax's initialiser is not there: no executable is kept or loaded then."""
+    try:
+        from jax._src.lax.linalg import initialize_lapack
+
+        initialize_lapack()  # (a no-op once started: `_config.LAPACK_SHORTCUT`, a lowering)
+    except Exception:
+        return False
+    return True
+
+
+@functools.cache
+def _device_key_of(device) -> str | None:
+    from .cache import machine_key
+
+    if jax.process_count() > 1:
+        return None
+    text = repr((os.environ.get("XLA_FLAGS", ""), device.client.platform_version,
+                 device.platform, device.device_kind, device.id, jax.device_count(),
+                 machine_key()))  # fmt: skip
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+_COLLECTING = threading.local()  # this thread's open `CacheBytes` lists
+_HOOKED = []  # the compilation cache's functions, wrapped once (`_hook`)
+_HOOK_LOCK = threading.Lock()
+
+
+def _hook() -> None:
+    """Wrap `compilation_cache`'s read and write of executables, once per process: each
+    passes through, and appends what it read or wrote to the calling thread's open
+    `CacheBytes` lists (none open: nothing kept)."""
+    from jax._src import compilation_cache as cc
+
+    with _HOOK_LOCK:
+        if _HOOKED:
+            return
+        get0, put0 = cc.get_executable_and_time, cc.put_executable_and_time
+
+        def get(cache_key, compile_options, backend, executable_devices):
+            out = get0(cache_key, compile_options, backend, executable_devices)
+            if out[0] is not None and getattr(_COLLECTING, "lists", None):
+                try:
+                    raw = cc.decompress_executable(cc._get_cache(backend).get(cache_key))
+                    data = cc.extract_executable_and_time(raw)[0]
+                except Exception:
+                    return out
+                for seen in _COLLECTING.lists:
+                    seen.append((out[0], data))
+            return out
+
+        def put(cache_key, module_name, executable, backend, compile_time):
+            put0(cache_key, module_name, executable, backend, compile_time)
+            if getattr(_COLLECTING, "lists", None):
+                try:
+                    data = backend.serialize_executable(executable)
+                except Exception:
+                    return
+                for seen in _COLLECTING.lists:
+                    seen.append((executable, data))
+
+        cc.get_executable_and_time, cc.put_executable_and_time = get, put
+        _HOOKED.append(True)
+
+
+class CacheBytes:
+    """While open, the serialized executables that JAX's compilation cache reads or writes
+    in this thread, as `[(LoadedExecutable, bytes)]`: the bytes JAX itself keeps and loads.
+    (XLA:CPU cannot serialize again an executable it deserialized: the copy lacks its
+    kernels' code and fails when run, `Function ... not found`. So a program compiled from
+    a cache hit is kept as the cache entry's own bytes.) Through `compilation_cache`'s
+    module functions (`_hook`), checked in jax 0.10.2 (`EXECUTABLES_JAX`)."""
+
+    def __enter__(self):
+        _hook()
+        self.seen = []
+        _COLLECTING.lists = [*getattr(_COLLECTING, "lists", []), self.seen]
+        return self.seen
+
+    def __exit__(self, *exc):
+        _COLLECTING.lists = [x for x in _COLLECTING.lists if x is not self.seen]
+        return False
+
+
+def serialized(compiled, seen) -> tuple[bytes, object, object]:
+    """`jax.experimental.serialize_executable.serialize(compiled)`, with the executable's
+    bytes those the compilation cache read or wrote for it (`CacheBytes`); raises where
+    there are none, or where the compiled program holds another executable."""
+    from jax.experimental import serialize_executable
+
+    unloaded = compiled._executable._unloaded_executable
+    ours = [data for executable, data in seen if executable is unloaded.xla_executable]
+    mutable = getattr(unloaded, "mut", None)
+    if len(ours) != 1 or compiled._params.const_args or (mutable and mutable.in_mut):
+        raise ValueError("no executable bytes of the cache's for this program")
+
+    class Pickler(serialize_executable._JaxPjrtPickler):
+        def persistent_id(self, obj):
+            if obj is unloaded.xla_executable:
+                return ("exec", ours[0])
+            pid = super().persistent_id(obj)
+            if pid is not None and pid[0] == "exec":
+                raise ValueError("another executable in the program")
+            return pid
+
+    args_info_flat, in_tree = jax.tree_util.tree_flatten(compiled.args_info)
+    with io.BytesIO() as file:
+        Pickler(file).dump((unloaded, args_info_flat, compiled._no_kwargs))
+        return file.getvalue(), in_tree, compiled.out_tree
+
+
