@@ -167,6 +167,26 @@ def _placed(leaves: list) -> list:
     return [x if c else next(fresh) for x, c in zip(leaves, committed)]
 
 
+def _touch(*paths: Path) -> None:
+    """Mark entries used now (their modification time: `prune` goes least recent first)."""
+    for path in paths:
+        try:
+            os.utime(path)
+        except OSError:
+            pass
+
+
+def _read_entry(path: Path, key: str, body: str, **expected) -> dict:
+    """The store entry at `path`; raises where it is not this key's (another format, key
+    or `expected` field, or its `body` bytes not matching their checksum: truncated)."""
+    entry = pickle.loads(path.read_bytes())
+    if not (entry["format"] == FORMAT and entry["key"] == key
+            and all(entry[k] == v for k, v in expected.items())
+            and hashlib.sha256(entry[body]).hexdigest() == entry["sha256"]):  # fmt: skip
+        raise ValueError("not this program's entry")
+    return entry
+
+
 def _write_atomic(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
@@ -271,12 +291,9 @@ class StoredProgram:
                 entry.compiled.update(loaded.compiled)
                 entry.unchecked |= loaded.unchecked
         if device_key is None or device_key not in entry.compiled:
-            if entry.jitted is None:  # loaded as an executable for another device
-                if not self._program_of(root, key, statics, in_tree, leaves, entry):
-                    return self.jitted(*args, **kwargs)
-            if device_key is not None:  # compile it for this device, and keep it
-                entry.compiled[device_key] = self._compiled(root, key, entry, placed, device,
-                                                            device_key)  # fmt: skip
+            if not self._compile_for(root, key, statics, in_tree, leaves, entry, placed, device,
+                                     device_key):  # fmt: skip
+                return self.jitted(*args, **kwargs)
         compiled = entry.compiled.get(device_key)  # None: not compiled apart, the jit
         if compiled is not None and device_key in entry.unchecked:
             # an executable from disk runs once under watch: one that fails (a kernel it
@@ -289,22 +306,27 @@ class StoredProgram:
                 ACTIVITY.executable_fallbacks += 1
                 self._executable_path(root, key, device_key).unlink(missing_ok=True)
                 del entry.compiled[device_key]
-                if entry.jitted is None and not self._program_of(root, key, statics, in_tree,
-                                                                 leaves, entry):  # fmt: skip
+                if not self._compile_for(root, key, statics, in_tree, leaves, entry, placed,
+                                         device, device_key):  # fmt: skip
                     return self.jitted(*args, **kwargs)
-                compiled = entry.compiled[device_key] = self._compiled(
-                    root, key, entry, placed, device, device_key)  # fmt: skip
+                compiled = entry.compiled[device_key]
         call = compiled if compiled is not None else entry.jitted
         return jax.tree.unflatten(entry.out_tree, call(*placed))
 
-    def _program_of(self, root: Path, key: str, statics, in_tree, leaves, entry) -> bool:
-        """Give an entry loaded as an executable alone its program (loaded, or traced and
-        exported): False where there is none (the plain jit then)."""
-        again = self._load(root, key, count=False) or self._export(root, key, statics, in_tree,
-                                                                   leaves)  # fmt: skip
-        if again is None:
-            return False
-        entry.jitted, entry.exported = again.jitted, again.exported
+    def _compile_for(self, root: Path, key: str, statics, in_tree, leaves, entry, placed,
+                     device, device_key) -> bool:  # fmt: skip
+        """Compile the entry's program for this device (`device_key`; None: left to the
+        jit), first giving an entry loaded as an executable alone its program (loaded, or
+        traced and exported). False where there is none (the plain jit then)."""
+        if entry.jitted is None:
+            again = self._load(root, key, count=False) or self._export(root, key, statics,
+                                                                       in_tree, leaves)  # fmt: skip
+            if again is None:
+                return False
+            entry.jitted = again.jitted
+        if device_key is not None:
+            entry.compiled[device_key] = self._compiled(root, key, entry, placed, device,
+                                                        device_key)  # fmt: skip
         return True
 
     def _path(self, root: Path, key: str) -> Path:
@@ -348,20 +370,11 @@ class StoredProgram:
         if not path.exists():
             return None
         t0 = time.perf_counter()
-        try:  # its last use and its program's, for `prune`
-            os.utime(path)
-            os.utime(self._path(root, key))
-        except OSError:
-            pass
+        _touch(path, self._path(root, key))  # (its program too: they are used together)
         try:
             from jax.experimental import serialize_executable
 
-            entry = pickle.loads(path.read_bytes())
-            ok = (entry["format"] == FORMAT and entry["key"] == key
-                  and entry["device_key"] == device_key
-                  and hashlib.sha256(entry["executable"]).hexdigest() == entry["sha256"])
-            if not ok:
-                raise ValueError("not this program's executable")
+            entry = _read_entry(path, key, "executable", device_key=device_key)
             compiled = serialize_executable.deserialize_and_load(
                 entry["executable"], entry["in_tree"], entry["out_tree"],
                 backend=device.client, execution_devices=[device])  # fmt: skip
@@ -379,19 +392,11 @@ class StoredProgram:
         if not path.exists():
             return None
         t0 = time.perf_counter()
+        _touch(path)
         try:
-            os.utime(path)  # its last use, for `prune`
-        except OSError:
-            pass
-        try:
-            entry = pickle.loads(path.read_bytes())
-            ok = (entry["format"] == FORMAT and entry["key"] == key
-                  and hashlib.sha256(entry["exported"]).hexdigest() == entry["sha256"])  # fmt: skip
-            if not ok:
-                raise ValueError("not this program's entry")
+            entry = _read_entry(path, key, "exported")
             exported = jax.export.deserialize(bytearray(entry["exported"]))
-            out = _Entry(entry["out_tree"], loaded=True, jitted=self._callable(exported),
-                         exported=exported)  # fmt: skip
+            out = _Entry(entry["out_tree"], loaded=True, jitted=self._callable(exported))
         except Exception:  # truncated, corrupt, another format: trace it again
             ACTIVITY.fallbacks += 1
             return None
@@ -426,7 +431,7 @@ class StoredProgram:
             pass
         ACTIVITY.exported += 1
         ACTIVITY.exported_s += time.perf_counter() - t0
-        return _Entry(box[-1], jitted=self._callable(exported), exported=exported)
+        return _Entry(box[-1], jitted=self._callable(exported))
 
 
 @dataclasses.dataclass
@@ -438,7 +443,6 @@ class _Entry:
     out_tree: object
     loaded: bool = False
     jitted: object = None
-    exported: object = None
     compiled: dict = dataclasses.field(default_factory=dict)
     unchecked: set = dataclasses.field(default_factory=set)  # loaded, not yet run
 

@@ -73,6 +73,12 @@ def _calibrate(nominal, m):
             np.asarray(r.covariance), r.predicted, r.cross_validation)  # fmt: skip
 
 
+def _truncate(paths):
+    """Cut each file to half its length (a disk full mid-write, a copy cut short)."""
+    for path in paths:
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
 def _same(a, b):
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_array_equal(a[1], b[1])
@@ -125,8 +131,7 @@ def test_a_later_process_loads_the_executables_and_one_from_a_cache_hit_runs(
     assert store.ACTIVITY.executables - loaded == len(CALIBRATE_PROGRAMS)
     assert not LOWERED["jit(call)"] and not CALIBRATE_PROGRAMS & set(TRACED), (LOWERED, TRACED)
 
-    for path in fresh_store.glob("*.executable"):
-        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    _truncate(fresh_store.glob("*.executable"))
     _as_fresh_process()
     fallbacks, loaded = store.ACTIVITY.executable_fallbacks, store.ACTIVITY.loaded
     _same(_calibrate(nominal, m), first)
@@ -207,8 +212,7 @@ def test_another_source_or_a_truncated_entry_is_traced_again(campaign, fresh_sto
     monkeypatch.setattr(store, "source_hash", lambda: real)
 
     # a truncated entry (a disk full mid-write elsewhere, a copy cut short): traced again
-    for path in entries + sorted(fresh_store.glob("*.executable")):
-        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    _truncate(entries + sorted(fresh_store.glob("*.executable")))
     _as_fresh_process()
     fallbacks, exported = store.ACTIVITY.fallbacks, store.ACTIVITY.exported
     _same(_calibrate(nominal, m), first)
