@@ -225,6 +225,21 @@ class _Scan:
         return -self.a_pinv[s] @ score, self.a_pinv[s]
 
 
+class _NullDraws:
+    """The null's standard normal residuals `(k, n, m)`, drawn as far as asked (the same
+    numbers as `rng.standard_normal((draws, n, m))`, whose first `k` they are: a scan that
+    stops at `FIRST_DRAWS` draws a tenth of them, 3 ms rather than 38 ms at 108 rows)."""
+
+    def __init__(self, rng, n: int, m: int):
+        self.rng, self.z = rng, np.zeros((0, n, m))
+
+    def first(self, k: int) -> np.ndarray:
+        if k > len(self.z):
+            more = self.rng.standard_normal((k - len(self.z),) + self.z.shape[1:])
+            self.z = np.concatenate([self.z, more])
+        return self.z[:k]
+
+
 def _f_stat(delta, rss, q, dof):
     return (delta / q) / np.maximum(rss - delta, 1e-300) * max(dof - q, 1)
 
@@ -295,8 +310,7 @@ def test_row_order(lin: Linearised, *, draws: int = DRAWS, alpha: float = ALPHA,
     if not models or n < 10:
         out["skipped"] = f"{n} rows: too few to test the row order"
         return out
-    rng = np.random.default_rng(seed)
-    z = rng.standard_normal((draws, n, m))
+    null = _NullDraws(np.random.default_rng(seed), n, m)
     x = jac.reshape(n, m, -1)
     folds = max(int(lin.folds or 5), 2)
     base_cv = None
@@ -331,7 +345,7 @@ def test_row_order(lin: Linearised, *, draws: int = DRAWS, alpha: float = ALPHA,
         for stop in (min(FIRST_DRAWS, draws), draws):
             if stop <= used_draws:
                 continue
-            zz = z[:stop].reshape(stop, -1)
+            zz = null.first(stop).reshape(stop, -1)
             zn = (zz - (zz @ basis) @ basis.T).reshape(stop, n, m)
             rss_null = np.sum(zn**2, axis=(1, 2))
             null_max = np.zeros(stop)

@@ -260,6 +260,7 @@ class CompilationWatch:
             "programs_from_store": s["loaded"],
             "programs_from_store_s": s["loaded_s"],
             "executables_from_store": s["executables"],
+            "executables_loaded_ahead": s["executables_ahead"],
             "executables_written": s["executables_written"],
             "executables_not_usable": s["executable_fallbacks"],
             "programs_exported": s["exported"],
@@ -289,7 +290,8 @@ def describe_compilation(s: dict) -> str:
     where = s["cache_directory"] or "off"
     return (f"compilation: {s['programs_from_store']} programs from the store "
             f"({s['programs_from_store_s']:.2f} s; {s['executables_from_store']} as "
-            f"executables, {s['executables_written']} executables written, "
+            f"executables, {s['executables_loaded_ahead']} of them loaded ahead, "
+            f"{s['executables_written']} executables written, "
             f"{s['executables_not_usable']} not usable), {s['programs_exported']} exported "
             f"({s['programs_exported_s']:.2f} s), {s['store_fallbacks']} entries not usable, "
             f"{s['programs_not_storable']} not exportable, "

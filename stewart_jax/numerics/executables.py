@@ -2,13 +2,18 @@
 (`numerics.store`): which device and settings an executable is for, jaxlib's LAPACK kernels
 started before one is loaded, and the bytes of a compile as jax's compilation cache read
 or wrote them (never an executable serialized again: XLA:CPU's copy of a deserialized one
-lacks its kernels)."""
+lacks its kernels), and the executables a command used after its first loaded ahead in a
+thread by a later process that starts with the same one (`trail`)."""
 
+import concurrent.futures
 import functools
 import hashlib
 import io
+import json
 import os
+import tempfile
 import threading
+from pathlib import Path
 
 import jax
 
@@ -165,3 +170,103 @@ def serialized(compiled, seen) -> tuple[bytes, object, object]:
         return file.getvalue(), in_tree, compiled.out_tree
 
 
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """`data` written to `path` through a temporary file renamed: a concurrent reader finds
+    the old file or the new one, never half of one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# --- loading ahead ----------------------------------------------------------------------
+
+_TRAILS = {}  # store directory -> this process's `_Trail` of it
+_TRAILS_LOCK = threading.Lock()
+
+
+class _Trail:
+    """The executables of one store directory that this process used (loaded or wrote)
+    after its first one, the anchor, kept in `<anchor's stem>.trail` (their file names, in
+    order): a later process whose first executable is the same anchor loads the ones named
+    there in a thread of their own while it loads and runs the anchor (XLA deserializes
+    without the GIL: a warm `calibrate`'s two executables, 0.1-0.2 s each, load side by
+    side). The names are only a guess at what the process will call: each loaded ahead is
+    used where the process asks for that file, and checked against its key then; the
+    others cost the thread's time only."""
+
+    def __init__(self, root: Path, anchor: str, device_key: str, load):
+        self.root, self.anchor = root, anchor
+        self.path = root / f"{Path(anchor).stem}.trail"
+        self._lock = threading.Lock()
+        try:
+            previous = json.loads(self.path.read_text())
+        except (OSError, ValueError):  # none yet, or unreadable: nothing to load ahead
+            previous = []
+        self.previous = ([n for n in previous if isinstance(n, str)]
+                         if isinstance(previous, list) else [])  # fmt: skip
+        self.names = []
+        ahead = [n for n in dict.fromkeys(self.previous)
+                 if n != anchor and Path(n).name == n and n.endswith(f"-{device_key}.executable")
+                 and (root / n).exists()]  # fmt: skip
+        self.ahead = {n: concurrent.futures.Future() for n in ahead}
+        if ahead:
+            threading.Thread(target=self._load_all, args=(list(self.ahead.items()), load),
+                             name="stewart-jax-load-ahead").start()  # fmt: skip
+
+    def _load_all(self, items, load) -> None:
+        main = threading.main_thread()
+        for name, future in items:
+            if not main.is_alive():  # the interpreter is ending: nobody will ask
+                future.cancel()
+                continue
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(load(self.root / name))
+            except BaseException as e:  # (reported where the process asks for it)
+                future.set_exception(e)
+
+    def take(self, name: str):
+        """The `Future` of `name` loaded ahead (its `load`'s result), or None."""
+        with self._lock:
+            return self.ahead.pop(name, None)
+
+    def visit(self, name: str) -> None:
+        """Record `name` used; the trail file is written where this process's names so far
+        are not the start of the recorded ones."""
+        with self._lock:
+            if name == self.anchor or name in self.names:
+                return
+            self.names.append(name)
+            if self.names == self.previous[: len(self.names)]:
+                return
+            self.previous = list(self.names)
+            data = json.dumps(self.names).encode()
+        try:
+            write_atomic(self.path, data)
+        except OSError:  # a full or read-only disk: no loading ahead next time
+            pass
+
+
+def trail(root: Path, name: str, device_key: str, load) -> _Trail:
+    """This process's trail of the store directory `root`, begun at `name` (the anchor)
+    where this is its first executable: then the executables the last process begun at
+    `name` used after it start loading, `load(path)` each, in a thread."""
+    with _TRAILS_LOCK:
+        if root not in _TRAILS:
+            _TRAILS[root] = _Trail(root, name, device_key, load)
+        return _TRAILS[root]
+
+
+def forget_trails() -> None:
+    """Forget this process's trails (the next executable begins one, as in a new process)."""
+    with _TRAILS_LOCK:
+        _TRAILS.clear()

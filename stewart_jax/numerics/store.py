@@ -33,7 +33,6 @@ import hashlib
 import inspect
 import os
 import pickle
-import tempfile
 import time
 import weakref
 from pathlib import Path
@@ -70,6 +69,7 @@ class StoreActivity:
     # of `loaded`: the programs whose compiled executable was loaded (no lowering, no
     # compilation-cache lookup); executables written; executables on disk not usable
     executables: int = 0
+    executables_ahead: int = 0  # of `executables`: loaded ahead, in a thread (a trail)
     executables_written: int = 0
     executable_fallbacks: int = 0
     # every key a stored program met in memory for the first time, in order: `(name,
@@ -85,9 +85,22 @@ PROGRAMS = weakref.WeakSet()  # every stored program of the process (`forget_loa
 
 def forget_loaded() -> None:
     """Drop every program this process deserialized or exported (the next call reads the
-    store again, as a fresh process would)."""
+    store again, as a fresh process would, and begins a trail: `executables.trail`)."""
     for program in list(PROGRAMS):
         program._memory.clear()
+    executables.forget_trails()
+
+
+def _deserialized(path: Path, device, device_key: str, key: str | None = None):
+    """`(entry, compiled)`: the executable at `path` loaded on `device`; raises where it is
+    not `key`'s for `device_key` (any key's for None) or does not load."""
+    from jax.experimental import serialize_executable
+
+    entry = _read_entry(path, key, "executable", device_key=device_key)
+    compiled = serialize_executable.deserialize_and_load(
+        entry["executable"], entry["in_tree"], entry["out_tree"],
+        backend=device.client, execution_devices=[device])  # fmt: skip
+    return entry, compiled
 
 
 @functools.cache
@@ -119,7 +132,7 @@ def prune(directory: Path, max_bytes: int = STORE_MAX_BYTES) -> int:
     until it holds at most `max_bytes`; returns how many were removed. A concurrent reader of
     a removed entry finds none and traces its program again."""
     try:
-        entries = [(p.stat(), p) for pattern in ("*.program", "*.executable")
+        entries = [(p.stat(), p) for pattern in ("*.program", "*.executable", "*.trail")
                    for p in directory.glob(pattern)]  # fmt: skip
     except OSError:
         return 0
@@ -176,27 +189,16 @@ def _touch(*paths: Path) -> None:
             pass
 
 
-def _read_entry(path: Path, key: str, body: str, **expected) -> dict:
+def _read_entry(path: Path, key: str | None, body: str, **expected) -> dict:
     """The store entry at `path`; raises where it is not this key's (another format, key
-    or `expected` field, or its `body` bytes not matching their checksum: truncated)."""
+    or `expected` field, or its `body` bytes not matching their checksum: truncated). Any
+    key's for `key` None (checked by the caller)."""
     entry = pickle.loads(path.read_bytes())
-    if not (entry["format"] == FORMAT and entry["key"] == key
+    if not (entry["format"] == FORMAT and key in (None, entry["key"])
             and all(entry[k] == v for k, v in expected.items())
             and hashlib.sha256(entry[body]).hexdigest() == entry["sha256"]):  # fmt: skip
         raise ValueError("not this program's entry")
     return entry
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 class TopLevelJit:
@@ -356,8 +358,11 @@ class StoredProgram:
                                  "in_tree": in_tree, "out_tree": out_tree, "executable": data,
                                  "program_out_tree": entry.out_tree,
                                  "sha256": hashlib.sha256(data).hexdigest()})  # fmt: skip
-            _write_atomic(self._executable_path(root, key, device_key), body)
+            path = self._executable_path(root, key, device_key)
+            executables.write_atomic(path, body)
             ACTIVITY.executables_written += 1
+            load = functools.partial(_deserialized, device=device, device_key=device_key)
+            executables.trail(root, path.name, device_key, load).visit(path.name)
         except Exception:  # no intact executable to keep, a full disk: kept in memory only
             pass
         return compiled
@@ -371,18 +376,22 @@ class StoredProgram:
             return None
         t0 = time.perf_counter()
         _touch(path, self._path(root, key))  # (its program too: they are used together)
+        trail = executables.trail(root, path.name, device_key,
+                                  functools.partial(_deserialized, device=device,
+                                                    device_key=device_key))  # fmt: skip
+        ahead = trail.take(path.name)
         try:
-            from jax.experimental import serialize_executable
-
-            entry = _read_entry(path, key, "executable", device_key=device_key)
-            compiled = serialize_executable.deserialize_and_load(
-                entry["executable"], entry["in_tree"], entry["out_tree"],
-                backend=device.client, execution_devices=[device])  # fmt: skip
+            entry, compiled = (ahead.result() if ahead is not None else
+                               _deserialized(path, device, device_key, key))  # fmt: skip
+            if entry["key"] != key:
+                raise ValueError("not this program's executable")
         except Exception:  # truncated, corrupt, not loadable here: the program instead
             ACTIVITY.executable_fallbacks += 1
             return None
+        trail.visit(path.name)
         ACTIVITY.loaded += 1
         ACTIVITY.executables += 1
+        ACTIVITY.executables_ahead += ahead is not None
         ACTIVITY.loaded_s += time.perf_counter() - t0
         return _Entry(entry["program_out_tree"], loaded=True, compiled={device_key: compiled},
                       unchecked={device_key})  # fmt: skip
@@ -426,7 +435,7 @@ class StoredProgram:
         entry = {"format": FORMAT, "key": key, "name": self.name, "out_tree": box[-1],
                  "exported": body, "sha256": hashlib.sha256(body).hexdigest()}  # fmt: skip
         try:
-            _write_atomic(self._path(root, key), pickle.dumps(entry))
+            executables.write_atomic(self._path(root, key), pickle.dumps(entry))
         except OSError:  # a full or read-only disk: used in memory only
             pass
         ACTIVITY.exported += 1

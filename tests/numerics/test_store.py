@@ -4,6 +4,7 @@ results are the same with the store on, off and after a fallback."""
 
 import collections
 import functools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -259,6 +260,57 @@ def test_a_stored_program_compiles_once_for_fresh_arrays_and_its_own_outputs(fre
     np.testing.assert_array_equal(y, [0.0, 8.0, 16.0])
     assert COMPILED["jit(call)"] == 1, COMPILED
     assert len(list(fresh_store.glob("toy_step-*.program"))) == 1
+
+
+@store.stored_jit
+def _toy_next(x):
+    return jnp.cumsum(x) * 3.0
+
+
+def test_a_later_process_loads_ahead_what_the_last_one_used_after_its_first(fresh_store):
+    """The executables a process used after its first are named in the first one's trail;
+    a later process that begins with the same executable loads them in a thread while it
+    runs the first, with the same results. A trail only guesses: a process that goes
+    another way writes its own, and a name that is truncated, gone, of another device or
+    outside the store is not used (a truncated one is replaced as without a trail)."""
+    x, y = np.arange(3.0), np.arange(4.0)
+    first = (_toy_step(x, y), _toy_next(x))
+    trails = list(fresh_store.glob("*.trail"))
+    assert [p.name.split("-")[0] for p in trails] == ["toy_step"], trails
+    names = json.loads(trails[0].read_text())
+    assert len(names) == 1 and names[0].startswith("toy_next-"), names
+    assert (fresh_store / names[0]).exists()
+
+    def again():
+        store.forget_loaded()
+        ahead, fallbacks = store.ACTIVITY.executables_ahead, store.ACTIVITY.executable_fallbacks
+        out = (_toy_step(x, y), _toy_next(x))
+        jax.tree.map(np.testing.assert_array_equal, out, first)
+        return (store.ACTIVITY.executables_ahead - ahead,
+                store.ACTIVITY.executable_fallbacks - fallbacks)  # fmt: skip
+
+    assert again() == (1, 0)
+    assert again() == (1, 0)
+    _truncate(fresh_store.glob("toy_next-*.executable"))
+    assert again() == (0, 1)  # loaded ahead, not usable: the program, its executable again
+    assert again() == (1, 0)
+
+    # another way from the same first executable: the trail is this process's
+    store.forget_loaded()
+    _toy_step(x, y), _toy(x, power=2)
+    assert json.loads(trails[0].read_text())[0].startswith("toy-")
+    store.forget_loaded()
+    ahead = store.ACTIVITY.executables_ahead
+    _toy_step(x, y), _toy_next(x)
+    assert store.ACTIVITY.executables_ahead == ahead  # (toy was loaded ahead, not asked for)
+
+    device_key = names[0].rsplit("-", 1)[1].removesuffix(".executable")
+    other = names[0].replace(device_key, "0" * len(device_key))
+    (fresh_store / other).write_bytes((fresh_store / names[0]).read_bytes())
+    for trail in (["../" + names[0], other, "toy_next-gone-" + device_key + ".executable"],
+                  {"not": "a list"}, "[truncat"):  # fmt: skip
+        trails[0].write_text(trail if isinstance(trail, str) else json.dumps(trail))
+        assert again() == (0, 0), trail
 
 
 _SCIPY_FIRST = """
