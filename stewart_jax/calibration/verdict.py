@@ -202,7 +202,9 @@ def output_error_checks(kind, errors, error_jac, weights, used, rows, rank, nois
     """`fit_checks` of an output-error fit: `errors (n, m)` and `error_jac (n, m, P)` of the
     rows in the fit (`rows`, 0-based into the measurements), the fit's `weights (m,)`,
     `noise` `(σ_rot, σ_pos)` where stated (points and distances: `(None, σ)`), and the step
-    models' `(n, m, q)` Jacobians (unweighted)."""
+    models' `(n, m, q)` Jacobians (unweighted). `prediction` gives the prediction check
+    (`prediction_check`, or None), called after the row-order test (the cross-validation's
+    folds it waits for run meanwhile)."""
     e, jac = errors[used], error_jac[used]
     m = e.shape[1]
     if noise is not None and kind == "poses":
@@ -223,7 +225,8 @@ def output_error_checks(kind, errors, error_jac, weights, used, rows, rank, nois
         rows=rows[used], segment=segment[used], centre=None if centre is None else centre[used],
         noise=noise, folds=folds or 5,
     )  # fmt: skip
-    return assemble(goodness, test_row_order(lin), prediction)
+    row_order = test_row_order(lin)
+    return assemble(goodness, row_order, None if prediction is None else prediction())
 
 
 # --- the prediction against the cross-validation ----------------------------------------

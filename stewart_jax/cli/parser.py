@@ -8,6 +8,8 @@ import logging
 import os
 import sys
 
+import threadpoolctl
+
 from .._version import __version__
 from ..calibration.front import METHODS
 from ..calibration.outliers import MAX_REJECT_FRACTION
@@ -379,7 +381,11 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = list(sys.argv[1:] if argv is None else argv)
     watch = CompilationWatch(use_compilation_cache())
     try:
-        code = args.run(args)
+        # one BLAS thread: a command's numpy and LAPACK work is on small matrices, and
+        # OpenBLAS's idle threads spin on the cores XLA computes on (a warm `calibrate`
+        # 0.29 s beyond the import against 0.51 s, its folds running beside the checks)
+        with threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
+            code = args.run(args)
     except InputError as e:
         print(f"stewart-jax: error: {e}", file=sys.stderr)
         return 2

@@ -452,14 +452,19 @@ def test_a_fold_solved_to_its_precision_predicts_as_one_solved_to_the_rounding(
 
     nominal, truth, _, _ = platform
     camp = simulate_free_poses(jax.random.PRNGKey(4), truth, 30, noise="V").measurements
-    iterations, solve0 = [], front._padded_solve
+    iterations, solve0 = [], front._dispatched_solve
 
     def recorded(*args, **kwargs):
-        out = solve0(*args, **kwargs)
-        iterations.append(int(out[1]))
-        return out
+        done = solve0(*args, **kwargs)
 
-    monkeypatch.setattr(front, "_padded_solve", recorded)
+        def result():
+            out = done()
+            iterations.append(int(out[1]))
+            return out
+
+        return result
+
+    monkeypatch.setattr(front, "_dispatched_solve", recorded)
     loose = sj.calibrate(nominal, camp, method="output-error", folds=3)
     loose_folds = iterations[-3:]
     monkeypatch.setattr(checks, "FOLD_DAMPING", oe_model.DAMPING)

@@ -2,6 +2,7 @@
 error at the measured readings (the covariance propagated and sampled), and its `checks`
 (`calibration.verdict`) with the step models at the rows' poses."""
 
+import functools
 import math
 
 import numpy as np
@@ -13,10 +14,11 @@ from .model import _scale_mask
 
 
 def fit_checks(kind, errors_jac, errors, data, used, rows, rank, noise, targets, pivot, tool,
-                folds, cv, noise_sd, predicted) -> dict:  # fmt: skip
+                folds, cv_done, noise_sd, predicted) -> dict:  # fmt: skip
     """`verdict.output_error_checks` of the fit: the step models at the rows' poses;
     `noise_sd` the measured quantity's noise (m, the position's for poses), stated or
-    estimated, for the prediction check."""
+    estimated, for the prediction check. `cv_done` waits for the cross-validation
+    (`cross_validate_fit`; None: none), after the row-order test: the folds run meanwhile."""
     n = len(errors)
     if kind == "poses":
         rot = np.asarray(data.measured[:, 3:]).reshape(n, 3, 3)
@@ -29,10 +31,14 @@ def fit_checks(kind, errors_jac, errors, data, used, rows, rank, noise, targets,
     else:
         centre = np.asarray(data.start_translation)
         models = distance_models(np.asarray(data.start_rotation), centre, pivot, tool)
-    prediction = None
-    if cv is not None and "skipped" not in cv:
-        prediction = prediction_check(cv, noise_sd, predicted.get("rms"), cv.get("fold_rms_m"),
-                                      dims=1 if kind == "distances" else 3)  # fmt: skip
+
+    def prediction():
+        cv = None if cv_done is None else cv_done()
+        if cv is None or "skipped" in cv:
+            return None
+        return prediction_check(cv, noise_sd, predicted.get("rms"), cv.get("fold_rms_m"),
+                                dims=1 if kind == "distances" else 3)  # fmt: skip
+
     return output_error_checks(kind, errors, errors_jac, data.weights, used, rows, rank, noise,
                                models, np.asarray(data.session), centre, folds,
                                prediction=prediction)  # fmt: skip
@@ -60,36 +66,49 @@ def fold_ftol(rows: int, components: int, parameters: int) -> float:
     return FOLD_PRECISION**2 / dof
 
 
-def cross_validate_fit(fit, used, x, loss, f, folds, model, weights, needed) -> dict:
+def cross_validate_fit(fit_later, used, x, loss, f, folds, model, weights, needed):
     """k-fold cross-validation of the output-error fit: the `used` rows dealt to `folds`
     folds in turn (the j-th used row to fold j mod k); each fold's rows are predicted by
     the model fitted, from the full fit's `x` with the same loss, on the other folds' rows.
     The same shapes every fold (a row mask): one compiled solve, the full fit's, solved to
     `FOLD_PRECISION` of a standard deviation (`fold_ftol`), without its gauge projection
     (the gauge's directions change no held-out prediction): no gauge round, or with the
-    reading scales one, the solve that frees them.
+    reading scales one, the solve that frees them. `fit_later(train, x, loss, f, rounds,
+    ftol, damping)` dispatches a fit and returns a function that waits for `(outputs, x,
+    errors)`: every fold is dispatched here, and runs while the caller goes on.
 
-    Returns `{"folds", "rms_m", "rotation_rms_rad" (poses), "weighted_rms",
-    "converged_folds", "held_out_errors"}` (RMS over every component of every held-out
-    row: target coordinates, distances, or the plate position; `weighted_rms` in the fit's
-    weighting, the measure `compare_models` compares), or `{"folds", "skipped": why}`."""
+    Returns a function that waits for the folds (once) and gives `{"folds", "rms_m",
+    "rotation_rms_rad" (poses), "weighted_rms", "converged_folds", "held_out_errors"}` (RMS
+    over every component of every held-out row: target coordinates, distances, or the plate
+    position; `weighted_rms` in the fit's weighting, the measure `compare_models`
+    compares), or `{"folds", "skipped": why}`."""
     if folds < 2 or folds != int(folds):
         raise ValueError(f"folds: must be 0 or an integer >= 2, got {folds}")
     m = model.components
     fold_of = deal_folds(used, folds)
     low = min(int(((fold_of >= 0) & (fold_of != k)).sum()) for k in range(folds))
     if low * m < needed:
-        return {"folds": folds, "skipped": f"a fold leaves {low} training rows (at least "
-                f"{math.ceil(needed / m)} needed)"}  # fmt: skip
-    held = np.full((len(used), m), np.nan)
+        skipped = {"folds": folds, "skipped": f"a fold leaves {low} training rows (at least "
+                   f"{math.ceil(needed / m)} needed)"}  # fmt: skip
+        return lambda: skipped
     # no gauge projection; with the reading scales one round, where they are free (the
     # first solve holds them at the start: here the full fit's, which saw the held-out rows)
     rounds = int(_scale_mask(model).any())
-    converged, failed_folds = 0, []
+    running = []
     for k in range(folds):
         train = (fold_of >= 0) & (fold_of != k)
         ftol = fold_ftol(int(train.sum()), m, model.parameters)
-        out, _, errors = fit(train, x, loss, f, rounds, ftol, FOLD_DAMPING)
+        running.append(fit_later(train, x, loss, f, rounds, ftol, FOLD_DAMPING))
+    return functools.cache(lambda: _held_out(running, fold_of, folds, model, weights))
+
+
+def _held_out(running, fold_of, folds, model, weights) -> dict:
+    """`cross_validate_fit`'s result from its dispatched folds."""
+    m = model.components
+    held = np.full((len(fold_of), m), np.nan)
+    converged, failed_folds = 0, []
+    for k, done in enumerate(running):
+        out, _, errors = done()
         held[fold_of == k] = errors[fold_of == k]
         ok = bool(np.asarray(out[2]))
         converged += ok

@@ -396,10 +396,20 @@ def calibrate_output_error(
         geometry_block = np.asarray(joint_parameters(as_float64(start), leg_scale)).ravel()
         x_first[: len(geometry_block)] = geometry_block
 
-    def fit(used, x_start, loss_, f, gauge_rounds=GAUGE_ROUNDS, ftol=FTOL, damping=DAMPING):
-        out = _padded_solve(x_start, x_ref, data, used, model, f, loss_, max_iterations,
-                            gauge_rounds, ftol, damping)  # fmt: skip
-        return out, out[0], out[6]
+    def fit_later(used, x_start, loss_, f, gauge_rounds=GAUGE_ROUNDS, ftol=FTOL,
+                  damping=DAMPING):  # fmt: skip
+        """The fit dispatched: a function that waits for `(outputs, x, errors)`."""
+        result = _dispatched_solve(x_start, x_ref, data, used, model, f, loss_,
+                                   max_iterations, gauge_rounds, ftol, damping)  # fmt: skip
+
+        def done():
+            out = result()
+            return out, out[0], out[6]
+
+        return done
+
+    def fit(*args):
+        return fit_later(*args)()
 
     used = np.ones(len(rows), bool)
     out, x, errors = fit(used, x_first, "linear", 1.0)
@@ -432,10 +442,10 @@ def calibrate_output_error(
         f = np.broadcast_to(f_comp * data.weights, (len(rows), m)).ravel()
         out, x, errors = fit(used, x, loss, f)
         outliers = find_outliers(errors, used, outlier_threshold)
-    cv = None
+    cv_done = None  # the folds run while the fit's own checks below are computed
     if folds:
-        cv = cross_validate_fit(fit, used, x, loss, 1.0 if f_comp is None else f, folds, model,
-                             data.weights, needed)  # fmt: skip
+        cv_done = cross_validate_fit(fit_later, used, x, loss, 1.0 if f_comp is None else f,
+                                     folds, model, data.weights, needed)  # fmt: skip
     _, iterations, converged, cost, jac, res, _, errors_jac = (np.asarray(a) for a in out)
     if not (np.isfinite(jac).all() and np.isfinite(res).all()):
         bad = ~np.isfinite(res.reshape(-1, m)).all(1) & used
@@ -471,7 +481,9 @@ def calibrate_output_error(
     noise_sd = (group_sd[0] if group_sd is not None else
                 sigma / float(data.weights[0]) if noise is None else noise[1])  # fmt: skip
     checks = fit_checks(kind, errors_jac, errors, data, used, rows, int(keep.sum()), noise,
-                         t_fit, pivot_fit, tool_fit, folds, cv, noise_sd, predicted)  # fmt: skip
+                        t_fit, pivot_fit, tool_fit, folds, cv_done, noise_sd,
+                        predicted)  # fmt: skip
+    cv = None if cv_done is None else cv_done()
     factor = scale_factor(checks)
     cov = factor**2 * cov
     predicted = scale_prediction(predicted, factor, reliable(checks))
@@ -532,23 +544,27 @@ def _padded_rows(data: _Data, mask: np.ndarray, size: int) -> _Data:
                                mask=padded_mask, session=session)  # fmt: skip
 
 
-def _padded_solve(x_start, x_ref, data, used, model, f, loss, max_iterations,
-                  gauge_rounds=GAUGE_ROUNDS, ftol=FTOL, damping=DAMPING) -> tuple:  # fmt: skip
-    """`solve` on the rows of `data` in the fit (`used`), run at the padded row count;
-    returns its outputs (numpy) for the real rows only. A per-residual margin `f (N m,)` is
-    padded alike."""
+def _dispatched_solve(x_start, x_ref, data, used, model, f, loss, max_iterations,
+                      gauge_rounds=GAUGE_ROUNDS, ftol=FTOL, damping=DAMPING):  # fmt: skip
+    """`solve` on the rows of `data` in the fit (`used`), run at the padded row count and
+    dispatched: JAX runs it while the host goes on. Returns a function that waits for its
+    outputs and gives them (numpy) for the real rows only. A per-residual margin `f (N m,)`
+    is padded alike."""
     n, m = len(data.mask), model.components
     size = padded_size(n)
     f = np.asarray(f, np.float64)
     if f.ndim:
         f = pad_rows(f.reshape(n, m), size).ravel()
     padded = _padded_rows(data, used.astype(np.float64), size)
-    out = [np.asarray(a) for a in solve(x_start, x_ref, padded, model, f, loss, max_iterations,
-                                        np.int32(gauge_rounds), np.float64(ftol),
-                                        np.float64(damping))]  # fmt: skip
-    x, iterations, converged, cost, jac, res, errors, error_jac = out
-    return (x, iterations, converged, cost, jac[: n * m], res[: n * m], errors[:n],
-            error_jac[:n])  # fmt: skip
+    running = solve(x_start, x_ref, padded, model, f, loss, max_iterations,
+                    np.int32(gauge_rounds), np.float64(ftol), np.float64(damping))  # fmt: skip
+
+    def result() -> tuple:
+        x, iterations, converged, cost, jac, res, errors, error_jac = map(np.asarray, running)
+        return (x, iterations, converged, cost, jac[: n * m], res[: n * m], errors[:n],
+                error_jac[:n])  # fmt: skip
+
+    return result
 
 
 def predict(cal: OutputErrorCalibration, commands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -268,13 +268,13 @@ def _null_projector(jac, rtol):
     return v.T @ v
 
 
-_GAUGE_ROUNDS = np.int32(GAUGE_ROUNDS)  # the default, as `_padded_solve` passes it (int32)
+_GAUGE_ROUNDS = np.int32(GAUGE_ROUNDS)  # the default, as `_dispatched_solve` passes it (int32)
 # The LM's relative predicted-reduction tolerance and initial damping
 # (`levenberg_marquardt`'s defaults): the fit's own. A cross-validation fold, which starts
 # at the fit's optimum, passes a looser tolerance and a Gauss-Newton first step
 # (`checks.fold_ftol`, `checks.FOLD_DAMPING`).
 FTOL, DAMPING = 1e-18, 1e-6
-_FTOL, _DAMPING = np.float64(FTOL), np.float64(DAMPING)  # as `_padded_solve` passes them
+_FTOL, _DAMPING = np.float64(FTOL), np.float64(DAMPING)  # as `_dispatched_solve` passes them
 
 
 @functools.partial(stored_jit, static_argnames=("loss", "max_iterations"),
