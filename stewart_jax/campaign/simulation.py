@@ -337,19 +337,27 @@ def _free_pose_round(key, geometry, centre, half_widths, tilt_rad, span, count, 
     vector uniform in the ball of radius `tilt_rad` (by rejection from its cube, 0.52
     accepted); a candidate is valid when its commands (IK under `geometry`) lie in `span`,
     it is in the working mode, and FK from the home pose returns it (the machine's own
-    assembly branch)."""
+    assembly branch). Only the candidates those closed-form conditions keep are solved from
+    the home pose: the others start at their own pose, which their commands' residual is
+    zero at, so they take no Newton step and the batch's loop ends with the kept
+    candidates' solves (it ran to the iteration limit for any candidate with no solution
+    from home, most of them outside the ball or the span). The kept ones' solves are the
+    same, so the valid set and its poses are too."""
     kt, kr = jax.random.split(key)
     t = centre + jax.random.uniform(kt, (count, 3), minval=-1.0, maxval=1.0) * half_widths
     w = jax.random.uniform(kr, (count, 3), minval=-1.0, maxval=1.0)
     in_ball = jnp.sum(w * w, axis=-1) <= 1.0
     rot = jax.vmap(so3_exp)(w * tilt_rad)
     cmds = _inverse_kinematics(geometry, rot, t)
-    fk = forward_kinematics(geometry, cmds, mode=mode)
-    back = jnp.max(jnp.abs(fk.translation - t), axis=-1) <= FREE_POSE_TOLERANCE_M
-    back &= jnp.max(jnp.abs(fk.rotation - rot), axis=(-2, -1)) <= FREE_POSE_TOLERANCE_M
     in_span = jnp.all((cmds >= span[0]) & (cmds <= span[1]), axis=-1)
     mode_ok = jax.vmap(lambda r, x: in_working_mode(geometry, r, x, mode))(rot, t)
-    valid = in_ball & in_span & mode_ok & fk.valid & back
+    cheap = in_ball & in_span & mode_ok
+    home_r, home_t = jax.vmap(lambda c: home_pose(geometry, c))(cmds)
+    start = (jnp.where(cheap[:, None, None], home_r, rot), jnp.where(cheap[:, None], home_t, t))
+    fk = forward_kinematics(geometry, cmds, start, mode=mode)
+    back = jnp.max(jnp.abs(fk.translation - t), axis=-1) <= FREE_POSE_TOLERANCE_M
+    back &= jnp.max(jnp.abs(fk.rotation - rot), axis=(-2, -1)) <= FREE_POSE_TOLERANCE_M
+    valid = cheap & fk.valid & back
     return cmds, rot, t, valid
 
 

@@ -113,3 +113,36 @@ def test_sampler_result_does_not_depend_on_batching(truth):
                                     fixed_length[one], need[one], slots=32, **kw)  # fmt: skip
         np.testing.assert_array_equal(alone.commands[0], together.commands[g])
         np.testing.assert_array_equal(alone.translation[0], together.translation[g])
+
+
+@pytest.mark.slow
+def test_free_pose_candidates_the_closed_form_conditions_reject_are_not_solved(truth):
+    """A free-pose round solves FK from home only for the candidates in the rotation ball,
+    the span and the working mode; the others start at their own pose and take no Newton
+    step. Its valid set and poses are those of solving every candidate from home (the
+    round's rule before), on a workspace wide enough for every condition to reject some."""
+    import jax.numpy as jnp
+
+    from stewart_jax.campaign import simulation
+    from stewart_jax.campaign.measurement import PAPER_SPAN_M
+    from stewart_jax.model.kinematics import WorkingMode, in_working_mode
+
+    geometry = sj.model.geometry.as_float64(truth)
+    span = jnp.asarray(PAPER_SPAN_M)
+    centre = simulation.free_pose_centre(geometry, PAPER_SPAN_M)
+    half, tilt, mode = jnp.array([0.08, 0.08, 0.08]), np.deg2rad(40.0), WorkingMode()
+    key = jax.random.PRNGKey(7)
+    cmds, rot, t, valid = simulation._free_pose_round(key, geometry, centre, half, tilt, span,
+                                                      1024, mode)  # fmt: skip
+    fk = sj.forward_kinematics(geometry, cmds, mode=mode)  # every candidate from home
+    w = jax.random.uniform(jax.random.split(key)[1], (1024, 3), minval=-1.0, maxval=1.0)
+    in_ball = np.sum(np.asarray(w) ** 2, axis=-1) <= 1.0
+    in_span = np.all((np.asarray(cmds) >= span[0]) & (np.asarray(cmds) <= span[1]), axis=-1)
+    mode_ok = np.asarray(jax.vmap(lambda r, x: in_working_mode(geometry, r, x, mode))(rot, t))
+    back = (np.max(np.abs(np.asarray(fk.translation) - np.asarray(t)), axis=-1) <= 1e-9) & (
+        np.max(np.abs(np.asarray(fk.rotation) - np.asarray(rot)), axis=(-2, -1)) <= 1e-9)
+    reference = in_ball & in_span & mode_ok & np.asarray(fk.valid) & back
+    np.testing.assert_array_equal(np.asarray(valid), reference)
+    counts = [int(r.sum()) for r in (~in_ball, ~in_span, ~mode_ok, ~np.asarray(fk.converged))]
+    assert min(counts) >= 5, counts  # each condition rejects some
+    assert reference.sum() >= 5, reference.sum()
