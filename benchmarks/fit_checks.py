@@ -459,6 +459,8 @@ def cost(repeats=5):
         out["output_error_without_checks_s"] = best(oe_fit)
     finally:
         setattr(oe, name, original)
+    # (since 0.12.8 the folds run beside the checks, and the fit without them still waits
+    # for the folds: this is what the checks add to the fit's wall time)
     out["output_error_checks_s"] = (out["output_error_calibrate_s"]
                                     - out["output_error_without_checks_s"])  # fmt: skip
     exe = shutil.which("stewart-jax") or str(Path(sys.executable).parent / "stewart-jax")

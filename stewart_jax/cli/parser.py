@@ -8,8 +8,6 @@ import logging
 import os
 import sys
 
-import threadpoolctl
-
 from .._version import __version__
 from ..calibration.front import METHODS
 from ..calibration.outliers import MAX_REJECT_FRACTION
@@ -26,6 +24,7 @@ from ..numerics.cache import (
     use_compilation_cache,
 )
 from ..numerics.lm import LOSSES
+from ..numerics.threads import one_blas_thread
 from ..planning.constraints import DesignConstraints
 from ..planning.objectives import DESIGN_METHODS, OBJECTIVES
 from ..studies.distributed import ENV_COORDINATOR, START_TIMEOUT_S
@@ -381,10 +380,7 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = list(sys.argv[1:] if argv is None else argv)
     watch = CompilationWatch(use_compilation_cache())
     try:
-        # one BLAS thread: a command's numpy and LAPACK work is on small matrices, and
-        # OpenBLAS's idle threads spin on the cores XLA computes on (a warm `calibrate`
-        # 0.29 s beyond the import against 0.51 s, its folds running beside the checks)
-        with threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
+        with one_blas_thread():  # (numerics/threads.py)
             code = args.run(args)
     except InputError as e:
         print(f"stewart-jax: error: {e}", file=sys.stderr)

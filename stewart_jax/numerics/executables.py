@@ -190,6 +190,7 @@ def write_atomic(path: Path, data: bytes) -> None:
 
 _TRAILS = {}  # store directory -> this process's `_Trail` of it
 _TRAILS_LOCK = threading.Lock()
+TRAIL_NAMES = 16  # a trail names at most this many executables (a command uses 2 to 10)
 
 
 class _Trail:
@@ -208,10 +209,11 @@ class _Trail:
         self._lock = threading.Lock()
         try:
             previous = json.loads(self.path.read_text())
+            os.utime(self.path)  # (used: `prune` goes least recently used first)
         except (OSError, ValueError):  # none yet, or unreadable: nothing to load ahead
             previous = []
-        self.previous = ([n for n in previous if isinstance(n, str)]
-                         if isinstance(previous, list) else [])  # fmt: skip
+        self.previous = ([n for n in previous if isinstance(n, str) and len(n) < 200]
+                         if isinstance(previous, list) else [])[:TRAIL_NAMES]  # fmt: skip
         self.names = []
         ahead = [n for n in dict.fromkeys(self.previous)
                  if n != anchor and Path(n).name == n and n.endswith(f"-{device_key}.executable")
@@ -235,15 +237,18 @@ class _Trail:
                 future.set_exception(e)
 
     def take(self, name: str):
-        """The `Future` of `name` loaded ahead (its `load`'s result), or None."""
+        """The `Future` of `name` loaded ahead (its `load`'s result), or None: none, or
+        not begun yet (then never: the caller loads it at once rather than wait behind
+        the names before it)."""
         with self._lock:
-            return self.ahead.pop(name, None)
+            future = self.ahead.pop(name, None)
+        return None if future is None or future.cancel() else future
 
     def visit(self, name: str) -> None:
         """Record `name` used; the trail file is written where this process's names so far
         are not the start of the recorded ones."""
         with self._lock:
-            if name == self.anchor or name in self.names:
+            if name == self.anchor or name in self.names or len(self.names) >= TRAIL_NAMES:
                 return
             self.names.append(name)
             if self.names == self.previous[: len(self.names)]:
@@ -262,11 +267,36 @@ def trail(root: Path, name: str, device_key: str, load) -> _Trail:
     `name` used after it start loading, `load(path)` each, in a thread."""
     with _TRAILS_LOCK:
         if root not in _TRAILS:
-            _TRAILS[root] = _Trail(root, name, device_key, load)
+            try:
+                _TRAILS[root] = _Trail(root, name, device_key, load)
+            except Exception:  # an odd trail file, no thread to start: no loading ahead
+                _TRAILS[root] = _NoTrail()
         return _TRAILS[root]
+
+
+class _NoTrail:
+    """A store directory's trail where none could be begun: nothing loaded ahead, none
+    recorded."""
+
+    def take(self, name: str):
+        return None
+
+    def visit(self, name: str) -> None:
+        pass
 
 
 def forget_trails() -> None:
     """Forget this process's trails (the next executable begins one, as in a new process)."""
     with _TRAILS_LOCK:
         _TRAILS.clear()
+
+
+def _after_fork_in_child() -> None:
+    """A forked child has its parent's trails without their loading thread (and maybe a
+    lock another thread held): it begins its own."""
+    global _TRAILS_LOCK
+    _TRAILS_LOCK = threading.Lock()
+    _TRAILS.clear()
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)

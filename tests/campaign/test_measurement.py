@@ -116,7 +116,8 @@ def test_sampler_result_does_not_depend_on_batching(truth):
 
 
 @pytest.mark.slow
-def test_free_pose_candidates_the_closed_form_conditions_reject_are_not_solved(truth):
+@pytest.mark.parametrize("count", [1024, 1040])  # FK vmapped; FK in a pool (above FK_POOL)
+def test_free_pose_candidates_the_closed_form_conditions_reject_are_not_solved(truth, count):
     """A free-pose round solves FK from home only for the candidates in the rotation ball,
     the span and the working mode; the others start at their own pose and take no Newton
     step. Its valid set and poses are those of solving every candidate from home (the
@@ -133,9 +134,9 @@ def test_free_pose_candidates_the_closed_form_conditions_reject_are_not_solved(t
     half, tilt, mode = jnp.array([0.08, 0.08, 0.08]), np.deg2rad(40.0), WorkingMode()
     key = jax.random.PRNGKey(7)
     cmds, rot, t, valid = simulation._free_pose_round(key, geometry, centre, half, tilt, span,
-                                                      1024, mode)  # fmt: skip
+                                                      count, mode)  # fmt: skip
     fk = sj.forward_kinematics(geometry, cmds, mode=mode)  # every candidate from home
-    w = jax.random.uniform(jax.random.split(key)[1], (1024, 3), minval=-1.0, maxval=1.0)
+    w = jax.random.uniform(jax.random.split(key)[1], (count, 3), minval=-1.0, maxval=1.0)
     in_ball = np.sum(np.asarray(w) ** 2, axis=-1) <= 1.0
     in_span = np.all((np.asarray(cmds) >= span[0]) & (np.asarray(cmds) <= span[1]), axis=-1)
     mode_ok = np.asarray(jax.vmap(lambda r, x: in_working_mode(geometry, r, x, mode))(rot, t))

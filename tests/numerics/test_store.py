@@ -308,7 +308,7 @@ def test_a_later_process_loads_ahead_what_the_last_one_used_after_its_first(fres
     other = names[0].replace(device_key, "0" * len(device_key))
     (fresh_store / other).write_bytes((fresh_store / names[0]).read_bytes())
     for trail in (["../" + names[0], other, "toy_next-gone-" + device_key + ".executable"],
-                  {"not": "a list"}, "[truncat"):  # fmt: skip
+                  {"not": "a list"}, "[truncat", "[" * 100_000):  # fmt: skip (deep: raises)
         trails[0].write_text(trail if isinstance(trail, str) else json.dumps(trail))
         assert again() == (0, 0), trail
 

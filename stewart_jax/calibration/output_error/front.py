@@ -44,6 +44,7 @@ from ...model.geometry import Geometry, as_float64, joint_parameters, plate_rms_
 from ...numerics.batching import pad_rows, padded_size
 from ...numerics.linalg import tall_svd_np
 from ...numerics.lm import LOSSES
+from ...numerics.threads import one_blas_thread
 from ..goodness import scale_prediction
 from ..outliers import MAX_REJECT_FRACTION, default_f_scale, find_outliers, robust_std, row_scores
 from ..verdict import (
@@ -442,48 +443,47 @@ def calibrate_output_error(
         f = np.broadcast_to(f_comp * data.weights, (len(rows), m)).ravel()
         out, x, errors = fit(used, x, loss, f)
         outliers = find_outliers(errors, used, outlier_threshold)
-    cv_done = None  # the folds run while the fit's own checks below are computed
-    if folds:
+    with one_blas_thread():  # the folds run beside the fit's checks (numerics/threads.py)
         cv_done = cross_validate_fit(fit_later, used, x, loss, 1.0 if f_comp is None else f,
-                                     folds, model, data.weights, needed)  # fmt: skip
-    _, iterations, converged, cost, jac, res, _, errors_jac = (np.asarray(a) for a in out)
-    if not (np.isfinite(jac).all() and np.isfinite(res).all()):
-        bad = ~np.isfinite(res.reshape(-1, m)).all(1) & used
-        good = res.reshape(-1, m)[used & ~bad]
-        showed = (f"{int(bad.sum())} of {int(used.sum())} rows had no solution; the others' "
-                  f"RMS weighted residual was {np.sqrt(np.mean(good**2)):.3g}"
-                  if good.size else "no row had a solution")  # fmt: skip
-        raise ValueError(
-            f"the output-error solve failed after {int(iterations)} iterations: the forward "
-            f"kinematics has no solution at the estimate for some rows ({showed}); check the "
-            "units (--units), the frames, a session column if the instrument moved between "
-            "sessions, and the targets' first guesses"
-        )
-    sv, vt = tall_svd_np(jac)
-    keep = sv > RANK_RTOL * sv[0]  # the observable directions, as the solver's steps see them
-    dof = max(int(used.sum()) * m - int(keep.sum()), 1)
-    known = kind == "poses" and pose_noise is not None
-    if instrument_noise is not None:
-        sigma = float(instrument_noise)  # points, distances: unit weights, known noise
-    else:
-        sigma = 1.0 if known else float(np.sqrt(np.sum(res**2) / dof))
-    cov = sigma**2 * (vt[keep].T / sv[keep] ** 2) @ vt[keep]
-    group_sd = None
-    if kind == "poses" and not known:  # position and rotation: each its own residual scale
-        cov, group_sd = _group_sandwich(jac, res, m, dof, sv[keep], vt[keep])
-    ident = identifiability(jac, x, model, data)
-    machine = errors_jac[used].copy()
-    machine[..., model.session_slice()] = 0.0  # the geometry's error, not the sessions'
-    predicted = predicted_error(machine, model, cov)
-    geometry_est, t_fit, pivot_fit, tool_fit = jax.tree.map(np.asarray, unpack(x, model, data))
-    noise = ((float(pose_noise[0]), float(pose_noise[1])) if known else
-             (None, float(instrument_noise)) if instrument_noise is not None else None)
-    noise_sd = (group_sd[0] if group_sd is not None else
-                sigma / float(data.weights[0]) if noise is None else noise[1])  # fmt: skip
-    checks = fit_checks(kind, errors_jac, errors, data, used, rows, int(keep.sum()), noise,
-                        t_fit, pivot_fit, tool_fit, folds, cv_done, noise_sd,
-                        predicted)  # fmt: skip
-    cv = None if cv_done is None else cv_done()
+                                     folds, model, data.weights, needed) if folds else None
+        _, iterations, converged, cost, jac, res, _, errors_jac = (np.asarray(a) for a in out)
+        if not (np.isfinite(jac).all() and np.isfinite(res).all()):
+            bad = ~np.isfinite(res.reshape(-1, m)).all(1) & used
+            good = res.reshape(-1, m)[used & ~bad]
+            showed = (f"{int(bad.sum())} of {int(used.sum())} rows had no solution; the others' "
+                      f"RMS weighted residual was {np.sqrt(np.mean(good**2)):.3g}"
+                      if good.size else "no row had a solution")  # fmt: skip
+            raise ValueError(
+                f"the output-error solve failed after {int(iterations)} iterations: the forward "
+                f"kinematics has no solution at the estimate for some rows ({showed}); check the "
+                "units (--units), the frames, a session column if the instrument moved between "
+                "sessions, and the targets' first guesses"
+            )
+        sv, vt = tall_svd_np(jac)
+        keep = sv > RANK_RTOL * sv[0]  # the observable directions, as the solver's steps see them
+        dof = max(int(used.sum()) * m - int(keep.sum()), 1)
+        known = kind == "poses" and pose_noise is not None
+        if instrument_noise is not None:
+            sigma = float(instrument_noise)  # points, distances: unit weights, known noise
+        else:
+            sigma = 1.0 if known else float(np.sqrt(np.sum(res**2) / dof))
+        cov = sigma**2 * (vt[keep].T / sv[keep] ** 2) @ vt[keep]
+        group_sd = None
+        if kind == "poses" and not known:  # position and rotation: each its own residual scale
+            cov, group_sd = _group_sandwich(jac, res, m, dof, sv[keep], vt[keep])
+        ident = identifiability(jac, x, model, data)
+        machine = errors_jac[used].copy()
+        machine[..., model.session_slice()] = 0.0  # the geometry's error, not the sessions'
+        predicted = predicted_error(machine, model, cov)
+        geometry_est, t_fit, pivot_fit, tool_fit = jax.tree.map(np.asarray, unpack(x, model, data))
+        noise = ((float(pose_noise[0]), float(pose_noise[1])) if known else
+                 (None, float(instrument_noise)) if instrument_noise is not None else None)
+        noise_sd = (group_sd[0] if group_sd is not None else
+                    sigma / float(data.weights[0]) if noise is None else noise[1])  # fmt: skip
+        checks = fit_checks(kind, errors_jac, errors, data, used, rows, int(keep.sum()), noise,
+                            t_fit, pivot_fit, tool_fit, folds, cv_done, noise_sd,
+                            predicted)  # fmt: skip
+        cv = None if cv_done is None else cv_done()
     factor = scale_factor(checks)
     cov = factor**2 * cov
     predicted = scale_prediction(predicted, factor, reliable(checks))
