@@ -103,6 +103,13 @@ def _deserialized(path: Path, device, device_key: str, key: str | None = None):
     return entry, compiled
 
 
+def _trail(root: Path, path: Path, device, device_key: str):
+    """`executables.trail` of `root`, begun at the executable `path` where it is this
+    process's first, loading ahead on `device`."""
+    load = functools.partial(_deserialized, device=device, device_key=device_key)
+    return executables.trail(root, path.name, device_key, load)
+
+
 @functools.cache
 def source_hash() -> str:
     """sha256 of the package's Python source (every module's path and bytes)."""
@@ -361,8 +368,7 @@ class StoredProgram:
             path = self._executable_path(root, key, device_key)
             executables.write_atomic(path, body)
             ACTIVITY.executables_written += 1
-            load = functools.partial(_deserialized, device=device, device_key=device_key)
-            executables.trail(root, path.name, device_key, load).visit(path.name)
+            _trail(root, path, device, device_key).visit(path.name)
         except Exception:  # no intact executable to keep, a full disk: kept in memory only
             pass
         return compiled
@@ -376,9 +382,7 @@ class StoredProgram:
             return None
         t0 = time.perf_counter()
         _touch(path, self._path(root, key))  # (its program too: they are used together)
-        trail = executables.trail(root, path.name, device_key,
-                                  functools.partial(_deserialized, device=device,
-                                                    device_key=device_key))  # fmt: skip
+        trail = _trail(root, path, device, device_key)
         ahead = trail.take(path.name)
         try:
             entry, compiled = (ahead.result() if ahead is not None else
