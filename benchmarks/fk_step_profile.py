@@ -65,8 +65,8 @@ def main():
     base, plate = K._scalars(sj.zhuang_roth_1993())
 
     def residual_jacobian(*x):
-        r, jac = K._scalar_residual_jacobian(base, plate, list(x[7:13]), x[0:4], x[4:7])
-        return tuple(r) + tuple(e for row in jac for e in row)
+        r, jac = K._scalar_residual_jacobian(base, plate, jnp.stack(x[7:13]), x[0:4], x[4:7])
+        return (r, *jac)
 
     def normal_equations(*x):
         r, jac = x[:6], [x[6 + 6 * k : 12 + 6 * k] for k in range(6)]
@@ -80,9 +80,13 @@ def main():
         return tuple(cholesky_solve_unrolled(a, list(x[21:27])))
 
     def step(*x):
-        r, jac = K._scalar_residual_jacobian(base, plate, list(x[7:13]), x[0:4], x[4:7])
+        r, jac = K._scalar_residual_jacobian(base, plate, jnp.stack(x[7:13]), x[0:4], x[4:7])
         q, t, _ = K._newton_update(x[0:4], x[4:7], r, jac, False, False)
         return q + t
+
+    # the squared variant on one scalar a leg and coordinate: `[leg][coordinate]`
+    base_legs = [[base[k][i] for k in range(3)] for i in range(6)]
+    plate_legs = [[plate[k][i] for k in range(3)] for i in range(6)]
 
     rows = [
         _measure("residual and Jacobian", residual_jacobian, 13),
@@ -90,7 +94,7 @@ def main():
         _measure("Cholesky solve", cholesky, 27),
         _measure("the whole step", step, 13),
         _measure("squared-length step variant", lambda *x: _squared_step(
-            base, plate, list(x[7:13]), x[0:4], x[4:7]), 13),
+            base_legs, plate_legs, list(x[7:13]), x[0:4], x[4:7]), 13),
     ]  # fmt: skip
     return rows
 

@@ -251,26 +251,27 @@ def _quaternion_matrix(q):
 
 
 def _scalar_residual_jacobian(base, plate, actual, q, t):
-    """`_fk_residual_and_jacobian` in scalar form: lists of 6 residuals and 6 rows."""
+    """`_fk_residual_and_jacobian` in scalar form, the six legs side by side: `base` and
+    `plate` are three `(6,)` coordinate arrays each, `actual` `(6,)`; returns the residuals
+    `(6,)` and the Jacobian's six columns, `(6,)` each (one entry a leg). Each operation
+    covers the six legs at once: under `vmap` a `(..., 6)` elementwise loop, and a sixth of
+    the operations of one scalar a leg, which XLA compiles in 0.6x the time and runs as fast
+    (benchmarks/fk_compile_results.md)."""
     rot = _quaternion_matrix(q)
-    residual, rows = [], []
-    for i in range(6):
-        a = [sum(rot[k][c] * plate[i][c] for c in range(3)) for k in range(3)]
-        v = [base[i][k] - a[k] - t[k] for k in range(3)]
-        norm = jnp.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-        u = [vk / norm for vk in v]
-        cross = [a[1] * u[2] - a[2] * u[1], a[2] * u[0] - a[0] * u[2], a[0] * u[1] - a[1] * u[0]]
-        rows.append([-c for c in cross] + [-uk for uk in u])
-        residual.append(norm - actual[i])
-    return residual, rows
+    a = [rot[k][0] * plate[0] + rot[k][1] * plate[1] + rot[k][2] * plate[2] for k in range(3)]
+    v = [base[k] - a[k] - t[k] for k in range(3)]
+    norm = jnp.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    u = [vk / norm for vk in v]
+    cross = [a[1] * u[2] - a[2] * u[1], a[2] * u[0] - a[0] * u[2], a[0] * u[1] - a[1] * u[0]]
+    return norm - actual, [-c for c in cross] + [-uk for uk in u]
 
 
 def _newton_update(q, t, r, jac, bad, done):
-    """The Newton step from the residual `r` and Jacobian rows `jac` at `(q, t)` (scalars):
-    `(q, t, bad)` after it. A done (converged) or bad solve takes no step; a non-finite
-    step makes it bad (and it takes none)."""
-    a = {(i, j): sum(row[i] * row[j] for row in jac) for i in range(6) for j in range(i + 1)}
-    g = [-sum(row[i] * ri for row, ri in zip(jac, r)) for i in range(6)]
+    """The Newton step from the residuals `r` `(6,)` and Jacobian columns `jac` (six `(6,)`)
+    at `(q, t)` (scalars): `(q, t, bad)` after it. A done (converged) or bad solve takes no
+    step; a non-finite step makes it bad (and it takes none)."""
+    a = {(i, j): jnp.sum(jac[i] * jac[j]) for i in range(6) for j in range(i + 1)}
+    g = [-jnp.sum(jac[i] * r) for i in range(6)]
     step = jnp.stack(cholesky_solve_unrolled(a, g))
     step = step * _capped(step)
     bad = bad | (~done & ~jnp.all(jnp.isfinite(step)))
@@ -295,17 +296,16 @@ def _newton_update(q, t, r, jac, bad, done):
 
 
 def _evaluated(base, plate, actual, q, t, tolerance_m):
-    """`(r, jac, res, done)` at `(q, t)`: the residuals and Jacobian rows (scalars), the
-    largest residual, and whether it meets the tolerance."""
+    """`(r, jac, res, done)` at `(q, t)`: the residuals and Jacobian columns (`(6,)`
+    each), the largest residual, and whether it meets the tolerance."""
     r, jac = _scalar_residual_jacobian(base, plate, actual, q, t)
-    res = jnp.max(jnp.abs(jnp.stack(r)))
+    res = jnp.max(jnp.abs(r))
     return r, jac, res, res <= tolerance_m
 
 
 def _scalars(geometry):
-    base = [[geometry.base[i, k] for k in range(3)] for i in range(6)]
-    plate = [[geometry.plate[i, k] for k in range(3)] for i in range(6)]
-    return base, plate
+    """The joint centres as three `(6,)` coordinate arrays each: `(base, plate)`."""
+    return ([geometry.base[:, k] for k in range(3)], [geometry.plate[:, k] for k in range(3)])
 
 
 def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iterations, tolerance_m):
@@ -314,15 +314,14 @@ def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iteration
     The square Newton step `J⁻¹ r` is computed as `(JᵀJ)⁻¹ Jᵀ r` by an unrolled Cholesky
     (equal for a non-singular J; the FK Jacobian's condition number is about 10 in the working
     mode, so squaring it costs nothing in float64), and the rotation is carried as a unit
-    quaternion updated by the exact exponential of the step. Every operation is scalar, so
-    `vmap` turns the solve into long elementwise loops that XLA vectorises (about 10x the
-    matrix form on a CPU). The residual and Jacobian of a pose are computed once, carried
-    into the step that uses them: a solve of k steps evaluates k + 1 poses and takes k
-    steps. Under `vmap` the loop ends when every solve of the batch is done; `_newton_pool`
-    ends each solve's own.
+    quaternion updated by the exact exponential of the step. Every operation is on scalars
+    or on the six legs' `(6,)` arrays, so `vmap` turns the solve into long elementwise loops
+    that XLA vectorises (about 10x the matrix form on a CPU). The residual and Jacobian of a
+    pose are computed once, carried into the step that uses them: a solve of k steps
+    evaluates k + 1 poses and takes k steps. Under `vmap` the loop ends when every solve of
+    the batch is done; `_newton_pool` ends each solve's own.
     """
     base, plate = _scalars(geometry)
-    actual = [actual[i] for i in range(6)]
     q0 = matrix_to_quaternion(rotation0)
     q0 = tuple(q0[k] for k in range(4))
     t0 = tuple(translation0[k] for k in range(3))
@@ -366,11 +365,11 @@ def _newton_pool(geometry, actual, rotation0, translation0, max_iterations, tole
     q0 = jax.vmap(matrix_to_quaternion)(rotation0)
 
     def evaluate(a, q, t):
-        r, jac, res, done = _evaluated(base, plate, list(a), tuple(q), tuple(t), tolerance_m)
-        return jnp.stack(r), jnp.stack([jnp.stack(row) for row in jac]), res, done
+        r, jac, res, done = _evaluated(base, plate, a, tuple(q), tuple(t), tolerance_m)
+        return r, jnp.stack(jac), res, done
 
     def update(q, t, r, jac, bad, done):
-        q, t, bad = _newton_update(tuple(q), tuple(t), list(r), list(jac), bad, done)
+        q, t, bad = _newton_update(tuple(q), tuple(t), r, list(jac), bad, done)
         return jnp.stack(q), jnp.stack(t), bad
 
     def body(state):
