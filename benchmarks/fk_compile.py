@@ -9,8 +9,9 @@ its fusions counted, then run on random leg sets (leg 1 held at 1 m, the rest un
 1.2 ± 0.125 m) and on reachable ones (the valid draws of the random set), best of 7. In
 this tree and the one before, the study's sampler (`_sample_trials`) and scores
 (`_score_trials`) at `reproduce --quick`'s shapes (32 trials, the paper's 19 points) are
-compiled too. Each figure is the best over the rounds; the solutions must agree between
-trees to 1e-10 m (their sums printed).
+compiled and run (best of 5). Each figure is the best over the rounds; FK's solutions must
+agree between trees to 1e-10 m; the study's mean position errors are printed with their
+relative difference (FK's rounding moves the identified parameters in their last digits).
 
     python benchmarks/fk_compile.py --before PYTHON [--baseline PYTHON] [--rounds 3]
 
@@ -35,12 +36,22 @@ PROBE = textwrap.dedent("""
     import stewart_jax as sj
     from stewart_jax.model.kinematics import forward_kinematics
     out = {}
+
+    def best(call, repeats=5):
+        jax.block_until_ready(call())
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(call())
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
     jax.jit(lambda x: x + 1).lower(1.0).compile()  # XLA's own start-up, not FK's
     truth = sj.perturb_geometry(jax.random.PRNGKey(0), sj.zhuang_roth_1993(), 0.03, 0.01)
     n = 4096
     geo = jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a), (n,) + jnp.shape(a)), truth)
-    rnd = np.asarray(jax.random.uniform(jax.random.PRNGKey(3), (n, 6), minval=1.075,
-                                        maxval=1.325))
+    rnd = np.array(jax.random.uniform(jax.random.PRNGKey(3), (n, 6), minval=1.075,
+                                       maxval=1.325))
     rnd[:, 0] = 1.0
     fn = lambda g, c: jax.vmap(lambda g, x: forward_kinematics(g, x))(g, c)
     t0 = time.perf_counter()
@@ -54,13 +65,7 @@ PROBE = textwrap.dedent("""
     valid = np.asarray(first.valid)
     reach = np.resize(rnd[valid], (n, 6))
     for name, c in (("random", rnd), ("reachable", reach)):
-        jax.block_until_ready(fk(geo, c))
-        times = []
-        for _ in range(7):
-            t0 = time.perf_counter()
-            r = jax.block_until_ready(fk(geo, c))
-            times.append(time.perf_counter() - t0)
-        out[f"fk_{name}_run_s"] = min(times)
+        out[f"fk_{name}_run_s"] = best(lambda: fk(geo, c), 7)
     out["valid"] = int(valid.sum())
     out["translation_sum"] = float(np.nansum(np.asarray(first.translation)))
     if sys.argv[1] == "study":
@@ -75,8 +80,9 @@ PROBE = textwrap.dedent("""
         low = jax.jit(sample).lower(keys, truths)
         out["sampler_lower_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        low.compile(compiler_options=SAMPLER_RUNS)
+        sampler = low.compile(compiler_options=SAMPLER_RUNS)
         out["sampler_compile_s"] = time.perf_counter() - t0
+        out["sampler_run_s"] = best(lambda: sampler(keys, truths))
         ms = np.array([p.configurations for p in points])
         noises = np.array([p.noise for p in points], np.float64)
         unit, draws, ver = pt._sample_trials(keys, truths, settings)
@@ -87,8 +93,11 @@ PROBE = textwrap.dedent("""
         low = jax.jit(score).lower(x, offsets, diag, draws.found, ver)
         out["scores_lower_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        low.compile(compiler_options=FEW_RUNS)
+        scores = low.compile(compiler_options=FEW_RUNS)
         out["scores_compile_s"] = time.perf_counter() - t0
+        out["scores_run_s"] = best(lambda: scores(x, offsets, diag, draws.found, ver))
+        out["pos_err_mean_sum"] = float(np.nansum(np.asarray(
+            scores(x, offsets, diag, draws.found, ver).pos_err_mean_m)))
     print(json.dumps(out))
 """)
 
@@ -98,8 +107,10 @@ ROWS = [("fk_lower_s", "FK, trace and lower"), ("fk_compile_s", "FK, compile"),
         ("fk_reachable_run_s", "FK, run on reachable leg sets"),
         ("sampler_lower_s", "sampler, trace and lower"),
         ("sampler_compile_s", "sampler, compile"),
+        ("sampler_run_s", "sampler, run (32 trials)"),
         ("scores_lower_s", "scores, trace and lower"),
-        ("scores_compile_s", "scores, compile")]  # fmt: skip
+        ("scores_compile_s", "scores, compile"),
+        ("scores_run_s", "scores, run (32 trials)")]  # fmt: skip
 
 
 def _run(python, study):
@@ -118,23 +129,29 @@ def main() -> None:
     parser.add_argument("--before-name", default="before")
     parser.add_argument("--baseline", help="python of 223c64c (FK rows only)")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--render", action="store_true",
+                        help="only write the table again from fk_compile_results.json")
     args = parser.parse_args()
-    trees = {"this tree": (sys.executable, True), args.before_name: (args.before, True)}
-    if args.baseline:
-        trees["223c64c"] = (args.baseline, False)
-    runs = {t: [] for t in trees}
-    for _ in range(args.rounds):
-        for tree, (python, study) in trees.items():
-            runs[tree].append(_run(python, study))
-            print(tree, runs[tree][-1], flush=True)
+    if args.render:
+        runs = json.loads((HERE / "fk_compile_results.json").read_text())["runs"]
+    else:
+        trees = {"this tree": (sys.executable, True), args.before_name: (args.before, True)}
+        if args.baseline:
+            trees["223c64c"] = (args.baseline, False)
+        runs = {t: [] for t in trees}
+        for _ in range(args.rounds):
+            for tree, (python, study) in trees.items():
+                runs[tree].append(_run(python, study))
+                print(tree, runs[tree][-1], flush=True)
+    rounds = len(runs["this tree"])
     best = {t: {k: min(r[k] for r in rs) for k in rs[0]} for t, rs in runs.items()}
     ref = best["this tree"]
     agree = {t: abs(b["translation_sum"] - ref["translation_sum"]) < 1e-10 * 3 * 4096
              and b["valid"] == ref["valid"] for t, b in best.items()}  # fmt: skip
     (HERE / "fk_compile_results.json").write_text(json.dumps(
         {"runs": runs, "best": best, "agree": agree}, indent=1))  # fmt: skip
-    names = list(trees)
-    lines = [f"`python benchmarks/fk_compile.py` ({args.rounds} rounds, the trees taking turns, "
+    names = list(runs)
+    lines = [f"`python benchmarks/fk_compile.py` ({rounds} rounds, the trees taking turns, "
              "a fresh process each, no persistent cache; the best of the rounds):", "",
              "| | " + " | ".join(names) + " | this tree / " + names[1] + " |",
              "|---|" + "---|" * (len(names) + 1)]  # fmt: skip
@@ -142,14 +159,17 @@ def main() -> None:
         cells = []
         for t in names:
             v = best[t].get(key)
-            text = (f"{v:d}" if key == "fk_fusions" else
-                    f"{v * 1e3:.1f} ms" if "run" in key else f"{v:.2f} s")  # fmt: skip
-            cells.append("" if v is None else text)
+            cells.append("" if v is None else f"{v:d}" if key == "fk_fusions" else
+                         f"{v * 1e3:.1f} ms" if "run" in key else f"{v:.2f} s")  # fmt: skip
         ratio = (f"{ref[key] / best[names[1]][key]:.2f}x" if key in best[names[1]] else "")
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {ratio} |")
     lines += ["", "Valid solutions of the random set: " + ", ".join(
         f"{t} {best[t]['valid']}" for t in names) + "; the same solutions to 1e-10 m in every "
-        "tree: " + ", ".join(f"{t} {'yes' if agree[t] else 'NO'}" for t in names) + "."]
+        "tree: " + ", ".join(f"{t} {'yes' if agree[t] else 'NO'}" for t in names) + ".",
+        "", "The study's mean position errors, summed over trials and points: " + ", ".join(
+            f"{t} {best[t]['pos_err_mean_sum']:.12g}" for t in names if "pos_err_mean_sum"
+            in best[t]) + " (relative difference {:.1e}).".format(
+            abs(ref["pos_err_mean_sum"] / best[names[1]]["pos_err_mean_sum"] - 1))]  # fmt: skip
     (HERE / "fk_compile_results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

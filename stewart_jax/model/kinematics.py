@@ -270,8 +270,11 @@ def _newton_update(q, t, r, jac, bad, done):
     """The Newton step from the residuals `r` `(6,)` and Jacobian columns `jac` (six `(6,)`)
     at `(q, t)` (scalars): `(q, t, bad)` after it. A done (converged) or bad solve takes no
     step; a non-finite step makes it bad (and it takes none)."""
-    a = {(i, j): jnp.sum(jac[i] * jac[j]) for i in range(6) for j in range(i + 1)}
-    g = [-jnp.sum(jac[i] * r) for i in range(6)]
+    # the normal equations on one scalar a leg: sums of the legs' slices (a reduction over
+    # the legs' axis of 6 ran the solve 1.5-2x slower)
+    rows = [[jac[c][k] for c in range(6)] for k in range(6)]
+    a = {(i, j): sum(row[i] * row[j] for row in rows) for i in range(6) for j in range(i + 1)}
+    g = [-sum(row[i] * r[k] for k, row in enumerate(rows)) for i in range(6)]
     step = jnp.stack(cholesky_solve_unrolled(a, g))
     step = step * _capped(step)
     bad = bad | (~done & ~jnp.all(jnp.isfinite(step)))
