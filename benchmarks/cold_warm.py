@@ -103,6 +103,33 @@ def _plan(path: Path) -> np.ndarray:
     return np.array(rows, float)
 
 
+def _rerun(row: str, trees: dict, rounds: int, root: Path) -> None:
+    """One cold row again, the trees taking turns, best of `rounds`."""
+    runs = {t: [] for t in trees}
+    for r in range(rounds):
+        for i, (tree, python) in enumerate(trees.items()):
+            work = root / f"w{i}"
+            work.mkdir(exist_ok=True)
+            runs[tree].append(_cold(python, row, work))
+            print(f"round {r + 1} cold {row} {tree}: {runs[tree][-1]['wall_s']:.2f} s", flush=True)
+    (HERE / "cold_warm_rerun_results.json").write_text(json.dumps(
+        {"row": row, "rounds": rounds, "trees": trees, "cold": runs}, indent=1))  # fmt: skip
+    mine, before, pinned = list(trees)
+    best = {t: min(x["wall_s"] for x in runs[t]) for t in trees}
+    ratio, target = best[mine] / best[pinned], TARGETS.get(row)
+    verdict = "" if target is None else f"{target}x: {'met' if ratio <= target else 'not met'}"
+    lines = [f"Measured {time.strftime('%Y-%m-%d %H:%M')} on {os.cpu_count()} cores: `python "
+             f"benchmarks/cold_warm.py --cold-row '{row}'`, best of {rounds}:", "",
+             f"| cold {row} | this tree | {before} | {pinned} | against {pinned} | target |",
+             "|---|---|---|---|---|---|",
+             f"| best | {best[mine]:.2f} s | {best[before]:.2f} s | {best[pinned]:.2f} s | "
+             f"{ratio:.2f}x | {verdict} |", "",
+             "Every round: " + "; ".join(f"{t} " + ", ".join(
+                 f"{x['wall_s']:.1f}" for x in runs[t]) for t in trees)]  # fmt: skip
+    (HERE / "cold_warm_rerun_results.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--before", required=True, help="python of the commit before")
@@ -110,10 +137,17 @@ def main() -> None:
     parser.add_argument("--before-name", default="0.12.2")
     parser.add_argument("--baseline-name", default="1221951")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--cold-row", choices=list(COLD),
+                        help="rerun only this cold row (its rounds disagreed by more than "
+                             "20 %%): writes cold_warm_rerun_results.{json,md}")  # fmt: skip
     args = parser.parse_args()
     trees = {"this tree": sys.executable, args.before_name: args.before,
              args.baseline_name: args.baseline}
     root = Path(tempfile.mkdtemp(prefix="cold_warm_"))
+    if args.cold_row:
+        _rerun(args.cold_row, trees, args.rounds, root)
+        shutil.rmtree(root, ignore_errors=True)
+        return
     work = {t: root / f"w{i}" for i, t in enumerate(trees)}
     for w in work.values():
         w.mkdir()
