@@ -2,18 +2,24 @@
 `reproduce --quick`, whose sampler and scores are mostly FK's compiled Newton loop).
 
 In a fresh process per tree, with no persistent cache, the trees taking turns (this tree,
-the commit before it and, optionally, the pinned 223c64c): FK under a perturbed paper
-platform, vmapped over N = 4096 solves with a geometry each (the sampler's and the scores'
-shape), lowered and compiled at LLVM level 1 with jaxlib's emitters (`cache.SAMPLER_RUNS`),
-its fusions counted, then run on random leg sets (leg 1 held at 1 m, the rest uniform in
-1.2 ± 0.125 m) and on reachable ones (the valid draws of the random set), best of 7. In
-this tree and the one before, the study's sampler (`_sample_trials`) and scores
-(`_score_trials`) at `reproduce --quick`'s shapes (32 trials, the paper's 19 points) are
-compiled and run (best of 5). Each figure is the best over the rounds; FK's solutions must
-agree between trees to 1e-10 m; the study's mean position errors are printed with their
-relative difference (FK's rounding moves the identified parameters in their last digits).
+the commit before it and, optionally, the pinned 223c64c):
+- FK under a perturbed paper platform vmapped over N = 4096 solves with a geometry each
+  (the sampler's and the scores' shape), lowered and compiled at LLVM level 1 with
+  jaxlib's emitters (`cache.SAMPLER_RUNS`), its fusions counted, then run on random leg
+  sets (leg 1 held at 1 m, the rest uniform in 1.2 ± 0.125 m) and on reachable ones (the
+  valid draws of the random set), best of 7;
+- FK of 16384 random leg sets under one geometry (`_newton_pool`'s path: more than
+  `FK_POOL` rows), at XLA's default options, compiled and run, best of 7;
+- in this tree and the one before, the study's sampler (`_sample_trials`) and scores
+  (`_score_trials`) at `reproduce --quick`'s shapes (32 trials, the paper's 19 points),
+  compiled at their own options and run, best of 5.
+Each time is the best over the rounds. The solutions are saved by every run and compared:
+between the rounds of a tree they must be identical; between trees the valid masks, the
+iteration counts and the sampler's kept commands must be equal, and the largest pose
+difference is printed.
 
     python benchmarks/fk_compile.py --before PYTHON [--baseline PYTHON] [--rounds 3]
+    python benchmarks/fk_compile.py --render   # the tables again from the JSON
 
 Writes `fk_compile_results.{json,md}` beside this file.
 """
@@ -25,7 +31,10 @@ import subprocess
 import sys
 import tempfile
 import textwrap
+import time
 from pathlib import Path
+
+import numpy as np
 
 HERE = Path(__file__).resolve().parent
 
@@ -35,7 +44,8 @@ PROBE = textwrap.dedent("""
     jax.config.update("jax_enable_x64", True)
     import stewart_jax as sj
     from stewart_jax.model.kinematics import forward_kinematics
-    out = {}
+    out = {"version": sj.__version__, "package": sj.__file__}
+    saved = {}
 
     def best(call, repeats=5):
         jax.block_until_ready(call())
@@ -46,28 +56,37 @@ PROBE = textwrap.dedent("""
             times.append(time.perf_counter() - t0)
         return min(times)
 
+    def keep(name, fk):
+        for field in ("rotation", "translation", "iterations", "valid"):
+            saved[f"{name}_{field}"] = np.asarray(getattr(fk, field))
+
     jax.jit(lambda x: x + 1).lower(1.0).compile()  # XLA's own start-up, not FK's
     truth = sj.perturb_geometry(jax.random.PRNGKey(0), sj.zhuang_roth_1993(), 0.03, 0.01)
     n = 4096
     geo = jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a), (n,) + jnp.shape(a)), truth)
-    rnd = np.array(jax.random.uniform(jax.random.PRNGKey(3), (n, 6), minval=1.075,
-                                       maxval=1.325))
+    rnd = np.array(jax.random.uniform(jax.random.PRNGKey(3), (4 * n, 6), minval=1.075,
+                                      maxval=1.325))
     rnd[:, 0] = 1.0
     fn = lambda g, c: jax.vmap(lambda g, x: forward_kinematics(g, x))(g, c)
     t0 = time.perf_counter()
-    lowered = jax.jit(fn).lower(geo, rnd)
+    lowered = jax.jit(fn).lower(geo, rnd[:n])
     out["fk_lower_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     fk = lowered.compile(compiler_options={"xla_backend_optimization_level": 1})
     out["fk_compile_s"] = time.perf_counter() - t0
     out["fk_fusions"] = fk.as_text().count(" fusion(")
-    first = fk(geo, rnd)
+    first = fk(geo, rnd[:n])
+    keep("fk", first)
     valid = np.asarray(first.valid)
-    reach = np.resize(rnd[valid], (n, 6))
-    for name, c in (("random", rnd), ("reachable", reach)):
+    reach = np.resize(rnd[:n][valid], (n, 6))
+    for name, c in (("random", rnd[:n]), ("reachable", reach)):
         out[f"fk_{name}_run_s"] = best(lambda: fk(geo, c), 7)
     out["valid"] = int(valid.sum())
-    out["translation_sum"] = float(np.nansum(np.asarray(first.translation)))
+    t0 = time.perf_counter()
+    pooled = jax.jit(forward_kinematics).lower(truth, rnd).compile()
+    out["pooled_compile_s"] = time.perf_counter() - t0
+    keep("pooled", pooled(truth, rnd))
+    out["pooled_run_s"] = best(lambda: pooled(truth, rnd), 7)
     if sys.argv[1] == "study":
         from stewart_jax.numerics.cache import FEW_RUNS, SAMPLER_RUNS
         from stewart_jax.studies import paper, paper_trials as pt
@@ -86,6 +105,9 @@ PROBE = textwrap.dedent("""
         ms = np.array([p.configurations for p in points])
         noises = np.array([p.noise for p in points], np.float64)
         unit, draws, ver = pt._sample_trials(keys, truths, settings)
+        for part, d in (("campaign", draws), ("verification", ver)):
+            for field in ("commands", "translation", "found", "drawn"):
+                saved[f"{part}_{field}"] = np.asarray(getattr(d, field))
         x, offsets, diag = pt._identify_trials(unit, draws, nominal, ms, noises, settings, True)
         score = lambda x, o, g, f, v: pt._score_trials.__wrapped__(
             x, o, g, f, v, nominal, truths, ms, settings, True)
@@ -96,8 +118,9 @@ PROBE = textwrap.dedent("""
         scores = low.compile(compiler_options=FEW_RUNS)
         out["scores_compile_s"] = time.perf_counter() - t0
         out["scores_run_s"] = best(lambda: scores(x, offsets, diag, draws.found, ver))
-        out["pos_err_mean_sum"] = float(np.nansum(np.asarray(
-            scores(x, offsets, diag, draws.found, ver).pos_err_mean_m)))
+        saved["pos_err_mean"] = np.asarray(
+            scores(x, offsets, diag, draws.found, ver).pos_err_mean_m)
+    np.savez(sys.argv[2], **saved)
     print(json.dumps(out))
 """)
 
@@ -105,6 +128,8 @@ ROWS = [("fk_lower_s", "FK, trace and lower"), ("fk_compile_s", "FK, compile"),
         ("fk_fusions", "FK, fusions in the program"),
         ("fk_random_run_s", "FK, run on random leg sets"),
         ("fk_reachable_run_s", "FK, run on reachable leg sets"),
+        ("pooled_compile_s", "FK pooled (16384 rows, one geometry), compile"),
+        ("pooled_run_s", "FK pooled, run"),
         ("sampler_lower_s", "sampler, trace and lower"),
         ("sampler_compile_s", "sampler, compile"),
         ("sampler_run_s", "sampler, run (32 trials)"),
@@ -113,47 +138,91 @@ ROWS = [("fk_lower_s", "FK, trace and lower"), ("fk_compile_s", "FK, compile"),
         ("scores_run_s", "scores, run (32 trials)")]  # fmt: skip
 
 
-def _run(python, study):
+def _run(python, study, saved):
     with tempfile.TemporaryDirectory() as tmp:  # no persistent cache, no store
         env = {**os.environ, "STEWART_JAX_NO_CACHE": "1", "XDG_CACHE_HOME": tmp,
                "STEWART_JAX_CACHE_DIR": str(Path(tmp) / "cache")}  # fmt: skip
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
-        run = subprocess.run([python, "-c", PROBE, "study" if study else "fk"], cwd=tmp, env=env,
-                             capture_output=True, text=True, check=True)  # fmt: skip
+        run = subprocess.run([python, "-c", PROBE, "study" if study else "fk", str(saved)],
+                             cwd=tmp, env=env, capture_output=True, text=True,
+                             check=True)  # fmt: skip
     return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def _agreement(saved: Path, runs: dict) -> dict:
+    """Each tree's rounds identical; each tree against this tree's first round."""
+    out = {}
+    load = {t: [dict(np.load(saved / f"{i}-{r}.npz")) for r in range(len(rs))]
+            for i, (t, rs) in enumerate(runs.items())}  # fmt: skip
+    ref = load["this tree"][0]
+    for tree, rounds in load.items():
+        same = all(a.keys() == rounds[0].keys() and all(np.array_equal(
+            a[k], rounds[0][k], equal_nan=True) for k in a) for a in rounds[1:])  # fmt: skip
+        row = {"rounds_identical": same}
+        first = rounds[0]
+        for name in ("fk", "pooled"):
+            row[f"{name}_valid_equal"] = bool(np.array_equal(first[f"{name}_valid"],
+                                                             ref[f"{name}_valid"]))
+            row[f"{name}_iterations_equal"] = bool(np.array_equal(
+                first[f"{name}_iterations"], ref[f"{name}_iterations"]))  # fmt: skip
+            row[f"{name}_max_pose_diff"] = float(max(np.nanmax(np.abs(
+                first[f"{name}_{f}"] - ref[f"{name}_{f}"])) for f in ("rotation", "translation")))
+        if "campaign_commands" in first:
+            row["kept_commands_equal"] = all(np.array_equal(
+                first[f"{p}_{f}"], ref[f"{p}_{f}"], equal_nan=True)
+                for p in ("campaign", "verification") for f in ("commands", "found", "drawn"))
+            row["kept_max_pose_diff"] = float(max(np.nanmax(np.abs(
+                first[f"{p}_translation"] - ref[f"{p}_translation"]))
+                for p in ("campaign", "verification")))
+            row["pos_err_mean_max_relative"] = float(np.nanmax(np.abs(
+                first["pos_err_mean"] / ref["pos_err_mean"] - 1)))
+        out[tree] = row
+    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--before", required=True, help="python of the commit before")
+    parser.add_argument("--before", help="python of the commit before")
     parser.add_argument("--before-name", default="before")
     parser.add_argument("--baseline", help="python of 223c64c (FK rows only)")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--render", action="store_true",
-                        help="only write the table again from fk_compile_results.json")
+                        help="only write the tables again from fk_compile_results.json")
     args = parser.parse_args()
     if args.render:
-        runs = json.loads((HERE / "fk_compile_results.json").read_text())["runs"]
+        data = json.loads((HERE / "fk_compile_results.json").read_text())
+        runs, agree, when = data["runs"], data["agreement"], data["measured"]
     else:
+        if not args.before:
+            parser.error("--before is required unless --render")
         trees = {"this tree": (sys.executable, True), args.before_name: (args.before, True)}
         if args.baseline:
             trees["223c64c"] = (args.baseline, False)
         runs = {t: [] for t in trees}
-        for _ in range(args.rounds):
-            for tree, (python, study) in trees.items():
-                runs[tree].append(_run(python, study))
-                print(tree, runs[tree][-1], flush=True)
-    rounds = len(runs["this tree"])
-    best = {t: {k: min(r[k] for r in rs) for k in rs[0]} for t, rs in runs.items()}
-    ref = best["this tree"]
-    agree = {t: abs(b["translation_sum"] - ref["translation_sum"]) < 1e-10 * 3 * 4096
-             and b["valid"] == ref["valid"] for t, b in best.items()}  # fmt: skip
-    (HERE / "fk_compile_results.json").write_text(json.dumps(
-        {"runs": runs, "best": best, "agree": agree}, indent=1))  # fmt: skip
+        with tempfile.TemporaryDirectory() as saved:
+            for r in range(args.rounds):
+                for i, (tree, (python, study)) in enumerate(trees.items()):
+                    runs[tree].append(_run(python, study, Path(saved) / f"{i}-{r}.npz"))
+                    print(tree, runs[tree][-1], flush=True)
+            agree = _agreement(Path(saved), runs)
+        head = subprocess.run(["git", "-C", str(HERE.parent), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True).stdout.strip()  # fmt: skip
+        when = f"{time.strftime('%Y-%m-%d %H:%M')} at {head}"
+        (HERE / "fk_compile_results.json").write_text(json.dumps(
+            {"measured": when, "runs": runs, "agreement": agree}, indent=1))  # fmt: skip
+    _render(runs, agree, when)
+
+
+def _render(runs, agree, when):
+    best = {t: {k: min(r[k] for r in rs) for k in rs[0] if isinstance(rs[0][k], (int, float))}
+            for t, rs in runs.items()}  # fmt: skip
     names = list(runs)
-    lines = [f"`python benchmarks/fk_compile.py` ({rounds} rounds, the trees taking turns, "
-             "a fresh process each, no persistent cache; the best of the rounds):", "",
-             "| | " + " | ".join(names) + " | this tree / " + names[1] + " |",
+    ref, before = best["this tree"], best[names[1]]
+    lines = [f"Measured {when} on {os.cpu_count()} cores: `python benchmarks/fk_compile.py` "
+             f"({len(runs['this tree'])} rounds, the trees taking turns, a fresh process each, "
+             "no persistent cache; the best of the rounds). Trees: " + "; ".join(
+                 f"{t} {rs[0]['version']} ({rs[0]['package']})" for t, rs in runs.items())
+             + ".", "", "| | " + " | ".join(names) + f" | this tree / {names[1]} |",
              "|---|" + "---|" * (len(names) + 1)]  # fmt: skip
     for key, label in ROWS:
         cells = []
@@ -161,15 +230,21 @@ def main() -> None:
             v = best[t].get(key)
             cells.append("" if v is None else f"{v:d}" if key == "fk_fusions" else
                          f"{v * 1e3:.1f} ms" if "run" in key else f"{v:.2f} s")  # fmt: skip
-        ratio = (f"{ref[key] / best[names[1]][key]:.2f}x" if key in best[names[1]] else "")
+        ratio = f"{ref[key] / before[key]:.2f}x" if key in before else ""
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {ratio} |")
-    lines += ["", "Valid solutions of the random set: " + ", ".join(
-        f"{t} {best[t]['valid']}" for t in names) + "; the same solutions to 1e-10 m in every "
-        "tree: " + ", ".join(f"{t} {'yes' if agree[t] else 'NO'}" for t in names) + ".",
-        "", "The study's mean position errors, summed over trials and points: " + ", ".join(
-            f"{t} {best[t]['pos_err_mean_sum']:.12g}" for t in names if "pos_err_mean_sum"
-            in best[t]) + " (relative difference {:.1e}).".format(
-            abs(ref["pos_err_mean_sum"] / best[names[1]]["pos_err_mean_sum"] - 1))]  # fmt: skip
+    lines += ["", "What the trees computed (against this tree's first round):", ""]
+    for t, a in agree.items():
+        text = (f"- {t}: rounds identical {a['rounds_identical']}; FK valid masks equal "
+                f"{a['fk_valid_equal']}, iterations equal {a['fk_iterations_equal']}, largest "
+                f"pose difference {a['fk_max_pose_diff']:.1e}; pooled valid equal "
+                f"{a['pooled_valid_equal']}, iterations equal {a['pooled_iterations_equal']}, "
+                f"largest pose difference {a['pooled_max_pose_diff']:.1e}")
+        if "kept_commands_equal" in a:
+            text += (f"; the sampler's kept commands, counts and draws equal "
+                     f"{a['kept_commands_equal']}, their poses within "
+                     f"{a['kept_max_pose_diff']:.1e} m; the study's mean position errors "
+                     f"within {a['pos_err_mean_max_relative']:.1e} relative")
+        lines.append(text + ".")
     (HERE / "fk_compile_results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
