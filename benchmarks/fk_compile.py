@@ -20,8 +20,10 @@ difference is printed.
 
     python benchmarks/fk_compile.py --before PYTHON [--baseline PYTHON] [--rounds 3]
     python benchmarks/fk_compile.py --render   # the tables again from the JSON
+    python benchmarks/fk_compile.py --before PYTHON --fk-only --rounds 5 \
+        --output fk_compile_rerun_results   # the FK rows again, without the study's
 
-Writes `fk_compile_results.{json,md}` beside this file.
+Writes `fk_compile_results.{json,md}` (or `--output`'s name) beside this file.
 """
 
 import argparse
@@ -118,8 +120,9 @@ PROBE = textwrap.dedent("""
         scores = low.compile(compiler_options=FEW_RUNS)
         out["scores_compile_s"] = time.perf_counter() - t0
         out["scores_run_s"] = best(lambda: scores(x, offsets, diag, draws.found, ver))
-        saved["pos_err_mean"] = np.asarray(
-            scores(x, offsets, diag, draws.found, ver).pos_err_mean_m)
+        scored = scores(x, offsets, diag, draws.found, ver)
+        saved["pos_err_mean"] = np.asarray(scored.pos_err_mean_m)
+        saved["study_valid"] = np.asarray(scored.valid)
     np.savez(sys.argv[2], **saved)
     print(json.dumps(out))
 """)
@@ -174,8 +177,11 @@ def _agreement(saved: Path, runs: dict) -> dict:
             row["kept_max_pose_diff"] = float(max(np.nanmax(np.abs(
                 first[f"{p}_translation"] - ref[f"{p}_translation"]))
                 for p in ("campaign", "verification")))
-            row["pos_err_mean_max_relative"] = float(np.nanmax(np.abs(
-                first["pos_err_mean"] / ref["pos_err_mean"] - 1)))
+            row["pos_err_mean_sum_relative"] = float(abs(np.nansum(first["pos_err_mean"])
+                                                         / np.nansum(ref["pos_err_mean"]) - 1))
+            if "study_valid" in first and "study_valid" in ref:
+                row["study_valid_differ"] = int((first["study_valid"] != ref["study_valid"]).sum())
+                row["study_valid_size"] = int(ref["study_valid"].size)
         out[tree] = row
     return out
 
@@ -187,15 +193,19 @@ def main() -> None:
     parser.add_argument("--baseline", help="python of 223c64c (FK rows only)")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--render", action="store_true",
-                        help="only write the tables again from fk_compile_results.json")
+                        help="only write the tables again from the results JSON")
+    parser.add_argument("--fk-only", action="store_true", help="skip the study's programs")
+    parser.add_argument("--output", default="fk_compile_results",
+                        help="the results files' name, without .json or .md")
     args = parser.parse_args()
     if args.render:
-        data = json.loads((HERE / "fk_compile_results.json").read_text())
+        data = json.loads((HERE / f"{args.output}.json").read_text())
         runs, agree, when = data["runs"], data["agreement"], data["measured"]
     else:
         if not args.before:
             parser.error("--before is required unless --render")
-        trees = {"this tree": (sys.executable, True), args.before_name: (args.before, True)}
+        study = not args.fk_only
+        trees = {"this tree": (sys.executable, study), args.before_name: (args.before, study)}
         if args.baseline:
             trees["223c64c"] = (args.baseline, False)
         runs = {t: [] for t in trees}
@@ -208,12 +218,12 @@ def main() -> None:
         head = subprocess.run(["git", "-C", str(HERE.parent), "rev-parse", "--short", "HEAD"],
                               capture_output=True, text=True).stdout.strip()  # fmt: skip
         when = f"{time.strftime('%Y-%m-%d %H:%M')} at {head}"
-        (HERE / "fk_compile_results.json").write_text(json.dumps(
+        (HERE / f"{args.output}.json").write_text(json.dumps(
             {"measured": when, "runs": runs, "agreement": agree}, indent=1))  # fmt: skip
-    _render(runs, agree, when)
+    _render(runs, agree, when, args.output)
 
 
-def _render(runs, agree, when):
+def _render(runs, agree, when, output):
     best = {t: {k: min(r[k] for r in rs) for k in rs[0] if isinstance(rs[0][k], (int, float))}
             for t, rs in runs.items()}  # fmt: skip
     names = list(runs)
@@ -230,7 +240,7 @@ def _render(runs, agree, when):
             v = best[t].get(key)
             cells.append("" if v is None else f"{v:d}" if key == "fk_fusions" else
                          f"{v * 1e3:.1f} ms" if "run" in key else f"{v:.2f} s")  # fmt: skip
-        ratio = f"{ref[key] / before[key]:.2f}x" if key in before else ""
+        ratio = f"{ref[key] / before[key]:.2f}x" if key in before and key in ref else ""
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {ratio} |")
     lines += ["", "What the trees computed (against this tree's first round):", ""]
     for t, a in agree.items():
@@ -242,10 +252,13 @@ def _render(runs, agree, when):
         if "kept_commands_equal" in a:
             text += (f"; the sampler's kept commands, counts and draws equal "
                      f"{a['kept_commands_equal']}, their poses within "
-                     f"{a['kept_max_pose_diff']:.1e} m; the study's mean position errors "
-                     f"within {a['pos_err_mean_max_relative']:.1e} relative")
+                     f"{a['kept_max_pose_diff']:.1e} m; the study's mean position errors, "
+                     f"summed, within {a['pos_err_mean_sum_relative']:.1e} relative")
+            if "study_valid_differ" in a:
+                text += (f"; its valid flags differ in {a['study_valid_differ']} of "
+                         f"{a['study_valid_size']} (trial, point) pairs")
         lines.append(text + ".")
-    (HERE / "fk_compile_results.md").write_text("\n".join(lines) + "\n")
+    (HERE / f"{output}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

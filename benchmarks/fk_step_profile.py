@@ -81,7 +81,8 @@ def main():
 
     def step(*x):
         r, jac = K._scalar_residual_jacobian(base, plate, jnp.stack(x[7:13]), x[0:4], x[4:7])
-        q, t, _ = K._newton_update(x[0:4], x[4:7], r, jac, False, False)
+        no = jnp.asarray(False)
+        q, t, _ = K._newton_update(x[0:4], x[4:7], r, jac, no, no)
         return q + t
 
     # the squared variant on one scalar a leg and coordinate: `[leg][coordinate]`

@@ -197,11 +197,13 @@ def test_fast_newton_equals_the_readable_matrix_form(paper):
 
         return jax.vmap(one)(lengths)
 
-    rm, tm, _, resm, _ = solve(_newton_matrix_form)
-    rs, ts, _, ress, _ = solve(_newton_scalar_form)
+    rm, tm, im, resm, fm = solve(_newton_matrix_form)
+    rs, ts, is_, ress, fs = solve(_newton_scalar_form)
     both = (np.asarray(resm) <= 1e-13) & (np.asarray(ress) <= 1e-13)
     assert both.sum() > 50
     np.testing.assert_array_equal(np.asarray(resm) <= 1e-13, np.asarray(ress) <= 1e-13)
+    np.testing.assert_array_equal(np.asarray(fm), np.asarray(fs))
+    assert np.abs(np.asarray(im)[both] - np.asarray(is_)[both]).max() <= 1
     np.testing.assert_allclose(np.asarray(ts)[both], np.asarray(tm)[both], atol=1e-12)
     np.testing.assert_allclose(np.asarray(rs)[both], np.asarray(rm)[both], atol=1e-12)
 
@@ -247,6 +249,36 @@ def test_pooled_newton_equals_one_loop_per_solve(paper, case):
                                np.asarray(alone.rotation)[valid], atol=1e-12)  # fmt: skip
     it_p, it_a = np.asarray(pooled.iterations), np.asarray(alone.iterations)
     assert np.abs(it_p - it_a).max() <= 1 and (it_p == it_a).mean() > 0.99
+
+
+def test_non_finite_readings_are_flagged_on_every_path(paper):
+    """A leg set with a NaN or an infinite reading has no solution: not converged, not
+    valid, NaN poses, and one iteration (its first step is not finite, and counts), solved
+    alone, in a vmapped batch and in the pool (more than FK_POOL rows); the rows beside it
+    reach their poses as without it."""
+    import jax
+
+    from stewart_jax.model import kinematics
+
+    r, t = _poses_near_home(kinematics.FK_POOL + 40, 5)
+    lengths = np.array(sj.inverse_kinematics(paper, r, t))
+    lengths[3, 2], lengths[7, 0] = np.nan, np.inf
+    bad = np.zeros(len(lengths), bool)
+    bad[[3, 7]] = True
+    for row in (3, 7):
+        one = sj.forward_kinematics(paper, lengths[row])
+        assert not bool(one.converged) and not bool(one.valid) and int(one.iterations) == 1
+        assert np.isnan(np.asarray(one.translation)).all()
+    pooled = sj.forward_kinematics(paper, lengths)
+    alone = jax.jit(jax.vmap(lambda lg: sj.forward_kinematics(paper, lg)))(lengths)
+    for fk in (pooled, alone):
+        np.testing.assert_array_equal(np.asarray(fk.valid), ~bad)
+        np.testing.assert_array_equal(np.asarray(fk.converged), ~bad)
+        np.testing.assert_array_equal(np.asarray(fk.iterations)[bad], 1)
+        assert np.isnan(np.asarray(fk.translation)[bad]).all()
+        assert np.isnan(np.asarray(fk.rotation)[bad]).all()
+        np.testing.assert_allclose(np.asarray(fk.translation)[~bad], t[~bad], atol=1e-10)
+        np.testing.assert_allclose(np.asarray(fk.rotation)[~bad], r[~bad], atol=1e-10)
 
 
 def _poses_near_home(n, seed):
