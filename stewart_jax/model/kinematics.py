@@ -299,9 +299,8 @@ def _newton_update(q, t, r, jac, bad, done):
 
 
 def _evaluated(base, plate, actual, q, t, tolerance_m):
-    """`(r, jac, res, done)` at `(q, t)`: the residuals and Jacobian columns (`(6,)` each),
-    the largest residual (inf if one is not finite: XLA's CPU max drops NaN), and whether it
-    meets the tolerance."""
+    """`(r, jac, res, done)` at `(q, t)`: residuals, Jacobian columns (`(6,)` each), the
+    largest residual (inf if one is not finite: XLA's CPU max drops NaN), its tolerance met."""
     r, jac = _scalar_residual_jacobian(base, plate, actual, q, t)
     res = jnp.where(jnp.all(jnp.isfinite(r)), jnp.max(jnp.abs(r)), jnp.inf)
     return r, jac, res, res <= tolerance_m
