@@ -103,7 +103,7 @@ def _plan(path: Path) -> np.ndarray:
     return np.array(rows, float)
 
 
-def _rerun(row: str, trees: dict, rounds: int, root: Path) -> None:
+def _rerun(row: str, trees: dict, rounds: int, root: Path, output: str) -> None:
     """One cold row again, the trees taking turns, best of `rounds`."""
     runs = {t: [] for t in trees}
     for r in range(rounds):
@@ -112,7 +112,7 @@ def _rerun(row: str, trees: dict, rounds: int, root: Path) -> None:
             work.mkdir(exist_ok=True)
             runs[tree].append(_cold(python, row, work))
             print(f"round {r + 1} cold {row} {tree}: {runs[tree][-1]['wall_s']:.2f} s", flush=True)
-    (HERE / "cold_warm_rerun_results.json").write_text(json.dumps(
+    (HERE / f"{output}.json").write_text(json.dumps(
         {"row": row, "rounds": rounds, "trees": trees, "cold": runs}, indent=1))  # fmt: skip
     mine, before, pinned = list(trees)
     best = {t: min(x["wall_s"] for x in runs[t]) for t in trees}
@@ -126,7 +126,7 @@ def _rerun(row: str, trees: dict, rounds: int, root: Path) -> None:
              f"{ratio:.2f}x | {verdict} |", "",
              "Every round: " + "; ".join(f"{t} " + ", ".join(
                  f"{x['wall_s']:.1f}" for x in runs[t]) for t in trees)]  # fmt: skip
-    (HERE / "cold_warm_rerun_results.md").write_text("\n".join(lines) + "\n")
+    (HERE / f"{output}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
@@ -139,13 +139,15 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--cold-row", choices=list(COLD),
                         help="rerun only this cold row (its rounds disagreed by more than "
-                             "20 %%): writes cold_warm_rerun_results.{json,md}")  # fmt: skip
+                             "20 %%): writes --output's {json,md}")  # fmt: skip
+    parser.add_argument("--output", default="cold_warm_rerun_results",
+                        help="--cold-row's results files, without .json or .md")
     args = parser.parse_args()
     trees = {"this tree": sys.executable, args.before_name: args.before,
              args.baseline_name: args.baseline}
     root = Path(tempfile.mkdtemp(prefix="cold_warm_"))
     if args.cold_row:
-        _rerun(args.cold_row, trees, args.rounds, root)
+        _rerun(args.cold_row, trees, args.rounds, root, args.output)
         shutil.rmtree(root, ignore_errors=True)
         return
     work = {t: root / f"w{i}" for i, t in enumerate(trees)}

@@ -20,8 +20,8 @@ difference is printed.
 
     python benchmarks/fk_compile.py --before PYTHON [--baseline PYTHON] [--rounds 3]
     python benchmarks/fk_compile.py --render   # the tables again from the JSON
-    python benchmarks/fk_compile.py --before PYTHON --fk-only --rounds 5 \
-        --output fk_compile_rerun_results   # the FK rows again, without the study's
+    python benchmarks/fk_compile.py --before PYTHON --fk-only \
+        --output fk_compile_fk_only_results   # the FK rows alone, into files of their own
 
 Writes `fk_compile_results.{json,md}` (or `--output`'s name) beside this file.
 """
@@ -131,8 +131,9 @@ ROWS = [("fk_lower_s", "FK, trace and lower"), ("fk_compile_s", "FK, compile"),
         ("fk_fusions", "FK, fusions in the program"),
         ("fk_random_run_s", "FK, run on random leg sets"),
         ("fk_reachable_run_s", "FK, run on reachable leg sets"),
-        ("pooled_compile_s", "FK pooled (16384 rows, one geometry), compile"),
-        ("pooled_run_s", "FK pooled, run"),
+        ("pooled_compile_s", "FK of 16384 rows, one geometry (the pool; none in 223c64c), "
+         "compile"),
+        ("pooled_run_s", "that FK, run"),
         ("sampler_lower_s", "sampler, trace and lower"),
         ("sampler_compile_s", "sampler, compile"),
         ("sampler_run_s", "sampler, run (32 trials)"),
@@ -217,7 +218,10 @@ def main() -> None:
             agree = _agreement(Path(saved), runs)
         head = subprocess.run(["git", "-C", str(HERE.parent), "rev-parse", "--short", "HEAD"],
                               capture_output=True, text=True).stdout.strip()  # fmt: skip
-        when = f"{time.strftime('%Y-%m-%d %H:%M')} at {head}"
+        dirty = subprocess.run(["git", "-C", str(HERE.parent), "status", "--porcelain",
+                                "stewart_jax"], capture_output=True, text=True).stdout.strip()
+        when = (f"{time.strftime('%Y-%m-%d %H:%M')} at {head}{' (modified)' if dirty else ''}"
+                f" on {os.cpu_count()} cores")
         (HERE / f"{args.output}.json").write_text(json.dumps(
             {"measured": when, "runs": runs, "agreement": agree}, indent=1))  # fmt: skip
     _render(runs, agree, when, args.output)
@@ -228,7 +232,8 @@ def _render(runs, agree, when, output):
             for t, rs in runs.items()}  # fmt: skip
     names = list(runs)
     ref, before = best["this tree"], best[names[1]]
-    lines = [f"Measured {when} on {os.cpu_count()} cores: `python benchmarks/fk_compile.py` "
+    when = when if "cores" in when else f"{when} on 2 cores"  # the JSONs before 0.12.9's last
+    lines = [f"Measured {when}: `python benchmarks/fk_compile.py` "
              f"({len(runs['this tree'])} rounds, the trees taking turns, a fresh process each, "
              "no persistent cache; the best of the rounds). Trees: " + "; ".join(
                  f"{t} {rs[0]['version']} ({rs[0]['package']})" for t, rs in runs.items())
@@ -241,6 +246,8 @@ def _render(runs, agree, when, output):
             cells.append("" if v is None else f"{v:d}" if key == "fk_fusions" else
                          f"{v * 1e3:.1f} ms" if "run" in key else f"{v:.2f} s")  # fmt: skip
         ratio = f"{ref[key] / before[key]:.2f}x" if key in before and key in ref else ""
+        if not any(cells):
+            continue
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {ratio} |")
     lines += ["", "What the trees computed (against this tree's first round):", ""]
     for t, a in agree.items():
@@ -249,11 +256,16 @@ def _render(runs, agree, when, output):
                 f"pose difference {a['fk_max_pose_diff']:.1e}; pooled valid equal "
                 f"{a['pooled_valid_equal']}, iterations equal {a['pooled_iterations_equal']}, "
                 f"largest pose difference {a['pooled_max_pose_diff']:.1e}")
-        if "kept_commands_equal" in a:
+        if "kept_commands_equal" in a:  # pose differences: rotation entries and metres
             text += (f"; the sampler's kept commands, counts and draws equal "
                      f"{a['kept_commands_equal']}, their poses within "
-                     f"{a['kept_max_pose_diff']:.1e} m; the study's mean position errors, "
-                     f"summed, within {a['pos_err_mean_sum_relative']:.1e} relative")
+                     f"{a['kept_max_pose_diff']:.1e} m")
+            if "pos_err_mean_sum_relative" in a:
+                text += (f"; the study's mean position errors, summed, within "
+                         f"{a['pos_err_mean_sum_relative']:.1e} relative")
+            elif "pos_err_mean_max_relative" in a:  # the first format: per element
+                text += (f"; the study's mean position errors within "
+                         f"{a['pos_err_mean_max_relative']:.1e} relative, element by element")
             if "study_valid_differ" in a:
                 text += (f"; its valid flags differ in {a['study_valid_differ']} of "
                          f"{a['study_valid_size']} (trial, point) pairs")

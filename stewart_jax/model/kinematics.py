@@ -255,8 +255,8 @@ def _scalar_residual_jacobian(base, plate, actual, q, t):
     `plate` are three `(6,)` coordinate arrays each, `actual` `(6,)`; returns the residuals
     `(6,)` and the Jacobian's six columns, `(6,)` each (one entry a leg). Each operation
     covers the six legs at once: under `vmap` a `(..., 6)` elementwise loop, and a sixth of
-    the operations of one scalar a leg: FK compiles in 0.6-0.8x the time, and the study's
-    sampler runs in 0.6-0.8x (benchmarks/fk_compile_results.md)."""
+    the operations of one scalar a leg: FK compiles in 0.6-0.8x the time, and runs 0.8-1.4x
+    as long alone, the study's sampler 0.8-0.9x (benchmarks/fk_compile_results.md)."""
     rot = _quaternion_matrix(q)
     a = [rot[k][0] * plate[0] + rot[k][1] * plate[1] + rot[k][2] * plate[2] for k in range(3)]
     v = [base[k] - a[k] - t[k] for k in range(3)]

@@ -268,7 +268,11 @@ def test_non_finite_readings_are_flagged_on_every_path(paper):
     for row in (3, 7):
         one = sj.forward_kinematics(paper, lengths[row])
         assert not bool(one.converged) and not bool(one.valid) and int(one.iterations) == 1
-        assert np.isnan(np.asarray(one.translation)).all()
+        assert np.isnan(np.asarray(one.translation)).all() and float(one.residual) == np.inf
+        # from its own pose the five finite legs meet the tolerance at once: still not a
+        # solution (XLA's max dropped the NaN residual, and this start came back valid)
+        start = sj.forward_kinematics(paper, lengths[row], initial=(r[row], t[row]))
+        assert not bool(start.converged) and not bool(start.valid)
     pooled = sj.forward_kinematics(paper, lengths)
     alone = jax.jit(jax.vmap(lambda lg: sj.forward_kinematics(paper, lg)))(lengths)
     for fk in (pooled, alone):
