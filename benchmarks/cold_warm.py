@@ -103,6 +103,12 @@ def _plan(path: Path) -> np.ndarray:
     return np.array(rows, float)
 
 
+def _verdict(row: str, ratio: float) -> str:
+    """The target column of a cold row at `ratio` against the pinned commit."""
+    target = TARGETS.get(row)
+    return "" if target is None else f"{target}x: {'met' if ratio <= target else 'not met'}"
+
+
 def _rerun(row: str, trees: dict, rounds: int, root: Path, output: str) -> None:
     """One cold row again, the trees taking turns, best of `rounds`."""
     runs = {t: [] for t in trees}
@@ -116,8 +122,8 @@ def _rerun(row: str, trees: dict, rounds: int, root: Path, output: str) -> None:
         {"row": row, "rounds": rounds, "trees": trees, "cold": runs}, indent=1))  # fmt: skip
     mine, before, pinned = list(trees)
     best = {t: min(x["wall_s"] for x in runs[t]) for t in trees}
-    ratio, target = best[mine] / best[pinned], TARGETS.get(row)
-    verdict = "" if target is None else f"{target}x: {'met' if ratio <= target else 'not met'}"
+    ratio = best[mine] / best[pinned]
+    verdict = _verdict(row, ratio)
     lines = [f"Measured {time.strftime('%Y-%m-%d %H:%M')} on {os.cpu_count()} cores: `python "
              f"benchmarks/cold_warm.py --cold-row '{row}'`, best of {rounds}:", "",
              f"| cold {row} | this tree | {before} | {pinned} | against {pinned} | target |",
@@ -200,8 +206,7 @@ def main() -> None:
     ]  # fmt: skip
     for row in COLD:
         m, b, p = (best(cold[row][t]) for t in trees)
-        target = TARGETS.get(row)
-        verdict = "" if target is None else f"{target}x: {'met' if m / p <= target else 'not met'}"
+        verdict = _verdict(row, m / p)
         lines.append(f"| {row} | {m:.2f} s | {b:.2f} s | {p:.2f} s | {m / p:.2f}x | {verdict} | "
                      f"{best(cold[row][mine], 'backend_compile_s'):.1f} s, "
                      f"{best(cold[row][pinned], 'backend_compile_s'):.1f} s |")
