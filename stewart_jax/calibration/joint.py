@@ -55,8 +55,9 @@ def residual_std(x: Array, rotation: Array, translation: Array, pose_noise: Arra
 
 
 def _identify_joint_leg(
-    x0, rotation, translation, commands, mask, pose_noise, f_scale_m, loss, max_iterations
-):
+    x0, rotation, translation, commands, mask, pose_noise, f_scale_m, loss, max_iterations,
+    singular_values=True,
+):  # fmt: skip
     weighted = pose_noise is not None
 
     def weights_at(x):
@@ -84,7 +85,9 @@ def _identify_joint_leg(
     root = jnp.sqrt(irls)
     r = root * r  # the final IRLS weights: what the covariance and the diagnostics see
     jac = root[:, None] * jax.jacfwd(joint_residuals)(sol.value, data)
-    s = jnp.linalg.svd(jac, compute_uv=False)
+    s = jnp.full(min(jac.shape), jnp.nan)
+    if singular_values:
+        s = jnp.linalg.svd(jac, compute_uv=False)
     count = jnp.sum(mask)
     diag = LegDiagnostics(
         configurations=count.astype(jnp.int32),
@@ -99,7 +102,9 @@ def _identify_joint_leg(
     return sol.value, diag, jac, r, metres
 
 
-@functools.partial(jax.jit, static_argnames=("loss", "max_iterations"), inline=True)
+@functools.partial(
+    jax.jit, static_argnames=("loss", "max_iterations", "singular_values"), inline=True
+)
 def identify_joint(
     x0: Array,
     rotation: Array,
@@ -111,6 +116,7 @@ def identify_joint(
     *,
     loss: str = "linear",
     f_scale_m: Array | float = 1.0,
+    singular_values: bool = True,
 ):
     """All six joint problems as one vmapped LM solve.
 
@@ -125,6 +131,8 @@ def identify_joint(
             standard deviation (then the cost is a chi-square).
         loss: a robust loss of `lm.LOSSES` (default least squares).
         f_scale_m: its soft margin, metres of leg residual; scalar or one per leg `(6,)`.
+        singular_values: False leaves the diagnostics' singular values, rank and condition
+            number NaN (`per_leg.with_singular_values` fills them).
     Returns:
         `(x (6, n), LegDiagnostics, jacobian (6, N, n), residuals (6, N), residuals_m (6,
         N))`: the Jacobian and residuals as weighted in the fit (device noise and final
@@ -139,7 +147,8 @@ def identify_joint(
         - Paper: Eq. (2) fitted over all poses (the joint refinement, beyond the paper).
     """
     solve = functools.partial(
-        _identify_joint_leg, pose_noise=pose_noise, loss=loss, max_iterations=max_iterations
+        _identify_joint_leg, pose_noise=pose_noise, loss=loss, max_iterations=max_iterations,
+        singular_values=singular_values,
     )
     f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), x0.shape[:1])
     return jax.vmap(

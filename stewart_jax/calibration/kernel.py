@@ -24,14 +24,21 @@ from ..campaign.measurement import (
 from ..model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters, joint_parameters
 from ..numerics.batching import padded_size
 from ..numerics.cache import ONE_SHOT
-from ..numerics.linalg import tall_svd
+from ..numerics.linalg import after, plain_and_equilibrated_svd
 from ..numerics.lm import robust_weights
 from ..numerics.store import stored_jit
 from .joint import identify_joint
 from .lift import MIN_JOINT_LIFT, MIN_PER_LEG_LIFT, joint_lift, per_leg_lift
 from .outliers import default_f_scale
-from .per_leg import LegDiagnostics, identify_legs, leg_jacobian, leg_residuals, squared_leg_lengths
-from .uncertainty import covariance
+from .per_leg import (
+    LegDiagnostics,
+    identify_legs,
+    leg_jacobian,
+    leg_residuals,
+    squared_leg_lengths,
+    with_singular_values,
+)
+from .uncertainty import covariance, covariance_from_svd
 
 LIFT_CONDITION_LIMIT = 1e8  # a lift worse conditioned than this is not used as a start
 # Parameters are named undetermined when the column-equilibrated Jacobian has a singular value
@@ -98,13 +105,6 @@ def _with_lift(starts, lift, allowed=True):
     return starts + [jnp.where(ok, x, fallback)], [True] * len(starts) + [ok], cond
 
 
-def _equilibrated_svd(jac):
-    """Singular values and right vectors `(6, n)`, `(6, n, n)` of each leg's Jacobian with
-    unit-norm columns (masked rows are zero rows)."""
-    norms = jnp.linalg.norm(jac, axis=-2, keepdims=True)
-    return tall_svd(jac / jnp.where(norms > 0, norms, 1.0))
-
-
 def _robust_margin(loss, residuals, used, f_scale_m):
     """The robust loss's margin per leg: given, or `default_f_scale` of the least-squares
     residuals `(N, 6)` (NaN where a method does not use an entry)."""
@@ -117,7 +117,11 @@ def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, ful
                    lift_ok=True):  # fmt: skip
     """The per-leg problem from the nominal and/or the lift (least squares), then, with a
     robust `loss`, a refit from that solution; `full` adds the covariance and the
-    equilibrated SVD of the Jacobian. Returns a dict of arrays."""
+    equilibrated SVD of the Jacobian. Returns a dict of arrays.
+
+    The starts' solves compute no singular values: the kept solution's Jacobian is
+    decomposed once, after them (one QR and one SVD call), and every LAPACK call of the
+    stage follows the one before it (`after`), so that XLA:CPU never runs two at once."""
     rot, trans, mask, fixed = groups
     starts = [] if nominal_x is None else [nominal_x[:, :6]]
     valid, cond = [True] * len(starts), jnp.full(6, jnp.nan)
@@ -128,7 +132,7 @@ def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, ful
 
     def solve(x0, f, loss):
         return identify_legs(x0, rot, trans, mask, fixed, max_iterations, loss=loss,
-                             f_scale_m=f)  # fmt: skip
+                             f_scale_m=f, singular_values=False)  # fmt: skip
 
     x, offsets, diag = jax.vmap(lambda x0: solve(x0, 1.0, "linear"))(jnp.stack(starts))
     pick = _best(diag.cost, diag.converged, valid)
@@ -143,32 +147,40 @@ def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, ful
         lengths = jnp.sqrt(jax.vmap(squared_leg_lengths)(x, rot, trans))
         weights = mask * robust_weights(loss, lengths - (fixed + offsets[:, None]), f[:, None])
         out["f_scale"] = f
-    out.update(x=jnp.concatenate([x, offsets[:, None]], axis=-1), diagnostics=diag)
-    if full:  # not needed when the estimate only starts the joint method
-        out["covariance"] = _per_leg_covariance(x, rot, trans, weights)
-        jac = jax.vmap(lambda x, r, t, m: leg_jacobian(x, (r, t, m)))(x, rot, trans, mask)
-        out["svd"] = _equilibrated_svd(jac)
+    jac = jax.vmap(lambda x, r, t, m: leg_jacobian(x, (r, t, m)))(x, rot, trans, mask)
+    if full:  # the equilibrated SVD is not needed when the estimate only starts the joint
+        plain, out["svd"] = plain_and_equilibrated_svd(jac)
+        out["covariance"] = _per_leg_covariance(after(x, plain), rot, trans, weights)
+    else:
+        plain = (jnp.linalg.svd(jac, compute_uv=False),)
+    out.update(x=jnp.concatenate([x, offsets[:, None]], axis=-1),
+               diagnostics=with_singular_values(diag, plain[0]))  # fmt: skip
     return out
 
 
 def _joint_stage(start, rows, noise, lift, leg_scale, loss, f_scale_m, max_iterations,
-                 lift_ok=True):  # fmt: skip
+                 lift_ok=True, before=()):  # fmt: skip
     """The joint problem from `start` (the per-leg solution or the nominal) and/or the
     lift; with `leg_scale` extended by the reading scale from the geometric solution; with a
-    robust `loss` refitted from the least-squares solution. Returns a dict of arrays."""
+    robust `loss` refitted from the least-squares solution. Returns a dict of arrays.
+
+    As in `_per_leg_stage`, only the kept solution is decomposed (one QR, one SVD call, the
+    covariance from it), and the stage's LAPACK calls (the lift's, then that one) wait for
+    `before`: the per-leg stage's outputs, its last LAPACK call among them."""
     rot, trans, cmds, mask = rows
     starts = [] if start is None else [start]
     valid, cond = [True] * len(starts), jnp.full(6, jnp.nan)
     if lift:
         starts, valid, cond = _with_lift(
-            starts, jax.vmap(lambda c: joint_lift(rot, trans, c, mask), in_axes=1)(cmds),
+            starts, jax.vmap(lambda c: joint_lift(after(rot, before), trans, c, mask),
+                             in_axes=1)(cmds),
             lift_ok,
         )  # fmt: skip
     valid = jnp.stack([jnp.asarray(v) for v in valid])
 
     def solve(x0, f, loss):
         return identify_joint(x0, rot, trans, cmds, mask, noise, max_iterations, loss=loss,
-                              f_scale_m=f)  # fmt: skip
+                              f_scale_m=f, singular_values=False)  # fmt: skip
 
     out = jax.vmap(lambda x0: solve(x0, 1.0, "linear"))(jnp.stack(starts))
     pick = _best(out[1].cost, out[1].converged, valid)
@@ -183,11 +195,14 @@ def _joint_stage(start, rows, noise, lift, leg_scale, loss, f_scale_m, max_itera
         x, diag, jac, res, _ = solve(x, f, loss)
         result["f_scale"] = f
     count = jnp.sum(mask > 0)
+    plain, equilibrated = plain_and_equilibrated_svd(after(jac, (before, result, x)))
     result.update(
         x=x,
-        diagnostics=diag,
-        covariance=jax.vmap(lambda j, r: covariance(j, r, count, noise is not None))(jac, res),
-        svd=_equilibrated_svd(jac),
+        diagnostics=with_singular_values(diag, plain[0]),
+        covariance=jax.vmap(
+            lambda s, vt, r: covariance_from_svd(s, vt, r, count, noise is not None)
+        )(*plain, res),
+        svd=equilibrated,
     )
     if noise is not None:
         result["chi_square"] = diag.cost / (count - x.shape[-1])
@@ -224,7 +239,8 @@ def _fit_kernel(nominal_x, groups, rows, noise, f_scale_m, enabled=None, *, meth
         else:
             start = nominal_start
         out["joint"] = _joint_stage(start, rows, noise, lifts[1], leg_scale, loss, f_scale_m,
-                                    max_iterations, lift_ok=ok[2])  # fmt: skip
+                                    max_iterations, lift_ok=ok[2],
+                                    before=jax.tree.leaves(out))  # fmt: skip
     return out
 
 

@@ -141,9 +141,17 @@ class LegDiagnostics:
     history: Array | None = None
 
 
+def with_singular_values(diag: LegDiagnostics, s: Array) -> LegDiagnostics:
+    """`diag` with the singular values `s (..., n)` of its Jacobian, descending, and the rank
+    and condition number they give (the kernel decomposes only the solution it keeps)."""
+    return dataclasses.replace(diag, singular_values=s,
+                               rank=jnp.sum(s > RANK_RTOL * s[..., :1], axis=-1),
+                               condition_number=s[..., 0] / s[..., -1])  # fmt: skip
+
+
 def _identify_leg(
     x0, rotation, translation, mask, fixed_commands, f_scale_m, loss, max_iterations,
-    record_history,
+    record_history, singular_values=True,
 ):  # fmt: skip
     """One leg: LM on the centred residual, then eq. (9) offset and diagnostics."""
     data = (rotation, translation, mask)
@@ -163,7 +171,9 @@ def _identify_leg(
     count = jnp.sum(mask)
     r = leg_residuals(x, data)
     jac = leg_jacobian(x, data)
-    s = jnp.linalg.svd(jac, compute_uv=False)
+    s = jnp.full(min(jac.shape), jnp.nan)
+    if singular_values:
+        s = jnp.linalg.svd(jac, compute_uv=False)
     actual = jnp.sqrt(squared_leg_lengths(x, rotation, translation))
     offset = jnp.sum(mask * (actual - fixed_commands)) / count  # eq. (9)
     diag = LegDiagnostics(
@@ -181,7 +191,8 @@ def _identify_leg(
 
 
 @functools.partial(
-    jax.jit, static_argnames=("max_iterations", "record_history", "loss"), inline=True
+    jax.jit, static_argnames=("max_iterations", "record_history", "loss", "singular_values"),
+    inline=True,
 )
 def identify_legs(
     x0: Array,
@@ -194,6 +205,7 @@ def identify_legs(
     *,
     loss: str = "linear",
     f_scale_m: Array | float = 1.0,
+    singular_values: bool = True,
 ) -> tuple[Array, Array, LegDiagnostics]:
     """All six per-leg problems as one vmapped LM solve (array level, jit-compiled).
 
@@ -209,6 +221,9 @@ def identify_legs(
         loss: a robust loss of `lm.LOSSES` (default least squares) on the centred residual.
         f_scale_m: its soft margin in metres of leg length, scalar or per leg `(L,)`
             (`2 L f` in the squared-length residual).
+        singular_values: False leaves the diagnostics' singular values, rank and condition
+            number NaN (for a caller that decomposes only the solution it keeps:
+            `with_singular_values`).
     Returns:
         `(x (L, 6), offsets (L,), LegDiagnostics)` (each field with a leading `(L,)`).
 
@@ -220,7 +235,8 @@ def identify_legs(
         - Paper: Eq. (7)-(13) per leg, offsets eq. (9).
     """
     solve = functools.partial(
-        _identify_leg, loss=loss, max_iterations=max_iterations, record_history=record_history
+        _identify_leg, loss=loss, max_iterations=max_iterations, record_history=record_history,
+        singular_values=singular_values,
     )
     f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), x0.shape[:1])
     return jax.vmap(solve)(x0, rotation, translation, mask, fixed_commands, f)

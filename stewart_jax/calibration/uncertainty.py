@@ -56,6 +56,18 @@ def covariance(jacobian: Array, residuals: Array, dof_rows: Array, known_noise: 
     return s2 * jnp.linalg.pinv(jacobian.T @ jacobian)
 
 
+def covariance_from_svd(sv: Array, vt: Array, residuals: Array, dof_rows: Array,
+                        known_noise: bool) -> Array:  # fmt: skip
+    """`covariance` from the Jacobian's singular values `sv` and right vectors `vt` (one
+    leg): `s^2 V diag(1 / sv^2) Vᵀ`, with `pinv`'s cutoff on `JᵀJ`'s eigenvalues `sv^2` (10
+    n eps of the largest), so that the kernel needs no LAPACK call beyond its one SVD."""
+    n = vt.shape[-1]
+    s2 = 1.0 if known_noise else jnp.sum(residuals**2) / jnp.maximum(dof_rows - n, 1)
+    lam = sv**2
+    inverse = jnp.where(lam > 10.0 * n * jnp.finfo(lam.dtype).eps * lam[0], 1.0 / lam, 0.0)
+    return s2 * (vt.T * inverse) @ vt
+
+
 def leg_vectors(geometry, rotation: np.ndarray, translation: np.ndarray) -> tuple:
     """`(a, u, length)` of every row and leg (numpy): `a = R_j p_i` `(n, 6, 3)` the plate
     joints from the plate origin in {B}, `u` `(n, 6, 3)` the unit leg vector along

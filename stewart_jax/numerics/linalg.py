@@ -102,6 +102,32 @@ def tall_svd(a: Array, b: Array | None = None):
     return sv, vt, jnp.einsum("...nk,...n->...k", ur, r[..., :n, n])
 
 
+def after(x: Array, deps) -> Array:
+    """`x`, computed only once the arrays of the pytree `deps` are: `x + 0 * y`, with `y` a
+    finite sum of one entry of each (XLA folds `0 * y` for integers only, so the data
+    dependency stays; an optimisation barrier does not survive XLA:CPU's passes). It orders
+    LAPACK calls that would otherwise be independent, so that XLA:CPU never runs two
+    batched ones side by side (the `ParallelBatchMap` stall of docs/decisions.md)."""
+    firsts = [jnp.ravel(a)[:1].astype(x.dtype) for a in jax.tree.leaves(deps)]
+    if not firsts:
+        return x
+    y = jnp.concatenate(firsts)
+    return x + 0.0 * jnp.sum(jnp.where(jnp.isfinite(y), y, 0.0))
+
+
+def plain_and_equilibrated_svd(a: Array):
+    """`((sv, vt), (sv_e, vt_e))`: the singular values and right singular vectors of `a (...,
+    m, n)` and of `a` with unit-norm columns (zero columns kept), from one QR and one
+    batched SVD call: the column scaling commutes with the QR, `R(a D⁻¹) = R(a) D⁻¹`, so
+    both SVDs are of the same small factor (`tall_svd`'s, for m > n)."""
+    m, n = a.shape[-2:]
+    norms = jnp.linalg.norm(a, axis=-2, keepdims=True)
+    scale = jnp.where(norms > 0, norms, 1.0)
+    r = jnp.linalg.qr(a / scale, mode="r")[..., :n, :n] if m > n else a / scale
+    _, sv, vt = jnp.linalg.svd(jnp.stack([r * scale, r]), full_matrices=False)
+    return (sv[0], vt[0]), (sv[1], vt[1])
+
+
 def tall_svd_np(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`tall_svd` on the host (numpy): `(sv, vt)` of an `(m, n)` matrix from the SVD of its
     QR's small factor when m > n (a third of the full SVD's time at a thousand rows)."""

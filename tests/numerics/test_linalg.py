@@ -1,11 +1,13 @@
-"""`numerics.linalg.tall_svd`: the SVD of a tall matrix through its QR equals LAPACK's SVD."""
+"""`numerics.linalg`: the SVDs of a tall matrix through its QR equal LAPACK's SVD; the
+covariance from them equals the pseudo-inverse's; `after` orders without changing values."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stewart_jax.numerics.linalg import tall_svd, tall_svd_np
+from stewart_jax.calibration.uncertainty import covariance, covariance_from_svd
+from stewart_jax.numerics.linalg import after, plain_and_equilibrated_svd, tall_svd, tall_svd_np
 
 
 @pytest.mark.parametrize("shape", [(300, 12), (5, 9), (9, 9)])
@@ -62,3 +64,45 @@ def test_rolled_jacobi_equals_lapack_eigh_under_vmap():
     np.testing.assert_allclose(w1, w[3], rtol=1e-14)
     w0, v0 = symmetric_eigh_jacobi(jnp.asarray([[2.5]]))  # n = 1: no pair to rotate
     assert float(w0[0]) == 2.5 and float(v0[0, 0]) == 1.0
+
+
+@pytest.mark.parametrize("shape", [(40, 7), (5, 7)])
+def test_plain_and_equilibrated_svd_from_one_qr_equal_numpys_svds(shape):
+    """Both SVDs of the kernel's one decomposition: of `a` and of `a` with unit columns (a
+    zero column kept as it is), batched."""
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(3,) + shape) * np.array([1e-3, 1.0, 10.0, 1.0, 1.0, 2.0, 1.0])
+    a[1, :, 3] = 0.0  # a parameter the rows cannot see
+    (sv, vt), (sv_e, vt_e) = jax.jit(plain_and_equilibrated_svd)(jnp.asarray(a))
+    norms = np.linalg.norm(a, axis=-2, keepdims=True)
+    for got, got_vt, ref in ((sv, vt, a), (sv_e, vt_e, a / np.where(norms > 0, norms, 1))):
+        _, s, v = np.linalg.svd(ref, full_matrices=False)
+        np.testing.assert_allclose(got, s, rtol=0, atol=1e-12 * s.max())
+        for k in range(3):  # vectors up to sign, where the values are apart from zero
+            kept = s[k] > 1e-8 * s[k, 0]
+            np.testing.assert_allclose(np.abs(np.sum(np.asarray(got_vt)[k][kept] * v[k][kept],
+                                                     axis=-1)), 1.0, atol=1e-9)  # fmt: skip
+
+
+def test_covariance_from_the_svd_equals_the_pseudo_inverse_of_the_normal_matrix():
+    rng = np.random.default_rng(5)
+    jac, res = rng.normal(size=(30, 7)), rng.normal(size=30)
+    deficient = jac.copy()
+    deficient[:, 6] = deficient[:, 0] + deficient[:, 1]  # rank 6: pinv drops one direction
+    for j in (jac, deficient):
+        (sv, vt), _ = plain_and_equilibrated_svd(jnp.asarray(j))
+        for known in (False, True):
+            expected = covariance(jnp.asarray(j), jnp.asarray(res), 30, known)
+            got = covariance_from_svd(sv, vt, jnp.asarray(res), 30, known)
+            np.testing.assert_allclose(got, expected, rtol=1e-8,
+                                       atol=1e-10 * np.abs(expected).max())  # fmt: skip
+
+
+def test_after_leaves_the_value_and_adds_the_dependency():
+    x = jnp.array([1.5, -0.0, jnp.nan, jnp.inf])
+    deps = (jnp.array([jnp.nan, 2.0]), jnp.array([jnp.inf]), jnp.array([True]), ())
+    got = jax.jit(after)(x, deps)
+    np.testing.assert_array_equal(np.asarray(got)[[0, 2, 3]], np.asarray(x)[[0, 2, 3]])
+    assert got[1] == 0.0
+    text = jax.jit(after).lower(x, deps).compile().as_text()
+    assert "multiply" in text  # the 0 * y that carries the dependency is not folded away
