@@ -16,10 +16,10 @@ from .geometry import Geometry as Geometry
 from .geometry import perturb_geometry as perturb_geometry
 from .geometry import table1_leg1 as table1_leg1
 from .geometry import zhuang_roth_1993 as zhuang_roth_1993
+from .implicit import implicit_forward_kinematics as implicit_forward_kinematics
 from .kinematics import ANY_MODE as ANY_MODE
 from .kinematics import ForwardKinematics as ForwardKinematics
 from .kinematics import WorkingMode as WorkingMode
 from .kinematics import compensate as compensate
 from .kinematics import forward_kinematics as forward_kinematics
-from .kinematics import implicit_forward_kinematics as implicit_forward_kinematics
 from .kinematics import inverse_kinematics as inverse_kinematics

@@ -13,7 +13,7 @@ from jax import Array
 from ..calibration.joint import joint_residuals, residual_std
 from ..calibration.per_leg import leg_jacobian
 from ..model.geometry import Geometry, as_float64, leg_parameters
-from ..model.kinematics import implicit_forward_kinematics
+from ..model.implicit import implicit_forward_kinematics
 from ..numerics.cache import ONE_SHOT
 from ..numerics.store import stored_jit
 

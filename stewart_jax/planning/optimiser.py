@@ -37,7 +37,8 @@ from jax import Array
 from tqdm import tqdm
 
 from ..model.geometry import Geometry, as_float64
-from ..model.kinematics import forward_kinematics, implicit_forward_kinematics
+from ..model.implicit import implicit_forward_kinematics
+from ..model.kinematics import forward_kinematics
 from ..numerics.cache import ONE_SHOT, SEVERAL_RUNS
 from ..numerics.store import stored_jit
 from .constraints import (

@@ -184,7 +184,8 @@ def test_fast_newton_equals_the_readable_matrix_form(paper):
     readable matrix-form Newton iteration."""
     import jax
 
-    from stewart_jax.model.kinematics import _newton_matrix_form, _newton_scalar_form, home_pose
+    from stewart_jax.model.implicit import _newton_matrix_form
+    from stewart_jax.model.kinematics import _newton_scalar_form, home_pose
 
     rng = np.random.default_rng(7)
     lengths = rng.uniform(1.075, 1.325, (400, 6))
@@ -206,6 +207,14 @@ def test_fast_newton_equals_the_readable_matrix_form(paper):
     assert np.abs(np.asarray(im)[both] - np.asarray(is_)[both]).max() <= 1
     np.testing.assert_allclose(np.asarray(ts)[both], np.asarray(tm)[both], atol=1e-12)
     np.testing.assert_allclose(np.asarray(rs)[both], np.asarray(rm)[both], atol=1e-12)
+    # a NaN reading, from the pose of the five others: both forms say not finite, with an
+    # infinite residual (XLA's CPU max drops NaN: its five residuals met the tolerance)
+    r, t = np.eye(3), np.array([0.0, 0.0, 1.05])
+    lg = np.array(sj.inverse_kinematics(paper, r, t))
+    lg[2] = np.nan
+    for fn in (_newton_matrix_form, _newton_scalar_form):
+        *_, res, finite = fn(paper, jnp.asarray(lg), jnp.asarray(r), jnp.asarray(t), 20, 1e-13)
+        assert float(res) == np.inf and not bool(finite)
 
 
 @pytest.mark.parametrize("case", ["half unreachable", "working poses", "4 iterations"])
@@ -254,8 +263,9 @@ def test_pooled_newton_equals_one_loop_per_solve(paper, case):
 def test_non_finite_readings_are_flagged_on_every_path(paper):
     """A leg set with a NaN or an infinite reading has no solution: not converged, not
     valid, NaN poses, and one iteration (its first step is not finite, and counts), solved
-    alone, in a vmapped batch and in the pool (more than FK_POOL rows); the rows beside it
-    reach their poses as without it."""
+    alone, in a vmapped batch and in the pool (more than FK_POOL rows), and NaN poses from
+    the differentiable FK (its matrix form); the rows beside it reach their poses as
+    without it."""
     import jax
 
     from stewart_jax.model import kinematics
@@ -273,6 +283,10 @@ def test_non_finite_readings_are_flagged_on_every_path(paper):
         # solution (XLA's max dropped the NaN residual, and this start came back valid)
         start = sj.forward_kinematics(paper, lengths[row], initial=(r[row], t[row]))
         assert not bool(start.converged) and not bool(start.valid)
+        # the differentiable FK's matrix form, from home and from the pose
+        for initial in (None, (r[row], t[row])):
+            rot, trans = sj.implicit_forward_kinematics(paper, lengths[row], initial)
+            assert np.isnan(np.asarray(trans)).all() and np.isnan(np.asarray(rot)).all()
     pooled = sj.forward_kinematics(paper, lengths)
     alone = jax.jit(jax.vmap(lambda lg: sj.forward_kinematics(paper, lg)))(lengths)
     for fk in (pooled, alone):

@@ -13,7 +13,8 @@ from jax import Array
 from ...campaign.frames import compose, frame_stack, session_report, vector_frame
 from ...campaign.tracker import target_layout_problem
 from ...model.geometry import PARAMETER_NAMES, Geometry, from_joint_parameters
-from ...model.kinematics import ANY_MODE, forward_kinematics_once, implicit_forward_kinematics
+from ...model.implicit import implicit_forward_kinematics
+from ...model.kinematics import ANY_MODE, forward_kinematics_once
 from ...numerics.cache import ONE_SHOT
 from ...numerics.linalg import tall_svd
 from ...numerics.lm import levenberg_marquardt, robust_weights
