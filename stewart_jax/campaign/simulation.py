@@ -86,7 +86,8 @@ class ReachableDraws:
         rotation: `(G, capacity, 3, 3)` FK poses under the item's geometry (NaN past `found`).
         translation: `(G, capacity, 3)` metres (NaN past `found`).
         found: `(G,)` reachable command sets kept (at most the item's `need`).
-        drawn: `(G,)` random command sets tried.
+        drawn: `(G,)` the random command sets it took: up to the `need`-th reachable one, or
+            `max_draws` when fewer were found (a function of the item's stream alone).
 
     Conventions:
         - Frame: Poses: R maps {P} to {B}, t in {B}.
@@ -128,8 +129,13 @@ def sample_reachable(
 
     Why not `vmap` of a per-item loop: acceptance rates differ by 20x between legs and
     platforms (2-40 % in the paper's setup), and a vmapped loop runs every item as long as
-    the slowest. Here each round hands out `slots` candidate draws only to unfinished items,
-    in proportion to what each still needs, and solves them as one batch.
+    the slowest. Here each round hands out all its `slots` candidate draws to the
+    unfinished items, in proportion to the draws each is expected to still need (what it
+    misses over its acceptance so far), and solves them as one batch. A round costs its
+    slots whether they are used or not, and a draw past an item's last kept one is wasted:
+    a share that fills the round and never hands an item much more than it needs takes the
+    fewest rounds (with 1.5x the expected need, the rounds of a 64-trial batch took 1.4x as
+    many draws, for the same kept ones).
 
     Conventions:
         - Frame: Poses under the item's geometry in {B}.
@@ -148,11 +154,13 @@ def sample_reachable(
         return jax.random.uniform(jax.random.fold_in(key, j), (6,), minval=span[0], maxval=span[1])
 
     def body(state):
-        found, drawn, cmds, rot, trans, rounds = state
+        found, drawn, last, cmds, rot, trans, rounds = state
         missing = need - found
         active = (missing > 0) & (drawn < max_draws)
         rate = (found + 1.0) / (drawn + 8.0)  # acceptance estimate, prior 1 in 8
-        want = jnp.ceil(1.5 * missing / rate).astype(drawn.dtype)
+        expected = jnp.where(active, missing / rate, 0.0)  # draws each still needs
+        share = slots / jnp.maximum(jnp.sum(expected), 1.0)
+        want = jnp.ceil(share * expected).astype(drawn.dtype)
         alloc = jnp.where(active, jnp.clip(want, 1, max_draws - drawn), 0)
         end = jnp.cumsum(alloc)
         start = end - alloc
@@ -178,7 +186,9 @@ def sample_reachable(
         trans = trans.at[flat].set(fk.translation, mode="drop")
         found = found + jax.ops.segment_sum(keep.astype(found.dtype), item, n_items)
         drawn = drawn + jnp.clip(slots - start, 0, alloc)
-        return found, drawn, cmds, rot, trans, rounds + 1
+        kept_end = jax.ops.segment_max(jnp.where(keep, j + 1, 0), item, n_items)
+        last = jnp.maximum(last, kept_end.astype(last.dtype))
+        return found, drawn, last, cmds, rot, trans, rounds + 1
 
     def cond(state):
         found, drawn = state[0], state[1]
@@ -188,18 +198,19 @@ def sample_reachable(
     init = (
         jnp.zeros(n_items, jnp.int32),
         jnp.zeros(n_items, jnp.int32),
+        jnp.zeros(n_items, jnp.int32),
         jnp.full((n_items * capacity, 6), nan),
         jnp.full((n_items * capacity, 3, 3), nan),
         jnp.full((n_items * capacity, 3), nan),
         jnp.asarray(0),
     )
-    found, drawn, cmds, rot, trans, _ = jax.lax.while_loop(cond, body, init)
+    found, drawn, last, cmds, rot, trans, _ = jax.lax.while_loop(cond, body, init)
     return ReachableDraws(
         commands=cmds.reshape(n_items, capacity, 6),
         rotation=rot.reshape(n_items, capacity, 3, 3),
         translation=trans.reshape(n_items, capacity, 3),
         found=found,
-        drawn=drawn,
+        drawn=jnp.where(found >= need, last, drawn),  # every draw when too few were found
     )
 
 

@@ -98,7 +98,21 @@ def test_sampler_keeps_the_first_valid_draws_of_each_stream(truth):
                 kept.append(c)
             j += 1
         np.testing.assert_array_equal(d.commands[g], np.array(kept))
-        assert int(d.found[g]) == 4 and int(d.drawn[g]) >= j
+        assert int(d.found[g]) == 4 and int(d.drawn[g]) == j  # up to the 4th kept draw
+
+
+@pytest.mark.slow
+def test_an_item_that_cannot_fill_its_need_counts_every_draw(truth):
+    """`drawn` is the draws an item took: up to its need-th kept draw, or all `max_draws`
+    when it found fewer (here a fixed leg too short for any pose beside an item that
+    fills)."""
+    keys, geos, index, fixed_leg, _, need = _items(truth, 2, 3)
+    d = sj.sample_reachable(keys, geos, index, np.array([0, 0]), np.array([1.0, 0.3]), need,
+                            capacity=3, span=(1.075, 1.325), max_draws=300, slots=64,
+                            mode=sj.WorkingMode())  # fmt: skip
+    assert int(d.found[0]) == 3 and 3 <= int(d.drawn[0]) < 300
+    assert int(d.found[1]) == 0 and int(d.drawn[1]) == 300
+    assert np.isnan(np.asarray(d.commands[1])).all()
 
 
 @pytest.mark.slow
@@ -113,6 +127,8 @@ def test_sampler_result_does_not_depend_on_batching(truth):
                                     fixed_length[one], need[one], slots=32, **kw)  # fmt: skip
         np.testing.assert_array_equal(alone.commands[0], together.commands[g])
         np.testing.assert_array_equal(alone.translation[0], together.translation[g])
+        assert int(alone.found[0]) == int(together.found[g])
+        assert int(alone.drawn[0]) == int(together.drawn[g])  # the item's own count
 
 
 @pytest.mark.slow
