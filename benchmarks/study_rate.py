@@ -12,13 +12,14 @@ the compiling one. In a process:
 - **trials/s**: `run_trials` on a batch of 64 trials (m = 18, noise V, capacity 36, 30
   verification poses: the study's defaults), given the same 64 true platforms in every
   tree (`perturb_geometry` by the study's half-widths);
-- **the sampler**: `_sample` (the campaign items of every (trial, leg) and a verification
-  item per trial, one sampler call) on the same keys and platforms, as one program of its
-  own; its time over the trial's is the sampler's share (inside the trial program the
-  sampler may be compiled with other options, so the share is an estimate);
-- **proposals per kept draw**: the sampler's `drawn` over its `found`, for the campaign
-  items and for the verification items (joint-space rejection: draws; a sampler of
-  another kind counts its proposals);
+- **the sampler**: the trial's sampler program (`_sample_trials`: the campaign items of
+  every (trial, leg) and a verification item per trial, one sampler call, and the unit
+  noise draws) on the same keys and platforms; a tree whose trial is one program
+  (223c64c) has `_sample` jitted on its own at the default options, as its trial program
+  is compiled. Its time over the trial's is the sampler's share;
+- **draws per kept draw**: the sampler's `drawn` over its `found`, for the campaign items
+  and for the verification items (from 0.12.10 `drawn` is the draws up to an item's last
+  kept one; before, the draws its rounds handed out);
 - **calibrate_batch/s**: `batch_rate.py`'s probe (joint, m = 18, a batch of 200).
 
 The trees' kept draws and trial results are compared: equal draws, and how far the
@@ -65,10 +66,18 @@ PROBE = textwrap.dedent("""
         jax.random.fold_in(k, 7), g, settings.perturbation_m,
         settings.offset_perturbation_m)))(keys)
 
-    @jax.jit
-    def sample(keys, truths):
-        split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
-        return _sample(split[:, 0], split[:, 2], truths, settings)
+    try:  # the trial's own sampler program (its compile options), where it has one
+        from stewart_jax.studies.paper_trials import _sample_trials
+
+        def sample(keys, truths):
+            return _sample_trials(keys, truths, settings)[1:]
+        own = True
+    except ImportError:  # one trial program (223c64c): the sampler at its default options
+        @jax.jit
+        def sample(keys, truths):
+            split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
+            return _sample(split[:, 0], split[:, 2], truths, settings)
+        own = False
 
     (draws, ver), sample_first, sample_s = best(sample, keys, truths)
     trials, trial_first, trial_s = best(
@@ -78,7 +87,8 @@ PROBE = textwrap.dedent("""
              position=np.asarray(trials.pos_err_mean_m),
              valid=np.asarray(trials.valid))
     print(json.dumps({
-        "version": sj.__version__, "trials_per_s": 64 / trial_s, "trial_s": trial_s,
+        "version": sj.__version__, "own_sampler_program": own,
+        "trials_per_s": 64 / trial_s, "trial_s": trial_s,
         "trial_first_s": trial_first, "sampler_s": sample_s, "sampler_first_s": sample_first,
         "campaign_drawn": int(np.sum(draws.drawn)), "campaign_found": int(np.sum(draws.found)),
         "verify_drawn": int(np.sum(ver.drawn)), "verify_found": int(np.sum(ver.found)),
@@ -169,13 +179,18 @@ def main():
             ">= 5x"),
         row("the sampler alone, s a batch", "sampler_s", ".3f"),
         row("the sampler's share of a trial", "sampler_share", ".2f"),
-        row("proposals per kept campaign draw", "campaign_proposals_per_kept", ".2f"),
-        row("proposals per kept verification draw", "verify_proposals_per_kept", ".2f"),
+        row("draws counted per kept campaign draw", "campaign_proposals_per_kept", ".2f"),
+        row("draws counted per kept verification draw", "verify_proposals_per_kept", ".2f"),
         row("calibrate_batch/s (joint, m = 18, 200)", "calibrations_per_s", ".0f", ">= 1.3x"),
         "",
         f"Kept draws equal to {args.baseline_name}'s: {'yes' if same_draws else 'no'}; "
         f"valid flags equal: {'yes' if summary['valid_equal'] else 'no'}; the trials' "
         f"mean position errors apart by at most {apart:.1e} m.",
+        "The draws counted are each sampler's `drawn` over its `found`: before 0.12.10 the "
+        "draws a round handed out (past an item's last kept one too), from 0.12.10 the "
+        "draws up to each item's last kept one (`benchmarks/sampler_rounds.py` counts the "
+        "rounds). A tree whose trial is one program (223c64c) has its sampler timed as a "
+        "program of its own, which may run slower than inside the trial (a share above 1).",
         "Spread of the rounds (largest over smallest): " + "; ".join(
             f"{n}: trial {s['trial_s']:.2f}, sampler {s['sampler_s']:.2f}, batch "
             f"{s['calibrations_per_s']:.2f}" for n, s in spread.items()) + ".", "",
