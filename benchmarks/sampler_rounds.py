@@ -146,7 +146,7 @@ def main():
     md = ["# The sampler's rounds (`benchmarks/sampler_rounds.py`)", "",
           "The study's sampler call for 64 trials (capacity 36, 30 verification poses), "
           f"{args.rounds} fresh processes a tree taking turns, best of 3 after compiling.", "",
-          "| tree | rounds | slots handed out | draws taken | draws kept | sampler, s |",
+          "| tree | rounds | slots handed out | draws counted (`drawn`) | kept | sampler, s |",
           "|---|---|---|---|---|---|"]  # fmt: skip
     for name, rs in runs.items():
         x = rs[0]

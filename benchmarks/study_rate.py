@@ -3,7 +3,7 @@ trials per second, the sampler's share of a trial, proposals per kept draw, and
 `calibrate_batch` per second.
 
     python benchmarks/study_rate.py --baseline PYTHON [--before PYTHON --before-name NAME]
-                                    [--rounds 3]
+                                    [--rounds 3] [--fk-reproduce]
 
 Each round runs one fresh process per tree, the trees taking turns, the compilation cache
 off; a row's number is the best over the rounds of each process's best of 3 calls after
@@ -20,7 +20,10 @@ the compiling one. In a process:
 - **draws per kept draw**: the sampler's `drawn` over its `found`, for the campaign items
   and for the verification items (from 0.12.10 `drawn` is the draws up to an item's last
   kept one; before, the draws its rounds handed out);
-- **calibrate_batch/s**: `batch_rate.py`'s probe (joint, m = 18, a batch of 200).
+- **calibrate_batch/s**: `batch_rate.py`'s probe (joint, m = 18, a batch of 200);
+- with `--fk-reproduce`, issue 56's other speed lines: FK of 1e5 reachable poses and of
+  1e5 random leg sets from home (`targets.py`'s probes, solves/s), and the full
+  `stewart-jax reproduce`, cold (wall time).
 
 The trees' kept draws and trial results are compared: equal draws, and how far the
 trials' position errors are apart. Writes `study_rate_results.{json,md}` beside this file.
@@ -29,17 +32,20 @@ trials' position errors are apart. Writes `study_rate_results.{json,md}` beside 
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from batch_rate import PROBE as BATCH_PROBE  # noqa: E402
+sys.path.insert(0, str(HERE.parent))
+from benchmarks.batch_rate import PROBE as BATCH_PROBE  # noqa: E402
+from benchmarks.targets import _FK, _FK_REACHABLE  # noqa: E402
 
 PROBE = textwrap.dedent("""
     import json, sys, time
@@ -112,6 +118,17 @@ def _run(python, path, script, *args):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _reproduce(python, path, scratch):
+    """The full `stewart-jax reproduce`, cold (cache off), wall seconds."""
+    out = scratch / "reproduce"
+    t0 = time.perf_counter()
+    subprocess.run([python, "-m", "stewart_jax", "reproduce", "--output-dir", str(out)],
+                   env=_env(path), check=True, capture_output=True, cwd=scratch)  # fmt: skip
+    wall = time.perf_counter() - t0
+    shutil.rmtree(out)
+    return wall
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", required=True, help="python of the pinned 223c64c")
@@ -119,6 +136,8 @@ def main():
     parser.add_argument("--before", help="python of the commit before (optional)")
     parser.add_argument("--before-name", default="before")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--fk-reproduce", action="store_true",
+                        help="also FK's two rows and the full reproduce, cold")
     args = parser.parse_args()
     trees = {"this tree": (sys.executable, str(HERE.parent))}
     if args.before:
@@ -133,10 +152,16 @@ def main():
             batch = _run(python, path, BATCH_PROBE, "200")
             res["calibrations_per_s"] = 200 / batch["best_s"]
             res["saved"] = str(saved)
+            if args.fk_reproduce:
+                for key, script in (("fk_reachable_per_s", _FK_REACHABLE),
+                                    ("fk_random_per_s", _FK)):
+                    res[key] = _run(python, path, script, str(saved) + key, "100000")["per_s"]
+                res["reproduce_s"] = _reproduce(python, path, scratch)
             runs[name].append(res)
             print(f"round {r + 1} {name}: {res['trials_per_s']:.1f} trials/s, sampler "
                   f"{res['sampler_s'] * 1e3:.0f} ms of {res['trial_s'] * 1e3:.0f} ms, "
                   f"{res['calibrations_per_s']:.0f} calibrations/s", flush=True)
+    extra = ("fk_reachable_per_s", "fk_random_per_s") if args.fk_reproduce else ()
     best = {name: {
         "trials_per_s": max(x["trials_per_s"] for x in rs),
         "trial_s": min(x["trial_s"] for x in rs),
@@ -144,11 +169,14 @@ def main():
         "calibrations_per_s": max(x["calibrations_per_s"] for x in rs),
         "campaign_proposals_per_kept": rs[0]["campaign_drawn"] / rs[0]["campaign_found"],
         "verify_proposals_per_kept": rs[0]["verify_drawn"] / rs[0]["verify_found"],
+        **{k: max(x[k] for x in rs) for k in extra},
+        **({"reproduce_s": min(x["reproduce_s"] for x in rs)} if args.fk_reproduce else {}),
     } for name, rs in runs.items()}  # fmt: skip
     for b in best.values():
         b["sampler_share"] = b["sampler_s"] / b["trial_s"]
     spread = {name: {k: max(x[k] for x in rs) / min(x[k] for x in rs)
-                     for k in ("trial_s", "sampler_s", "calibrations_per_s")}
+                     for k in ("trial_s", "sampler_s", "calibrations_per_s", *extra,
+                               *(("reproduce_s",) if args.fk_reproduce else ()))}
               for name, rs in runs.items()}  # fmt: skip
     ours = np.load(runs["this tree"][0]["saved"])
     base = np.load(runs[args.baseline_name][0]["saved"])
@@ -182,6 +210,11 @@ def main():
         row("draws counted per kept campaign draw", "campaign_proposals_per_kept", ".2f"),
         row("draws counted per kept verification draw", "verify_proposals_per_kept", ".2f"),
         row("calibrate_batch/s (joint, m = 18, 200)", "calibrations_per_s", ".0f", ">= 1.3x"),
+        *([row("FK solves/s, 1e5 reachable poses", "fk_reachable_per_s", ".3g", ">= 1.1x"),
+           row("FK solves/s, 1e5 random leg sets from home", "fk_random_per_s", ".3g",
+               ">= 1.25x"),
+           row("full `reproduce`, cold, s", "reproduce_s", ".1f", "<= 0.5x")]
+          if args.fk_reproduce else []),
         "",
         f"Kept draws equal to {args.baseline_name}'s: {'yes' if same_draws else 'no'}; "
         f"valid flags equal: {'yes' if summary['valid_equal'] else 'no'}; the trials' "
@@ -192,8 +225,8 @@ def main():
         "rounds). A tree whose trial is one program (223c64c) has its sampler timed as a "
         "program of its own, which may run slower than inside the trial (a share above 1).",
         "Spread of the rounds (largest over smallest): " + "; ".join(
-            f"{n}: trial {s['trial_s']:.2f}, sampler {s['sampler_s']:.2f}, batch "
-            f"{s['calibrations_per_s']:.2f}" for n, s in spread.items()) + ".", "",
+            f"{n}: " + ", ".join(f"{k} {v:.2f}" for k, v in s.items())
+            for n, s in spread.items()) + ".", "",
     ]  # fmt: skip
     (HERE / "study_rate_results.md").write_text("\n".join(md))
     print("\n".join(md))

@@ -44,6 +44,23 @@ def joint_residuals(x: Array, data: tuple[Array, Array, Array, Array]) -> Array:
     return jnp.where(weights > 0, weights * (jnp.linalg.norm(v, axis=-1) - reading - x[6]), 0.0)
 
 
+def joint_linearisation(x: Array, data) -> tuple[Array, Array, tuple]:
+    """`joint_residuals` and their Jacobian `(N, n)` in closed form, for LM's
+    `linearisation`: with `u` the unit leg vector along `b - R p - t`, `∂r/∂b = w u`,
+    `∂r/∂p = -w Rᵀ u`, `∂r/∂Δl = -w`, `∂r/∂s = -w l` (tested against `jax.jacfwd`)."""
+    rotation, translation, commands, weights = data
+    v = x[:3] - jnp.einsum("nij,j->ni", rotation, x[3:6]) - translation
+    length = jnp.linalg.norm(v, axis=-1)
+    reading = commands * (1.0 + x[7]) if x.shape[0] == 8 else commands
+    used = weights > 0  # padding gives exact zeros whatever its values, as there
+    u = v / jnp.where(length > 0, length, 1.0)[:, None]
+    columns = [u, -jnp.einsum("nij,ni->nj", rotation, u), -jnp.ones_like(length[:, None])]
+    if x.shape[0] == 8:
+        columns.append(-commands[:, None])
+    jac = jnp.where(used[:, None], weights[:, None] * jnp.concatenate(columns, axis=-1), 0.0)
+    return jnp.where(used, weights * (length - reading - x[6]), 0.0), jac, ()
+
+
 def residual_std(x: Array, rotation: Array, translation: Array, pose_noise: Array) -> Array:
     """First-order standard deviation (N,) of one leg's residual under pose noise
     `(σ_rot rad, σ_pos m)` per axis."""
@@ -70,7 +87,7 @@ def _identify_joint_leg(
         f = jnp.where(w > 0, w * f_scale_m, 1.0)
         return levenberg_marquardt(
             joint_residuals, x, (rotation, translation, commands, w), loss=loss, f_scale=f,
-            max_iterations=max_iterations,
+            max_iterations=max_iterations, linearisation=joint_linearisation,
         )  # fmt: skip
 
     w = weights_at(x0)
@@ -84,7 +101,7 @@ def _identify_joint_leg(
     irls = robust_weights(loss, metres, f_scale_m) * mask
     root = jnp.sqrt(irls)
     r = root * r  # the final IRLS weights: what the covariance and the diagnostics see
-    jac = root[:, None] * jax.jacfwd(joint_residuals)(sol.value, data)
+    jac = root[:, None] * joint_linearisation(sol.value, data)[1]
     s = jnp.full(min(jac.shape), jnp.nan)
     if singular_values:
         s = jnp.linalg.svd(jac, compute_uv=False)

@@ -32,6 +32,28 @@ def _joint_scipy(x0, m):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("n", [7, 8])
+def test_the_closed_form_joint_jacobian_equals_autodiff(n):
+    """`joint_linearisation` (the LM's linearisation of the joint problem) against
+    `jax.jacfwd` of `joint_residuals`, with weighted rows, padding of weight 0 holding NaN
+    and, for n = 8, the reading scale."""
+    from stewart_jax.calibration.joint import joint_linearisation, joint_residuals
+
+    rng = np.random.default_rng(3)
+    rot = Rotation.random(12, random_state=4).as_matrix()
+    trans = rng.normal(size=(12, 3)) * 0.1 + [0.0, 0.0, 1.0]
+    cmds, w = rng.uniform(1.0, 1.3, 12), rng.uniform(0.5, 2.0, 12)
+    w[[3, 9]] = 0.0
+    trans[9] = np.nan  # padding: its values never reach the residual or the Jacobian
+    x = jnp.asarray(np.r_[1.0, 0.2, 0.0, 0.5, -0.1, 0.0, 0.01, 0.002][:n])
+    data = tuple(jnp.asarray(a) for a in (rot, trans, cmds, w))
+    r, jac, _ = jax.jit(joint_linearisation)(x, data)
+    np.testing.assert_allclose(r, joint_residuals(x, data), rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(jac, jax.jacfwd(joint_residuals)(x, data), rtol=1e-12,
+                               atol=1e-14)  # fmt: skip
+    assert np.all(np.asarray(jac)[[3, 9]] == 0.0) and np.isfinite(np.asarray(jac)).all()
+
+
 def test_joint_matches_independent_scipy_on_noisy_data(unseen, unseen_campaigns):
     nominal, truth, _, _ = unseen
     m = unseen_campaigns["V"].measurements
