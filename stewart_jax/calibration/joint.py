@@ -22,7 +22,7 @@ from ..campaign.frames import frame_stack
 from ..numerics.cache import ONE_SHOT
 from ..numerics.lm import levenberg_marquardt, robust_weights
 from ..numerics.store import stored_jit
-from .per_leg import RANK_RTOL, LegDiagnostics
+from .per_leg import LegDiagnostics, with_singular_values
 
 
 def joint_residuals(x: Array, data: tuple[Array, Array, Array, Array]) -> Array:
@@ -37,17 +37,14 @@ def joint_residuals(x: Array, data: tuple[Array, Array, Array, Array]) -> Array:
         - Shape: `x (7,)` or `(8,)` -> `(N,)`.
         - Paper: Eq. (2)'s leg-length residual; the joint fit is beyond the paper.
     """
-    rotation, translation, commands, weights = data
-    v = x[:3] - jnp.einsum("nij,j->ni", rotation, x[3:6]) - translation
-    reading = commands * (1.0 + x[7]) if x.shape[0] == 8 else commands
-    # padding (weight 0) gives exact zeros whatever its values
-    return jnp.where(weights > 0, weights * (jnp.linalg.norm(v, axis=-1) - reading - x[6]), 0.0)
+    return joint_linearisation(x, data)[0]  # (its Jacobian is dropped by the compiler)
 
 
 def joint_linearisation(x: Array, data) -> tuple[Array, Array, tuple]:
     """`joint_residuals` and their Jacobian `(N, n)` in closed form, for LM's
     `linearisation`: with `u` the unit leg vector along `b - R p - t`, `∂r/∂b = w u`,
-    `∂r/∂p = -w Rᵀ u`, `∂r/∂Δl = -w`, `∂r/∂s = -w l` (tested against `jax.jacfwd`)."""
+    `∂r/∂p = -w Rᵀ u`, `∂r/∂Δl = -w`, `∂r/∂s = -w l` (tested against `jax.jacfwd` of the
+    residuals). Padding (weight 0) gives exact zeros whatever its values."""
     rotation, translation, commands, weights = data
     v = x[:3] - jnp.einsum("nij,j->ni", rotation, x[3:6]) - translation
     length = jnp.linalg.norm(v, axis=-1)
@@ -113,10 +110,10 @@ def _identify_joint_leg(
         cost=jnp.sum(r * r),
         rms_residual=jnp.sqrt(jnp.sum(r * r) / count),
         singular_values=s,
-        rank=jnp.sum(s > RANK_RTOL * s[0]),
-        condition_number=s[0] / s[-1],
+        rank=jnp.zeros((), jnp.int32),
+        condition_number=s[0],
     )
-    return sol.value, diag, jac, r, metres
+    return sol.value, with_singular_values(diag, s), jac, r, metres
 
 
 @functools.partial(
@@ -148,8 +145,8 @@ def identify_joint(
             standard deviation (then the cost is a chi-square).
         loss: a robust loss of `lm.LOSSES` (default least squares).
         f_scale_m: its soft margin, metres of leg residual; scalar or one per leg `(6,)`.
-        singular_values: False leaves the diagnostics' singular values, rank and condition
-            number NaN (`per_leg.with_singular_values` fills them).
+        singular_values: False leaves the diagnostics' singular values and condition number
+            NaN and the rank -1 (`per_leg.with_singular_values` fills them).
     Returns:
         `(x (6, n), LegDiagnostics, jacobian (6, N, n), residuals (6, N), residuals_m (6,
         N))`: the Jacobian and residuals as weighted in the fit (device noise and final

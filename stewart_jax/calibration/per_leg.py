@@ -143,9 +143,11 @@ class LegDiagnostics:
 
 def with_singular_values(diag: LegDiagnostics, s: Array) -> LegDiagnostics:
     """`diag` with the singular values `s (..., n)` of its Jacobian, descending, and the rank
-    and condition number they give (the kernel decomposes only the solution it keeps)."""
+    and condition number they give; NaN values (not computed: the kernel decomposes only
+    the solution it keeps) give rank -1 and a NaN condition number."""
+    rank = jnp.sum(s > RANK_RTOL * s[..., :1], axis=-1)
     return dataclasses.replace(diag, singular_values=s,
-                               rank=jnp.sum(s > RANK_RTOL * s[..., :1], axis=-1),
+                               rank=jnp.where(jnp.isnan(s[..., 0]), -1, rank),
                                condition_number=s[..., 0] / s[..., -1])  # fmt: skip
 
 
@@ -183,11 +185,11 @@ def _identify_leg(
         cost=count * jnp.sum(r * r),
         rms_residual=jnp.sqrt(jnp.sum(r * r) / count),
         singular_values=s,
-        rank=jnp.sum(s > RANK_RTOL * s[0]),
-        condition_number=s[0] / s[-1],
+        rank=jnp.zeros((), jnp.int32),
+        condition_number=s[0],
         history=sol.history,
     )
-    return x, offset, diag
+    return x, offset, with_singular_values(diag, s)
 
 
 @functools.partial(
@@ -221,8 +223,8 @@ def identify_legs(
         loss: a robust loss of `lm.LOSSES` (default least squares) on the centred residual.
         f_scale_m: its soft margin in metres of leg length, scalar or per leg `(L,)`
             (`2 L f` in the squared-length residual).
-        singular_values: False leaves the diagnostics' singular values, rank and condition
-            number NaN (for a caller that decomposes only the solution it keeps:
+        singular_values: False leaves the diagnostics' singular values and condition number
+            NaN and the rank -1 (for a caller that decomposes only the solution it keeps:
             `with_singular_values`).
     Returns:
         `(x (L, 6), offsets (L,), LegDiagnostics)` (each field with a leading `(L,)`).

@@ -51,18 +51,23 @@ def covariance(jacobian: Array, residuals: Array, dof_rows: Array, known_noise: 
     """`(n, n)` parameter covariance `s^2 (JᵀJ)⁻¹` from one leg's Jacobian `(N, n)` and
     residuals `(N,)`; `dof_rows` is the number of independent rows (N, or m - 1 for the
     centred per-leg residual)."""
-    n = jacobian.shape[-1]
-    s2 = 1.0 if known_noise else jnp.sum(residuals**2) / jnp.maximum(dof_rows - n, 1)
+    s2 = _residual_variance(residuals, dof_rows, jacobian.shape[-1], known_noise)
     return s2 * jnp.linalg.pinv(jacobian.T @ jacobian)
+
+
+def _residual_variance(residuals, dof_rows, n, known_noise):
+    return 1.0 if known_noise else jnp.sum(residuals**2) / jnp.maximum(dof_rows - n, 1)
 
 
 def covariance_from_svd(sv: Array, vt: Array, residuals: Array, dof_rows: Array,
                         known_noise: bool) -> Array:  # fmt: skip
     """`covariance` from the Jacobian's singular values `sv` and right vectors `vt` (one
     leg): `s^2 V diag(1 / sv^2) Vᵀ`, with `pinv`'s cutoff on `JᵀJ`'s eigenvalues `sv^2` (10
-    n eps of the largest), so that the kernel needs no LAPACK call beyond its one SVD."""
+    n eps of the largest), so that the kernel needs no LAPACK call beyond its one SVD. The
+    same as `covariance` where J is well conditioned; more accurate where it is not
+    (forming JᵀJ squares the condition number: tested against numpy's `pinv(J)`)."""
     n = vt.shape[-1]
-    s2 = 1.0 if known_noise else jnp.sum(residuals**2) / jnp.maximum(dof_rows - n, 1)
+    s2 = _residual_variance(residuals, dof_rows, n, known_noise)
     lam = sv**2
     inverse = jnp.where(lam > 10.0 * n * jnp.finfo(lam.dtype).eps * lam[0], 1.0 / lam, 0.0)
     return s2 * (vt.T * inverse) @ vt

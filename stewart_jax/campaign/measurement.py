@@ -162,7 +162,8 @@ class SimulatedCampaign:
             by fixed leg 1..6.
         true_rotation, true_translation: `(m, 3, 3)`, `(m, 3)` the noise-free poses.
         reachable: `(6,)` reachable command sets kept per leg (at most `configurations`).
-        drawn: `(6,)` random command sets tried per leg.
+        drawn: `(6,)` random command sets each leg's stream took: up to its last kept one,
+            or every draw allowed when it found too few.
         complete: `(6,)` bool, whether each leg got all its configurations; where False,
             that leg's missing rows have NaN poses.
 

@@ -134,8 +134,8 @@ def sample_reachable(
     misses over its acceptance so far), and solves them as one batch. A round costs its
     slots whether they are used or not, and a draw past an item's last kept one is wasted:
     a share that fills the round and never hands an item much more than it needs takes the
-    fewest rounds (with 1.5x the expected need, the rounds of a 64-trial batch took 1.4x as
-    many draws, for the same kept ones).
+    fewest rounds (with 1.5x the expected need, a 64-trial batch of the study took 47 rounds
+    where 24 do now, for the same kept draws; its items need 22 rounds' worth).
 
     Conventions:
         - Frame: Poses under the item's geometry in {B}.

@@ -54,7 +54,6 @@ def _newton_matrix_form(geometry, actual, rotation0, translation0, max_iteration
     return rotation, translation, it, res, ~bad
 
 
-
 @jax.custom_jvp
 def _implicit_pose(base, plate, offsets, scale, lengths, rotation0, translation0, mode):
     geometry = Geometry(base, plate, offsets, scale)

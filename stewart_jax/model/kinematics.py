@@ -289,7 +289,7 @@ def _scalars(geometry):
 
 
 def _newton_scalar_form(geometry, actual, rotation0, translation0, max_iterations, tolerance_m):
-    """The fast Newton solver: the same iterates as `_newton_matrix_form`, written on scalars.
+    """The fast Newton solver: the iterates of `implicit._newton_matrix_form`, on scalars.
 
     The square Newton step `J⁻¹ r` is computed as `(JᵀJ)⁻¹ Jᵀ r` by an unrolled Cholesky
     (equal for a non-singular J; the FK Jacobian's condition number is about 10 in the working

@@ -103,16 +103,20 @@ def tall_svd(a: Array, b: Array | None = None):
 
 
 def after(x: Array, deps) -> Array:
-    """`x`, computed only once the arrays of the pytree `deps` are: `x + 0 * y`, with `y` a
-    finite sum of one entry of each (XLA folds `0 * y` for integers only, so the data
-    dependency stays; an optimisation barrier does not survive XLA:CPU's passes). It orders
-    LAPACK calls that would otherwise be independent, so that XLA:CPU never runs two
-    batched ones side by side (the `ParallelBatchMap` stall of docs/decisions.md)."""
+    """`x`, computed only once the arrays of the pytree `deps` are: `x - 0 * |y|`, with `y`
+    a bounded sum of one entry of each (entries beyond 1 in size, NaN and inf count 0), so
+    every value of `x` stays as it is, -0.0, NaN and inf included. XLA folds `0 * y` for
+    integers only, so the data dependency stays (an optimisation barrier does not survive
+    XLA:CPU's passes). It orders LAPACK calls that would otherwise be independent, so that
+    XLA:CPU never runs two batched ones side by side (the `ParallelBatchMap` stall of
+    docs/decisions.md). `x` must be floating point."""
+    if not jnp.issubdtype(jnp.result_type(x), jnp.floating):
+        raise TypeError(f"after: x must be floating point, got {jnp.result_type(x)}")
     firsts = [jnp.ravel(a)[:1].astype(x.dtype) for a in jax.tree.leaves(deps)]
     if not firsts:
         return x
     y = jnp.concatenate(firsts)
-    return x + 0.0 * jnp.sum(jnp.where(jnp.isfinite(y), y, 0.0))
+    return x - 0.0 * jnp.abs(jnp.sum(jnp.where(jnp.abs(y) <= 1.0, y, 0.0)))
 
 
 def plain_and_equilibrated_svd(a: Array):

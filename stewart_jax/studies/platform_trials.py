@@ -51,6 +51,7 @@ from ..model.geometry import (
     zhuang_roth_1993,
 )
 from ..model.kinematics import WorkingMode, forward_kinematics
+from ..numerics.linalg import after
 from .distributed import block_function
 from .paper_trials import StudyPoint, _sample, verification_errors
 
@@ -344,14 +345,20 @@ def _calibration_trials(keys, nominal, plan_commands, ms, noises, study, groups)
         return fit["x"], fit["diagnostics"], fit["no_start"], used, _complete(used, layout, study)
 
     xs, diags, no_starts, useds, completes, order = [], [], [], [], [], []
+    before = ()
     for stages, layout, members in groups:
         idx = jnp.asarray(members)
+        # each group's fits wait for the group before: the LAPACK calls of the program's
+        # kernels form one chain, as each kernel's own do (numerics.linalg.after)
+        group_rot = after(rot, before)
 
         def per_trial(rot, trans, cmds, available, unit, stages=stages, layout=layout, idx=idx):
             fn = functools.partial(per_point, stages, layout, rot, trans, cmds, available, unit)
             return jax.vmap(fn)(ms[idx], noises[idx])
 
-        x, d, no_start, used, complete = jax.vmap(per_trial)(rot, trans, cmds, available, unit)
+        x, d, no_start, used, complete = jax.vmap(per_trial)(group_rot, trans, cmds, available,
+                                                             unit)  # fmt: skip
+        before = (x, d)
         xs.append(x)
         diags.append(d)
         no_starts.append(no_start)

@@ -31,7 +31,6 @@ def _joint_scipy(x0, m):
     return np.array(out)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("n", [7, 8])
 def test_the_closed_form_joint_jacobian_equals_autodiff(n):
     """`joint_linearisation` (the LM's linearisation of the joint problem) against
@@ -48,12 +47,17 @@ def test_the_closed_form_joint_jacobian_equals_autodiff(n):
     x = jnp.asarray(np.r_[1.0, 0.2, 0.0, 0.5, -0.1, 0.0, 0.01, 0.002][:n])
     data = tuple(jnp.asarray(a) for a in (rot, trans, cmds, w))
     r, jac, _ = jax.jit(joint_linearisation)(x, data)
-    np.testing.assert_allclose(r, joint_residuals(x, data), rtol=1e-14, atol=1e-15)
+    xn = np.asarray(x)
+    scale = 1.0 + (xn[7] if n == 8 else 0.0)
+    v = xn[:3] - rot @ xn[3:6] - np.nan_to_num(trans)
+    expected = np.where(w > 0, w * (np.linalg.norm(v, axis=1) - scale * cmds - xn[6]), 0.0)
+    np.testing.assert_allclose(r, expected, rtol=1e-13, atol=1e-15)  # numpy, eq. (2)
     np.testing.assert_allclose(jac, jax.jacfwd(joint_residuals)(x, data), rtol=1e-12,
                                atol=1e-14)  # fmt: skip
     assert np.all(np.asarray(jac)[[3, 9]] == 0.0) and np.isfinite(np.asarray(jac)).all()
 
 
+@pytest.mark.slow
 def test_joint_matches_independent_scipy_on_noisy_data(unseen, unseen_campaigns):
     nominal, truth, _, _ = unseen
     m = unseen_campaigns["V"].measurements

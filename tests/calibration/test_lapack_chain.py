@@ -4,6 +4,7 @@ two batched LAPACK calls that run side by side can each wait for parts queued be
 other. So in every compiled form of the batched kernel, each LAPACK call must depend on
 the one before it."""
 
+import functools
 import itertools
 import re
 import sys
@@ -60,9 +61,14 @@ def test_the_checker_finds_two_independent_svds():
     assert len(calls) == 2 and len(pairs) == 1
 
 
-@pytest.mark.parametrize("method, nominal", [("joint", True), ("joint", False),
-                                             ("per-leg", True)])  # fmt: skip
-def test_every_lapack_call_of_the_batched_kernel_waits_for_the_one_before(method, nominal):
+@pytest.mark.parametrize("method, nominal, lifts, count", [
+    ("joint", True, (True, True), 5),  # per-leg lift, its SVD; joint lift, QR, SVD
+    ("joint", True, (False, False), 3),  # calibrate_batch's first call: no lift
+    ("joint", False, (True, True), 5),
+    ("per-leg", True, (True, False), 4),  # lift, QR, SVD, the covariance's pseudo-inverse
+])  # fmt: skip
+def test_every_lapack_call_of_the_batched_kernel_waits_for_the_one_before(method, nominal,
+                                                                          lifts, count):
     g = sj.zhuang_roth_1993()
     truth = sj.perturb_geometry(jax.random.PRNGKey(1), g, 0.03, 0.01)
     sets = [sj.simulate_measurements(jax.random.PRNGKey(s), truth, configurations=9,
@@ -72,7 +78,28 @@ def test_every_lapack_call_of_the_batched_kernel_waits_for_the_one_before(method
     x = np.asarray(joint_parameters(g)) if nominal else None
     lowered = _fit_batch.lower(x, groups, rows, None, None, method=method, leg_scale=False,
                                loss="linear", max_iterations=100, per_leg=True,
-                               lifts=(True, method == "joint"))  # fmt: skip
+                               lifts=lifts)  # fmt: skip
     calls, pairs = lapack_calls_side_by_side(lowered.compile().as_text())
-    assert len(calls) >= 3  # the lifts', then one QR and one SVD of the kept solution
+    assert len(calls) == count, calls
+    assert pairs == []
+
+
+@pytest.mark.slow
+def test_the_platform_study_chains_the_fits_of_its_stage_groups():
+    """Points of different stages (m = 10: no per-leg lift; m = 18: both lifts) are fitted
+    by two kernels in one program, the second after the first."""
+    from stewart_jax.studies import platform_trials as ps
+    from stewart_jax.studies.paper_trials import StudyPoint
+
+    study = ps.CalibrationStudy()
+    points = (StudyPoint.of(10, "V"), StudyPoint.of(18, "V"))
+    groups = ps._point_groups(study, points, None)
+    assert len(groups) == 2
+    fn = jax.jit(functools.partial(ps._calibration_trials, study=study, groups=groups))
+    keys = ps.trial_keys(jax.random.PRNGKey(0), 0, 2)
+    noises = np.array([pt.noise for pt in points], np.float64)
+    lowered = fn.lower(keys, sj.zhuang_roth_1993(), np.zeros((1, 6)), np.array([10, 18]),
+                       noises)  # fmt: skip
+    calls, pairs = lapack_calls_side_by_side(lowered.compile().as_text())
+    assert len(calls) >= 7, calls
     assert pairs == []

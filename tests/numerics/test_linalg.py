@@ -1,12 +1,11 @@
-"""`numerics.linalg`: the SVDs of a tall matrix through its QR equal LAPACK's SVD; the
-covariance from them equals the pseudo-inverse's; `after` orders without changing values."""
+"""`numerics.linalg`: the SVDs of a tall matrix through its QR equal LAPACK's SVD; `after`
+orders without changing values."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stewart_jax.calibration.uncertainty import covariance, covariance_from_svd
 from stewart_jax.numerics.linalg import after, plain_and_equilibrated_svd, tall_svd, tall_svd_np
 
 
@@ -84,25 +83,15 @@ def test_plain_and_equilibrated_svd_from_one_qr_equal_numpys_svds(shape):
                                                      axis=-1)), 1.0, atol=1e-9)  # fmt: skip
 
 
-def test_covariance_from_the_svd_equals_the_pseudo_inverse_of_the_normal_matrix():
-    rng = np.random.default_rng(5)
-    jac, res = rng.normal(size=(30, 7)), rng.normal(size=30)
-    deficient = jac.copy()
-    deficient[:, 6] = deficient[:, 0] + deficient[:, 1]  # rank 6: pinv drops one direction
-    for j in (jac, deficient):
-        (sv, vt), _ = plain_and_equilibrated_svd(jnp.asarray(j))
-        for known in (False, True):
-            expected = covariance(jnp.asarray(j), jnp.asarray(res), 30, known)
-            got = covariance_from_svd(sv, vt, jnp.asarray(res), 30, known)
-            np.testing.assert_allclose(got, expected, rtol=1e-8,
-                                       atol=1e-10 * np.abs(expected).max())  # fmt: skip
-
-
-def test_after_leaves_the_value_and_adds_the_dependency():
-    x = jnp.array([1.5, -0.0, jnp.nan, jnp.inf])
-    deps = (jnp.array([jnp.nan, 2.0]), jnp.array([jnp.inf]), jnp.array([True]), ())
-    got = jax.jit(after)(x, deps)
-    np.testing.assert_array_equal(np.asarray(got)[[0, 2, 3]], np.asarray(x)[[0, 2, 3]])
-    assert got[1] == 0.0
+def test_after_leaves_every_value_and_adds_the_dependency():
+    x = jnp.array([1.5, -0.0, jnp.nan, jnp.inf, -jnp.inf])
+    deps = (jnp.array([jnp.nan, 2.0]), jnp.array([jnp.inf]), jnp.array([True]), (),
+            jnp.array([1e308]), jnp.array([1e308]), jnp.array([-0.7]))  # fmt: skip
+    got = np.asarray(jax.jit(after)(x, deps))
+    np.testing.assert_array_equal(got, np.asarray(x))  # NaN where NaN
+    assert np.signbit(got[1])  # -0.0 stays -0.0
+    assert after(x, ()) is x
     text = jax.jit(after).lower(x, deps).compile().as_text()
-    assert "multiply" in text  # the 0 * y that carries the dependency is not folded away
+    assert "multiply" in text  # the 0 * |y| that carries the dependency is not folded away
+    with pytest.raises(TypeError, match="floating"):
+        after(jnp.arange(3), deps)
