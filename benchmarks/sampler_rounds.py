@@ -21,8 +21,6 @@ Writes `sampler_rounds_results.{json,md}` beside this file.
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import tempfile
 import textwrap
@@ -31,6 +29,8 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+from benchmarks.study_rate import _run  # noqa: E402
 
 PROBE = textwrap.dedent("""
     import json, sys, time
@@ -85,17 +85,6 @@ PROBE = textwrap.dedent("""
 """)
 
 
-def _run(python, path, out):
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "XLA_FLAGS")}
-    if path:
-        env["PYTHONPATH"] = path
-    res = subprocess.run([python, "-c", PROBE, out], capture_output=True, text=True,
-                         cwd=tempfile.gettempdir(), env=env)  # fmt: skip
-    if res.returncode:
-        raise RuntimeError(res.stderr[-3000:])
-    return json.loads(res.stdout.strip().splitlines()[-1])
-
-
 def hull():
     import jax
     import jax.numpy as jnp
@@ -134,7 +123,8 @@ def main():
     runs = {name: [] for name in trees}
     for r in range(args.rounds):
         for name, (python, path) in trees.items():
-            res = _run(python, path, str(scratch / f"{r}-{name.replace(' ', '_')}.npz"))
+            res = _run(python, path, PROBE, str(scratch / f"{r}-{name.replace(' ', '_')}.npz"),
+                       cold=False)  # fmt: skip
             runs[name].append(res)
             print(f"round {r + 1} {name}: {res['rounds']} rounds, {res['drawn']} draws, "
                   f"{res['sampler_s']:.3f} s", flush=True)

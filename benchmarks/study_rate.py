@@ -102,17 +102,21 @@ PROBE = textwrap.dedent("""
 """)
 
 
-def _env(path):
+def _env(path, cold=True):
+    """A child's environment: the package's own XLA flags, the compilation cache off when
+    `cold`, `path` (this tree) imported first."""
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "XLA_FLAGS")}
-    env["STEWART_JAX_NO_CACHE"] = "1"
+    if cold:
+        env["STEWART_JAX_NO_CACHE"] = "1"
     if path:  # this tree; the others import their own install (or their wrapper's path)
         env["PYTHONPATH"] = path
     return env
 
 
-def _run(python, path, script, *args):
+def _run(python, path, script, *args, cold=True):
+    """`python -c script *args` in a fresh process (`_env`): the JSON of its last line."""
     out = subprocess.run([python, "-c", script, *args], capture_output=True, text=True,
-                         cwd=tempfile.gettempdir(), env=_env(path))  # fmt: skip
+                         cwd=tempfile.gettempdir(), env=_env(path, cold))  # fmt: skip
     if out.returncode:
         raise RuntimeError(out.stderr[-3000:])
     return json.loads(out.stdout.strip().splitlines()[-1])

@@ -92,13 +92,12 @@ def _identify_joint_leg(
     if weighted:  # the weights depend on x: re-solve once with them at the estimate
         w = weights_at(sol.value)
         sol = solve(sol.value, w)
-    data = (rotation, translation, commands, w)
-    r = joint_residuals(sol.value, data)
+    r, jac, _ = joint_linearisation(sol.value, (rotation, translation, commands, w))
     metres = joint_residuals(sol.value, (rotation, translation, commands, mask))
     irls = robust_weights(loss, metres, f_scale_m) * mask
     root = jnp.sqrt(irls)
-    r = root * r  # the final IRLS weights: what the covariance and the diagnostics see
-    jac = root[:, None] * joint_linearisation(sol.value, data)[1]
+    # the final IRLS weights: what the covariance and the diagnostics see
+    r, jac = root * r, root[:, None] * jac
     s = jnp.full(min(jac.shape), jnp.nan)
     if singular_values:
         s = jnp.linalg.svd(jac, compute_uv=False)

@@ -149,12 +149,12 @@ def _per_leg_stage(nominal_x, groups, lift, loss, f_scale_m, max_iterations, ful
         out["f_scale"] = f
     jac = jax.vmap(lambda x, r, t, m: leg_jacobian(x, (r, t, m)))(x, rot, trans, mask)
     if full:  # the equilibrated SVD is not needed when the estimate only starts the joint
-        plain, out["svd"] = plain_and_equilibrated_svd(jac)
-        out["covariance"] = _per_leg_covariance(after(x, plain), rot, trans, weights)
+        (sv, _), out["svd"] = plain_and_equilibrated_svd(jac)
+        out["covariance"] = _per_leg_covariance(after(x, sv), rot, trans, weights)
     else:
-        plain = (jnp.linalg.svd(jac, compute_uv=False),)
+        sv = jnp.linalg.svd(jac, compute_uv=False)
     out.update(x=jnp.concatenate([x, offsets[:, None]], axis=-1),
-               diagnostics=with_singular_values(diag, plain[0]))  # fmt: skip
+               diagnostics=with_singular_values(diag, sv))  # fmt: skip
     return out
 
 

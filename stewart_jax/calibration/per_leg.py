@@ -172,10 +172,9 @@ def _identify_leg(
     x = sol.value
     count = jnp.sum(mask)
     r = leg_residuals(x, data)
-    jac = leg_jacobian(x, data)
-    s = jnp.full(min(jac.shape), jnp.nan)
+    s = jnp.full(min(mask.shape[-1], x.shape[-1]), jnp.nan)
     if singular_values:
-        s = jnp.linalg.svd(jac, compute_uv=False)
+        s = jnp.linalg.svd(leg_jacobian(x, data), compute_uv=False)
     actual = jnp.sqrt(squared_leg_lengths(x, rotation, translation))
     offset = jnp.sum(mask * (actual - fixed_commands)) / count  # eq. (9)
     diag = LegDiagnostics(
