@@ -18,7 +18,7 @@ import numpy as np
 from jax import Array
 
 from ..campaign.measurement import Measurements
-from ..numerics.lm import levenberg_marquardt
+from ..numerics.lm import levenberg_marquardt, levenberg_marquardt_pool
 
 RANK_RTOL = 1e-10  # singular values below this fraction of the largest count as zero
 
@@ -151,24 +151,17 @@ def with_singular_values(diag: LegDiagnostics, s: Array) -> LegDiagnostics:
                                condition_number=s[..., 0] / s[..., -1])  # fmt: skip
 
 
-def _identify_leg(
-    x0, rotation, translation, mask, fixed_commands, f_scale_m, loss, max_iterations,
-    record_history, singular_values=True,
-):  # fmt: skip
-    """One leg: LM on the centred residual, then eq. (9) offset and diagnostics."""
-    data = (rotation, translation, mask)
-    # a robust margin of f metres of leg length is 2 L f in the squared-length residual
+def _robust_scale(x0, rotation, translation, mask, f_scale_m):
+    """One leg's robust margin in its squared-length residual: `f` metres of leg length is
+    `2 L f` (1 on padding rows)."""
     f = 2.0 * jnp.sqrt(squared_leg_lengths(x0, rotation, translation)) * f_scale_m
-    sol = levenberg_marquardt(
-        leg_residuals,
-        x0,
-        data,
-        jacobian=leg_jacobian,
-        loss=loss,
-        f_scale=jnp.where(mask > 0, f, 1.0),
-        max_iterations=max_iterations,
-        record_history=record_history,
-    )
+    return jnp.where(mask > 0, f, 1.0)
+
+
+def _leg_outcome(sol, rotation, translation, mask, fixed_commands, singular_values=True):
+    """One leg's `(x, offset, LegDiagnostics)` from its LM solution: eq. (9)'s offset and
+    the diagnostics."""
+    data = (rotation, translation, mask)
     x = sol.value
     count = jnp.sum(mask)
     r = leg_residuals(x, data)
@@ -191,8 +184,27 @@ def _identify_leg(
     return x, offset, with_singular_values(diag, s)
 
 
+def _identify_leg(
+    x0, rotation, translation, mask, fixed_commands, f_scale_m, loss, max_iterations,
+    record_history, singular_values=True,
+):  # fmt: skip
+    """One leg: LM on the centred residual, then eq. (9) offset and diagnostics."""
+    sol = levenberg_marquardt(
+        leg_residuals,
+        x0,
+        (rotation, translation, mask),
+        jacobian=leg_jacobian,
+        loss=loss,
+        f_scale=_robust_scale(x0, rotation, translation, mask, f_scale_m),
+        max_iterations=max_iterations,
+        record_history=record_history,
+    )
+    return _leg_outcome(sol, rotation, translation, mask, fixed_commands, singular_values)
+
+
 @functools.partial(
-    jax.jit, static_argnames=("max_iterations", "record_history", "loss", "singular_values"),
+    jax.jit,
+    static_argnames=("max_iterations", "record_history", "loss", "singular_values", "pool"),
     inline=True,
 )
 def identify_legs(
@@ -207,6 +219,7 @@ def identify_legs(
     loss: str = "linear",
     f_scale_m: Array | float = 1.0,
     singular_values: bool = True,
+    pool: int | None = None,
 ) -> tuple[Array, Array, LegDiagnostics]:
     """All six per-leg problems as one vmapped LM solve (array level, jit-compiled).
 
@@ -225,6 +238,10 @@ def identify_legs(
         singular_values: False leaves the diagnostics' singular values and condition number
             NaN and the rank -1 (for a caller that decomposes only the solution it keeps:
             `with_singular_values`).
+        pool: solve the L problems in a pool of this many slots, each slot taking the next
+            problem when its own is done (`levenberg_marquardt_pool`: the same solutions, at
+            the cost of each problem's own iterations rather than the slowest one's for
+            every problem); None: one vmapped loop, which runs until the slowest is done.
     Returns:
         `(x (L, 6), offsets (L,), LegDiagnostics)` (each field with a leading `(L,)`).
 
@@ -235,12 +252,20 @@ def identify_legs(
           `fixed_commands (L, M)`; L = 6 for one platform's legs.
         - Paper: Eq. (7)-(13) per leg, offsets eq. (9).
     """
-    solve = functools.partial(
-        _identify_leg, loss=loss, max_iterations=max_iterations, record_history=record_history,
-        singular_values=singular_values,
-    )
     f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), x0.shape[:1])
-    return jax.vmap(solve)(x0, rotation, translation, mask, fixed_commands, f)
+    if pool is None:
+        solve = functools.partial(
+            _identify_leg, loss=loss, max_iterations=max_iterations,
+            record_history=record_history, singular_values=singular_values,
+        )  # fmt: skip
+        return jax.vmap(solve)(x0, rotation, translation, mask, fixed_commands, f)
+    sol = levenberg_marquardt_pool(
+        leg_residuals, x0, (rotation, translation, mask), pool=pool, jacobian=leg_jacobian,
+        loss=loss, f_scale=jax.vmap(_robust_scale)(x0, rotation, translation, mask, f),
+        max_iterations=max_iterations, record_history=record_history,
+    )  # fmt: skip
+    outcome = functools.partial(_leg_outcome, singular_values=singular_values)
+    return jax.vmap(outcome)(sol, rotation, translation, mask, fixed_commands)
 
 
 def group_by_leg(measurements: Measurements):

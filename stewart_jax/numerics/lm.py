@@ -96,6 +96,142 @@ class LMResult:
     aux: object = None
 
 
+def _lm_loop(fn, jacobian, linearisation, loss, max_iterations, xtol, ftol, gtol,
+             initial_damping, record_history, solver, rank_rtol, n):  # fmt: skip
+    """`levenberg_marquardt`'s loop for one instance of `n` unknowns, as
+    `(init(x0, args, f_scale) -> state, cond(state), body(state, args, f_scale) -> state,
+    finish(state) -> LMResult)`: the while loop of one solve, or of each slot of a pool
+    (`levenberg_marquardt_pool`)."""
+    if solver not in ("cholesky", "min-norm"):
+        raise ValueError(f"unknown solver {solver!r}; expected 'cholesky' or 'min-norm'")
+
+    def linearise(x, args, f_scale):
+        aux = ()
+        if linearisation is not None:
+            r, jac, aux = linearisation(x, args)
+        elif jacobian is None:  # residuals and Jacobian from one forward-mode pass
+            jac, r = jax.jacfwd(lambda v: (fn(v, args),) * 2, has_aux=True)(x)
+        else:
+            r, jac = fn(x, args), jacobian(x, args)
+        if loss == "linear":
+            return r, jac, 0.5 * jnp.dot(r, r), jnp.ones_like(r), aux
+        rho, weight = robust_loss(loss, (r / f_scale) ** 2)
+        return r, jac, 0.5 * jnp.sum(f_scale**2 * rho), weight, aux
+
+    # The residuals are evaluated in one place only, inside the loop: its first trip (`first`,
+    # not an iteration) linearises at x0, so `fn` and its Jacobian are compiled once, not
+    # twice (a program half the size; the arithmetic is the same).
+    def init(x0, args, f_scale):
+        r0, _, _, _, aux0 = jax.eval_shape(linearise, x0, args, f_scale)
+        history0 = (jnp.broadcast_to(x0, (max_iterations + 1, n)) if record_history
+                    else jnp.zeros((0, n)))  # fmt: skip
+        # Every entry of the state is made from `x0` (an exact 0 selected over it, NaN or not),
+        # so that under `vmap` the whole carry is batched from the start: the while loop's
+        # batching rule then batches its body once, not once more for each entry that the body
+        # makes batched (at each vmap level; most of a vmapped LM's tracing time).
+        zero = jnp.where(True, jnp.zeros((), x0.dtype), x0[0])
+        state0 = dict(
+            first=zero == 0,
+            x=x0,
+            r=jnp.zeros(r0.shape, x0.dtype) + zero,
+            jac=jnp.zeros(r0.shape + (n,), x0.dtype) + zero,
+            cost=jnp.asarray(jnp.inf, x0.dtype) + zero,
+            weight=jnp.ones(r0.shape, x0.dtype) + zero,
+            aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype) + zero.astype(a.dtype), aux0),
+            lam=jnp.asarray(initial_damping, x0.dtype) + zero,
+            nu=jnp.asarray(2.0, x0.dtype) + zero,
+            it=jnp.where(zero == 0, 0, 0),  # weakly typed, as a Python 0
+            done=zero != 0,
+            converged=zero != 0,
+            history=history0,
+        )
+        return state0
+
+    def cond(s):
+        return s["first"] | ((s["it"] < max_iterations) & ~s["done"])
+
+    def body(s, args, f_scale):
+        x, r, jac, cost, lam, nu = s["x"], s["r"], s["jac"], s["cost"], s["lam"], s["nu"]
+        wjac = jac if loss == "linear" else jac * s["weight"][:, None]
+        if solver == "cholesky":
+            # JᵀWJ and JᵀWr as broadcast sums (not matmuls): elementwise under vmap.
+            a = jnp.sum(wjac[:, :, None] * jac[:, None, :], axis=0)
+            g = jnp.sum(wjac * r[:, None], axis=0)
+            d = jnp.diag(a)
+            d = d + 1e-12 * jnp.max(d) + jnp.finfo(x.dtype).tiny
+            step = -spd_solve(a + lam * jnp.diag(d), g)
+        else:
+            a, g = wjac.T @ jac, wjac.T @ r
+            step = _min_norm_step(jac, r, s["weight"], lam, rank_rtol)
+        first = s["first"]
+        x_new = jnp.where(first, x, x + step)
+        r_new, jac_new, cost_new, weight_new, aux_new = linearise(x_new, args, f_scale)
+        predicted = -(jnp.sum(step * g) + 0.5 * jnp.sum(step * jnp.sum(a * step, axis=1)))
+        rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
+        small_step = jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(x) + xtol)
+        # Near a non-zero-residual optimum the cost change of a step drops below the
+        # rounding of the cost itself; the model's predicted reduction does not.
+        small_gain = predicted <= ftol * cost
+        grad_small = jnp.max(jnp.abs(g)) <= gtol
+        conv = ((small_step | small_gain) & (lam <= 1.0)) | grad_small
+        # In the terminal regime (predicted gain below 1e-8 of the cost, near-Gauss-Newton
+        # step) the quadratic model is exact to far below the rounding of the cost itself
+        # (about 1e-12 relative for the centred residuals): a step whose cost looks higher
+        # by rounding alone is still accepted, so the solve goes on to the minimiser
+        # instead of stalling 1e-9 m short of it.
+        terminal = (predicted <= 1e-8 * cost) & (lam <= 1.0)
+        accept = jnp.isfinite(cost_new) & (
+            (cost_new <= cost) | (terminal & (cost_new <= cost * (1.0 + 1e-10)))
+        )
+        # A terminal step that the cost cannot resolve (rejected by rounding alone) means
+        # the iterate is at the rounding floor of the cost: converged, not stalled.
+        conv = conv | (terminal & ~accept & jnp.isfinite(cost_new))
+        lam_new = jnp.where(
+            accept,
+            lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3),
+            lam * nu,
+        )
+        nu_new = jnp.where(accept, 2.0, 2.0 * nu)
+        pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+        x_out = pick(x_new, x)
+        it = s["it"] + 1
+        stalled = ~jnp.isfinite(lam_new) | (lam_new > 1e30)
+        history = s["history"]
+        if record_history:
+            rows = jnp.arange(max_iterations + 1)[:, None]
+            history = jnp.where(rows >= it, x_out, history)
+        new = dict(
+            first=jnp.asarray(False),
+            x=x_out,
+            r=pick(r_new, r),
+            jac=pick(jac_new, jac),
+            cost=pick(cost_new, cost),
+            weight=pick(weight_new, s["weight"]),
+            aux=jax.tree.map(pick, aux_new, s["aux"]),
+            lam=lam_new,
+            nu=nu_new,
+            it=it,
+            done=conv | stalled,
+            converged=conv,
+            history=history,
+        )
+        start = s | dict(first=jnp.asarray(False), r=r_new, jac=jac_new, cost=cost_new,
+                         weight=weight_new, aux=aux_new)  # fmt: skip
+        return jax.tree.map(lambda a, b: jnp.where(first, a, b), start, new)
+
+    def finish(s):
+        return LMResult(
+            value=s["x"],
+            iterations=s["it"],
+            converged=s["converged"],
+            cost=s["cost"],
+            history=s["history"] if record_history else None,
+            aux=s["aux"] if linearisation is not None else None,
+        )
+
+    return init, cond, body, finish
+
+
 @functools.partial(
     jax.jit,
     static_argnames=(
@@ -182,129 +318,93 @@ def levenberg_marquardt(
         - Shape: `x0 (n,)`, `fn(x, args) -> (m,)`.
         - Paper: Section 4.2's Gauss-Newton iteration, damped (Levenberg-Marquardt).
     """
-    if solver not in ("cholesky", "min-norm"):
-        raise ValueError(f"unknown solver {solver!r}; expected 'cholesky' or 'min-norm'")
-    n = x0.shape[0]
+    init, cond, body, finish = _lm_loop(
+        fn, jacobian, linearisation, loss, max_iterations, xtol, ftol, gtol, initial_damping,
+        record_history, solver, rank_rtol, x0.shape[0],
+    )  # fmt: skip
+    s = jax.lax.while_loop(cond, lambda s: body(s, args, f_scale), init(x0, args, f_scale))
+    return finish(s)
 
-    def linearise(x):
-        aux = ()
-        if linearisation is not None:
-            r, jac, aux = linearisation(x, args)
-        elif jacobian is None:  # residuals and Jacobian from one forward-mode pass
-            jac, r = jax.jacfwd(lambda v: (fn(v, args),) * 2, has_aux=True)(x)
-        else:
-            r, jac = fn(x, args), jacobian(x, args)
-        if loss == "linear":
-            return r, jac, 0.5 * jnp.dot(r, r), jnp.ones_like(r), aux
-        rho, weight = robust_loss(loss, (r / f_scale) ** 2)
-        return r, jac, 0.5 * jnp.sum(f_scale**2 * rho), weight, aux
 
-    # The residuals are evaluated in one place only, inside the loop: its first trip (`first`,
-    # not an iteration) linearises at x0, so `fn` and its Jacobian are compiled once, not
-    # twice (a program half the size; the arithmetic is the same).
-    r0, _, _, _, aux0 = jax.eval_shape(linearise, x0)
-    history0 = (
-        jnp.broadcast_to(x0, (max_iterations + 1, n)) if record_history else jnp.zeros((0, n))
-    )
-    # Every entry of the state is made from `x0` (an exact 0 selected over it, NaN or not),
-    # so that under `vmap` the whole carry is batched from the start: the while loop's
-    # batching rule then batches its body once, not once more for each entry that the body
-    # makes batched (at each vmap level; most of a vmapped LM's tracing time).
-    zero = jnp.where(True, jnp.zeros((), x0.dtype), x0[0])
-    state0 = dict(
-        first=zero == 0,
-        x=x0,
-        r=jnp.zeros(r0.shape, x0.dtype) + zero,
-        jac=jnp.zeros(r0.shape + (n,), x0.dtype) + zero,
-        cost=jnp.asarray(jnp.inf, x0.dtype) + zero,
-        weight=jnp.ones(r0.shape, x0.dtype) + zero,
-        aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype) + zero.astype(a.dtype), aux0),
-        lam=jnp.asarray(initial_damping, x0.dtype) + zero,
-        nu=jnp.asarray(2.0, x0.dtype) + zero,
-        it=jnp.where(zero == 0, 0, 0),  # weakly typed, as a Python 0
-        done=zero != 0,
-        converged=zero != 0,
-        history=history0,
-    )
+@functools.partial(
+    jax.jit,
+    static_argnames=(
+        "fn", "pool", "jacobian", "linearisation", "loss", "max_iterations", "xtol", "gtol",
+        "record_history", "solver", "rank_rtol",
+    ),
+    inline=True,
+)  # fmt: skip
+def levenberg_marquardt_pool(
+    fn: Callable[[Array, object], Array],
+    x0: Array,
+    args: object = None,
+    *,
+    pool: int,
+    jacobian: Callable[[Array, object], Array] | None = None,
+    linearisation: Callable[[Array, object], tuple[Array, Array, object]] | None = None,
+    loss: str = "linear",
+    f_scale: Array | float = 1.0,
+    max_iterations: int = 50,
+    xtol: float = 1e-12,
+    ftol: float = 1e-18,
+    gtol: float = 0.0,
+    initial_damping: float = 1e-6,
+    record_history: bool = False,
+    solver: str = "cholesky",
+    rank_rtol: float = 1e-8,
+) -> LMResult:
+    """`levenberg_marquardt` of N independent problems, `x0 (N, n)` and `args` (and an array
+    `f_scale`) with a leading `(N,)`, each solve ending at its own end: `pool` slots iterate
+    at once, and a slot whose solve is done takes the next one. Each solve takes the same
+    steps as it would alone (`levenberg_marquardt`'s loop, slot by slot), so the results are
+    `jax.vmap(levenberg_marquardt)`'s; a batch costs its solves' own iterations instead of
+    its slowest solve's for every solve (the Monte Carlo study's identification: 5.5
+    iterations a solve on average, the slowest 30).
 
-    def cond(s):
-        return s["first"] | ((s["it"] < max_iterations) & ~s["done"])
+    Conventions:
+        - Frame: The parameters' own.
+        - Units: The residuals' and parameters' own.
+        - Shape: `x0 (N, n)`, `args` leaves `(N, ...)` -> `LMResult` fields `(N, ...)`.
+        - Paper: Section 4.2's Gauss-Newton iteration, damped, for many problems at once.
+    """
+    init, cond, body, finish = _lm_loop(
+        fn, jacobian, linearisation, loss, max_iterations, xtol, ftol, gtol, initial_damping,
+        record_history, solver, rank_rtol, x0.shape[-1],
+    )  # fmt: skip
+    total = x0.shape[0]
+    scale = jnp.asarray(f_scale, x0.dtype)
+    scale = jnp.broadcast_to(scale, (total,)) if scale.ndim == 0 else scale
+    inputs = (x0, args, scale)
+    init, cond, body, finish = map(jax.vmap, (init, cond, body, finish))
 
-    def body(s):
-        x, r, jac, cost, lam, nu = s["x"], s["r"], s["jac"], s["cost"], s["lam"], s["nu"]
-        wjac = jac if loss == "linear" else jac * s["weight"][:, None]
-        if solver == "cholesky":
-            # JᵀWJ and JᵀWr as broadcast sums (not matmuls): elementwise under vmap.
-            a = jnp.sum(wjac[:, :, None] * jac[:, None, :], axis=0)
-            g = jnp.sum(wjac * r[:, None], axis=0)
-            d = jnp.diag(a)
-            d = d + 1e-12 * jnp.max(d) + jnp.finfo(x.dtype).tiny
-            step = -spd_solve(a + lam * jnp.diag(d), g)
-        else:
-            a, g = wjac.T @ jac, wjac.T @ r
-            step = _min_norm_step(jac, r, s["weight"], lam, rank_rtol)
-        first = s["first"]
-        x_new = jnp.where(first, x, x + step)
-        r_new, jac_new, cost_new, weight_new, aux_new = linearise(x_new)
-        predicted = -(jnp.sum(step * g) + 0.5 * jnp.sum(step * jnp.sum(a * step, axis=1)))
-        rho = (cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
-        small_step = jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(x) + xtol)
-        # Near a non-zero-residual optimum the cost change of a step drops below the
-        # rounding of the cost itself; the model's predicted reduction does not.
-        small_gain = predicted <= ftol * cost
-        grad_small = jnp.max(jnp.abs(g)) <= gtol
-        conv = ((small_step | small_gain) & (lam <= 1.0)) | grad_small
-        # In the terminal regime (predicted gain below 1e-8 of the cost, near-Gauss-Newton
-        # step) the quadratic model is exact to far below the rounding of the cost itself
-        # (about 1e-12 relative for the centred residuals): a step whose cost looks higher
-        # by rounding alone is still accepted, so the solve goes on to the minimiser
-        # instead of stalling 1e-9 m short of it.
-        terminal = (predicted <= 1e-8 * cost) & (lam <= 1.0)
-        accept = jnp.isfinite(cost_new) & (
-            (cost_new <= cost) | (terminal & (cost_new <= cost * (1.0 + 1e-10)))
-        )
-        # A terminal step that the cost cannot resolve (rejected by rounding alone) means
-        # the iterate is at the rounding floor of the cost: converged, not stalled.
-        conv = conv | (terminal & ~accept & jnp.isfinite(cost_new))
-        lam_new = jnp.where(
-            accept,
-            lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3),
-            lam * nu,
-        )
-        nu_new = jnp.where(accept, 2.0, 2.0 * nu)
-        pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-        x_out = pick(x_new, x)
-        it = s["it"] + 1
-        stalled = ~jnp.isfinite(lam_new) | (lam_new > 1e30)
-        history = s["history"]
-        if record_history:
-            rows = jnp.arange(max_iterations + 1)[:, None]
-            history = jnp.where(rows >= it, x_out, history)
-        new = dict(
-            first=jnp.asarray(False),
-            x=x_out,
-            r=pick(r_new, r),
-            jac=pick(jac_new, jac),
-            cost=pick(cost_new, cost),
-            weight=pick(weight_new, s["weight"]),
-            aux=jax.tree.map(pick, aux_new, s["aux"]),
-            lam=lam_new,
-            nu=nu_new,
-            it=it,
-            done=conv | stalled,
-            converged=conv,
-            history=history,
-        )
-        start = s | dict(first=jnp.asarray(False), r=r_new, jac=jac_new, cost=cost_new,
-                         weight=weight_new, aux=aux_new)  # fmt: skip
-        return jax.tree.map(lambda a, b: jnp.where(first, a, b), start, new)
+    def fetch(i):  # the inputs of problems i (clipped to the last)
+        return jax.tree.map(lambda a: a[jnp.minimum(i, total - 1)], inputs)
 
-    s = jax.lax.while_loop(cond, body, state0)
-    return LMResult(
-        value=s["x"],
-        iterations=s["it"],
-        converged=s["converged"],
-        cost=s["cost"],
-        history=s["history"] if record_history else None,
-        aux=s["aux"] if linearisation is not None else None,
-    )
+    def select(where, new, old):  # slot-wise
+        return jax.tree.map(lambda a, b: jnp.where(
+            where.reshape(where.shape + (1,) * (a.ndim - 1)), a, b), new, old)  # fmt: skip
+
+    def pool_body(c):
+        idx, nxt, s, slot_inputs, out = c
+        # a solve whose loop would stop here ends: its result written, its slot refilled
+        end = (idx < total) & ~cond(s)
+        at = jnp.where(end, idx, total)  # out of range: dropped
+        out = jax.tree.map(lambda o, v: o.at[at].set(v, mode="drop"), out, finish(s))
+        new = nxt + jnp.cumsum(end) - 1
+        idx = jnp.where(end, jnp.minimum(new, total), idx)
+        nxt = nxt + jnp.sum(end)
+        fresh = fetch(idx)
+        slot_inputs = select(end, fresh, slot_inputs)
+        s = select(end, init(*fresh), s)
+        # every slot steps (those past the last problem too, never written again)
+        return idx, nxt, body(s, slot_inputs[1], slot_inputs[2]), slot_inputs, out
+
+    slots = min(pool, total)
+    idx = jnp.arange(slots)
+    slot_inputs = fetch(idx)
+    s = init(*slot_inputs)
+    out = jax.tree.map(lambda a: jnp.zeros((total,) + a.shape[1:], a.dtype), finish(s))
+    c = jax.lax.while_loop(lambda c: jnp.any(c[0] < total), pool_body,
+                           (idx, jnp.asarray(slots), body(s, *slot_inputs[1:]), slot_inputs,
+                            out))  # fmt: skip
+    return c[-1]

@@ -187,6 +187,15 @@ def _sample_trials(keys, truths, settings):
     return unit, draws, ver
 
 
+# The study's LM solves run in a pool of this many slots, each taking the next solve when
+# its own is done (`identify_legs(pool=...)`): a solve takes 5.5 iterations on average and
+# the slowest 30, which a vmapped loop ran for every solve. 1024 to 4096 slots give the
+# bits of the vmapped loop (250 trials, 19 points: 28500 solves); 256 and 512 round
+# otherwise (XLA vectorises the smaller batch differently), 2.5e-7 m on the rank-deficient
+# points' iterates.
+IDENTIFY_POOL = 1024
+
+
 @stored_jit(static_argnames=("settings", "record_history"), compiler_options=SEVERAL_RUNS)
 def _identify_trials(unit, draws, nominal, ms, noises, settings, record_history):
     """Identify every trial's six legs at every point `(n, P, 6, ...)`: point p uses the
@@ -214,7 +223,8 @@ def _identify_trials(unit, draws, nominal, ms, noises, settings, record_history)
                  per_trial(trans), per_point(noises[:, 0]), per_point(noises[:, 1]))  # fmt: skip
     x0 = jnp.broadcast_to(leg_parameters(nominal), (n * p, 6, 6)).reshape(-1, 6)
     fixed = jnp.full(mask.shape, settings.fixed_length_m)
-    out = identify_legs(x0, r, t, mask, fixed, settings.max_iterations, record_history)
+    out = identify_legs(x0, r, t, mask, fixed, settings.max_iterations, record_history,
+                        pool=IDENTIFY_POOL)
     return jax.tree.map(lambda a: a.reshape((n, p, 6) + a.shape[1:]), out)
 
 

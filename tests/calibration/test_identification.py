@@ -198,3 +198,29 @@ def test_calibrate_does_not_recompile(unseen, unseen_campaigns):
     before = sj.identify_legs._cache_size()
     sj.calibrate(nominal, unseen_campaigns["V"].measurements, method="per-leg")
     assert sj.identify_legs._cache_size() == before
+
+
+def test_pooled_identification_equals_vmapped(unseen, unseen_campaigns):
+    # the six legs' groups cut to 7..18 rows: 72 problems of different lengths of solve,
+    # in a pool of 10 slots (not a divisor), with the iterates recorded
+    nominal, _, _, _ = unseen
+    rot, trans, mask, fixed = group_by_leg(unseen_campaigns["V"].measurements)
+    ms = np.repeat(np.arange(7, 19), 6)
+    legs = np.tile(np.arange(6), 12)
+    cut = jnp.asarray((np.arange(mask.shape[1]) < ms[:, None]) * np.asarray(mask)[legs])
+    x0 = jnp.concatenate([nominal.base, nominal.plate], axis=1)[legs] + 0.01
+    args = (x0, rot[legs], trans[legs], cut, fixed[legs], 50, True)
+    x, offsets, diag = sj.identify_legs(*args)
+    xp, offsets_p, diag_p = sj.identify_legs(*args, pool=10)
+    assert len(set(np.asarray(diag.iterations).tolist())) > 1
+    # each solve takes the vmapped solve's steps; XLA vectorises a batch of 10 otherwise
+    # than one of 72, so a last step within rounding of the tolerance may go either way
+    its, its_p = np.asarray(diag.iterations), np.asarray(diag_p.iterations)
+    assert np.all(np.abs(its_p - its) <= 1) and np.mean(its_p == its) > 0.95
+    np.testing.assert_array_equal(diag_p.rank, diag.rank)
+    np.testing.assert_allclose(xp, x, rtol=0, atol=1e-12)  # metres
+    np.testing.assert_allclose(offsets_p, offsets, rtol=0, atol=1e-12)
+    same = its_p == its  # the same iterates, to rounding, where they took as many steps
+    np.testing.assert_allclose(np.asarray(diag_p.history)[same], np.asarray(diag.history)[same],
+                               rtol=0, atol=1e-11)  # fmt: skip
+    np.testing.assert_allclose(diag_p.singular_values, diag.singular_values, rtol=1e-10)

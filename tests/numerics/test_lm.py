@@ -1,7 +1,10 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import stewart_jax as sj
+from stewart_jax.numerics.lm import levenberg_marquardt_pool
 
 
 def _linear(x, args):
@@ -42,3 +45,48 @@ def test_history_records_every_iterate():
     np.testing.assert_array_equal(
         h[int(sol.iterations) :], np.broadcast_to(sol.value, h[int(sol.iterations) :].shape)
     )
+
+
+def _starts(n, seed=0):
+    """`n` Rosenbrock starts at different distances: solves of 3 to 100 iterations."""
+    rng = np.random.default_rng(seed)
+    return jnp.asarray(rng.uniform(-2.0, 2.0, (n, 2)) * rng.uniform(0.1, 3.0, (n, 1)))
+
+
+def _vmapped(x0, args=None, **options):
+    return jax.vmap(lambda x, a: sj.levenberg_marquardt(_rosenbrock, x, a, **options))(x0, args)
+
+
+def _assert_same(pooled, alone):
+    np.testing.assert_array_equal(pooled.iterations, alone.iterations)
+    np.testing.assert_array_equal(pooled.converged, alone.converged)
+    np.testing.assert_allclose(pooled.value, alone.value, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(pooled.cost, alone.cost, rtol=1e-9, atol=1e-30)
+    if alone.history is not None:
+        np.testing.assert_allclose(pooled.history, alone.history, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("pool", [1, 7, 64])
+def test_pool_equals_each_solve_alone(pool):
+    # 37 problems (not a multiple of the pool; 64 slots: more than the problems) whose
+    # solves end at different iterations, the limit reached by some
+    x0 = _starts(37)
+    options = dict(max_iterations=40, record_history=True)
+    pooled = levenberg_marquardt_pool(_rosenbrock, x0, None, pool=pool, **options)
+    alone = _vmapped(x0, **options)
+    its = np.asarray(alone.iterations)
+    assert its.min() < 20 and its.max() == 40  # the solves do end at their own iterations
+    _assert_same(pooled, alone)
+
+
+def test_pool_with_robust_loss_data_and_scales_per_problem():
+    rng = np.random.default_rng(3)
+    a = jnp.asarray(rng.normal(size=(23, 30, 4)))
+    b = jnp.asarray(rng.normal(size=(23, 30)) + 5.0 * (rng.uniform(size=(23, 30)) < 0.1))
+    f = jnp.asarray(rng.uniform(0.5, 2.0, (23, 30)))
+    x0 = jnp.zeros((23, 4))
+    pooled = levenberg_marquardt_pool(_linear, x0, (a, b), pool=5, loss="huber", f_scale=f)
+    alone = jax.vmap(lambda x, d, s: sj.levenberg_marquardt(_linear, x, d, loss="huber",
+                                                            f_scale=s))(x0, (a, b), f)  # fmt: skip
+    _assert_same(pooled, alone)
+    assert np.all(np.asarray(pooled.converged))
