@@ -385,7 +385,7 @@ def levenberg_marquardt_pool(
             where.reshape(where.shape + (1,) * (a.ndim - 1)), a, b), new, old)  # fmt: skip
 
     def pool_body(c):
-        idx, nxt, s, slot_inputs, out = c
+        idx, nxt, s, out = c
         # a solve whose loop would stop here ends: its result written, its slot refilled
         end = (idx < total) & ~cond(s)
         at = jnp.where(end, idx, total)  # out of range: dropped
@@ -393,18 +393,16 @@ def levenberg_marquardt_pool(
         new = nxt + jnp.cumsum(end) - 1
         idx = jnp.where(end, jnp.minimum(new, total), idx)
         nxt = nxt + jnp.sum(end)
-        fresh = fetch(idx)
-        slot_inputs = select(end, fresh, slot_inputs)
-        s = select(end, init(*fresh), s)
+        x0_slot, args_slot, scale_slot = fetch(idx)  # (a gather: cheaper than carrying them)
+        s = select(end, init(x0_slot, args_slot, scale_slot), s)
         # every slot steps (those past the last problem too, never written again)
-        return idx, nxt, body(s, slot_inputs[1], slot_inputs[2]), slot_inputs, out
+        return idx, nxt, body(s, args_slot, scale_slot), out
 
     slots = min(pool, total)
     idx = jnp.arange(slots)
-    slot_inputs = fetch(idx)
-    s = init(*slot_inputs)
+    x0_slot, args_slot, scale_slot = fetch(idx)
+    s = init(x0_slot, args_slot, scale_slot)
     out = jax.tree.map(lambda a: jnp.zeros((total,) + a.shape[1:], a.dtype), finish(s))
     c = jax.lax.while_loop(lambda c: jnp.any(c[0] < total), pool_body,
-                           (idx, jnp.asarray(slots), body(s, *slot_inputs[1:]), slot_inputs,
-                            out))  # fmt: skip
+                           (idx, jnp.asarray(slots), body(s, args_slot, scale_slot), out))
     return c[-1]
