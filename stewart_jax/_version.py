@@ -1,3 +1,3 @@
 """The package version, in one place (read by hatch for the wheel, and by the reports)."""
 
-__version__ = "0.12.10"
+__version__ = "0.12.11"

@@ -196,13 +196,17 @@ def _sample_trials(keys, truths, settings):
 IDENTIFY_POOL = 1024
 
 
-@stored_jit(static_argnames=("settings", "record_history"), compiler_options=SEVERAL_RUNS)
-def _identify_trials(unit, draws, nominal, ms, noises, settings, record_history):
+@stored_jit(static_argnames=("settings", "record_history", "pool"),
+            compiler_options=SEVERAL_RUNS)  # fmt: skip
+def _identify_trials(unit, draws, nominal, ms, noises, settings, record_history,
+                     pool=IDENTIFY_POOL):  # fmt: skip
     """Identify every trial's six legs at every point `(n, P, 6, ...)`: point p uses the
     first m_p rows of each leg's campaign, with the point's noise. One flat batch of
     `n P 6` per-leg LM solves (`identify_legs` on items of any count): nested vmaps over
     trials, points and legs batched the LM's loop three times, traced in 2.9x the time and
-    compiled in 1.6x (32 trials, 19 points)."""
+    compiled in 1.6x (32 trials, 19 points). The solves run in a pool of `pool` LM slots
+    (`IDENTIFY_POOL`; None: one vmapped loop, which runs every solve as long as the
+    slowest)."""
     n, cap, p = unit.shape[0], settings.capacity, ms.shape[0]
     found = draws.found.reshape(n, 6)
     have = (jnp.arange(cap) < found[..., None])[..., None]
@@ -224,7 +228,7 @@ def _identify_trials(unit, draws, nominal, ms, noises, settings, record_history)
     x0 = jnp.broadcast_to(leg_parameters(nominal), (n * p, 6, 6)).reshape(-1, 6)
     fixed = jnp.full(mask.shape, settings.fixed_length_m)
     out = identify_legs(x0, r, t, mask, fixed, settings.max_iterations, record_history,
-                        pool=IDENTIFY_POOL)
+                        pool=pool)
     return jax.tree.map(lambda a: a.reshape((n, p, 6) + a.shape[1:]), out)
 
 
