@@ -20,6 +20,7 @@ Writes `identify_pool_results.{json,md}` beside this file.
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -92,7 +93,7 @@ def main():
         "mean_by_point": {p.name: float(its[:, i].mean()) for i, p in enumerate(points)},
         "largest_by_point": {p.name: int(its[:, i].max()) for i, p in enumerate(points)},
     }
-    names = ("x", "offsets", *(f.name for f in __import__("dataclasses").fields(diag)))
+    names = ("x", "offsets", *(f.name for f in dataclasses.fields(diag)))
     bits = {}
     for pool in args.pools:
         flat = [*outputs[pool][:2], *(getattr(outputs[pool][2], n) for n in names[2:])]

@@ -221,7 +221,8 @@ def identify_legs(
     singular_values: bool = True,
     pool: int | None = None,
 ) -> tuple[Array, Array, LegDiagnostics]:
-    """All six per-leg problems as one vmapped LM solve (array level, jit-compiled).
+    """All six per-leg problems as one vmapped LM solve, or many in a pool (array level,
+    jit-compiled).
 
     The leading axis is the legs' (6), or any number L of independent leg problems (the
     Monte Carlo study solves every trial's, point's and leg's as one flat batch).
@@ -239,9 +240,10 @@ def identify_legs(
             NaN and the rank -1 (for a caller that decomposes only the solution it keeps:
             `with_singular_values`).
         pool: solve the L problems in a pool of this many slots, each slot taking the next
-            problem when its own is done (`levenberg_marquardt_pool`: the same solutions, at
-            the cost of each problem's own iterations rather than the slowest one's for
-            every problem); None: one vmapped loop, which runs until the slowest is done.
+            problem when its own is done (`levenberg_marquardt_pool`: the same solutions to
+            rounding, at the cost of each problem's own iterations rather than the slowest
+            one's for every problem); None, or L <= pool: one vmapped loop, which runs
+            until the slowest is done.
     Returns:
         `(x (L, 6), offsets (L,), LegDiagnostics)` (each field with a leading `(L,)`).
 
@@ -253,7 +255,7 @@ def identify_legs(
         - Paper: Eq. (7)-(13) per leg, offsets eq. (9).
     """
     f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), x0.shape[:1])
-    if pool is None:
+    if pool is None or x0.shape[0] <= pool:  # (a pool of them all gains nothing)
         solve = functools.partial(
             _identify_leg, loss=loss, max_iterations=max_iterations,
             record_history=record_history, singular_values=singular_values,

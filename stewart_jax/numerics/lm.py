@@ -1,5 +1,6 @@
 """A small Levenberg-Marquardt core with fixed shapes: the one solver every identification
-in the package uses. Single instance; batch it with `jax.vmap` (over legs, over trials).
+in the package uses. Single instance; batch it with `jax.vmap` (over legs, over trials), or
+run many problems whose solves differ in length through `levenberg_marquardt_pool`.
 
 Why our own: the problems are tiny (6-7 unknowns, tens of residuals) and come in batches
 of six legs times thousands of trials; a fixed-shape loop with a small dense solve vmaps
@@ -359,7 +360,21 @@ def levenberg_marquardt_pool(
     steps as it would alone (`levenberg_marquardt`'s loop, slot by slot), so the results are
     `jax.vmap(levenberg_marquardt)`'s; a batch costs its solves' own iterations instead of
     its slowest solve's for every solve (the Monte Carlo study's identification: 5.5
-    iterations a solve on average, the slowest 30).
+    iterations a solve on average, the slowest 30). Worth it where the solves' iterations
+    differ widely; where all take about as many, the vmapped loop is as fast.
+
+    Args:
+        fn, jacobian, linearisation, loss, max_iterations, xtol, ftol, gtol,
+        initial_damping, record_history, solver, rank_rtol: as `levenberg_marquardt`'s,
+            for every problem.
+        x0: `(N, n)` the problems' starts.
+        args: pytree of the problems' data, every leaf with a leading `(N,)`.
+        pool: slots iterating at once; N <= pool problems run as the vmapped loop itself.
+            XLA vectorises each program in its own way, so a solve's last bits may depend
+            on the pool's size (the study's 1024 slots gave the vmapped loop's bits).
+        f_scale: the robust loss's soft margin: a scalar, or `(N,)` or `(N, m)` per problem.
+    Returns:
+        `LMResult` with a leading `(N,)` on every field.
 
     Conventions:
         - Frame: The parameters' own.
@@ -367,13 +382,29 @@ def levenberg_marquardt_pool(
         - Shape: `x0 (N, n)`, `args` leaves `(N, ...)` -> `LMResult` fields `(N, ...)`.
         - Paper: Section 4.2's Gauss-Newton iteration, damped, for many problems at once.
     """
+    if pool < 1:
+        raise ValueError(f"pool must be at least 1 slot, got {pool}")
+    if x0.ndim != 2:
+        raise ValueError(f"x0 must be (N, n): one start a problem, got shape {x0.shape}")
+    total = x0.shape[0]
+    scale = jnp.asarray(f_scale, x0.dtype)
+    scale = jnp.broadcast_to(scale, (total,)) if scale.ndim == 0 else scale
+    for name, leaf in [("f_scale", scale), *((f"args{jax.tree_util.keystr(k)}", a) for k, a
+                                             in jax.tree_util.tree_flatten_with_path(args)[0])]:
+        if jnp.ndim(leaf) < 1 or jnp.shape(leaf)[0] != total:
+            raise ValueError(f"{name} must have a leading axis of the {total} problems, got "
+                             f"shape {jnp.shape(leaf)}")  # fmt: skip
+    options = dict(jacobian=jacobian, linearisation=linearisation, loss=loss,
+                   max_iterations=max_iterations, xtol=xtol, ftol=ftol, gtol=gtol,
+                   initial_damping=initial_damping, record_history=record_history,
+                   solver=solver, rank_rtol=rank_rtol)  # fmt: skip
+    if total <= pool:  # one batch: the vmapped loop itself (a pool of N slots gains nothing)
+        return jax.vmap(lambda x, a, f: levenberg_marquardt(fn, x, a, f_scale=f, **options))(
+            x0, args, scale)
     init, cond, body, finish = _lm_loop(
         fn, jacobian, linearisation, loss, max_iterations, xtol, ftol, gtol, initial_damping,
         record_history, solver, rank_rtol, x0.shape[-1],
     )  # fmt: skip
-    total = x0.shape[0]
-    scale = jnp.asarray(f_scale, x0.dtype)
-    scale = jnp.broadcast_to(scale, (total,)) if scale.ndim == 0 else scale
     inputs = (x0, args, scale)
     init, cond, body, finish = map(jax.vmap, (init, cond, body, finish))
 
@@ -387,6 +418,7 @@ def levenberg_marquardt_pool(
     def pool_body(c):
         idx, nxt, s, out = c
         # a solve whose loop would stop here ends: its result written, its slot refilled
+        # (a fresh state's loop never stops before its first trip: `first`)
         end = (idx < total) & ~cond(s)
         at = jnp.where(end, idx, total)  # out of range: dropped
         out = jax.tree.map(lambda o, v: o.at[at].set(v, mode="drop"), out, finish(s))
@@ -398,11 +430,9 @@ def levenberg_marquardt_pool(
         # every slot steps (those past the last problem too, never written again)
         return idx, nxt, body(s, args_slot, scale_slot), out
 
-    slots = min(pool, total)
-    idx = jnp.arange(slots)
-    x0_slot, args_slot, scale_slot = fetch(idx)
-    s = init(x0_slot, args_slot, scale_slot)
+    idx = jnp.arange(pool)
+    s = init(*fetch(idx))
     out = jax.tree.map(lambda a: jnp.zeros((total,) + a.shape[1:], a.dtype), finish(s))
     c = jax.lax.while_loop(lambda c: jnp.any(c[0] < total), pool_body,
-                           (idx, jnp.asarray(slots), body(s, args_slot, scale_slot), out))
+                           (idx, jnp.asarray(pool), s, out))
     return c[-1]

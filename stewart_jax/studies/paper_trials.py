@@ -187,26 +187,33 @@ def _sample_trials(keys, truths, settings):
     return unit, draws, ver
 
 
-# The study's LM solves run in a pool of this many slots, each taking the next solve when
-# its own is done (`identify_legs(pool=...)`): a solve takes 5.5 iterations on average and
-# the slowest 30, which a vmapped loop ran for every solve. 1024 to 4096 slots give the
-# bits of the vmapped loop (250 trials, 19 points: 28500 solves); 256 and 512 round
-# otherwise (XLA vectorises the smaller batch differently), 2.5e-7 m on the rank-deficient
-# points' iterates.
+# The study's LM solves run in a pool of this many slots on a CPU, each taking the next
+# solve when its own is done (`identify_legs(pool=...)`): a solve takes 5.5 iterations on
+# average and the slowest 30, which a vmapped loop ran for every solve
+# (benchmarks/identify_pool.py). 1024 to 4096 slots give the bits of the vmapped loop (250
+# trials, 19 points: 28500 solves); 512 rounds otherwise (XLA vectorises that program
+# differently), 9.4e-8 m on an ill-conditioned solve.
 IDENTIFY_POOL = 1024
+
+
+def identify_pool() -> int | None:
+    """The identification's pool: `IDENTIFY_POOL` slots on a CPU, where it was measured;
+    None (one vmapped loop) on an accelerator, whose width 1024 slots would not fill (not
+    measured there: no accelerator was lent to this work)."""
+    return IDENTIFY_POOL if jax.default_backend() == "cpu" else None
 
 
 @stored_jit(static_argnames=("settings", "record_history", "pool"),
             compiler_options=SEVERAL_RUNS)  # fmt: skip
 def _identify_trials(unit, draws, nominal, ms, noises, settings, record_history,
-                     pool=IDENTIFY_POOL):  # fmt: skip
+                     pool=None):  # fmt: skip
     """Identify every trial's six legs at every point `(n, P, 6, ...)`: point p uses the
     first m_p rows of each leg's campaign, with the point's noise. One flat batch of
     `n P 6` per-leg LM solves (`identify_legs` on items of any count): nested vmaps over
     trials, points and legs batched the LM's loop three times, traced in 2.9x the time and
     compiled in 1.6x (32 trials, 19 points). The solves run in a pool of `pool` LM slots
-    (`IDENTIFY_POOL`; None: one vmapped loop, which runs every solve as long as the
-    slowest)."""
+    (`identify_pool()` in `run_trials`); None: one vmapped loop, which runs every solve as
+    long as the slowest."""
     n, cap, p = unit.shape[0], settings.capacity, ms.shape[0]
     found = draws.found.reshape(n, 6)
     have = (jnp.arange(cap) < found[..., None])[..., None]
@@ -349,7 +356,7 @@ def run_trials(
     noises = np.array([pt.noise for pt in points], np.float64)
     unit, draws, ver = _sample_trials(keys, truths, settings)
     x, offsets, diag = _identify_trials(unit, draws, nominal, ms, noises, settings,
-                                        record_history)  # fmt: skip
+                                        record_history, identify_pool())  # fmt: skip
     return _score_trials(x, offsets, diag, draws.found, ver, nominal, truths, ms, settings,
                          record_history)  # fmt: skip
 

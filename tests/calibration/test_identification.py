@@ -200,7 +200,8 @@ def test_calibrate_does_not_recompile(unseen, unseen_campaigns):
     assert sj.identify_legs._cache_size() == before
 
 
-def test_pooled_identification_equals_vmapped(unseen, unseen_campaigns):
+@pytest.mark.parametrize("loss", ["linear", "huber"])
+def test_pooled_identification_equals_vmapped(unseen, unseen_campaigns, loss):
     # the six legs' groups cut to 7..18 rows: 72 problems of different lengths of solve,
     # in a pool of 10 slots (not a divisor), with the iterates recorded
     nominal, _, _, _ = unseen
@@ -210,17 +211,20 @@ def test_pooled_identification_equals_vmapped(unseen, unseen_campaigns):
     cut = jnp.asarray((np.arange(mask.shape[1]) < ms[:, None]) * np.asarray(mask)[legs])
     x0 = jnp.concatenate([nominal.base, nominal.plate], axis=1)[legs] + 0.01
     args = (x0, rot[legs], trans[legs], cut, fixed[legs], 50, True)
-    x, offsets, diag = sj.identify_legs(*args)
-    xp, offsets_p, diag_p = sj.identify_legs(*args, pool=10)
+    robust = dict(loss=loss, f_scale_m=2e-5)  # (huber: the noise V's position scale)
+    x, offsets, diag = sj.identify_legs(*args, **robust)
+    xp, offsets_p, diag_p = sj.identify_legs(*args, pool=10, **robust)
     assert len(set(np.asarray(diag.iterations).tolist())) > 1
-    # each solve takes the vmapped solve's steps; XLA vectorises a batch of 10 otherwise
-    # than one of 72, so a last step within rounding of the tolerance may go either way
+    # each solve takes the vmapped solve's steps, in another program, which XLA vectorises
+    # otherwise: a last step within rounding of the tolerance may go either way
     its, its_p = np.asarray(diag.iterations), np.asarray(diag_p.iterations)
     assert np.all(np.abs(its_p - its) <= 1) and np.mean(its_p == its) > 0.95
     np.testing.assert_array_equal(diag_p.rank, diag.rank)
     np.testing.assert_allclose(xp, x, rtol=0, atol=1e-12)  # metres
     np.testing.assert_allclose(offsets_p, offsets, rtol=0, atol=1e-12)
-    same = its_p == its  # the same iterates, to rounding, where they took as many steps
+    # the same iterates, to rounding, where they took as many steps (their early steps far
+    # from the solution amplify it: 6e-12 m at 10 slots, 2e-11 m at one)
+    same = its_p == its
     np.testing.assert_allclose(np.asarray(diag_p.history)[same], np.asarray(diag.history)[same],
-                               rtol=0, atol=1e-11)  # fmt: skip
+                               rtol=0, atol=1e-10)  # fmt: skip
     np.testing.assert_allclose(diag_p.singular_values, diag.singular_values, rtol=1e-10)

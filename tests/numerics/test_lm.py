@@ -61,15 +61,15 @@ def _assert_same(pooled, alone):
     np.testing.assert_array_equal(pooled.iterations, alone.iterations)
     np.testing.assert_array_equal(pooled.converged, alone.converged)
     np.testing.assert_allclose(pooled.value, alone.value, rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(pooled.cost, alone.cost, rtol=1e-9, atol=1e-30)
+    np.testing.assert_allclose(pooled.cost, alone.cost, rtol=1e-12, atol=1e-20)
     if alone.history is not None:
         np.testing.assert_allclose(pooled.history, alone.history, rtol=1e-12, atol=1e-15)
 
 
-@pytest.mark.parametrize("pool", [1, 7, 64])
+@pytest.mark.parametrize("pool", [1, 7, 36])
 def test_pool_equals_each_solve_alone(pool):
-    # 37 problems (not a multiple of the pool; 64 slots: more than the problems) whose
-    # solves end at different iterations, the limit reached by some
+    # 37 problems (not a multiple of the pool) whose solves end at different iterations,
+    # the limit reached by some; to rounding (another program than the vmapped loop's)
     x0 = _starts(37)
     options = dict(max_iterations=40, record_history=True)
     pooled = levenberg_marquardt_pool(_rosenbrock, x0, None, pool=pool, **options)
@@ -90,3 +90,31 @@ def test_pool_with_robust_loss_data_and_scales_per_problem():
                                                             f_scale=s))(x0, (a, b), f)  # fmt: skip
     _assert_same(pooled, alone)
     assert np.all(np.asarray(pooled.converged))
+
+
+def test_a_pool_as_large_as_the_batch_is_the_vmapped_loop():
+    x0 = _starts(37)
+    pooled = levenberg_marquardt_pool(_rosenbrock, x0, None, pool=37, max_iterations=40)
+    alone = _vmapped(x0, max_iterations=40)
+    for field in ("value", "iterations", "converged", "cost"):
+        np.testing.assert_array_equal(getattr(pooled, field), getattr(alone, field))
+
+
+@pytest.mark.parametrize("case, match", [
+    ("no slot", "pool must be at least 1"),
+    ("one start", "x0 must be"),
+    ("short data", "args.* leading axis of the 5 problems"),
+    ("shared scale", "f_scale must have a leading axis"),
+])  # fmt: skip
+def test_pool_refuses_what_it_would_misread(case, match):
+    a, b = jnp.ones((5, 4, 2)), jnp.ones((5, 4))
+    call = {
+        "no slot": lambda: levenberg_marquardt_pool(_linear, jnp.zeros((5, 2)), (a, b), pool=0),
+        "one start": lambda: levenberg_marquardt_pool(_linear, jnp.zeros(2), (a, b), pool=2),
+        "short data": lambda: levenberg_marquardt_pool(_linear, jnp.zeros((5, 2)),
+                                                       (a[:3], b), pool=2),
+        "shared scale": lambda: levenberg_marquardt_pool(_linear, jnp.zeros((5, 2)), (a, b),
+                                                         pool=2, f_scale=jnp.ones(4)),
+    }[case]  # fmt: skip
+    with pytest.raises(ValueError, match=match):
+        call()
