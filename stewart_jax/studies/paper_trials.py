@@ -198,7 +198,7 @@ IDENTIFY_POOL = 1024
 
 def identify_pool() -> int | None:
     """The identification's pool: `IDENTIFY_POOL` slots on a CPU, where it was measured;
-    None (one vmapped loop) on an accelerator, whose width 1024 slots would not fill (not
+    None (one vmapped loop) on an accelerator, whose width 1024 slots may not fill (not
     measured there: no accelerator was lent to this work)."""
     return IDENTIFY_POOL if jax.default_backend() == "cpu" else None
 
