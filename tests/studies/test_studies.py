@@ -112,6 +112,32 @@ def test_study_chunks_do_not_change_results(paper, batch):
 
 
 @pytest.mark.slow
+def test_a_pooled_identification_gives_the_studys_results(paper, batch, monkeypatch):
+    # the study's LM solves in a pool (IDENTIFY_POOL slots on a CPU; the batch's 8 trials
+    # have fewer solves than 1024, so a pool of 10 is forced here) against the vmapped loop
+    from stewart_jax.studies import paper_trials
+
+    assert paper_trials.identify_pool() == paper_trials.IDENTIFY_POOL  # (a CPU)
+    keys, vmapped = batch
+    monkeypatch.setattr(paper_trials, "IDENTIFY_POOL", 10)
+    pools, identify = [], paper_trials._identify_trials
+
+    def spy(*args):  # the pool `run_trials` asks for (its last positional argument)
+        pools.append(args[-1])
+        return identify(*args)
+
+    monkeypatch.setattr(paper_trials, "_identify_trials", spy)
+    pooled = jax.tree.map(np.asarray, run_trials(keys, paper, POINTS))
+    assert pools == [10]
+    np.testing.assert_array_equal(pooled.valid, vmapped.valid)
+    np.testing.assert_array_equal(pooled.rank, vmapped.rank)
+    ok = vmapped.valid  # rank-deficient (m = 6) solutions are not unique: not compared
+    for name in ("parameters_m", "pos_err_mean_m", "rot_err_mean_rad"):
+        np.testing.assert_allclose(getattr(pooled, name)[ok], getattr(vmapped, name)[ok],
+                                   rtol=0, atol=1e-12, err_msg=name)  # fmt: skip
+
+
+@pytest.mark.slow
 def test_the_sampler_program_gives_the_default_levels_bits(paper):
     # `_sample_trials` compiles at LLVM level 1 (`cache.SAMPLER_RUNS`) for its compile time,
     # on the measurement that it then draws the same bits as at XLA's default level (3;
