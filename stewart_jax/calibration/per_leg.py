@@ -255,7 +255,9 @@ def identify_legs(
         - Paper: Eq. (7)-(13) per leg, offsets eq. (9).
     """
     f = jnp.broadcast_to(jnp.asarray(f_scale_m, jnp.float64), x0.shape[:1])
-    if pool is None or x0.shape[0] <= pool:  # (a pool of them all gains nothing)
+    # L <= pool: the one vmapped program of before, bit for bit (the pool's own fallback
+    # would vmap the LM apart from the margins and the outcome: another program)
+    if pool is None or x0.shape[0] <= pool:
         solve = functools.partial(
             _identify_leg, loss=loss, max_iterations=max_iterations,
             record_history=record_history, singular_values=singular_values,

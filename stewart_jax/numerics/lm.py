@@ -358,10 +358,11 @@ def levenberg_marquardt_pool(
     `f_scale`) with a leading `(N,)`, each solve ending at its own end: `pool` slots iterate
     at once, and a slot whose solve is done takes the next one. Each solve takes the same
     steps as it would alone (`levenberg_marquardt`'s loop, slot by slot), so the results are
-    `jax.vmap(levenberg_marquardt)`'s; a batch costs its solves' own iterations instead of
-    its slowest solve's for every solve (the Monte Carlo study's identification: 5.5
-    iterations a solve on average, the slowest 30). Worth it where the solves' iterations
-    differ widely; where all take about as many, the vmapped loop is as fast.
+    `jax.vmap(levenberg_marquardt)`'s to rounding (see `pool`); a batch costs its solves'
+    own iterations instead of its slowest solve's for every solve (the Monte Carlo study's
+    identification: 5.5 iterations a solve on average, the slowest 30). Worth it where the
+    solves' iterations differ widely; where all take about as many, the vmapped loop is as
+    fast.
 
     Args:
         fn, jacobian, linearisation, loss, max_iterations, xtol, ftol, gtol,
@@ -401,10 +402,7 @@ def levenberg_marquardt_pool(
     if total <= pool:  # one batch: the vmapped loop itself (a pool of N slots gains nothing)
         return jax.vmap(lambda x, a, f: levenberg_marquardt(fn, x, a, f_scale=f, **options))(
             x0, args, scale)
-    init, cond, body, finish = _lm_loop(
-        fn, jacobian, linearisation, loss, max_iterations, xtol, ftol, gtol, initial_damping,
-        record_history, solver, rank_rtol, x0.shape[-1],
-    )  # fmt: skip
+    init, cond, body, finish = _lm_loop(fn, n=x0.shape[-1], **options)
     inputs = (x0, args, scale)
     init, cond, body, finish = map(jax.vmap, (init, cond, body, finish))
 
