@@ -1,4 +1,4 @@
-"""What the study's sampler is made of: its Newton rounds, nothing else (issue 56, item 1).
+"""What the study's sampler is made of: its Newton rounds, and how little else (issue 56, item 1).
 
     python benchmarks/sampler_newton_share.py [--passes 2] [--repeats 7]
 
@@ -156,17 +156,24 @@ def main():
     for p in range(args.passes):
         for size in SIZES:
             paper_trials.SLOTS = size  # read when the sampler is traced: one program a size
+            jax.clear_caches()  # else the nested `_sample_trials` keeps its first trace
             try:
                 sample = jax.jit(lambda k, t: _sample_trials(k, t, settings)[1:])
+                if f"tensor<{size}x" not in sample.lower(keys, truths).as_text():
+                    raise SystemExit(f"the sampler was not traced at {size} slots")
                 (d, v), ts = _best(args.repeats, sample, keys, truths)
             finally:
                 paper_trials.SLOTS = study_slots
+                jax.clear_caches()
             c, index = _round_draws(size)
             _, tr = _best(args.repeats, package, c, truths, index)
             times[size]["sampler"].append(ts)
             times[size]["round"].append(tr)
             kept[size] = (np.asarray(d.commands), np.asarray(v.commands))
             drawn[size] = int(d.drawn.sum() + v.drawn.sum())
+            counts = {"campaign_drawn": int(d.drawn.sum()), "campaign_kept": int(d.found.sum()),
+                      "verification_drawn": int(v.drawn.sum()),
+                      "verification_kept": int(v.found.sum())}  # fmt: skip
             print(f"pass {p + 1}, {size} slots: sampler {ts * 1e3:.1f} ms, FK round "
                   f"{tr * 1e3:.2f} ms", flush=True)
         c, index = _round_draws(study_slots)
@@ -194,6 +201,7 @@ def main():
                      "round_spread": max(times[size]["round"]) / r})  # fmt: skip
     result = {"version": sj.__version__, **run_meta(False), "passes": args.passes,
               "repeats": args.repeats, "rows": rows, "same_kept_draws": same_kept,
+              "draws": counts, "times": {str(k): v for k, v in times.items()},
               "layout": {k: min(v) for k, v in layout.items()},
               "layout_times": layout, "layout_bits": bits}  # fmt: skip
     (HERE / "sampler_newton_share_results.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -210,7 +218,10 @@ def main():
                      f"({r['sampler_spread']:.2f}x) | {r['round_s'] * 1e3:.1f} ms "
                      f"({r['round_spread']:.2f}x) | {r['sampler_in_rounds']:.1f} | "
                      f">= {r['rounds_at_least']} ({r['drawn']} draws) |")
-    lines += ["", f"The same kept draws at every size: {'yes' if same_kept else 'NO'}.", "",
+    lines += ["", f"The same kept draws at every size: {'yes' if same_kept else 'NO'}. The "
+              f"items draw {counts['campaign_drawn']} campaign configurations and keep "
+              f"{counts['campaign_kept']}, and {counts['verification_drawn']} verification "
+              f"poses and keep {counts['verification_kept']}.", "",
               f"One FK round of {study_slots} draws with the legs' axis first: "
               f"{result['layout']['legs_major'] * 1e3:.1f} ms against "
               f"{result['layout']['package'] * 1e3:.1f} ms for the package's `(n, 6)` "
