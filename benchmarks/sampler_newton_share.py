@@ -13,9 +13,9 @@ the slots. The kept draws must be equal at every size (they are each item's firs
 draws in its own stream, whatever the allocation).
 
 Then the same FK round with the legs' axis first: the Newton step on `(6, n)` arrays and
-`(n,)` scalars, batched by hand instead of by `vmap` (`_legs_major`, the package's step
-with its reductions over the legs' axis), against the package's `(n, 6)`; its time and
-whether it gives the same bits.
+`(n,)` scalars, batched by hand instead of by `vmap` (`_legs_major`: the package's own
+`_newton_update` and `_scalar_residual_jacobian`, whose reductions run over the leading
+axis), against the package's `(n, 6)`; its time and whether it gives the same bits.
 
 The sizes take turns within a pass; every row is the best of `--repeats` after compiling,
 the best over the passes given with the spread. Writes
@@ -39,7 +39,6 @@ import stewart_jax as sj  # noqa: E402
 from benchmarks.timing import run_meta  # noqa: E402
 from stewart_jax.model import kinematics as kin  # noqa: E402
 from stewart_jax.model.geometry import actual_lengths  # noqa: E402
-from stewart_jax.numerics.linalg import cholesky_solve_unrolled  # noqa: E402
 from stewart_jax.studies import paper_trials  # noqa: E402
 from stewart_jax.studies.paper_trials import StudySettings, _sample_trials  # noqa: E402
 
@@ -73,32 +72,6 @@ def _package_round(mode):
     return run
 
 
-def _legs_major_step(q, t, r, jac, bad):
-    """`kinematics._newton_update` (done = False) on `(6, n)` legs and `(n,)` scalars: its
-    reductions over a step's six components taken over axis 0."""
-    rows = [[jac[c][k] for c in range(6)] for k in range(6)]
-    a = {(i, j): sum(row[i] * row[j] for row in rows) for i in range(6) for j in range(i + 1)}
-    g = [-sum(row[i] * r[k] for k, row in enumerate(rows)) for i in range(6)]
-    step = jnp.stack(cholesky_solve_unrolled(a, g))
-    cap = jnp.minimum(1.0, jnp.minimum(
-        kin.MAX_ROTATION_STEP_RAD / (jnp.sqrt(jnp.sum(step[:3] ** 2, 0)) + 1e-300),
-        kin.MAX_TRANSLATION_STEP_M / (jnp.sqrt(jnp.sum(step[3:] ** 2, 0)) + 1e-300)))
-    step = step * cap
-    bad = bad | ~jnp.all(jnp.isfinite(step), axis=0)
-    step = jnp.where(bad, 0.0, step)
-    theta2 = step[0] ** 2 + step[1] ** 2 + step[2] ** 2
-    small = theta2 < 1e-12
-    theta = jnp.sqrt(jnp.where(small, 1.0, theta2))
-    c = jnp.where(small, 1.0 - theta2 / 8.0, jnp.cos(0.5 * theta))
-    sn = jnp.where(small, 0.5 - theta2 / 48.0, jnp.sin(0.5 * theta) / theta)
-    hx, hy, hz = sn * step[0], sn * step[1], sn * step[2]
-    w, x, y, z = q
-    q = (c * w - hx * x - hy * y - hz * z, c * x + hx * w + hy * z - hz * y,
-         c * y - hx * z + hy * w + hz * x, c * z + hx * y - hy * x + hz * w)  # fmt: skip
-    inv = 1.0 / jnp.sqrt(sum(qk * qk for qk in q))
-    return tuple(qk * inv for qk in q), tuple(t[k] + step[3 + k] for k in range(3)), bad
-
-
 def _legs_major(max_iterations=20, tolerance_m=1e-13):
     @jax.jit
     def run(c, truths, index):
@@ -124,7 +97,7 @@ def _legs_major(max_iterations=20, tolerance_m=1e-13):
 
         def body(state):
             q, t, r, jac, res, it, bad, done = state
-            q1, t1, bad1 = _legs_major_step(q, t, r, jac, bad)
+            q1, t1, bad1 = kin._newton_update(q, t, r, jac, bad, jnp.zeros(n, bool))
             r1, jac1, res1, done1 = evaluate(q1, t1)
             kept = jax.tree.map(lambda a, b: jnp.where(bad1, b, a), (q1, t1, r1, jac1, res1),
                                 (q, t, r, jac, res))  # fmt: skip

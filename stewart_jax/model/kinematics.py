@@ -208,12 +208,13 @@ def largest_residual(r: Array) -> Array:
 
 
 def _capped(step):
-    """Scale a (δ_rotation, δ_translation) step so neither part exceeds its cap."""
+    """Scale a (δ_rotation, δ_translation) step `(6, ...)` so neither part exceeds its cap
+    (trailing axes: independent steps)."""
     return jnp.minimum(
         1.0,
         jnp.minimum(
-            MAX_ROTATION_STEP_RAD / (jnp.linalg.norm(step[:3]) + 1e-300),
-            MAX_TRANSLATION_STEP_M / (jnp.linalg.norm(step[3:]) + 1e-300),
+            MAX_ROTATION_STEP_RAD / (jnp.linalg.norm(step[:3], axis=0) + 1e-300),
+            MAX_TRANSLATION_STEP_M / (jnp.linalg.norm(step[3:], axis=0) + 1e-300),
         ),
     )
 
@@ -246,7 +247,8 @@ def _scalar_residual_jacobian(base, plate, actual, q, t):
 def _newton_update(q, t, r, jac, bad, done):
     """The Newton step from the residuals `r` `(6,)` and Jacobian columns `jac` (six `(6,)`)
     at `(q, t)` (scalars): `(q, t, bad)` after it. A done (converged) or bad solve takes no
-    step; a non-finite step makes it bad (and it takes none)."""
+    step; a non-finite step makes it bad (and it takes none). Trailing axes on every input
+    (`(6, n)` legs, `(n,)` scalars) are independent solves side by side."""
     # the normal equations on one scalar a leg: sums of the legs' slices (a reduction over
     # the legs' axis of 6 ran the solve 1.5-2x slower)
     rows = [[jac[c][k] for c in range(6)] for k in range(6)]
@@ -254,7 +256,7 @@ def _newton_update(q, t, r, jac, bad, done):
     g = [-sum(row[i] * r[k] for k, row in enumerate(rows)) for i in range(6)]
     step = jnp.stack(cholesky_solve_unrolled(a, g))
     step = step * _capped(step)
-    bad = bad | (~done & ~jnp.all(jnp.isfinite(step)))
+    bad = bad | (~done & ~jnp.all(jnp.isfinite(step), axis=0))
     step = jnp.where(bad | done, 0.0, step)
     theta2 = step[0] ** 2 + step[1] ** 2 + step[2] ** 2
     small = theta2 < 1e-12
